@@ -1,0 +1,1 @@
+"""meshimp bridge package."""

@@ -1,0 +1,128 @@
+"""The ``meshimp`` command line. User mistakes end in one clear line, never a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from geometry import MeshError
+from geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
+
+
+def _mesh_inspect(args: argparse.Namespace) -> int:
+    from geometry import SurfaceModel
+
+    model = SurfaceModel.from_file(
+        args.path,
+        units=args.units,
+        parametrize=not args.no_parametrize,
+        use_cache=not args.no_cache,
+    )
+    info: dict[str, Any] = {
+        "path": str(args.path),
+        "vertices": len(model.V),
+        "faces": len(model.F),
+        "kappa_max_per_m": model.kappa_max,
+        "r_min_mm": model.r_min * 1e3,
+        "d_max_recommended_mm": model.d_max * 1e3,
+        "bad_curvature_vertices": int(model.bad_curvature_vertices.size),
+        "distortion": model.distortion._asdict() if model.distortion else None,
+        "preprocess_s": model.timings["total"],
+        "from_cache": bool(model.timings["cached"]),
+        "stages_s": {k: v for k, v in model.timings.items() if k not in ("cached", "total")},
+        "notes": list(model.notes),
+    }
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    print(f"mesh            {info['path']}")
+    print(f"vertices        {info['vertices']}")
+    print(f"faces           {info['faces']}")
+    print(f"kappa_max       {model.kappa_max:.2f} 1/m")
+    print(f"r_min           {info['r_min_mm']:.2f} mm")
+    print(f"d_max (recomm.) {info['d_max_recommended_mm']:.2f} mm")
+    if model.distortion:
+        d = model.distortion
+        print(
+            f"ARAP distortion singular values p1 {d.sigma_p01:.4f} .. p99 {d.sigma_p99:.4f}, "
+            f"mean |log sigma| {d.mean_abs_log:.4f}, flipped faces {d.flipped_faces}"
+        )
+    else:
+        print("ARAP distortion (no parametrization)")
+    src = "from cache" if info["from_cache"] else "cold"
+    stages = ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in info["stages_s"].items())
+    print(f"preprocessing   {info['preprocess_s'] * 1e3:.0f} ms ({src}{': ' + stages if stages else ''})")
+    for note in model.notes:
+        print(f"note            {note}")
+    return 0
+
+
+def _bench_geometry(args: argparse.Namespace) -> int:
+    from geometry import benchmark
+
+    rows = []
+    for row in benchmark.run(PHANTOM_PATH, n_points=args.points, sizes=tuple(args.sizes)):
+        rows.append(row)
+        if args.json:
+            continue
+        if "seconds" in row:
+            print(f"{row['case']}: {row['seconds']:.2f} s")
+            continue
+        print(
+            f"{row['case']:<28} V={row['vertices']:>7} F={row['faces']:>7}  "
+            f"preprocess cold {row['preprocess_cold_s']:7.2f} s, cached {row['preprocess_cached_s'] * 1e3:6.1f} ms  "
+            f"query median {row['query_median_us']:5.2f} us p99 {row['query_p99_us']:6.2f} us | "
+            f"igl.AABB median {row['igl_median_us']:5.2f} us p99 {row['igl_p99_us']:6.2f} us | "
+            f"ratio {row['ratio_median']:.2f}",
+            flush=True,
+        )
+    if args.json:
+        print(json.dumps(rows))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="meshimp", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    mesh = sub.add_parser("mesh", help="surface meshes").add_subparsers(dest="action", required=True)
+    inspect = mesh.add_parser("inspect", help="load, validate, preprocess and summarize a mesh")
+    inspect.add_argument("path", nargs="?", type=Path, default=PHANTOM_PATH,
+                         help=f"STL/OBJ/PLY file (default: the bundled phantom {PHANTOM_PATH.name})")
+    inspect.add_argument("--units", default="m", help="units of the file: m, cm or mm")
+    inspect.add_argument("--no-parametrize", action="store_true",
+                         help="skip the ARAP parametrization (meshes that are not disks)")
+    inspect.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
+    inspect.add_argument("--json", action="store_true", help="print one JSON object")
+    inspect.set_defaults(run=_mesh_inspect)
+
+    bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="target", required=True)
+    geo = bench.add_parser("geometry", help="preprocessing and query time vs igl.AABB")
+    geo.add_argument("--points", type=int, default=5000, help="query points per mesh")
+    geo.add_argument("--sizes", type=int, nargs="*", default=[26_000, 260_000, 1_000_000],
+                     help="face counts of generated meshes")
+    geo.add_argument("--json", action="store_true", help="print one JSON list of rows")
+    geo.set_defaults(run=_bench_geometry)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.run(args))
+    except MeshError as exc:
+        print(f"meshimp: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""meshimp control package."""

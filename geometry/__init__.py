@@ -1,0 +1,33 @@
+"""Patient surfaces as triangle meshes: validation, differential quantities, ARAP
+parametrization and the closest-point query of the seed paper (Sec. II-C)."""
+
+from geometry.errors import (
+    ComponentError,
+    DegenerateFaceError,
+    EmptyMeshError,
+    FaceIndexError,
+    MeshError,
+    MeshFileError,
+    NonFiniteVertexError,
+    NonManifoldError,
+    TopologyError,
+    UnitsError,
+    WindingError,
+)
+from geometry.surface import SurfaceModel, SurfacePoint
+
+__all__ = [
+    "ComponentError",
+    "DegenerateFaceError",
+    "EmptyMeshError",
+    "FaceIndexError",
+    "MeshError",
+    "MeshFileError",
+    "NonFiniteVertexError",
+    "NonManifoldError",
+    "SurfaceModel",
+    "SurfacePoint",
+    "TopologyError",
+    "UnitsError",
+    "WindingError",
+]

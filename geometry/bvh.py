@@ -1,0 +1,241 @@
+"""Axis-aligned bounding-box tree over triangles, built and queried in compiled code.
+
+libigl's ``AABB`` (the seed's tree, Sec. II-C, eq. 21) is only reachable from Python
+one call at a time (about 5 us per point here), and everything the controller needs
+afterwards (interpolation of normals, curvature, parametrization, eq. 22) would cost
+another Python round trip. This module holds the same tree as flat arrays so that one
+numba kernel (``geometry.kernel``) can find the closest triangle and interpolate in a
+single call. The tests check it against brute force over all faces and the benchmark
+against ``igl.AABB.squared_distance``.
+
+Layout: node ``i`` has its box in ``box[i] = (min, max)``; an inner node has
+``link[i] = (left, right)``, a leaf ``link[i] = (first, -count)`` into the leaf-ordered
+triangle array (median splits on the widest centroid axis, at most ``LEAF_SIZE``
+triangles a leaf). Triangles are stored leaf-ordered as ``tri[k] = (a, b, c, n, n.a)``
+(corners, unit plane normal and offset: the plane distance rejects most candidates
+cheaply) with ``order[k]`` the original face id.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+LEAF_SIZE = 4
+STACK_DEPTH = 64  # > the depth of any tree built here (median splits: log2(M) + 1)
+
+
+class Tree(NamedTuple):
+    """Flat AABB tree. Shapes: box (n, 6), link (n, 2), tri (M, 13), order (M,)."""
+
+    box: NDArray[np.float64]
+    link: NDArray[np.int64]
+    tri: NDArray[np.float64]
+    order: NDArray[np.int64]
+
+
+@numba.njit(cache=True)
+def _build(  # pragma: no cover - compiled
+    centroid: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    m = centroid.shape[0]
+    order = np.arange(m)
+    n_max = 2 * m  # a binary tree with at most m leaves
+    box = np.empty((n_max, 6))
+    link = np.zeros((n_max, 2), dtype=np.int64)
+    stack = np.empty((STACK_DEPTH, 3), dtype=np.int64)  # (node, first, count)
+    top = 0
+    stack[0, 0] = 0
+    stack[0, 1] = 0
+    stack[0, 2] = m
+    n_nodes = 1
+    while top >= 0:
+        node = stack[top, 0]
+        first = stack[top, 1]
+        count = stack[top, 2]
+        top -= 1
+        idx = order[first : first + count]
+        for k in range(3):
+            box[node, k] = lo[idx, k].min()
+            box[node, 3 + k] = hi[idx, k].max()
+        if count <= LEAF_SIZE:
+            link[node, 0] = first
+            link[node, 1] = -count
+            continue
+        spread = np.empty(3)
+        for k in range(3):
+            spread[k] = centroid[idx, k].max() - centroid[idx, k].min()
+        axis = int(np.argmax(spread))
+        order[first : first + count] = idx[np.argsort(centroid[idx, axis], kind="mergesort")]
+        half = count // 2
+        link[node, 0] = n_nodes
+        link[node, 1] = n_nodes + 1
+        stack[top + 1, 0] = n_nodes
+        stack[top + 1, 1] = first
+        stack[top + 1, 2] = half
+        stack[top + 2, 0] = n_nodes + 1
+        stack[top + 2, 1] = first + half
+        stack[top + 2, 2] = count - half
+        top += 2
+        n_nodes += 2
+    return box[:n_nodes].copy(), link[:n_nodes].copy(), order
+
+
+def build(V: NDArray[np.float64], F: NDArray[np.int64]) -> Tree:
+    """Build the tree over triangles ``V[F]``.
+
+    Args:
+        V: (N, 3) vertex positions.
+        F: (M, 3) vertex ids per face.
+
+    Returns:
+        The flat tree with triangles in leaf order.
+    """
+    T = V[F]  # (M, 3, 3)
+    box, link, order = _build(T.mean(axis=1), T.min(axis=1), T.max(axis=1))
+    T = T[order]
+    n = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    offset = np.sum(n * T[:, 0], axis=1)
+    tri = np.ascontiguousarray(np.column_stack([T.reshape(-1, 9), n, offset]))
+    return Tree(box, link, tri, order)
+
+
+@numba.njit(cache=True, inline="always")
+def closest_on_triangle(  # pragma: no cover - compiled
+    px: float, py: float, pz: float, tri: NDArray[np.float64], k: int
+) -> tuple[float, float, float]:
+    """Barycentric coordinates (u, v, w) of the point of triangle ``tri[k]`` closest to p.
+
+    Ericson, Real-Time Collision Detection, Sec. 5.1.5: Voronoi regions of the
+    vertices, then edges, then the face.
+    """
+    ax, ay, az = tri[k, 0], tri[k, 1], tri[k, 2]
+    bx, by, bz = tri[k, 3], tri[k, 4], tri[k, 5]
+    cx, cy, cz = tri[k, 6], tri[k, 7], tri[k, 8]
+    abx, aby, abz = bx - ax, by - ay, bz - az
+    acx, acy, acz = cx - ax, cy - ay, cz - az
+    apx, apy, apz = px - ax, py - ay, pz - az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0.0 and d2 <= 0.0:
+        return 1.0, 0.0, 0.0
+    bpx, bpy, bpz = px - bx, py - by, pz - bz
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0.0 and d4 <= d3:
+        return 0.0, 1.0, 0.0
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        v = d1 / (d1 - d3)
+        return 1.0 - v, v, 0.0
+    cpx, cpy, cpz = px - cx, py - cy, pz - cz
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0.0 and d5 <= d6:
+        return 0.0, 0.0, 1.0
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = d2 / (d2 - d6)
+        return 1.0 - w, 0.0, w
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return 0.0, 1.0 - w, w
+    denom = 1.0 / (va + vb + vc)
+    v = vb * denom
+    w = vc * denom
+    return 1.0 - v - w, v, w
+
+
+@numba.njit(cache=True, inline="always")
+def _dist2_to_triangle(  # pragma: no cover - compiled
+    px: float, py: float, pz: float, tri: NDArray[np.float64], k: int
+) -> tuple[float, float, float, float]:
+    u, v, w = closest_on_triangle(px, py, pz, tri, k)
+    qx = u * tri[k, 0] + v * tri[k, 3] + w * tri[k, 6] - px
+    qy = u * tri[k, 1] + v * tri[k, 4] + w * tri[k, 7] - py
+    qz = u * tri[k, 2] + v * tri[k, 5] + w * tri[k, 8] - pz
+    return qx * qx + qy * qy + qz * qz, u, v, w
+
+
+@numba.njit(cache=True, inline="always")
+def _dist2_to_box(  # pragma: no cover - compiled
+    px: float, py: float, pz: float, box: NDArray[np.float64], i: int
+) -> float:
+    dx = max(box[i, 0] - px, 0.0, px - box[i, 3])
+    dy = max(box[i, 1] - py, 0.0, py - box[i, 4])
+    dz = max(box[i, 2] - pz, 0.0, pz - box[i, 5])
+    return dx * dx + dy * dy + dz * dz
+
+
+@numba.njit(cache=True)
+def closest(  # pragma: no cover - compiled
+    px: float,
+    py: float,
+    pz: float,
+    box: NDArray[np.float64],
+    link: NDArray[np.int64],
+    tri: NDArray[np.float64],
+    hint: int,
+) -> tuple[int, float, float, float, float]:
+    """Closest triangle to p: (leaf-order index, squared distance, u, v, w).
+
+    ``hint`` is a leaf-order index (e.g. last cycle's answer) or -1; its distance
+    seeds the pruning bound, so a probe that moves little visits few nodes.
+    """
+    best = np.inf
+    best_k = -1
+    bu = bv = bw = 0.0
+    if hint >= 0:
+        best, bu, bv, bw = _dist2_to_triangle(px, py, pz, tri, hint)
+        best_k = hint
+    stack_node = np.empty(STACK_DEPTH, dtype=np.int64)
+    stack_d2 = np.empty(STACK_DEPTH)
+    top = 0
+    stack_node[0] = 0
+    stack_d2[0] = _dist2_to_box(px, py, pz, box, 0)
+    while top >= 0:
+        node = stack_node[top]
+        nd2 = stack_d2[top]
+        top -= 1
+        if nd2 >= best:
+            continue
+        if link[node, 1] < 0:
+            first = link[node, 0]
+            for k in range(first, first - link[node, 1]):
+                # the distance to the plane bounds the distance to the triangle
+                h = tri[k, 9] * px + tri[k, 10] * py + tri[k, 11] * pz - tri[k, 12]
+                if h * h >= best:
+                    continue
+                d2, u, v, w = _dist2_to_triangle(px, py, pz, tri, k)
+                if d2 < best:
+                    best, best_k, bu, bv, bw = d2, k, u, v, w
+            continue
+        left = link[node, 0]
+        right = link[node, 1]
+        dl = _dist2_to_box(px, py, pz, box, left)
+        dr = _dist2_to_box(px, py, pz, box, right)
+        # push the farther child first so the nearer one is searched first
+        if dl <= dr:
+            if dr < best:
+                top += 1
+                stack_node[top] = right
+                stack_d2[top] = dr
+            if dl < best:
+                top += 1
+                stack_node[top] = left
+                stack_d2[top] = dl
+        else:
+            if dl < best:
+                top += 1
+                stack_node[top] = left
+                stack_d2[top] = dl
+            if dr < best:
+                top += 1
+                stack_node[top] = right
+                stack_d2[top] = dr
+    return best_k, best, bu, bv, bw

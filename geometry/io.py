@@ -1,0 +1,104 @@
+"""Reading surfaces from files (STL, OBJ, PLY via trimesh) and unit conversion."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+
+from geometry.errors import MeshFileError, NonFiniteVertexError, UnitsError, preview
+
+FORMATS = (".stl", ".obj", ".ply")
+UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
+
+# A patient surface spans centimetres to about a metre; anything outside this band is
+# almost surely a units mistake (a torso in mm read as m spans hundreds of "metres").
+EXTENT_RANGE_M = (5e-3, 5.0)
+
+
+def checked_path(path: str | Path) -> Path:
+    """The path, if it names an existing file of a supported format.
+
+    Raises:
+        MeshFileError: unsupported suffix, or no such file.
+    """
+    p = Path(path)
+    if p.suffix.lower() not in FORMATS:
+        raise MeshFileError(
+            f"{p}: unsupported mesh format {p.suffix or '(no suffix)'!r}; "
+            f"supported: {', '.join(FORMATS)}"
+        )
+    if not p.is_file():
+        raise MeshFileError(f"{p}: mesh file not found")
+    return p
+
+
+def read_bytes(path: Path) -> bytes:
+    """File content, for cache keys.
+
+    Raises:
+        MeshFileError: the file cannot be read.
+    """
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise MeshFileError(f"{path}: cannot read: {exc.strerror}") from exc
+
+
+def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Read vertices and faces, merging the per-face vertices of STL files.
+
+    Args:
+        path: an .stl, .obj or .ply file.
+
+    Returns:
+        V (N, 3) float64 in the file's units and F (M, 3) int64.
+
+    Raises:
+        MeshFileError: missing, unreadable, unsupported, or not a triangle mesh.
+        NonFiniteVertexError: NaN/Inf coordinates.
+    """
+    p = checked_path(path)
+    try:
+        mesh = trimesh.load(p, process=False, force="mesh")
+    except Exception as exc:  # trimesh raises many types for bad files
+        raise MeshFileError(f"{p}: cannot read as {p.suffix[1:].upper()}: {exc}") from exc
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise MeshFileError(f"{p}: holds no triangle mesh (got {type(mesh).__name__})")
+    if mesh.faces.size and mesh.faces.shape[1] != 3:
+        raise MeshFileError(f"{p}: faces have {mesh.faces.shape[1]} corners, need triangles")
+    bad = np.flatnonzero(~np.isfinite(mesh.vertices).all(axis=1))
+    if bad.size:
+        raise NonFiniteVertexError(f"{p}: vertices with NaN/Inf coordinates: {preview(bad)}")
+    if p.suffix.lower() == ".stl":
+        # STL stores each triangle's corners separately: weld them (normals are per face)
+        mesh.merge_vertices(merge_tex=True, merge_norm=True)
+    V = np.asarray(mesh.vertices, dtype=np.float64)
+    F = np.asarray(mesh.faces, dtype=np.int64)
+    return V, F
+
+
+def to_metres(V: NDArray[np.float64], units: str, where: str) -> NDArray[np.float64]:
+    """Scale V from ``units`` to metres and check the extent is plausible.
+
+    Raises:
+        UnitsError: unknown units, or an extent outside ``EXTENT_RANGE_M``.
+    """
+    if units not in UNITS:
+        raise UnitsError(f"{where}: unknown units {units!r}; allowed: {', '.join(UNITS)}")
+    Vm = V * UNITS[units]
+    extent = float(np.max(np.ptp(Vm, axis=0))) if len(Vm) else 0.0
+    lo, hi = EXTENT_RANGE_M
+    if extent > hi:
+        raise UnitsError(
+            f"{where}: extent {extent:.4g} m with units {units!r} is larger than {hi} m; "
+            f"the mesh is probably in millimetres: declare units: mm"
+        )
+    if 0.0 < extent < lo:
+        raise UnitsError(
+            f"{where}: extent {extent:.4g} m with units {units!r} is smaller than {lo} m; "
+            f"the mesh is probably in metres: declare units: m"
+        )
+    return Vm

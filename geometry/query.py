@@ -1,0 +1,158 @@
+"""The per-query kernel: closest point (eq. 21), then every interpolated quantity (eq. 22).
+
+One compiled call does the tree search and the interpolation, so a query costs one
+Python-to-native transition (see ``geometry.bvh`` for why). Callers on the control
+path (``control``) call ``query_into`` from their own compiled code or with a
+preallocated ``out``; ``SurfaceModel.query`` wraps it for everyone else.
+
+Per-vertex data are packed row-wise in ``vdata`` (N, VDATA_WIDTH):
+normal (3) | shape operator W = k1 d1 d1^T + k2 d2 d2^T as xx, xy, xz, yy, yz, zz (6) |
+s (2) | grad s1 (3) | grad s2 (3).
+
+Curvature is interpolated as the shape operator, not as (k, dir) pairs: principal
+directions have no sign and swap at umbilics, so averaging them cancels or jumps;
+the tensor is sign-free and linear. It is projected onto the tangent plane of the
+interpolated normal and diagonalized there, which makes dir1, dir2 orthonormal and
+tangent by construction.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from geometry.bvh import closest
+
+VDATA_WIDTH = 17
+V_NORMAL, V_SHAPE, V_S, V_GRAD1, V_GRAD2 = 0, 3, 9, 11, 14
+
+# layout of the output buffer
+OUT_POINT = slice(0, 3)
+OUT_BARY = slice(3, 6)
+OUT_NORMAL = slice(6, 9)
+OUT_DISTANCE = 9
+OUT_K1 = 10
+OUT_K2 = 11
+OUT_DIR1 = slice(12, 15)
+OUT_DIR2 = slice(15, 18)
+OUT_S = slice(18, 20)
+OUT_GRAD_S = slice(20, 26)  # row-major (2, 3)
+OUT_WIDTH = 26
+
+
+@numba.njit(cache=True, inline="always")
+def _lerp(  # pragma: no cover - compiled
+    vdata: NDArray[np.float64], i0: int, i1: int, i2: int, u: float, v: float, w: float, j: int
+) -> float:
+    """Barycentric interpolation of column ``j`` (eq. 22)."""
+    return u * vdata[i0, j] + v * vdata[i1, j] + w * vdata[i2, j]
+
+
+@numba.njit(cache=True)
+def query_into(  # pragma: no cover - compiled
+    x: NDArray[np.float64],
+    box: NDArray[np.float64],
+    link: NDArray[np.int64],
+    tri: NDArray[np.float64],
+    face_vertices: NDArray[np.int64],
+    vdata: NDArray[np.float64],
+    hint: int,
+    out: NDArray[np.float64],
+) -> int:
+    """Fill ``out`` (OUT_WIDTH,) for the tool point ``x`` (3,).
+
+    Args:
+        x: query point, world frame, metres.
+        box, link, tri: the tree (``geometry.bvh.Tree``).
+        face_vertices: (M, 3) vertex ids in the tree's leaf order.
+        vdata: (N, VDATA_WIDTH) per-vertex data.
+        hint: leaf-order face index from the previous query, or -1.
+        out: output buffer, written in place.
+
+    Returns:
+        The leaf-order index of the closest face (pass it back as ``hint``), or -1
+        if ``x`` is not finite (``out`` is then untouched).
+    """
+    px, py, pz = x[0], x[1], x[2]
+    if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
+        return -1
+    k, _, u, v, w = closest(px, py, pz, box, link, tri, hint)
+    i0, i1, i2 = face_vertices[k, 0], face_vertices[k, 1], face_vertices[k, 2]
+
+    cx = u * tri[k, 0] + v * tri[k, 3] + w * tri[k, 6]
+    cy = u * tri[k, 1] + v * tri[k, 4] + w * tri[k, 7]
+    cz = u * tri[k, 2] + v * tri[k, 5] + w * tri[k, 8]
+    out[0], out[1], out[2] = cx, cy, cz
+    out[3], out[4], out[5] = u, v, w
+
+    nx = _lerp(vdata, i0, i1, i2, u, v, w, 0)
+    ny = _lerp(vdata, i0, i1, i2, u, v, w, 1)
+    nz = _lerp(vdata, i0, i1, i2, u, v, w, 2)
+    inv = 1.0 / math.sqrt(nx * nx + ny * ny + nz * nz)
+    nx *= inv
+    ny *= inv
+    nz *= inv
+    out[6], out[7], out[8] = nx, ny, nz
+
+    # eq. (6): d = sign(n . c) |c|, c = x - chi
+    ex, ey, ez = px - cx, py - cy, pz - cz
+    dist = math.sqrt(ex * ex + ey * ey + ez * ez)
+    out[9] = dist if nx * ex + ny * ey + nz * ez >= 0.0 else -dist
+
+    sxx = _lerp(vdata, i0, i1, i2, u, v, w, 3)
+    sxy = _lerp(vdata, i0, i1, i2, u, v, w, 4)
+    sxz = _lerp(vdata, i0, i1, i2, u, v, w, 5)
+    syy = _lerp(vdata, i0, i1, i2, u, v, w, 6)
+    syz = _lerp(vdata, i0, i1, i2, u, v, w, 7)
+    szz = _lerp(vdata, i0, i1, i2, u, v, w, 8)
+    # tangent basis (t1, t2) of the interpolated normal
+    if abs(nx) < 0.9:
+        t1x, t1y, t1z = 0.0, nz, -ny  # n x e_x
+    else:
+        t1x, t1y, t1z = -nz, 0.0, nx  # e_y x n
+    inv = 1.0 / math.sqrt(t1x * t1x + t1y * t1y + t1z * t1z)
+    t1x *= inv
+    t1y *= inv
+    t1z *= inv
+    t2x = ny * t1z - nz * t1y
+    t2y = nz * t1x - nx * t1z
+    t2z = nx * t1y - ny * t1x
+    # W t for t = t1, t2 (W symmetric: xx xy xz yy yz zz)
+    w1x = sxx * t1x + sxy * t1y + sxz * t1z
+    w1y = sxy * t1x + syy * t1y + syz * t1z
+    w1z = sxz * t1x + syz * t1y + szz * t1z
+    w2x = sxx * t2x + sxy * t2y + sxz * t2z
+    w2y = sxy * t2x + syy * t2y + syz * t2z
+    w2z = sxz * t2x + syz * t2y + szz * t2z
+    m11 = t1x * w1x + t1y * w1y + t1z * w1z
+    m12 = 0.5 * (t1x * w2x + t1y * w2y + t1z * w2z + t2x * w1x + t2y * w1y + t2z * w1z)
+    m22 = t2x * w2x + t2y * w2y + t2z * w2z
+    mean = 0.5 * (m11 + m22)
+    half = 0.5 * (m11 - m22)
+    rad = math.sqrt(half * half + m12 * m12)
+    out[10] = mean + rad
+    out[11] = mean - rad
+    theta = 0.5 * math.atan2(2.0 * m12, m11 - m22)
+    c, s = math.cos(theta), math.sin(theta)
+    out[12] = c * t1x + s * t2x
+    out[13] = c * t1y + s * t2y
+    out[14] = c * t1z + s * t2z
+    out[15] = -s * t1x + c * t2x
+    out[16] = -s * t1y + c * t2y
+    out[17] = -s * t1z + c * t2z
+
+    out[18] = _lerp(vdata, i0, i1, i2, u, v, w, V_S)
+    out[19] = _lerp(vdata, i0, i1, i2, u, v, w, V_S + 1)
+    for r in range(2):
+        base = V_GRAD1 + 3 * r
+        gx = _lerp(vdata, i0, i1, i2, u, v, w, base)
+        gy = _lerp(vdata, i0, i1, i2, u, v, w, base + 1)
+        gz = _lerp(vdata, i0, i1, i2, u, v, w, base + 2)
+        gn = gx * nx + gy * ny + gz * nz  # keep the tangent part
+        out[20 + 3 * r] = gx - gn * nx
+        out[21 + 3 * r] = gy - gn * ny
+        out[22 + 3 * r] = gz - gn * nz
+    return k

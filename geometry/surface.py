@@ -1,0 +1,376 @@
+"""SurfaceModel: a preprocessed patient surface answering closest-point queries.
+
+Build once (``from_file`` / ``from_arrays``; seed Sec. II-C), then ``query`` the tool
+position as often as the control loop runs. Everything the query returns is computed
+in one compiled call (``geometry.query``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from geometry import bvh, cache, differential, parametrize, validate
+from geometry.io import checked_path, read_bytes, read_mesh, to_metres
+from geometry.query import (
+    OUT_BARY,
+    OUT_DIR1,
+    OUT_DIR2,
+    OUT_DISTANCE,
+    OUT_GRAD_S,
+    OUT_K1,
+    OUT_K2,
+    OUT_NORMAL,
+    OUT_POINT,
+    OUT_S,
+    OUT_WIDTH,
+    V_GRAD1,
+    V_GRAD2,
+    V_NORMAL,
+    V_S,
+    V_SHAPE,
+    VDATA_WIDTH,
+    query_into,
+)
+
+log = logging.getLogger("meshimp.geometry")
+
+# recommended d_max as a fraction of r_min: the parallel surfaces fold at r_min
+# (seed Sec. II, Fig. 2a); the margin keeps the closest-point map well conditioned
+# where the controller still acts (1 + d kappa >= 1 - D_MAX_RATIO).
+D_MAX_RATIO = 0.8
+
+
+class SurfacePoint:
+    """Result of one query. Arrays are read-only views into one buffer.
+
+    Attributes:
+        point: (3,) closest point chi on the mesh, metres.
+        face: id of the face holding ``point``.
+        bary: (3,) barycentric coordinates of ``point`` in ``face``.
+        normal: (3,) unit interpolated normal at ``point``.
+        distance: signed distance, eq. (6); positive on the normal's side.
+        k1, k2: principal curvatures, k1 >= k2, 1/m (sphere, outward normal: +1/R).
+        dir1, dir2: (3,) orthonormal tangent principal directions.
+        s: (2,) parametrization coordinates in metres, or None without one.
+        grad_s: (2, 3) tangent gradients of s1, s2 (rows), or None.
+    """
+
+    __slots__ = ("_buf", "face", "_has_s")
+
+    def __init__(self, buf: NDArray[np.float64], face: int, has_s: bool) -> None:
+        buf.flags.writeable = False
+        self._buf = buf
+        self.face = face
+        self._has_s = has_s
+
+    @property
+    def point(self) -> NDArray[np.float64]:
+        return self._buf[OUT_POINT]
+
+    @property
+    def bary(self) -> NDArray[np.float64]:
+        return self._buf[OUT_BARY]
+
+    @property
+    def normal(self) -> NDArray[np.float64]:
+        return self._buf[OUT_NORMAL]
+
+    @property
+    def distance(self) -> float:
+        return float(self._buf[OUT_DISTANCE])
+
+    @property
+    def k1(self) -> float:
+        return float(self._buf[OUT_K1])
+
+    @property
+    def k2(self) -> float:
+        return float(self._buf[OUT_K2])
+
+    @property
+    def dir1(self) -> NDArray[np.float64]:
+        return self._buf[OUT_DIR1]
+
+    @property
+    def dir2(self) -> NDArray[np.float64]:
+        return self._buf[OUT_DIR2]
+
+    @property
+    def s(self) -> NDArray[np.float64] | None:
+        return self._buf[OUT_S] if self._has_s else None
+
+    @property
+    def grad_s(self) -> NDArray[np.float64] | None:
+        return self._buf[OUT_GRAD_S].reshape(2, 3) if self._has_s else None
+
+    def __repr__(self) -> str:
+        return (
+            f"SurfacePoint(face={self.face}, distance={self.distance:.6g}, "
+            f"point={self.point.tolist()}, k1={self.k1:.4g}, k2={self.k2:.4g})"
+        )
+
+
+class SurfaceModel:
+    """A validated, preprocessed triangle mesh in metres.
+
+    Attributes:
+        name: where it came from (path or "arrays").
+        V: (N, 3) vertices; F: (M, 3) faces (after safe repairs, see ``notes``).
+        normals: (N, 3) unit vertex normals.
+        shape: (N, 6) per-vertex shape operators (xx, xy, xz, yy, yz, zz).
+        S: (N, 2) parametrization in metres, or None.
+        grad_S: (N, 2, 3) vertex-averaged gradients of s1, s2, or None.
+        kappa_max: largest |principal curvature| over vertices, 1/m.
+        r_min: 1 / kappa_max, m.
+        d_max: the distance bound the controller enforces, m (< r_min).
+        distortion: ARAP distortion summary, or None.
+        notes: repairs applied while loading.
+        timings: seconds per preprocessing stage; ``cached`` is 1.0 on a cache hit.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        arrays: dict[str, NDArray[np.generic]],
+        notes: Sequence[str],
+        d_max: float | None,
+        timings: dict[str, float],
+    ) -> None:
+        self.name = name
+        self.V = np.asarray(arrays["V"], dtype=np.float64)
+        self.F = np.asarray(arrays["F"], dtype=np.int64)
+        self.normals = np.asarray(arrays["normals"], dtype=np.float64)
+        self.shape = np.asarray(arrays["shape"], dtype=np.float64)
+        has_s = "S" in arrays
+        self.S = np.asarray(arrays["S"], dtype=np.float64) if has_s else None
+        self.grad_S = np.asarray(arrays["grad_S"], dtype=np.float64) if has_s else None
+        self.distortion = None
+        if has_s:
+            p01, p99, mean_log, flipped = (float(x) for x in arrays["distortion"])
+            self.distortion = parametrize.Distortion(p01, p99, mean_log, int(flipped))
+        self.bad_curvature_vertices = np.asarray(arrays["bad"], dtype=np.int64)
+        self.notes = tuple(notes)
+        self.timings = timings
+        self.tree = bvh.Tree(
+            np.asarray(arrays["box"], dtype=np.float64),
+            np.asarray(arrays["link"], dtype=np.int64),
+            np.asarray(arrays["tri"], dtype=np.float64),
+            np.asarray(arrays["order"], dtype=np.int64),
+        )
+        self._rank = np.empty_like(self.tree.order)
+        self._rank[self.tree.order] = np.arange(len(self.tree.order))
+        self.face_vertices = np.ascontiguousarray(self.F[self.tree.order])  # leaf order
+        self.vdata = _pack(self.normals, self.shape, self.S, self.grad_S)
+
+        k = np.linalg.eigvalsh(_full(self.shape))
+        self.kappa_max = float(np.abs(k).max())
+        self.r_min = 1.0 / self.kappa_max if self.kappa_max > 0 else float("inf")
+        if d_max is None:
+            self.d_max = D_MAX_RATIO * self.r_min
+        elif not 0.0 < d_max < self.r_min:
+            raise ValueError(
+                f"{name}: d_max={d_max} m must be in (0, r_min={self.r_min:.6g} m); "
+                f"beyond r_min the parallel surfaces fold (kappa_max={self.kappa_max:.4g} 1/m)"
+            )
+        else:
+            self.d_max = float(d_max)
+
+    # -- construction ------------------------------------------------------------------
+
+    @classmethod
+    def from_file(
+        cls,
+        path: str | Path,
+        *,
+        units: str = "m",
+        parametrize: bool = True,
+        repair_winding: bool = True,
+        d_max: float | None = None,
+        use_cache: bool = True,
+        cache_dir: str | Path | None = None,
+    ) -> SurfaceModel:
+        """Load an STL/OBJ/PLY file and preprocess it.
+
+        The cache is keyed by the file's bytes, so a hit skips parsing too.
+        Options as in ``from_arrays``.
+
+        Raises:
+            MeshError: the file cannot be read or the mesh is unusable.
+        """
+        t0 = time.perf_counter()
+        p = checked_path(path)
+        params = {"parametrize": parametrize, "repair_winding": repair_winding, "units": units}
+        params["format"] = p.suffix.lower()
+        digest = cache.key([read_bytes(p)], params)
+        directory = Path(cache_dir) if cache_dir is not None else cache.default_dir()
+
+        def produce() -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+            V, F = read_mesh(p)
+            return to_metres(V, units, str(p)), F
+
+        return cls._load_or_compute(
+            str(p), digest, directory if use_cache else None, produce, params, d_max, t0
+        )
+
+    @classmethod
+    def from_arrays(
+        cls,
+        V: object,
+        F: object,
+        *,
+        units: str = "m",
+        parametrize: bool = True,
+        repair_winding: bool = True,
+        d_max: float | None = None,
+        use_cache: bool = True,
+        cache_dir: str | Path | None = None,
+        name: str = "arrays",
+    ) -> SurfaceModel:
+        """Validate and preprocess a mesh given as arrays.
+
+        Args:
+            V: (N, 3) vertex positions in ``units``.
+            F: (M, 3) vertex ids.
+            units: "m", "cm" or "mm"; converted to metres once, here.
+            parametrize: compute the ARAP parametrization s (needs a disk).
+            repair_winding: fix inconsistent face orientation (else refuse).
+            d_max: distance bound in metres; default ``D_MAX_RATIO * r_min``.
+            use_cache: read and write the on-disk cache.
+            cache_dir: cache location; default ``geometry.cache.default_dir()``.
+            name: label used in messages.
+
+        Raises:
+            MeshError: one subclass per defect (``geometry.errors``).
+        """
+        t0 = time.perf_counter()
+        Va, Fa = validate.as_arrays(V, F, name)
+        Va = to_metres(Va, units, name)
+        params = {"parametrize": parametrize, "repair_winding": repair_winding}
+        content = [Va.tobytes(), Fa.tobytes(), str((Va.shape, Fa.shape)).encode()]
+        digest = cache.key(content, params)
+        directory = Path(cache_dir) if cache_dir is not None else cache.default_dir()
+        return cls._load_or_compute(
+            name, digest, directory if use_cache else None, lambda: (Va, Fa), params, d_max, t0
+        )
+
+    @classmethod
+    def _load_or_compute(
+        cls,
+        name: str,
+        digest: str,
+        directory: Path | None,
+        produce: Callable[[], tuple[NDArray[np.float64], NDArray[np.int64]]],
+        params: dict[str, object],
+        d_max: float | None,
+        t0: float,
+    ) -> SurfaceModel:
+        arrays = cache.load(directory, digest) if directory is not None else None
+        if arrays is not None:
+            notes = [str(n) for n in arrays.pop("notes")]
+            model = cls(name, arrays, notes, d_max, {"cached": 1.0})
+            model.timings["total"] = time.perf_counter() - t0
+            return model
+        V, F = produce()
+        timings = {"read": time.perf_counter() - t0}
+        arrays, notes = _preprocess(V, F, name, bool(params["parametrize"]),
+                                    bool(params["repair_winding"]), timings)
+        for note in notes:
+            log.info("%s: %s", name, note)
+        if directory is not None:
+            cache.store(directory, digest, {**arrays, "notes": np.array(notes, dtype=str)})
+        timings["cached"] = 0.0
+        model = cls(name, arrays, notes, d_max, timings)
+        model.timings["total"] = time.perf_counter() - t0
+        return model
+
+    # -- queries -----------------------------------------------------------------------
+
+    def query(self, x: object, near_face: int | None = None) -> SurfacePoint:
+        """Closest point on the mesh to ``x`` (3,) and everything interpolated there.
+
+        Args:
+            x: tool position, world frame, metres.
+            near_face: a face id expected to be close (e.g. the previous answer's
+                ``face``); it only speeds up the search, never changes the result.
+        """
+        xa = np.asarray(x, dtype=np.float64)
+        if xa.shape != (3,):
+            raise ValueError(f"query point must have shape (3,), got {xa.shape}")
+        out = np.empty(OUT_WIDTH)
+        hint = -1 if near_face is None else int(self._rank[near_face])
+        t = self.tree
+        k = query_into(xa, t.box, t.link, t.tri, self.face_vertices, self.vdata, hint, out)
+        if k < 0:
+            raise ValueError(f"query point must be finite, got {xa.tolist()}")
+        return SurfacePoint(out, int(t.order[k]), self.S is not None)
+
+    def hint_of(self, face: int) -> int:
+        """Leaf-order index of ``face`` for callers of ``query_into`` (control path)."""
+        return int(self._rank[face])
+
+
+def _preprocess(
+    V: NDArray[np.float64],
+    F: NDArray[np.int64],
+    name: str,
+    parametrized: bool,
+    repair: bool,
+    timings: dict[str, float],
+) -> tuple[dict[str, NDArray[np.generic]], list[str]]:
+    t = time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal t
+        now = time.perf_counter()
+        timings[stage] = now - t
+        t = now
+
+    mesh = validate.clean(V, F, name, repair_winding=repair, require_disk=parametrized)
+    V, F = mesh.V, mesh.F
+    lap("validate")
+    normals = differential.vertex_normals(V, F)
+    lap("normals")
+    shape, bad = differential.shape_operator(V, F)
+    lap("curvature")
+    arrays: dict[str, NDArray[np.generic]] = {"V": V, "F": F, "normals": normals, "shape": shape}
+    arrays["bad"] = bad
+    notes = list(mesh.notes)
+    if bad.size:
+        notes.append(f"curvature re-estimated from neighbours at {bad.size} vertices")
+    if parametrized:
+        S = parametrize.arap(V, F, normals)
+        grad_f = differential.face_gradients(V, F, S)  # (M, 2, 3)
+        arrays["S"] = S
+        arrays["grad_S"] = differential.average_to_vertices(V, F, grad_f)
+        arrays["distortion"] = np.array(parametrize.distortion(V, F, S), dtype=np.float64)
+        lap("parametrize")
+    tree = bvh.build(V, F)
+    arrays.update(box=tree.box, link=tree.link, tri=tree.tri, order=tree.order)
+    lap("tree")
+    return arrays, notes
+
+
+def _full(shape6: NDArray[np.float64]) -> NDArray[np.float64]:
+    return shape6[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
+
+
+def _pack(
+    normals: NDArray[np.float64],
+    shape: NDArray[np.float64],
+    S: NDArray[np.float64] | None,
+    grad_S: NDArray[np.float64] | None,
+) -> NDArray[np.float64]:
+    vdata = np.zeros((len(normals), VDATA_WIDTH))
+    vdata[:, V_NORMAL : V_NORMAL + 3] = normals
+    vdata[:, V_SHAPE : V_SHAPE + 6] = shape
+    if S is not None and grad_S is not None:
+        vdata[:, V_S : V_S + 2] = S
+        vdata[:, V_GRAD1 : V_GRAD1 + 3] = grad_S[:, 0]
+        vdata[:, V_GRAD2 : V_GRAD2 + 3] = grad_S[:, 1]
+    return vdata

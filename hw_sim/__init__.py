@@ -1,0 +1,1 @@
+"""meshimp hw_sim package."""

@@ -1,0 +1,29 @@
+"""Shared fixtures: an isolated cache and the bundled phantom."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from geometry import SurfaceModel
+from geometry.phantom import DEFAULT_PATH
+
+@pytest.fixture(autouse=True, scope="session")
+def _isolated_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Keep the tests' preprocessing cache out of the user's home."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MESHIMP_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+    yield
+    mp.undo()
+
+
+@pytest.fixture(scope="session")
+def phantom_path() -> Path:
+    return DEFAULT_PATH
+
+
+@pytest.fixture(scope="session")
+def phantom(phantom_path: Path) -> SurfaceModel:
+    return SurfaceModel.from_file(phantom_path)
