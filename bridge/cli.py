@@ -55,7 +55,8 @@ def _mesh_inspect(args: argparse.Namespace) -> int:
         print("ARAP distortion (no parametrization)")
     src = "from cache" if info["from_cache"] else "cold"
     stages = ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in info["stages_s"].items())
-    print(f"preprocessing   {info['preprocess_s'] * 1e3:.0f} ms ({src}{': ' + stages if stages else ''})")
+    detail = f"{src}: {stages}" if stages else src
+    print(f"preprocessing   {info['preprocess_s'] * 1e3:.0f} ms ({detail})")
     for note in model.notes:
         print(f"note            {note}")
     return 0
@@ -74,7 +75,8 @@ def _bench_geometry(args: argparse.Namespace) -> int:
             continue
         print(
             f"{row['case']:<28} V={row['vertices']:>7} F={row['faces']:>7}  "
-            f"preprocess cold {row['preprocess_cold_s']:7.2f} s, cached {row['preprocess_cached_s'] * 1e3:6.1f} ms  "
+            f"preprocess cold {row['preprocess_cold_s']:7.2f} s, "
+            f"cached {row['preprocess_cached_s'] * 1e3:6.1f} ms  "
             f"query median {row['query_median_us']:5.2f} us p99 {row['query_p99_us']:6.2f} us | "
             f"igl.AABB median {row['igl_median_us']:5.2f} us p99 {row['igl_p99_us']:6.2f} us | "
             f"ratio {row['ratio_median']:.2f}",
@@ -90,13 +92,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    mesh = sub.add_parser("mesh", help="surface meshes").add_subparsers(dest="action", required=True)
+    mesh = sub.add_parser("mesh", help="surface meshes").add_subparsers(
+        dest="action", required=True
+    )
     inspect = mesh.add_parser("inspect", help="load, validate, preprocess and summarize a mesh")
-    inspect.add_argument("path", nargs="?", type=Path, default=PHANTOM_PATH,
-                         help=f"STL/OBJ/PLY file (default: the bundled phantom {PHANTOM_PATH.name})")
+    inspect.add_argument(
+        "path",
+        nargs="?",
+        type=Path,
+        default=PHANTOM_PATH,
+        help=f"STL/OBJ/PLY file (default: the bundled phantom {PHANTOM_PATH.name})",
+    )
     inspect.add_argument("--units", default="m", help="units of the file: m, cm or mm")
-    inspect.add_argument("--no-parametrize", action="store_true",
-                         help="skip the ARAP parametrization (meshes that are not disks)")
+    inspect.add_argument(
+        "--no-parametrize",
+        action="store_true",
+        help="skip the ARAP parametrization (meshes that are not disks)",
+    )
     inspect.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     inspect.add_argument("--json", action="store_true", help="print one JSON object")
     inspect.set_defaults(run=_mesh_inspect)
@@ -104,8 +116,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="target", required=True)
     geo = bench.add_parser("geometry", help="preprocessing and query time vs igl.AABB")
     geo.add_argument("--points", type=int, default=5000, help="query points per mesh")
-    geo.add_argument("--sizes", type=int, nargs="*", default=[26_000, 260_000, 1_000_000],
-                     help="face counts of generated meshes")
+    geo.add_argument(
+        "--sizes",
+        type=int,
+        nargs="*",
+        default=[26_000, 260_000, 1_000_000],
+        help="face counts of generated meshes",
+    )
     geo.add_argument("--json", action="store_true", help="print one JSON list of rows")
     geo.set_defaults(run=_bench_geometry)
     return parser
@@ -113,8 +130,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     try:
         return int(args.run(args))
     except MeshError as exc:

@@ -82,13 +82,17 @@ def _case(name: str, load: Any, n_points: int) -> dict[str, Any]:
     return row
 
 
-def run(phantom_path: Path, n_points: int = 5000, sizes: tuple[int, ...] = SIZES) -> Iterator[dict[str, Any]]:
+def run(
+    phantom_path: Path, n_points: int = 5000, sizes: tuple[int, ...] = SIZES
+) -> Iterator[dict[str, Any]]:
     """Yield one result row per case: the phantom file, then generated meshes."""
     t = time.perf_counter()
     V, F = phantom.torso(phantom.spacing_for_faces(2000))
     SurfaceModel.from_arrays(V, F, use_cache=False).query(V[0])
-    yield {"case": "jit warm-up (compiled kernels loaded once per process)",
-           "seconds": time.perf_counter() - t}
+    yield {
+        "case": "jit warm-up (compiled kernels loaded once per process)",
+        "seconds": time.perf_counter() - t,
+    }
     yield _case(
         f"phantom {phantom_path.name}",
         lambda d: SurfaceModel.from_file(phantom_path, cache_dir=d),

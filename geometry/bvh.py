@@ -169,7 +169,7 @@ def _dist2_to_box(  # pragma: no cover - compiled
     dx = max(box[i, 0] - px, 0.0, px - box[i, 3])
     dy = max(box[i, 1] - py, 0.0, py - box[i, 4])
     dz = max(box[i, 2] - pz, 0.0, pz - box[i, 5])
-    return dx * dx + dy * dy + dz * dz
+    return float(dx * dx + dy * dy + dz * dz)
 
 
 @numba.njit(cache=True)

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable
+from typing import SupportsInt
 
 
 class MeshError(Exception):
@@ -49,9 +50,9 @@ class UnitsError(MeshError):
     """The extent does not look like the declared units."""
 
 
-def preview(ids: Sequence[int] | object, limit: int = 8) -> str:
+def preview(ids: Iterable[SupportsInt], limit: int = 8) -> str:
     """Render the first ``limit`` ids and the total count, e.g. ``[3, 17] (2 in all)``."""
-    seq = [int(i) for i in ids]  # type: ignore[attr-defined]
+    seq = [int(i) for i in ids]
     head = ", ".join(str(i) for i in seq[:limit])
     more = ", ..." if len(seq) > limit else ""
     return f"[{head}{more}] ({len(seq)} in all)"

@@ -16,7 +16,10 @@ import igl
 import numpy as np
 from numpy.typing import NDArray
 
-ARAP_ITERATIONS = 10
+ARAP_ITERATIONS_PER_CALL = 5
+ARAP_MAX_ITERATIONS = 60
+# stop once a round of iterations moves no vertex by more than this fraction of the size
+ARAP_TOLERANCE = 1e-4
 
 
 class Distortion(NamedTuple):
@@ -28,7 +31,9 @@ class Distortion(NamedTuple):
     flipped_faces: int  # faces whose image is mirrored (must be 0)
 
 
-def arap(V: NDArray[np.float64], F: NDArray[np.int64], N: NDArray[np.float64]) -> NDArray[np.float64]:
+def arap(
+    V: NDArray[np.float64], F: NDArray[np.int64], N: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """Parametrization S (N, 2) in metres; ``N`` are the unit vertex normals."""
     bnd = igl.boundary_loop(F)
     circle = igl.map_vertices_to_circle(np.asfortranarray(V), bnd.astype(np.int32))
@@ -37,10 +42,17 @@ def arap(V: NDArray[np.float64], F: NDArray[np.int64], N: NDArray[np.float64]) -
     S0 *= np.sqrt(igl.doublearea(V, F).sum() / np.abs(_signed_area2(S0, F)).sum())
     data = igl.ARAPData()
     data.energy = igl.ARAP_ENERGY_TYPE_ELEMENTS
-    data.max_iter = ARAP_ITERATIONS
+    data.max_iter = ARAP_ITERATIONS_PER_CALL
     pin = np.array([int(bnd[0])], dtype=np.int32)
     igl.arap_precomputation(V, F, 2, pin, data)
-    S = igl.arap_solve(S0[pin], data, S0)
+    size = float(np.ptp(S0, axis=0).max())
+    S = S0
+    for _ in range(ARAP_MAX_ITERATIONS // ARAP_ITERATIONS_PER_CALL):
+        S_next = igl.arap_solve(S0[pin], data, S)
+        moved = float(np.abs(S_next - S).max())
+        S = S_next
+        if moved < ARAP_TOLERANCE * size:
+            break
     return _gauge(V, F, N, np.ascontiguousarray(S))
 
 
@@ -77,9 +89,7 @@ def _gauge(
     return np.ascontiguousarray(S_rot - S_rot[centre])
 
 
-def distortion(
-    V: NDArray[np.float64], F: NDArray[np.int64], S: NDArray[np.float64]
-) -> Distortion:
+def distortion(V: NDArray[np.float64], F: NDArray[np.int64], S: NDArray[np.float64]) -> Distortion:
     """Singular values of the map surface -> s on every face (1 is an isometry)."""
     e1 = V[F[:, 1]] - V[F[:, 0]]
     e2 = V[F[:, 2]] - V[F[:, 0]]
@@ -87,8 +97,13 @@ def distortion(
     b1 = e1 / np.linalg.norm(e1, axis=1, keepdims=True)
     nrm = np.cross(e1, e2)
     b2 = np.cross(nrm / np.linalg.norm(nrm, axis=1, keepdims=True), b1)
-    X = np.stack([np.stack([np.sum(e1 * b1, 1), np.sum(e1 * b2, 1)], 1),
-                  np.stack([np.sum(e2 * b1, 1), np.sum(e2 * b2, 1)], 1)], 1)  # (M, 2, 2) rows
+    X = np.stack(
+        [
+            np.stack([np.sum(e1 * b1, 1), np.sum(e1 * b2, 1)], 1),
+            np.stack([np.sum(e2 * b1, 1), np.sum(e2 * b2, 1)], 1),
+        ],
+        1,
+    )  # (M, 2, 2) rows
     U = np.stack([S[F[:, 1]] - S[F[:, 0]], S[F[:, 2]] - S[F[:, 0]]], 1)  # (M, 2, 2) rows
     J = np.linalg.solve(X, U)  # X J = U: rows are edge vectors
     sig = np.linalg.svd(J, compute_uv=False)

@@ -57,7 +57,9 @@ def footprint(spacing: float = SPACING_M) -> tuple[NDArray[np.float64], NDArray[
     r = np.sqrt((inner[:, 0] / (a - 0.5 * spacing)) ** 2 + (inner[:, 1] / (b - 0.5 * spacing)) ** 2)
     inner = inner[r < 1.0]
     t = np.linspace(0.0, 2 * np.pi, 4096)
-    arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(a * np.cos(t)), np.diff(b * np.sin(t))))])
+    arc = np.concatenate(
+        [[0.0], np.cumsum(np.hypot(np.diff(a * np.cos(t)), np.diff(b * np.sin(t))))]
+    )
     n_rim = int(round(arc[-1] / spacing))
     tr = np.interp(np.linspace(0.0, arc[-1], n_rim, endpoint=False), arc, t)
     rim = np.column_stack([a * np.cos(tr), b * np.sin(tr)])

@@ -48,7 +48,7 @@ def _lerp(  # pragma: no cover - compiled
     vdata: NDArray[np.float64], i0: int, i1: int, i2: int, u: float, v: float, w: float, j: int
 ) -> float:
     """Barycentric interpolation of column ``j`` (eq. 22)."""
-    return u * vdata[i0, j] + v * vdata[i1, j] + w * vdata[i2, j]
+    return float(u * vdata[i0, j] + v * vdata[i1, j] + w * vdata[i2, j])
 
 
 @numba.njit(cache=True)

@@ -205,13 +205,17 @@ class SurfaceModel:
         """
         t0 = time.perf_counter()
         p = checked_path(path)
-        params = {"parametrize": parametrize, "repair_winding": repair_winding, "units": units}
-        params["format"] = p.suffix.lower()
+        params: dict[str, object] = {
+            "parametrize": parametrize,
+            "repair_winding": repair_winding,
+            "units": units,
+            "format": p.suffix.lower(),
+        }
         digest = cache.key([read_bytes(p)], params)
         directory = Path(cache_dir) if cache_dir is not None else cache.default_dir()
 
         def produce() -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-            V, F = read_mesh(p)
+            V, F = validate.as_arrays(*read_mesh(p), str(p))
             return to_metres(V, units, str(p)), F
 
         return cls._load_or_compute(
@@ -251,7 +255,7 @@ class SurfaceModel:
         t0 = time.perf_counter()
         Va, Fa = validate.as_arrays(V, F, name)
         Va = to_metres(Va, units, name)
-        params = {"parametrize": parametrize, "repair_winding": repair_winding}
+        params: dict[str, object] = {"parametrize": parametrize, "repair_winding": repair_winding}
         content = [Va.tobytes(), Fa.tobytes(), str((Va.shape, Fa.shape)).encode()]
         digest = cache.key(content, params)
         directory = Path(cache_dir) if cache_dir is not None else cache.default_dir()
@@ -278,8 +282,9 @@ class SurfaceModel:
             return model
         V, F = produce()
         timings = {"read": time.perf_counter() - t0}
-        arrays, notes = _preprocess(V, F, name, bool(params["parametrize"]),
-                                    bool(params["repair_winding"]), timings)
+        arrays, notes = _preprocess(
+            V, F, name, bool(params["parametrize"]), bool(params["repair_winding"]), timings
+        )
         for note in notes:
             log.info("%s: %s", name, note)
         if directory is not None:

@@ -10,6 +10,7 @@ import pytest
 from geometry import SurfaceModel
 from geometry.phantom import DEFAULT_PATH
 
+
 @pytest.fixture(autouse=True, scope="session")
 def _isolated_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     """Keep the tests' preprocessing cache out of the user's home."""

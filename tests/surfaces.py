@@ -10,7 +10,9 @@ from numpy.typing import NDArray
 Patch = Callable[[NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]
 
 
-def grid_mesh(fn: Patch, u: NDArray[np.float64], v: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+def grid_mesh(
+    fn: Patch, u: NDArray[np.float64], v: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Mesh fn(u, v) -> (..., 3) over a grid; diagonals alternate to avoid a bias."""
     U, W = np.meshgrid(u, v, indexing="ij")
     V = fn(U, W).reshape(-1, 3)
@@ -27,7 +29,9 @@ def grid_mesh(fn: Patch, u: NDArray[np.float64], v: NDArray[np.float64]) -> tupl
     return V, np.array(F, dtype=np.int64)
 
 
-def sphere_cap(R: float, half_angle: float, n: int) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+def sphere_cap(
+    R: float, half_angle: float, n: int
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Cap around +z, outward normals; grid in (polar-ish) tangent-plane coordinates."""
     t = np.linspace(-1.0, 1.0, n) * np.tan(half_angle)
 
@@ -38,7 +42,9 @@ def sphere_cap(R: float, half_angle: float, n: int) -> tuple[NDArray[np.float64]
     return grid_mesh(fn, t, t)
 
 
-def cylinder_patch(R: float, half_angle: float, half_length: float, n: int) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+def cylinder_patch(
+    R: float, half_angle: float, half_length: float, n: int
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Cylinder about the y axis, outward normals, centred on +z."""
     th = np.linspace(-half_angle, half_angle, n)
     y = np.linspace(-half_length, half_length, n)

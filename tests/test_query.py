@@ -10,7 +10,9 @@ from geometry import SurfaceModel, phantom
 from tests.surfaces import sphere_cap
 
 
-def brute_force(x: NDArray[np.float64], V: NDArray[np.float64], F: NDArray[np.int64]) -> tuple[float, int]:
+def brute_force(
+    x: NDArray[np.float64], V: NDArray[np.float64], F: NDArray[np.int64]
+) -> tuple[float, int]:
     """Distance to the mesh and the nearest face, by a different algorithm than ours:
     the plane projection if it falls inside the triangle, else the nearest of the three
     edge segments; evaluated for every face."""
