@@ -29,9 +29,10 @@ STACK_DEPTH = 64  # > the depth of any tree built here (median splits: log2(M) +
 
 
 class Tree(NamedTuple):
-    """Flat AABB tree. Shapes: box (n, 6), link (n, 2), tri (M, 13), order (M,)."""
+    """Flat tree. Shapes: box (n, 6), obb (n, 15), link (n, 2), tri (M, 13), order (M,)."""
 
     box: NDArray[np.float64]
+    obb: NDArray[np.float64]
     link: NDArray[np.int64]
     tri: NDArray[np.float64]
     order: NDArray[np.int64]
@@ -40,12 +41,13 @@ class Tree(NamedTuple):
 @numba.njit(cache=True)
 def _build(  # pragma: no cover - compiled
     centroid: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     m = centroid.shape[0]
     order = np.arange(m)
     n_max = 2 * m  # a binary tree with at most m leaves
     box = np.empty((n_max, 6))
     link = np.zeros((n_max, 2), dtype=np.int64)
+    span = np.zeros((n_max, 2), dtype=np.int64)  # each node's triangles are contiguous
     stack = np.empty((STACK_DEPTH, 3), dtype=np.int64)  # (node, first, count)
     top = 0
     stack[0, 0] = 0
@@ -58,6 +60,8 @@ def _build(  # pragma: no cover - compiled
         count = stack[top, 2]
         top -= 1
         idx = order[first : first + count]
+        span[node, 0] = first
+        span[node, 1] = count
         for k in range(3):
             box[node, k] = lo[idx, k].min()
             box[node, 3 + k] = hi[idx, k].max()
@@ -81,7 +85,65 @@ def _build(  # pragma: no cover - compiled
         stack[top + 2, 2] = count - half
         top += 2
         n_nodes += 2
-    return box[:n_nodes].copy(), link[:n_nodes].copy(), order
+    return box[:n_nodes].copy(), link[:n_nodes].copy(), span[:n_nodes].copy(), order
+
+
+@numba.njit(cache=True)
+def _oriented_boxes(  # pragma: no cover - compiled
+    tri: NDArray[np.float64], span: NDArray[np.int64]
+) -> NDArray[np.float64]:
+    """Per node: a box aligned with the area-weighted mean normal of its triangles.
+
+    Far from a finely meshed surface, axis-aligned boxes of sloped patches are much
+    thicker than the patch, so their distance bound prunes little (measured: 3.4x more
+    nodes visited at 1M faces than at 26k). A box in the patch's own frame is as thin as
+    the patch's curvature allows. Layout: centre (3), axes t1, t2, n as rows (9),
+    half-extents (3).
+    """
+    n_nodes = span.shape[0]
+    obb = np.empty((n_nodes, 15))
+    for node in range(n_nodes):
+        first, count = span[node, 0], span[node, 1]
+        nx = ny = nz = 0.0
+        for k in range(first, first + count):
+            ax, ay, az = tri[k, 3] - tri[k, 0], tri[k, 4] - tri[k, 1], tri[k, 5] - tri[k, 2]
+            bx, by, bz = tri[k, 6] - tri[k, 0], tri[k, 7] - tri[k, 1], tri[k, 8] - tri[k, 2]
+            nx += ay * bz - az * by
+            ny += az * bx - ax * bz
+            nz += ax * by - ay * bx
+        norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if norm > 0.0:
+            nx, ny, nz = nx / norm, ny / norm, nz / norm
+        else:
+            nx, ny, nz = 0.0, 0.0, 1.0
+        if abs(nx) < 0.9:
+            t1x, t1y, t1z = 0.0, nz, -ny
+        else:
+            t1x, t1y, t1z = -nz, 0.0, nx
+        norm = np.sqrt(t1x * t1x + t1y * t1y + t1z * t1z)
+        t1x, t1y, t1z = t1x / norm, t1y / norm, t1z / norm
+        t2x, t2y, t2z = ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
+        axes = np.array([t1x, t1y, t1z, t2x, t2y, t2z, nx, ny, nz])
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        for k in range(first, first + count):
+            for c in range(3):
+                px, py, pz = tri[k, 3 * c], tri[k, 3 * c + 1], tri[k, 3 * c + 2]
+                for a in range(3):
+                    q = axes[3 * a] * px + axes[3 * a + 1] * py + axes[3 * a + 2] * pz
+                    lo[a] = min(lo[a], q)
+                    hi[a] = max(hi[a], q)
+        for a in range(3):
+            mid = 0.5 * (lo[a] + hi[a])
+            obb[node, a] = mid  # centre in box coordinates, converted below
+            obb[node, 12 + a] = 0.5 * (hi[a] - lo[a]) * (1.0 + 1e-12) + 1e-15
+        cx = obb[node, 0] * t1x + obb[node, 1] * t2x + obb[node, 2] * nx
+        cy = obb[node, 0] * t1y + obb[node, 1] * t2y + obb[node, 2] * ny
+        cz = obb[node, 0] * t1z + obb[node, 1] * t2z + obb[node, 2] * nz
+        obb[node, 0], obb[node, 1], obb[node, 2] = cx, cy, cz
+        for j in range(9):
+            obb[node, 3 + j] = axes[j]
+    return obb
 
 
 def build(V: NDArray[np.float64], F: NDArray[np.int64]) -> Tree:
@@ -95,13 +157,13 @@ def build(V: NDArray[np.float64], F: NDArray[np.int64]) -> Tree:
         The flat tree with triangles in leaf order.
     """
     T = V[F]  # (M, 3, 3)
-    box, link, order = _build(T.mean(axis=1), T.min(axis=1), T.max(axis=1))
+    box, link, span, order = _build(T.mean(axis=1), T.min(axis=1), T.max(axis=1))
     T = T[order]
     n = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     offset = np.sum(n * T[:, 0], axis=1)
     tri = np.ascontiguousarray(np.column_stack([T.reshape(-1, 9), n, offset]))
-    return Tree(box, link, tri, order)
+    return Tree(box, _oriented_boxes(tri, span), link, tri, order)
 
 
 @numba.njit(cache=True, inline="always")
@@ -172,12 +234,29 @@ def _dist2_to_box(  # pragma: no cover - compiled
     return float(dx * dx + dy * dy + dz * dz)
 
 
+@numba.njit(cache=True, inline="always")
+def _dist2_to_node(  # pragma: no cover - compiled
+    px: float, py: float, pz: float, box: NDArray[np.float64], obb: NDArray[np.float64], i: int
+) -> float:
+    """Lower bound on the squared distance to node ``i``: the larger of its two boxes'."""
+    d2 = _dist2_to_box(px, py, pz, box, i)
+    dx, dy, dz = px - obb[i, 0], py - obb[i, 1], pz - obb[i, 2]
+    acc = 0.0
+    for a in range(3):
+        q = abs(obb[i, 3 + 3 * a] * dx + obb[i, 4 + 3 * a] * dy + obb[i, 5 + 3 * a] * dz)
+        q -= obb[i, 12 + a]
+        if q > 0.0:
+            acc += q * q
+    return max(d2, acc)
+
+
 @numba.njit(cache=True)
 def closest(  # pragma: no cover - compiled
     px: float,
     py: float,
     pz: float,
     box: NDArray[np.float64],
+    obb: NDArray[np.float64],
     link: NDArray[np.int64],
     tri: NDArray[np.float64],
     hint: int,
@@ -197,7 +276,7 @@ def closest(  # pragma: no cover - compiled
     stack_d2 = np.empty(STACK_DEPTH)
     top = 0
     stack_node[0] = 0
-    stack_d2[0] = _dist2_to_box(px, py, pz, box, 0)
+    stack_d2[0] = _dist2_to_node(px, py, pz, box, obb, 0)
     while top >= 0:
         node = stack_node[top]
         nd2 = stack_d2[top]
@@ -217,8 +296,8 @@ def closest(  # pragma: no cover - compiled
             continue
         left = link[node, 0]
         right = link[node, 1]
-        dl = _dist2_to_box(px, py, pz, box, left)
-        dr = _dist2_to_box(px, py, pz, box, right)
+        dl = _dist2_to_node(px, py, pz, box, obb, left)
+        dr = _dist2_to_node(px, py, pz, box, obb, right)
         # push the farther child first so the nearer one is searched first
         if dl <= dr:
             if dr < best:

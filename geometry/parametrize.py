@@ -1,8 +1,11 @@
 """ARAP parametrization s of a disk-topology surface (seed Sec. II-B, II-C; Liu et al. 2008).
 
-libigl does the work: a harmonic map onto a disk as the initial guess, then local/global
-ARAP iterations (ELEMENTS energy, one pinned vertex: libigl 2.6.3's precomputation fails
-with no constraint at all). ARAP reproduces triangle shapes, so s comes out in metres.
+libigl does the work: an initial flip-free map (the projection onto the mean tangent
+plane when that has no flipped triangle, else libigl's harmonic map onto a disk), then
+local/global ARAP iterations (ELEMENTS energy, one pinned vertex: libigl 2.6.3's
+precomputation fails with no constraint at all) until a round of iterations moves no
+vertex by more than ARAP_TOLERANCE of the size. ARAP reproduces triangle shapes, so s
+comes out in metres.
 We then fix the gauge so that s is reproducible and readable: s = 0 at the vertex
 nearest the surface's centre, s1 along the surface's longest extent, and (grad s1,
 grad s2, n) right-handed.
@@ -19,7 +22,7 @@ from numpy.typing import NDArray
 ARAP_ITERATIONS_PER_CALL = 5
 ARAP_MAX_ITERATIONS = 60
 # stop once a round of iterations moves no vertex by more than this fraction of the size
-ARAP_TOLERANCE = 1e-4
+ARAP_TOLERANCE = 2e-4
 
 
 class Distortion(NamedTuple):
@@ -35,11 +38,18 @@ def arap(
     V: NDArray[np.float64], F: NDArray[np.int64], N: NDArray[np.float64]
 ) -> NDArray[np.float64]:
     """Parametrization S (N, 2) in metres; ``N`` are the unit vertex normals."""
+    P = _plane_coordinates(V, N)
     bnd = igl.boundary_loop(F)
-    circle = igl.map_vertices_to_circle(np.asfortranarray(V), bnd.astype(np.int32))
-    S0 = igl.harmonic(V, F, bnd, np.ascontiguousarray(circle), 1)
-    # start at the right scale, so ARAP's first local step sees sensible rotations
-    S0 *= np.sqrt(igl.doublearea(V, F).sum() / np.abs(_signed_area2(S0, F)).sum())
+    if np.all(_signed_area2(P, F) > 0):
+        # the projection onto the mean tangent plane is already a flip-free map close
+        # to the ARAP optimum (every height-field-like patch): start there and save
+        # the harmonic solve, the most expensive step on large meshes
+        S0 = P
+    else:
+        circle = igl.map_vertices_to_circle(np.asfortranarray(V), bnd.astype(np.int32))
+        S0 = igl.harmonic(V, F, bnd, np.ascontiguousarray(circle), 1)
+        # start at the right scale, so ARAP's first local step sees sensible rotations
+        S0 *= np.sqrt(igl.doublearea(V, F).sum() / np.abs(_signed_area2(S0, F)).sum())
     data = igl.ARAPData()
     data.energy = igl.ARAP_ENERGY_TYPE_ELEMENTS
     data.max_iter = ARAP_ITERATIONS_PER_CALL
@@ -53,7 +63,7 @@ def arap(
         S = S_next
         if moved < ARAP_TOLERANCE * size:
             break
-    return _gauge(V, F, N, np.ascontiguousarray(S))
+    return _gauge(F, P, np.ascontiguousarray(S))
 
 
 def _signed_area2(S: NDArray[np.float64], F: NDArray[np.int64]) -> NDArray[np.float64]:
@@ -61,31 +71,34 @@ def _signed_area2(S: NDArray[np.float64], F: NDArray[np.int64]) -> NDArray[np.fl
     return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
 
 
-def _gauge(
-    V: NDArray[np.float64], F: NDArray[np.int64], N: NDArray[np.float64], S: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    if _signed_area2(S, F).sum() < 0:  # the winding's normal must be grad s1 x grad s2
-        S = S * np.array([1.0, -1.0])
-    # reference frame: e1 along the longest extent within the mean tangent plane
+def _plane_coordinates(V: NDArray[np.float64], N: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Coordinates in the mean tangent plane: e1 along the longest extent, (e1, e2, n)
+    right-handed, origin at the centroid; e1 points along the world axis it follows most."""
     n_mean = N.mean(axis=0)
     n_mean /= np.linalg.norm(n_mean)
     X = V - V.mean(axis=0)
     X_t = X - np.outer(X @ n_mean, n_mean)
     _, _, vt = np.linalg.svd(X_t, full_matrices=False)
     e1 = vt[0]
-    if e1[np.argmax(np.abs(e1))] < 0:  # point e1 along the world axis it follows most
+    if e1[np.argmax(np.abs(e1))] < 0:
         e1 = -e1
     e2 = np.cross(n_mean, e1)
-    P = np.column_stack([X @ e1, X @ e2])
-    # rotation (no reflection) taking s onto the projected coordinates
+    return np.column_stack([X @ e1, X @ e2])
+
+
+def _gauge(
+    F: NDArray[np.int64], P: NDArray[np.float64], S: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Rotate and shift S onto the plane coordinates P: s = 0 at the vertex nearest the
+    centre, s1 along the longest extent, (grad s1, grad s2, n) right-handed."""
+    if _signed_area2(S, F).sum() < 0:
+        S = S * np.array([1.0, -1.0])
     Sc = S - S.mean(axis=0)
-    u, _, wt = np.linalg.svd(Sc.T @ (P - P.mean(axis=0)))
-    R = u @ wt
-    if np.linalg.det(R) < 0:
+    u, _, wt = np.linalg.svd(Sc.T @ P)  # rotation (no reflection) taking s onto P
+    if np.linalg.det(u @ wt) < 0:
         u[:, -1] *= -1
-        R = u @ wt
-    S_rot = Sc @ R
-    centre = int(np.argmin(np.linalg.norm(P - P.mean(axis=0), axis=1)))
+    S_rot = Sc @ (u @ wt)
+    centre = int(np.argmin(np.linalg.norm(P, axis=1)))
     return np.ascontiguousarray(S_rot - S_rot[centre])
 
 

@@ -55,6 +55,7 @@ def _lerp(  # pragma: no cover - compiled
 def query_into(  # pragma: no cover - compiled
     x: NDArray[np.float64],
     box: NDArray[np.float64],
+    obb: NDArray[np.float64],
     link: NDArray[np.int64],
     tri: NDArray[np.float64],
     face_vertices: NDArray[np.int64],
@@ -66,7 +67,7 @@ def query_into(  # pragma: no cover - compiled
 
     Args:
         x: query point, world frame, metres.
-        box, link, tri: the tree (``geometry.bvh.Tree``).
+        box, obb, link, tri: the tree (``geometry.bvh.Tree``).
         face_vertices: (M, 3) vertex ids in the tree's leaf order.
         vdata: (N, VDATA_WIDTH) per-vertex data.
         hint: leaf-order face index from the previous query, or -1.
@@ -79,7 +80,7 @@ def query_into(  # pragma: no cover - compiled
     px, py, pz = x[0], x[1], x[2]
     if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
         return -1
-    k, _, u, v, w = closest(px, py, pz, box, link, tri, hint)
+    k, _, u, v, w = closest(px, py, pz, box, obb, link, tri, hint)
     i0, i1, i2 = face_vertices[k, 0], face_vertices[k, 1], face_vertices[k, 2]
 
     cx = u * tri[k, 0] + v * tri[k, 3] + w * tri[k, 6]

@@ -157,12 +157,7 @@ class SurfaceModel:
         self.bad_curvature_vertices = np.asarray(arrays["bad"], dtype=np.int64)
         self.notes = tuple(notes)
         self.timings = timings
-        self.tree = bvh.Tree(
-            np.asarray(arrays["box"], dtype=np.float64),
-            np.asarray(arrays["link"], dtype=np.int64),
-            np.asarray(arrays["tri"], dtype=np.float64),
-            np.asarray(arrays["order"], dtype=np.int64),
-        )
+        self.tree = bvh.Tree(*(np.ascontiguousarray(arrays[f]) for f in bvh.Tree._fields))
         self._rank = np.empty_like(self.tree.order)
         self._rank[self.tree.order] = np.arange(len(self.tree.order))
         self.face_vertices = np.ascontiguousarray(self.F[self.tree.order])  # leaf order
@@ -310,7 +305,7 @@ class SurfaceModel:
         out = np.empty(OUT_WIDTH)
         hint = -1 if near_face is None else int(self._rank[near_face])
         t = self.tree
-        k = query_into(xa, t.box, t.link, t.tri, self.face_vertices, self.vdata, hint, out)
+        k = query_into(xa, t.box, t.obb, t.link, t.tri, self.face_vertices, self.vdata, hint, out)
         if k < 0:
             raise ValueError(f"query point must be finite, got {xa.tolist()}")
         return SurfacePoint(out, int(t.order[k]), self.S is not None)
@@ -356,7 +351,7 @@ def _preprocess(
         arrays["distortion"] = np.array(parametrize.distortion(V, F, S), dtype=np.float64)
         lap("parametrize")
     tree = bvh.build(V, F)
-    arrays.update(box=tree.box, link=tree.link, tri=tree.tri, order=tree.order)
+    arrays.update(tree._asdict())
     lap("tree")
     return arrays, notes
 

@@ -88,9 +88,10 @@ def clean(
             f"{where}: faces with vertex ids outside [0, {len(V) - 1}]: {preview(out_of_range)}"
         )
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
-    e = np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2)  # (M, 3)
-    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-    tiny = area <= DEGENERATE_AREA_RATIO * float(np.median(e)) ** 2
+    double_area = igl.doublearea(V, F)
+    tiny = (
+        0.5 * double_area <= DEGENERATE_AREA_RATIO * float(np.median(igl.edge_lengths(V, F))) ** 2
+    )
     degenerate = np.flatnonzero(repeated | tiny)
     if degenerate.size:
         raise DegenerateFaceError(
@@ -167,8 +168,8 @@ def clean(
 
 def _consistent(directed: NDArray[np.int64], n_vertices: int) -> bool:
     """A consistent winding uses each directed edge at most once."""
-    keys = directed[:, 0] * n_vertices + directed[:, 1]
-    return len(np.unique(keys)) == len(keys)
+    keys = np.sort(directed[:, 0] * n_vertices + directed[:, 1])
+    return not bool(np.any(keys[1:] == keys[:-1]))
 
 
 def _face_adjacency(edge_of: NDArray[np.int64], n_faces: int) -> sp.csr_matrix:

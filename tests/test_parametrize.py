@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from geometry import SurfaceModel
 from tests.surfaces import cylinder_patch
@@ -10,9 +11,13 @@ from tests.surfaces import cylinder_patch
 R = 0.1
 
 
-def test_cylinder_unrolls_isometrically() -> None:
+@pytest.mark.parametrize(
+    "half_angle",
+    [0.8, 1.9],  # 1.9 rad wraps past the vertical: the plane projection folds, harmonic start
+)
+def test_cylinder_unrolls_isometrically(half_angle: float) -> None:
     """A cylinder patch is developable: |s_i - s_j| equals the geodesic distance."""
-    V, F = cylinder_patch(R, 0.8, 0.06, 41)
+    V, F = cylinder_patch(R, half_angle, 0.06, 41)
     m = SurfaceModel.from_arrays(V, F)
     assert m.S is not None
     th = np.arctan2(m.V[:, 0], m.V[:, 2])
