@@ -1,0 +1,145 @@
+"""Rigid-body model of the arm (pinocchio): tool kinematics, Jacobian, M(q), gravity.
+
+Loads any 7-DoF MJCF or URDF. The MJCF in ``config/robots/`` is the single source for
+the controller and the MuJoCo emulator; pinocchio reads its armature, so M(q) matches
+MuJoCo's joint-space inertia. MJCF has no velocity limits: ours sit in the custom
+numeric ``velocity_limit`` and are read here.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+DOF = 7
+
+
+class RobotModelError(ValueError):
+    """The robot description cannot be used (file, format, DoF, frame, limits)."""
+
+
+class Dynamics(NamedTuple):
+    """Everything the controller needs at (q, dq). World frame, tool tip.
+
+    p: (3,) tip position. R: (3, 3) tool rotation. J: (6, 7) maps dq to the tip twist
+    [v; w]. M: (7, 7) joint-space inertia (armature included). h: (7,) Coriolis,
+    centrifugal and gravity torques. g: (7,) gravity torques.
+    """
+
+    p: NDArray[np.float64]
+    R: NDArray[np.float64]
+    J: NDArray[np.float64]
+    M: NDArray[np.float64]
+    h: NDArray[np.float64]
+    g: NDArray[np.float64]
+
+
+class RobotModel:
+    """A 7-DoF arm with a tool frame.
+
+    Args:
+        path: MJCF (.xml) or URDF (.urdf) file.
+        tool_frame: frame (MJCF site or body, URDF link) whose origin is the tool tip
+            and whose z axis is the probe axis, flange to tip.
+        locked_joints: joints to freeze (name -> position), e.g. a gripper's fingers,
+            so that exactly 7 remain.
+
+    Raises:
+        RobotModelError: unreadable file, wrong DoF count, unknown frame.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        tool_frame: str = "tool_tip",
+        locked_joints: Mapping[str, float] | None = None,
+    ) -> None:
+        p = Path(path)
+        if not p.is_file():
+            raise RobotModelError(f"{p}: robot description not found")
+        try:
+            if p.suffix.lower() == ".urdf":
+                full = pin.buildModelFromUrdf(str(p))
+            elif p.suffix.lower() == ".xml":
+                full = pin.buildModelFromMJCF(str(p))
+            else:
+                raise RobotModelError(
+                    f"{p}: unsupported robot format {p.suffix!r}; use .xml (MJCF) or .urdf"
+                )
+        except RobotModelError:
+            raise
+        except Exception as exc:  # pinocchio raises ValueError/RuntimeError on bad files
+            raise RobotModelError(f"{p}: cannot parse: {exc}") from exc
+        model = full
+        if locked_joints:
+            unknown = sorted(set(locked_joints) - set(full.names))
+            if unknown:
+                raise RobotModelError(
+                    f"{p}: no joints named {unknown}; joints: {list(full.names)[1:]}"
+                )
+            q_ref = pin.neutral(full)
+            ids = []
+            for name, value in locked_joints.items():
+                jid = full.getJointId(name)
+                q_ref[full.joints[jid].idx_q] = value
+                ids.append(jid)
+            model = pin.buildReducedModel(full, ids, q_ref)
+        if model.nq != DOF or model.nv != DOF:
+            raise RobotModelError(
+                f"{p}: {model.nv} DoF ({list(model.names)[1:]}); meshimp needs {DOF} revolute "
+                f"joints (lock the others with locked_joints)"
+            )
+        if not model.existFrame(tool_frame):
+            frames = [f.name for f in model.frames]
+            raise RobotModelError(f"{p}: no frame {tool_frame!r}; frames: {frames}")
+        self.path = p
+        self.model = model
+        self.data = model.createData()
+        self.tool_id = model.getFrameId(tool_frame)
+        self.joint_names = tuple(model.names)[1:]
+        self.q_min = np.array(model.lowerPositionLimit)
+        self.q_max = np.array(model.upperPositionLimit)
+        self.tau_max = np.array(model.effortLimit)
+        self.dq_max = _velocity_limits(p, model)
+        self._J = np.zeros((6, DOF))
+
+    def dynamics(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> Dynamics:
+        """Kinematics and dynamics at (q, dq); arrays are fresh copies."""
+        m, d = self.model, self.data
+        pin.computeAllTerms(m, d, q, dq)
+        pin.updateFramePlacement(m, d, self.tool_id)
+        J = pin.getFrameJacobian(m, d, self.tool_id, pin.LOCAL_WORLD_ALIGNED)
+        M = np.triu(d.M) + np.triu(d.M, 1).T  # pinocchio fills the upper triangle
+        oMf = d.oMf[self.tool_id]
+        return Dynamics(
+            np.array(oMf.translation),
+            np.array(oMf.rotation),
+            np.array(J),
+            M,
+            np.array(d.nle),
+            np.array(d.g),
+        )
+
+
+def _velocity_limits(path: Path, model: pin.Model) -> NDArray[np.float64]:
+    """URDF limits from pinocchio; MJCF ones from the custom numeric ``velocity_limit``."""
+    v = np.array(model.velocityLimit, dtype=np.float64)
+    if path.suffix.lower() == ".xml":
+        node = ET.parse(path).getroot().find("./custom/numeric[@name='velocity_limit']")
+        if node is None:
+            raise RobotModelError(
+                f'{path}: MJCF needs <custom><numeric name="velocity_limit" data="..."/> '
+                f"with {DOF} joint velocity limits (rad/s)"
+            )
+        v = np.array([float(x) for x in node.get("data", "").split()])
+    if v.shape != (DOF,) or not np.all((v > 0) & np.isfinite(v)):
+        raise RobotModelError(
+            f"{path}: joint velocity limits must be {DOF} positive numbers, got {v}"
+        )
+    return v

@@ -1,0 +1,98 @@
+"""Robot model: pinocchio against MuJoCo on the same MJCF, a second robot, bad inputs."""
+
+from __future__ import annotations
+
+from importlib import metadata
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from control.robot import RobotModel, RobotModelError
+
+MIRO = Path(__file__).resolve().parent.parent / "config" / "robots" / "miro.xml"
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-12))
+
+
+def test_pinocchio_matches_mujoco() -> None:
+    robot = RobotModel(MIRO)
+    m = mujoco.MjModel.from_xml_path(str(MIRO))
+    d = mujoco.MjData(m)
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool_tip")
+    rng = np.random.default_rng(0)
+    M_mj = np.zeros((7, 7))
+    jacp, jacr = np.zeros((3, 7)), np.zeros((3, 7))
+    for _ in range(50):
+        q = rng.uniform(robot.q_min, robot.q_max)
+        dq = rng.uniform(-robot.dq_max, robot.dq_max)
+        d.qpos[:], d.qvel[:] = q, 0.0
+        mujoco.mj_forward(m, d)
+        mujoco.mj_fullM(m, d, M_mj)  # mujoco 4: (m, d, dst); includes armature
+        mujoco.mj_jacSite(m, d, jacp, jacr, site)
+        dyn = robot.dynamics(q, np.zeros(7))
+        assert _rel(dyn.M, M_mj) < 1e-6
+        assert _rel(dyn.g, d.qfrc_bias) < 1e-6  # qvel = 0: bias is gravity alone
+        assert _rel(dyn.p, d.site_xpos[site]) < 1e-6
+        assert _rel(dyn.R, d.site_xmat[site].reshape(3, 3)) < 1e-6
+        assert _rel(dyn.J, np.vstack([jacp, jacr])) < 1e-6
+        # with velocity: Coriolis + gravity against MuJoCo's bias (no passive forces there)
+        d.qvel[:] = dq
+        mujoco.mj_forward(m, d)
+        assert _rel(robot.dynamics(q, dq).h, d.qfrc_bias) < 1e-6
+
+
+def test_limits_from_the_mjcf() -> None:
+    robot = RobotModel(MIRO)
+    assert np.allclose(robot.dq_max, [2.0, 2.0, 2.2, 2.2, 2.6, 2.6, 3.0])
+    assert np.allclose(robot.tau_max, [80, 80, 60, 60, 30, 30, 20])
+    assert np.all(robot.q_min < 0) and np.all(robot.q_max > 0)
+
+
+def _panda_urdf() -> Path:
+    files = metadata.files("example-robot-data") or []
+    hit = [f for f in files if str(f).endswith("panda_description/urdf/panda.urdf")]
+    assert hit, "example-robot-data has no panda.urdf"
+    return Path(str(hit[0].locate()))
+
+
+def test_a_second_robot_panda() -> None:
+    robot = RobotModel(
+        _panda_urdf(), "panda_hand_tcp", {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0}
+    )
+    assert robot.joint_names[0] == "panda_joint1" and len(robot.joint_names) == 7
+    rng = np.random.default_rng(1)
+    q = rng.uniform(robot.q_min, robot.q_max)
+    dyn = robot.dynamics(q, np.zeros(7))
+    assert np.all(np.linalg.eigvalsh(dyn.M) > 0)
+    # Jacobian against finite differences of the forward kinematics
+    h = 1e-6
+    for i in range(7):
+        dq = np.zeros(7)
+        dq[i] = h
+        a, b = robot.dynamics(q + dq, np.zeros(7)), robot.dynamics(q - dq, np.zeros(7))
+        v = (a.p - b.p) / (2 * h)
+        w = Rotation.from_matrix(a.R @ b.R.T).as_rotvec() / (2 * h)
+        assert np.allclose(dyn.J[:, i], np.concatenate([v, w]), atol=1e-6)
+
+
+def test_bad_robot_descriptions(tmp_path: Path) -> None:
+    with pytest.raises(RobotModelError, match="not found"):
+        RobotModel(tmp_path / "none.xml")
+    bad = tmp_path / "robot.sdf"
+    bad.write_text("<sdf/>")
+    with pytest.raises(RobotModelError, match="unsupported robot format"):
+        RobotModel(bad)
+    with pytest.raises(RobotModelError, match="no frame 'nope'.*tool_tip"):
+        RobotModel(MIRO, "nope")
+    with pytest.raises(RobotModelError, match="9 DoF"):
+        RobotModel(_panda_urdf(), "panda_hand_tcp")
+    text = MIRO.read_text().replace('data="2.0 2.0 2.2 2.2 2.6 2.6 3.0"', 'data="2.0 -1"')
+    broken = tmp_path / "miro.xml"
+    broken.write_text(text)
+    with pytest.raises(RobotModelError, match="velocity limits must be 7 positive"):
+        RobotModel(broken)
