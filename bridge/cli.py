@@ -87,6 +87,22 @@ def _bench_geometry(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_controller(args: argparse.Namespace) -> int:
+    from control import benchmark
+
+    row = benchmark.run(cycles=args.cycles)
+    if args.json:
+        print(json.dumps(row))
+        return 0
+    print(
+        f"controller update over {row['cycles']} cycles: median {row['median_us']:.1f} us, "
+        f"p99 {row['p99_us']:.1f} us | geometry (task evaluation) median "
+        f"{row['geometry_median_us']:.1f} us, p99 {row['geometry_p99_us']:.1f} us, "
+        f"share {row['geometry_share']:.0%}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="meshimp", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
@@ -125,6 +141,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     geo.add_argument("--json", action="store_true", help="print one JSON list of rows")
     geo.set_defaults(run=_bench_geometry)
+    ctl = bench.add_parser("controller", help="one full controller update on the phantom")
+    ctl.add_argument("--cycles", type=int, default=6000, help="closed-loop cycles to time")
+    ctl.add_argument("--json", action="store_true", help="print one JSON object")
+    ctl.set_defaults(run=_bench_controller)
     return parser
 
 

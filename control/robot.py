@@ -109,22 +109,22 @@ class RobotModel:
         self.dq_max = _velocity_limits(p, model)
         self._J = np.zeros((6, DOF))
 
-    def dynamics(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> Dynamics:
-        """Kinematics and dynamics at (q, dq); arrays are fresh copies."""
+    def kinematics(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> Dynamics:
+        """The control-loop form of ``dynamics``: arrays are views into pinocchio's
+        data, valid until the next call, and ``M`` holds only its upper triangle."""
         m, d = self.model, self.data
         pin.computeAllTerms(m, d, q, dq)
         pin.updateFramePlacement(m, d, self.tool_id)
         J = pin.getFrameJacobian(m, d, self.tool_id, pin.LOCAL_WORLD_ALIGNED)
-        M = np.triu(d.M) + np.triu(d.M, 1).T  # pinocchio fills the upper triangle
         oMf = d.oMf[self.tool_id]
-        return Dynamics(
-            np.array(oMf.translation),
-            np.array(oMf.rotation),
-            np.array(J),
-            M,
-            np.array(d.nle),
-            np.array(d.g),
-        )
+        return Dynamics(oMf.translation, oMf.rotation, J, d.M, d.nle, d.g)
+
+    def dynamics(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> Dynamics:
+        """Kinematics and dynamics at (q, dq); fresh arrays, M symmetric."""
+        k = self.kinematics(q, dq)
+        M = np.triu(k.M) + np.triu(k.M, 1).T
+        p, R, J, h, g = (np.array(a) for a in (k.p, k.R, k.J, k.h, k.g))
+        return Dynamics(p, R, J, M, h, g)
 
 
 def _velocity_limits(path: Path, model: pin.Model) -> NDArray[np.float64]:
@@ -143,3 +143,30 @@ def _velocity_limits(path: Path, model: pin.Model) -> NDArray[np.float64]:
             f"{path}: joint velocity limits must be {DOF} positive numbers, got {v}"
         )
     return v
+
+
+def inverse_kinematics(
+    robot: RobotModel,
+    p: NDArray[np.float64],
+    R: NDArray[np.float64],
+    q0: NDArray[np.float64],
+    iterations: int = 200,
+    tolerance: float = 1e-8,
+) -> NDArray[np.float64]:
+    """Joint angles placing the tool at (p, R), by damped least squares from q0.
+
+    For set-up (initial poses, tests, the emulator's home), not for the control loop.
+
+    Raises:
+        RobotModelError: not converged (target out of reach or at a singularity).
+    """
+    q = np.array(q0, dtype=np.float64)
+    for _ in range(iterations):
+        dyn = robot.dynamics(q, np.zeros(DOF))
+        err = np.concatenate([p - dyn.p, pin.log3(R @ dyn.R.T)])
+        if np.linalg.norm(err) < tolerance:
+            return q
+        J = dyn.J
+        q += J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), err)
+        q = np.clip(q, robot.q_min, robot.q_max)
+    raise RobotModelError(f"inverse kinematics did not converge for p={np.round(p, 4).tolist()}")

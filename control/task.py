@@ -157,12 +157,24 @@ class SurfaceTask:
         surface: the preprocessed surface; without a parametrization the s rows are
             velocities along a per-vertex tangent frame with no position meaning
             (s reads 0), usable only with zero s stiffness.
-        roll_axis: world direction whose tangent projection is roll = 0; None for the
-            5-coordinate task. Must not be parallel to any normal where the probe goes.
+        roll_axis: direction (surface frame) whose tangent projection is roll = 0; None
+            for the 5-coordinate task. Must not be parallel to a normal the probe visits.
+        T_base_surface: (4, 4) pose of the mesh frame in the robot base frame; poses
+            and twists given to ``evaluate`` are in the base frame.
     """
 
-    def __init__(self, surface: SurfaceModel, roll_axis: NDArray[np.float64] | None = None):
+    def __init__(
+        self,
+        surface: SurfaceModel,
+        roll_axis: NDArray[np.float64] | None = None,
+        T_base_surface: NDArray[np.float64] | None = None,
+    ):
         self.surface = surface
+        T = np.eye(4) if T_base_surface is None else np.asarray(T_base_surface, dtype=np.float64)
+        if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9):
+            raise ValueError("T_base_surface must be a 4x4 rigid transform")
+        self.R_bs = np.ascontiguousarray(T[:3, :3])  # surface frame in the base frame
+        self.p_bs = np.ascontiguousarray(T[:3, 3])
         self.with_roll = roll_axis is not None
         axis = np.zeros(3) if roll_axis is None else np.asarray(roll_axis, dtype=np.float64)
         if self.with_roll:
@@ -179,19 +191,34 @@ class SurfaceTask:
             self._vdata = surface.vdata.copy()
             self._vdata[:, 11:14], self._vdata[:, 14:17] = _tangent_frame(surface.normals)
         self._sp = np.empty(OUT_WIDTH)
+        self.rho = np.empty(self.dim)  # written by evaluate_inplace
+        self.J = np.empty((self.dim, 6))
 
     def evaluate(self, p: object, R: object, near_face: int | None = None) -> TaskEval:
-        """rho and J at tip position p (3,) and tool rotation R (3, 3), world frame.
+        """rho and J at tip position p (3,) and tool rotation R (3, 3), base frame.
 
         Raises:
             ValueError: non-finite or mis-shaped pose.
         """
-        pa = np.ascontiguousarray(p, dtype=np.float64)
-        Ra = np.ascontiguousarray(R, dtype=np.float64)
-        if pa.shape != (3,) or Ra.shape != (3, 3):
-            raise ValueError(f"pose must be p (3,) and R (3, 3), got {pa.shape}, {Ra.shape}")
-        rho = np.empty(self.dim)
-        J = np.empty((self.dim, 6))
+        pb = np.asarray(p, dtype=np.float64)
+        Rb = np.asarray(R, dtype=np.float64)
+        if pb.shape != (3,) or Rb.shape != (3, 3):
+            raise ValueError(f"pose must be p (3,) and R (3, 3), got {pb.shape}, {Rb.shape}")
+        face = self.evaluate_inplace(pb, Rb, near_face)
+        if face < 0:
+            raise ValueError(f"pose is not finite: p={pb.tolist()}")
+        return TaskEval(self.rho.copy(), self.J.copy(), self.names, face)
+
+    def evaluate_inplace(
+        self, p: NDArray[np.float64], R: NDArray[np.float64], near_face: int | None
+    ) -> int:
+        """The control-loop form of ``evaluate``: fills ``self.rho`` and ``self.J``.
+
+        Returns:
+            The proxy's face id, or -1 for a non-finite pose.
+        """
+        pa = self.R_bs.T @ (p - self.p_bs)
+        Ra = np.ascontiguousarray(self.R_bs.T @ R)
         t = self.surface.tree
         hint = -1 if near_face is None else self.surface.hint_of(near_face)
         k = evaluate_into(
@@ -207,12 +234,15 @@ class SurfaceTask:
             self._vdata,
             hint,
             self._sp,
-            rho,
-            J,
+            self.rho,
+            self.J,
         )
         if k < 0:
-            raise ValueError(f"pose is not finite: p={pa.tolist()}")
-        return TaskEval(rho, J, self.names, int(t.order[k]))
+            return -1
+        # twists in the surface frame are R_bs^T times those in the base frame
+        self.J[:, :3] = self.J[:, :3] @ self.R_bs.T
+        self.J[:, 3:] = self.J[:, 3:] @ self.R_bs.T
+        return int(t.order[k])
 
 
 def _tangent_frame(normals: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

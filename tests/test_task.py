@@ -165,3 +165,22 @@ def test_bad_pose(bad: tuple[list[float], NDArray[np.float64]]) -> None:
     task = SurfaceTask(SurfaceModel.from_arrays(V, F))
     with pytest.raises(ValueError, match="pose"):
         task.evaluate(*bad)
+
+
+def test_surface_pose_in_the_base_frame() -> None:
+    V, F = sphere_cap(0.1, 0.5, 41)
+    s = SurfaceModel.from_arrays(V, F)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 1.0]).as_matrix()
+    T[:3, 3] = [0.5, -0.1, 0.02]
+    local, moved = SurfaceTask(s, np.array([1.0, 0, 0])), SurfaceTask(s, np.array([1.0, 0, 0]), T)
+    p, R = (
+        np.array([0.01, 0.02, 0.106]),
+        _tool(np.array([0.0, 0.0, 1.0]), np.random.default_rng(3), 0.2),
+    )
+    a = local.evaluate(p, R)
+    b = moved.evaluate(T[:3, :3] @ p + T[:3, 3], T[:3, :3] @ R)
+    assert np.allclose(a.rho, b.rho, atol=1e-12)
+    twist = np.random.default_rng(4).normal(size=6)
+    twist_base = np.concatenate([T[:3, :3] @ twist[:3], T[:3, :3] @ twist[3:]])
+    assert np.allclose(a.J @ twist, b.J @ twist_base, atol=1e-9)

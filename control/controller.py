@@ -1,0 +1,180 @@
+"""The mesh impedance controller: joint state in, joint torque out (seed eq. 20).
+
+    tau = g(q) + J^T F + (I - J^T Jbar^T) tau_null,      J = J_rho_x J_x  (m, 7)
+    F   = -dV/drho + D(q) (rho_dot_d - rho_dot)
+
+with -dV/drho the spring forces:
+
+- the distance spring is quadratic for |d| <= d_max and linear beyond, so the distance
+  force saturates at k_d (d_max + |d_d|) and never steps;
+- alpha(|d|) scales the s and orientation springs from 1 at |d| = d_max to 0 at
+  |d| = d_max + fade_width (C1 smoothstep), where the closest point stops being a smooth
+  function of the tool position. Inside d_max (alpha = 1) the law is passive. In the fade
+  band the scaled springs are not the gradient of a potential: entering the band can add
+  at most the springs' energy there, sum_i k_i e_i^2 / 2. We measured the conservative
+  alternative (adding alpha'(d) V_rest to the d row) and rejected it: it is an energy
+  barrier that pushes a misaligned probe away from the surface (about 37 N against the
+  7 N distance pull with a 0.1 rad tilt), so the probe never lands (docs/derivations.md);
+- D(q) comes from double diagonalization (seed ref. 19) of the task inertia
+  Lambda = (J M^-1 J^T)^-1 with the nominal stiffness: Lambda = Q Q^T, K = Q K0 Q^T,
+  D = Q 2 zeta sqrt(K0) Q^T; coordinates with zero stiffness get ``free_damping``;
+- the posture impedance tau_null (a joint spring towards ``q_null``, seed Sec. III: the
+  elbow, and joint 7 without the roll coordinate) acts through the dynamically
+  consistent projector (seed ref. 32), Jbar = M^-1 J^T Lambda, so it does not disturb
+  the task.
+
+The commanded distance is clamped to [-d_max, d_max]; torques are clamped per joint and
+rate-limited; anything non-finite gives a fault result with zero torque, never a torque.
+The controller is pure: no I/O, no threads, no clock of its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.law import D_INDEX, impedance_torque
+from control.robot import DOF, RobotModel
+from control.task import SurfaceTask
+
+
+class JointState(NamedTuple):
+    """One measurement: q, dq (7,), measured joint torques (7,), optional wrench (6,)."""
+
+    q: NDArray[np.float64]
+    dq: NDArray[np.float64]
+    tau: NDArray[np.float64]
+    wrench: NDArray[np.float64] | None = None
+
+
+class TorqueCommand(NamedTuple):
+    """Controller output. ``fault`` is None when ``tau`` may be sent."""
+
+    tau: NDArray[np.float64]
+    fault: str | None
+    rho: NDArray[np.float64]
+    rho_d: NDArray[np.float64]
+
+
+class Setpoint(NamedTuple):
+    """Desired task coordinates and their rates (m,)."""
+
+    rho: NDArray[np.float64]
+    rho_dot: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Impedance parameters, task units (seed Table I: N/m, Nm/rad).
+
+    stiffness: (m,) diagonal of K for (s1, s2, d, eps1, eps2[, roll]).
+    damping_ratio: zeta of the double-diagonalization design.
+    free_damping: damping on coordinates whose stiffness is 0 (N s/m or N m s/rad).
+    null_stiffness, null_damping: (7,) posture joint impedance (Nm/rad, Nm s/rad).
+    q_null: (7,) posture the nullspace is pulled to.
+    fade_width: distance beyond d_max over which s and orientation springs fade (m).
+    tau_rate_max: (7,) torque rate limit (Nm/s).
+    """
+
+    stiffness: NDArray[np.float64]
+    damping_ratio: float = 0.7
+    free_damping: float = 5.0
+    null_stiffness: NDArray[np.float64] = field(default_factory=lambda: np.full(DOF, 5.0))
+    null_damping: NDArray[np.float64] = field(default_factory=lambda: np.full(DOF, 0.5))
+    q_null: NDArray[np.float64] = field(default_factory=lambda: np.zeros(DOF))
+    fade_width: float = 0.01
+    tau_rate_max: NDArray[np.float64] = field(default_factory=lambda: np.full(DOF, 2000.0))
+
+    def __post_init__(self) -> None:
+        k = np.asarray(self.stiffness, dtype=np.float64)
+        if k.ndim != 1 or k.shape[0] not in (5, 6) or not np.all(np.isfinite(k)) or np.any(k < 0):
+            raise ValueError(f"stiffness must be 5 or 6 finite values >= 0, got {self.stiffness!r}")
+        if k[D_INDEX] <= 0:
+            raise ValueError("stiffness of d must be > 0: it carries the contact force")
+        if not 0.0 < self.damping_ratio <= 2.0:
+            raise ValueError(f"damping_ratio must be in (0, 2], got {self.damping_ratio}")
+        for name in ("null_stiffness", "null_damping", "q_null", "tau_rate_max"):
+            v = np.asarray(getattr(self, name), dtype=np.float64)
+            if v.shape != (DOF,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"{name} must be {DOF} finite values, got {v!r}")
+        if self.fade_width <= 0 or self.free_damping < 0:
+            raise ValueError("fade_width must be > 0 and free_damping >= 0")
+
+
+class MeshImpedanceController:
+    """``update(state, setpoint) -> TorqueCommand`` for one cycle; keeps only the last
+    command (rate limit) and the last proxy face (search hint)."""
+
+    def __init__(self, robot: RobotModel, task: SurfaceTask, gains: Gains, dt: float) -> None:
+        if len(gains.stiffness) != task.dim:
+            raise ValueError(
+                f"stiffness has {len(gains.stiffness)} values, "
+                f"the task has {task.dim}: {task.names}"
+            )
+        if task.surface.S is None and np.any(np.asarray(gains.stiffness)[:2] > 0):
+            raise ValueError("s stiffness needs a parametrized surface (set it to 0)")
+        self.robot, self.task, self.gains, self.dt = robot, task, gains, dt
+        self.k = np.asarray(gains.stiffness, dtype=np.float64)
+        self.k_null = np.asarray(gains.null_stiffness, dtype=np.float64)
+        self.d_null = np.asarray(gains.null_damping, dtype=np.float64)
+        self.q_null = np.asarray(gains.q_null, dtype=np.float64)
+        self.d_max = task.surface.d_max
+        self.tau_step = np.asarray(gains.tau_rate_max, dtype=np.float64) * dt
+        self._tau_prev: NDArray[np.float64] | None = None
+        self._face: int | None = None
+
+    def reset(self) -> None:
+        """Forget the rate-limiter state (after a fault or before enabling)."""
+        self._tau_prev = None
+        self._face = None
+
+    def update(self, state: JointState, setpoint: Setpoint) -> TorqueCommand:
+        m = self.task.dim
+        zeros = np.zeros(DOF)
+        if not (np.all(np.isfinite(state.q)) and np.all(np.isfinite(state.dq))):
+            return TorqueCommand(zeros, "non-finite joint state", np.full(m, np.nan), setpoint.rho)
+        q = np.ascontiguousarray(state.q, dtype=np.float64)
+        dq = np.ascontiguousarray(state.dq, dtype=np.float64)
+        kin = self.robot.kinematics(q, dq)
+        face = self.task.evaluate_inplace(kin.p, kin.R, self._face)
+        if face < 0:
+            return TorqueCommand(
+                zeros, "task: non-finite tool pose", np.full(m, np.nan), setpoint.rho
+            )
+        self._face = face
+        rho = self.task.rho.copy()
+        rho_d = np.array(setpoint.rho, dtype=np.float64)
+        rho_d[D_INDEX] = min(max(rho_d[D_INDEX], -self.d_max), self.d_max)
+        g = self.gains
+        tau = np.empty(DOF)
+        impedance_torque(
+            self.task.J,
+            kin.J,
+            kin.M,
+            kin.g,
+            q,
+            dq,
+            rho,
+            rho_d,
+            np.asarray(setpoint.rho_dot, dtype=np.float64),
+            self.k,
+            g.damping_ratio,
+            g.free_damping,
+            self.d_max,
+            g.fade_width,
+            self.k_null,
+            self.d_null,
+            self.q_null,
+            tau,
+        )
+        if not np.all(np.isfinite(tau)):
+            return TorqueCommand(zeros, "non-finite torque", rho, rho_d)
+        tau = np.clip(tau, -self.robot.tau_max, self.robot.tau_max)
+        if self._tau_prev is not None:
+            step = self.tau_step
+            tau = np.clip(tau, self._tau_prev - step, self._tau_prev + step)
+        self._tau_prev = tau
+        return TorqueCommand(tau, None, rho, rho_d)

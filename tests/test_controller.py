@@ -1,0 +1,129 @@
+"""The controller in closed loop with MuJoCo as the plant (same MJCF, no bus)."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from control.controller import Gains, JointState, MeshImpedanceController, Setpoint
+from control.scene import ROBOT_PATH, Scene, default_scene
+
+DT = 1.0 / 3000.0
+
+
+def _plant(scene: Scene, lossless: bool = False) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    m = mujoco.MjModel.from_xml_path(str(ROBOT_PATH))
+    m.opt.timestep = DT
+    if lossless:  # joint damping and friction are not in M(q): they couple any motion
+        m.dof_damping[:] = 0.0
+        m.dof_frictionloss[:] = 0.0
+    d = mujoco.MjData(m)
+    d.qpos[:] = scene.q_start
+    mujoco.mj_forward(m, d)
+    return m, d
+
+
+def _run(scene, ctl, setpoint, seconds, on_step=None, lossless=False):  # type: ignore[no-untyped-def]
+    m, d = _plant(scene, lossless)
+    cmd = None
+    for i in range(int(round(seconds / DT))):
+        cmd = ctl.update(JointState(d.qpos.copy(), d.qvel.copy(), d.qfrc_actuator.copy()), setpoint)
+        assert cmd.fault is None, cmd.fault
+        d.ctrl[:] = cmd.tau
+        mujoco.mj_step(m, d)
+        if on_step is not None:
+            on_step(i, m, d, cmd)
+    return cmd, d
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return default_scene(height=0.03)
+
+
+def test_settles_from_30_mm_above(scene: Scene) -> None:
+    """d within 1 mm of d_d and the probe within 1 degree of the normal in <= 2 s."""
+    gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
+    ctl = MeshImpedanceController(scene.robot, scene.task, gains, DT)
+    d_d = 0.005
+    cmd, d = _run(scene, ctl, Setpoint(np.array([0, 0, d_d, 0, 0.0]), np.zeros(5)), 2.0)
+    assert abs(cmd.rho[2] - d_d) < 1e-3
+    # |eps| = 2 sin(theta / 2): angle between the probe and the normal
+    theta = 2 * np.arcsin(np.linalg.norm(cmd.rho[3:5]) / 2)
+    assert np.degrees(theta) < 1.0
+
+
+def test_nullspace_torque_does_not_move_the_task(scene: Scene) -> None:
+    """A posture target far from the current one changes joints, not rho."""
+    near = default_scene(height=0.005, tilt_rad=0.0)
+    base = Gains(stiffness=np.array([2500.0, 2500.0, 1000.0, 50.0, 50.0]), q_null=near.q_start)
+    pulled = Gains(
+        stiffness=base.stiffness,
+        q_null=near.q_start + np.array([0, 0, 0.6, 0, 0, 0, 0.6]),
+        null_stiffness=np.full(7, 20.0),
+    )
+    rho0 = near.task.evaluate(*near.robot.dynamics(near.q_start, np.zeros(7))[:2]).rho
+    sp = Setpoint(rho0.copy(), np.zeros(5))
+    drift = []
+    for gains in (base, pulled):
+        ctl = MeshImpedanceController(near.robot, near.task, gains, DT)
+        cmd, d = _run(near, ctl, sp, 1.5, lossless=True)
+        drift.append((np.abs(cmd.rho - rho0), d.qpos.copy()))
+    assert np.linalg.norm(drift[1][1] - drift[0][1]) > 0.05  # the posture did move
+    assert np.all(drift[1][0][:3] < 1e-3) and np.all(drift[1][0][3:] < 5e-3)
+
+
+def test_non_finite_state_is_a_fault(scene: Scene) -> None:
+    gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
+    ctl = MeshImpedanceController(scene.robot, scene.task, gains, DT)
+    q = scene.q_start.copy()
+    q[3] = np.nan
+    cmd = ctl.update(JointState(q, np.zeros(7), np.zeros(7)), Setpoint(np.zeros(5), np.zeros(5)))
+    assert cmd.fault is not None and np.all(cmd.tau == 0.0)
+
+
+def test_torque_and_rate_limits(scene: Scene) -> None:
+    gains = Gains(
+        stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]),
+        q_null=scene.q_start,
+        tau_rate_max=np.full(7, 300.0),
+    )
+    ctl = MeshImpedanceController(scene.robot, scene.task, gains, DT)
+    state = JointState(scene.q_start, np.zeros(7), np.zeros(7))
+    far = Setpoint(np.array([0, 0, -1.0, 0, 0]), np.zeros(5))  # clamped to -d_max
+    first = ctl.update(state, far)
+    assert first.rho_d[2] == pytest.approx(-scene.surface.d_max)
+    assert np.all(np.abs(first.tau) <= scene.robot.tau_max)
+    fast = JointState(scene.q_start, np.full(7, 1.5), np.zeros(7))  # big damping torque
+    second = ctl.update(fast, far)
+    assert np.all(np.abs(second.tau - first.tau) <= 300.0 * DT + 1e-12)
+
+
+def test_bad_gains() -> None:
+    with pytest.raises(ValueError, match="stiffness must be 5 or 6"):
+        Gains(stiffness=np.array([1.0, 2.0]))
+    with pytest.raises(ValueError, match="stiffness of d must be > 0"):
+        Gains(stiffness=np.array([0.0, 0.0, 0.0, 50.0, 50.0]))
+    with pytest.raises(ValueError, match="damping_ratio"):
+        Gains(stiffness=np.array([0.0, 0.0, 1.0, 50.0, 50.0]), damping_ratio=0.0)
+
+
+def test_double_diagonalization() -> None:
+    """Diagonal case: D = 2 zeta sqrt(k lambda). General case: Lambda^-1 D and
+    Lambda^-1 K commute (both diagonal in the same modal basis) and D is SPD."""
+    from control.law import double_diagonalization
+
+    lam, k = np.array([2.0, 0.5, 3.0]), np.array([100.0, 400.0, 0.0])
+    D = double_diagonalization(np.diag(lam), k, 0.7)
+    assert np.allclose(D, np.diag(2 * 0.7 * np.sqrt(k * lam)))
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 6))
+    Lam = A @ A.T + 6 * np.eye(6)
+    kk = rng.uniform(10, 1000, 6)
+    D = double_diagonalization(Lam, kk, 0.7)
+    X, Y = np.linalg.solve(Lam, D), np.linalg.solve(Lam, np.diag(kk))
+    assert np.allclose(X @ Y, Y @ X, atol=1e-9 * np.abs(X @ Y).max())
+    assert np.allclose(D, D.T) and np.all(np.linalg.eigvalsh(D) > 0)
+    # modal damping ratio: D = 2 zeta sqrt(K0) in the modal basis means X^2 = 4 zeta^2 Y
+    assert np.allclose(X @ X, 4 * 0.49 * Y, rtol=1e-8, atol=1e-8 * np.abs(Y).max())
