@@ -60,10 +60,14 @@ class TorqueCommand(NamedTuple):
 
 
 class Setpoint(NamedTuple):
-    """Desired task coordinates and their rates (m,)."""
+    """Desired task coordinates and their rates (m,); optionally the stiffness (m,) to
+    use this cycle instead of the configured one (modes, ramps) and a feed-forward task
+    force (m,)."""
 
     rho: NDArray[np.float64]
     rho_dot: NDArray[np.float64]
+    k: NDArray[np.float64] | None = None
+    f_ff: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)
@@ -104,6 +108,28 @@ class Gains:
             raise ValueError("fade_width must be > 0 and free_damping >= 0")
 
 
+class TorqueLimiter:
+    """Per-joint torque clamp and per-cycle step limit; a fault passes through as zero."""
+
+    def __init__(self, tau_max: NDArray[np.float64], step_max: NDArray[np.float64]) -> None:
+        self.tau_max = np.asarray(tau_max, dtype=np.float64)
+        self.step_max = np.asarray(step_max, dtype=np.float64)
+        self._prev: NDArray[np.float64] | None = None
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def apply(self, cmd: TorqueCommand) -> TorqueCommand:
+        if cmd.fault is not None:
+            self._prev = None
+            return cmd
+        tau = np.clip(cmd.tau, -self.tau_max, self.tau_max)
+        if self._prev is not None:
+            tau = np.clip(tau, self._prev - self.step_max, self._prev + self.step_max)
+        self._prev = tau
+        return cmd._replace(tau=tau)
+
+
 class MeshImpedanceController:
     """``update(state, setpoint) -> TorqueCommand`` for one cycle; keeps only the last
     command (rate limit) and the last proxy face (search hint)."""
@@ -122,16 +148,17 @@ class MeshImpedanceController:
         self.d_null = np.asarray(gains.null_damping, dtype=np.float64)
         self.q_null = np.asarray(gains.q_null, dtype=np.float64)
         self.d_max = task.surface.d_max
-        self.tau_step = np.asarray(gains.tau_rate_max, dtype=np.float64) * dt
-        self._tau_prev: NDArray[np.float64] | None = None
+        self.limiter = TorqueLimiter(robot.tau_max, np.asarray(gains.tau_rate_max) * dt)
+        self._zero_f = np.zeros(task.dim)
         self._face: int | None = None
 
     def reset(self) -> None:
-        """Forget the rate-limiter state (after a fault or before enabling)."""
-        self._tau_prev = None
+        """Forget the rate-limiter state and the search hint (after a fault)."""
+        self.limiter.reset()
         self._face = None
 
-    def update(self, state: JointState, setpoint: Setpoint) -> TorqueCommand:
+    def law(self, state: JointState, setpoint: Setpoint) -> TorqueCommand:
+        """The law's torque before limits (the mode layer blends these)."""
         m = self.task.dim
         zeros = np.zeros(DOF)
         if not (np.all(np.isfinite(state.q)) and np.all(np.isfinite(state.dq))):
@@ -160,7 +187,8 @@ class MeshImpedanceController:
             rho,
             rho_d,
             np.asarray(setpoint.rho_dot, dtype=np.float64),
-            self.k,
+            self.k if setpoint.k is None else np.asarray(setpoint.k, dtype=np.float64),
+            self._zero_f if setpoint.f_ff is None else np.asarray(setpoint.f_ff, dtype=np.float64),
             g.damping_ratio,
             g.free_damping,
             self.d_max,
@@ -172,9 +200,8 @@ class MeshImpedanceController:
         )
         if not np.all(np.isfinite(tau)):
             return TorqueCommand(zeros, "non-finite torque", rho, rho_d)
-        tau = np.clip(tau, -self.robot.tau_max, self.robot.tau_max)
-        if self._tau_prev is not None:
-            step = self.tau_step
-            tau = np.clip(tau, self._tau_prev - step, self._tau_prev + step)
-        self._tau_prev = tau
         return TorqueCommand(tau, None, rho, rho_d)
+
+    def update(self, state: JointState, setpoint: Setpoint) -> TorqueCommand:
+        """One cycle: the law, then torque and rate limits."""
+        return self.limiter.apply(self.law(state, setpoint))

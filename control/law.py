@@ -59,6 +59,7 @@ def impedance_torque(  # pragma: no cover - compiled
     rho_d: NDArray[np.float64],
     rho_dot_d: NDArray[np.float64],
     k: NDArray[np.float64],
+    f_ff: NDArray[np.float64],
     zeta: float,
     free_damping: float,
     d_max: float,
@@ -69,6 +70,8 @@ def impedance_torque(  # pragma: no cover - compiled
     tau: NDArray[np.float64],
 ) -> None:
     """tau = g + J^T F + (I - J^T Jbar^T) tau_null, written into ``tau`` (7,).
+
+    ``f_ff`` (m,) is a feed-forward task force (the seed's mesh_ff baseline, III-B2).
 
     ``M`` may hold only its upper triangle (pinocchio's crba). ``rho_d[D_INDEX]`` must
     already be clamped to [-d_max, d_max].
@@ -94,7 +97,7 @@ def impedance_torque(  # pragma: no cover - compiled
     for i in range(m):
         if k[i] == 0.0:
             D[i, i] += free_damping
-    F += D @ (rho_dot_d - rho_dot)
+    F += D @ (rho_dot_d - rho_dot) + f_ff
 
     tau0 = k_null * (q_null - q) - d_null * dq
     Jbar = MinvJt @ Lambda  # (n, m), dynamically consistent inverse

@@ -17,6 +17,7 @@ from control.robot import RobotModel, inverse_kinematics
 from control.task import SurfaceTask
 from geometry import SurfaceModel
 from geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
+from geometry.phantom import height as height_at
 
 ROBOT_PATH = Path(__file__).resolve().parent.parent / "config" / "robots" / "miro.xml"
 T_BASE_PHANTOM = np.array(  # phantom 0.55 m in front of the base, on the table plane
@@ -44,7 +45,7 @@ def default_scene(
     robot = RobotModel(ROBOT_PATH)
     surface = SurfaceModel.from_file(PHANTOM_PATH)
     task = SurfaceTask(surface, np.array([1.0, 0.0, 0.0]) if with_roll else None, T_BASE_PHANTOM)
-    sp = surface.query([at[0], at[1], 0.3])
+    sp = surface.query([at[0], at[1], float(height_at(np.array(at[0]), np.array(at[1])))])
     R_bs, p_bs = T_BASE_PHANTOM[:3, :3], T_BASE_PHANTOM[:3, 3]
     p = R_bs @ (sp.point + height * sp.normal) + p_bs
     z = -(R_bs @ sp.normal)  # probe along the inward normal

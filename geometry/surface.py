@@ -162,6 +162,7 @@ class SurfaceModel:
         self._rank[self.tree.order] = np.arange(len(self.tree.order))
         self.face_vertices = np.ascontiguousarray(self.F[self.tree.order])  # leaf order
         self.vdata = _pack(self.normals, self.shape, self.S, self.grad_S)
+        self._param_tree: bvh.Tree | None = None  # built on first at_s()
 
         k = np.linalg.eigvalsh(_full(self.shape))
         self.kappa_max = float(np.abs(k).max())
@@ -309,6 +310,30 @@ class SurfaceModel:
         if k < 0:
             raise ValueError(f"query point must be finite, got {xa.tolist()}")
         return SurfacePoint(out, int(t.order[k]), self.S is not None)
+
+    def at_s(self, s: object) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Surface point and unit normal where the parametrization takes the value s (2,).
+
+        The inverse of s (seed Sec. II-B, Phi): the face containing s in the parameter
+        domain, found with the same tree over the flattened triangles; outside the
+        domain, the nearest point of its rim.
+
+        Raises:
+            ValueError: no parametrization, or s not two finite numbers.
+        """
+        if self.S is None:
+            raise ValueError(f"{self.name}: no parametrization (parametrize is off)")
+        sa = np.asarray(s, dtype=np.float64)
+        if sa.shape != (2,) or not np.isfinite(sa).all():
+            raise ValueError(f"s must be two finite numbers, got {s!r}")
+        if self._param_tree is None:
+            self._param_tree = bvh.build(np.column_stack([self.S, np.zeros(len(self.S))]), self.F)
+        t = self._param_tree
+        k, _, u, v, w = bvh.closest(sa[0], sa[1], 0.0, t.box, t.obb, t.link, t.tri, -1)
+        f = self.F[t.order[k]]
+        b = np.array([u, v, w])
+        n = b @ self.normals[f]
+        return b @ self.V[f], n / np.linalg.norm(n)
 
     def hint_of(self, face: int) -> int:
         """Leaf-order index of ``face`` for callers of ``query_into`` (control path)."""

@@ -67,3 +67,18 @@ def test_grad_s_matches_finite_differences(phantom: SurfaceModel) -> None:
         errors.append(np.linalg.norm(sp.grad_s @ tangent - fd) / np.linalg.norm(fd))
     assert np.median(errors) < 0.01
     assert np.percentile(errors, 95) < 0.03
+
+
+def test_at_s_inverts_the_parametrization(phantom: SurfaceModel) -> None:
+    rng = np.random.default_rng(4)
+    for v in rng.integers(0, len(phantom.V), 100):
+        assert phantom.S is not None
+        p, n = phantom.at_s(phantom.S[v])
+        assert np.allclose(p, phantom.V[v], atol=1e-9)
+        assert np.allclose(n, phantom.normals[v], atol=1e-9)
+        sp = phantom.query(phantom.V[v] + 0.3 * rng.random() * phantom.d_max * phantom.normals[v])
+        assert sp.s is not None
+        p2, _ = phantom.at_s(sp.s)  # the proxy of any point is at_s of its s
+        assert np.linalg.norm(p2 - sp.point) < 1e-9
+    with pytest.raises(ValueError, match="two finite"):
+        phantom.at_s([np.nan, 0.0])

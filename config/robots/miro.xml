@@ -19,7 +19,9 @@
   </custom>
 
   <default>
-    <joint damping="0.5" frictionloss="0.2" armature="0.05"/>
+    <!-- joint-level torque control with torque sensing (as on MIRO) leaves little
+         friction and damping for the Cartesian controller to see -->
+    <joint damping="0.1" frictionloss="0.05" armature="0.05"/>
     <default class="roll">
       <joint axis="0 0 1" range="-2.96 2.96" actuatorfrcrange="-80 80"/>
     </default>

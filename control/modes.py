@@ -1,0 +1,350 @@
+"""Operating modes and bumpless switching: ``Controller.update(state, t)``.
+
+A mode turns time (and, for teleoperation, the operator's commands) into a set-point
+for a law. Four modes drive the mesh impedance law (``MeshImpedanceController``):
+
+- ``hands_on``: d and orientation held, s free (zero stiffness, ``free_damping`` only);
+- ``autonomous``: a trajectory in s and d (Lissajous eq. 23, raster, CSV waypoints);
+- ``teleop``: s velocity commands integrated to s_d; no command for ``deadman`` seconds
+  and s_d stops where it is;
+- ``mesh_ff``: the seed's baseline III-B2, k_d = 0 and a feed-forward force into the
+  surface along the d coordinate;
+
+and ``cartesian_ff`` is the seed's baseline III-B1 (eq. 24): 6-D Cartesian impedance
+along poses precomputed from the same trajectory, zero stiffness along the surface
+normal and a feed-forward force into the surface.
+
+Every mode is anchored at the state when it starts (its set-point starts at the current
+rho, or pose), and a switch blends the old and new laws' torques over ``ramp_time``
+with a C1 smoothstep, so the torque is continuous across the switch whatever the modes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Protocol
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from control.controller import (
+    JointState,
+    MeshImpedanceController,
+    Setpoint,
+    TorqueCommand,
+    TorqueLimiter,
+)
+from control.law import D_INDEX, double_diagonalization
+from control.robot import DOF
+from control.trajectory import Trajectory
+
+
+class Mode(Protocol):
+    """A set-point generator with its law."""
+
+    name: str
+
+    def start(self, t: float, state: JointState) -> None:
+        """Anchor at the current state; called when the mode becomes active."""
+
+    def command(self, t: float, state: JointState) -> TorqueCommand:
+        """The law's torque (before limits) at time t."""
+
+
+def _rho_now(law: MeshImpedanceController, state: JointState) -> NDArray[np.float64]:
+    kin = law.robot.kinematics(np.asarray(state.q, float), np.asarray(state.dq, float))
+    if law.task.evaluate_inplace(kin.p, kin.R, None) < 0:
+        raise ValueError("cannot start a mode from a non-finite state")
+    return law.task.rho.copy()
+
+
+class HandsOn:
+    """d and orientation springs; s free. Stiffness (m,) with zeros for s1, s2."""
+
+    name = "hands_on"
+
+    def __init__(self, law: MeshImpedanceController, stiffness: NDArray[np.float64], d: float):
+        self.law, self.k, self.d = law, np.asarray(stiffness, dtype=np.float64), d
+        if np.any(self.k[:2] != 0):
+            raise ValueError("hands_on leaves s free: its s stiffness must be 0")
+        self.rho_d = np.zeros(law.task.dim)
+
+    def start(self, t: float, state: JointState) -> None:
+        self.rho_d = _rho_now(self.law, state)
+        self.rho_d[D_INDEX] = self.d
+        self.rho_d[3:5] = 0.0
+
+    def command(self, t: float, state: JointState) -> TorqueCommand:
+        return self.law.law(state, Setpoint(self.rho_d, np.zeros_like(self.rho_d), self.k))
+
+
+class Autonomous:
+    """Follow ``trajectory`` (s, d); the first ``approach`` seconds blend from where the
+    probe is to the trajectory, so the mode starts at the current rho."""
+
+    name = "autonomous"
+
+    def __init__(
+        self,
+        law: MeshImpedanceController,
+        stiffness: NDArray[np.float64],
+        trajectory: Trajectory,
+        approach: float = 1.0,
+    ):
+        self.law, self.k, self.traj, self.approach = (
+            law,
+            np.asarray(stiffness, float),
+            trajectory,
+            approach,
+        )
+        self.t0 = 0.0
+        self.rho0 = np.zeros(law.task.dim)
+
+    def start(self, t: float, state: JointState) -> None:
+        self.t0, self.rho0 = t, _rho_now(self.law, state)
+
+    def setpoint(self, t: float) -> Setpoint:
+        tau = t - self.t0
+        smp = self.traj.sample(tau)
+        rho = np.zeros_like(self.rho0)
+        rho_dot = np.zeros_like(self.rho0)
+        rho[:2], rho[D_INDEX] = smp.s, smp.d
+        rho_dot[:2], rho_dot[D_INDEX] = smp.s_dot, smp.d_dot
+        if len(rho) > 5:
+            rho[5] = self.rho0[5]
+        if tau < self.approach:
+            x = tau / self.approach
+            a, da = x * x * (3 - 2 * x), 6 * x * (1 - x) / self.approach
+            start = self.rho0.copy()
+            start[3:5] = 0.0
+            rho_dot = a * rho_dot + da * (rho - start)
+            rho = start + a * (rho - start)
+        return Setpoint(rho, rho_dot, self.k)
+
+    def command(self, t: float, state: JointState) -> TorqueCommand:
+        return self.law.law(state, self.setpoint(t))
+
+
+class Teleop:
+    """s_d integrates the operator's s velocity (clamped to ``v_max``); commands older
+    than ``deadman`` seconds count as zero velocity (s_d holds)."""
+
+    name = "teleop"
+
+    def __init__(
+        self,
+        law: MeshImpedanceController,
+        stiffness: NDArray[np.float64],
+        d: float,
+        v_max: float = 0.05,
+        deadman: float = 0.2,
+    ):
+        self.law, self.k, self.d = law, np.asarray(stiffness, float), d
+        self.v_max, self.deadman = v_max, deadman
+        self.rho_d = np.zeros(law.task.dim)
+        self.v = np.zeros(2)
+        self.t_cmd = -math.inf
+        self.t_last = 0.0
+
+    def start(self, t: float, state: JointState) -> None:
+        self.rho_d = _rho_now(self.law, state)
+        self.rho_d[D_INDEX] = self.d
+        self.rho_d[3:5] = 0.0
+        self.t_last, self.t_cmd, self.v = t, -math.inf, np.zeros(2)
+
+    def operator(self, t: float, s_velocity: NDArray[np.float64]) -> None:
+        """A command from the operator's device at time t (m/s in s)."""
+        v = np.asarray(s_velocity, dtype=np.float64)
+        if v.shape != (2,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"teleop command must be 2 finite numbers, got {s_velocity!r}")
+        speed = float(np.linalg.norm(v))
+        self.v = v if speed <= self.v_max else v * (self.v_max / speed)
+        self.t_cmd = t
+
+    def command(self, t: float, state: JointState) -> TorqueCommand:
+        v = self.v if t - self.t_cmd <= self.deadman else np.zeros(2)
+        self.rho_d[:2] += v * max(t - self.t_last, 0.0)
+        self.t_last = t
+        rho_dot = np.zeros_like(self.rho_d)
+        rho_dot[:2] = v
+        return self.law.law(state, Setpoint(self.rho_d.copy(), rho_dot, self.k))
+
+
+class MeshFeedForward:
+    """Seed III-B2: the mesh controller with k_d = 0 and ``force`` (N) pushed along -d."""
+
+    name = "mesh_ff"
+
+    def __init__(
+        self,
+        law: MeshImpedanceController,
+        stiffness: NDArray[np.float64],
+        trajectory: Trajectory,
+        force: float,
+    ):
+        k = np.asarray(stiffness, float).copy()
+        k[D_INDEX] = 0.0
+        self.inner = Autonomous(law, k, trajectory)
+        self.f = np.zeros(law.task.dim)
+        self.f[D_INDEX] = -force
+
+    def start(self, t: float, state: JointState) -> None:
+        self.inner.start(t, state)
+
+    def command(self, t: float, state: JointState) -> TorqueCommand:
+        sp = self.inner.setpoint(t)
+        return self.inner.law.law(state, sp._replace(f_ff=self.f))
+
+
+class CartesianFeedForward:
+    """Seed III-B1, eq. (24): tau = g + J^T [F_d + K (x_d - x) + D (x_dot_d - x_dot)].
+
+    Poses come from the trajectory's s mapped onto the surface (``SurfaceModel.at_s``),
+    probe along the inward normal; K (N/m, Nm/rad, 6,) acts in the desired frame, whose
+    z is the probe axis, with zero along z; F_d pushes ``force`` N along that z. Damping
+    by double diagonalization on the Cartesian inertia; the same posture nullspace.
+    """
+
+    name = "cartesian_ff"
+
+    def __init__(
+        self,
+        law: MeshImpedanceController,
+        stiffness: NDArray[np.float64],
+        trajectory: Trajectory,
+        force: float,
+        approach: float = 1.0,
+    ):
+        self.law, self.k, self.traj, self.force = (
+            law,
+            np.asarray(stiffness, float),
+            trajectory,
+            force,
+        )
+        if self.k.shape != (6,):
+            raise ValueError("cartesian_ff stiffness is (x, y, z, rx, ry, rz) in the desired frame")
+        self.approach = approach
+        self.t0 = 0.0
+        self.p0 = np.zeros(3)
+        self.R0 = np.eye(3)
+
+    def start(self, t: float, state: JointState) -> None:
+        dyn = self.law.robot.dynamics(np.asarray(state.q, float), np.zeros(DOF))
+        self.t0, self.p0, self.R0 = t, dyn.p, dyn.R
+
+    def pose(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        task = self.law.task
+        p_s, n_s = task.surface.at_s(self.traj.sample(t - self.t0).s)
+        p, n = task.R_bs @ p_s + task.p_bs, task.R_bs @ n_s
+        z = -n
+        x = self.R0[:, 0] - (self.R0[:, 0] @ z) * z  # keep the probe's roll
+        x /= np.linalg.norm(x)
+        R = np.column_stack([x, np.cross(z, x), z])
+        tau = t - self.t0
+        if tau < self.approach:  # from the pose at the switch
+            a = (tau / self.approach) ** 2 * (3 - 2 * tau / self.approach)
+            p = self.p0 + a * (p - self.p0)
+            R = self.R0 @ pin.exp3(a * pin.log3(self.R0.T @ R))
+        return p, R
+
+    def command(self, t: float, state: JointState) -> TorqueCommand:
+        law = self.law
+        q, dq = np.asarray(state.q, float), np.asarray(state.dq, float)
+        dyn = law.robot.dynamics(q, dq)
+        p_d, R_d = self.pose(t)
+        # velocity feed-forward from a finite difference of the pose trajectory
+        h = 1e-3
+        p_n, R_n = self.pose(t + h)
+        v_d = np.concatenate([(p_n - p_d) / h, pin.log3(R_n @ R_d.T) / h])
+        err = np.concatenate([p_d - dyn.p, pin.log3(R_d @ dyn.R.T)])
+        Rb = np.zeros((6, 6))
+        Rb[:3, :3] = Rb[3:, 3:] = R_d
+        K = Rb @ np.diag(self.k) @ Rb.T
+        Minv = np.linalg.inv(dyn.M)
+        Lambda = np.linalg.inv(dyn.J @ Minv @ dyn.J.T)
+        D = (
+            Rb
+            @ double_diagonalization(
+                Rb.T @ (0.5 * (Lambda + Lambda.T)) @ Rb, self.k, law.gains.damping_ratio
+            )
+            @ Rb.T
+        )
+        F = K @ err + D @ (v_d - dyn.J @ dq)
+        F[:3] += self.force * R_d[:, 2]
+        tau0 = law.k_null * (law.q_null - q) - law.d_null * dq
+        Jbar = Minv @ dyn.J.T @ Lambda
+        tau = dyn.g + dyn.J.T @ F + tau0 - dyn.J.T @ (Jbar.T @ tau0)
+        rho = _rho_now(law, state)
+        if not np.all(np.isfinite(tau)):
+            return TorqueCommand(np.zeros(DOF), "non-finite torque", rho, rho)
+        return TorqueCommand(tau, None, rho, rho)
+
+
+class ModeSwitch(NamedTuple):
+    t: float
+    old: Mode
+    new: Mode
+
+
+class Controller:
+    """``update(state, t) -> TorqueCommand`` with named modes and bumpless switches.
+
+    Args:
+        law: the mesh impedance law (robot, task, gains, dt, limits).
+        modes: the configured modes by name.
+        initial: the mode active from the first update.
+        ramp_time: duration of the torque blend at a switch (s).
+    """
+
+    def __init__(
+        self,
+        law: MeshImpedanceController,
+        modes: dict[str, Mode],
+        initial: str,
+        ramp_time: float = 0.5,
+    ) -> None:
+        if initial not in modes:
+            raise ValueError(f"unknown mode {initial!r}; configured: {sorted(modes)}")
+        if ramp_time <= 0:
+            raise ValueError(f"ramp_time must be > 0, got {ramp_time}")
+        self.law, self.modes, self.ramp_time = law, modes, ramp_time
+        self.mode: Mode = modes[initial]
+        self._started = False
+        self._switch: ModeSwitch | None = None
+        self._pending: str | None = None
+        self.limiter = TorqueLimiter(law.limiter.tau_max, law.limiter.step_max)
+
+    def switch(self, name: str) -> None:
+        """Switch to mode ``name`` at the next update (bumpless)."""
+        if name not in self.modes:
+            raise ValueError(f"unknown mode {name!r}; configured: {sorted(self.modes)}")
+        self._pending = name
+
+    def update(self, state: JointState, t: float) -> TorqueCommand:
+        if not (np.all(np.isfinite(state.q)) and np.all(np.isfinite(state.dq))):
+            self.limiter.reset()
+            return TorqueCommand(
+                np.zeros(DOF), "non-finite joint state", np.array([]), np.array([])
+            )
+        if not self._started:
+            self.mode.start(t, state)
+            self._started = True
+        if self._pending is not None and self.modes[self._pending] is not self.mode:
+            new = self.modes[self._pending]
+            new.start(t, state)
+            self._switch = ModeSwitch(t, self.mode, new)
+            self.mode = new
+        self._pending = None
+        cmd = self.mode.command(t, state)
+        sw = self._switch
+        if sw is not None:
+            x = (t - sw.t) / self.ramp_time
+            if x >= 1.0:
+                self._switch = None
+            else:
+                old = sw.old.command(t, state)
+                a = x * x * (3.0 - 2.0 * x)
+                if cmd.fault is None and old.fault is None:
+                    cmd = cmd._replace(tau=(1.0 - a) * old.tau + a * cmd.tau)
+        return self.limiter.apply(cmd)

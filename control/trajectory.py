@@ -1,0 +1,138 @@
+"""Set-point trajectories in surface coordinates (s1, s2, d), time-parametrized.
+
+Each trajectory maps t (s, from its own start) to a ``Sample``: desired s (2,), d and
+their rates. Velocity limits are respected by construction (tested).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import NamedTuple, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+class Sample(NamedTuple):
+    s: NDArray[np.float64]  # (2,) m
+    d: float  # m
+    s_dot: NDArray[np.float64]  # (2,) m/s
+    d_dot: float  # m/s
+
+
+class Trajectory(Protocol):
+    def sample(self, t: float) -> Sample: ...
+
+
+class Lissajous:
+    """Seed eq. (23): s = A (sin(a w t), sin(b w t)) + centre, d = d0 + A_d sin(c w t).
+
+    The seed uses A = A_d = 45 mm, w = 0.12 1/s, (a, b, c) = (3, 4, 4); its d swing
+    exceeds d_max and was clamped by the controller. Defaults here scan at a constant
+    negative distance (A_d = 0), which is what the demo does.
+    """
+
+    def __init__(
+        self,
+        amplitude: float = 0.045,
+        omega0: float = 0.12,
+        harmonics: tuple[float, float, float] = (3.0, 4.0, 4.0),
+        centre: tuple[float, float] = (0.0, 0.0),
+        d0: float = -0.003,
+        d_amplitude: float = 0.0,
+    ) -> None:
+        if amplitude < 0 or omega0 <= 0:
+            raise ValueError("Lissajous amplitude must be >= 0 and omega0 > 0")
+        self.A, self.w, self.h = amplitude, omega0, harmonics
+        self.c = np.asarray(centre, dtype=np.float64)
+        self.d0, self.Ad = d0, d_amplitude
+
+    def sample(self, t: float) -> Sample:
+        a, b, c = (k * self.w for k in self.h)
+        s = self.c + self.A * np.array([math.sin(a * t), math.sin(b * t)])
+        s_dot = self.A * np.array([a * math.cos(a * t), b * math.cos(b * t)])
+        return Sample(s, self.d0 + self.Ad * math.sin(c * t), s_dot, self.Ad * c * math.cos(c * t))
+
+
+class Polyline:
+    """Through waypoints (s1, s2, d) at most ``speed`` m/s (combined s and d).
+
+    Each segment follows a smoothstep in time lasting 1.5 L / speed, so the peak speed
+    on a segment of length L is exactly ``speed`` and it starts and stops at rest.
+    The last waypoint is held.
+    """
+
+    def __init__(self, waypoints: NDArray[np.float64], speed: float) -> None:
+        W = np.asarray(waypoints, dtype=np.float64)
+        if W.ndim != 2 or W.shape[1] != 3 or len(W) < 1 or not np.all(np.isfinite(W)):
+            raise ValueError(f"waypoints must be finite rows (s1, s2, d), got shape {W.shape}")
+        if not speed > 0:
+            raise ValueError(f"speed must be > 0, got {speed}")
+        self.W = W
+        lengths = np.linalg.norm(np.diff(W, axis=0), axis=1)
+        self.durations = 1.5 * lengths / speed
+        self.starts = np.concatenate([[0.0], np.cumsum(self.durations)])
+
+    @property
+    def duration(self) -> float:
+        return float(self.starts[-1])
+
+    def sample(self, t: float) -> Sample:
+        i = int(np.searchsorted(self.starts, t, side="right")) - 1
+        if i >= len(self.durations) or len(self.durations) == 0:
+            w = self.W[-1]
+            return Sample(w[:2].copy(), float(w[2]), np.zeros(2), 0.0)
+        i = max(i, 0)
+        T = self.durations[i]
+        x = min(max((t - self.starts[i]) / T, 0.0), 1.0) if T > 0 else 1.0
+        blend, rate = x * x * (3 - 2 * x), (6 * x * (1 - x) / T if T > 0 else 0.0)
+        a, b = self.W[i], self.W[i + 1]
+        p, v = a + (b - a) * blend, (b - a) * rate
+        return Sample(p[:2], float(p[2]), v[:2], float(v[2]))
+
+
+def raster(
+    width: float,
+    height: float,
+    spacing: float,
+    d: float,
+    speed: float,
+    centre: tuple[float, float] = (0.0, 0.0),
+) -> Polyline:
+    """Boustrophedon lines along s1, ``spacing`` apart in s2, at distance d."""
+    if width <= 0 or height < 0 or spacing <= 0:
+        raise ValueError("raster needs width > 0, height >= 0, spacing > 0")
+    rows = np.arange(0.0, height + 1e-12, spacing) - height / 2
+    pts = []
+    for i, y in enumerate(rows):
+        xs = (-width / 2, width / 2) if i % 2 == 0 else (width / 2, -width / 2)
+        pts += [(xs[0] + centre[0], y + centre[1], d), (xs[1] + centre[0], y + centre[1], d)]
+    return Polyline(np.array(pts), speed)
+
+
+def waypoints_csv(path: str | Path, speed: float) -> Polyline:
+    """Waypoints from a CSV file with a header ``s1,s2,d`` (metres).
+
+    Raises:
+        ValueError: missing file, missing columns, or a bad number (names the line).
+    """
+    p = Path(path)
+    try:
+        with open(p, newline="") as fh:
+            reader = csv.DictReader(fh)
+            missing = {"s1", "s2", "d"} - set(reader.fieldnames or [])
+            if missing:
+                raise ValueError(f"{p}: missing columns {sorted(missing)} (need s1,s2,d)")
+            rows = []
+            for line, row in enumerate(reader, start=2):
+                try:
+                    rows.append([float(row["s1"]), float(row["s2"]), float(row["d"])])
+                except (TypeError, ValueError) as exc:
+                    raise ValueError(f"{p}:{line}: not a number: {row}") from exc
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read waypoints: {exc.strerror}") from exc
+    if not rows:
+        raise ValueError(f"{p}: no waypoints")
+    return Polyline(np.array(rows), speed)

@@ -1,0 +1,174 @@
+"""Every mode reaches its target in closed loop with MuJoCo; switches are bumpless.
+
+The plant is the arm alone (no phantom contact): the probe works a few millimetres
+above the surface, where every mode's target is reachable without contact physics
+(contact comes with the emulator).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from control.controller import Gains, JointState, MeshImpedanceController
+from control.modes import (
+    Autonomous,
+    CartesianFeedForward,
+    Controller,
+    HandsOn,
+    MeshFeedForward,
+    Teleop,
+)
+from control.scene import ROBOT_PATH, Scene, default_scene
+from control.trajectory import Lissajous
+
+DT = 1.0 / 3000.0
+K = np.array([2500.0, 2500.0, 1000.0, 50.0, 50.0])
+K_FREE_S = np.array([0.0, 0.0, 1000.0, 50.0, 50.0])
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return default_scene(height=0.005, tilt_rad=0.0)
+
+
+def _law(scene: Scene, rate: float = 2000.0) -> MeshImpedanceController:
+    gains = Gains(stiffness=K, q_null=scene.q_start, tau_rate_max=np.full(7, rate))
+    return MeshImpedanceController(scene.robot, scene.task, gains, DT)
+
+
+def _simulate(scene, ctl, seconds, before_step=None):  # type: ignore[no-untyped-def]
+    m = mujoco.MjModel.from_xml_path(str(ROBOT_PATH))
+    m.opt.timestep = DT
+    d = mujoco.MjData(m)
+    d.qpos[:] = scene.q_start
+    mujoco.mj_forward(m, d)
+    log = []
+    for i in range(int(round(seconds / DT))):
+        t = i * DT
+        if before_step is not None:
+            before_step(t, m, d)
+        cmd = ctl.update(JointState(d.qpos.copy(), d.qvel.copy(), np.zeros(7)), t)
+        assert cmd.fault is None, cmd.fault
+        d.ctrl[:] = cmd.tau
+        mujoco.mj_step(m, d)
+        log.append((t, cmd.rho.copy(), cmd.tau.copy()))
+    return log
+
+
+def test_hands_on_push_slides_along_the_surface_holding_d(scene: Scene) -> None:
+    """A 10 N lateral push on the probe moves it along the surface; d stays within 2 mm."""
+    law = _law(scene)
+    ctl = Controller(law, {"hands_on": HandsOn(law, K_FREE_S, d=0.005)}, "hands_on")
+    model = mujoco.MjModel.from_xml_path(str(ROBOT_PATH))
+    probe = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "probe")
+    tip = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "tool_tip")
+    R_bs, p_bs = scene.task.R_bs, scene.task.p_bs
+
+    def push(t, m, d):  # type: ignore[no-untyped-def]
+        """10 N along world +y projected on the tangent plane under the tip, at the tip."""
+        if not 0.5 <= t < 1.5:
+            d.xfrc_applied[probe] = 0.0
+            return
+        n = R_bs @ scene.surface.query(R_bs.T @ (d.site_xpos[tip] - p_bs)).normal
+        f = np.array([0.0, 1.0, 0.0]) - n[1] * n
+        f *= 10.0 / np.linalg.norm(f)
+        # xfrc_applied acts at the body's centre of mass: add the moment of f at the tip
+        arm = d.site_xpos[tip] - d.xipos[probe]
+        d.xfrc_applied[probe] = np.concatenate([f, np.cross(arm, f)])
+
+    log = _simulate(scene, ctl, 2.0, push)
+    rho = np.array([r for _, r, _ in log])
+    t = np.array([t for t, _, _ in log])
+    assert np.abs(rho[t > 0.3, 2] - 0.005).max() < 2e-3
+    moved = np.linalg.norm(rho[-1, :2] - rho[int(0.5 / DT), :2])
+    assert moved > 0.02  # slid at least 2 cm along the surface
+
+
+def test_autonomous_lissajous_tracks(scene: Scene) -> None:
+    law = _law(scene)
+    rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
+    # the seed's eq. (23) amplitude and speed (s up to 22 mm/s), 4 s of it
+    traj = Lissajous(amplitude=0.045, omega0=0.12, centre=tuple(rho0[:2]), d0=0.004)
+    auto = Autonomous(law, K, traj, approach=0.5)
+    ctl = Controller(law, {"autonomous": auto}, "autonomous")
+    log = _simulate(scene, ctl, 4.0)
+    err = [r[:3] - auto.setpoint(t).rho[:3] for t, r, _ in log if t > 1.0]
+    rmse = np.sqrt(np.mean(np.square(err), axis=0))
+    # the seed measured 0.92 / 1.47 mm in s and 0.87 mm in d on the real arm; here
+    # 1.9 / 2.2 / 0.2 mm: s lags where the surface curves (the orientation spring's
+    # curvature coupling, docs/derivations.md). Bound: 2.5 mm.
+    assert np.all(rmse < 2.5e-3), f"RMSE (s1, s2, d) = {rmse}"
+
+
+def test_teleop_integrates_commands_and_the_deadman_stops(scene: Scene) -> None:
+    law = _law(scene)
+    tele = Teleop(law, K, d=0.005, v_max=0.05, deadman=0.2)
+    ctl = Controller(law, {"teleop": tele}, "teleop")
+
+    def operator(t, m, d):  # type: ignore[no-untyped-def]
+        if t < 1.0:
+            tele.operator(t, np.array([0.02, 0.0]))
+
+    log = _simulate(scene, ctl, 2.5, operator)
+    s_d_final = tele.rho_d[:2].copy()
+    rho = np.array([r for _, r, _ in log])
+    # 1 s at 20 mm/s, plus at most the deadman's 0.2 s of the last command
+    travelled = s_d_final[0] - rho[0, 0]
+    assert 0.0195 < travelled < 0.0245
+    assert abs(rho[-1, 0] - s_d_final[0]) < 2e-3  # the probe followed
+    with pytest.raises(ValueError, match="teleop command"):
+        tele.operator(3.0, np.array([np.nan, 0.0]))
+
+
+def test_mesh_ff_pushes_along_minus_d(scene: Scene) -> None:
+    """k_d = 0 and 2 N feed-forward: in free space the probe moves towards the surface."""
+    law = _law(scene)
+    rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
+    mode = MeshFeedForward(law, K, Lissajous(amplitude=0.0, centre=tuple(rho0[:2]), d0=0.0), 2.0)
+    ctl = Controller(law, {"mesh_ff": mode}, "mesh_ff")
+    log = _simulate(scene, ctl, 0.3)
+    assert log[-1][1][2] < rho0[2] - 2e-3
+
+
+def test_cartesian_ff_reaches_the_pose(scene: Scene) -> None:
+    law = _law(scene)
+    rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
+    target = Lissajous(amplitude=0.0, centre=(rho0[0] + 0.01, rho0[1]), d0=0.0)
+    mode = CartesianFeedForward(
+        law, np.array([2500, 2500, 0, 50, 50, 50.0]), target, 0.0, approach=0.5
+    )
+    ctl = Controller(law, {"cartesian_ff": mode}, "cartesian_ff")
+    log = _simulate(scene, ctl, 2.0)
+    assert abs(log[-1][1][0] - (rho0[0] + 0.01)) < 1.5e-3  # s1 moved 10 mm
+    assert np.degrees(2 * np.arcsin(np.linalg.norm(log[-1][1][3:5]) / 2)) < 1.0
+
+
+def test_switches_are_bumpless(scene: Scene) -> None:
+    """hands_on -> autonomous -> teleop -> hands_on with the rate limiter out of the way:
+    the largest per-cycle torque change at a switch stays under 0.05 Nm."""
+    law = _law(scene, rate=1e9)
+    rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
+    modes = {
+        "hands_on": HandsOn(law, K_FREE_S, d=0.005),
+        "autonomous": Autonomous(law, K, Lissajous(0.01, 0.5, centre=tuple(rho0[:2]), d0=0.002)),
+        "teleop": Teleop(law, K, d=0.004),
+    }
+    ctl = Controller(law, modes, "hands_on", ramp_time=0.3)
+    plan = {0.6: "autonomous", 1.4: "teleop", 2.0: "hands_on"}
+
+    def switcher(t, m, d):  # type: ignore[no-untyped-def]
+        for ts, name in plan.items():
+            if abs(t - ts) < DT / 2:
+                ctl.switch(name)
+
+    log = _simulate(scene, ctl, 2.6, switcher)
+    tau = np.array([x for _, _, x in log])
+    step = np.abs(np.diff(tau, axis=0)).max(axis=1)
+    t = np.array([x for x, _, _ in log])[1:]
+    for ts in plan:
+        window = (t > ts - 0.01) & (t < ts + 0.05)
+        assert step[window].max() < 0.05, f"torque step {step[window].max():.3f} Nm at {ts} s"
+    with pytest.raises(ValueError, match=r"unknown mode 'scan'.*autonomous"):
+        ctl.switch("scan")
