@@ -1,0 +1,64 @@
+"""Contact force set-points for the negative-distance impedance (seed Sec. II).
+
+The distance spring k_d pulls the tip towards d_d < 0; the tissue, a spring k_O, pushes
+back once the tip is below the surface (d < 0). At rest both carry the same force f:
+
+    f = k_d (d - d_d) = k_O (-d)   =>   d = k_d d_d / (k_d + k_O)
+                                       f = k_d k_O / (k_d + k_O) |d_d|
+
+so the commanded distance for a force f is d_d = -f (k_d + k_O) / (k_d k_O): the two
+springs in series. The seed's d = f / (k_d - k_O) does not follow from this model (it
+changes sign when k_O > k_d and diverges at k_O = k_d); see docs/derivations.md.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def distance_for_force(force: float, k_d: float, k_object: float) -> float:
+    """d_d (m, negative) that rests at contact force ``force`` (N, >= 0).
+
+    Raises:
+        ValueError: non-positive stiffness or negative force.
+    """
+    if not (k_d > 0 and k_object > 0):
+        raise ValueError(f"k_d and k_object must be > 0 N/m, got {k_d}, {k_object}")
+    if force < 0 or not math.isfinite(force):
+        raise ValueError(f"contact force must be a finite value >= 0 N, got {force}")
+    return -force * (k_d + k_object) / (k_d * k_object)
+
+
+def force_at_distance(d_d: float, k_d: float, k_object: float) -> float:
+    """Resting contact force (N) for a commanded distance d_d <= 0."""
+    return k_d * k_object / (k_d + k_object) * max(-d_d, 0.0)
+
+
+class ObjectStiffnessEstimator:
+    """Online k_O from measured contact force and penetration: recursive least squares
+    on f = k_O p with exponential forgetting; only samples with p > ``min_depth`` count.
+
+    Args:
+        k_initial: prior k_O (N/m); weight of the prior set by ``prior_weight`` (m^2).
+        forgetting: lambda in (0, 1]; the memory is about 1 / (1 - lambda) samples.
+    """
+
+    def __init__(
+        self, k_initial: float, prior_weight: float = 1e-6, forgetting: float = 0.999,
+        min_depth: float = 5e-4,
+    ) -> None:
+        if not (k_initial > 0 and 0 < forgetting <= 1 and prior_weight > 0):
+            raise ValueError("need k_initial > 0, 0 < forgetting <= 1, prior_weight > 0")
+        self.k = k_initial
+        self._sxx = prior_weight
+        self._sxy = prior_weight * k_initial
+        self.lam = forgetting
+        self.min_depth = min_depth
+
+    def update(self, force: float, depth: float) -> float:
+        """Add one sample (force N pressing, depth m below the surface); returns k_O."""
+        if depth > self.min_depth and math.isfinite(force) and math.isfinite(depth):
+            self._sxx = self.lam * self._sxx + depth * depth
+            self._sxy = self.lam * self._sxy + depth * force
+            self.k = self._sxy / self._sxx
+        return self.k

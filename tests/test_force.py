@@ -1,0 +1,46 @@
+"""Force set-point: springs in series, checked against a simulated contact."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from control.force import ObjectStiffnessEstimator, distance_for_force, force_at_distance
+
+
+def test_series_springs_rest_at_the_commanded_force() -> None:
+    """Integrate a point mass between the distance spring and a tissue spring."""
+    k_d, k_o, f = 1000.0, 3000.0, 4.0
+    d_d = distance_for_force(f, k_d, k_o)
+    assert d_d == pytest.approx(-f * (1 / k_d + 1 / k_o))
+    x, v, m, c, dt = 0.01, 0.0, 2.0, 60.0, 1e-4  # start 10 mm above
+    for _ in range(100_000):
+        tissue = k_o * max(-x, 0.0)
+        a = (k_d * (d_d - x) - c * v + tissue) / m
+        v += a * dt
+        x += v * dt
+    assert k_o * max(-x, 0.0) == pytest.approx(f, rel=1e-6)
+    assert force_at_distance(d_d, k_d, k_o) == pytest.approx(f)
+    # the seed's printed d = f / (k_d - k_O) gives -2.0 mm, which rests at 1.5 N, not 4 N
+    seed = f / (k_d - k_o)
+    assert seed == pytest.approx(-0.002)
+    assert force_at_distance(seed, k_d, k_o) == pytest.approx(1.5)
+
+
+def test_estimator_converges_and_ignores_non_contact() -> None:
+    rng = np.random.default_rng(0)
+    est = ObjectStiffnessEstimator(k_initial=500.0, forgetting=0.995)
+    for _ in range(2000):
+        depth = rng.uniform(0.0, 0.006)
+        est.update(2500.0 * depth + rng.normal(scale=0.05), depth)
+    assert est.k == pytest.approx(2500.0, rel=0.02)
+    k = est.k
+    est.update(100.0, 0.0)  # no penetration: no information
+    assert est.k == k
+
+
+def test_bad_inputs() -> None:
+    with pytest.raises(ValueError, match="k_d and k_object must be > 0"):
+        distance_for_force(1.0, 0.0, 100.0)
+    with pytest.raises(ValueError, match="contact force"):
+        distance_for_force(-1.0, 100.0, 100.0)
