@@ -3,11 +3,13 @@
 States come from an in-process MuJoCo closed loop (the probe settling from 30 mm above
 the phantom onto it), so the proxy moves as in use. The geometry share is the time of
 the task evaluation (closest point + every task quantity) at the same states, timed
-right after each update.
+right after each update. The garbage collector is frozen and disabled during the timed
+loop, as the service loop will run it while ACTIVE.
 """
 
 from __future__ import annotations
 
+import gc
 import time
 from typing import Any
 
@@ -18,6 +20,22 @@ from control.controller import Gains, JointState, MeshImpedanceController, Setpo
 from control.scene import ROBOT_PATH, default_scene
 
 DT = 1.0 / 3000.0
+
+
+def _loop(cycles, ctl, scene, setpoint, m, d, update, geometry, clock):  # type: ignore[no-untyped-def]
+    for i in range(cycles):
+        state = JointState(d.qpos.copy(), d.qvel.copy(), d.qfrc_actuator.copy())
+        t = clock()
+        cmd = ctl.update(state, setpoint)
+        update[i] = clock() - t
+        kin = scene.robot.kinematics(state.q, state.dq)
+        t = clock()
+        scene.task.evaluate_inplace(kin.p, kin.R, None)
+        geometry[i] = clock() - t
+        if cmd.fault is not None:
+            raise RuntimeError(f"controller fault during the benchmark: {cmd.fault}")
+        d.ctrl[:] = cmd.tau
+        mujoco.mj_step(m, d)
 
 
 def run(cycles: int = 6000) -> dict[str, Any]:
@@ -34,20 +52,17 @@ def run(cycles: int = 6000) -> dict[str, Any]:
     update = np.empty(cycles)
     geometry = np.empty(cycles)
     clock = time.perf_counter_ns
-    for i in range(cycles):
-        state = JointState(d.qpos.copy(), d.qvel.copy(), d.qfrc_actuator.copy())
-        t = clock()
-        cmd = ctl.update(state, setpoint)
-        update[i] = clock() - t
-        kin = scene.robot.kinematics(state.q, state.dq)
-        t = clock()
-        scene.task.evaluate_inplace(kin.p, kin.R, ctl._face)
-        geometry[i] = clock() - t
-        if cmd.fault is not None:
-            raise RuntimeError(f"controller fault during the benchmark: {cmd.fault}")
-        d.ctrl[:] = cmd.tau
-        mujoco.mj_step(m, d)
+    # as the service loop runs while ACTIVE (bridge issue): collector frozen and off
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        _loop(cycles, ctl, scene, setpoint, m, d, update, geometry, clock)
+    finally:
+        gc.enable()
+        gc.unfreeze()
     update /= 1e3
+
     geometry /= 1e3
     return {
         "cycles": cycles,

@@ -36,7 +36,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from control.law import D_INDEX, impedance_torque
+from control.law import D_INDEX, control_step
 from control.robot import DOF, RobotModel
 from control.task import SurfaceTask
 
@@ -123,9 +123,12 @@ class TorqueLimiter:
         if cmd.fault is not None:
             self._prev = None
             return cmd
-        tau = np.clip(cmd.tau, -self.tau_max, self.tau_max)
+        # np.minimum/np.maximum: a third of np.clip's call overhead
+        tau = np.minimum(np.maximum(cmd.tau, -self.tau_max), self.tau_max)
         if self._prev is not None:
-            tau = np.clip(tau, self._prev - self.step_max, self._prev + self.step_max)
+            tau = np.minimum(
+                np.maximum(tau, self._prev - self.step_max), self._prev + self.step_max
+            )
         self._prev = tau
         return cmd._replace(tau=tau)
 
@@ -149,57 +152,67 @@ class MeshImpedanceController:
         self.q_null = np.asarray(gains.q_null, dtype=np.float64)
         self.d_max = task.surface.d_max
         self.limiter = TorqueLimiter(robot.tau_max, np.asarray(gains.tau_rate_max) * dt)
-        self._zero_f = np.zeros(task.dim)
-        self._face: int | None = None
+        # packed, preallocated inputs of the compiled step (see control.law.control_step)
+        self._frame = np.vstack([task.R_bs, task.p_bs, task.roll_axis])
+        self._params = np.array(
+            [gains.damping_ratio, gains.free_damping, self.d_max, gains.fade_width]
+        )
+        self._null = np.vstack([self.k_null, self.d_null, self.q_null])
+        self._setpoint = np.zeros((4, task.dim))
+        self._hint = -1  # leaf-order index of last cycle's proxy face
 
     def reset(self) -> None:
         """Forget the rate-limiter state and the search hint (after a fault)."""
         self.limiter.reset()
-        self._face = None
+        self._hint = -1
 
     def law(self, state: JointState, setpoint: Setpoint) -> TorqueCommand:
         """The law's torque before limits (the mode layer blends these)."""
         m = self.task.dim
-        zeros = np.zeros(DOF)
-        if not (np.all(np.isfinite(state.q)) and np.all(np.isfinite(state.dq))):
-            return TorqueCommand(zeros, "non-finite joint state", np.full(m, np.nan), setpoint.rho)
         q = np.ascontiguousarray(state.q, dtype=np.float64)
         dq = np.ascontiguousarray(state.dq, dtype=np.float64)
-        kin = self.robot.kinematics(q, dq)
-        face = self.task.evaluate_inplace(kin.p, kin.R, self._face)
-        if face < 0:
-            return TorqueCommand(
-                zeros, "task: non-finite tool pose", np.full(m, np.nan), setpoint.rho
-            )
-        self._face = face
-        rho = self.task.rho.copy()
-        rho_d = np.array(setpoint.rho, dtype=np.float64)
-        rho_d[D_INDEX] = min(max(rho_d[D_INDEX], -self.d_max), self.d_max)
-        g = self.gains
+        kin = self.robot.kinematics(q, dq)  # pinocchio is fine with NaN; checked below
+        pack = self._setpoint
+        pack[0] = setpoint.rho
+        pack[1] = setpoint.rho_dot
+        pack[2] = self.k if setpoint.k is None else setpoint.k
+        pack[3] = 0.0 if setpoint.f_ff is None else setpoint.f_ff
+        task, tree = self.task, self.task.surface.tree
         tau = np.empty(DOF)
-        impedance_torque(
-            self.task.J,
+        k = control_step(
+            kin.p,
+            kin.R,
             kin.J,
             kin.M,
             kin.g,
             q,
             dq,
-            rho,
-            rho_d,
-            np.asarray(setpoint.rho_dot, dtype=np.float64),
-            self.k if setpoint.k is None else np.asarray(setpoint.k, dtype=np.float64),
-            self._zero_f if setpoint.f_ff is None else np.asarray(setpoint.f_ff, dtype=np.float64),
-            g.damping_ratio,
-            g.free_damping,
-            self.d_max,
-            g.fade_width,
-            self.k_null,
-            self.d_null,
-            self.q_null,
+            self._frame,
+            task.with_roll,
+            tree.box,
+            tree.obb,
+            tree.link,
+            tree.tri,
+            task.surface.face_vertices,
+            task.vdata,
+            self._hint,
+            pack,
+            self._params,
+            self._null,
+            task._sp,
+            task.rho,
+            task.J,
             tau,
         )
+        rho_d = pack[0].copy()
+        rho_d[D_INDEX] = min(max(rho_d[D_INDEX], -self.d_max), self.d_max)
+        if k < 0:
+            fault = "non-finite joint state" if k == -1 else "task: non-finite tool pose"
+            return TorqueCommand(np.zeros(DOF), fault, np.full(m, np.nan), rho_d)
+        self._hint = k
+        rho = task.rho.copy()
         if not np.all(np.isfinite(tau)):
-            return TorqueCommand(zeros, "non-finite torque", rho, rho_d)
+            return TorqueCommand(np.zeros(DOF), "non-finite torque", rho, rho_d)
         return TorqueCommand(tau, None, rho, rho_d)
 
     def update(self, state: JointState, setpoint: Setpoint) -> TorqueCommand:

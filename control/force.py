@@ -8,7 +8,7 @@ back once the tip is below the surface (d < 0). At rest both carry the same forc
 
 so the commanded distance for a force f is d_d = -f (k_d + k_O) / (k_d k_O): the two
 springs in series. The seed's d = f / (k_d - k_O) does not follow from this model (it
-changes sign when k_O > k_d and diverges at k_O = k_d); see docs/derivations.md.
+is positive, no contact, for k_O < k_d and diverges at k_O = k_d); docs/derivations.md.
 """
 
 from __future__ import annotations
@@ -44,7 +44,10 @@ class ObjectStiffnessEstimator:
     """
 
     def __init__(
-        self, k_initial: float, prior_weight: float = 1e-6, forgetting: float = 0.999,
+        self,
+        k_initial: float,
+        prior_weight: float = 1e-6,
+        forgetting: float = 0.999,
         min_depth: float = 5e-4,
     ) -> None:
         if not (k_initial > 0 and 0 < forgetting <= 1 and prior_weight > 0):

@@ -12,6 +12,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from control.task import evaluate_base
+
 D_INDEX = 2
 ROLL_INDEX = 5
 
@@ -102,3 +104,91 @@ def impedance_torque(  # pragma: no cover - compiled
     tau0 = k_null * (q_null - q) - d_null * dq
     Jbar = MinvJt @ Lambda  # (n, m), dynamically consistent inverse
     tau[:] = g + J.T @ F + tau0 - J.T @ (Jbar.T @ tau0)
+
+
+@numba.njit(cache=True)
+def control_step(  # pragma: no cover - compiled
+    p: NDArray[np.float64],
+    R: NDArray[np.float64],
+    J_x: NDArray[np.float64],
+    M: NDArray[np.float64],
+    g: NDArray[np.float64],
+    q: NDArray[np.float64],
+    dq: NDArray[np.float64],
+    task_frame: NDArray[np.float64],
+    with_roll: bool,
+    box: NDArray[np.float64],
+    obb: NDArray[np.float64],
+    link: NDArray[np.int64],
+    tri: NDArray[np.float64],
+    face_vertices: NDArray[np.int64],
+    vdata: NDArray[np.float64],
+    hint: int,
+    setpoint: NDArray[np.float64],
+    params: NDArray[np.float64],
+    null: NDArray[np.float64],
+    sp: NDArray[np.float64],
+    rho: NDArray[np.float64],
+    J_task: NDArray[np.float64],
+    tau: NDArray[np.float64],
+) -> int:
+    """Task evaluation and impedance law in one native call (the control loop's path).
+
+    Inputs are packed so that the call has few arguments to convert:
+    task_frame (5, 3): rows 0-2 R_bs, row 3 p_bs, row 4 the roll axis.
+    setpoint (4, m): rho_d (d clamped here), rho_dot_d, k, f_ff.
+    params (4,): zeta, free_damping, d_max, fade_width.
+    null (3, 7): k_null, d_null, q_null.
+
+    Returns:
+        The leaf-order proxy face (next cycle's hint); -1 for a non-finite joint state
+        (nothing computed), -2 for a non-finite tool pose.
+    """
+    for i in range(q.shape[0]):
+        if not (math.isfinite(q[i]) and math.isfinite(dq[i])):
+            return -1
+    R_bs = np.ascontiguousarray(task_frame[0:3])
+    k = evaluate_base(
+        p,
+        R,
+        R_bs,
+        task_frame[3].copy(),
+        task_frame[4].copy(),
+        with_roll,
+        box,
+        obb,
+        link,
+        tri,
+        face_vertices,
+        vdata,
+        hint,
+        sp,
+        rho,
+        J_task,
+    )
+    if k < 0:
+        return -2
+    rho_d = setpoint[0].copy()
+    rho_d[D_INDEX] = min(max(rho_d[D_INDEX], -params[2]), params[2])
+    impedance_torque(
+        J_task,
+        J_x,
+        M,
+        g,
+        q,
+        dq,
+        rho,
+        rho_d,
+        setpoint[1].copy(),
+        setpoint[2].copy(),
+        setpoint[3].copy(),
+        params[0],
+        params[1],
+        params[2],
+        params[3],
+        null[0].copy(),
+        null[1].copy(),
+        null[2].copy(),
+        tau,
+    )
+    return k

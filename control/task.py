@@ -150,6 +150,41 @@ def evaluate_into(  # pragma: no cover - compiled
     return k
 
 
+@numba.njit(cache=True)
+def evaluate_base(  # pragma: no cover - compiled
+    p: NDArray[np.float64],
+    R: NDArray[np.float64],
+    R_bs: NDArray[np.float64],
+    p_bs: NDArray[np.float64],
+    roll_axis: NDArray[np.float64],
+    with_roll: bool,
+    box: NDArray[np.float64],
+    obb: NDArray[np.float64],
+    link: NDArray[np.int64],
+    tri: NDArray[np.float64],
+    face_vertices: NDArray[np.int64],
+    vdata: NDArray[np.float64],
+    hint: int,
+    sp: NDArray[np.float64],
+    rho: NDArray[np.float64],
+    J: NDArray[np.float64],
+) -> int:
+    """``evaluate_into`` for a pose in the robot base frame; J maps base-frame twists.
+
+    The surface frame sits at (R_bs, p_bs) in the base frame; twists in the surface
+    frame are R_bs^T times those in the base frame.
+    """
+    p_s = R_bs.T @ (p - p_bs)
+    R_s = np.ascontiguousarray(R_bs.T @ R)
+    k = evaluate_into(
+        p_s, R_s, roll_axis, with_roll, box, obb, link, tri, face_vertices, vdata, hint, sp, rho, J
+    )
+    if k >= 0:
+        J[:, 0:3] = J[:, 0:3] @ R_bs.T
+        J[:, 3:6] = J[:, 3:6] @ R_bs.T
+    return k
+
+
 class SurfaceTask:
     """Task coordinates on a surface (seed eq. 15), with an optional roll coordinate.
 
@@ -184,12 +219,12 @@ class SurfaceTask:
         self.roll_axis = axis
         self.names = NAMES_ROLL if self.with_roll else NAMES_BASE
         self.dim = len(self.names)
-        self._vdata = surface.vdata
+        self.vdata = surface.vdata
         if surface.S is None:
             # s rows become tangent velocities along (dir1, dir2): copy the directions
             # into the gradient slots of a private vertex table
-            self._vdata = surface.vdata.copy()
-            self._vdata[:, 11:14], self._vdata[:, 14:17] = _tangent_frame(surface.normals)
+            self.vdata = surface.vdata.copy()
+            self.vdata[:, 11:14], self.vdata[:, 14:17] = _tangent_frame(surface.normals)
         self._sp = np.empty(OUT_WIDTH)
         self.rho = np.empty(self.dim)  # written by evaluate_inplace
         self.J = np.empty((self.dim, 6))
@@ -212,18 +247,18 @@ class SurfaceTask:
     def evaluate_inplace(
         self, p: NDArray[np.float64], R: NDArray[np.float64], near_face: int | None
     ) -> int:
-        """The control-loop form of ``evaluate``: fills ``self.rho`` and ``self.J``.
+        """The form of ``evaluate`` without copies: fills ``self.rho`` and ``self.J``.
 
         Returns:
             The proxy's face id, or -1 for a non-finite pose.
         """
-        pa = self.R_bs.T @ (p - self.p_bs)
-        Ra = np.ascontiguousarray(self.R_bs.T @ R)
         t = self.surface.tree
         hint = -1 if near_face is None else self.surface.hint_of(near_face)
-        k = evaluate_into(
-            pa,
-            Ra,
+        k = evaluate_base(
+            p,
+            np.ascontiguousarray(R),
+            self.R_bs,
+            self.p_bs,
             self.roll_axis,
             self.with_roll,
             t.box,
@@ -231,18 +266,13 @@ class SurfaceTask:
             t.link,
             t.tri,
             self.surface.face_vertices,
-            self._vdata,
+            self.vdata,
             hint,
             self._sp,
             self.rho,
             self.J,
         )
-        if k < 0:
-            return -1
-        # twists in the surface frame are R_bs^T times those in the base frame
-        self.J[:, :3] = self.J[:, :3] @ self.R_bs.T
-        self.J[:, 3:] = self.J[:, 3:] @ self.R_bs.T
-        return int(t.order[k])
+        return -1 if k < 0 else int(t.order[k])
 
 
 def _tangent_frame(normals: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
