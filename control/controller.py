@@ -194,6 +194,7 @@ class MeshImpedanceController:
             tree.link,
             tree.tri,
             task.surface.face_vertices,
+            task.surface.adjacency,
             task.vdata,
             self._hint,
             pack,

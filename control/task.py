@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from geometry import SurfaceModel
-from geometry.query import OUT_WIDTH, query_into
+from geometry.query import OUT_WIDTH, project_into
 
 NAMES_BASE = ("s1", "s2", "d", "eps1", "eps2")
 NAMES_ROLL = (*NAMES_BASE, "roll")
@@ -75,6 +75,7 @@ def evaluate_into(  # pragma: no cover - compiled
     link: NDArray[np.int64],
     tri: NDArray[np.float64],
     face_vertices: NDArray[np.int64],
+    adjacency: NDArray[np.int64],
     vdata: NDArray[np.float64],
     hint: int,
     sp: NDArray[np.float64],
@@ -86,7 +87,7 @@ def evaluate_into(  # pragma: no cover - compiled
     ``sp`` (OUT_WIDTH,) receives the surface point. Returns the leaf-order face index,
     or -1 for a non-finite pose.
     """
-    k = query_into(p, box, obb, link, tri, face_vertices, vdata, hint, sp)
+    k = project_into(p, box, obb, link, tri, face_vertices, adjacency, vdata, hint, sp)
     if k < 0:
         return -1
     n = sp[6:9].copy()
@@ -163,6 +164,7 @@ def evaluate_base(  # pragma: no cover - compiled
     link: NDArray[np.int64],
     tri: NDArray[np.float64],
     face_vertices: NDArray[np.int64],
+    adjacency: NDArray[np.int64],
     vdata: NDArray[np.float64],
     hint: int,
     sp: NDArray[np.float64],
@@ -177,11 +179,26 @@ def evaluate_base(  # pragma: no cover - compiled
     p_s = R_bs.T @ (p - p_bs)
     R_s = np.ascontiguousarray(R_bs.T @ R)
     k = evaluate_into(
-        p_s, R_s, roll_axis, with_roll, box, obb, link, tri, face_vertices, vdata, hint, sp, rho, J
+        p_s,
+        R_s,
+        roll_axis,
+        with_roll,
+        box,
+        obb,
+        link,
+        tri,
+        face_vertices,
+        adjacency,
+        vdata,
+        hint,
+        sp,
+        rho,
+        J,
     )
     if k >= 0:
-        J[:, 0:3] = J[:, 0:3] @ R_bs.T
-        J[:, 3:6] = J[:, 3:6] @ R_bs.T
+        R_sb = np.ascontiguousarray(R_bs.T)
+        J[:, 0:3] = np.ascontiguousarray(J[:, 0:3]) @ R_sb
+        J[:, 3:6] = np.ascontiguousarray(J[:, 3:6]) @ R_sb
     return k
 
 
@@ -266,6 +283,7 @@ class SurfaceTask:
             t.link,
             t.tri,
             self.surface.face_vertices,
+            self.surface.adjacency,
             self.vdata,
             hint,
             self._sp,

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 log = logging.getLogger("meshimp.geometry")
 
 _LIBRARIES = ("libigl", "numpy", "scipy", "trimesh", "numba")
-_SOURCES = ("bvh.py", "differential.py", "parametrize.py", "validate.py", "cache.py")
+_SOURCES = ("bvh.py", "differential.py", "parametrize.py", "validate.py", "cache.py", "surface.py")
 
 
 def default_dir() -> Path:

@@ -63,7 +63,7 @@ def query_into(  # pragma: no cover - compiled
     hint: int,
     out: NDArray[np.float64],
 ) -> int:
-    """Fill ``out`` (OUT_WIDTH,) for the tool point ``x`` (3,).
+    """Fill ``out`` (OUT_WIDTH,) for the closest point of the mesh to ``x`` (3,).
 
     Args:
         x: query point, world frame, metres.
@@ -81,6 +81,28 @@ def query_into(  # pragma: no cover - compiled
     if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
         return -1
     k, _, u, v, w = closest(px, py, pz, box, obb, link, tri, hint)
+    fill(px, py, pz, k, u, v, w, tri, face_vertices, vdata, out)
+    return k
+
+
+@numba.njit(cache=True)
+def fill(  # pragma: no cover - compiled
+    px: float,
+    py: float,
+    pz: float,
+    k: int,
+    u: float,
+    v: float,
+    w: float,
+    tri: NDArray[np.float64],
+    face_vertices: NDArray[np.int64],
+    vdata: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
+    """Everything at the proxy with barycentrics (u, v, w) on leaf-order face k (eq. 22).
+
+    The distance is sign(n . c) |c| with c = x - chi (eq. 6), for any proxy chi.
+    """
     i0, i1, i2 = face_vertices[k, 0], face_vertices[k, 1], face_vertices[k, 2]
 
     cx = u * tri[k, 0] + v * tri[k, 3] + w * tri[k, 6]
@@ -156,4 +178,127 @@ def query_into(  # pragma: no cover - compiled
         out[20 + 3 * r] = gx - gn * nx
         out[21 + 3 * r] = gy - gn * ny
         out[22 + 3 * r] = gz - gn * nz
-    return k
+
+
+PROJECTION_MAX_STEPS = 32
+
+
+@numba.njit(cache=True)
+def _prism(  # pragma: no cover - compiled
+    px: float,
+    py: float,
+    pz: float,
+    k: int,
+    tri: NDArray[np.float64],
+    face_vertices: NDArray[np.int64],
+    vdata: NDArray[np.float64],
+) -> tuple[bool, float, float, float, float]:
+    """Solve x = sum_i b_i (v_i + t n_i), sum_i b_i = 1, on face k: (ok, b0, b1, b2, t).
+
+    The swept prism of a face along its vertex normals; with w = x - v0 - t n0,
+    u = e1 + t m1, z = e2 + t m2 (e_i = v_i - v0, m_i = n_i - n0), t is the root of the
+    cubic det(w, u, z) = 0 nearest the plane distance, then (b1, b2) solve b1 u + b2 z = w.
+    """
+    i0, i1, i2 = face_vertices[k, 0], face_vertices[k, 1], face_vertices[k, 2]
+    v0 = np.array([tri[k, 0], tri[k, 1], tri[k, 2]])
+    e1 = np.array([tri[k, 3], tri[k, 4], tri[k, 5]]) - v0
+    e2 = np.array([tri[k, 6], tri[k, 7], tri[k, 8]]) - v0
+    n0 = vdata[i0, 0:3].copy()
+    m1 = vdata[i1, 0:3] - n0
+    m2 = vdata[i2, 0:3] - n0
+    a = np.array([px, py, pz]) - v0
+    c = -n0
+    A = np.cross(e1, e2)
+    B = np.cross(e1, m2) + np.cross(m1, e2)
+    C = np.cross(m1, m2)
+    c0 = a @ A
+    c1 = a @ B + c @ A
+    c2 = a @ C + c @ B
+    c3 = c @ C
+    # start from the distance to the face's plane along n0 (exact for equal normals)
+    t = c0 / (n0 @ A) if abs(n0 @ A) > 0.0 else 0.0
+    for _ in range(30):
+        f = ((c3 * t + c2) * t + c1) * t + c0
+        df = (3.0 * c3 * t + 2.0 * c2) * t + c1
+        if df == 0.0:
+            return False, 0.0, 0.0, 0.0, 0.0
+        step = f / df
+        t -= step
+        if abs(step) <= 1e-15 * (1.0 + abs(t)):
+            break
+    w = a + t * c
+    u = e1 + t * m1
+    z = e2 + t * m2
+    uz = np.cross(u, z)
+    den = uz @ uz
+    if den <= 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0
+    b1 = np.cross(w, z) @ uz / den
+    b2 = np.cross(u, w) @ uz / den
+    return True, 1.0 - b1 - b2, b1, b2, t
+
+
+@numba.njit(cache=True)
+def project_into(  # pragma: no cover - compiled
+    x: NDArray[np.float64],
+    box: NDArray[np.float64],
+    obb: NDArray[np.float64],
+    link: NDArray[np.int64],
+    tri: NDArray[np.float64],
+    face_vertices: NDArray[np.int64],
+    adjacency: NDArray[np.int64],
+    vdata: NDArray[np.float64],
+    hint: int,
+    out: NDArray[np.float64],
+) -> int:
+    """Like ``query_into``, but the proxy is the foot of x along the interpolated normal
+    field: x = chi + t n(chi) with n the barycentric blend of vertex normals.
+
+    The closest point of a mesh is piecewise: over a convex vertex or edge it does not
+    move while x moves (its Voronoi cone), and jumps elsewhere, so s and the normal at
+    the closest point stick and jump while the tool moves smoothly. The normal-field
+    foot is continuous across faces (neighbouring prisms share the ruled surface over
+    their edge) and moves with x, as the closest point of the smooth surface does;
+    for a smooth surface both coincide. Search: start on the closest face, walk across
+    the edge with the most negative barycentric until all are >= 0; at the rim, or if
+    the walk does not settle, fall back to the closest point.
+
+    ``adjacency`` (M, 3) holds leaf-order neighbours: entry i is across the edge from
+    corner i to corner i + 1, -1 on the rim.
+    """
+    px, py, pz = x[0], x[1], x[2]
+    if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
+        return -1
+    k0, _, u0, v0, w0 = closest(px, py, pz, box, obb, link, tri, hint)
+    k = k0
+    for _ in range(PROJECTION_MAX_STEPS):
+        ok, b0, b1, b2, _t = _prism(px, py, pz, k, tri, face_vertices, vdata)
+        if not ok:
+            break
+        j = 0
+        bmin = b0
+        if b1 < bmin:
+            j, bmin = 1, b1
+        if b2 < bmin:
+            j, bmin = 2, b2
+        if bmin >= -1e-12:
+            fill(
+                px,
+                py,
+                pz,
+                k,
+                max(b0, 0.0),
+                max(b1, 0.0),
+                max(b2, 0.0),
+                tri,
+                face_vertices,
+                vdata,
+                out,
+            )
+            return k
+        nb = adjacency[k, (j + 1) % 3]
+        if nb < 0:
+            break
+        k = nb
+    fill(px, py, pz, k0, u0, v0, w0, tri, face_vertices, vdata, out)
+    return k0

@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import igl
 import numpy as np
 from numpy.typing import NDArray
 
@@ -35,6 +36,7 @@ from geometry.query import (
     V_S,
     V_SHAPE,
     VDATA_WIDTH,
+    project_into,
     query_into,
 )
 
@@ -161,6 +163,8 @@ class SurfaceModel:
         self._rank = np.empty_like(self.tree.order)
         self._rank[self.tree.order] = np.arange(len(self.tree.order))
         self.face_vertices = np.ascontiguousarray(self.F[self.tree.order])  # leaf order
+        TT = np.asarray(arrays["adjacency"], dtype=np.int64)  # face -> neighbour per edge
+        self.adjacency = np.ascontiguousarray(np.where(TT < 0, -1, self._rank[TT])[self.tree.order])
         self.vdata = _pack(self.normals, self.shape, self.S, self.grad_S)
         self._param_tree: bvh.Tree | None = None  # built on first at_s()
 
@@ -311,6 +315,33 @@ class SurfaceModel:
             raise ValueError(f"query point must be finite, got {xa.tolist()}")
         return SurfacePoint(out, int(t.order[k]), self.S is not None)
 
+    def project(self, x: object, near_face: int | None = None) -> SurfacePoint:
+        """Like ``query``, but the proxy is the foot of x along the interpolated normal
+        field (``geometry.query.project_into``): continuous in x, unlike the closest
+        point of a mesh; the control task uses it. ``distance`` is still |x - point|
+        signed by the normal."""
+        xa = np.asarray(x, dtype=np.float64)
+        if xa.shape != (3,):
+            raise ValueError(f"query point must have shape (3,), got {xa.shape}")
+        out = np.empty(OUT_WIDTH)
+        hint = -1 if near_face is None else int(self._rank[near_face])
+        t = self.tree
+        k = project_into(
+            xa,
+            t.box,
+            t.obb,
+            t.link,
+            t.tri,
+            self.face_vertices,
+            self.adjacency,
+            self.vdata,
+            hint,
+            out,
+        )
+        if k < 0:
+            raise ValueError(f"query point must be finite, got {xa.tolist()}")
+        return SurfacePoint(out, int(t.order[k]), self.S is not None)
+
     def at_s(self, s: object) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Surface point and unit normal where the parametrization takes the value s (2,).
 
@@ -377,6 +408,7 @@ def _preprocess(
         lap("parametrize")
     tree = bvh.build(V, F)
     arrays.update(tree._asdict())
+    arrays["adjacency"] = np.asarray(igl.triangle_triangle_adjacency(F)[0], dtype=np.int64)
     lap("tree")
     return arrays, notes
 

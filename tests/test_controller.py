@@ -127,3 +127,54 @@ def test_double_diagonalization() -> None:
     assert np.allclose(D, D.T) and np.all(np.linalg.eigvalsh(D) > 0)
     # modal damping ratio: D = 2 zeta sqrt(K0) in the modal basis means X^2 = 4 zeta^2 Y
     assert np.allclose(X @ X, 4 * 0.49 * Y, rtol=1e-8, atol=1e-8 * np.abs(Y).max())
+
+
+@pytest.mark.parametrize(
+    ("posture", "lossless"),
+    [
+        (False, True),  # the task impedance alone, on a plant with no joint losses
+        (True, False),  # with the projected posture spring, on the nominal plant
+    ],
+)
+def test_passivity_energy_never_grows(posture: bool, lossless: bool) -> None:
+    """Fixed set-point, no external wrench, |d| < d_max: kinetic + virtual spring energy
+    never increases, checked every cycle for 10 s.
+
+    Measured: the task impedance alone on a lossless plant falls from 0.052 J to 1e-8 J
+    with no rise above 5e-24 J. With the closest point as proxy instead of the
+    normal-field foot it rose by 1.3e-3 J within 3 ms (the proxy sticks over convex
+    vertices, docs/derivations.md). With the posture spring, kinetic + task + posture
+    energy is not a strict storage function under the dynamically consistent projection:
+    on a lossless plant it rose by 2.9e-7 J in all (6e-6 of E0); on the nominal plant
+    (joint damping and friction) it never rises.
+    """
+    near = default_scene(height=0.006, tilt_rad=0.02)
+    k_null = np.full(7, 5.0 if posture else 0.0)
+    gains = Gains(
+        stiffness=np.array([2500.0, 2500.0, 1000.0, 50.0, 50.0]),
+        q_null=near.q_start,
+        null_stiffness=k_null,
+        null_damping=np.full(7, 0.5 if posture else 0.0),
+        tau_rate_max=np.full(7, 1e9),
+    )
+    ctl = MeshImpedanceController(near.robot, near.task, gains, DT)
+    rho0 = near.task.evaluate(*near.robot.dynamics(near.q_start, np.zeros(7))[:2]).rho
+    target = rho0 + np.array([0.004, -0.003, -0.004, 0.0, 0.0])
+    target[3:] = 0.0
+    k = gains.stiffness
+    energy = []
+
+    def record(i, m, d, cmd):  # type: ignore[no-untyped-def]
+        q, dq = d.qpos.copy(), d.qvel.copy()
+        dyn = near.robot.dynamics(q, dq)
+        rho = near.task.evaluate(dyn.p, dyn.R).rho
+        assert abs(rho[2]) < near.surface.d_max
+        e = target - rho
+        v_null = 0.5 * np.sum(k_null * (gains.q_null - q) ** 2)
+        energy.append(0.5 * dq @ dyn.M @ dq + 0.5 * np.sum(k * e * e) + v_null)
+
+    _run(near, ctl, Setpoint(target, np.zeros(5)), 10.0, record, lossless=lossless)
+    E = np.array(energy)
+    assert np.diff(E).max() < 1e-12 * E[0], f"energy rose by {np.diff(E).max():.3g} J"
+    if not posture:
+        assert E[-1] < 1e-4 * E[0]  # and it settles
