@@ -11,18 +11,30 @@ from __future__ import annotations
 
 import gc
 import time
+from collections.abc import Callable
 from typing import Any
 
 import mujoco
 import numpy as np
+from numpy.typing import NDArray
 
 from control.controller import Gains, JointState, MeshImpedanceController, Setpoint
-from control.scene import ROBOT_PATH, default_scene
+from control.scene import ROBOT_PATH, Scene, default_scene
 
 DT = 1.0 / 3000.0
 
 
-def _loop(cycles, ctl, scene, setpoint, m, d, update, geometry, clock):  # type: ignore[no-untyped-def]
+def _loop(
+    cycles: int,
+    ctl: MeshImpedanceController,
+    scene: Scene,
+    setpoint: Setpoint,
+    m: mujoco.MjModel,
+    d: mujoco.MjData,
+    update: NDArray[np.float64],
+    geometry: NDArray[np.float64],
+    clock: Callable[[], int],
+) -> None:
     for i in range(cycles):
         state = JointState(d.qpos.copy(), d.qvel.copy(), d.qfrc_actuator.copy())
         t = clock()
