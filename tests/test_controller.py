@@ -178,3 +178,43 @@ def test_passivity_energy_never_grows(posture: bool, lossless: bool) -> None:
     assert np.diff(E).max() < 1e-12 * E[0], f"energy rose by {np.diff(E).max():.3g} J"
     if not posture:
         assert E[-1] < 1e-4 * E[0]  # and it settles
+
+
+def test_a_second_robot_runs_the_same_controller() -> None:
+    """The Panda (URDF, fingers locked) settles onto the phantom under the same law,
+    with pinocchio's forward dynamics (ABA) as the plant."""
+    import pinocchio as pin
+
+    from control.robot import RobotModel, inverse_kinematics
+    from control.scene import T_BASE_PHANTOM
+    from control.task import SurfaceTask
+    from geometry import SurfaceModel
+    from geometry.phantom import DEFAULT_PATH
+    from tests.test_robot import _panda_urdf
+
+    robot = RobotModel(_panda_urdf(), "panda_hand_tcp",
+                       {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0})
+    surface = SurfaceModel.from_file(DEFAULT_PATH)
+    T = T_BASE_PHANTOM.copy()
+    T[0, 3] = 0.45  # nearer: the Panda's reach
+    task = SurfaceTask(surface, None, T)
+    sp = surface.project([0.0, 0.0, 0.1])
+    p = T[:3, :3] @ (sp.point + 0.02 * sp.normal) + T[:3, 3]
+    z = -(T[:3, :3] @ sp.normal)
+    x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    x /= np.linalg.norm(x)
+    q0 = inverse_kinematics(robot, p, np.column_stack([x, np.cross(z, x), z]),
+                            np.array([0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.8]))
+    gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=q0)
+    ctl = MeshImpedanceController(robot, task, gains, DT)
+    model, data = robot.model, robot.model.createData()
+    q, dq = q0.copy(), np.zeros(7)
+    setpoint = Setpoint(np.array([0.0, 0.0, 0.004, 0.0, 0.0]), np.zeros(5))
+    for _ in range(int(1.5 / DT)):
+        cmd = ctl.update(JointState(q, dq, np.zeros(7)), setpoint)
+        assert cmd.fault is None
+        ddq = pin.aba(model, data, q, dq, cmd.tau - 0.5 * dq)  # a little joint damping
+        dq = dq + DT * ddq
+        q = q + DT * dq
+    assert abs(cmd.rho[2] - 0.004) < 1e-3
+    assert np.linalg.norm(cmd.rho[3:5]) < np.radians(1.0)
