@@ -108,6 +108,13 @@ class Gains:
             raise ValueError("fade_width must be > 0 and free_damping >= 0")
 
 
+_FAULTS = {
+    -1: "non-finite joint state",
+    -2: "task: non-finite tool pose",
+    -3: "non-finite torque",
+}
+
+
 class TorqueLimiter:
     """Per-joint torque clamp and per-cycle step limit; a fault passes through as zero."""
 
@@ -205,16 +212,11 @@ class MeshImpedanceController:
             task.J,
             tau,
         )
-        rho_d = pack[0].copy()
-        rho_d[D_INDEX] = min(max(rho_d[D_INDEX], -self.d_max), self.d_max)
+        rho_d = pack[0].copy()  # d clamped by the kernel
         if k < 0:
-            fault = "non-finite joint state" if k == -1 else "task: non-finite tool pose"
-            return TorqueCommand(np.zeros(DOF), fault, np.full(m, np.nan), rho_d)
+            return TorqueCommand(np.zeros(DOF), _FAULTS[k], np.full(m, np.nan), rho_d)
         self._hint = k
-        rho = task.rho.copy()
-        if not np.all(np.isfinite(tau)):
-            return TorqueCommand(np.zeros(DOF), "non-finite torque", rho, rho_d)
-        return TorqueCommand(tau, None, rho, rho_d)
+        return TorqueCommand(tau, None, task.rho.copy(), rho_d)
 
     def update(self, state: JointState, setpoint: Setpoint) -> TorqueCommand:
         """One cycle: the law, then torque and rate limits."""

@@ -143,7 +143,8 @@ def control_step(  # pragma: no cover - compiled
 
     Returns:
         The leaf-order proxy face (next cycle's hint); -1 for a non-finite joint state
-        (nothing computed), -2 for a non-finite tool pose.
+        (nothing computed), -2 for a non-finite tool pose, -3 for a non-finite torque.
+        ``setpoint[0]`` is left with d clamped to [-d_max, d_max].
     """
     for i in range(q.shape[0]):
         if not (math.isfinite(q[i]) and math.isfinite(dq[i])):
@@ -170,8 +171,8 @@ def control_step(  # pragma: no cover - compiled
     )
     if k < 0:
         return -2
+    setpoint[0, D_INDEX] = min(max(setpoint[0, D_INDEX], -params[2]), params[2])
     rho_d = setpoint[0].copy()
-    rho_d[D_INDEX] = min(max(rho_d[D_INDEX], -params[2]), params[2])
     impedance_torque(
         J_task,
         J_x,
@@ -193,4 +194,7 @@ def control_step(  # pragma: no cover - compiled
         null[2].copy(),
         tau,
     )
+    for i in range(tau.shape[0]):
+        if not math.isfinite(tau[i]):
+            return -3
     return k

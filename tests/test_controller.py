@@ -192,8 +192,9 @@ def test_a_second_robot_runs_the_same_controller() -> None:
     from geometry.phantom import DEFAULT_PATH
     from tests.test_robot import _panda_urdf
 
-    robot = RobotModel(_panda_urdf(), "panda_hand_tcp",
-                       {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0})
+    robot = RobotModel(
+        _panda_urdf(), "panda_hand_tcp", {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0}
+    )
     surface = SurfaceModel.from_file(DEFAULT_PATH)
     T = T_BASE_PHANTOM.copy()
     T[0, 3] = 0.45  # nearer: the Panda's reach
@@ -203,8 +204,12 @@ def test_a_second_robot_runs_the_same_controller() -> None:
     z = -(T[:3, :3] @ sp.normal)
     x = np.array([1.0, 0.0, 0.0]) - z[0] * z
     x /= np.linalg.norm(x)
-    q0 = inverse_kinematics(robot, p, np.column_stack([x, np.cross(z, x), z]),
-                            np.array([0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.8]))
+    q0 = inverse_kinematics(
+        robot,
+        p,
+        np.column_stack([x, np.cross(z, x), z]),
+        np.array([0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.8]),
+    )
     gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=q0)
     ctl = MeshImpedanceController(robot, task, gains, DT)
     model, data = robot.model, robot.model.createData()
