@@ -123,3 +123,44 @@ def test_no_parametrization_gives_none() -> None:
     m = SurfaceModel.from_arrays(V, F, parametrize=False)
     sp = m.query([0, 0, 0.11])
     assert sp.s is None and sp.grad_s is None and m.S is None
+
+
+def test_projection_is_the_normal_foot_on_a_sphere() -> None:
+    """On a sphere mesh the normal-field foot lies on the ray from the centre."""
+    V, F = sphere_cap(0.1, 0.6, 41)
+    m = SurfaceModel.from_arrays(V, F)
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        d = rng.normal(size=3)
+        d[2] = abs(d[2]) + 5
+        d /= np.linalg.norm(d)
+        x = d * (0.1 + rng.uniform(-0.8, 0.8) * m.d_max)
+        sp = m.project(x)
+        # vertex normals are radial; inside a face the blend is radial to O(h^2)
+        assert np.linalg.norm(np.cross(sp.normal, d)) < 2e-3
+        c = x - sp.point
+        assert np.linalg.norm(np.cross(c, sp.normal)) < 1e-9 * max(np.linalg.norm(c), 1e-3)
+        assert abs(sp.distance - abs(sp.distance) * np.sign(c @ sp.normal)) < 1e-15
+
+
+def test_projection_is_continuous_where_the_closest_point_sticks(phantom: SurfaceModel) -> None:
+    """Along a line 6 mm above a mound, s at the closest point stalls and jumps; s at the
+    normal-field foot moves on every 20 um step, never by more than 2x the step."""
+    base = phantom.project([0.03, 0.04, 0.2])
+    start = base.point + 0.006 * base.normal
+    steps = np.linspace(0.0, 0.06, 3001)
+    s_closest = np.array([phantom.query(start + [a, 0, 0]).s for a in steps])
+    s_proj = np.array([phantom.project(start + [a, 0, 0]).s for a in steps])
+    dc = np.abs(np.diff(s_closest[:, 0]))
+    dp = np.abs(np.diff(s_proj[:, 0]))
+    assert np.mean(dc < 1e-12) > 0.01 and dc.max() > 1e-4  # the closest point sticks
+    assert np.all(dp > 0) and dp.max() < 2 * 2e-5
+
+
+def test_projection_falls_back_to_the_closest_point_beyond_the_rim(
+    coarse_phantom: SurfaceModel,
+) -> None:
+    x = np.array([0.5, 0.0, 0.05])  # far outside the footprint
+    assert np.allclose(coarse_phantom.project(x).point, coarse_phantom.query(x).point)
+    with pytest.raises(ValueError, match="finite"):
+        coarse_phantom.project([np.nan, 0, 0])
