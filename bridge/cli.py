@@ -103,6 +103,34 @@ def _bench_controller(args: argparse.Namespace) -> int:
     return 0
 
 
+def _busload(args: argparse.Namespace) -> int:
+    from bridge import busload
+
+    if min(args.rate, args.bitrate_nominal, args.bitrate_data) <= 0:
+        print(
+            "meshimp: error: --rate, --bitrate-nominal and --bitrate-data must be > 0",
+            file=sys.stderr,
+        )
+        return 2
+    row = busload.report(args.rate, args.bitrate_nominal, args.bitrate_data)
+    over = float(row["load"]) > busload.MAX_LOAD  # type: ignore[arg-type]
+    if args.json:
+        print(json.dumps(row))
+    else:
+        rates = f"{args.bitrate_nominal / 1e6:g} / {args.bitrate_data / 1e6:g} Mbit/s"
+        print(f"CAN FD {rates} at {args.rate:g} Hz")
+        for f in row["frames"]:  # type: ignore[attr-defined]
+            print(
+                f"  {f['name']:<14} {f['data_bytes']:>2} bytes  {f['frame_time_us']:6.1f} us  "
+                f"x {f['per_cycle']:.4g} per cycle"
+            )
+        print(
+            f"worst-case load {float(row['load']):.1%} (limit {busload.MAX_LOAD:.0%})"  # type: ignore[arg-type]
+            + ("  OVER THE LIMIT" if over else "")
+        )
+    return 1 if over else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="meshimp", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
@@ -128,6 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
     inspect.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     inspect.add_argument("--json", action="store_true", help="print one JSON object")
     inspect.set_defaults(run=_mesh_inspect)
+
+    bus = sub.add_parser("busload", help="worst-case CAN FD bus load of the protocol")
+    bus.add_argument("--rate", type=float, default=3000.0, help="control rate (Hz)")
+    bus.add_argument("--bitrate-nominal", type=float, default=1e6, help="arbitration bit/s")
+    bus.add_argument("--bitrate-data", type=float, default=5e6, help="data-phase bit/s")
+    bus.add_argument("--json", action="store_true", help="print one JSON object")
+    bus.set_defaults(run=_busload)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="target", required=True)
     geo = bench.add_parser("geometry", help="preprocessing and query time vs igl.AABB")

@@ -1,0 +1,339 @@
+"""The joint-torque wire protocol: frame layouts, fixed-point codec, DBC.
+
+One table (``FRAMES``) defines every frame: id, length, signals with bit position,
+width, sign, scale and unit. The codec and the DBC file (``config/protocol/meshimp.dbc``,
+for cantools, SavvyCAN, Wireshark) are both derived from it; a test checks that the
+shipped DBC is the generated one and that cantools decodes our frames to our values.
+
+Every frame ends with a CRC-32 (zlib polynomial) over the frame id (2 bytes, little
+endian) and the payload before it: a corrupted, truncated or misaddressed payload is
+rejected with ``ProtocolError`` (end-to-end protection in the style of AUTOSAR E2E; the
+CAN FD link CRC does not cover what the sender put in the frame).
+
+Layout rationale (docs/protocol.md): at 3 kHz on one CAN FD bus (1 / 5 Mbit/s) a 64-byte
+and a 20-byte frame take about 252 us of the 333 us cycle; the state therefore packs q
+in 24 bits, dq and tau in 16, the wrench in 12, and sequence and status in a byte each.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+N_JOINTS = 7
+
+
+class ProtocolError(ValueError):
+    """A frame that must not be acted on: unknown id, wrong length, bad CRC, bad value."""
+
+
+class Signal(NamedTuple):
+    name: str
+    start_bit: int  # little-endian bit position from byte 0, bit 0
+    bits: int
+    signed: bool
+    scale: float
+    unit: str = ""
+    comment: str = ""
+
+
+class Frame(NamedTuple):
+    name: str
+    frame_id: int
+    length: int  # bytes, a CAN FD length
+    sender: str
+    signals: tuple[Signal, ...]
+    comment: str
+
+
+def _array(
+    prefix: str, start: int, count: int, bits: int, scale: float, unit: str, what: str
+) -> list[Signal]:
+    return [
+        Signal(
+            f"{prefix}{i + 1}", start + i * bits, bits, True, scale, unit, f"{what} joint {i + 1}"
+        )
+        for i in range(count)
+    ]
+
+
+STATE_ID = 0x100
+TORQUE_ID = 0x080
+LIFECYCLE_ID = 0x020
+HEARTBEAT_ID = 0x200
+
+# status bits in the state frame
+STATUS_ENABLED = 1 << 0  # drives accept torque commands
+STATUS_BRAKED = 1 << 1  # brakes engaged (drive-side watchdog or command)
+STATUS_ESTOP = 1 << 2  # emergency stop pressed
+STATUS_DRIVE_FAULT = 1 << 3
+STATUS_WATCHDOG = 1 << 4  # drive-side watchdog tripped (no valid torque for T_wd)
+STATUS_FT_VALID = 1 << 5  # the wrench fields carry a measurement
+
+# flags in the torque frame
+FLAG_ENABLE = 1 << 0  # apply these torques (else the drives hold zero torque)
+
+# lifecycle commands
+CMD_NONE, CMD_ENABLE, CMD_DISABLE, CMD_BRAKE, CMD_RESET = 0, 1, 2, 3, 4
+
+_WRENCH = [
+    Signal(n, 2 * 8 + 21 * 8 + 28 * 8 + i * 12, 12, True, s, u, c)
+    for i, (n, s, u, c) in enumerate(
+        [
+            ("fx", 0.02, "N", "flange force x"),
+            ("fy", 0.02, "N", "flange force y"),
+            ("fz", 0.02, "N", "flange force z"),
+            ("mx", 0.0025, "Nm", "flange moment x"),
+            ("my", 0.0025, "Nm", "flange moment y"),
+            ("mz", 0.0025, "Nm", "flange moment z"),
+        ]
+    )
+]
+
+FRAMES: tuple[Frame, ...] = (
+    Frame(
+        "ArmState",
+        STATE_ID,
+        64,
+        "ARM",
+        (
+            Signal("seq", 0, 8, False, 1.0, "", "cycle counter, wraps at 256"),
+            Signal("status", 8, 8, False, 1.0, "", "status bits, see docs/protocol.md"),
+            *_array("q", 16, N_JOINTS, 24, 2.0**-21, "rad", "position"),
+            *_array("dq", 16 + 168, N_JOINTS, 16, 1e-3, "rad/s", "velocity"),
+            *_array("tau", 16 + 168 + 112, N_JOINTS, 16, 0.01, "Nm", "measured torque"),
+            *_WRENCH,
+            Signal("crc", 60 * 8, 32, False, 1.0, "", "CRC-32 of id and bytes 0..59"),
+        ),
+        "Joint state, sent by the arm every cycle; the arm is the clock.",
+    ),
+    Frame(
+        "TorqueCommand",
+        TORQUE_ID,
+        20,
+        "CONTROLLER",
+        (
+            Signal("seq", 0, 8, False, 1.0, "", "echo of the state frame's seq"),
+            Signal("flags", 8, 8, False, 1.0, "", "bit 0: enable"),
+            *_array("tau", 16, N_JOINTS, 16, 0.01, "Nm", "commanded torque"),
+            Signal("crc", 16 * 8, 32, False, 1.0, "", "CRC-32 of id and bytes 0..15"),
+        ),
+        "Joint torques, one per state frame.",
+    ),
+    Frame(
+        "Lifecycle",
+        LIFECYCLE_ID,
+        8,
+        "CONTROLLER",
+        (
+            Signal(
+                "command", 0, 8, False, 1.0, "", "0 none, 1 enable, 2 disable, 3 brake, 4 reset"
+            ),
+            Signal("counter", 8, 8, False, 1.0, "", "increments per command"),
+            Signal("reserved", 16, 16, False, 1.0, "", "0"),
+            Signal("crc", 32, 32, False, 1.0, "", "CRC-32 of id and bytes 0..3"),
+        ),
+        "Low-rate lifecycle command (at most 100 Hz).",
+    ),
+    Frame(
+        "Heartbeat",
+        HEARTBEAT_ID,
+        8,
+        "ARM",
+        (
+            Signal("status", 0, 8, False, 1.0, "", "status bits as in ArmState"),
+            Signal("fault_code", 8, 16, False, 1.0, "", "0 = none; drive fault codes"),
+            Signal("counter", 24, 8, False, 1.0, "", "increments per heartbeat"),
+            Signal("crc", 32, 32, False, 1.0, "", "CRC-32 of id and bytes 0..3"),
+        ),
+        "Arm heartbeat, 100 Hz, also while not enabled.",
+    ),
+)
+FRAMES_BY_ID = {f.frame_id: f for f in FRAMES}
+
+_STATE = FRAMES_BY_ID[STATE_ID]
+_Q_SCALE = 2.0**-21  # 24 bits: +-4 rad, 0.48 urad
+_DQ_SCALE = 1e-3
+_TAU_SCALE = 0.01
+_WRENCH_SCALE = np.array([0.02, 0.02, 0.02, 0.0025, 0.0025, 0.0025])
+_STATE_HEAD = struct.Struct("<BB")
+_STATE_MID = struct.Struct("<14h")  # dq, tau at bytes 23..50
+_TORQUE = struct.Struct("<BB7h")
+_CRC = struct.Struct("<I")
+
+
+class ArmState(NamedTuple):
+    seq: int
+    status: int
+    q: NDArray[np.float64]  # (7,) rad
+    dq: NDArray[np.float64]  # (7,) rad/s
+    tau: NDArray[np.float64]  # (7,) Nm
+    wrench: NDArray[np.float64]  # (6,) N, Nm at the flange
+
+
+class TorqueFrame(NamedTuple):
+    seq: int
+    flags: int
+    tau: NDArray[np.float64]  # (7,) Nm
+
+
+def crc(frame_id: int, payload: bytes | bytearray | memoryview) -> int:
+    """CRC-32 over the frame id (2 bytes, little endian) and ``payload``."""
+    return zlib.crc32(payload, zlib.crc32(frame_id.to_bytes(2, "little"))) & 0xFFFFFFFF
+
+
+def _check(frame_id: int, data: bytes | bytearray | memoryview, length: int) -> None:
+    if len(data) != length:
+        raise ProtocolError(f"frame 0x{frame_id:03x}: {len(data)} bytes, expected {length}")
+    (got,) = _CRC.unpack_from(data, length - 4)
+    if got != crc(frame_id, memoryview(data)[: length - 4]):
+        raise ProtocolError(f"frame 0x{frame_id:03x}: CRC mismatch")
+
+
+def _quantize(
+    values: NDArray[np.float64], scale: float | NDArray[np.float64], bits: int, what: str
+) -> NDArray[np.int64]:
+    raw = np.rint(np.asarray(values, dtype=np.float64) / scale)
+    lim = 2 ** (bits - 1)
+    if not np.all(np.isfinite(raw)) or np.any(raw < -lim) or np.any(raw > lim - 1):
+        raise ProtocolError(f"{what} out of the {bits}-bit range: {np.asarray(values).tolist()}")
+    return raw.astype(np.int64)
+
+
+def _pack_bits(raw: NDArray[np.int64], bits: int) -> bytes:
+    mask = (1 << bits) - 1
+    acc = 0
+    for i, r in enumerate(raw.tolist()):
+        acc |= (r & mask) << (i * bits)
+    return acc.to_bytes(len(raw) * bits // 8, "little")
+
+
+def _unpack_bits(data: bytes | memoryview, count: int, bits: int) -> list[int]:
+    acc = int.from_bytes(data, "little")
+    mask = (1 << bits) - 1
+    sign = 1 << (bits - 1)
+    out = []
+    for _ in range(count):
+        v = acc & mask
+        out.append(v - (1 << bits) if v & sign else v)
+        acc >>= bits
+    return out
+
+
+def encode_state(state: ArmState) -> bytes:
+    """64-byte ArmState payload. Raises ProtocolError for values out of range."""
+    q = _pack_bits(_quantize(state.q, _Q_SCALE, 24, "q"), 24)
+    mid = _STATE_MID.pack(
+        *_quantize(state.dq, _DQ_SCALE, 16, "dq").tolist(),
+        *_quantize(state.tau, _TAU_SCALE, 16, "tau").tolist(),
+    )
+    w = _pack_bits(_quantize(state.wrench, _WRENCH_SCALE, 12, "wrench"), 12)
+    body = _STATE_HEAD.pack(state.seq & 0xFF, state.status & 0xFF) + q + mid + w
+    return body + _CRC.pack(crc(STATE_ID, body))
+
+
+def decode_state(data: bytes | bytearray | memoryview) -> ArmState:
+    """Inverse of ``encode_state``. Raises ProtocolError for a frame not to act on."""
+    _check(STATE_ID, data, 64)
+    seq, status = _STATE_HEAD.unpack_from(data, 0)
+    mv = memoryview(data)
+    q = np.array(_unpack_bits(mv[2:23], N_JOINTS, 24), dtype=np.float64) * _Q_SCALE
+    mid = np.array(_STATE_MID.unpack_from(data, 23), dtype=np.float64)
+    w = np.array(_unpack_bits(mv[51:60], 6, 12), dtype=np.float64) * _WRENCH_SCALE
+    return ArmState(seq, status, q, mid[:7] * _DQ_SCALE, mid[7:] * _TAU_SCALE, w)
+
+
+def encode_torque(cmd: TorqueFrame) -> bytes:
+    body = _TORQUE.pack(
+        cmd.seq & 0xFF, cmd.flags & 0xFF, *_quantize(cmd.tau, _TAU_SCALE, 16, "tau").tolist()
+    )
+    return body + _CRC.pack(crc(TORQUE_ID, body))
+
+
+def decode_torque(data: bytes | bytearray | memoryview) -> TorqueFrame:
+    _check(TORQUE_ID, data, 20)
+    seq, flags, *tau = _TORQUE.unpack_from(data, 0)
+    if flags & ~FLAG_ENABLE:
+        raise ProtocolError(f"frame 0x{TORQUE_ID:03x}: reserved flag bits set: 0x{flags:02x}")
+    return TorqueFrame(seq, flags, np.array(tau, dtype=np.float64) * _TAU_SCALE)
+
+
+def encode_small(frame_id: int, a: int, b: int, c: int) -> bytes:
+    """Lifecycle (command, counter, reserved=0) or Heartbeat (status, fault_code, counter)."""
+    if frame_id == LIFECYCLE_ID:
+        body = struct.pack("<BBH", a, b, c)
+    elif frame_id == HEARTBEAT_ID:
+        body = struct.pack("<BHB", a, b, c)
+    else:
+        raise ProtocolError(f"frame 0x{frame_id:03x} is not a lifecycle or heartbeat frame")
+    return body + _CRC.pack(crc(frame_id, body))
+
+
+def decode_small(frame_id: int, data: bytes | bytearray | memoryview) -> tuple[int, int, int]:
+    _check(frame_id, data, 8)
+    if frame_id == LIFECYCLE_ID:
+        command, counter, reserved = struct.unpack_from("<BBH", data, 0)
+        if command > CMD_RESET or reserved:
+            raise ProtocolError(f"lifecycle frame: bad command {command} or reserved {reserved}")
+        return command, counter, reserved
+    if frame_id == HEARTBEAT_ID:
+        status, fault, counter = struct.unpack_from("<BHB", data, 0)
+        return status, fault, counter
+    raise ProtocolError(f"frame 0x{frame_id:03x} is not a lifecycle or heartbeat frame")
+
+
+def decode(
+    frame_id: int, data: bytes | bytearray | memoryview
+) -> ArmState | TorqueFrame | tuple[int, int, int]:
+    """Decode any frame of the protocol by id. Raises ProtocolError for unknown ids."""
+    if frame_id == STATE_ID:
+        return decode_state(data)
+    if frame_id == TORQUE_ID:
+        return decode_torque(data)
+    if frame_id in (LIFECYCLE_ID, HEARTBEAT_ID):
+        return decode_small(frame_id, data)
+    raise ProtocolError(
+        f"unknown frame id 0x{frame_id:03x}; known: {[hex(i) for i in FRAMES_BY_ID]}"
+    )
+
+
+def dbc_text() -> str:
+    """The DBC description of ``FRAMES`` (CAN FD, little endian signals)."""
+    lines = [
+        'VERSION "meshimp 1"',
+        "",
+        "NS_ :",
+        "",
+        "BS_:",
+        "",
+        "BU_: ARM CONTROLLER",
+        "",
+    ]
+    for f in FRAMES:
+        lines.append(f"BO_ {f.frame_id} {f.name}: {f.length} {f.sender}")
+        receiver = "CONTROLLER" if f.sender == "ARM" else "ARM"
+        for s in f.signals:
+            lo = -(2 ** (s.bits - 1)) * s.scale if s.signed else 0
+            hi = ((2 ** (s.bits - 1) - 1) if s.signed else (2**s.bits - 1)) * s.scale
+            sign = "-" if s.signed else "+"
+            lines.append(
+                f" SG_ {s.name} : {s.start_bit}|{s.bits}@1{sign} ({s.scale:.10g},0) "
+                f'[{lo:.10g}|{hi:.10g}] "{s.unit}" {receiver}'
+            )
+        lines.append("")
+    for f in FRAMES:
+        lines.append(f'CM_ BO_ {f.frame_id} "{f.comment}";')
+        for s in f.signals:
+            lines.append(f'CM_ SG_ {f.frame_id} {s.name} "{s.comment}";')
+    lines += [
+        'BA_DEF_ BO_  "VFrameFormat" ENUM  "StandardCAN","ExtendedCAN","reserved","reserved",'
+        '"reserved","reserved","reserved","reserved","reserved","reserved","reserved",'
+        '"reserved","reserved","reserved","StandardCAN_FD","ExtendedCAN_FD";',
+        'BA_DEF_DEF_  "VFrameFormat" "StandardCAN_FD";',
+    ]
+    lines += [f'BA_ "VFrameFormat" BO_ {f.frame_id} 14;' for f in FRAMES]
+    return "\n".join(lines) + "\n"

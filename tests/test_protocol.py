@@ -1,0 +1,161 @@
+"""Wire protocol: DBC, codec against cantools, fuzzing, bus load."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cantools
+import numpy as np
+import pytest
+
+from bridge import busload
+from bridge import protocol as P
+
+DBC = Path(__file__).resolve().parent.parent / "config" / "protocol" / "meshimp.dbc"
+
+
+@pytest.fixture(scope="module")
+def db() -> cantools.database.Database:
+    return cantools.database.load_file(str(DBC))
+
+
+def _random_state(rng: np.random.Generator) -> P.ArmState:
+    return P.ArmState(
+        int(rng.integers(0, 256)),
+        int(rng.integers(0, 256)),
+        rng.uniform(-3.9, 3.9, 7),
+        rng.uniform(-30, 30, 7),
+        rng.uniform(-300, 300, 7),
+        np.concatenate([rng.uniform(-40, 40, 3), rng.uniform(-5, 5, 3)]),
+    )
+
+
+def test_shipped_dbc_is_the_generated_one() -> None:
+    assert DBC.read_text() == P.dbc_text(), (
+        "regenerate: python -c 'from bridge.protocol import dbc_text; ...'"
+    )
+
+
+def test_codec_matches_cantools_both_ways(db: cantools.database.Database) -> None:
+    rng = np.random.default_rng(0)
+    msg = db.get_message_by_frame_id(P.STATE_ID)
+    for _ in range(500):
+        st = _random_state(rng)
+        raw = P.encode_state(st)
+        dec = db.decode_message(P.STATE_ID, raw)  # cantools reads our bytes
+        assert dec["seq"] == st.seq and dec["status"] == st.status
+        for i in range(7):
+            assert dec[f"q{i + 1}"] == pytest.approx(st.q[i], abs=2.0**-22)
+            assert dec[f"dq{i + 1}"] == pytest.approx(st.dq[i], abs=5e-4 + 1e-12)
+            assert dec[f"tau{i + 1}"] == pytest.approx(st.tau[i], abs=5e-3 + 1e-12)
+        for j, name in enumerate(("fx", "fy", "fz", "mx", "my", "mz")):
+            assert dec[name] == pytest.approx(st.wrench[j], abs=P._WRENCH_SCALE[j] / 2 + 1e-12)
+        # and we read what cantools writes (CRC filled in afterwards)
+        dec["crc"] = 0
+        body = bytearray(msg.encode(dec, scaling=True, strict=False))
+        body[60:] = P.crc(P.STATE_ID, bytes(body[:60])).to_bytes(4, "little")
+        back = P.decode_state(bytes(body))
+        assert np.allclose(back.q, [dec[f"q{i + 1}"] for i in range(7)], atol=1e-12)
+        assert np.allclose(
+            back.wrench, [dec[n] for n in ("fx", "fy", "fz", "mx", "my", "mz")], atol=1e-12
+        )
+    cmd = P.TorqueFrame(5, P.FLAG_ENABLE, rng.uniform(-300, 300, 7))
+    dec = db.decode_message(P.TORQUE_ID, P.encode_torque(cmd))
+    assert [dec[f"tau{i + 1}"] for i in range(7)] == pytest.approx(cmd.tau.tolist(), abs=5e-3)
+    hb = db.decode_message(P.HEARTBEAT_ID, P.encode_small(P.HEARTBEAT_ID, 0x21, 513, 7))
+    assert (hb["status"], hb["fault_code"], hb["counter"]) == (0x21, 513, 7)
+
+
+def test_round_trip_within_resolution() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        st = _random_state(rng)
+        back = P.decode_state(P.encode_state(st))
+        assert np.abs(back.q - st.q).max() <= 2.0**-22 + 1e-15
+        assert np.abs(back.dq - st.dq).max() <= 5e-4 + 1e-12
+        assert np.abs(back.wrench - st.wrench).max() <= 0.01 + 1e-12
+
+
+def test_out_of_range_values_are_refused() -> None:
+    st = _random_state(np.random.default_rng(2))
+    with pytest.raises(P.ProtocolError, match="q out of the 24-bit range"):
+        P.encode_state(st._replace(q=np.full(7, 5.0)))
+    with pytest.raises(P.ProtocolError, match="tau"):
+        P.encode_torque(P.TorqueFrame(0, 1, np.full(7, np.nan)))
+
+
+def test_fuzz_only_protocol_errors_never_a_wrong_frame() -> None:
+    """100k random and malformed frames: every one raises ProtocolError (nothing else)
+    unless it is a valid frame, and every corrupted copy of a valid frame is refused."""
+    rng = np.random.default_rng(3)
+    ids = [*P.FRAMES_BY_ID, 0x000, 0x7FF, 0x101]
+    valid = [P.encode_state(_random_state(rng)) for _ in range(64)]
+    accepted_random = 0
+    for n in range(100_000):
+        kind = n % 4
+        if kind == 0:  # random id, random length, random bytes
+            fid = ids[rng.integers(len(ids))]
+            data = rng.bytes(int(rng.choice(busload.FD_LENGTHS)))
+        elif kind == 1:  # a valid state frame with 1-4 corrupted bytes
+            fid, buf = P.STATE_ID, bytearray(valid[n % len(valid)])
+            for pos in rng.choice(64, int(rng.integers(1, 5)), replace=False):
+                buf[pos] ^= int(rng.integers(1, 256))
+            data = bytes(buf)
+        elif kind == 2:  # truncated or extended
+            fid, buf = P.STATE_ID, valid[n % len(valid)]
+            cut = int(rng.integers(0, 64))
+            data = buf[:cut] if n % 8 == 2 else buf + bytes(int(rng.integers(1, 8)))
+        else:  # a valid frame under another frame's id
+            fid, data = (
+                int(rng.choice([P.TORQUE_ID, P.HEARTBEAT_ID, P.LIFECYCLE_ID])),
+                valid[n % len(valid)],
+            )
+        try:
+            P.decode(fid, data)
+        except P.ProtocolError:
+            continue
+        assert kind == 0, f"a corrupted or misaddressed frame was accepted (kind {kind})"
+        accepted_random += 1
+    assert accepted_random == 0  # a random payload passes a CRC-32 with p = 2^-32
+    for buf in valid:
+        assert P.decode(P.STATE_ID, buf).seq == buf[0]
+
+
+def test_bus_load_model_and_default_layout() -> None:
+    # reference numbers at 1 / 5 Mbit/s
+    nominal_only = busload.frame_time(0, 1e6, 1e30)
+    assert nominal_only == pytest.approx(34e-6, abs=1e-6)
+    assert busload.frame_time(64, 1e6, 5e6) == pytest.approx(170e-6, abs=2e-6)
+    assert busload.frame_time(20, 1e6, 5e6) == pytest.approx(82e-6, abs=2e-6)
+    layout = busload.default_layout(3000.0)
+    assert busload.load(layout, 3000.0, 1e6, 5e6) < busload.MAX_LOAD
+    assert busload.load(busload.default_layout(4000.0), 4000.0, 1e6, 5e6) > busload.MAX_LOAD
+    # per-joint frames (CiA 402 style: 7 x 8-byte state + 7 x 8-byte command) do not fit
+    per_joint = [busload.FrameRate("joint", 8, 14.0)]
+    assert busload.load(per_joint, 3000.0, 1e6, 5e6) > 1.0
+    with pytest.raises(ValueError, match="no 13-byte"):
+        busload.frame_time(13, 1e6, 5e6)
+
+
+def test_busload_cli_json() -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", "busload", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    row = json.loads(r.stdout)
+    assert {"rate_hz", "bitrate_nominal", "bitrate_data", "frames", "load"} <= set(row)
+    assert {"name", "data_bytes", "per_cycle"} <= set(row["frames"][0])
+    assert 0 < row["load"] < 0.8
+    over = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", "busload", "--rate", "4000"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert over.returncode == 1 and "OVER THE LIMIT" in over.stdout
