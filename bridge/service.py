@@ -1,0 +1,307 @@
+"""The cyclic service loop: lifecycle, watchdogs, the controller as a pure callback.
+
+Lifecycle (ros2_control style): UNCONFIGURED -> INACTIVE (states read, zero torque)
+-> ACTIVE (controller torque, only after an explicit ``enable``) -> FAULT (latched until
+``reset``) -> FINALIZED. The arm is the clock: each valid ArmState triggers exactly one
+controller update and one TorqueCommand. Watchdogs (each with a limit, a counter and a
+log line): missed state frames, compute overruns, stale/duplicate/out-of-order
+sequence numbers, controller faults (NaN included) and the torque-rate limit. On FAULT
+the loop sends a Lifecycle brake request and from then on answers states with zero
+torque and the enable flag clear: never a controller torque until ``reset``.
+"""
+
+from __future__ import annotations
+
+import enum
+import gc
+import logging
+import queue
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge import protocol as P
+from bridge.transport import Transport
+from control.controller import JointState, TorqueCommand
+
+log = logging.getLogger("meshimp.bridge")
+
+
+class Lifecycle(enum.Enum):
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    FAULT = "fault"
+    FINALIZED = "finalized"
+
+
+class Controller(Protocol):
+    def update(self, state: JointState, t: float) -> TorqueCommand: ...
+
+
+@dataclass(frozen=True)
+class WatchdogLimits:
+    """Limits of the bridge's watchdogs.
+
+    missed_cycles: consecutive cycles without a valid state -> FAULT (default 3: 1 ms at
+        3 kHz; libfranka tolerates 20 misses at 1 kHz, UR 20 ms; we stop sooner because
+        the probe may be in contact with a patient, docs/protocol.md).
+    wait_factor: how long to wait for a state, in periods, before counting a miss.
+    overrun_budget: seconds an update may take (default: a third of the period).
+    overrun_consecutive: consecutive overruns -> FAULT.
+    tau_rate_max: (7,) Nm/s, a second line behind the controller's own limiter.
+    """
+
+    missed_cycles: int = 3
+    wait_factor: float = 1.0
+    overrun_budget: float | None = None
+    overrun_consecutive: int = 3
+    tau_rate_max: tuple[float, ...] = (3000.0,) * P.N_JOINTS
+
+    def __post_init__(self) -> None:
+        if self.missed_cycles < 1 or self.overrun_consecutive < 1 or self.wait_factor <= 0:
+            raise ValueError("missed_cycles and overrun_consecutive must be >= 1, wait_factor > 0")
+        if len(self.tau_rate_max) != P.N_JOINTS or min(self.tau_rate_max) <= 0:
+            raise ValueError(f"tau_rate_max must be {P.N_JOINTS} values > 0")
+
+
+@dataclass
+class Status:
+    state: str = Lifecycle.UNCONFIGURED.value
+    cycles: int = 0
+    missed: int = 0
+    overruns: int = 0
+    duplicates: int = 0
+    out_of_order: int = 0
+    bad_frames: int = 0
+    telemetry_drops: int = 0
+    faults: int = 0
+    last_fault: str | None = None
+    counters: dict[str, int] = field(default_factory=dict)
+
+
+class ServiceLoop:
+    """Runs the controller against one transport at the arm's rate.
+
+    Args:
+        transport: the link to the arm.
+        controller: ``update(state, t) -> TorqueCommand``, pure.
+        rate_hz: the arm's state rate.
+        limits: watchdog limits.
+        telemetry: bounded queue that receives one dict per active cycle; a full
+            queue drops the record and counts it, never blocks the loop.
+    """
+
+    def __init__(
+        self,
+        transport: Transport,
+        controller: Controller,
+        rate_hz: float,
+        limits: WatchdogLimits | None = None,
+        telemetry: queue.Queue[dict[str, Any]] | None = None,
+    ) -> None:
+        if rate_hz <= 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        self.transport, self.controller = transport, controller
+        self.period = 1.0 / rate_hz
+        self.limits = limits or WatchdogLimits()
+        self.budget = self.limits.overrun_budget or self.period / 3
+        self.telemetry = telemetry
+        self.state = Lifecycle.UNCONFIGURED
+        self.status = Status()
+        self._last_seq: int | None = None
+        self._missed_run = 0
+        self._overrun_run = 0
+        self._t = 0.0
+        self._tau_prev: NDArray[np.float64] | None = None
+        self._enable_requested = False
+        self._lifecycle_counter = 0
+        self._tau_step = np.asarray(self.limits.tau_rate_max) * self.period
+
+    # -- lifecycle commands (outside the loop; typed errors are fine here) ------------
+
+    def configure(self) -> None:
+        self._require(Lifecycle.UNCONFIGURED)
+        self._set(Lifecycle.INACTIVE)
+
+    def enable(self) -> None:
+        """Request ACTIVE: the arm is told to enable; the controller takes over at the
+        next valid state."""
+        self._require(Lifecycle.INACTIVE)
+        self._lifecycle(P.CMD_ENABLE)
+        self._enable_requested = True
+
+    def disable(self) -> None:
+        if self.state is Lifecycle.ACTIVE:
+            self._leave_active()
+            self._set(Lifecycle.INACTIVE)
+        self._enable_requested = False
+        self._lifecycle(P.CMD_DISABLE)
+
+    def reset(self) -> None:
+        """Clear a latched FAULT (back to INACTIVE; enable again to resume)."""
+        self._require(Lifecycle.FAULT)
+        self._missed_run = self._overrun_run = 0
+        self._last_seq = None
+        self._lifecycle(P.CMD_RESET)
+        self._set(Lifecycle.INACTIVE)
+
+    def shutdown(self) -> None:
+        if self.state is Lifecycle.ACTIVE:
+            self._leave_active()
+        if self.state is not Lifecycle.FINALIZED:
+            self._lifecycle(P.CMD_BRAKE)
+            self._set(Lifecycle.FINALIZED)
+            self.transport.close()
+
+    # -- the cycle ---------------------------------------------------------------------
+
+    def run_cycle(self) -> None:
+        """Wait for the next state (at most ``wait_factor`` periods) and answer it."""
+        if self.state in (Lifecycle.UNCONFIGURED, Lifecycle.FINALIZED):
+            raise RuntimeError(f"run_cycle in state {self.state.value}")
+        frame = self.transport.recv(self.period * self.limits.wait_factor)
+        if frame is None:
+            self._miss(1, "no state frame")
+            return
+        fid, data = frame
+        if fid != P.STATE_ID:
+            return  # heartbeats and others: telemetry only, not the clock
+        try:
+            arm = P.decode_state(data)
+        except P.ProtocolError as exc:
+            self.status.bad_frames += 1
+            log.warning("dropped state frame: %s", exc)
+            return
+        gap = 1 if self._last_seq is None else (arm.seq - self._last_seq) % 256
+        if gap == 0:
+            self.status.duplicates += 1
+            return
+        if gap > 128:
+            self.status.out_of_order += 1
+            return
+        self._last_seq = arm.seq
+        if gap > 1:
+            # timeouts may already have counted some of these cycles
+            self._miss(max(gap - 1 - self._missed_run, 0), f"{gap - 1} state frames missing")
+            if self.state is Lifecycle.FAULT:
+                self._answer(arm.seq, None)
+                return
+        self._missed_run = 0
+        self.status.cycles += 1
+        self._t += gap * self.period
+        if self.state is Lifecycle.INACTIVE and self._enable_requested:
+            self._enable_requested = False
+            self._enter_active()
+        if self.state is not Lifecycle.ACTIVE:
+            self._answer(arm.seq, None)
+            return
+        wrench = arm.wrench if arm.status & P.STATUS_FT_VALID else None
+        start = time.perf_counter()
+        cmd = self.controller.update(JointState(arm.q, arm.dq, arm.tau, wrench), self._t)
+        elapsed = time.perf_counter() - start
+        if elapsed > self.budget:
+            self.status.overruns += 1
+            self._overrun_run += 1
+            if self._overrun_run >= self.limits.overrun_consecutive:
+                self._fault(
+                    f"{self._overrun_run} consecutive compute overruns "
+                    f"(last {elapsed * 1e6:.0f} us > {self.budget * 1e6:.0f} us)"
+                )
+                self._answer(arm.seq, None)
+                return
+        else:
+            self._overrun_run = 0
+        if cmd.fault is not None:
+            self._fault(f"controller: {cmd.fault}")
+            self._answer(arm.seq, None)
+            return
+        if self._tau_prev is not None and np.any(
+            np.abs(cmd.tau - self._tau_prev) > self._tau_step + 1e-9
+        ):
+            self._fault("torque-rate limit exceeded")
+            self._answer(arm.seq, None)
+            return
+        self._tau_prev = cmd.tau
+        self._answer(arm.seq, cmd.tau)
+        if self.telemetry is not None:
+            try:
+                self.telemetry.put_nowait(
+                    {
+                        "t": self._t,
+                        "seq": arm.seq,
+                        "q": arm.q,
+                        "tau": cmd.tau,
+                        "rho": cmd.rho,
+                        "rho_d": cmd.rho_d,
+                        "wrench": wrench,
+                    }
+                )
+            except queue.Full:
+                self.status.telemetry_drops += 1
+
+    def snapshot(self) -> dict[str, Any]:
+        """Status and counters, safe to read from another thread."""
+        self.status.state = self.state.value
+        self.status.counters = asdict(self.transport.counters)
+        return asdict(self.status)
+
+    # -- internals ---------------------------------------------------------------------
+
+    def _answer(self, seq: int, tau: NDArray[np.float64] | None) -> None:
+        if tau is None:
+            frame = P.TorqueFrame(seq, 0, np.zeros(P.N_JOINTS))
+        else:
+            frame = P.TorqueFrame(seq, P.FLAG_ENABLE, tau)
+        self.transport.send(P.TORQUE_ID, P.encode_torque(frame))
+
+    def _miss(self, n: int, why: str) -> None:
+        self.status.missed += n
+        self._missed_run += n
+        if self.state is Lifecycle.ACTIVE and self._missed_run >= self.limits.missed_cycles:
+            self._fault(
+                f"{why}: {self._missed_run} consecutive cycles without a valid state "
+                f"(limit {self.limits.missed_cycles})"
+            )
+
+    def _fault(self, reason: str) -> None:
+        if self.state is Lifecycle.FAULT:
+            return
+        log.error("FAULT: %s", reason)
+        self.status.faults += 1
+        self.status.last_fault = reason
+        self._leave_active()
+        self._set(Lifecycle.FAULT)
+        self._lifecycle(P.CMD_BRAKE)
+
+    def _enter_active(self) -> None:
+        self._tau_prev = None
+        self._overrun_run = 0
+        gc.collect()
+        gc.freeze()  # nothing allocated before ACTIVE is scanned again
+        gc.disable()
+        self._set(Lifecycle.ACTIVE)
+
+    def _leave_active(self) -> None:
+        if self.state is Lifecycle.ACTIVE:
+            gc.enable()
+            gc.unfreeze()
+        self._tau_prev = None
+
+    def _lifecycle(self, command: int) -> None:
+        self._lifecycle_counter = (self._lifecycle_counter + 1) % 256
+        self.transport.send(
+            P.LIFECYCLE_ID, P.encode_small(P.LIFECYCLE_ID, command, self._lifecycle_counter, 0)
+        )
+
+    def _require(self, state: Lifecycle) -> None:
+        if self.state is not state:
+            raise RuntimeError(f"service is {self.state.value}, needs {state.value}")
+
+    def _set(self, state: Lifecycle) -> None:
+        log.info("lifecycle %s -> %s", self.state.value, state.value)
+        self.state = state
+        self.status.state = state.value

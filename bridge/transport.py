@@ -1,0 +1,98 @@
+"""Transports: one base class with the policy, backends with the device (python-can style).
+
+``Transport.recv`` and ``Transport.send`` own timeouts, decoding checks and counters;
+each backend implements only ``_recv_raw`` / ``_send_raw``. Backends are registered by
+name in ``BACKENDS`` and imported only when opened, so a missing driver (python-can,
+a kernel without CAN) never breaks ``import bridge``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+from bridge.protocol import FRAMES_BY_ID, ProtocolError
+
+BACKENDS = {
+    "inproc": ("bridge.inproc", "InprocTransport"),
+    "udp": ("bridge.udp", "UdpTransport"),
+    "socketcan": ("bridge.socketcan", "SocketCanTransport"),
+}
+
+
+class TransportError(OSError):
+    """The transport cannot be opened or used (bad address, no such interface, key)."""
+
+
+@dataclass
+class Counters:
+    received: int = 0
+    sent: int = 0
+    dropped_malformed: int = 0  # wrong length, unknown id (the codec checks the rest)
+    dropped_auth: int = 0  # UDP: bad MAC, foreign source, replay
+    send_errors: int = 0
+
+
+class Transport(ABC):
+    """A bidirectional frame link: (frame id, payload bytes)."""
+
+    def __init__(self) -> None:
+        self.counters = Counters()
+
+    def recv(self, timeout: float) -> tuple[int, bytes] | None:
+        """The next frame of a known id and length, or None after ``timeout`` seconds.
+
+        Frames with an unknown id or a wrong length are dropped and counted; the codec
+        checks the CRC and values (``bridge.protocol``).
+        """
+        frame = self._recv_raw(timeout)
+        while frame is not None:
+            fid, data = frame
+            spec = FRAMES_BY_ID.get(fid)
+            if spec is not None and len(data) == spec.length:
+                self.counters.received += 1
+                return fid, data
+            self.counters.dropped_malformed += 1
+            frame = self._recv_raw(0.0)
+        return None
+
+    def send(self, frame_id: int, payload: bytes) -> bool:
+        """Send one frame; False (and counted) if the link refused it."""
+        spec = FRAMES_BY_ID.get(frame_id)
+        if spec is None or len(payload) != spec.length:
+            raise ProtocolError(f"refusing to send frame 0x{frame_id:03x} of {len(payload)} bytes")
+        try:
+            self._send_raw(frame_id, payload)
+        except OSError:
+            self.counters.send_errors += 1
+            return False
+        self.counters.sent += 1
+        return True
+
+    def close(self) -> None:
+        """Release the link (idempotent)."""
+
+    @abstractmethod
+    def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None: ...
+
+    @abstractmethod
+    def _send_raw(self, frame_id: int, payload: bytes) -> None: ...
+
+
+def open_transport(name: str, **options: Any) -> Transport:
+    """Open the backend registered as ``name`` with its options.
+
+    Raises:
+        TransportError: unknown backend, missing driver, or the backend's own refusal.
+    """
+    if name not in BACKENDS:
+        raise TransportError(f"unknown transport {name!r}; available: {sorted(BACKENDS)}")
+    module, cls = BACKENDS[name]
+    try:
+        backend = getattr(importlib.import_module(module), cls)
+    except ImportError as exc:
+        raise TransportError(f"transport {name!r} is not available here: {exc}") from exc
+    transport: Transport = backend(**options)
+    return transport

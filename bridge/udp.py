@@ -1,0 +1,137 @@
+"""UDP transport: one authenticated datagram per frame, unicast to one configured peer.
+
+Datagram: b"MI" | version (1) | frame id (u16) | counter (u64) | payload | MAC (16).
+The MAC is keyed BLAKE2b over everything before it, with a shared key read from a file
+that only its owner may read. Only datagrams from the configured peer address are
+considered; a bad MAC, a foreign source, a counter outside the 64-wide replay window or
+already seen are dropped and counted (``counters.dropped_auth``), never acted on.
+Each side's counter starts at the wall-clock time in microseconds, so a restarted sender
+is still ahead of what its peer has seen.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import os
+import select
+import socket
+import stat
+import struct
+import time
+from pathlib import Path
+
+from bridge.transport import Transport, TransportError
+
+MAGIC = b"MI"
+VERSION = 1
+_HEAD = struct.Struct("<2sBHQ")
+MAC_BYTES = 16
+WINDOW = 64
+MIN_KEY_BYTES = 16
+
+
+def read_key(path: str | Path) -> bytes:
+    """The shared key; refused unless only the owner can read the file.
+
+    Raises:
+        TransportError: missing, too short, or readable by group or others.
+    """
+    p = Path(path)
+    try:
+        st = p.stat()
+        key = p.read_bytes().strip()
+    except OSError as exc:
+        raise TransportError(f"UDP key file {p}: {exc.strerror}") from exc
+    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise TransportError(
+            f"UDP key file {p} has mode {stat.S_IMODE(st.st_mode):o}; "
+            f"it must be readable by its owner only (chmod 600 {p})"
+        )
+    if len(key) < MIN_KEY_BYTES:
+        raise TransportError(f"UDP key file {p}: key has {len(key)} bytes, need >= {MIN_KEY_BYTES}")
+    return key
+
+
+class ReplayWindow:
+    """Accept each counter once, and none older than the last ``WINDOW``."""
+
+    def __init__(self) -> None:
+        self.highest = -1
+        self.seen = 0  # bit i: highest - i was accepted
+
+    def accept(self, counter: int) -> bool:
+        if counter > self.highest:
+            shift = counter - self.highest
+            self.seen = ((self.seen << shift) | 1) & ((1 << WINDOW) - 1) if shift < WINDOW else 1
+            self.highest = counter
+            return True
+        age = self.highest - counter
+        if age >= WINDOW or self.seen >> age & 1:
+            return False
+        self.seen |= 1 << age
+        return True
+
+
+class UdpTransport(Transport):
+    """Args: local (host, port) to bind, peer (host, port), key_file path."""
+
+    def __init__(self, local: tuple[str, int], peer: tuple[str, int], key_file: str | Path):
+        super().__init__()
+        self._key = read_key(key_file)
+        try:
+            self.peer = (socket.gethostbyname(peer[0]), int(peer[1]))
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._sock.bind((local[0], int(local[1])))
+        except OSError as exc:
+            raise TransportError(f"UDP {local} -> {peer}: {exc.strerror or exc}") from exc
+        self._sock.setblocking(False)
+        self.local = self._sock.getsockname()
+        self._counter = time.time_ns() // 1000
+        self._window = ReplayWindow()
+
+    def _mac(self, data: bytes) -> bytes:
+        return hashlib.blake2b(data, key=self._key, digest_size=MAC_BYTES).digest()
+
+    def _send_raw(self, frame_id: int, payload: bytes) -> None:
+        self._counter += 1
+        body = _HEAD.pack(MAGIC, VERSION, frame_id, self._counter) + payload
+        self._sock.sendto(body + self._mac(body), self.peer)
+
+    def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
+        deadline = time.monotonic() + max(timeout, 0.0)
+        while True:
+            try:
+                data, addr = self._sock.recvfrom(2048)
+            except BlockingIOError:
+                left = deadline - time.monotonic()
+                if left <= 0 or not select.select([self._sock], [], [], left)[0]:
+                    return None
+                continue
+            frame = self._authentic(data, addr)
+            if frame is not None:
+                return frame
+
+    def _authentic(self, data: bytes, addr: tuple[str, int]) -> tuple[int, bytes] | None:
+        if addr[:2] != self.peer or len(data) < _HEAD.size + MAC_BYTES:
+            self.counters.dropped_auth += 1
+            return None
+        body, mac = data[:-MAC_BYTES], data[-MAC_BYTES:]
+        magic, version, frame_id, counter = _HEAD.unpack_from(body)
+        if magic != MAGIC or version != VERSION or not hmac.compare_digest(mac, self._mac(body)):
+            self.counters.dropped_auth += 1
+            return None
+        if not self._window.accept(counter):
+            self.counters.dropped_auth += 1
+            return None
+        return frame_id, body[_HEAD.size :]
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+def write_key(path: str | Path) -> None:
+    """Create a random key file readable by its owner only (for set-up and tests)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(os.urandom(32).hex().encode())

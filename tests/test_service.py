@@ -1,0 +1,191 @@
+"""The service loop over the in-process transport: lifecycle and every watchdog."""
+
+from __future__ import annotations
+
+import queue
+import time
+
+import numpy as np
+import pytest
+
+from bridge import protocol as P
+from bridge.inproc import InprocTransport
+from bridge.service import Lifecycle, ServiceLoop, WatchdogLimits
+from control.controller import JointState, TorqueCommand
+
+RATE = 3000.0
+
+
+class FixedTorque:
+    """A controller callback returning a constant torque (the loop is under test)."""
+
+    def __init__(self, tau: float = 1.0, fault_at: int | None = None, delay: float = 0.0):
+        self.tau, self.fault_at, self.delay, self.calls = tau, fault_at, delay, 0
+
+    def update(self, state: JointState, t: float) -> TorqueCommand:
+        self.calls += 1
+        if self.delay:
+            time.sleep(self.delay)
+        fault = (
+            "non-finite torque"
+            if self.fault_at is not None and self.calls >= self.fault_at
+            else None
+        )
+        return TorqueCommand(np.full(7, self.tau), fault, np.zeros(5), np.zeros(5))
+
+
+class Arm:
+    """The arm side of the link: sends numbered states, collects the answers."""
+
+    def __init__(self, end: InprocTransport):
+        self.end, self.seq = end, 0
+
+    def send_state(self, seq: int | None = None, data: bytes | None = None) -> None:
+        s = self.seq if seq is None else seq
+        st = P.ArmState(
+            s % 256, P.STATUS_ENABLED, np.zeros(7), np.zeros(7), np.zeros(7), np.zeros(6)
+        )
+        self.end.send(P.STATE_ID, P.encode_state(st) if data is None else data)
+        self.seq += 1
+
+    def answers(self) -> list[tuple[int, object]]:
+        out = []
+        while (f := self.end.recv(0.0)) is not None:
+            out.append((f[0], P.decode(*f)))
+        return out
+
+
+def _loop(controller: FixedTorque, **limits: object) -> tuple[ServiceLoop, Arm]:
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, controller, RATE, WatchdogLimits(**limits))  # type: ignore[arg-type]
+    loop.configure()
+    return loop, Arm(theirs)
+
+
+def _enabled(answers: list[tuple[int, object]]) -> list[P.TorqueFrame]:
+    return [a for fid, a in answers if fid == P.TORQUE_ID and a.flags & P.FLAG_ENABLE]  # type: ignore[union-attr]
+
+
+def test_lifecycle_inactive_active_fault_reset() -> None:
+    ctl = FixedTorque()
+    loop, arm = _loop(ctl)
+    arm.send_state()
+    loop.run_cycle()
+    first = arm.answers()
+    assert loop.state is Lifecycle.INACTIVE and ctl.calls == 0
+    assert [fid for fid, _ in first] == [P.TORQUE_ID] and not _enabled(first)  # zero torque
+    loop.enable()
+    lifecycle = arm.answers()
+    assert lifecycle[0][0] == P.LIFECYCLE_ID and lifecycle[0][1][0] == P.CMD_ENABLE  # type: ignore[index]
+    arm.send_state()
+    loop.run_cycle()
+    assert loop.state is Lifecycle.ACTIVE and ctl.calls == 1
+    (cmd,) = _enabled(arm.answers())
+    assert cmd.seq == 1 and np.allclose(cmd.tau, 1.0)
+    with pytest.raises(RuntimeError, match="needs fault"):
+        loop.reset()
+    loop.disable()
+    assert loop.state is Lifecycle.INACTIVE
+    loop.shutdown()
+    assert loop.state is Lifecycle.FINALIZED
+
+
+@pytest.mark.parametrize("dropped", [1, 2, 3, 5])
+def test_missing_states_fault_at_exactly_the_limit(dropped: int) -> None:
+    loop, arm = _loop(FixedTorque(), missed_cycles=3)
+    loop.enable()
+    for _ in range(5):
+        arm.send_state()
+        loop.run_cycle()
+    assert loop.state is Lifecycle.ACTIVE
+    arm.answers()
+    faulted_at = None
+    for i in range(dropped):  # the arm sends nothing for `dropped` cycles
+        arm.seq += 1
+        loop.run_cycle()
+        if faulted_at is None and loop.state is Lifecycle.FAULT:
+            faulted_at = i + 1
+    for _ in range(3):
+        arm.send_state()
+        loop.run_cycle()
+    answers = arm.answers()
+    if dropped < 3:
+        assert loop.state is Lifecycle.ACTIVE and faulted_at is None
+        assert len(_enabled(answers)) == 3
+    else:
+        assert faulted_at == 3  # exactly at the configured cycle
+        assert loop.state is Lifecycle.FAULT and not _enabled(answers)
+        brake = [a for fid, a in answers if fid == P.LIFECYCLE_ID]
+        assert brake and brake[0][0] == P.CMD_BRAKE  # type: ignore[index]
+        assert "3 consecutive cycles" in (loop.status.last_fault or "")
+
+
+def test_duplicates_out_of_order_and_bad_frames_are_dropped_and_counted() -> None:
+    ctl = FixedTorque()
+    loop, arm = _loop(ctl)
+    loop.enable()
+    for _ in range(3):
+        arm.send_state()
+        loop.run_cycle()
+    arm.send_state(seq=2)  # duplicate of the last
+    loop.run_cycle()
+    arm.send_state(seq=0)  # older
+    loop.run_cycle()
+    good = P.encode_state(P.ArmState(3, 0, np.zeros(7), np.zeros(7), np.zeros(7), np.zeros(6)))
+    arm.send_state(data=good[:-1] + bytes([good[-1] ^ 1]))  # bad CRC
+    loop.run_cycle()
+    assert (loop.status.duplicates, loop.status.out_of_order, loop.status.bad_frames) == (1, 1, 1)
+    assert ctl.calls == 3 and loop.state is Lifecycle.ACTIVE
+
+
+def test_controller_fault_latches_until_reset() -> None:
+    ctl = FixedTorque(fault_at=3)
+    loop, arm = _loop(ctl)
+    loop.enable()
+    for _ in range(6):
+        arm.send_state()
+        loop.run_cycle()
+    answers = arm.answers()
+    assert loop.state is Lifecycle.FAULT and ctl.calls == 3
+    assert len(_enabled(answers)) == 2  # torques only before the fault
+    assert "controller" in (loop.status.last_fault or "")
+    loop.reset()
+    assert loop.state is Lifecycle.INACTIVE
+
+
+def test_compute_overruns_fault_after_k_consecutive() -> None:
+    ctl = FixedTorque(delay=0.002)  # 2 ms against a 111 us budget
+    loop, arm = _loop(ctl, overrun_consecutive=2)
+    loop.enable()
+    for _ in range(4):
+        arm.send_state()
+        loop.run_cycle()
+    assert loop.state is Lifecycle.FAULT and loop.status.overruns == 2 and ctl.calls == 2
+
+
+def test_torque_rate_watchdog() -> None:
+    ctl = FixedTorque(tau=0.0)
+    loop, arm = _loop(ctl, tau_rate_max=(300.0,) * 7)  # 0.1 Nm per cycle
+    loop.enable()
+    arm.send_state()
+    loop.run_cycle()
+    ctl.tau = 1.0  # a 1 Nm step
+    arm.send_state()
+    loop.run_cycle()
+    assert loop.state is Lifecycle.FAULT and "torque-rate" in (loop.status.last_fault or "")
+    assert len(_enabled(arm.answers())) == 1
+
+
+def test_telemetry_is_bounded_and_counts_drops() -> None:
+    ours, theirs = InprocTransport.pair()
+    tele: queue.Queue[dict[str, object]] = queue.Queue(maxsize=2)
+    loop = ServiceLoop(ours, FixedTorque(), RATE, telemetry=tele)  # type: ignore[arg-type]
+    loop.configure()
+    loop.enable()
+    arm = Arm(theirs)
+    for _ in range(5):
+        arm.send_state()
+        loop.run_cycle()
+    assert tele.qsize() == 2 and loop.status.telemetry_drops == 3
+    snap = loop.snapshot()
+    assert snap["state"] == "active" and snap["cycles"] == 5 and snap["counters"]["sent"] >= 5
