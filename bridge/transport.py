@@ -71,7 +71,7 @@ class Transport(ABC):
         self.counters.sent += 1
         return True
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - backends without resources need not override
         """Release the link (idempotent)."""
 
     @abstractmethod

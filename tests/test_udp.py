@@ -1,0 +1,155 @@
+"""UDP transport: real sockets on loopback, between threads and between processes."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge import protocol as P
+from bridge.transport import TransportError, open_transport
+from bridge.udp import MAC_BYTES, ReplayWindow, UdpTransport, write_key
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture()
+def key(tmp_path: Path) -> Path:
+    p = tmp_path / "udp.key"
+    write_key(p)
+    return p
+
+
+@pytest.fixture()
+def pair(key: Path):  # type: ignore[no-untyped-def]
+    pa, pb = _free_port(), _free_port()
+    a = open_transport("udp", local=("127.0.0.1", pa), peer=("127.0.0.1", pb), key_file=key)
+    b = open_transport("udp", local=("127.0.0.1", pb), peer=("127.0.0.1", pa), key_file=key)
+    yield a, b
+    a.close()
+    b.close()
+
+
+def _state(seq: int) -> bytes:
+    return P.encode_state(P.ArmState(seq, 0, np.zeros(7), np.zeros(7), np.zeros(7), np.zeros(6)))
+
+
+def test_round_trip(pair) -> None:  # type: ignore[no-untyped-def]
+    a, b = pair
+    assert a.send(P.STATE_ID, _state(7))
+    fid, data = b.recv(1.0)
+    assert fid == P.STATE_ID and P.decode_state(data).seq == 7
+    assert b.recv(0.01) is None
+
+
+def test_forged_foreign_truncated_are_dropped(pair) -> None:  # type: ignore[no-untyped-def]
+    a, b = pair
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.bind(("127.0.0.1", 0))
+    a.send(P.STATE_ID, _state(1))
+    genuine_fid, _ = b.recv(1.0)
+    assert genuine_fid == P.STATE_ID
+    # forge from the trusted source address: free a's port and send from it
+    a_port = a.local[1]
+    a.close()
+    forger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    forger.bind(("127.0.0.1", a_port))
+    head = b"MI" + bytes([1]) + P.STATE_ID.to_bytes(2, "little") + (2**60).to_bytes(8, "little")
+    forger.sendto(head + _state(2) + bytes(MAC_BYTES), b.local)  # wrong MAC
+    forger.sendto(head[:5], b.local)  # truncated
+    raw.sendto(head + _state(3) + bytes(MAC_BYTES), b.local)  # foreign source
+    assert b.recv(0.05) is None
+    assert b.counters.dropped_auth == 3
+    forger.close()
+    raw.close()
+
+
+def test_replay_is_dropped(key: Path) -> None:
+    pa, pb, ps = _free_port(), _free_port(), _free_port()
+    sender = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", ps), key)  # to a spy socket
+    spy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    spy.bind(("127.0.0.1", ps))
+    spy.settimeout(1.0)
+    sender.send(P.STATE_ID, _state(1))
+    captured, _ = spy.recvfrom(2048)
+    sender.close()
+    spy.close()
+    # the receiver trusts pa; replay the captured datagram from pa twice
+    receiver = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key)
+    replayer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    replayer.bind(("127.0.0.1", pa))
+    replayer.sendto(captured, receiver.local)
+    replayer.sendto(captured, receiver.local)
+    assert receiver.recv(1.0) is not None  # the first copy is genuine
+    assert receiver.recv(0.05) is None and receiver.counters.dropped_auth == 1
+    replayer.close()
+    receiver.close()
+
+
+def test_replay_window() -> None:
+    w = ReplayWindow()
+    assert w.accept(100) and not w.accept(100)
+    assert w.accept(98) and not w.accept(98)  # late but new: fine, once
+    assert w.accept(200) and not w.accept(100) and not w.accept(136)  # outside the window
+    assert w.accept(199)
+
+
+def test_key_file_permissions(tmp_path: Path) -> None:
+    loose = tmp_path / "loose.key"
+    loose.write_text("x" * 64)
+    os.chmod(loose, 0o644)
+    with pytest.raises(TransportError, match="mode 644.*chmod 600"):
+        UdpTransport(("127.0.0.1", 0), ("127.0.0.1", 9), loose)
+    short = tmp_path / "short.key"
+    short.write_text("abc")
+    os.chmod(short, 0o600)
+    with pytest.raises(TransportError, match="need >= 16"):
+        UdpTransport(("127.0.0.1", 0), ("127.0.0.1", 9), short)
+    with pytest.raises(TransportError, match="unknown transport 'can'"):
+        open_transport("can")
+
+
+def test_between_two_processes(key: Path) -> None:
+    """A separate Python process plays the arm: states out, torques back."""
+    pa, pb = _free_port(), _free_port()
+    arm = textwrap.dedent(f"""
+        import numpy as np
+        from bridge import protocol as P
+        from bridge.udp import UdpTransport
+        t = UdpTransport(("127.0.0.1", {pa}), ("127.0.0.1", {pb}), {str(key)!r})
+        got = 0
+        for seq in range(50):
+            st = P.ArmState(seq, 0, np.full(7, 0.1), np.zeros(7), np.zeros(7), np.zeros(6))
+            t.send(P.STATE_ID, P.encode_state(st))
+            f = t.recv(1.0)
+            if f and P.decode_torque(f[1]).seq == seq:
+                got += 1
+        print(got)
+    """)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", arm],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parent.parent,
+    )
+    ctl = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key)
+    answered = 0
+    while answered < 50:
+        f = ctl.recv(5.0)
+        assert f is not None, "the arm process went quiet"
+        st = P.decode_state(f[1])
+        ctl.send(P.TORQUE_ID, P.encode_torque(P.TorqueFrame(st.seq, 1, st.q)))
+        answered += 1
+    out, _ = proc.communicate(timeout=30)
+    assert out.strip() == "50"
+    ctl.close()
