@@ -1,0 +1,106 @@
+"""Service configuration: the bundled files load; every bad field is named."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from bridge.config import ConfigError, load
+from bridge.udp import write_key
+
+CONFIG = Path(__file__).resolve().parent.parent / "config"
+
+
+@pytest.fixture()
+def write(tmp_path: Path):  # type: ignore[no-untyped-def]
+    key = tmp_path / "udp.key"
+    write_key(key)
+
+    def _write(
+        name: str, patch: dict[str, object] | None = None, drop: tuple[str, ...] = ()
+    ) -> Path:
+        data = yaml.safe_load((CONFIG / name).read_text())
+        data["robot"]["model"] = str(CONFIG / "robots" / "miro.xml")
+        data["surface"]["mesh"] = str(CONFIG / "phantoms" / "torso.obj")
+        data["bus"]["key_file"] = str(key)
+        for dotted, value in (patch or {}).items():
+            node = data
+            *parents, leaf = dotted.split(".")
+            for k in parents:
+                node = node.setdefault(k, {})
+            node[leaf] = value
+        for dotted in drop:
+            *parents, leaf = dotted.split(".")
+            node = data
+            for k in parents:
+                node = node[k]
+            del node[leaf]
+        p = tmp_path / name
+        p.write_text(yaml.safe_dump(data))
+        return p
+
+    return _write
+
+
+@pytest.mark.parametrize("name", ["hands_on.yaml", "autonomous.yaml"])
+def test_bundled_configs_load(write, name: str) -> None:  # type: ignore[no-untyped-def]
+    cfg = load(write(name))
+    assert cfg.control.rate_hz == 3000 and cfg.control.initial_mode in {
+        m.name for m in cfg.control.modes
+    }
+
+
+@pytest.mark.parametrize(
+    ("patch", "drop", "match"),
+    [
+        ({"control.stiffness": [0, 0, -1, 50, 50]}, (), r"control.stiffness\[2\]: -1 must be >= 0"),
+        ({"control.stiffness": [0, 0, 0, 50, 50]}, (), r"d stiffness must be > 0"),
+        (
+            {"control.stiffness": [1, 2, 3]},
+            (),
+            r"control.stiffness: \[1, 2, 3\] must be a list of 5",
+        ),
+        ({"control.modes": {"scan": {}}}, (), r"unknown mode 'scan'; modes: \['hands_on'"),
+        ({"control.initial_mode": "scan"}, (), r"initial_mode: 'scan' is not configured"),
+        ({"control.modes.autonomous": {}}, (), r"needs a trajectory"),
+        ({"surface.mesh": "nope.stl"}, (), r"surface.mesh: file not found"),
+        ({"surface.units": "inch"}, (), r"surface.units: 'inch'; allowed"),
+        (
+            {"bus.transport": "can"},
+            (),
+            r"bus.transport: 'can'; allowed: \['udp', 'socketcan', 'inproc'\]",
+        ),
+        (
+            {"bus.transport": "socketcan", "control.rate_hz": 4000},
+            (),
+            r"4000 Hz loads the CAN FD bus to 10[0-9]%",
+        ),
+        ({"bus.local": ["127.0.0.1", 99999]}, (), r"bus.local: .* 0 <= port <= 65535"),
+        (
+            {"control.damping_ratio": "high"},
+            (),
+            r"control.damping_ratio: 'high' is not a finite number",
+        ),
+        ({"control.speed": 3}, (), r"control: unknown field\(s\) \['speed'\]"),
+        ({}, ("bus.key_file",), r"bus.key_file: the udp transport needs a key file"),
+        (
+            {"control.modes.hands_on": {"force_n": 3}},
+            (),
+            r"force_n needs control.modes.hands_on.k_object",
+        ),
+    ],
+)
+def test_bad_configs_name_the_field(write, patch, drop, match) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ConfigError, match=match):
+        load(write("autonomous.yaml", patch, drop))
+
+
+def test_unreadable_and_bad_yaml(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read"):
+        load(tmp_path / "none.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("robot: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load(bad)
