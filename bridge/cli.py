@@ -103,6 +103,21 @@ def _bench_controller(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_bridge(args: argparse.Namespace) -> int:
+    from bridge import bench
+
+    row = bench.run(cycles=args.cycles, busy_poll=args.busy_poll)
+    if args.json:
+        print(json.dumps(row))
+    else:
+        how = "busy-polling" if args.busy_poll else "blocking"
+        print(
+            f"bridge state-in to torque-out over UDP loopback ({how}), {row['cycles']} cycles: "
+            f"median {row['median_us']:.1f} us, p99 {row['p99_us']:.1f} us, faults {row['faults']}"
+        )
+    return 0
+
+
 def _busload(args: argparse.Namespace) -> int:
     from bridge import busload
 
@@ -176,6 +191,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     geo.add_argument("--json", action="store_true", help="print one JSON list of rows")
     geo.set_defaults(run=_bench_geometry)
+    br = bench.add_parser("bridge", help="service loop latency over UDP between two processes")
+    br.add_argument("--cycles", type=int, default=5000, help="timed cycles")
+    br.add_argument("--busy-poll", action="store_true", help="both sides spin while waiting")
+    br.add_argument("--json", action="store_true", help="print one JSON object")
+    br.set_defaults(run=_bench_bridge)
     ctl = bench.add_parser("controller", help="one full controller update on the phantom")
     ctl.add_argument("--cycles", type=int, default=6000, help="closed-loop cycles to time")
     ctl.add_argument("--json", action="store_true", help="print one JSON object")

@@ -248,9 +248,15 @@ def decode_state(data: bytes | bytearray | memoryview) -> ArmState:
 
 
 def encode_torque(cmd: TorqueFrame) -> bytes:
-    body = _TORQUE.pack(
-        cmd.seq & 0xFF, cmd.flags & 0xFF, *_quantize(cmd.tau, _TAU_SCALE, 16, "tau").tolist()
-    )
+    """20-byte TorqueCommand payload (on the control path: plain Python on 7 floats is
+    faster than numpy's per-call overhead)."""
+    try:
+        raw = [round(x * 100.0) for x in np.asarray(cmd.tau, dtype=np.float64).tolist()]
+    except (ValueError, OverflowError):  # NaN, inf
+        raw = [1 << 20]
+    if len(raw) != N_JOINTS or not all(-32768 <= r <= 32767 for r in raw):
+        raise ProtocolError(f"tau out of the 16-bit range: {np.asarray(cmd.tau).tolist()}")
+    body = _TORQUE.pack(cmd.seq & 0xFF, cmd.flags & 0xFF, *raw)
     return body + _CRC.pack(crc(TORQUE_ID, body))
 
 

@@ -74,10 +74,18 @@ class ReplayWindow:
 
 
 class UdpTransport(Transport):
-    """Args: local (host, port) to bind, peer (host, port), key_file path."""
+    """Args: local (host, port) to bind, peer (host, port), key_file path, and
+    busy_poll: spin on the socket while waiting (lower wake-up latency, one core busy)."""
 
-    def __init__(self, local: tuple[str, int], peer: tuple[str, int], key_file: str | Path):
+    def __init__(
+        self,
+        local: tuple[str, int],
+        peer: tuple[str, int],
+        key_file: str | Path,
+        busy_poll: bool = False,
+    ):
         super().__init__()
+        self.busy_poll = busy_poll  # spin instead of sleeping in select (an isolated core)
         self._key = read_key(key_file)
         try:
             self.peer = (socket.gethostbyname(peer[0]), int(peer[1]))
@@ -105,7 +113,9 @@ class UdpTransport(Transport):
                 data, addr = self._sock.recvfrom(2048)
             except BlockingIOError:
                 left = deadline - time.monotonic()
-                if left <= 0 or not select.select([self._sock], [], [], left)[0]:
+                if left <= 0:
+                    return None
+                if not self.busy_poll and not select.select([self._sock], [], [], left)[0]:
                     return None
                 continue
             frame = self._authentic(data, addr)

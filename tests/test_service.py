@@ -189,3 +189,12 @@ def test_telemetry_is_bounded_and_counts_drops() -> None:
     assert tele.qsize() == 2 and loop.status.telemetry_drops == 3
     snap = loop.snapshot()
     assert snap["state"] == "active" and snap["cycles"] == 5 and snap["counters"]["sent"] >= 5
+
+
+def test_realtime_settings_report_what_is_not_permitted() -> None:
+    from bridge.config import RealtimeConfig
+    from bridge.realtime import apply
+
+    problems = apply(RealtimeConfig(cpus=(9999,)))
+    assert len(problems) == 1 and "realtime.cpus [9999]" in problems[0] and "CPUs here" in problems[0]
+    assert apply(RealtimeConfig()) == []
