@@ -104,3 +104,23 @@ def test_unreadable_and_bad_yaml(tmp_path: Path) -> None:
     bad.write_text("robot: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load(bad)
+
+
+def test_config_builds_a_working_controller(write) -> None:  # type: ignore[no-untyped-def]
+    """Every mode of the bundled autonomous config runs one update from the scene pose."""
+    import numpy as np
+
+    from bridge.build import build_controller
+    from control.controller import JointState
+    from control.scene import default_scene
+
+    ctl = build_controller(load(write("autonomous.yaml")))
+    q = default_scene(height=0.005, tilt_rad=0.0).q_start
+    state = JointState(q, np.zeros(7), np.zeros(7))
+    for i, name in enumerate(sorted(ctl.modes)):
+        ctl.switch(name)
+        cmd = ctl.update(state, 0.001 * i)
+        assert cmd.fault is None and np.all(np.isfinite(cmd.tau)), name
+    hands_on = build_controller(load(write("hands_on.yaml"))).modes["hands_on"]
+    # 3 N on k_O = 3000 N/m with k_d = 1000 N/m: d_d = -3 (1/1000 + 1/3000) m = -4 mm
+    assert hands_on.d == pytest.approx(-0.004)  # type: ignore[attr-defined]

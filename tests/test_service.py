@@ -196,5 +196,7 @@ def test_realtime_settings_report_what_is_not_permitted() -> None:
     from bridge.realtime import apply
 
     problems = apply(RealtimeConfig(cpus=(9999,)))
-    assert len(problems) == 1 and "realtime.cpus [9999]" in problems[0] and "CPUs here" in problems[0]
+    assert (
+        len(problems) == 1 and "realtime.cpus [9999]" in problems[0] and "CPUs here" in problems[0]
+    )
     assert apply(RealtimeConfig()) == []
