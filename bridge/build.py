@@ -20,7 +20,7 @@ from control.modes import (
     Mode,
     Teleop,
 )
-from control.robot import RobotModel
+from control.robot import RobotModel, RobotModelError
 from control.task import SurfaceTask
 from control.trajectory import Lissajous, Trajectory, raster, waypoints_csv
 from geometry import SurfaceModel
@@ -66,10 +66,14 @@ def build_controller(cfg: ServiceConfig) -> Controller:
     """Robot, surface, task, law and the configured modes.
 
     Raises:
-        ConfigError: what only shows when the pieces meet (e.g. d_max above r_min).
-        MeshError, RobotModelError: unusable mesh or robot file.
+        ConfigError: an unusable robot file, or what only shows when the pieces meet
+            (e.g. d_max above r_min).
+        MeshError: unusable mesh.
     """
-    robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
+    try:
+        robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
+    except RobotModelError as exc:
+        raise ConfigError(f"robot: {exc}") from exc
     s = cfg.surface
     try:
         surface = SurfaceModel.from_file(

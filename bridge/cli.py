@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from bridge.config import ConfigError
+from bridge.transport import TransportError
 from geometry import MeshError
 from geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
 
@@ -118,6 +120,23 @@ def _bench_bridge(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace) -> int:
+    from bridge.config import load
+    from bridge.run import run_service
+
+    status = run_service(load(args.config), args.enable, args.duration, args.telemetry)
+    print(json.dumps(status))
+    return 0 if status["faults"] == 0 else 1
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from bridge.config import load
+    from hw_sim.run import run_emulator
+
+    print(json.dumps(run_emulator(load(args.config), args.duration, args.truth)))
+    return 0
+
+
 def _busload(args: argparse.Namespace) -> int:
     from bridge import busload
 
@@ -172,6 +191,18 @@ def build_parser() -> argparse.ArgumentParser:
     inspect.add_argument("--json", action="store_true", help="print one JSON object")
     inspect.set_defaults(run=_mesh_inspect)
 
+    run = sub.add_parser("run", help="the service: controller and bridge loop")
+    run.add_argument("--config", type=Path, required=True, help="service YAML (config/)")
+    run.add_argument("--enable", action="store_true", help="enable the controller at start")
+    run.add_argument("--duration", type=float, default=None, help="stop after S s of arm time")
+    run.add_argument("--telemetry", type=Path, default=None, help="write JSON lines here")
+    run.set_defaults(run=_run)
+    sim = sub.add_parser("sim", help="the MuJoCo arm emulator on the same protocol")
+    sim.add_argument("--config", type=Path, required=True, help="service YAML (config/)")
+    sim.add_argument("--duration", type=float, default=None, help="stop after S s of sim time")
+    sim.add_argument("--truth", type=Path, default=None, help="write ground truth JSON here")
+    sim.set_defaults(run=_sim)
+
     bus = sub.add_parser("busload", help="worst-case CAN FD bus load of the protocol")
     bus.add_argument("--rate", type=float, default=3000.0, help="control rate (Hz)")
     bus.add_argument("--bitrate-nominal", type=float, default=1e6, help="arbitration bit/s")
@@ -211,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return int(args.run(args))
-    except MeshError as exc:
+    except (MeshError, ConfigError, TransportError) as exc:
         print(f"meshimp: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

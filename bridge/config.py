@@ -97,6 +97,23 @@ class RealtimeConfig:
 
 
 @dataclass(frozen=True)
+class EmulatorSection:
+    """What ``meshimp sim`` needs beyond the shared fields (see hw_sim.emulator)."""
+
+    timing: str = "lockstep"
+    wait_s: float = 0.05
+    t_wd: float = 0.003
+    k_object: float = 3000.0
+    d_object: float = 30.0
+    friction: float = 0.3
+    drop_rate: float = 0.0
+    gap_every: int = 0
+    gap_cycles: int = 0
+    seed: int = 0
+    q_start: tuple[float, ...] = (0.0, 0.5, 0.0, 1.7, 0.0, 0.9, 0.0)
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     robot: RobotConfig
     surface: SurfaceConfig
@@ -105,6 +122,7 @@ class ServiceConfig:
     watchdog: WatchdogConfig = WatchdogConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     telemetry_queue: int = 1024
+    emulator: EmulatorSection = EmulatorSection()
 
 
 def _keys(data: Any, where: str, allowed: tuple[str, ...]) -> dict[str, Any]:
@@ -243,7 +261,16 @@ def load(path: str | Path) -> ServiceConfig:
     top = _keys(
         raw,
         str(p),
-        ("robot", "surface", "control", "bus", "watchdog", "realtime", "telemetry_queue"),
+        (
+            "robot",
+            "surface",
+            "control",
+            "bus",
+            "watchdog",
+            "realtime",
+            "telemetry_queue",
+            "emulator",
+        ),
     )
     base = p.resolve().parent
     r = _keys(top.get("robot"), "robot", ("model", "tool_frame"))
@@ -376,4 +403,21 @@ def load(path: str | Path) -> ServiceConfig:
         bool(rt.get("mlockall", False)),
     )
     queue_size = int(_number(top.get("telemetry_queue", 1024), "telemetry_queue", 1))
-    return ServiceConfig(robot, surface, control, bus, watchdog, realtime, queue_size)
+    em = _keys(top.get("emulator"), "emulator", tuple(EmulatorSection.__dataclass_fields__))
+    ed = EmulatorSection()
+    if em.get("timing", ed.timing) not in ("lockstep", "realtime"):
+        raise ConfigError(f"emulator.timing: {em['timing']!r}; allowed: ['lockstep', 'realtime']")
+    emulator = EmulatorSection(
+        em.get("timing", ed.timing),
+        _number(em.get("wait_s", ed.wait_s), "emulator.wait_s", 0.0, strict_lo=True),
+        _number(em.get("t_wd", ed.t_wd), "emulator.t_wd", 0.0, strict_lo=True),
+        _number(em.get("k_object", ed.k_object), "emulator.k_object", 0.0, strict_lo=True),
+        _number(em.get("d_object", ed.d_object), "emulator.d_object", 0.0),
+        _number(em.get("friction", ed.friction), "emulator.friction", 0.0),
+        _number(em.get("drop_rate", ed.drop_rate), "emulator.drop_rate", 0.0, 1.0),
+        int(_number(em.get("gap_every", ed.gap_every), "emulator.gap_every", 0)),
+        int(_number(em.get("gap_cycles", ed.gap_cycles), "emulator.gap_cycles", 0)),
+        int(_number(em.get("seed", ed.seed), "emulator.seed", 0)),
+        _vector(em.get("q_start", list(ed.q_start)), "emulator.q_start", (7,)),
+    )
+    return ServiceConfig(robot, surface, control, bus, watchdog, realtime, queue_size, emulator)

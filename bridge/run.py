@@ -1,0 +1,73 @@
+"""``meshimp run``: the service process (config -> controller -> service loop)."""
+
+from __future__ import annotations
+
+import json
+import queue
+import signal
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridge import realtime
+from bridge.build import build_controller
+from bridge.config import ServiceConfig
+from bridge.service import ServiceLoop, WatchdogLimits
+from bridge.transport import open_transport
+
+
+def _writer(q: queue.Queue[dict[str, Any] | None], path: Path) -> None:
+    with open(path, "w") as fh:
+        while (rec := q.get()) is not None:
+            fh.write(
+                json.dumps(
+                    {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in rec.items()}
+                )
+                + "\n"
+            )
+
+
+def run_service(
+    cfg: ServiceConfig, enable: bool, duration: float | None, telemetry: Path | None
+) -> dict[str, Any]:
+    """Run until SIGINT/SIGTERM or ``duration`` seconds of arm time; returns the status."""
+    controller = build_controller(cfg)
+    b = cfg.bus
+    link = (
+        open_transport(b.transport, local=b.local, peer=b.peer, key_file=b.key_file)
+        if b.transport == "udp"
+        else open_transport(b.transport, channel=b.channel)
+    )
+    w = cfg.watchdog
+    limits = WatchdogLimits(
+        w.missed_cycles,
+        w.wait_factor,
+        w.overrun_budget,
+        w.overrun_consecutive,
+        tuple(cfg.control.tau_rate_max),
+    )
+    tele: queue.Queue[dict[str, Any] | None] = queue.Queue(maxsize=cfg.telemetry_queue)
+    writer = None
+    if telemetry is not None:
+        writer = threading.Thread(target=_writer, args=(tele, telemetry), daemon=True)
+        writer.start()
+    loop = ServiceLoop(
+        link, controller, cfg.control.rate_hz, limits, tele if telemetry is not None else None
+    )  # type: ignore[arg-type]
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    loop.configure()
+    realtime.apply(cfg.realtime)
+    if enable:
+        loop.enable()
+    cycles = None if duration is None else int(duration * cfg.control.rate_hz)
+    while not stop.is_set() and (cycles is None or loop.status.cycles < cycles):
+        loop.run_cycle()
+    loop.shutdown()
+    if writer is not None:
+        tele.put(None)
+        writer.join(timeout=5)
+    return loop.snapshot()

@@ -1,0 +1,257 @@
+"""MuJoCo stand-in for the arm: the same MJCF, a compliant phantom, the bridge protocol.
+
+The phantom is the closed form ``geometry.phantom.height`` (the emulator never uses the
+controller's mesh code, so contact is independent truth): a MuJoCo height field sampled
+from it is added for viewing, and the contact is a penalty force on the probe's spherical
+tip computed from the closed form, a spring-damper along the surface normal with the
+configured physical k_O (N/m) and d_O (N s/m) and regularized Coulomb friction. (MuJoCo's
+own soft contact scales its stiffness by the effective mass and impedance, measured
+here at about 4e5 N/m for solref = (-3000, -30): not a physical k_O.)
+
+The emulator is the clock: each cycle it sends an ArmState, waits for the answer
+(``lockstep``: until the torque arrives or ``wait_s`` passes, which counts as a missed
+cycle; ``realtime``: until the period has elapsed on the wall clock), applies it and
+steps the physics. Drive-side watchdog, as on a real arm: no valid enabled torque for
+``t_wd`` of simulated time -> brakes engage (joints come to rest and hold) and status
+reports it; only a Lifecycle reset followed by enable releases them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge import protocol as P
+from bridge.transport import Transport
+from geometry import phantom
+
+HFIELD_SAMPLES = (401, 301)  # columns (x), rows (y)
+# Brakes: dry friction up to the brake's holding torque on every joint (MuJoCo's
+# frictionloss constraint), so the joints come to rest and hold against gravity.
+BRAKE_TORQUE = 100.0  # Nm
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    robot: Path
+    rate_hz: float = 3000.0
+    timing: str = "lockstep"  # or "realtime"
+    wait_s: float = 0.05  # lockstep: wall-clock wait for a torque before a miss
+    t_wd: float = 0.003  # drive-side watchdog (simulated seconds)
+    k_object: float = 3000.0  # N/m, silicone-like
+    d_object: float = 30.0  # N s/m
+    friction: float = 0.3
+    phantom_position: tuple[float, float, float] = (0.55, 0.0, 0.0)
+    q_start: tuple[float, ...] = (0.0, 0.5, 0.0, 1.7, 0.0, 0.9, 0.0)
+    drop_rate: float = 0.0  # fault injection: fraction of state frames not sent
+    gap_every: int = 0  # every N cycles, send nothing for gap_cycles
+    gap_cycles: int = 0
+    seed: int = 0
+    external_force: tuple[float, float, float] = (0.0, 0.0, 0.0)  # on the probe, world
+
+
+@dataclass
+class GroundTruth:
+    t: list[float] = field(default_factory=list)
+    contact_force: list[float] = field(default_factory=list)  # N, normal, on the probe tip
+    penetration: list[float] = field(default_factory=list)  # m, >= 0
+    tip: list[list[float]] = field(default_factory=list)
+    braked: list[bool] = field(default_factory=list)
+    answered: list[bool] = field(default_factory=list)  # a torque arrived this cycle
+
+
+def build_model(cfg: EmulatorConfig) -> mujoco.MjModel:
+    """The arm MJCF with the phantom height field added (for viewing)."""
+    spec = mujoco.MjSpec.from_file(str(cfg.robot))
+    a, b = phantom.SEMI_AXES_M
+    nx, ny = HFIELD_SAMPLES
+    X, Y = np.meshgrid(np.linspace(-a, a, nx), np.linspace(-b, b, ny))
+    Z = phantom.height(X, Y)
+    lo, hi = float(Z.min()), float(Z.max())
+    hf = spec.add_hfield()
+    hf.name, hf.nrow, hf.ncol = "phantom", ny, nx
+    hf.size = [a, b, hi - lo, 0.01]
+    hf.userdata = ((Z - lo) / (hi - lo)).ravel().tolist()
+    g = spec.worldbody.add_geom()
+    g.name = "phantom"
+    g.type = mujoco.mjtGeom.mjGEOM_HFIELD
+    g.hfieldname = "phantom"
+    g.pos = [cfg.phantom_position[0], cfg.phantom_position[1], cfg.phantom_position[2] + lo]
+    g.contype = g.conaffinity = 0  # contact comes from ``Emulator._contact``
+    model = spec.compile()
+    model.opt.timestep = 1.0 / cfg.rate_hz
+    return model
+
+
+class Emulator:
+    def __init__(self, cfg: EmulatorConfig, transport: Transport) -> None:
+        self.cfg, self.link = cfg, transport
+        self.m = build_model(cfg)
+        self.d = mujoco.MjData(self.m)
+        self.d.qpos[:] = cfg.q_start
+        mujoco.mj_forward(self.m, self.d)
+        self.dt = self.m.opt.timestep
+        self.seq = 0
+        self.enabled = False
+        self.braked = True
+        self.watchdog = False
+        self.since_torque = 0.0
+        self.tau = np.zeros(P.N_JOINTS)
+        self.truth = GroundTruth()
+        self.missed = 0
+        self.rng = np.random.default_rng(cfg.seed)
+        self._tip = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_SITE, "tool_tip")
+        self._probe = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_BODY, "probe")
+        self._tip_geom = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_GEOM, "probe_tip")
+        self._tip_radius = float(self.m.geom_size[self._tip_geom, 0])
+        self._contact = (0.0, 0.0)  # normal force (N), penetration (m)
+        self._answered = False
+        self._friction = self.m.dof_frictionloss.copy()
+        self._tau_max = self.m.jnt_actfrcrange[:, 1].copy()
+
+    def status(self) -> int:
+        s = P.STATUS_FT_VALID
+        if self.enabled and not self.braked:
+            s |= P.STATUS_ENABLED
+        if self.braked:
+            s |= P.STATUS_BRAKED
+        if self.watchdog:
+            s |= P.STATUS_WATCHDOG
+        return s
+
+    def _wrench(self) -> NDArray[np.float64]:
+        f = self.d.sensordata[0:3]
+        t = self.d.sensordata[3:6]
+        return np.clip(np.concatenate([f, t]), [-40.9] * 3 + [-5.1] * 3, [40.9] * 3 + [5.1] * 3)
+
+    def _send_state(self) -> None:
+        c = self.cfg
+        skip = c.drop_rate > 0 and self.rng.random() < c.drop_rate
+        if c.gap_every and self.seq % c.gap_every < c.gap_cycles:
+            skip = True
+        if not skip:
+            st = P.ArmState(
+                self.seq % 256,
+                self.status(),
+                self.d.qpos.copy(),
+                self.d.qvel.copy(),
+                self.d.qfrc_actuator.copy(),
+                self._wrench(),
+            )
+            self.link.send(P.STATE_ID, P.encode_state(st))
+        self.seq += 1
+
+    def _handle(self, fid: int, data: bytes) -> bool:
+        """Process one frame; True if it was the torque answer to the current state."""
+        try:
+            msg = P.decode(fid, data)
+        except P.ProtocolError:
+            return False
+        if fid == P.LIFECYCLE_ID:
+            command = msg[0]  # type: ignore[index]
+            if command == P.CMD_ENABLE and not self.watchdog:
+                self.enabled, self.braked, self.since_torque = True, False, 0.0
+            elif command == P.CMD_RESET:
+                self.watchdog = False
+            elif command in (P.CMD_DISABLE, P.CMD_BRAKE):
+                self.enabled, self.braked = False, True
+            return False
+        if fid == P.TORQUE_ID:
+            cmd: P.TorqueFrame = msg  # type: ignore[assignment]
+            if cmd.seq != (self.seq - 1) % 256:
+                return False  # an answer to an older state
+            if cmd.flags & P.FLAG_ENABLE and self.enabled and not self.braked:
+                self.tau = np.clip(cmd.tau, -self._tau_max, self._tau_max)
+                self.since_torque = 0.0
+            return True
+        return False
+
+    def step(self) -> None:
+        """One cycle: state out, torque in (per the timing mode), physics step."""
+        start = time.monotonic()
+        self._send_state()
+        answered = False
+        deadline = start + (self.cfg.wait_s if self.cfg.timing == "lockstep" else self.dt)
+        while True:
+            left = deadline - time.monotonic()
+            frame = self.link.recv(max(left, 0.0))
+            if frame is None:
+                break
+            if self._handle(*frame) and self.cfg.timing == "lockstep":
+                answered = True
+                break
+        if not answered and self.cfg.timing == "lockstep":
+            self.missed += 1
+        if self.cfg.timing == "realtime":
+            time.sleep(max(deadline - time.monotonic(), 0.0))
+        self._answered = answered
+        self.since_torque += self.dt
+        if self.enabled and not self.braked and self.since_torque > self.cfg.t_wd:
+            self.braked, self.watchdog, self.enabled = True, True, False
+        if self.braked:
+            self.d.ctrl[:] = 0.0
+            self.m.dof_frictionloss[:] = BRAKE_TORQUE
+        else:
+            self.d.ctrl[:] = self.tau
+            self.m.dof_frictionloss[:] = self._friction
+        self._apply_contact()
+        mujoco.mj_step(self.m, self.d)
+        self._record()
+
+    def _apply_contact(self) -> None:
+        """Penalty contact of the tip sphere with the closed-form phantom, plus the
+        scripted external force, as a wrench on the probe body."""
+        c = self.d.geom_xpos[self._tip_geom]
+        x0, y0, z0 = self.cfg.phantom_position
+        x, y = c[0] - x0, c[1] - y0
+        h = float(phantom.height(np.array(x), np.array(y))) + z0
+        eps = 1e-5
+        gx = float(
+            phantom.height(np.array(x + eps), np.array(y))
+            - phantom.height(np.array(x - eps), np.array(y))
+        ) / (2 * eps)
+        gy = float(
+            phantom.height(np.array(x), np.array(y + eps))
+            - phantom.height(np.array(x), np.array(y - eps))
+        ) / (2 * eps)
+        n = np.array([-gx, -gy, 1.0]) / np.sqrt(1.0 + gx * gx + gy * gy)
+        depth = self._tip_radius - (c[2] - h) * n[2]  # distance of the centre along n
+        force = np.array(self.cfg.external_force, dtype=np.float64)
+        fn = 0.0
+        if depth > 0.0:
+            v = np.zeros(6)
+            mujoco.mj_objectVelocity(self.m, self.d, mujoco.mjtObj.mjOBJ_GEOM, self._tip_geom, v, 0)
+            vel = v[3:]
+            fn = max(self.cfg.k_object * depth - self.cfg.d_object * float(vel @ n), 0.0)
+            vt = vel - (vel @ n) * n
+            ft = -self.cfg.friction * fn * vt / (np.linalg.norm(vt) + 1e-3)  # regularized
+            force = force + fn * n + ft
+        self._contact = (fn, max(depth, 0.0))
+        arm = c - self.d.xipos[self._probe]
+        self.d.xfrc_applied[self._probe, :3] = force
+        self.d.xfrc_applied[self._probe, 3:] = np.cross(arm, force)
+
+    def _record(self) -> None:
+        force, depth = self._contact
+        tr = self.truth
+        tr.t.append(float(self.d.time))
+        tr.contact_force.append(force)
+        tr.penetration.append(depth)
+        tr.tip.append(self.d.site_xpos[self._tip].tolist())
+        tr.braked.append(self.braked)
+        tr.answered.append(self._answered)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "cycles": self.seq,
+            "missed": self.missed,
+            "braked": self.braked,
+            "watchdog": self.watchdog,
+            "link": vars(self.link.counters),
+        }

@@ -1,0 +1,54 @@
+"""``meshimp sim``: the emulator process, speaking the bridge protocol from the arm's side."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+from pathlib import Path
+from typing import Any
+
+from bridge.config import ServiceConfig
+from bridge.transport import open_transport
+from hw_sim.emulator import Emulator, EmulatorConfig
+
+
+def emulator_config(cfg: ServiceConfig) -> EmulatorConfig:
+    e = cfg.emulator
+    return EmulatorConfig(
+        robot=cfg.robot.model,
+        rate_hz=cfg.control.rate_hz,
+        timing=e.timing,
+        wait_s=e.wait_s,
+        t_wd=e.t_wd,
+        k_object=e.k_object,
+        d_object=e.d_object,
+        friction=e.friction,
+        phantom_position=cfg.surface.position,
+        q_start=e.q_start,
+        drop_rate=e.drop_rate,
+        gap_every=e.gap_every,
+        gap_cycles=e.gap_cycles,
+        seed=e.seed,
+    )
+
+
+def run_emulator(cfg: ServiceConfig, duration: float | None, truth: Path | None) -> dict[str, Any]:
+    """Run the arm side (local and peer swapped) until a signal or ``duration``."""
+    b = cfg.bus
+    link = (
+        open_transport(b.transport, local=b.peer, peer=b.local, key_file=b.key_file)
+        if b.transport == "udp"
+        else open_transport(b.transport, channel=b.channel)
+    )
+    emu = Emulator(emulator_config(cfg), link)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    steps = None if duration is None else int(duration * cfg.control.rate_hz)
+    while not stop.is_set() and (steps is None or emu.seq < steps):
+        emu.step()
+    link.close()
+    if truth is not None:
+        truth.write_text(json.dumps(vars(emu.truth)))
+    return emu.summary()

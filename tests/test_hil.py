@@ -1,0 +1,124 @@
+"""Hardware-in-the-loop: the emulator and the service as separate OS processes over UDP
+loopback (lockstep), each started with its own `meshimp` command."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from bridge.udp import write_key
+
+ROOT = Path(__file__).resolve().parent.parent
+FORCE = 3.0
+
+
+def _port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture()
+def config(tmp_path: Path) -> Path:
+    key = tmp_path / "udp.key"
+    write_key(key)
+    cfg = {
+        "robot": {"model": str(ROOT / "config/robots/miro.xml")},
+        "surface": {"mesh": str(ROOT / "config/phantoms/torso.obj"), "position": [0.55, 0.0, 0.0]},
+        "control": {
+            "rate_hz": 3000,
+            "stiffness": [0, 0, 1000, 50, 50],
+            "initial_mode": "hands_on",
+            "modes": {"hands_on": {"force_n": FORCE, "k_object": 3000}},
+        },
+        "bus": {
+            "transport": "udp",
+            "local": ["127.0.0.1", _port()],
+            "peer": ["127.0.0.1", _port()],
+            "key_file": str(key),
+        },
+        # lockstep runs slower than real time: wait up to 100 ms per cycle before a miss
+        "watchdog": {"missed_cycles": 3, "wait_factor": 300, "overrun_budget": 0.01},
+        "emulator": {"timing": "lockstep", "wait_s": 0.05, "t_wd": 0.003, "k_object": 3000},
+    }
+    p = tmp_path / "hil.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+def _meshimp(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", *args],
+        cwd=ROOT,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+
+
+def _truth(path: Path) -> dict[str, np.ndarray]:
+    return {k: np.array(v) for k, v in json.loads(path.read_text()).items()}
+
+
+def test_hands_on_contact_force_over_udp(config: Path, tmp_path: Path) -> None:
+    truth = tmp_path / "truth.json"
+    sim = _meshimp("sim", "--config", str(config), "--duration", "2.0", "--truth", str(truth))
+    run = _meshimp("run", "--config", str(config), "--enable", "--duration", "1.9")
+    out, err = run.communicate(timeout=300)
+    status = json.loads(out)
+    assert status["faults"] == 0, err
+    sim.communicate(timeout=300)
+    tr = _truth(truth)
+    late = (tr["t"] > 1.5) & (tr["t"] < 1.85)  # the service stops at 1.9 s
+    assert np.abs(tr["contact_force"][late] - FORCE).max() < 0.1 * FORCE
+    assert tr["penetration"][late].mean() == pytest.approx(FORCE / 3000, rel=0.1)
+
+
+def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Path) -> None:
+    truth = tmp_path / "truth.json"
+    sim = _meshimp("sim", "--config", str(config), "--truth", str(truth))
+    run = _meshimp("run", "--config", str(config), "--enable")
+    time.sleep(8.0)  # start-up, approach, seconds in contact
+    assert run.poll() is None, run.stderr.read() if run.stderr else ""
+    os.kill(run.pid, signal.SIGKILL)
+    run.wait(timeout=30)
+    time.sleep(2.0)  # lockstep: each unanswered cycle waits 50 ms
+    sim.send_signal(signal.SIGTERM)
+    sim.communicate(timeout=120)
+    tr = _truth(truth)
+    answered = tr["answered"].astype(bool)
+    last = int(np.flatnonzero(answered)[-1])  # the last cycle the service answered
+    braked = np.flatnonzero(tr["braked"].astype(bool) & (np.arange(len(answered)) > last))
+    assert braked.size, "the emulator never braked after the service died"
+    dt = tr["t"][1] - tr["t"][0]
+    assert (braked[0] - last) * dt <= 0.003 + 2 * dt  # within T_wd
+    before = tr["contact_force"][max(last - 300, 0) : last + 1]
+    after = tr["contact_force"][last + 1 :]
+    assert after.max() <= max(before.max(), 0.5) * 1.5  # no force spike while braking
+
+
+def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(config: Path) -> None:
+    sim = _meshimp("sim", "--config", str(config))
+    run = _meshimp("run", "--config", str(config), "--enable")
+    time.sleep(8.0)
+    os.kill(sim.pid, signal.SIGKILL)
+    sim.wait(timeout=30)
+    time.sleep(2.0)
+    run.send_signal(signal.SIGTERM)
+    out, err = run.communicate(timeout=60)
+    status = json.loads(out)
+    assert status["faults"] == 1 and "3 consecutive cycles" in status["last_fault"], err
+    c = status["counters"]
+    # one torque frame per state received, plus lifecycle frames: enable, brake on
+    # FAULT, brake on shutdown; nothing after the states stopped
+    assert c["sent"] <= c["received"] + 3
