@@ -137,6 +137,24 @@ def _sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo(args: argparse.Namespace) -> int:
+    from hw_sim import demo
+
+    print(
+        f"meshimp demo: emulator + service over UDP loopback, Lissajous scan, {args.duration:g} s"
+    )
+    s = demo.run(args.out, args.duration)
+    print(f"  s tracking RMSE  {s['rmse_s1_mm']:.2f} / {s['rmse_s2_mm']:.2f} mm (s1 / s2)")
+    print(f"  distance RMSE    {s['rmse_d_mm']:.2f} mm (d against d_d; d < 0 is in the tissue)")
+    print(
+        f"  contact force    {s['force_mean_N']:.2f} +- {s['force_std_N']:.2f} N, "
+        f"{s['contact_loss_events']} contact losses"
+    )
+    print(f"  cycles {s['cycles']}, deadline misses {s['deadline_misses']}, faults {s['faults']}")
+    print(f"  wrote {args.out / 'summary.json'} and {', '.join(s['plots'])}")
+    return 0 if s["faults"] == 0 else 1
+
+
 def _busload(args: argparse.Namespace) -> int:
     from bridge import busload
 
@@ -202,6 +220,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, default=None, help="stop after S s of sim time")
     sim.add_argument("--truth", type=Path, default=None, help="write ground truth JSON here")
     sim.set_defaults(run=_sim)
+
+    dm = sub.add_parser("demo", help="emulator + service: a Lissajous scan with summary and plots")
+    dm.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory")
+    dm.add_argument("--duration", type=float, default=25.0, help="seconds of arm time")
+    dm.set_defaults(run=_demo)
 
     bus = sub.add_parser("busload", help="worst-case CAN FD bus load of the protocol")
     bus.add_argument("--rate", type=float, default=3000.0, help="control rate (Hz)")

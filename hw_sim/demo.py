@@ -1,0 +1,168 @@
+"""``meshimp demo``: emulator and service as two processes over UDP loopback (lockstep),
+the seed's Lissajous scan (eq. 23) at a negative distance, a summary and plots."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from bridge.udp import write_key
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMO_CONFIG = ROOT / "config" / "demo.yaml"
+CONTACT_N = 0.2  # force above which the probe counts as in contact
+
+
+def _port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _config(tmp: Path) -> Path:
+    """The bundled demo config with a fresh key and free loopback ports."""
+    cfg = yaml.safe_load(DEMO_CONFIG.read_text())
+    key = tmp / "udp.key"
+    write_key(key)
+    cfg["robot"]["model"] = str(ROOT / "config" / cfg["robot"]["model"])
+    cfg["surface"]["mesh"] = str(ROOT / "config" / cfg["surface"]["mesh"])
+    cfg["bus"].update(local=["127.0.0.1", _port()], peer=["127.0.0.1", _port()], key_file=str(key))
+    p = tmp / "demo.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+def _spawn(*args: str, log: Path) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "bridge.cli", *args],
+        cwd=ROOT,
+        stdout=open(log, "wb"),
+        stderr=subprocess.STDOUT,
+    )
+
+
+def summarize(
+    telemetry: list[dict[str, Any]],
+    truth: dict[str, Any],
+    approach_s: float,
+    service: dict[str, Any],
+    emulator: dict[str, Any],
+) -> dict[str, Any]:
+    t = np.array([r["t"] for r in telemetry])
+    rho = np.array([r["rho"] for r in telemetry])
+    rho_d = np.array([r["rho_d"] for r in telemetry])
+    scan = t > approach_s
+    err = (rho - rho_d)[scan]
+    force = np.array(truth["contact_force"])
+    ft = np.array(truth["t"])
+    f_scan = force[(ft > approach_s) & (ft <= t[-1])]
+    touching = f_scan > CONTACT_N
+    losses = int(np.sum(touching[:-1] & ~touching[1:]))
+    return {
+        "rmse_s1_mm": float(np.sqrt(np.mean(err[:, 0] ** 2)) * 1e3),
+        "rmse_s2_mm": float(np.sqrt(np.mean(err[:, 1] ** 2)) * 1e3),
+        "rmse_d_mm": float(np.sqrt(np.mean(err[:, 2] ** 2)) * 1e3),
+        "force_mean_N": float(f_scan.mean()),
+        "force_std_N": float(f_scan.std()),
+        "contact_loss_events": losses,
+        "cycles": int(service["cycles"]),
+        "deadline_misses": int(service["missed"] + emulator.get("missed", 0)),
+        "faults": int(service["faults"]),
+    }
+
+
+def plots(out: Path, telemetry: list[dict[str, Any]], truth: dict[str, Any]) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.array([r["t"] for r in telemetry])
+    rho = np.array([r["rho"] for r in telemetry]) * 1e3
+    rho_d = np.array([r["rho_d"] for r in telemetry]) * 1e3
+    tip = np.array(truth["tip"])
+    files = []
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
+    ax[0].plot(rho_d[:, 0], rho_d[:, 1], "k--", lw=1, label="desired")
+    ax[0].plot(rho[:, 0], rho[:, 1], "C0", lw=1, label="actual")
+    ax[0].set(xlabel="s1 (mm)", ylabel="s2 (mm)", title="Lissajous in s (eq. 23)", aspect="equal")
+    ax[0].legend()
+    sc = ax[1].scatter(
+        tip[::20, 0] * 1e3, tip[::20, 1] * 1e3, c=tip[::20, 2] * 1e3, s=2, cmap="viridis"
+    )
+    ax[1].set(
+        xlabel="x (mm)",
+        ylabel="y (mm)",
+        title="tool tip on the phantom (base frame)",
+        aspect="equal",
+    )
+    fig.colorbar(sc, ax=ax[1], label="z (mm)")
+    fig.tight_layout()
+    files.append(out / "trajectory.png")
+    fig.savefig(files[-1], dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    ax[0].plot(t, rho_d[:, 2], "k--", lw=1, label="d desired")
+    ax[0].plot(t, rho[:, 2], "C0", lw=1, label="d")
+    ax[0].set(ylabel="d (mm)")
+    ax[0].legend()
+    ft = np.array(truth["t"])
+    ax[1].plot(ft, truth["contact_force"], "C3", lw=1)
+    ax[1].set(xlabel="t (s)", ylabel="contact force (N)", title="emulator ground truth")
+    fig.tight_layout()
+    files.append(out / "distance_force.png")
+    fig.savefig(files[-1], dpi=120)
+    plt.close(fig)
+    return files
+
+
+def run(out: Path, duration: float) -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        cfg = _config(tmp)
+        truth_path, tele_path = out / "truth.json", out / "telemetry.jsonl"
+        sim = _spawn("sim", "--config", str(cfg), "--truth", str(truth_path), log=out / "sim.log")
+        svc = _spawn(
+            "run",
+            "--config",
+            str(cfg),
+            "--enable",
+            "--duration",
+            str(duration),
+            "--telemetry",
+            str(tele_path),
+            log=out / "service.log",
+        )
+        rate = yaml.safe_load(cfg.read_text())["control"]["rate_hz"]
+        t0 = time.monotonic()
+        while svc.poll() is None:
+            time.sleep(1.0)
+            done = sum(1 for _ in open(tele_path)) / rate if tele_path.exists() else 0.0
+            print(
+                f"\r  scanning: {done:5.1f} / {duration:.0f} s of arm time "
+                f"({time.monotonic() - t0:4.0f} s wall)",
+                end="",
+                flush=True,
+            )
+        print()
+        sim.send_signal(signal.SIGTERM)
+        sim.wait(timeout=120)
+        service = json.loads((out / "service.log").read_text().strip().splitlines()[-1])
+        emulator = json.loads((out / "sim.log").read_text().strip().splitlines()[-1])
+    telemetry = [json.loads(line) for line in open(tele_path)]
+    truth = json.loads(truth_path.read_text())
+    summary = summarize(telemetry, truth, 3.0, service, emulator)
+    summary["plots"] = [p.name for p in plots(out, telemetry, truth)]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
