@@ -11,6 +11,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -126,7 +127,8 @@ def plots(out: Path, telemetry: list[dict[str, Any]], truth: dict[str, Any]) -> 
     return files
 
 
-def run(out: Path, duration: float) -> dict[str, Any]:
+def run(out: Path, duration: float, progress: Callable[[float, float], None]) -> dict[str, Any]:
+    """Run the demo; ``progress(arm_seconds_done, wall_seconds)`` is called every second."""
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
