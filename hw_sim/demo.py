@@ -10,8 +10,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -151,13 +151,7 @@ def run(out: Path, duration: float, progress: Callable[[float, float], None]) ->
         while svc.poll() is None:
             time.sleep(1.0)
             done = sum(1 for _ in open(tele_path)) / rate if tele_path.exists() else 0.0
-            print(
-                f"\r  scanning: {done:5.1f} / {duration:.0f} s of arm time "
-                f"({time.monotonic() - t0:4.0f} s wall)",
-                end="",
-                flush=True,
-            )
-        print()
+            progress(done, time.monotonic() - t0)
         sim.send_signal(signal.SIGTERM)
         sim.wait(timeout=120)
         service = json.loads((out / "service.log").read_text().strip().splitlines()[-1])
