@@ -34,6 +34,7 @@ def run_service(
 ) -> dict[str, Any]:
     """Run until SIGINT/SIGTERM or ``duration`` seconds of arm time; returns the status."""
     controller = build_controller(cfg)
+    controller.warm_up(np.array(cfg.emulator.q_start))  # compile before any state arrives
     b = cfg.bus
     link = (
         open_transport(b.transport, local=b.local, peer=b.peer, key_file=b.key_file)
@@ -63,8 +64,7 @@ def run_service(
     realtime.apply(cfg.realtime)
     if enable:
         loop.enable()
-    cycles = None if duration is None else int(duration * cfg.control.rate_hz)
-    while not stop.is_set() and (cycles is None or loop.status.cycles < cycles):
+    while not stop.is_set() and (duration is None or loop.arm_time < duration):
         loop.run_cycle()
     loop.shutdown()
     if writer is not None:

@@ -76,6 +76,7 @@ class Status:
     overruns: int = 0
     duplicates: int = 0
     out_of_order: int = 0
+    stale: int = 0
     bad_frames: int = 0
     telemetry_drops: int = 0
     faults: int = 0
@@ -116,6 +117,7 @@ class ServiceLoop:
         self._missed_run = 0
         self._overrun_run = 0
         self._t = 0.0
+        self.arm_time = 0.0  # seconds of arm time seen, in any lifecycle state
         self._tau_prev: NDArray[np.float64] | None = None
         self._enable_requested = False
         self._lifecycle_counter = 0
@@ -167,6 +169,13 @@ class ServiceLoop:
         if frame is None:
             self._miss(1, "no state frame")
             return
+        # act on the newest state only: older ones queued behind it are stale (the
+        # answer to them would come too late to be applied)
+        while (newer := self.transport.recv(0.0)) is not None:
+            if newer[0] == P.STATE_ID and frame[0] == P.STATE_ID:
+                self.status.stale += 1
+            if newer[0] == P.STATE_ID or frame[0] != P.STATE_ID:
+                frame = newer
         fid, data = frame
         if fid != P.STATE_ID:
             return  # heartbeats and others: telemetry only, not the clock
@@ -184,6 +193,7 @@ class ServiceLoop:
             self.status.out_of_order += 1
             return
         self._last_seq = arm.seq
+        self.arm_time += gap * self.period
         if gap > 1:
             # timeouts may already have counted some of these cycles
             self._miss(max(gap - 1 - self._missed_run, 0), f"{gap - 1} state frames missing")

@@ -315,6 +315,18 @@ class Controller:
         self._pending: str | None = None
         self.limiter = TorqueLimiter(law.limiter.tau_max, law.limiter.step_max)
 
+    def warm_up(self, q: NDArray[np.float64]) -> None:
+        """Run the compiled kernels once at posture q (numba compiles, or loads its cache,
+        on first use: seconds on a fresh install), then forget that cycle. Call before
+        the loop goes ACTIVE."""
+        state = JointState(np.asarray(q, dtype=np.float64), np.zeros(DOF), np.zeros(DOF))
+        for mode in self.modes.values():  # every mode's code path, kernels included
+            mode.start(0.0, state)
+            mode.command(0.0, state)
+        self.law.reset()
+        self.limiter.reset()
+        self._started = False  # the initial mode starts again at the first real state
+
     def switch(self, name: str) -> None:
         """Switch to mode ``name`` at the next update (bumpless)."""
         if name not in self.modes:

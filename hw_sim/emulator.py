@@ -186,8 +186,8 @@ class Emulator:
             if self._handle(*frame) and self.cfg.timing == "lockstep":
                 answered = True
                 break
-        if not answered and self.cfg.timing == "lockstep":
-            self.missed += 1
+        if not answered and self.cfg.timing == "lockstep" and self.enabled:
+            self.missed += 1  # a deadline miss only counts while the drives take torque
         if self.cfg.timing == "realtime":
             time.sleep(max(deadline - time.monotonic(), 0.0))
         self._answered = answered

@@ -138,6 +138,20 @@ def test_duplicates_out_of_order_and_bad_frames_are_dropped_and_counted() -> Non
     assert ctl.calls == 3 and loop.state is Lifecycle.ACTIVE
 
 
+def test_a_backlog_of_states_is_skipped_to_the_newest() -> None:
+    ctl = FixedTorque()
+    loop, arm = _loop(ctl, missed_cycles=3)
+    loop.enable()
+    arm.send_state()
+    loop.run_cycle()
+    for _ in range(2):  # two states queued while the service was busy
+        arm.send_state()
+    loop.run_cycle()
+    answers = _enabled(arm.answers())
+    assert [a.seq for a in answers] == [0, 2] and loop.status.stale == 1
+    assert ctl.calls == 2 and loop.state is Lifecycle.ACTIVE  # a gap of 1 < 3 missed
+
+
 def test_controller_fault_latches_until_reset() -> None:
     ctl = FixedTorque(fault_at=3)
     loop, arm = _loop(ctl)
