@@ -15,6 +15,7 @@ from typing import Any
 import yaml
 
 from bridge import busload
+from bridge.protocol import N_JOINTS
 
 MODES = ("hands_on", "autonomous", "teleop", "mesh_ff", "cartesian_ff")
 TRANSPORTS = ("udp", "socketcan", "inproc")
@@ -82,11 +83,34 @@ class BusConfig:
 
 
 @dataclass(frozen=True)
-class WatchdogConfig:
+class WatchdogLimits:
+    """Limits of the bridge's watchdogs.
+
+    missed_cycles: consecutive cycles without a valid state -> FAULT (default 3: 1 ms at
+        3 kHz; libfranka tolerates 20 misses at 1 kHz, UR 20 ms; we stop sooner because
+        the probe may be in contact with a patient, docs/protocol.md).
+    wait_factor: how long to wait for a state, in periods, before counting a miss.
+    overrun_budget: seconds an update may take (default: a third of the period).
+    overrun_consecutive: consecutive overruns -> FAULT.
+    enable_timeout: seconds of arm time, after ``enable``, for the arm to report its
+        drives enabled (the enable command is repeated at 100 Hz meanwhile) -> FAULT.
+    tau_rate_max: (7,) Nm/s, a second line behind the controller's own limiter.
+    """
+
     missed_cycles: int = 3
     wait_factor: float = 1.0
     overrun_budget: float | None = None
     overrun_consecutive: int = 3
+    enable_timeout: float = 1.0
+    tau_rate_max: tuple[float, ...] = (3000.0,) * N_JOINTS
+
+    def __post_init__(self) -> None:
+        if self.missed_cycles < 1 or self.overrun_consecutive < 1 or self.wait_factor <= 0:
+            raise ValueError("missed_cycles and overrun_consecutive must be >= 1, wait_factor > 0")
+        if self.enable_timeout <= 0:
+            raise ValueError("enable_timeout must be > 0")
+        if len(self.tau_rate_max) != N_JOINTS or min(self.tau_rate_max) <= 0:
+            raise ValueError(f"tau_rate_max must be {N_JOINTS} values > 0")
 
 
 @dataclass(frozen=True)
@@ -119,7 +143,7 @@ class ServiceConfig:
     surface: SurfaceConfig
     control: ControlConfig = ControlConfig()
     bus: BusConfig = BusConfig()
-    watchdog: WatchdogConfig = WatchdogConfig()
+    watchdog: WatchdogLimits = WatchdogLimits()  # tau_rate_max: control.tau_rate_max
     realtime: RealtimeConfig = RealtimeConfig()
     telemetry_queue: int = 1024
     emulator: EmulatorSection = EmulatorSection()
@@ -383,14 +407,28 @@ def load(path: str | Path) -> ServiceConfig:
                 f"{busload.MAX_LOAD:.0%} (meshimp busload)"
             )
 
-    w = _keys(top.get("watchdog"), "watchdog", tuple(WatchdogConfig.__dataclass_fields__))
-    watchdog = WatchdogConfig(
-        int(_number(w.get("missed_cycles", 3), "watchdog.missed_cycles", 1)),
-        _number(w.get("wait_factor", 1.0), "watchdog.wait_factor", 0.0, strict_lo=True),
+    wd = WatchdogLimits()
+    w = _keys(top.get("watchdog"), "watchdog", tuple(WatchdogLimits.__dataclass_fields__)[:-1])
+    watchdog = WatchdogLimits(
+        int(_number(w.get("missed_cycles", wd.missed_cycles), "watchdog.missed_cycles", 1)),
+        _number(w.get("wait_factor", wd.wait_factor), "watchdog.wait_factor", 0.0, strict_lo=True),
         None
         if w.get("overrun_budget") is None
         else _number(w["overrun_budget"], "watchdog.overrun_budget", 0.0, strict_lo=True),
-        int(_number(w.get("overrun_consecutive", 3), "watchdog.overrun_consecutive", 1)),
+        int(
+            _number(
+                w.get("overrun_consecutive", wd.overrun_consecutive),
+                "watchdog.overrun_consecutive",
+                1,
+            )
+        ),
+        _number(
+            w.get("enable_timeout", wd.enable_timeout),
+            "watchdog.enable_timeout",
+            0.0,
+            strict_lo=True,
+        ),
+        tuple(control.tau_rate_max),
     )
     rt = _keys(top.get("realtime"), "realtime", ("priority", "cpus", "mlockall"))
     realtime = RealtimeConfig(

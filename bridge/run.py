@@ -14,8 +14,8 @@ import numpy as np
 from bridge import realtime
 from bridge.build import build_controller
 from bridge.config import ServiceConfig
-from bridge.service import ServiceLoop, WatchdogLimits
-from bridge.transport import open_transport
+from bridge.service import ServiceLoop
+from bridge.transport import open_link
 
 
 def _writer(q: queue.Queue[dict[str, Any] | None], path: Path) -> None:
@@ -35,27 +35,14 @@ def run_service(
     """Run until SIGINT/SIGTERM or ``duration`` seconds of arm time; returns the status."""
     controller = build_controller(cfg)
     controller.warm_up(np.array(cfg.emulator.q_start))  # compile before any state arrives
-    b = cfg.bus
-    link = (
-        open_transport(b.transport, local=b.local, peer=b.peer, key_file=b.key_file)
-        if b.transport == "udp"
-        else open_transport(b.transport, channel=b.channel)
-    )
-    w = cfg.watchdog
-    limits = WatchdogLimits(
-        w.missed_cycles,
-        w.wait_factor,
-        w.overrun_budget,
-        w.overrun_consecutive,
-        tuple(cfg.control.tau_rate_max),
-    )
+    link = open_link(cfg.bus, "controller")
     tele: queue.Queue[dict[str, Any] | None] = queue.Queue(maxsize=cfg.telemetry_queue)
     writer = None
     if telemetry is not None:
         writer = threading.Thread(target=_writer, args=(tele, telemetry), daemon=True)
         writer.start()
     loop = ServiceLoop(
-        link, controller, cfg.control.rate_hz, limits, tele if telemetry is not None else None
+        link, controller, cfg.control.rate_hz, cfg.watchdog, tele if telemetry is not None else None
     )  # type: ignore[arg-type]
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

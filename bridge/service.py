@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge import protocol as P
+from bridge.config import WatchdogLimits
 from bridge.transport import Transport
 from control.controller import JointState, TorqueCommand
 
@@ -40,32 +41,6 @@ class Lifecycle(enum.Enum):
 
 class Controller(Protocol):
     def update(self, state: JointState, t: float) -> TorqueCommand: ...
-
-
-@dataclass(frozen=True)
-class WatchdogLimits:
-    """Limits of the bridge's watchdogs.
-
-    missed_cycles: consecutive cycles without a valid state -> FAULT (default 3: 1 ms at
-        3 kHz; libfranka tolerates 20 misses at 1 kHz, UR 20 ms; we stop sooner because
-        the probe may be in contact with a patient, docs/protocol.md).
-    wait_factor: how long to wait for a state, in periods, before counting a miss.
-    overrun_budget: seconds an update may take (default: a third of the period).
-    overrun_consecutive: consecutive overruns -> FAULT.
-    tau_rate_max: (7,) Nm/s, a second line behind the controller's own limiter.
-    """
-
-    missed_cycles: int = 3
-    wait_factor: float = 1.0
-    overrun_budget: float | None = None
-    overrun_consecutive: int = 3
-    tau_rate_max: tuple[float, ...] = (3000.0,) * P.N_JOINTS
-
-    def __post_init__(self) -> None:
-        if self.missed_cycles < 1 or self.overrun_consecutive < 1 or self.wait_factor <= 0:
-            raise ValueError("missed_cycles and overrun_consecutive must be >= 1, wait_factor > 0")
-        if len(self.tau_rate_max) != P.N_JOINTS or min(self.tau_rate_max) <= 0:
-            raise ValueError(f"tau_rate_max must be {P.N_JOINTS} values > 0")
 
 
 @dataclass
@@ -120,6 +95,8 @@ class ServiceLoop:
         self.arm_time = 0.0  # seconds of arm time seen, in any lifecycle state
         self._tau_prev: NDArray[np.float64] | None = None
         self._enable_requested = False
+        self._enable_waited = 0  # cycles since enable() without the arm reporting enabled
+        self._enable_every = max(round(0.01 * rate_hz), 1)  # resend at <= 100 Hz
         self._lifecycle_counter = 0
         self._tau_step = np.asarray(self.limits.tau_rate_max) * self.period
 
@@ -135,6 +112,7 @@ class ServiceLoop:
         self._require(Lifecycle.INACTIVE)
         self._lifecycle(P.CMD_ENABLE)
         self._enable_requested = True
+        self._enable_waited = 0
 
     def disable(self) -> None:
         if self.state is Lifecycle.ACTIVE:
@@ -204,8 +182,9 @@ class ServiceLoop:
         self.status.cycles += 1
         self._t += gap * self.period
         if self.state is Lifecycle.INACTIVE and self._enable_requested:
-            self._enable_requested = False
-            self._enter_active()
+            self._await_enabled(arm.status, gap)
+        elif self.state is Lifecycle.ACTIVE and not _ready(arm.status):
+            self._fault(f"the arm left the enabled state: {_bits(arm.status)}")
         if self.state is not Lifecycle.ACTIVE:
             self._answer(arm.seq, None)
             return
@@ -261,6 +240,23 @@ class ServiceLoop:
 
     # -- internals ---------------------------------------------------------------------
 
+    def _await_enabled(self, status: int, gap: int) -> None:
+        """ACTIVE once the arm reports enabled drives; until then repeat the command
+        (a lost or early enable frame must not leave the arm unpowered while we think
+        we control it), and FAULT after ``enable_timeout``."""
+        if _ready(status):
+            self._enable_requested = False
+            self._enter_active()
+            return
+        self._enable_waited += gap
+        if self._enable_waited * self.period > self.limits.enable_timeout:
+            self._enable_requested = False
+            self._fault(
+                f"the arm did not enable within {self.limits.enable_timeout:g} s: {_bits(status)}"
+            )
+        elif self._enable_waited % self._enable_every < gap:
+            self._lifecycle(P.CMD_ENABLE)
+
     def _answer(self, seq: int, tau: NDArray[np.float64] | None) -> None:
         if tau is None:
             frame = P.TorqueFrame(seq, 0, np.zeros(P.N_JOINTS))
@@ -315,3 +311,23 @@ class ServiceLoop:
         log.info("lifecycle %s -> %s", self.state.value, state.value)
         self.state = state
         self.status.state = state.value
+
+
+_NOT_READY = P.STATUS_BRAKED | P.STATUS_ESTOP | P.STATUS_DRIVE_FAULT | P.STATUS_WATCHDOG
+_BIT_NAMES = {
+    P.STATUS_ENABLED: "enabled",
+    P.STATUS_BRAKED: "braked",
+    P.STATUS_ESTOP: "e-stop",
+    P.STATUS_DRIVE_FAULT: "drive fault",
+    P.STATUS_WATCHDOG: "drive watchdog",
+}
+
+
+def _ready(status: int) -> bool:
+    """The drives take torque: enabled, and no brake, e-stop, fault or watchdog."""
+    return status & (_NOT_READY | P.STATUS_ENABLED) == P.STATUS_ENABLED
+
+
+def _bits(status: int) -> str:
+    names = [n for b, n in _BIT_NAMES.items() if status & b]
+    return f"status 0x{status:02x} ({', '.join(names) or 'not enabled'})"

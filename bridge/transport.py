@@ -13,6 +13,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any
 
+from bridge.config import BusConfig
 from bridge.protocol import FRAMES_BY_ID, ProtocolError
 
 BACKENDS = {
@@ -96,3 +97,17 @@ def open_transport(name: str, **options: Any) -> Transport:
         raise TransportError(f"transport {name!r} is not available here: {exc}") from exc
     transport: Transport = backend(**options)
     return transport
+
+
+def open_link(bus: BusConfig, side: str) -> Transport:
+    """The configured transport as seen from ``side``: "controller" (the service) or
+    "arm" (the emulator, which swaps the UDP addresses and reads the other frames)."""
+    if side not in ("controller", "arm"):
+        raise ValueError(f"side must be 'controller' or 'arm', not {side!r}")
+    if bus.transport == "udp":
+        local, peer = (bus.local, bus.peer) if side == "controller" else (bus.peer, bus.local)
+        return open_transport("udp", local=local, peer=peer, key_file=bus.key_file)
+    if bus.transport == "socketcan":
+        sender = "ARM" if side == "controller" else "CONTROLLER"
+        return open_transport("socketcan", channel=bus.channel, receive_from=sender)
+    return open_transport(bus.transport)

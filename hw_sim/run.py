@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from bridge.config import ServiceConfig
-from bridge.transport import open_transport
+from bridge.transport import open_link
 from hw_sim.emulator import Emulator, EmulatorConfig
 
 
@@ -35,12 +35,7 @@ def emulator_config(cfg: ServiceConfig) -> EmulatorConfig:
 
 def run_emulator(cfg: ServiceConfig, duration: float | None, truth: Path | None) -> dict[str, Any]:
     """Run the arm side (local and peer swapped) until a signal or ``duration``."""
-    b = cfg.bus
-    link = (
-        open_transport(b.transport, local=b.peer, peer=b.local, key_file=b.key_file)
-        if b.transport == "udp"
-        else open_transport(b.transport, channel=b.channel)
-    )
+    link = open_link(cfg.bus, "arm")
     emu = Emulator(emulator_config(cfg), link)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -38,13 +38,11 @@ class Arm:
     """The arm side of the link: sends numbered states, collects the answers."""
 
     def __init__(self, end: InprocTransport):
-        self.end, self.seq = end, 0
+        self.end, self.seq, self.status = end, 0, P.STATUS_ENABLED
 
     def send_state(self, seq: int | None = None, data: bytes | None = None) -> None:
         s = self.seq if seq is None else seq
-        st = P.ArmState(
-            s % 256, P.STATUS_ENABLED, np.zeros(7), np.zeros(7), np.zeros(7), np.zeros(6)
-        )
+        st = P.ArmState(s % 256, self.status, np.zeros(7), np.zeros(7), np.zeros(7), np.zeros(6))
         self.end.send(P.STATE_ID, P.encode_state(st) if data is None else data)
         self.seq += 1
 
@@ -214,3 +212,60 @@ def test_realtime_settings_report_what_is_not_permitted() -> None:
         len(problems) == 1 and "realtime.cpus [9999]" in problems[0] and "CPUs here" in problems[0]
     )
     assert apply(RealtimeConfig()) == []
+
+
+def _commands(answers: list[tuple[int, object]]) -> list[int]:
+    return [a[0] for fid, a in answers if fid == P.LIFECYCLE_ID]  # type: ignore[index]
+
+
+def test_active_only_once_the_arm_reports_enabled_and_enable_is_repeated() -> None:
+    ctl = FixedTorque()
+    loop, arm = _loop(ctl)
+    arm.status = P.STATUS_BRAKED  # the first enable frame was lost, say
+    loop.enable()
+    answers = []
+    for _ in range(61):
+        arm.send_state()
+        loop.run_cycle()
+        answers += arm.answers()
+    assert loop.state is Lifecycle.INACTIVE and ctl.calls == 0 and not _enabled(answers)
+    assert _commands(answers) == [P.CMD_ENABLE] * 3  # 1 + one per 10 ms (30 cycles)
+    arm.status = P.STATUS_ENABLED
+    arm.send_state()
+    loop.run_cycle()
+    assert loop.state is Lifecycle.ACTIVE and len(_enabled(arm.answers())) == 1
+
+
+def test_an_arm_that_does_not_enable_faults_after_the_timeout() -> None:
+    loop, arm = _loop(FixedTorque(), enable_timeout=0.01)
+    arm.status = P.STATUS_BRAKED | P.STATUS_WATCHDOG
+    loop.enable()
+    for _ in range(30):
+        arm.send_state()
+        loop.run_cycle()
+    assert loop.state is Lifecycle.INACTIVE
+    arm.send_state()
+    loop.run_cycle()
+    assert loop.state is Lifecycle.FAULT
+    assert loop.status.last_fault == (
+        "the arm did not enable within 0.01 s: status 0x12 (braked, drive watchdog)"
+    )
+    assert _commands(arm.answers())[-1] == P.CMD_BRAKE
+
+
+def test_the_arm_leaving_the_enabled_state_faults_and_no_torque_follows() -> None:
+    loop, arm = _loop(FixedTorque())
+    loop.enable()
+    for _ in range(5):
+        arm.send_state()
+        loop.run_cycle()
+    assert loop.state is Lifecycle.ACTIVE
+    arm.answers()
+    arm.status = P.STATUS_ESTOP
+    for _ in range(3):
+        arm.send_state()
+        loop.run_cycle()
+    answers = arm.answers()
+    assert loop.state is Lifecycle.FAULT and not _enabled(answers)
+    assert loop.status.last_fault == "the arm left the enabled state: status 0x04 (e-stop)"
+    assert sum(fid == P.TORQUE_ID for fid, _ in answers) == 3  # zero torque, flag clear

@@ -1,0 +1,197 @@
+"""The SocketCAN transport and the service over a real kernel vcan0.
+
+These tests need a kernel with CAN and a ``vcan0`` link with the CAN FD MTU. This
+machine's kernel has none, so ``tests/test_vcan_guest.py`` runs this file inside a QEMU
+guest (``tests/vcan/guest``); where ``vcan0`` exists they run directly. Inside the guest,
+candump (can-utils) is the independent client whose capture cantools decodes with the
+shipped DBC.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cantools
+import numpy as np
+import pytest
+import yaml
+
+from bridge import protocol as P
+from bridge.socketcan import SocketCanTransport
+from bridge.transport import TransportError
+
+ROOT = Path(__file__).resolve().parent.parent
+CHANNEL = "vcan0"
+
+pytestmark = [
+    pytest.mark.vcan,
+    pytest.mark.skipif(
+        not Path(f"/sys/class/net/{CHANNEL}").exists() or not hasattr(socket, "AF_CAN"),
+        reason=f"no {CHANNEL} in this kernel: tests/test_vcan_guest.py runs these in a QEMU guest",
+    ),
+]
+
+
+def _state(seq: int) -> P.ArmState:
+    rng = np.random.default_rng(seq)
+    return P.ArmState(
+        seq,
+        P.STATUS_ENABLED,
+        rng.uniform(-2, 2, 7),
+        rng.uniform(-1, 1, 7),
+        rng.uniform(-5, 5, 7),
+        np.zeros(6),
+    )
+
+
+def test_frames_cross_vcan_and_the_kernel_filters_by_sender() -> None:
+    ctl = SocketCanTransport(CHANNEL, receive_from="ARM")
+    arm = SocketCanTransport(CHANNEL, receive_from="CONTROLLER")
+    monitor = SocketCanTransport(CHANNEL)
+    try:
+        for seq in range(20):
+            sent = _state(seq)
+            assert arm.send(P.STATE_ID, P.encode_state(sent))
+            got = ctl.recv(1.0)
+            assert got is not None and got[0] == P.STATE_ID
+            st = P.decode_state(got[1])
+            assert st.seq == seq and np.allclose(st.q, sent.q, atol=2**-21)
+            tau = np.linspace(-3, 3, 7)
+            assert ctl.send(P.TORQUE_ID, P.encode_torque(P.TorqueFrame(seq, P.FLAG_ENABLE, tau)))
+            back = arm.recv(1.0)
+            assert back is not None and back[0] == P.TORQUE_ID
+            assert P.decode_torque(back[1]).seq == seq
+        # neither end reads its own frames or the frames its own side sends
+        assert ctl.recv(0.05) is None and arm.recv(0.05) is None
+        ids = [f[0] for f in iter(lambda: monitor.recv(0.05), None)]
+        assert ids == [P.STATE_ID, P.TORQUE_ID] * 20
+    finally:
+        for t in (ctl, arm, monitor):
+            t.close()
+
+
+def test_foreign_frames_are_dropped_and_counted() -> None:
+    ctl = SocketCanTransport(CHANNEL, receive_from="ARM")
+    raw = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    raw.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FD_FRAMES, 1)
+    raw.bind((CHANNEL,))
+    try:
+        raw.send(struct.pack("=IB3x8s", P.STATE_ID, 8, bytes(8)))  # classic, wrong length
+        raw.send(struct.pack("=IBBxx64s", P.STATE_ID, 48, 1, bytes(64)))  # FD, wrong length
+        bad = bytearray(P.encode_state(_state(1)))
+        bad[5] ^= 0xFF
+        raw.send(struct.pack("=IBBxx64s", P.STATE_ID, 64, 1, bytes(bad)))  # right length
+        raw.send(struct.pack("=IBBxx64s", P.STATE_ID, 64, 1, P.encode_state(_state(2))))
+        got = ctl.recv(1.0)
+        assert ctl.counters.dropped_malformed == 2
+        assert got is not None
+        with pytest.raises(P.ProtocolError, match="CRC"):  # the codec's check, not the link's
+            P.decode_state(got[1])
+        got = ctl.recv(1.0)
+        assert got is not None and P.decode_state(got[1]).seq == 2
+    finally:
+        ctl.close()
+        raw.close()
+
+
+def test_an_interface_that_is_not_can_fd_or_missing_is_refused() -> None:
+    with pytest.raises(TransportError, match="no interface 'nosuch0'"):
+        SocketCanTransport("nosuch0")
+    subprocess.run(["ip", "link", "add", "dev", "vcan9", "type", "vcan"], check=True)
+    subprocess.run(["ip", "link", "set", "vcan9", "mtu", "16"], check=True)  # classic CAN
+    try:
+        with pytest.raises(TransportError, match="MTU 16, not CAN FD"):
+            SocketCanTransport("vcan9")
+    finally:
+        subprocess.run(["ip", "link", "del", "dev", "vcan9"], check=True)
+
+
+def _candump_frames(path: Path) -> list[tuple[int, bytes]]:
+    """``candump -L`` lines: ``(t) vcan0 100##1<hex>`` for CAN FD (flags nibble first)."""
+    frames = []
+    for line in path.read_text().splitlines():
+        _, _, frame = line.split()
+        can_id, data = frame.split("##")
+        frames.append((int(can_id, 16), bytes.fromhex(data[1:])))
+    return frames
+
+
+RATE, SECONDS = 100.0, 3.0  # TCG runs Python 30-100x slower: a reduced lockstep rate
+
+
+def write_config(directory: Path) -> Path:
+    """The service/emulator config of the vcan run (the host warms its caches with it)."""
+    cfg = {
+        "robot": {"model": str(ROOT / "config/robots/miro.xml")},
+        "surface": {"mesh": str(ROOT / "config/phantoms/torso.obj"), "position": [0.55, 0, 0]},
+        "control": {
+            "rate_hz": RATE,
+            "stiffness": [0, 0, 300, 20, 20],
+            "modes": {"hands_on": {"d": 0.02}},
+        },
+        "bus": {"transport": "socketcan", "channel": CHANNEL},
+        "watchdog": {"missed_cycles": 3, "wait_factor": 50, "overrun_budget": 0.2},
+        "emulator": {"timing": "lockstep", "wait_s": 0.5, "t_wd": 0.05},
+    }
+    path = directory / "vcan.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def test_service_and_emulator_over_vcan_and_candump_decodes_with_the_dbc(
+    tmp_path: Path,
+) -> None:
+    path = write_config(tmp_path)
+    env = dict(os.environ)
+    env["MESHIMP_CACHE_DIR"] = os.environ.get("MESHIMP_VCAN_CACHE", str(tmp_path / "cache"))
+    capture = tmp_path / "candump.log"
+    with open(capture, "w") as fh:
+        dump = subprocess.Popen(["candump", "-L", CHANNEL], stdout=fh)
+
+    def meshimp(*args: str) -> subprocess.Popen[str]:
+        cmd = [sys.executable, "-m", "bridge.cli", *args, "--config", str(path)]
+        return subprocess.Popen(cmd, cwd=ROOT, env=env, text=True, stdout=subprocess.PIPE)
+
+    try:
+        sim = meshimp("sim")  # until stopped: lockstep waits for the service to start
+        run = meshimp("run", "--enable", "--duration", str(SECONDS))
+        out, _ = run.communicate(timeout=1500)
+        sim.terminate()
+        sim.communicate(timeout=300)
+    finally:
+        time.sleep(0.5)
+        dump.terminate()
+        dump.wait(timeout=10)
+    status = json.loads(out)
+    assert status["faults"] == 0 and status["state"] == "finalized", status
+    assert status["cycles"] >= RATE * SECONDS
+    frames = _candump_frames(capture)
+    out_dir = os.environ.get("MESHIMP_GUEST_OUT")
+    if out_dir:  # keep the capture for a look with SavvyCAN or Wireshark
+        (Path(out_dir) / "candump.log").write_text(capture.read_text())
+
+    db = cantools.database.load_file(str(ROOT / "config/protocol/meshimp.dbc"))
+    assert {i for i, _ in frames} <= {f.frame_id for f in P.FRAMES}
+    last_state, answered, enabled = None, 0, []
+    for i, d in frames:
+        assert P.crc(i, d[:-4]) == int.from_bytes(d[-4:], "little")  # valid on the wire
+        msg = db.decode_message(i, d)
+        if i == P.STATE_ID:
+            assert msg["q2"] == pytest.approx(P.decode_state(d).q[1], abs=2**-21)
+            last_state = msg["seq"]
+        elif i == P.TORQUE_ID:  # one answer per state, echoing its seq, never a late one
+            assert msg["seq"] == last_state
+            last_state = None
+            answered += 1
+            if int(msg["flags"]) & P.FLAG_ENABLE:
+                enabled.append(msg)
+    assert answered >= RATE * SECONDS
+    assert len(enabled) >= RATE * SECONDS * 0.9
+    assert max(abs(t["tau2"]) for t in enabled) > 1.0  # gravity compensation at the shoulder
