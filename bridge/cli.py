@@ -120,6 +120,22 @@ def _bench_bridge(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_socketcan(args: argparse.Namespace) -> int:
+    from bridge import bench
+
+    row = bench.run_socketcan(args.channel, args.frames)
+    if args.json:
+        print(json.dumps(row))
+    else:
+        print(
+            f"64-byte CAN FD frame send + recv on {args.channel}, {row['frames']} frames each, "
+            f"interleaved: raw AF_CAN median {row['raw_median_us']:.1f} us, p99 "
+            f"{row['raw_p99_us']:.1f} us | python-can median {row['python_can_median_us']:.1f} "
+            f"us, p99 {row['python_can_p99_us']:.1f} us"
+        )
+    return 0
+
+
 def _run(args: argparse.Namespace) -> int:
     from bridge.config import load
     from bridge.run import run_service
@@ -129,12 +145,44 @@ def _run(args: argparse.Namespace) -> int:
     return 0 if status["faults"] == 0 else 1
 
 
+_FAULT_FLAGS = ("drop_rate", "gap_every", "gap_cycles", "delay_rate", "delay_s")
+_FAULT_FLAGS += ("duplicate_rate", "corrupt_rate", "seed")
+
+
 def _sim(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from bridge.config import load
     from hw_sim.run import run_emulator
 
-    print(json.dumps(run_emulator(load(args.config), args.duration, args.truth)))
+    cfg = load(args.config)
+    given = {k: getattr(args, k) for k in _FAULT_FLAGS if getattr(args, k) is not None}
+    if given:  # the command line overrides the config's emulator.faults
+        faults = dataclasses.replace(cfg.emulator.faults, **given)
+        cfg = dataclasses.replace(cfg, emulator=dataclasses.replace(cfg.emulator, faults=faults))
+    print(json.dumps(run_emulator(cfg, args.duration, args.truth)))
     return 0
+
+
+def _fraction(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} is not in [0, 1]")
+    return v
+
+
+def _count(text: str) -> int:
+    v = int(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text} is negative")
+    return v
+
+
+def _seconds(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} s is not in [0, 1]")
+    return v
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -228,6 +276,15 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--config", type=Path, required=True, help="service YAML (config/)")
     sim.add_argument("--duration", type=float, default=None, help="stop after S s of sim time")
     sim.add_argument("--truth", type=Path, default=None, help="write ground truth JSON here")
+    inj = sim.add_argument_group("fault injection on the state frames (overrides emulator.faults)")
+    inj.add_argument("--drop-rate", type=_fraction, help="fraction not sent")
+    inj.add_argument("--gap-every", type=_count, help="every N cycles a burst gap...")
+    inj.add_argument("--gap-cycles", type=_count, help="...of this many cycles")
+    inj.add_argument("--delay-rate", type=_fraction, help="fraction sent late...")
+    inj.add_argument("--delay-s", type=_seconds, help="...by this many seconds")
+    inj.add_argument("--duplicate-rate", type=_fraction, help="fraction sent twice")
+    inj.add_argument("--corrupt-rate", type=_fraction, help="fraction with one bit flipped")
+    inj.add_argument("--seed", type=_count, help="random seed of the injection")
     sim.set_defaults(run=_sim)
 
     dm = sub.add_parser("demo", help="emulator + service: a Lissajous scan with summary and plots")
@@ -259,6 +316,11 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--busy-poll", action="store_true", help="both sides spin while waiting")
     br.add_argument("--json", action="store_true", help="print one JSON object")
     br.set_defaults(run=_bench_bridge)
+    sc = bench.add_parser("socketcan", help="raw AF_CAN vs python-can per frame (vcan)")
+    sc.add_argument("--channel", default="vcan0", help="CAN FD interface")
+    sc.add_argument("--frames", type=int, default=5000, help="frames per transport")
+    sc.add_argument("--json", action="store_true", help="print one JSON object")
+    sc.set_defaults(run=_bench_socketcan)
     ctl = bench.add_parser("controller", help="one full controller update on the phantom")
     ctl.add_argument("--cycles", type=int, default=6000, help="closed-loop cycles to time")
     ctl.add_argument("--json", action="store_true", help="print one JSON object")

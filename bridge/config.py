@@ -16,6 +16,7 @@ import yaml
 
 from bridge import busload
 from bridge.protocol import N_JOINTS
+from hw_sim.faults import Hand, Injection, Push
 
 MODES = ("hands_on", "autonomous", "teleop", "mesh_ff", "cartesian_ff")
 TRANSPORTS = ("udp", "socketcan", "inproc")
@@ -130,11 +131,9 @@ class EmulatorSection:
     k_object: float = 3000.0
     d_object: float = 30.0
     friction: float = 0.3
-    drop_rate: float = 0.0
-    gap_every: int = 0
-    gap_cycles: int = 0
-    seed: int = 0
     q_start: tuple[float, ...] = (0.0, 0.5, 0.0, 1.7, 0.0, 0.9, 0.0)
+    faults: Injection = Injection()
+    hand: Hand = Hand()
 
 
 @dataclass(frozen=True)
@@ -452,10 +451,49 @@ def load(path: str | Path) -> ServiceConfig:
         _number(em.get("k_object", ed.k_object), "emulator.k_object", 0.0, strict_lo=True),
         _number(em.get("d_object", ed.d_object), "emulator.d_object", 0.0),
         _number(em.get("friction", ed.friction), "emulator.friction", 0.0),
-        _number(em.get("drop_rate", ed.drop_rate), "emulator.drop_rate", 0.0, 1.0),
-        int(_number(em.get("gap_every", ed.gap_every), "emulator.gap_every", 0)),
-        int(_number(em.get("gap_cycles", ed.gap_cycles), "emulator.gap_cycles", 0)),
-        int(_number(em.get("seed", ed.seed), "emulator.seed", 0)),
         _vector(em.get("q_start", list(ed.q_start)), "emulator.q_start", (7,)),
+        _injection(em.get("faults")),
+        _hand(em.get("hand")),
     )
     return ServiceConfig(robot, surface, control, bus, watchdog, realtime, queue_size, emulator)
+
+
+def _injection(data: Any) -> Injection:
+    f = _keys(data, "emulator.faults", tuple(Injection.__dataclass_fields__))
+    dflt = Injection()
+
+    def rate(name: str) -> float:
+        return _number(f.get(name, getattr(dflt, name)), f"emulator.faults.{name}", 0.0, 1.0)
+
+    def count(name: str) -> int:
+        return int(_number(f.get(name, getattr(dflt, name)), f"emulator.faults.{name}", 0))
+
+    return Injection(
+        drop_rate=rate("drop_rate"),
+        gap_every=count("gap_every"),
+        gap_cycles=count("gap_cycles"),
+        delay_rate=rate("delay_rate"),
+        delay_s=_number(f.get("delay_s", 0.0), "emulator.faults.delay_s", 0.0, 1.0),
+        duplicate_rate=rate("duplicate_rate"),
+        corrupt_rate=rate("corrupt_rate"),
+        seed=count("seed"),
+    )
+
+
+def _hand(data: Any) -> Hand:
+    if data is None:
+        return Hand()
+    if not isinstance(data, list):
+        raise ConfigError(f"emulator.hand: {data!r}; expected a list of {{start, end, force}}")
+    pushes = []
+    for i, item in enumerate(data):
+        where = f"emulator.hand[{i}]"
+        p = _keys(item, where, ("start", "end", "force"))
+        missing = [k for k in ("start", "end", "force") if k not in p]
+        if missing:
+            raise ConfigError(f"{where}: missing {missing}")
+        start = _number(p["start"], f"{where}.start", 0.0)
+        end = _number(p["end"], f"{where}.end", start, strict_lo=True)
+        fx, fy, fz = _vector(p["force"], f"{where}.force", (3,))
+        pushes.append(Push(start, end, (fx, fy, fz)))
+    return Hand(tuple(pushes))

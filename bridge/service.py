@@ -47,7 +47,8 @@ class Controller(Protocol):
 class Status:
     state: str = Lifecycle.UNCONFIGURED.value
     cycles: int = 0
-    missed: int = 0
+    missed: int = 0  # cycles without a valid state (seq gaps and timeouts)
+    timeouts: int = 0  # waits of wait_factor periods that ended without a state
     overruns: int = 0
     duplicates: int = 0
     out_of_order: int = 0
@@ -110,6 +111,10 @@ class ServiceLoop:
         """Request ACTIVE: the arm is told to enable; the controller takes over at the
         next valid state."""
         self._require(Lifecycle.INACTIVE)
+        # collect now, outside the cycle: a full collection of this process's heap takes
+        # ~100 ms, which at the transition to ACTIVE would be a burst of missed states
+        gc.collect()
+        gc.freeze()  # nothing allocated before ACTIVE is scanned again
         self._lifecycle(P.CMD_ENABLE)
         self._enable_requested = True
         self._enable_waited = 0
@@ -145,13 +150,21 @@ class ServiceLoop:
             raise RuntimeError(f"run_cycle in state {self.state.value}")
         frame = self.transport.recv(self.period * self.limits.wait_factor)
         if frame is None:
-            self._miss(1, "no state frame")
+            if self._last_seq is not None:  # before the arm's first state: not yet a miss
+                self.status.timeouts += 1
+                self._miss(1, "no state frame")
             return
         # act on the newest state only: older ones queued behind it are stale (the
         # answer to them would come too late to be applied)
         while (newer := self.transport.recv(0.0)) is not None:
             if newer[0] == P.STATE_ID and frame[0] == P.STATE_ID:
-                self.status.stale += 1
+                # a copy of the newer one, or of a state already answered, is a
+                # duplicate; anything else was stale (byte 0 is the seq)
+                same = frame[1] == newer[1] or frame[1][0] == self._last_seq
+                if same:
+                    self.status.duplicates += 1
+                else:
+                    self.status.stale += 1
             if newer[0] == P.STATE_ID or frame[0] != P.STATE_ID:
                 frame = newer
         fid, data = frame
@@ -286,15 +299,12 @@ class ServiceLoop:
     def _enter_active(self) -> None:
         self._tau_prev = None
         self._overrun_run = 0
-        gc.collect()
-        gc.freeze()  # nothing allocated before ACTIVE is scanned again
         gc.disable()
         self._set(Lifecycle.ACTIVE)
 
     def _leave_active(self) -> None:
-        if self.state is Lifecycle.ACTIVE:
-            gc.enable()
-            gc.unfreeze()
+        gc.enable()
+        gc.unfreeze()
         self._tau_prev = None
 
     def _lifecycle(self, command: int) -> None:

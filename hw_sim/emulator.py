@@ -30,11 +30,17 @@ from numpy.typing import NDArray
 from bridge import protocol as P
 from bridge.transport import Transport
 from geometry import phantom
+from hw_sim.faults import Hand, Injection, Injector
 
 HFIELD_SAMPLES = (401, 301)  # columns (x), rows (y)
-# Brakes: dry friction up to the brake's holding torque on every joint (MuJoCo's
-# frictionloss constraint), so the joints come to rest and hold against gravity.
+# Brakes, as a holding brake behaves: engaged on a moving arm they slip with their
+# friction torque on every joint (MuJoCo's frictionloss) until the joints have nearly
+# stopped, then hold (a joint equality constraint at the pose they stopped in). Friction
+# alone would not hold: MuJoCo's friction is a soft constraint and creeps under gravity,
+# about a centimetre a second at the tip, which pressed a braked probe into the phantom.
 BRAKE_TORQUE = 100.0  # Nm
+BRAKE_HOLD_SPEED = 0.05  # rad/s: slower than this on every joint, the brakes hold
+BRAKE_SLIP_MAX = 0.1  # s: they hold after this long at the latest
 
 
 @dataclass(frozen=True)
@@ -49,11 +55,8 @@ class EmulatorConfig:
     friction: float = 0.3
     phantom_position: tuple[float, float, float] = (0.55, 0.0, 0.0)
     q_start: tuple[float, ...] = (0.0, 0.5, 0.0, 1.7, 0.0, 0.9, 0.0)
-    drop_rate: float = 0.0  # fault injection: fraction of state frames not sent
-    gap_every: int = 0  # every N cycles, send nothing for gap_cycles
-    gap_cycles: int = 0
-    seed: int = 0
-    external_force: tuple[float, float, float] = (0.0, 0.0, 0.0)  # on the probe, world
+    faults: Injection = Injection()
+    hand: Hand = Hand()  # a scripted external force on the probe
 
 
 @dataclass
@@ -84,6 +87,16 @@ def build_model(cfg: EmulatorConfig) -> mujoco.MjModel:
     g.hfieldname = "phantom"
     g.pos = [cfg.phantom_position[0], cfg.phantom_position[1], cfg.phantom_position[2] + lo]
     g.contype = g.conaffinity = 0  # contact comes from ``Emulator._contact``
+    for j in range(P.N_JOINTS):  # the holding brakes, inactive until engaged
+        eq = spec.add_equality()
+        eq.name, eq.type, eq.objtype = (
+            f"brake{j + 1}",
+            mujoco.mjtEq.mjEQ_JOINT,
+            mujoco.mjtObj.mjOBJ_JOINT,
+        )
+        eq.name1 = spec.joints[j].name
+        eq.active = False
+        eq.solref = [0.005, 1.0]  # stiff: a holding brake sags by micrometres, not mm
     model = spec.compile()
     model.opt.timestep = 1.0 / cfg.rate_hz
     return model
@@ -105,7 +118,7 @@ class Emulator:
         self.tau = np.zeros(P.N_JOINTS)
         self.truth = GroundTruth()
         self.missed = 0
-        self.rng = np.random.default_rng(cfg.seed)
+        self.injector = Injector(cfg.faults)
         self._tip = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_SITE, "tool_tip")
         self._probe = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_BODY, "probe")
         self._tip_geom = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_GEOM, "probe_tip")
@@ -113,6 +126,7 @@ class Emulator:
         self._contact = (0.0, 0.0)  # normal force (N), penetration (m)
         self._answered = False
         self._friction = self.m.dof_frictionloss.copy()
+        self._braking = 0.0  # s since the brakes engaged, while they slip
         self._tau_max = self.m.jnt_actfrcrange[:, 1].copy()
 
     def status(self) -> int:
@@ -131,20 +145,19 @@ class Emulator:
         return np.clip(np.concatenate([f, t]), [-40.9] * 3 + [-5.1] * 3, [40.9] * 3 + [5.1] * 3)
 
     def _send_state(self) -> None:
-        c = self.cfg
-        skip = c.drop_rate > 0 and self.rng.random() < c.drop_rate
-        if c.gap_every and self.seq % c.gap_every < c.gap_cycles:
-            skip = True
-        if not skip:
-            st = P.ArmState(
-                self.seq % 256,
-                self.status(),
-                self.d.qpos.copy(),
-                self.d.qvel.copy(),
-                self.d.qfrc_actuator.copy(),
-                self._wrench(),
-            )
-            self.link.send(P.STATE_ID, P.encode_state(st))
+        st = P.ArmState(
+            self.seq % 256,
+            self.status(),
+            self.d.qpos.copy(),
+            self.d.qvel.copy(),
+            self.d.qfrc_actuator.copy(),
+            self._wrench(),
+        )
+        delay, copies = self.injector.outgoing(self.seq, P.encode_state(st))
+        if delay:
+            time.sleep(delay)
+        for payload in copies:
+            self.link.send(P.STATE_ID, payload)
         self.seq += 1
 
     def _handle(self, fid: int, data: bytes) -> bool:
@@ -194,15 +207,26 @@ class Emulator:
         self.since_torque += self.dt
         if self.enabled and not self.braked and self.since_torque > self.cfg.t_wd:
             self.braked, self.watchdog, self.enabled = True, True, False
-        if self.braked:
-            self.d.ctrl[:] = 0.0
-            self.m.dof_frictionloss[:] = BRAKE_TORQUE
-        else:
-            self.d.ctrl[:] = self.tau
-            self.m.dof_frictionloss[:] = self._friction
+        self._brakes()
         self._apply_contact()
         mujoco.mj_step(self.m, self.d)
         self._record()
+
+    def _brakes(self) -> None:
+        if not self.braked:
+            self._braking = 0.0
+            self.d.eq_active[:] = 0
+            self.d.ctrl[:] = self.tau
+            self.m.dof_frictionloss[:] = self._friction
+            return
+        self.d.ctrl[:] = 0.0
+        if self.d.eq_active[0]:
+            return  # holding
+        self.m.dof_frictionloss[:] = BRAKE_TORQUE  # slipping
+        self._braking += self.dt
+        if np.abs(self.d.qvel).max() < BRAKE_HOLD_SPEED or self._braking >= BRAKE_SLIP_MAX:
+            self.m.eq_data[:, 0] = self.d.qpos - self.m.qpos0  # MuJoCo: relative to qpos0
+            self.d.eq_active[:] = 1
 
     def _apply_contact(self) -> None:
         """Penalty contact of the tip sphere with the closed-form phantom, plus the
@@ -222,7 +246,7 @@ class Emulator:
         ) / (2 * eps)
         n = np.array([-gx, -gy, 1.0]) / np.sqrt(1.0 + gx * gx + gy * gy)
         depth = self._tip_radius - (c[2] - h) * n[2]  # distance of the centre along n
-        force = np.array(self.cfg.external_force, dtype=np.float64)
+        force = self.cfg.hand.force(float(self.d.time))
         fn = 0.0
         if depth > 0.0:
             v = np.zeros(6)
@@ -254,4 +278,5 @@ class Emulator:
             "braked": self.braked,
             "watchdog": self.watchdog,
             "link": vars(self.link.counters),
+            "injected": vars(self.injector.counts),
         }

@@ -26,10 +26,8 @@ def emulator_config(cfg: ServiceConfig) -> EmulatorConfig:
         friction=e.friction,
         phantom_position=cfg.surface.position,
         q_start=e.q_start,
-        drop_rate=e.drop_rate,
-        gap_every=e.gap_every,
-        gap_cycles=e.gap_cycles,
-        seed=e.seed,
+        faults=e.faults,
+        hand=e.hand,
     )
 
 

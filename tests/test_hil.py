@@ -17,6 +17,7 @@ import pytest
 import yaml
 
 from bridge.udp import write_key
+from hw_sim.faults import Injection, Injector
 
 ROOT = Path(__file__).resolve().parent.parent
 FORCE = 3.0
@@ -64,6 +65,24 @@ def _meshimp(*args: str) -> subprocess.Popen[str]:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
+
+
+def _start_service(config: Path, *args: str) -> subprocess.Popen[str]:
+    """``meshimp run --enable``, returned once it listens (lifecycle -> inactive)."""
+    run = _meshimp("-v", "run", "--config", str(config), "--enable", *args)
+    assert run.stderr is not None
+    for line in run.stderr:
+        if "-> inactive" in line:
+            return run
+    raise AssertionError(f"the service did not start: {run.communicate()}")
+
+
+def _with(config: Path, **sections: dict[str, object]) -> Path:
+    cfg = yaml.safe_load(config.read_text())
+    for name, values in sections.items():
+        cfg[name] = {**cfg.get(name, {}), **values}
+    config.write_text(yaml.safe_dump(cfg))
+    return config
 
 
 def _truth(path: Path) -> dict[str, np.ndarray]:
@@ -122,3 +141,60 @@ def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(config: 
     # one torque frame per state received, plus lifecycle frames: enable, brake on
     # FAULT, brake on shutdown; nothing after the states stopped
     assert c["sent"] <= c["received"] + 3
+
+
+LOSSY = {"drop_rate": 0.05, "gap_every": 4500, "gap_cycles": 6, "seed": 3}  # 2 ms gap at 1.5 s
+
+
+def test_loss_and_2ms_gaps_fault_cleanly_with_the_default_3_cycle_limit(
+    config: Path, tmp_path: Path
+) -> None:
+    """A 2 ms gap is 6 cycles at 3 kHz, twice the default limit: the service FAULTs at
+    the gap (brake request, zero torque), and the probe stays put with no force spike."""
+    _with(config, emulator={"wait_s": 0.01, "faults": LOSSY})
+    truth = tmp_path / "truth.json"
+    run = _start_service(config, "--duration", "2.5")
+    sim = _meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth))
+    out, err = run.communicate(timeout=300)
+    sim.communicate(timeout=300)
+    status = json.loads(out)
+    assert status["faults"] == 1 and "6 state frames missing" in status["last_fault"], err
+    tr = _truth(truth)
+    braked = np.flatnonzero(tr["braked"].astype(bool) & (tr["t"] > 1.0))
+    assert braked.size and tr["t"][braked[0]] == pytest.approx(1.5, abs=0.01)  # at the gap
+    before = tr["contact_force"][(tr["t"] > 1.2) & (tr["t"] < 1.5)]
+    after = tr["contact_force"][braked[0] :]
+    assert before.min() > 0.5 * FORCE  # it was in contact when the gap came
+    assert after.max() < 1.5 * FORCE  # braking: no spike
+
+
+def test_loss_gaps_duplicates_and_corruption_within_a_10_cycle_limit_hold_the_force(
+    config: Path, tmp_path: Path
+) -> None:
+    """With the state timeout at 10 cycles (3.3 ms) the same loss rides through: the
+    force stays within +-50% of the set-point, and every injected fault is counted."""
+    faults = {**LOSSY, "duplicate_rate": 0.01, "corrupt_rate": 0.01}
+    _with(config, emulator={"wait_s": 0.01, "faults": faults}, watchdog={"missed_cycles": 10})
+    truth = tmp_path / "truth.json"
+    run = _start_service(config, "--duration", "2.5")
+    sim = _meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth))
+    out, err = run.communicate(timeout=300)
+    sim_out, _ = sim.communicate(timeout=300)
+    status, injected = json.loads(out), json.loads(sim_out)["injected"]
+    assert status["faults"] == 0, (status, err)
+    # the emulator ran 0.1 s longer: replay its (seeded) injection up to the service's
+    # last cycle for what reached the service
+    replay = Injector(Injection(**faults))  # type: ignore[arg-type]
+    for cycle in range(status["cycles"] + status["missed"]):
+        replay.outgoing(cycle, bytes(64))
+        assert cycle or replay.counts.dropped == 0  # the service saw the first state
+    assert injected["duplicated"] >= replay.counts.duplicated
+    assert status["duplicates"] == replay.counts.duplicated > 0
+    assert status["bad_frames"] == replay.counts.corrupted > 0
+    lost = replay.counts.dropped + replay.counts.corrupted
+    # a skipped stale state is a miss too; a wait that timed out counts once even when the
+    # state then arrives (the emulator process was not scheduled for 100 ms, say)
+    assert lost + status["stale"] <= status["missed"] <= lost + status["stale"] + status["timeouts"]
+    tr = _truth(truth)
+    contact = tr["contact_force"][(tr["t"] > 1.2) & (tr["t"] < 2.4)]
+    assert np.abs(contact - FORCE).max() < 0.5 * FORCE

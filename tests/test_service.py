@@ -269,3 +269,26 @@ def test_the_arm_leaving_the_enabled_state_faults_and_no_torque_follows() -> Non
     assert loop.state is Lifecycle.FAULT and not _enabled(answers)
     assert loop.status.last_fault == "the arm left the enabled state: status 0x04 (e-stop)"
     assert sum(fid == P.TORQUE_ID for fid, _ in answers) == 3  # zero torque, flag clear
+
+
+def test_a_duplicate_queued_behind_its_original_is_a_duplicate_not_a_newer_state() -> None:
+    loop, arm = _loop(FixedTorque())
+    arm.send_state(seq=7)
+    arm.send_state(seq=7)
+    arm.send_state(seq=8)  # newer: the one acted on; 7 was stale by then
+    loop.run_cycle()
+    answers = [a for fid, a in arm.answers() if fid == P.TORQUE_ID]
+    assert [a.seq for a in answers] == [8]  # type: ignore[attr-defined]
+    assert (loop.status.duplicates, loop.status.stale) == (1, 1)
+
+
+def test_a_late_duplicate_of_an_answered_state_is_a_duplicate_not_stale() -> None:
+    loop, arm = _loop(FixedTorque())
+    arm.send_state(seq=3)
+    loop.run_cycle()
+    arm.send_state(seq=3)  # its copy arrives after the answer...
+    arm.send_state(seq=4)  # ...with the next state right behind it
+    loop.run_cycle()
+    answers = [a for fid, a in arm.answers() if fid == P.TORQUE_ID]
+    assert [a.seq for a in answers] == [3, 4]  # type: ignore[attr-defined]
+    assert (loop.status.duplicates, loop.status.stale) == (1, 0)
