@@ -136,6 +136,32 @@ def _bench_socketcan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ctl(args: argparse.Namespace) -> int:
+    from bridge import ctl
+
+    msg: dict[str, Any] = {"cmd": args.cmd}
+    if args.cmd == "mode":
+        if len(args.args) != 1:
+            raise SystemExit("meshimp ctl: error: mode needs one name")
+        msg["name"] = args.args[0]
+    elif args.cmd == "teleop":
+        try:
+            msg["v"] = [float(x) for x in args.args]
+        except ValueError:
+            msg["v"] = None
+        if msg["v"] is None or len(msg["v"]) != 2:
+            raise SystemExit("meshimp ctl: error: teleop needs two velocities (m/s in s1, s2)")
+    elif args.args:
+        raise SystemExit(f"meshimp ctl: error: {args.cmd} takes no arguments")
+    try:
+        answer = ctl.send(args.socket, msg)
+    except OSError as exc:
+        print(f"meshimp ctl: error: no service at {args.socket}: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(answer))
+    return 0 if answer.get("ok") else 1
+
+
 def _run(args: argparse.Namespace) -> int:
     from bridge.config import load
     from bridge.run import run_service
@@ -272,6 +298,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=float, default=None, help="stop after S s of arm time")
     run.add_argument("--telemetry", type=Path, default=None, help="write JSON lines here")
     run.set_defaults(run=_run)
+    ctl = sub.add_parser("ctl", help="talk to a running service (its control_socket)")
+    ctl.add_argument("--socket", type=Path, required=True, help="the service's control_socket")
+    ctl.add_argument("cmd", choices=("status", "enable", "disable", "reset", "mode", "teleop"))
+    ctl.add_argument("args", nargs="*", help="mode: NAME; teleop: V1 V2 (m/s in s)")
+    ctl.set_defaults(run=_ctl)
     sim = sub.add_parser("sim", help="the MuJoCo arm emulator on the same protocol")
     sim.add_argument("--config", type=Path, required=True, help="service YAML (config/)")
     sim.add_argument("--duration", type=float, default=None, help="stop after S s of sim time")

@@ -146,6 +146,7 @@ class ServiceConfig:
     realtime: RealtimeConfig = RealtimeConfig()
     telemetry_queue: int = 1024
     emulator: EmulatorSection = EmulatorSection()
+    control_socket: Path | None = None  # bridge.ctl; None: no runtime control
 
 
 def _keys(data: Any, where: str, allowed: tuple[str, ...]) -> dict[str, Any]:
@@ -292,6 +293,7 @@ def load(path: str | Path) -> ServiceConfig:
             "watchdog",
             "realtime",
             "telemetry_queue",
+            "control_socket",
             "emulator",
         ),
     )
@@ -455,7 +457,20 @@ def load(path: str | Path) -> ServiceConfig:
         _injection(em.get("faults")),
         _hand(em.get("hand")),
     )
-    return ServiceConfig(robot, surface, control, bus, watchdog, realtime, queue_size, emulator)
+    sock = top.get("control_socket")
+    if sock is not None and not isinstance(sock, str):
+        raise ConfigError(f"control_socket: {sock!r}; expected a path")
+    return ServiceConfig(
+        robot,
+        surface,
+        control,
+        bus,
+        watchdog,
+        realtime,
+        queue_size,
+        emulator,
+        None if sock is None else (base / sock),
+    )
 
 
 def _injection(data: Any) -> Injection:

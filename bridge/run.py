@@ -14,6 +14,7 @@ import numpy as np
 from bridge import realtime
 from bridge.build import build_controller
 from bridge.config import ServiceConfig
+from bridge.ctl import ControlServer
 from bridge.service import ServiceLoop
 from bridge.transport import open_link
 
@@ -47,6 +48,10 @@ def run_service(
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    server = None
+    if cfg.control_socket is not None:
+        server = ControlServer(cfg.control_socket, loop.snapshot)
+        loop.requests = server.requests
     loop.configure()
     realtime.apply(cfg.realtime)
     if enable:
@@ -54,6 +59,8 @@ def run_service(
     while not stop.is_set() and (duration is None or loop.arm_time < duration):
         loop.run_cycle()
     loop.shutdown()
+    if server is not None:
+        server.close()
     if writer is not None:
         tele.put(None)
         writer.join(timeout=5)

@@ -87,6 +87,7 @@ class ServiceLoop:
         self.limits = limits or WatchdogLimits()
         self.budget = self.limits.overrun_budget or self.period / 3
         self.telemetry = telemetry
+        self.requests: queue.SimpleQueue[Any] | None = None  # bridge.ctl requests
         self.state = Lifecycle.UNCONFIGURED
         self.status = Status()
         self._last_seq: int | None = None
@@ -148,6 +149,9 @@ class ServiceLoop:
         """Wait for the next state (at most ``wait_factor`` periods) and answer it."""
         if self.state in (Lifecycle.UNCONFIGURED, Lifecycle.FINALIZED):
             raise RuntimeError(f"run_cycle in state {self.state.value}")
+        while self.requests is not None and not self.requests.empty():
+            req = self.requests.get_nowait()
+            req.reply(self.execute(req.message))
         frame = self.transport.recv(self.period * self.limits.wait_factor)
         if frame is None:
             if self._last_seq is not None:  # before the arm's first state: not yet a miss
@@ -247,9 +251,32 @@ class ServiceLoop:
 
     def snapshot(self) -> dict[str, Any]:
         """Status and counters, safe to read from another thread."""
-        self.status.state = self.state.value
-        self.status.counters = asdict(self.transport.counters)
-        return asdict(self.status)
+        snap = asdict(self.status)
+        snap["state"] = self.state.value
+        snap["counters"] = asdict(self.transport.counters)
+        return snap
+
+    def execute(self, msg: dict[str, Any]) -> dict[str, Any]:
+        """One control request (``bridge.ctl``), in the loop thread, between cycles."""
+        cmd = msg["cmd"]
+        try:
+            if cmd == "enable":
+                self.enable()
+            elif cmd == "disable":
+                self.disable()
+            elif cmd == "reset":
+                self.reset()
+            elif cmd in ("mode", "teleop") and not hasattr(self.controller, "switch"):
+                raise ValueError("this controller has no modes")
+            elif cmd == "mode":
+                self.controller.switch(msg["name"])  # type: ignore[attr-defined]
+            elif cmd == "teleop":
+                self.controller.teleop(self._t, np.array(msg["v"], float))  # type: ignore[attr-defined]
+            else:
+                raise ValueError(f"unknown command {cmd!r}")
+        except (RuntimeError, ValueError) as exc:
+            return {"ok": False, "error": str(exc)}
+        return {"ok": True, "state": self.state.value}
 
     # -- internals ---------------------------------------------------------------------
 

@@ -327,6 +327,13 @@ class Controller:
         self.limiter.reset()
         self._started = False  # the initial mode starts again at the first real state
 
+    def teleop(self, t: float, s_velocity: NDArray[np.float64]) -> None:
+        """An operator command for the teleop mode (ValueError in any other mode)."""
+        if not isinstance(self.mode, Teleop) or self._pending not in (None, "teleop"):
+            pending = f" (switching to {self._pending})" if self._pending else ""
+            raise ValueError(f"teleop commands need mode teleop; now {self.mode.name}{pending}")
+        self.mode.operator(t, s_velocity)
+
     def switch(self, name: str) -> None:
         """Switch to mode ``name`` at the next update (bumpless)."""
         if name not in self.modes:

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
+from bridge import ctl
 from bridge.udp import write_key
 from hw_sim.faults import Injection, Injector
 
@@ -198,3 +199,61 @@ def test_loss_gaps_duplicates_and_corruption_within_a_10_cycle_limit_hold_the_fo
     tr = _truth(truth)
     contact = tr["contact_force"][(tr["t"] > 1.2) & (tr["t"] < 2.4)]
     assert np.abs(contact - FORCE).max() < 0.5 * FORCE
+
+
+def _arm_time(sock: Path) -> float:
+    return float(ctl.send(sock, {"cmd": "status"})["status"]["cycles"]) / 3000.0
+
+
+def _wait_arm_time(sock: Path, t: float, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while _arm_time(sock) < t:
+        assert time.monotonic() < deadline, f"arm time did not reach {t} s"
+        time.sleep(0.05)
+
+
+def test_teleop_through_the_control_socket_moves_along_s_and_holds_on_deadman(
+    config: Path, tmp_path: Path
+) -> None:
+    sock, tele = tmp_path / "ctl.sock", tmp_path / "telemetry.jsonl"
+    cfg = yaml.safe_load(config.read_text())
+    cfg["control"]["stiffness"] = [2500, 2500, 1000, 50, 50]
+    cfg["control"]["modes"]["teleop"] = {"force_n": FORCE, "k_object": 3000, "deadman": 0.2}
+    cfg["control_socket"] = str(sock)
+    config.write_text(yaml.safe_dump(cfg))
+    run = _start_service(config, "--telemetry", str(tele))
+    sim = _meshimp("sim", "--config", str(config))
+    try:
+        _wait_arm_time(sock, 2.0)  # in contact, hands-on
+        refused = ctl.send(sock, {"cmd": "teleop", "v": [0.01, 0.0]})
+        assert refused == {"ok": False, "error": "teleop commands need mode teleop; now hands_on"}
+        switched = _meshimp("ctl", "--socket", str(sock), "mode", "teleop").communicate()[0]
+        assert json.loads(switched)["ok"]
+        _wait_arm_time(sock, 2.8)  # past the 0.5 s torque blend
+        start = _arm_time(sock)
+        while _arm_time(sock) < start + 1.5:
+            assert ctl.send(sock, {"cmd": "teleop", "v": [0.01, 0.0]})["ok"]
+            time.sleep(0.02)  # well inside the 0.2 s deadman, in arm time too
+        _wait_arm_time(sock, start + 2.3)  # released: the deadman holds s_d
+    finally:
+        run.send_signal(signal.SIGTERM)
+        out, err = run.communicate(timeout=60)
+        sim.send_signal(signal.SIGTERM)
+        sim.communicate(timeout=60)
+    assert json.loads(out)["faults"] == 0, err
+    recs = [json.loads(line) for line in tele.read_text().splitlines()]
+    t = np.array([r["t"] for r in recs])
+    rho, rho_d = np.array([r["rho"] for r in recs]), np.array([r["rho_d"] for r in recs])
+    after = t[1:] > start - 0.1  # (in hands-on s_d follows s; teleop started at ~start)
+    moving = np.flatnonzero((np.abs(np.diff(rho_d[:, 0])) > 1e-9) & after)
+    t0, t1 = t[moving[0]], t[moving[-1]]
+    travel = rho_d[moving[-1], 0] - rho_d[moving[0], 0]
+    assert travel / (t1 - t0) == pytest.approx(0.01, rel=0.05)  # s_d at the commanded speed
+    assert travel > 0.012
+    held = t > t1 + 0.3
+    assert np.ptp(rho_d[held, 0]) < 1e-9  # deadman: s_d holds once commands stop
+    assert abs(rho[-1, 0] - rho_d[-1, 0]) < 0.002  # the probe followed along s
+    teleop = t > t0
+    # the penetration of the force set-point (d_d is deeper by the controller spring's
+    # share, f / k_d) holds while sliding
+    assert np.abs(rho[teleop, 2] + FORCE / 3000).max() < 0.0005
