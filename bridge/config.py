@@ -16,7 +16,7 @@ import yaml
 
 from bridge import busload
 from bridge.protocol import N_JOINTS
-from hw_sim.faults import Hand, Injection, Push
+from hw_sim.faults import Hand, Injection, PhantomMotion, Push
 
 MODES = ("hands_on", "autonomous", "teleop", "mesh_ff", "cartesian_ff")
 TRANSPORTS = ("udp", "socketcan", "inproc")
@@ -134,6 +134,7 @@ class EmulatorSection:
     q_start: tuple[float, ...] = (0.0, 0.5, 0.0, 1.7, 0.0, 0.9, 0.0)
     faults: Injection = Injection()
     hand: Hand = Hand()
+    phantom_motion: PhantomMotion = PhantomMotion()
 
 
 @dataclass(frozen=True)
@@ -456,6 +457,7 @@ def load(path: str | Path) -> ServiceConfig:
         _vector(em.get("q_start", list(ed.q_start)), "emulator.q_start", (7,)),
         _injection(em.get("faults")),
         _hand(em.get("hand")),
+        _motion(em.get("phantom_motion")),
     )
     sock = top.get("control_socket")
     if sock is not None and not isinstance(sock, str):
@@ -512,3 +514,18 @@ def _hand(data: Any) -> Hand:
         fx, fy, fz = _vector(p["force"], f"{where}.force", (3,))
         pushes.append(Push(start, end, (fx, fy, fz)))
     return Hand(tuple(pushes))
+
+
+def _motion(data: Any) -> PhantomMotion:
+    if data is None:
+        return PhantomMotion()
+    if not isinstance(data, list):
+        raise ConfigError(f"emulator.phantom_motion: {data!r}; expected a list of [t, dz]")
+    points = []
+    for i, p in enumerate(data):
+        t, dz = _vector(p, f"emulator.phantom_motion[{i}]", (2,))
+        points.append((t, dz))
+    try:
+        return PhantomMotion(tuple(points))
+    except ValueError as exc:
+        raise ConfigError(f"emulator.phantom_motion: {exc}") from exc

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from bridge import protocol as P
 from bridge.transport import Transport
 from geometry import phantom
-from hw_sim.faults import Hand, Injection, Injector
+from hw_sim.faults import Hand, Injection, Injector, PhantomMotion
 
 HFIELD_SAMPLES = (401, 301)  # columns (x), rows (y)
 # Brakes, as a holding brake behaves: engaged on a moving arm they slip with their
@@ -57,6 +57,7 @@ class EmulatorConfig:
     q_start: tuple[float, ...] = (0.0, 0.5, 0.0, 1.7, 0.0, 0.9, 0.0)
     faults: Injection = Injection()
     hand: Hand = Hand()  # a scripted external force on the probe
+    phantom_motion: PhantomMotion = PhantomMotion()
 
 
 @dataclass
@@ -233,6 +234,7 @@ class Emulator:
         scripted external force, as a wrench on the probe body."""
         c = self.d.geom_xpos[self._tip_geom]
         x0, y0, z0 = self.cfg.phantom_position
+        z0 += self.cfg.phantom_motion.offset(float(self.d.time))
         x, y = c[0] - x0, c[1] - y0
         h = float(phantom.height(np.array(x), np.array(y))) + z0
         eps = 1e-5

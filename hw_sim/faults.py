@@ -1,4 +1,5 @@
-"""Fault injection on the emulator's state frames, and the scripted hand on the probe.
+"""Fault injection on the emulator's state frames, the scripted hand on the probe, and
+scripted phantom motion (a patient moving away: contact loss).
 
 Kept free of MuJoCo so that the service config (``bridge.config``) can validate these
 sections without loading the simulator.
@@ -93,3 +94,23 @@ class Hand:
             if p.start <= t < p.end:
                 f += p.force
         return f
+
+
+@dataclass(frozen=True)
+class PhantomMotion:
+    """The phantom's height offset (m) over simulated time, linear between ``points``
+    ((t, dz) pairs, t increasing), 0 before the first and held after the last. The
+    controller is not told: its mesh stays where the phantom was."""
+
+    points: tuple[tuple[float, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        ts = [t for t, _ in self.points]
+        if any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
+            raise ValueError(f"phantom motion times must increase: {ts}")
+
+    def offset(self, t: float) -> float:
+        if not self.points:
+            return 0.0
+        ts, dz = zip(*self.points, strict=True)
+        return float(np.interp(t, ts, dz, left=0.0))

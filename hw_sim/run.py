@@ -28,6 +28,7 @@ def emulator_config(cfg: ServiceConfig) -> EmulatorConfig:
         q_start=e.q_start,
         faults=e.faults,
         hand=e.hand,
+        phantom_motion=e.phantom_motion,
     )
 
 

@@ -257,3 +257,46 @@ def test_teleop_through_the_control_socket_moves_along_s_and_holds_on_deadman(
     # the penetration of the force set-point (d_d is deeper by the controller spring's
     # share, f / k_d) holds while sliding
     assert np.abs(rho[teleop, 2] + FORCE / 3000).max() < 0.0005
+
+
+DROP = [[4.0, 0.0], [4.03, -0.03], [4.8, -0.03], [5.6, 0.0]]  # the phantom drops 30 mm
+
+
+@pytest.mark.parametrize("mode", ["autonomous", "mesh_ff", "cartesian_ff"])
+def test_contact_loss_impact_with_feedforward_baselines_and_none_with_impedance(
+    config: Path, tmp_path: Path, mode: str
+) -> None:
+    """Seed Sec. III-B: the phantom drops away by 30 mm mid-scan and comes back. The
+    feed-forward baselines push on into the void and hit it; the impedance at a negative
+    distance holds the probe where the surface was (contact lost, nothing pushes) and
+    the returning phantom finds it at the nominal force."""
+    lissajous = {"type": "lissajous", "amplitude": 0.02, "omega0": 0.12, "d0": -0.004}
+    spec: dict[str, object] = {"trajectory": lissajous}
+    if mode != "autonomous":
+        spec["feedforward_n"] = FORCE
+    cfg = yaml.safe_load(config.read_text())
+    cfg["control"].update(
+        stiffness=[2500, 2500, 1000, 50, 50], initial_mode=mode, modes={mode: spec}
+    )
+    cfg["emulator"]["phantom_motion"] = DROP
+    config.write_text(yaml.safe_dump(cfg))
+    truth = tmp_path / "truth.json"
+    run = _start_service(config, "--duration", "6.5")
+    sim = _meshimp("sim", "--config", str(config), "--duration", "6.6", "--truth", str(truth))
+    out, err = run.communicate(timeout=600)
+    sim.communicate(timeout=600)
+    assert json.loads(out)["faults"] == 0, err
+    tr = _truth(truth)
+    t, f = tr["t"], tr["contact_force"]
+    steady = f[(t > 3.0) & (t < 4.0)]
+    lost = f[(t > 4.1) & (t < 4.8)]
+    after = f[t > 4.0]
+    print(f"\n{mode}: steady {steady.mean():.2f}, lost {lost.max():.2f}, max {after.max():.2f} N")
+    assert steady.mean() == pytest.approx(FORCE, rel=0.2)  # the same scan before the drop
+    if mode == "autonomous":
+        assert lost.max() < 0.1  # contact lost: nothing follows the phantom down
+        # no impact when it comes back: the returning phantom (37 mm/s) presses into the
+        # 1000 N/m distance spring plus its own damping, measured 5.1 N here
+        assert after.max() < 2 * FORCE
+    else:
+        assert lost.max() > 4 * FORCE  # the push follows it down and hits: 18-21 N here
