@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -300,3 +301,86 @@ def test_contact_loss_impact_with_feedforward_baselines_and_none_with_impedance(
         assert after.max() < 2 * FORCE
     else:
         assert lost.max() > 4 * FORCE  # the push follows it down and hits: 18-21 N here
+
+
+class Loopback:
+    """Root's view of the loopback wire: capture the datagrams to a port (AF_PACKET) and
+    inject IPv4 packets with any source address (a raw socket), as an attacker on the
+    robot network would."""
+
+    def __init__(self, port: int):
+        self.port = port
+        self.sniff = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(0x0003))
+        self.sniff.bind(("lo", 0))
+        self.sniff.settimeout(5.0)
+        self.raw = socket.socket(socket.AF_INET, socket.SOCK_RAW, socket.IPPROTO_RAW)
+
+    def capture(self, n: int) -> list[bytes]:
+        """The next n IPv4/UDP packets to the port (each seen once: incoming only)."""
+        out = []
+        while len(out) < n:
+            pkt, addr = self.sniff.recvfrom(4096)
+            ip = pkt[14:]
+            if addr[2] != socket.PACKET_HOST or pkt[12:14] != b"\x08\x00" or ip[9] != 17:
+                continue
+            ihl = (ip[0] & 15) * 4
+            if struct.unpack("!H", ip[ihl + 2 : ihl + 4])[0] == self.port:
+                out.append(ip)
+        return out
+
+    def inject(self, ip: bytes) -> None:
+        self.raw.sendto(ip, ("127.0.0.1", 0))
+
+    @staticmethod
+    def with_payload(ip: bytes, payload: bytes) -> bytes:
+        """The same addresses and ports, another UDP payload (UDP checksum 0: none)."""
+        ihl = (ip[0] & 15) * 4
+        head = bytearray(ip[: ihl + 8])
+        struct.pack_into("!H", head, 2, ihl + 8 + len(payload))  # IP total length
+        struct.pack_into("!HH", head, ihl + 4, 8 + len(payload), 0)  # UDP length, checksum
+        return bytes(head) + payload
+
+    @staticmethod
+    def payload(ip: bytes) -> bytes:
+        return ip[(ip[0] & 15) * 4 + 8 :]
+
+    def close(self) -> None:
+        self.sniff.close()
+        self.raw.close()
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="capturing and spoofing loopback needs root")
+def test_replayed_forged_foreign_and_truncated_datagrams_are_dropped_and_counted(
+    config: Path, tmp_path: Path
+) -> None:
+    port = yaml.safe_load(config.read_text())["bus"]["local"][1]  # the service's
+    wire = Loopback(port)
+    truth = tmp_path / "truth.json"
+    run = _start_service(config, "--duration", "3.0")
+    sim = _meshimp("sim", "--config", str(config), "--duration", "3.1", "--truth", str(truth))
+    try:
+        real = wire.capture(200)[-20:]  # the emulator's own datagrams, authentic
+        time.sleep(1.0)  # they are old now: well behind the replay window
+        for ip in real:  # replay: the right source, a valid MAC, a used counter
+            # (re-packed: loopback leaves the UDP checksum to an offload that never runs)
+            wire.inject(wire.with_payload(ip, wire.payload(ip)))
+        for ip in real[:10]:  # forgery: a fresh counter, but no key for the MAC
+            body = bytearray(wire.payload(ip))
+            struct.pack_into("<Q", body, 5, struct.unpack_from("<Q", body, 5)[0] + 10**9)
+            wire.inject(wire.with_payload(ip, bytes(body)))
+        for ip in real[:5]:  # truncated
+            wire.inject(wire.with_payload(ip, wire.payload(ip)[:12]))
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+            for ip in real[:5]:  # an authentic datagram from a foreign address
+                stranger.sendto(wire.payload(ip), ("127.0.0.1", port))
+    finally:
+        wire.close()
+        out, err = run.communicate(timeout=300)
+        sim.communicate(timeout=300)
+    status = json.loads(out)
+    assert status["faults"] == 0, err
+    assert status["counters"]["dropped_auth"] == 20 + 10 + 5 + 5  # every one, nothing else
+    assert status["duplicates"] == 0  # none of the replays reached the loop
+    tr = _truth(truth)
+    late = (tr["t"] > 1.5) & (tr["t"] < 2.9)
+    assert np.abs(tr["contact_force"][late] - FORCE).max() < 0.1 * FORCE
