@@ -19,6 +19,7 @@ import yaml
 
 from bridge import ctl
 from bridge.udp import write_key
+from hw_sim import demo
 from hw_sim.faults import Injection, Injector
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -91,18 +92,29 @@ def _truth(path: Path) -> dict[str, np.ndarray]:
     return {k: np.array(v) for k, v in json.loads(path.read_text()).items()}
 
 
-def test_hands_on_contact_force_over_udp(config: Path, tmp_path: Path) -> None:
+def test_hands_on_holds_the_force_and_a_hand_slides_the_probe(config: Path, tmp_path: Path) -> None:
+    push = {"start": 2.0, "end": 2.5, "force": [0.0, 10.0, 0.0]}  # a hand, 10 N sideways
+    _with(config, emulator={"hand": [push]})
     truth = tmp_path / "truth.json"
-    sim = _meshimp("sim", "--config", str(config), "--duration", "2.0", "--truth", str(truth))
-    run = _meshimp("run", "--config", str(config), "--enable", "--duration", "1.9")
+    sim = _meshimp("sim", "--config", str(config), "--duration", "3.5", "--truth", str(truth))
+    run = _meshimp("run", "--config", str(config), "--enable", "--duration", "3.4")
     out, err = run.communicate(timeout=300)
     status = json.loads(out)
     assert status["faults"] == 0, err
     sim.communicate(timeout=300)
     tr = _truth(truth)
-    late = (tr["t"] > 1.5) & (tr["t"] < 1.85)  # the service stops at 1.9 s
-    assert np.abs(tr["contact_force"][late] - FORCE).max() < 0.1 * FORCE
-    assert tr["penetration"][late].mean() == pytest.approx(FORCE / 3000, rel=0.1)
+    t, tip, pen = tr["t"], tr["tip"], tr["penetration"]
+    settled = (t > 1.5) & (t < 2.0)
+    assert np.abs(tr["contact_force"][settled] - FORCE).max() < 0.1 * FORCE
+    assert pen[settled].mean() == pytest.approx(FORCE / 3000, rel=0.1)
+    pushed = (t > 2.0) & (t < 3.3)
+    slid = tip[pushed, 1].max() - tip[settled, 1].mean()
+    print(
+        f"\nslid {slid * 1e3:.1f} mm, penetration {pen[pushed].min() * 1e3:.2f}"
+        f"..{pen[pushed].max() * 1e3:.2f} mm"
+    )
+    assert slid > 0.01  # s is free in hands-on: the hand moves the probe along
+    assert np.abs(pen[pushed] - FORCE / 3000).max() < 0.002  # d held within 2 mm
 
 
 def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Path) -> None:
@@ -384,3 +396,13 @@ def test_replayed_forged_foreign_and_truncated_datagrams_are_dropped_and_counted
     tr = _truth(truth)
     late = (tr["t"] > 1.5) & (tr["t"] < 2.9)
     assert np.abs(tr["contact_force"][late] - FORCE).max() < 0.1 * FORCE
+
+
+def test_autonomous_lissajous_reaches_its_targets(tmp_path: Path) -> None:
+    """The demo's scan (the README's main job), shortened: s tracked, force at the
+    set-point of the negative distance, no contact loss, no fault."""
+    s = demo.run(tmp_path, 12.0, lambda done, wall: None)
+    assert s["faults"] == 0 and s["contact_loss_events"] == 0
+    assert s["rmse_s1_mm"] < 2.0 and s["rmse_s2_mm"] < 2.0
+    assert s["force_mean_N"] == pytest.approx(FORCE, rel=0.1)  # d0 = -4 mm: 3 N in series
+    assert s["force_std_N"] < 0.3
