@@ -1,0 +1,55 @@
+"""deploy/: the systemd units verify, their command line parses, the config loads."""
+
+from __future__ import annotations
+
+import shlex
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from bridge.cli import build_parser
+from bridge.config import load
+
+ROOT = Path(__file__).resolve().parent.parent
+DEPLOY = ROOT / "deploy"
+INSTALL = "/opt/meshimp"  # where deploy/README.md installs the checkout
+
+
+def _installed_here(tmp_path: Path, name: str) -> Path:
+    """The file as if this checkout were the install in /opt/meshimp."""
+    text = (DEPLOY / name).read_text().replace(INSTALL, str(ROOT))
+    out = tmp_path / name
+    out.write_text(text)
+    return out
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd-analyze here")
+def test_the_units_verify(tmp_path: Path) -> None:
+    units = [_installed_here(tmp_path, n) for n in ("meshimp.service", "meshimp-can.service")]
+    run = subprocess.run(
+        ["systemd-analyze", "verify", *map(str, units)], capture_output=True, text=True
+    )
+    assert run.returncode == 0 and not run.stderr.strip(), run.stderr
+
+
+def test_the_unit_runs_a_command_meshimp_accepts_without_enabling(tmp_path: Path) -> None:
+    unit = (DEPLOY / "meshimp.service").read_text()
+    (line,) = [x for x in unit.splitlines() if x.startswith("ExecStart=")]
+    argv = shlex.split(line.removeprefix("ExecStart="))
+    assert argv[0] == f"{INSTALL}/.venv/bin/meshimp"
+    args = build_parser().parse_args(argv[1:])
+    assert args.config == Path("/etc/meshimp/service.yaml")
+    assert not args.enable  # the arm is enabled by an operator, never by the unit
+
+
+def test_the_service_config_loads(tmp_path: Path) -> None:
+    cfg = load(_installed_here(tmp_path, "service.yaml"))
+    assert cfg.bus.transport == "socketcan" and cfg.bus.channel == "can0"
+    assert cfg.control_socket == Path("/run/meshimp/ctl.sock")
+    assert {m.name for m in cfg.control.modes} == {"hands_on", "teleop"}
+
+
+def test_can_setup_is_valid_shell() -> None:
+    subprocess.run(["sh", "-n", str(DEPLOY / "can-setup")], check=True)
