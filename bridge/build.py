@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from bridge.config import ConfigError, ModeConfig, ServiceConfig
 from control.controller import Gains, MeshImpedanceController
-from control.force import distance_for_force
+from control.force import ForceDistance, ObjectStiffnessEstimator, distance_for_force
 from control.law import D_INDEX
 from control.modes import (
     Autonomous,
@@ -62,6 +62,19 @@ def _distance(mode: ModeConfig, k_d: float) -> float:
     return distance_for_force(mode.force_n, k_d, mode.k_object)
 
 
+def _force(mode: ModeConfig, k_d: float, cfg: ServiceConfig, where: str) -> ForceDistance | None:
+    if not mode.estimate_k_object:
+        return None
+    if cfg.robot.tool_mass is None:
+        raise ConfigError(
+            f"{where}.estimate_k_object: needs robot.tool_mass (kg beyond the F/T sensor) to "
+            "take the tool's weight out of the measured force"
+        )
+    assert mode.force_n is not None and mode.k_object is not None  # checked by the loader
+    estimator = ObjectStiffnessEstimator(mode.k_object)
+    return ForceDistance(mode.force_n, k_d, mode.k_object, estimator, cfg.robot.tool_mass)
+
+
 def build_controller(cfg: ServiceConfig) -> Controller:
     """Robot, surface, task, law and the configured modes.
 
@@ -106,9 +119,11 @@ def build_controller(cfg: ServiceConfig) -> Controller:
         if m.name == "hands_on":
             free = k.copy()
             free[:2] = 0.0
-            modes[m.name] = HandsOn(law, free, _distance(m, k_d))
+            modes[m.name] = HandsOn(law, free, _distance(m, k_d), _force(m, k_d, cfg, where))
         elif m.name == "teleop":
-            modes[m.name] = Teleop(law, k, _distance(m, k_d), m.v_max, m.deadman)
+            modes[m.name] = Teleop(
+                law, k, _distance(m, k_d), m.v_max, m.deadman, _force(m, k_d, cfg, where)
+            )
         elif m.name == "autonomous":
             modes[m.name] = Autonomous(law, k, trajectory(m.trajectory, where))
         elif m.name == "mesh_ff":

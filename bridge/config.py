@@ -31,6 +31,7 @@ class ConfigError(ValueError):
 class RobotConfig:
     model: Path
     tool_frame: str = "tool_tip"
+    tool_mass: float | None = None  # kg beyond the F/T sensor (its load calibration)
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,7 @@ class ModeConfig:
     deadman: float = 0.2
     feedforward_n: float = 2.0  # mesh_ff / cartesian_ff push
     cartesian_stiffness: tuple[float, ...] = (2500.0, 2500.0, 0.0, 50.0, 50.0, 50.0)
+    estimate_k_object: bool = False  # hands_on / teleop with force_n: k_O online (F/T)
 
 
 @dataclass(frozen=True)
@@ -220,9 +222,19 @@ def _mode(name: str, data: Any, where: str) -> ModeConfig:
             "deadman",
             "feedforward_n",
             "cartesian_stiffness",
+            "estimate_k_object",
         ),
     )
     kw: dict[str, Any] = {}
+    if "estimate_k_object" in d:
+        if not isinstance(d["estimate_k_object"], bool):
+            raise ConfigError(f"{where}.estimate_k_object: {d['estimate_k_object']!r}; true/false")
+        if d["estimate_k_object"] and (name not in ("hands_on", "teleop") or "force_n" not in d):
+            raise ConfigError(
+                f"{where}.estimate_k_object: needs force_n, in hands_on or teleop (k_object "
+                "is the prior)"
+            )
+        kw["estimate_k_object"] = d["estimate_k_object"]
     if "d" in d:
         kw["d"] = _number(d["d"], f"{where}.d")
     if "force_n" in d:
@@ -299,11 +311,13 @@ def load(path: str | Path) -> ServiceConfig:
         ),
     )
     base = p.resolve().parent
-    r = _keys(top.get("robot"), "robot", ("model", "tool_frame"))
+    r = _keys(top.get("robot"), "robot", ("model", "tool_frame", "tool_mass"))
     if "model" not in r:
         raise ConfigError("robot.model: missing (an MJCF or URDF file)")
     robot = RobotConfig(
-        _path(r["model"], "robot.model", base), str(r.get("tool_frame", "tool_tip"))
+        _path(r["model"], "robot.model", base),
+        str(r.get("tool_frame", "tool_tip")),
+        None if r.get("tool_mass") is None else _number(r["tool_mass"], "robot.tool_mass", 0.0),
     )
 
     s = _keys(

@@ -11,5 +11,6 @@ control:
     autonomous:
       trajectory: {type: lissajous, amplitude: 0.045, omega0: 0.12, d0: -0.004}
 bus: {transport: udp, local: [127.0.0.1, 47001], peer: [127.0.0.1, 47002], key_file: demo.key}
-watchdog: {missed_cycles: 3, wait_factor: 100, overrun_budget: 0.01}
+# lockstep: the wall-clock waits are generous (seq gaps check arm time)
+watchdog: {missed_cycles: 3, wait_factor: 300, overrun_budget: 0.01}
 emulator: {timing: lockstep, wait_s: 0.1, t_wd: 0.01, k_object: 3000, d_object: 30}

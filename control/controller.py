@@ -153,6 +153,7 @@ class MeshImpedanceController:
         if task.surface.S is None and np.any(np.asarray(gains.stiffness)[:2] > 0):
             raise ValueError("s stiffness needs a parametrized surface (set it to 0)")
         self.robot, self.task, self.gains, self.dt = robot, task, gains, dt
+        self.tool_R = np.eye(3)
         self.k = np.asarray(gains.stiffness, dtype=np.float64)
         self.k_null = np.asarray(gains.null_stiffness, dtype=np.float64)
         self.d_null = np.asarray(gains.null_damping, dtype=np.float64)
@@ -179,6 +180,7 @@ class MeshImpedanceController:
         q = np.ascontiguousarray(state.q, dtype=np.float64)
         dq = np.ascontiguousarray(state.dq, dtype=np.float64)
         kin = self.robot.kinematics(q, dq)  # pinocchio is fine with NaN; checked below
+        self.tool_R = kin.R  # a view: this cycle's tool orientation, for the mode layer
         pack = self._setpoint
         pack[0] = setpoint.rho
         pack[1] = setpoint.rho_dot

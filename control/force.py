@@ -15,6 +15,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+from numpy.typing import NDArray
+
+GRAVITY = np.array([0.0, 0.0, -9.81])  # m/s^2, world frame
+
 
 def distance_for_force(force: float, k_d: float, k_object: float) -> float:
     """d_d (m, negative) that rests at contact force ``force`` (N, >= 0).
@@ -65,3 +70,51 @@ class ObjectStiffnessEstimator:
             self._sxy = self.lam * self._sxy + depth * force
             self.k = self._sxy / self._sxx
         return self.k
+
+
+def contact_force(
+    wrench: NDArray[np.float64], R_tool: NDArray[np.float64], tool_mass: float
+) -> float:
+    """Normal contact force (N, > 0 pressing) on the probe from the flange F/T sensor.
+
+    ``wrench[:3]`` is the force the arm's flange exerts on the tool, in the tool frame
+    (z = probe axis, flange to tip). Quasi-static balance of the tool: flange force +
+    weight + contact force = 0, and the contact pushes back along -z.
+    """
+    f_contact = -(R_tool @ wrench[:3]) - tool_mass * GRAVITY
+    return float(-(f_contact @ R_tool[:, 2]))
+
+
+class ForceDistance:
+    """d_d for a contact force set-point: from the configured k_O, or, with an
+    estimator, from k_O estimated online (measured contact force against the measured
+    penetration), d_d moving towards its new value at most ``rate`` m/s."""
+
+    def __init__(
+        self,
+        force: float,
+        k_d: float,
+        k_object: float,
+        estimator: ObjectStiffnessEstimator | None = None,
+        tool_mass: float = 0.0,
+        rate: float = 0.005,
+    ):
+        self.force, self.k_d, self.estimator = force, k_d, estimator
+        self.tool_mass, self.rate = tool_mass, rate
+        self.d = distance_for_force(force, k_d, k_object)
+
+    def update(
+        self,
+        wrench: NDArray[np.float64] | None,
+        R_tool: NDArray[np.float64],
+        d_measured: float,
+        dt: float,
+    ) -> float:
+        """One cycle's measurement in; the distance set-point out."""
+        if self.estimator is not None and wrench is not None:
+            f = contact_force(wrench, R_tool, self.tool_mass)
+            k = self.estimator.update(f, -d_measured)
+            step = self.rate * dt
+            target = distance_for_force(self.force, self.k_d, k)
+            self.d += min(max(target - self.d, -step), step)
+        return self.d

@@ -35,6 +35,7 @@ from control.controller import (
     TorqueCommand,
     TorqueLimiter,
 )
+from control.force import ForceDistance
 from control.law import D_INDEX, double_diagonalization
 from control.robot import DOF
 from control.trajectory import Trajectory
@@ -59,24 +60,45 @@ def _rho_now(law: MeshImpedanceController, state: JointState) -> NDArray[np.floa
     return law.task.rho.copy()
 
 
+def _regulate(
+    force: ForceDistance | None,
+    rho_d: NDArray[np.float64],
+    law: MeshImpedanceController,
+    state: JointState,
+    cmd: TorqueCommand,
+) -> None:
+    """Next cycle's d_d from this cycle's force and penetration (k_O estimated online)."""
+    if force is not None and cmd.fault is None:
+        rho_d[D_INDEX] = force.update(state.wrench, law.tool_R, float(cmd.rho[D_INDEX]), law.dt)
+
+
 class HandsOn:
     """d and orientation springs; s free. Stiffness (m,) with zeros for s1, s2."""
 
     name = "hands_on"
 
-    def __init__(self, law: MeshImpedanceController, stiffness: NDArray[np.float64], d: float):
+    def __init__(
+        self,
+        law: MeshImpedanceController,
+        stiffness: NDArray[np.float64],
+        d: float,
+        force: ForceDistance | None = None,
+    ):
         self.law, self.k, self.d = law, np.asarray(stiffness, dtype=np.float64), d
         if np.any(self.k[:2] != 0):
             raise ValueError("hands_on leaves s free: its s stiffness must be 0")
         self.rho_d = np.zeros(law.task.dim)
+        self.force = force  # d from an online k_O estimate (force set-point), if given
 
     def start(self, t: float, state: JointState) -> None:
         self.rho_d = _rho_now(self.law, state)
-        self.rho_d[D_INDEX] = self.d
+        self.rho_d[D_INDEX] = self.d if self.force is None else self.force.d
         self.rho_d[3:5] = 0.0
 
     def command(self, t: float, state: JointState) -> TorqueCommand:
-        return self.law.law(state, Setpoint(self.rho_d, np.zeros_like(self.rho_d), self.k))
+        cmd = self.law.law(state, Setpoint(self.rho_d, np.zeros_like(self.rho_d), self.k))
+        _regulate(self.force, self.rho_d, self.law, state, cmd)
+        return cmd
 
 
 class Autonomous:
@@ -139,8 +161,10 @@ class Teleop:
         d: float,
         v_max: float = 0.05,
         deadman: float = 0.2,
+        force: ForceDistance | None = None,
     ):
         self.law, self.k, self.d = law, np.asarray(stiffness, float), d
+        self.force = force
         self.v_max, self.deadman = v_max, deadman
         self.rho_d = np.zeros(law.task.dim)
         self.v = np.zeros(2)
@@ -149,7 +173,7 @@ class Teleop:
 
     def start(self, t: float, state: JointState) -> None:
         self.rho_d = _rho_now(self.law, state)
-        self.rho_d[D_INDEX] = self.d
+        self.rho_d[D_INDEX] = self.d if self.force is None else self.force.d
         self.rho_d[3:5] = 0.0
         self.t_last, self.t_cmd, self.v = t, -math.inf, np.zeros(2)
 
@@ -168,7 +192,9 @@ class Teleop:
         self.t_last = t
         rho_dot = np.zeros_like(self.rho_d)
         rho_dot[:2] = v
-        return self.law.law(state, Setpoint(self.rho_d.copy(), rho_dot, self.k))
+        cmd = self.law.law(state, Setpoint(self.rho_d.copy(), rho_dot, self.k))
+        _regulate(self.force, self.rho_d, self.law, state, cmd)
+        return cmd
 
 
 class MeshFeedForward:

@@ -68,6 +68,8 @@ class GroundTruth:
     tip: list[list[float]] = field(default_factory=list)
     braked: list[bool] = field(default_factory=list)
     answered: list[bool] = field(default_factory=list)  # a torque arrived this cycle
+    enabled: list[bool] = field(default_factory=list)  # the drives took torque (a miss counts)
+    wall: list[float] = field(default_factory=list)  # s, monotonic clock at the state's send
 
 
 def build_model(cfg: EmulatorConfig) -> mujoco.MjModel:
@@ -126,8 +128,11 @@ class Emulator:
         self._tip_radius = float(self.m.geom_size[self._tip_geom, 0])
         self._contact = (0.0, 0.0)  # normal force (N), penetration (m)
         self._answered = False
+        self._cycle = (0.0, False)  # wall clock at the state's send, drives enabled
         self._friction = self.m.dof_frictionloss.copy()
         self._braking = 0.0  # s since the brakes engaged, while they slip
+        self._heartbeat_every = max(round(cfg.rate_hz / 100), 1)
+        self._heartbeats = 0
         self._tau_max = self.m.jnt_actfrcrange[:, 1].copy()
 
     def status(self) -> int:
@@ -190,6 +195,10 @@ class Emulator:
         """One cycle: state out, torque in (per the timing mode), physics step."""
         start = time.monotonic()
         self._send_state()
+        if self.seq % self._heartbeat_every == 0:  # 100 Hz, also while not enabled
+            self._heartbeats = (self._heartbeats + 1) % 256
+            beat = P.encode_small(P.HEARTBEAT_ID, self.status(), 0, self._heartbeats)
+            self.link.send(P.HEARTBEAT_ID, beat)
         answered = False
         deadline = start + (self.cfg.wait_s if self.cfg.timing == "lockstep" else self.dt)
         while True:
@@ -197,11 +206,13 @@ class Emulator:
             frame = self.link.recv(max(left, 0.0))
             if frame is None:
                 break
-            if self._handle(*frame) and self.cfg.timing == "lockstep":
+            if self._handle(*frame):
                 answered = True
-                break
-        if not answered and self.cfg.timing == "lockstep" and self.enabled:
+                if self.cfg.timing == "lockstep":
+                    break
+        if not answered and self.enabled:
             self.missed += 1  # a deadline miss only counts while the drives take torque
+        self._cycle = (start, self.enabled)
         if self.cfg.timing == "realtime":
             time.sleep(max(deadline - time.monotonic(), 0.0))
         self._answered = answered
@@ -236,16 +247,10 @@ class Emulator:
         x0, y0, z0 = self.cfg.phantom_position
         z0 += self.cfg.phantom_motion.offset(float(self.d.time))
         x, y = c[0] - x0, c[1] - y0
-        h = float(phantom.height(np.array(x), np.array(y))) + z0
-        eps = 1e-5
-        gx = float(
-            phantom.height(np.array(x + eps), np.array(y))
-            - phantom.height(np.array(x - eps), np.array(y))
-        ) / (2 * eps)
-        gy = float(
-            phantom.height(np.array(x), np.array(y + eps))
-            - phantom.height(np.array(x), np.array(y - eps))
-        ) / (2 * eps)
+        eps = 1e-5  # height and its central-difference gradient in one vectorized call
+        hs = phantom.height(x + np.array([0, eps, -eps, 0, 0]), y + np.array([0, 0, 0, eps, -eps]))
+        h = float(hs[0]) + z0
+        gx, gy = float(hs[1] - hs[2]) / (2 * eps), float(hs[3] - hs[4]) / (2 * eps)
         n = np.array([-gx, -gy, 1.0]) / np.sqrt(1.0 + gx * gx + gy * gy)
         depth = self._tip_radius - (c[2] - h) * n[2]  # distance of the centre along n
         force = self.cfg.hand.force(float(self.d.time))
@@ -272,6 +277,8 @@ class Emulator:
         tr.tip.append(self.d.site_xpos[self._tip].tolist())
         tr.braked.append(self.braked)
         tr.answered.append(self._answered)
+        tr.wall.append(self._cycle[0])
+        tr.enabled.append(self._cycle[1])
 
     def summary(self) -> dict[str, Any]:
         return {

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from control.force import ObjectStiffnessEstimator, distance_for_force, force_at_distance
+from control.force import (
+    ForceDistance,
+    ObjectStiffnessEstimator,
+    contact_force,
+    distance_for_force,
+    force_at_distance,
+)
 
 
 def test_series_springs_rest_at_the_commanded_force() -> None:
@@ -44,3 +50,30 @@ def test_bad_inputs() -> None:
         distance_for_force(1.0, 0.0, 100.0)
     with pytest.raises(ValueError, match="contact force"):
         distance_for_force(-1.0, 100.0, 100.0)
+
+
+def test_contact_force_takes_the_tool_weight_out_along_the_probe_axis() -> None:
+    R = np.diag([1.0, -1.0, -1.0])  # probe pointing down
+    m = 0.3
+    # free space: the flange holds the tool's weight (world +z = tool -z)
+    weight_only = R.T @ np.array([0.0, 0.0, m * 9.81])
+    assert contact_force(np.r_[weight_only, 0, 0, 0], R, m) == pytest.approx(0.0, abs=1e-12)
+    # pressing 3 N: the flange pushes the tool down by 3 N more than it holds it up
+    pressing = R.T @ np.array([0.0, 0.0, m * 9.81 - 3.0])
+    assert contact_force(np.r_[pressing, 0, 0, 0], R, m) == pytest.approx(3.0)
+
+
+def test_force_distance_moves_d_towards_the_estimated_stiffness_at_a_bounded_rate() -> None:
+    k_d, k_true, f = 1000.0, 3000.0, 3.0
+    fd = ForceDistance(f, k_d, 1500.0, ObjectStiffnessEstimator(1500.0), tool_mass=0.0)
+    R = np.diag([1.0, -1.0, -1.0])
+    d0 = fd.d
+    assert d0 == pytest.approx(distance_for_force(f, k_d, 1500.0))
+    dt, ds = 1 / 3000, []
+    for _ in range(3000):
+        depth = f / k_true  # the tissue at the force: f = k_O depth
+        ds.append(fd.update(np.r_[R.T @ np.array([0, 0, -f]), 0, 0, 0], R, -depth, dt))
+    assert np.abs(np.diff(ds)).max() <= 0.005 * dt + 1e-15  # rate-limited, never a step
+    # (the prior fades with the forgetting factor: 0.999^3000 of its weight is left)
+    assert fd.d == pytest.approx(distance_for_force(f, k_d, k_true), rel=1e-4)
+    assert fd.update(None, R, -0.001, dt) == fd.d  # no F/T measurement: d holds

@@ -406,3 +406,54 @@ def test_autonomous_lissajous_reaches_its_targets(tmp_path: Path) -> None:
     assert s["rmse_s1_mm"] < 2.0 and s["rmse_s2_mm"] < 2.0
     assert s["force_mean_N"] == pytest.approx(FORCE, rel=0.1)  # d0 = -4 mm: 3 N in series
     assert s["force_std_N"] < 0.3
+
+
+def test_realtime_timing_paces_the_arm_by_the_wall_clock(config: Path, tmp_path: Path) -> None:
+    """The emulator as a real arm: states every period of wall time whether or not the
+    answer came (a late one is dropped, counted, and the last torque held). 1 kHz and
+    generous watchdogs: this shared 2-core VM is no real-time machine."""
+    cfg = yaml.safe_load(config.read_text())
+    cfg["control"]["rate_hz"] = 1000
+    cfg["watchdog"] = {"missed_cycles": 30, "wait_factor": 5, "overrun_budget": 0.01}
+    cfg["emulator"].update(timing="realtime", t_wd=0.03)
+    config.write_text(yaml.safe_dump(cfg))
+    truth = tmp_path / "truth.json"
+    run = _start_service(config, "--duration", "3.9")  # stops before the arm does
+    sim = _meshimp("sim", "--config", str(config), "--duration", "4.0", "--truth", str(truth))
+    out, err = run.communicate(timeout=300)
+    sim_out, _ = sim.communicate(timeout=300)
+    status, emu = json.loads(out), json.loads(sim_out)
+    assert status["faults"] == 0, err
+    tr = _truth(truth)
+    wall = tr["wall"]
+    assert wall[-1] - wall[0] == pytest.approx(tr["t"][-1] - tr["t"][0], rel=0.05)  # paced
+    answered, enabled = tr["answered"].astype(bool), tr["enabled"].astype(bool)
+    assert answered.mean() > 0.9 and emu["missed"] == np.sum(~answered & enabled)
+    late = (tr["t"] > 2.5) & (tr["t"] < 3.8)
+    assert np.abs(tr["contact_force"][late] - FORCE).max() < 0.2 * FORCE
+
+
+def test_hands_on_with_a_wrong_k_object_prior_estimates_it_and_reaches_the_force(
+    config: Path, tmp_path: Path
+) -> None:
+    """k_O configured as 1500 N/m on a 3000 N/m phantom would rest at 3.75 N; estimated
+    online from the F/T force and the penetration it converges to the 3 N set-point."""
+    cfg = yaml.safe_load(config.read_text())
+    cfg["robot"]["tool_mass"] = 0.3  # the probe beyond the F/T sensor (miro.xml)
+    cfg["control"]["modes"]["hands_on"] = {
+        "force_n": FORCE,
+        "k_object": 1500,
+        "estimate_k_object": True,
+    }
+    config.write_text(yaml.safe_dump(cfg))
+    truth = tmp_path / "truth.json"
+    sim = _meshimp("sim", "--config", str(config), "--duration", "3.0", "--truth", str(truth))
+    run = _meshimp("run", "--config", str(config), "--enable", "--duration", "2.9")
+    out, err = run.communicate(timeout=300)
+    sim.communicate(timeout=300)
+    assert json.loads(out)["faults"] == 0, err
+    tr = _truth(truth)
+    late = (tr["t"] > 2.3) & (tr["t"] < 2.85)
+    f = tr["contact_force"][late]
+    print(f"\nforce with k_O estimated: {f.mean():.3f} N (3.75 N with the prior)")
+    assert f.mean() == pytest.approx(FORCE, rel=0.05)

@@ -62,8 +62,11 @@
                     <joint name="joint7" class="roll" actuatorfrcrange="-20 20"/>
                     <inertial pos="0 0 0.02" mass="0.5" diaginertia="0.00018 0.00018 0.00022"/>
                     <geom type="cylinder" size="0.03 0.02" pos="0 0 0.02"/>
-                    <site name="flange" pos="0 0 0.04"/>
                     <body name="probe" pos="0 0 0.04">
+                      <!-- the F/T sensor sits between link7 and the probe: MuJoCo's force
+                           sensor reports the force between the site's body and its
+                           parent, so the site belongs to the probe, at the flange -->
+                      <site name="flange"/>
                       <inertial pos="0 0 0.06" mass="0.3" diaginertia="0.00043 0.00043 0.00002"/>
                       <geom name="probe_shaft" type="cylinder" size="0.012 0.065" pos="0 0 0.065"/>
                       <geom name="probe_tip" type="sphere" size="0.01" pos="0 0 0.13"/>
