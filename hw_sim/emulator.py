@@ -18,6 +18,7 @@ reports it; only a Lifecycle reset followed by enable releases them.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -132,6 +133,8 @@ class Emulator:
         self._friction = self.m.dof_frictionloss.copy()
         self._braking = 0.0  # s since the brakes engaged, while they slip
         self._heartbeat_every = max(round(cfg.rate_hz / 100), 1)
+        self._tick = -math.inf  # realtime: wall-clock time of the current cycle's state
+        self.resyncs = -1  # realtime: times the schedule was lost (the first start counts)
         self._heartbeats = 0
         self._tau_max = self.m.jnt_actfrcrange[:, 1].copy()
 
@@ -194,6 +197,13 @@ class Emulator:
     def step(self) -> None:
         """One cycle: state out, torque in (per the timing mode), physics step."""
         start = time.monotonic()
+        if self.cfg.timing == "realtime":
+            # ticks on an absolute schedule, so the physics step after each wait does not
+            # stretch the period; more than 10 periods behind, resynchronize and count it
+            self._tick = start if start - self._tick > 10 * self.dt else self._tick + self.dt
+            if self._tick == start:
+                self.resyncs += 1
+            start = self._tick
         self._send_state()
         if self.seq % self._heartbeat_every == 0:  # 100 Hz, also while not enabled
             self._heartbeats = (self._heartbeats + 1) % 256
@@ -284,6 +294,7 @@ class Emulator:
         return {
             "cycles": self.seq,
             "missed": self.missed,
+            "resyncs": max(self.resyncs, 0),
             "braked": self.braked,
             "watchdog": self.watchdog,
             "link": vars(self.link.counters),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import signal
 import threading
@@ -40,8 +41,18 @@ def run_emulator(cfg: ServiceConfig, duration: float | None, truth: Path | None)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     steps = None if duration is None else int(duration * cfg.control.rate_hz)
-    while not stop.is_set() and (steps is None or emu.seq < steps):
-        emu.step()
+    # as on the service side: no collector pauses in the loop (the ground-truth record
+    # grows by a few objects a cycle, and a full collection over it takes tens of ms,
+    # which in realtime timing trips the drive watchdog); nothing per cycle is cyclic
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        while not stop.is_set() and (steps is None or emu.seq < steps):
+            emu.step()
+    finally:
+        gc.enable()
+        gc.unfreeze()
     link.close()
     if truth is not None:
         truth.write_text(json.dumps(vars(emu.truth)))

@@ -410,11 +410,13 @@ def test_autonomous_lissajous_reaches_its_targets(tmp_path: Path) -> None:
 
 def test_realtime_timing_paces_the_arm_by_the_wall_clock(config: Path, tmp_path: Path) -> None:
     """The emulator as a real arm: states every period of wall time whether or not the
-    answer came (a late one is dropped, counted, and the last torque held). 1 kHz and
-    generous watchdogs: this shared 2-core VM is no real-time machine."""
+    answer came (a late one is dropped, counted, and the last torque held). 250 Hz: on
+    this shared 2-core VM the service's first cycles after enable take up to ~1.3 ms
+    (cold caches), and at 1 kHz every answer of that stretch came a cycle late, so the
+    drive watchdog tripped, as it should."""
     cfg = yaml.safe_load(config.read_text())
-    cfg["control"]["rate_hz"] = 1000
-    cfg["watchdog"] = {"missed_cycles": 30, "wait_factor": 5, "overrun_budget": 0.01}
+    cfg["control"]["rate_hz"] = 250
+    cfg["watchdog"] = {"missed_cycles": 10, "wait_factor": 2, "overrun_budget": 0.004}
     cfg["emulator"].update(timing="realtime", t_wd=0.03)
     config.write_text(yaml.safe_dump(cfg))
     truth = tmp_path / "truth.json"
@@ -423,12 +425,13 @@ def test_realtime_timing_paces_the_arm_by_the_wall_clock(config: Path, tmp_path:
     out, err = run.communicate(timeout=300)
     sim_out, _ = sim.communicate(timeout=300)
     status, emu = json.loads(out), json.loads(sim_out)
-    assert status["faults"] == 0, err
     tr = _truth(truth)
+    assert status["faults"] == 0, (err, emu)
     wall = tr["wall"]
     assert wall[-1] - wall[0] == pytest.approx(tr["t"][-1] - tr["t"][0], rel=0.05)  # paced
     answered, enabled = tr["answered"].astype(bool), tr["enabled"].astype(bool)
-    assert answered.mean() > 0.9 and emu["missed"] == np.sum(~answered & enabled)
+    assert answered.mean() > 0.95 and emu["missed"] == np.sum(~answered & enabled)
+    assert emu["resyncs"] == 0  # never 10 periods behind
     late = (tr["t"] > 2.5) & (tr["t"] < 3.8)
     assert np.abs(tr["contact_force"][late] - FORCE).max() < 0.2 * FORCE
 
