@@ -199,9 +199,13 @@ class Emulator:
         start = time.monotonic()
         if self.cfg.timing == "realtime":
             # ticks on an absolute schedule, so the physics step after each wait does not
-            # stretch the period; more than 10 periods behind, resynchronize and count it
-            self._tick = start if start - self._tick > 10 * self.dt else self._tick + self.dt
-            if self._tick == start:
+            # stretch the period. Behind by a period or more (this process was not
+            # scheduled: the emulator's hiccup, not the arm's), start the schedule again
+            # from now and count it, rather than catch up with a burst of states nobody
+            # could answer in time
+            self._tick += self.dt
+            if start - self._tick >= self.dt:
+                self._tick = start
                 self.resyncs += 1
             start = self._tick
         self._send_state()
