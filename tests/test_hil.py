@@ -117,11 +117,21 @@ def test_hands_on_holds_the_force_and_a_hand_slides_the_probe(config: Path, tmp_
     assert np.abs(pen[pushed] - FORCE / 3000).max() < 0.002  # d held within 2 mm
 
 
+LISSAJOUS = {"type": "lissajous", "amplitude": 0.02, "omega0": 0.12, "d0": -0.004}
+
+
 def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Path) -> None:
+    cfg = yaml.safe_load(config.read_text())
+    cfg["control"].update(
+        stiffness=[2500, 2500, 1000, 50, 50],
+        initial_mode="autonomous",
+        modes={"autonomous": {"trajectory": LISSAJOUS}},
+    )
+    config.write_text(yaml.safe_dump(cfg))
     truth = tmp_path / "truth.json"
     sim = _meshimp("sim", "--config", str(config), "--truth", str(truth))
     run = _meshimp("run", "--config", str(config), "--enable")
-    time.sleep(8.0)  # start-up, approach, seconds in contact
+    time.sleep(10.0)  # start-up, approach, seconds of the scan in contact
     assert run.poll() is None, run.stderr.read() if run.stderr else ""
     os.kill(run.pid, signal.SIGKILL)
     run.wait(timeout=30)
@@ -188,6 +198,7 @@ def test_loss_gaps_duplicates_and_corruption_within_a_10_cycle_limit_hold_the_fo
     """With the state timeout at 10 cycles (3.3 ms) the same loss rides through: the
     force stays within +-50% of the set-point, and every injected fault is counted."""
     faults = {**LOSSY, "duplicate_rate": 0.01, "corrupt_rate": 0.01}
+    faults.update(delay_rate=0.01, delay_s=0.002)  # lockstep: late, but waited for
     _with(config, emulator={"wait_s": 0.01, "faults": faults}, watchdog={"missed_cycles": 10})
     truth = tmp_path / "truth.json"
     run = _start_service(config, "--duration", "2.5")
@@ -203,6 +214,7 @@ def test_loss_gaps_duplicates_and_corruption_within_a_10_cycle_limit_hold_the_fo
         replay.outgoing(cycle, bytes(64))
         assert cycle or replay.counts.dropped == 0  # the service saw the first state
     assert injected["duplicated"] >= replay.counts.duplicated
+    assert injected["delayed"] >= replay.counts.delayed > 0
     assert status["duplicates"] == replay.counts.duplicated > 0
     assert status["bad_frames"] == replay.counts.corrupted > 0
     lost = replay.counts.dropped + replay.counts.corrupted
@@ -283,8 +295,7 @@ def test_contact_loss_impact_with_feedforward_baselines_and_none_with_impedance(
     feed-forward baselines push on into the void and hit it; the impedance at a negative
     distance holds the probe where the surface was (contact lost, nothing pushes) and
     the returning phantom finds it at the nominal force."""
-    lissajous = {"type": "lissajous", "amplitude": 0.02, "omega0": 0.12, "d0": -0.004}
-    spec: dict[str, object] = {"trajectory": lissajous}
+    spec: dict[str, object] = {"trajectory": LISSAJOUS}
     if mode != "autonomous":
         spec["feedforward_n"] = FORCE
     cfg = yaml.safe_load(config.read_text())
@@ -461,3 +472,14 @@ def test_hands_on_with_a_wrong_k_object_prior_estimates_it_and_reaches_the_force
     f = tr["contact_force"][late]
     print(f"\nforce with k_O estimated: {f.mean():.3f} N (3.75 N with the prior)")
     assert f.mean() == pytest.approx(FORCE, rel=0.05)
+
+
+def test_sim_fault_flags_override_the_config_and_bad_ones_are_refused(config: Path) -> None:
+    out, _ = _meshimp(
+        "sim", "--config", str(config), "--duration", "0.02", "--drop-rate", "1", "--seed", "1"
+    ).communicate(timeout=120)
+    assert json.loads(out)["injected"]["dropped"] == 60  # every state of 0.02 s at 3 kHz
+    bad = _meshimp("sim", "--config", str(config), "--corrupt-rate", "2")
+    _, err = bad.communicate(timeout=60)
+    assert bad.returncode == 2 and "--corrupt-rate: 2 is not in [0, 1]" in err
+    assert "Traceback" not in err
