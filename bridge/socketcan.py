@@ -16,14 +16,13 @@ extended ids are dropped and counted by the base class.
 from __future__ import annotations
 
 import errno
-import select
 import socket
 import struct
 import time
 from pathlib import Path
 
 from bridge.protocol import FRAMES
-from bridge.transport import Transport, TransportError
+from bridge.transport import Transport, TransportError, wait_readable
 
 _CANFD = struct.Struct("=IBBBB64s")  # struct canfd_frame: id, len, flags, res0, res1, data
 CANFD_MTU = _CANFD.size  # 72
@@ -92,10 +91,7 @@ class SocketCanTransport(Transport):
             try:
                 n = self._sock.recv_into(self._rx)
             except BlockingIOError:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                if not self.busy_poll and not select.select([self._sock], [], [], left)[0]:
+                if not wait_readable(self._sock, deadline, self.busy_poll):
                     return None
                 continue
             can_id, length = _HEAD.unpack_from(self._rx)

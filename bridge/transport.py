@@ -9,6 +9,9 @@ a kernel without CAN) never breaks ``import bridge``.
 from __future__ import annotations
 
 import importlib
+import select
+import socket
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any
@@ -80,6 +83,16 @@ class Transport(ABC):
 
     @abstractmethod
     def _send_raw(self, frame_id: int, payload: bytes) -> None: ...
+
+
+def wait_readable(sock: socket.socket, deadline: float, busy_poll: bool) -> bool:
+    """For a non-blocking socket's receive loop: False once ``deadline`` (monotonic) has
+    passed; otherwise True when another read may succeed (after ``select``, or at once
+    when busy-polling: spin on an isolated core rather than pay a wake-up)."""
+    left = deadline - time.monotonic()
+    if left <= 0:
+        return False
+    return busy_poll or bool(select.select([sock], [], [], left)[0])
 
 
 def open_transport(name: str, **options: Any) -> Transport:

@@ -14,14 +14,13 @@ from __future__ import annotations
 import hashlib
 import hmac
 import os
-import select
 import socket
 import stat
 import struct
 import time
 from pathlib import Path
 
-from bridge.transport import Transport, TransportError
+from bridge.transport import Transport, TransportError, wait_readable
 
 MAGIC = b"MI"
 VERSION = 1
@@ -112,10 +111,7 @@ class UdpTransport(Transport):
             try:
                 data, addr = self._sock.recvfrom(2048)
             except BlockingIOError:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                if not self.busy_poll and not select.select([self._sock], [], [], left)[0]:
+                if not wait_readable(self._sock, deadline, self.busy_poll):
                     return None
                 continue
             frame = self._authentic(data, addr)
