@@ -219,14 +219,14 @@ def _demo(args: argparse.Namespace) -> int:
     )
 
     def progress(done: float, wall: float) -> None:
-        end = "\n" if done >= args.duration else ""
         print(
             f"\r  scanning: {done:5.1f} / {args.duration:g} s of arm time ({wall:4.0f} s wall)",
-            end=end,
+            end="",
             flush=True,
         )
 
     s = demo.run(args.out, args.duration, progress)
+    print()
     print(f"  s tracking RMSE  {s['rmse_s1_mm']:.2f} / {s['rmse_s2_mm']:.2f} mm (s1 / s2)")
     print(f"  distance RMSE    {s['rmse_d_mm']:.2f} mm (d against d_d; d < 0 is in the tissue)")
     print(
