@@ -88,6 +88,7 @@ class HandsOn:
         if np.any(self.k[:2] != 0):
             raise ValueError("hands_on leaves s free: its s stiffness must be 0")
         self.rho_d = np.zeros(law.task.dim)
+        self._rest = np.zeros(law.task.dim)  # rho_dot: hands-on holds still
         self.force = force  # d from an online k_O estimate (force set-point), if given
 
     def start(self, t: float, state: JointState) -> None:
@@ -96,7 +97,7 @@ class HandsOn:
         self.rho_d[3:5] = 0.0
 
     def command(self, t: float, state: JointState) -> TorqueCommand:
-        cmd = self.law.law(state, Setpoint(self.rho_d, np.zeros_like(self.rho_d), self.k))
+        cmd = self.law.law(state, Setpoint(self.rho_d, self._rest, self.k))
         _regulate(self.force, self.rho_d, self.law, state, cmd)
         return cmd
 
@@ -367,7 +368,8 @@ class Controller:
         self._pending = name
 
     def update(self, state: JointState, t: float) -> TorqueCommand:
-        if not (np.all(np.isfinite(state.q)) and np.all(np.isfinite(state.dq))):
+        q, dq = np.asarray(state.q, dtype=np.float64), np.asarray(state.dq, dtype=np.float64)
+        if not math.isfinite(q @ q + dq @ dq):  # NaN/Inf anywhere (one call, not four)
             self.limiter.reset()
             return TorqueCommand(
                 np.zeros(DOF), "non-finite joint state", np.array([]), np.array([])

@@ -172,3 +172,16 @@ def test_switches_are_bumpless(scene: Scene) -> None:
         assert step[window].max() < 0.05, f"torque step {step[window].max():.3f} Nm at {ts} s"
     with pytest.raises(ValueError, match=r"unknown mode 'scan'.*autonomous"):
         ctl.switch("scan")
+
+
+@pytest.mark.parametrize(("field", "value"), [("q", np.nan), ("dq", np.inf), ("dq", -np.inf)])
+def test_a_non_finite_state_is_a_fault_before_any_mode_runs(
+    scene: Scene, field: str, value: float
+) -> None:
+    law = _law(scene)
+    hands_on = HandsOn(law, np.array([0, 0, 1000.0, 50, 50]), -0.003)
+    ctl = Controller(law, {"hands_on": hands_on}, "hands_on")
+    q, dq = scene.q_start.copy(), np.zeros(7)
+    (q if field == "q" else dq)[2] = value
+    cmd = ctl.update(JointState(q, dq, np.zeros(7)), 0.0)
+    assert cmd.fault == "non-finite joint state" and np.all(cmd.tau == 0.0)
