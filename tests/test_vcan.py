@@ -11,18 +11,21 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import struct
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import cantools
 import numpy as np
 import pytest
 import yaml
 
+from bridge import ctl
 from bridge import protocol as P
 from bridge.socketcan import SocketCanTransport
 from bridge.transport import TransportError
@@ -139,6 +142,7 @@ def write_config(directory: Path) -> Path:
         "bus": {"transport": "socketcan", "channel": CHANNEL},
         "watchdog": {"missed_cycles": 3, "wait_factor": 50, "overrun_budget": 0.2},
         "emulator": {"timing": "lockstep", "wait_s": 0.5, "t_wd": 0.05},
+        "control_socket": "ctl.sock",
     }
     path = directory / "vcan.yaml"
     path.write_text(yaml.safe_dump(cfg))
@@ -159,19 +163,32 @@ def test_service_and_emulator_over_vcan_and_candump_decodes_with_the_dbc(
         cmd = [sys.executable, "-m", "bridge.cli", *args, "--config", str(path)]
         return subprocess.Popen(cmd, cwd=ROOT, env=env, text=True, stdout=subprocess.PIPE)
 
+    sock = tmp_path / "ctl.sock"
+
+    def status() -> dict[str, Any]:
+        return dict(ctl.send(sock, {"cmd": "status"})["status"])
+
     try:
-        sim = meshimp("sim")  # until stopped: lockstep waits for the service to start
-        run = meshimp("run", "--enable", "--duration", str(SECONDS))
-        out, _ = run.communicate(timeout=1500)
-        sim.terminate()
-        sim.communicate(timeout=300)
+        sim = meshimp("sim")  # until killed: lockstep waits for the service to start
+        run = meshimp("run", "--enable")
+        deadline = time.monotonic() + 1500
+        while not sock.exists() or status()["cycles"] < RATE * SECONDS:
+            assert time.monotonic() < deadline and run.poll() is None, "the service stalled"
+            time.sleep(0.5)
+        os.kill(sim.pid, signal.SIGKILL)  # the arm dies mid-run
+        sim.wait(timeout=60)
+        while status()["state"] != "fault":
+            assert time.monotonic() < deadline, "the service did not FAULT"
+            time.sleep(0.2)
+        time.sleep(1.0)  # long enough to see anything it might still send
+        run.terminate()
+        out, _ = run.communicate(timeout=300)
     finally:
         time.sleep(0.5)
         dump.terminate()
         dump.wait(timeout=10)
-    status = json.loads(out)
-    assert status["faults"] == 0 and status["state"] == "finalized", status
-    assert status["cycles"] >= RATE * SECONDS
+    final = json.loads(out)
+    assert final["faults"] == 1 and "3 consecutive cycles" in final["last_fault"], final
     frames = _candump_frames(capture)
     out_dir = os.environ.get("MESHIMP_GUEST_OUT")
     if out_dir:  # keep the capture for a look with SavvyCAN or Wireshark
@@ -195,3 +212,12 @@ def test_service_and_emulator_over_vcan_and_candump_decodes_with_the_dbc(
     assert answered >= RATE * SECONDS
     assert len(enabled) >= RATE * SECONDS * 0.9
     assert max(abs(t["tau2"]) for t in enabled) > 1.0  # gravity compensation at the shoulder
+    # after the arm died: the answer to its last state, then only the brake requests
+    # (at the FAULT and at shutdown), never another torque frame
+    last = max(k for k, (i, _) in enumerate(frames) if i == P.STATE_ID)
+    after = [f for f in frames[last + 1 :] if f[0] != P.HEARTBEAT_ID]  # (the arm's, sent
+    # with its last state)
+    assert [i for i, _ in after[:1]] == [P.TORQUE_ID]
+    tail = [db.decode_message(i, d) for i, d in after[1:]]
+    assert [i for i, _ in after[1:]] == [P.LIFECYCLE_ID] * len(tail) and len(tail) == 2
+    assert all(m["command"] == P.CMD_BRAKE for m in tail)
