@@ -42,6 +42,9 @@ class Lifecycle(enum.Enum):
 class Controller(Protocol):
     def update(self, state: JointState, t: float) -> TorqueCommand: ...
 
+    def restart(self) -> None:
+        """Forget anchors and limiter state: the next update starts afresh."""
+
 
 @dataclass
 class Status:
@@ -202,10 +205,15 @@ class ServiceLoop:
             self._await_enabled(arm.status, gap)
         elif self.state is Lifecycle.ACTIVE and not _ready(arm.status):
             self._fault(f"the arm left the enabled state: {_bits(arm.status)}")
+        wrench = arm.wrench if arm.status & P.STATUS_FT_VALID else None
         if self.state is not Lifecycle.ACTIVE:
             self._answer(arm.seq, None)
+            if self.state is Lifecycle.INACTIVE:
+                # shadow: compute and discard, after the answer, so that the first ACTIVE
+                # cycle finds the controller's caches warm (cold, its first updates took
+                # 200-600 us here and tripped the overrun watchdog at once)
+                self.controller.update(JointState(arm.q, arm.dq, arm.tau, wrench), self._t)
             return
-        wrench = arm.wrench if arm.status & P.STATUS_FT_VALID else None
         start = time.perf_counter()
         cmd = self.controller.update(JointState(arm.q, arm.dq, arm.tau, wrench), self._t)
         elapsed = time.perf_counter() - start
@@ -326,6 +334,7 @@ class ServiceLoop:
     def _enter_active(self) -> None:
         self._tau_prev = None
         self._overrun_run = 0
+        self.controller.restart()  # the modes anchor at this state, not a shadow one
         gc.disable()
         self._set(Lifecycle.ACTIVE)
 

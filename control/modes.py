@@ -351,8 +351,14 @@ class Controller:
             mode.start(0.0, state)
             mode.command(0.0, state)
         self.law.reset()
+        self.restart()
+
+    def restart(self) -> None:
+        """The next update starts the current mode afresh, anchored at its state; the
+        torque limiter and any switch in progress are forgotten (caches stay warm)."""
         self.limiter.reset()
-        self._started = False  # the initial mode starts again at the first real state
+        self._switch = None
+        self._started = False
 
     def teleop(self, t: float, s_velocity: NDArray[np.float64]) -> None:
         """An operator command for the teleop mode (ValueError in any other mode)."""

@@ -21,6 +21,10 @@ class FixedTorque:
 
     def __init__(self, tau: float = 1.0, fault_at: int | None = None, delay: float = 0.0):
         self.tau, self.fault_at, self.delay, self.calls = tau, fault_at, delay, 0
+        self.restarts = 0
+
+    def restart(self) -> None:
+        self.restarts += 1
 
     def update(self, state: JointState, t: float) -> TorqueCommand:
         self.calls += 1
@@ -70,14 +74,15 @@ def test_lifecycle_inactive_active_fault_reset() -> None:
     arm.send_state()
     loop.run_cycle()
     first = arm.answers()
-    assert loop.state is Lifecycle.INACTIVE and ctl.calls == 0
+    # INACTIVE: the controller runs in shadow (warm caches), its torque is not sent
+    assert loop.state is Lifecycle.INACTIVE and ctl.calls == 1 and ctl.restarts == 0
     assert [fid for fid, _ in first] == [P.TORQUE_ID] and not _enabled(first)  # zero torque
     loop.enable()
     lifecycle = arm.answers()
     assert lifecycle[0][0] == P.LIFECYCLE_ID and lifecycle[0][1][0] == P.CMD_ENABLE  # type: ignore[index]
     arm.send_state()
     loop.run_cycle()
-    assert loop.state is Lifecycle.ACTIVE and ctl.calls == 1
+    assert loop.state is Lifecycle.ACTIVE and ctl.calls == 2 and ctl.restarts == 1
     (cmd,) = _enabled(arm.answers())
     assert cmd.seq == 1 and np.allclose(cmd.tau, 1.0)
     with pytest.raises(RuntimeError, match="needs fault"):
@@ -228,7 +233,7 @@ def test_active_only_once_the_arm_reports_enabled_and_enable_is_repeated() -> No
         arm.send_state()
         loop.run_cycle()
         answers += arm.answers()
-    assert loop.state is Lifecycle.INACTIVE and ctl.calls == 0 and not _enabled(answers)
+    assert loop.state is Lifecycle.INACTIVE and ctl.restarts == 0 and not _enabled(answers)
     assert _commands(answers) == [P.CMD_ENABLE] * 3  # 1 + one per 10 ms (30 cycles)
     arm.status = P.STATUS_ENABLED
     arm.send_state()

@@ -1,0 +1,76 @@
+"""Real-time hygiene of the loop, measured: what one ACTIVE cycle allocates, that the
+heap does not grow, and that the collector never runs while ACTIVE."""
+
+from __future__ import annotations
+
+import gc
+import tracemalloc
+
+import numpy as np
+
+from bridge import protocol as P
+from bridge.config import WatchdogLimits
+from bridge.inproc import InprocTransport
+from bridge.service import Lifecycle, ServiceLoop
+from control.controller import Gains, MeshImpedanceController
+from control.modes import Controller, HandsOn
+from control.scene import default_scene
+
+
+def test_an_active_cycle_allocates_little_leaks_nothing_and_never_collects() -> None:
+    scene = default_scene(height=0.005, tilt_rad=0.0)
+    gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
+    law = MeshImpedanceController(scene.robot, scene.task, gains, 1 / 3000)
+    hands_on = HandsOn(law, gains.stiffness, -0.003)
+    controller = Controller(law, {"hands_on": hands_on}, "hands_on")
+    controller.warm_up(scene.q_start)
+    ours, arm = InprocTransport.pair()
+    # the budget is not under test here (docs/benchmarks.md: this VM's tails); allocations are
+    loop = ServiceLoop(ours, controller, 3000.0, WatchdogLimits(overrun_budget=0.01))
+    loop.configure()
+    loop.enable()
+    rng = np.random.default_rng(0)
+    frames = [
+        P.encode_state(
+            P.ArmState(
+                k % 256,
+                P.STATUS_ENABLED,
+                scene.q_start + rng.normal(0, 1e-3, 7),
+                np.zeros(7),
+                np.zeros(7),
+                np.zeros(6),
+            )
+        )
+        for k in range(5000)
+    ]
+
+    def cycle(k: int) -> None:
+        arm.send(P.STATE_ID, frames[k])
+        loop.run_cycle()
+        while arm.recv(0.0) is not None:
+            pass
+
+    for k in range(1000):  # into ACTIVE, caches and free lists warm
+        cycle(k)
+    assert loop.state is Lifecycle.ACTIVE and not gc.isenabled(), loop.status.last_fault
+    collections = sum(s["collections"] for s in gc.get_stats())
+    tracemalloc.start()
+    try:
+        transient = np.zeros(3000)
+        for k in range(1000, 2000):  # traced from here: free lists fill, then the base
+            cycle(k)
+        base = tracemalloc.get_traced_memory()[0]
+        for i, k in enumerate(range(2000, 5000)):
+            before = tracemalloc.get_traced_memory()[0]
+            tracemalloc.reset_peak()
+            cycle(k)
+            transient[i] = tracemalloc.get_traced_memory()[1] - before
+        grown = tracemalloc.get_traced_memory()[0] - base
+    finally:
+        tracemalloc.stop()
+    assert sum(s["collections"] for s in gc.get_stats()) == collections  # none while ACTIVE
+    peak, median = transient.max(), np.median(transient)
+    print(f"\nper cycle: at most {peak:.0f} B live (median {median:.0f} B), heap {grown:+d} B")
+    assert peak < 16_384  # small arrays and frames, nothing big
+    assert grown < 4_096  # no per-cycle growth: 3000 cycles leave (almost) nothing
+    loop.shutdown()
