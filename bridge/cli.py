@@ -240,7 +240,20 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _busload(args: argparse.Namespace) -> int:
     from bridge import busload
+    from bridge.config import BusConfig, ControlConfig, load
 
+    if args.config is None:
+        control, bus = ControlConfig(), BusConfig()
+    else:
+        cfg = load(args.config)
+        control, bus = cfg.control, cfg.bus
+    # each value: the flag, else the config's (or the default's)
+    if args.rate is None:
+        args.rate = control.rate_hz
+    if args.bitrate_nominal is None:
+        args.bitrate_nominal = bus.bitrate_nominal
+    if args.bitrate_data is None:
+        args.bitrate_data = bus.bitrate_data
     if min(args.rate, args.bitrate_nominal, args.bitrate_data) <= 0:
         print(
             "meshimp: error: --rate, --bitrate-nominal and --bitrate-data must be > 0",
@@ -324,9 +337,10 @@ def build_parser() -> argparse.ArgumentParser:
     dm.set_defaults(run=_demo)
 
     bus = sub.add_parser("busload", help="worst-case CAN FD bus load of the protocol")
-    bus.add_argument("--rate", type=float, default=3000.0, help="control rate (Hz)")
-    bus.add_argument("--bitrate-nominal", type=float, default=1e6, help="arbitration bit/s")
-    bus.add_argument("--bitrate-data", type=float, default=5e6, help="data-phase bit/s")
+    bus.add_argument("--config", type=Path, default=None, help="rate and bit rates from here")
+    bus.add_argument("--rate", type=float, default=None, help="control rate (Hz; 3000)")
+    bus.add_argument("--bitrate-nominal", type=float, default=None, help="arbitration bit/s")
+    bus.add_argument("--bitrate-data", type=float, default=None, help="data-phase bit/s")
     bus.add_argument("--json", action="store_true", help="print one JSON object")
     bus.set_defaults(run=_busload)
 

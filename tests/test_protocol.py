@@ -159,3 +159,24 @@ def test_busload_cli_json() -> None:
         timeout=60,
     )
     assert over.returncode == 1 and "OVER THE LIMIT" in over.stdout
+
+
+def test_busload_takes_the_rate_and_bit_rates_from_a_config(tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parent.parent
+    cfg = tmp_path / "bus.yaml"
+    cfg.write_text(
+        f"robot: {{model: {root}/config/robots/miro.xml}}\n"
+        f"surface: {{mesh: {root}/config/phantoms/torso.obj}}\n"
+        "control: {rate_hz: 2000}\n"
+        "bus: {transport: socketcan, channel: can0, bitrate_data: 8000000}\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", "busload", "--config", str(cfg), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
+    row = json.loads(out)
+    assert (row["rate_hz"], row["bitrate_nominal"], row["bitrate_data"]) == (2000, 1e6, 8e6)
+    assert row["load"] == pytest.approx(busload.report(2000, 1e6, 8e6)["load"])
