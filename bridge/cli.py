@@ -140,19 +140,24 @@ def _ctl(args: argparse.Namespace) -> int:
     from bridge import ctl
 
     msg: dict[str, Any] = {"cmd": args.cmd}
+    usage = None
     if args.cmd == "mode":
         if len(args.args) != 1:
-            raise SystemExit("meshimp ctl: error: mode needs one name")
-        msg["name"] = args.args[0]
+            usage = "mode needs one name"
+        else:
+            msg["name"] = args.args[0]
     elif args.cmd == "teleop":
         try:
             msg["v"] = [float(x) for x in args.args]
         except ValueError:
-            msg["v"] = None
-        if msg["v"] is None or len(msg["v"]) != 2:
-            raise SystemExit("meshimp ctl: error: teleop needs two velocities (m/s in s1, s2)")
+            msg["v"] = []
+        if len(msg["v"]) != 2:
+            usage = "teleop needs two velocities (m/s in s1, s2)"
     elif args.args:
-        raise SystemExit(f"meshimp ctl: error: {args.cmd} takes no arguments")
+        usage = f"{args.cmd} takes no arguments"
+    if usage is not None:
+        print(f"meshimp ctl: error: {usage}", file=sys.stderr)
+        return 2
     try:
         answer = ctl.send(args.socket, msg)
     except OSError as exc:

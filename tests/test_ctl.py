@@ -85,3 +85,20 @@ def test_bad_requests_are_refused_with_the_reason(
 def test_a_missing_service_is_an_oserror(tmp_path: Path) -> None:
     with pytest.raises(OSError):
         ctl.send(tmp_path / "nobody.sock", {"cmd": "status"})
+
+
+@pytest.mark.parametrize(
+    ("args", "error"),
+    [
+        (["teleop", "1", "x"], "teleop needs two velocities"),
+        (["mode"], "mode needs one name"),
+        (["status", "extra"], "status takes no arguments"),
+    ],
+)
+def test_meshimp_ctl_usage_errors_exit_2_with_the_reason(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], error: str
+) -> None:
+    from bridge.cli import main
+
+    assert main(["ctl", "--socket", str(tmp_path / "x.sock"), *args]) == 2
+    assert error in capsys.readouterr().err
