@@ -189,7 +189,10 @@ def _sim(args: argparse.Namespace) -> int:
     cfg = load(args.config)
     given = {k: getattr(args, k) for k in _FAULT_FLAGS if getattr(args, k) is not None}
     if given:  # the command line overrides the config's emulator.faults
-        faults = dataclasses.replace(cfg.emulator.faults, **given)
+        try:
+            faults = dataclasses.replace(cfg.emulator.faults, **given)
+        except ValueError as exc:
+            raise ConfigError(f"meshimp sim: {exc}") from exc
         cfg = dataclasses.replace(cfg, emulator=dataclasses.replace(cfg.emulator, faults=faults))
     print(json.dumps(run_emulator(cfg, args.duration, args.truth)))
     return 0

@@ -499,16 +499,13 @@ def _injection(data: Any) -> Injection:
     def count(name: str) -> int:
         return int(_number(f.get(name, getattr(dflt, name)), f"emulator.faults.{name}", 0))
 
-    return Injection(
-        drop_rate=rate("drop_rate"),
-        gap_every=count("gap_every"),
-        gap_cycles=count("gap_cycles"),
-        delay_rate=rate("delay_rate"),
-        delay_s=_number(f.get("delay_s", 0.0), "emulator.faults.delay_s", 0.0, 1.0),
-        duplicate_rate=rate("duplicate_rate"),
-        corrupt_rate=rate("corrupt_rate"),
-        seed=count("seed"),
-    )
+    kw = {n: rate(n) for n in ("drop_rate", "delay_rate", "duplicate_rate", "corrupt_rate")}
+    kw.update({n: count(n) for n in ("gap_every", "gap_cycles", "seed")})
+    kw["delay_s"] = _number(f.get("delay_s", 0.0), "emulator.faults.delay_s", 0.0, 1.0)
+    try:
+        return Injection(**kw)
+    except ValueError as exc:  # what only shows between fields (the gap)
+        raise ConfigError(f"emulator.faults: {exc}") from exc
 
 
 def _hand(data: Any) -> Hand:

@@ -9,9 +9,11 @@ connection carries one JSON request line and gets one JSON answer line:
     {"cmd": "teleop", "v": [v1, v2]}        (m/s in s; the mode's deadman applies)
 
 and ``{"ok": false, "error": "..."}`` for anything refused. A server thread parses and
-queues requests; the loop thread executes them between cycles (``ServiceLoop.serve``),
-so the loop's state is only ever touched by the loop. Status is answered from a
-snapshot, without waiting for the loop.
+queues requests; the loop thread executes them between cycles (``ServiceLoop.run_cycle``
+hands each to ``ServiceLoop.execute``), so the loop's state is only ever touched by the
+loop. A request the loop has not taken within ``ANSWER_TIMEOUT`` is withdrawn and
+answered as refused: it never runs later behind the operator's back. Status is answered
+from a snapshot, without waiting for the loop.
 """
 
 from __future__ import annotations
@@ -33,6 +35,24 @@ class Request:
         self.message = message
         self.answer: dict[str, Any] | None = None
         self.done = threading.Event()
+        self._lock = threading.Lock()
+        self._state = "queued"  # -> "taken" by the loop, or "withdrawn" by the server
+
+    def take(self) -> bool:
+        """The loop's claim; False if the server already withdrew the request."""
+        with self._lock:
+            if self._state == "withdrawn":
+                return False
+            self._state = "taken"
+            return True
+
+    def withdraw(self) -> bool:
+        """The server's give-up; False if the loop has it already (wait for its answer)."""
+        with self._lock:
+            if self._state == "taken":
+                return False
+            self._state = "withdrawn"
+            return True
 
     def reply(self, answer: dict[str, Any]) -> None:
         self.answer = answer
@@ -103,8 +123,12 @@ class ControlServer:
             return {"ok": True, "status": self.status()}
         req = Request(msg)
         self.requests.put(req)
-        if not req.done.wait(ANSWER_TIMEOUT):
-            return {"ok": False, "error": f"the service loop did not answer in {ANSWER_TIMEOUT} s"}
+        if not req.done.wait(ANSWER_TIMEOUT) and req.withdraw():
+            return {
+                "ok": False,
+                "error": f"the service loop did not take it in {ANSWER_TIMEOUT} s: not done",
+            }
+        req.done.wait()  # taken: the loop is executing it between two cycles
         assert req.answer is not None
         return req.answer
 

@@ -124,8 +124,8 @@ class ServiceLoop:
         self._enable_waited = 0
 
     def disable(self) -> None:
+        self._leave_active()  # also undoes the freeze of an enable() that never went ACTIVE
         if self.state is Lifecycle.ACTIVE:
-            self._leave_active()
             self._set(Lifecycle.INACTIVE)
         self._enable_requested = False
         self._lifecycle(P.CMD_DISABLE)
@@ -154,7 +154,8 @@ class ServiceLoop:
             raise RuntimeError(f"run_cycle in state {self.state.value}")
         while self.requests is not None and not self.requests.empty():
             req = self.requests.get_nowait()
-            req.reply(self.execute(req.message))
+            if req.take():  # (not withdrawn by the server after its timeout)
+                req.reply(self.execute(req.message))
         frame = self.transport.recv(self.period * self.limits.wait_factor)
         if frame is None:
             if self._last_seq is not None:  # before the arm's first state: not yet a miss

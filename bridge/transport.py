@@ -123,4 +123,7 @@ def open_link(bus: BusConfig, side: str) -> Transport:
     if bus.transport == "socketcan":
         sender = "ARM" if side == "controller" else "CONTROLLER"
         return open_transport("socketcan", channel=bus.channel, receive_from=sender)
-    return open_transport(bus.transport)
+    raise TransportError(
+        f"bus.transport {bus.transport!r} joins two ends inside one process (tests: "
+        "InprocTransport.pair()); a service and an emulator need udp or socketcan"
+    )

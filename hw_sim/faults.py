@@ -22,7 +22,12 @@ class Injection:
         sent (a burst gap, first at cycle ``gap_every - gap_cycles``).
     delay_rate, delay_s: fraction of state frames sent ``delay_s`` late (wall clock).
     duplicate_rate: fraction sent twice.
-    corrupt_rate: fraction with one byte flipped (the frame CRC must catch it).
+    corrupt_rate: fraction with one bit flipped (the frame CRC must catch it).
+
+    Raises:
+        ValueError: a rate outside [0, 1], a negative count or delay, or a gap that
+            would never be sent around (gap_cycles >= gap_every) or never happen
+            (gap_cycles without gap_every).
     """
 
     drop_rate: float = 0.0
@@ -33,6 +38,18 @@ class Injection:
     duplicate_rate: float = 0.0
     corrupt_rate: float = 0.0
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("drop_rate", "delay_rate", "duplicate_rate", "corrupt_rate"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}: {getattr(self, name)} is not in [0, 1]")
+        if min(self.gap_every, self.gap_cycles, self.seed) < 0 or self.delay_s < 0:
+            raise ValueError("gap_every, gap_cycles, seed and delay_s must be >= 0")
+        if self.gap_cycles and not self.gap_cycles < self.gap_every:
+            raise ValueError(
+                f"gap_cycles {self.gap_cycles} needs gap_every > {self.gap_cycles} "
+                f"(got {self.gap_every}): the gap is part of every gap_every cycles"
+            )
 
 
 @dataclass

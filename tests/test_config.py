@@ -90,6 +90,41 @@ def test_bundled_configs_load(write, name: str) -> None:  # type: ignore[no-unty
             (),
             r"force_n needs control.modes.hands_on.k_object",
         ),
+        (
+            {"control.modes.hands_on": {"d": -0.003, "estimate_k_object": True}},
+            (),
+            r"hands_on.estimate_k_object: needs force_n, in hands_on or teleop",
+        ),
+        (
+            {"control.modes.hands_on": {"estimate_k_object": "yes"}},
+            (),
+            r"estimate_k_object: 'yes'; true/false",
+        ),
+        ({"emulator.faults.drop_rate": 1.5}, (), r"emulator.faults.drop_rate: 1.5 must be <= 1"),
+        (
+            {"emulator.faults": {"gap_every": 5, "gap_cycles": 5}},
+            (),
+            r"emulator.faults: gap_cycles 5 needs gap_every > 5 \(got 5\)",
+        ),
+        ({"emulator.faults.burst": 1}, (), r"emulator.faults: unknown field\(s\) \['burst'\]"),
+        (
+            {"emulator.hand": [{"start": 1.0, "force": [0, 1, 0]}]},
+            (),
+            r"hand\[0\]: missing \['end'\]",
+        ),
+        (
+            {"emulator.hand": [{"start": 2.0, "end": 1.0, "force": [0, 1, 0]}]},
+            (),
+            r"emulator.hand\[0\].end: 1.0 must be > 2",
+        ),
+        (
+            {"emulator.phantom_motion": [[1.0, 0.0], [0.5, -0.01]]},
+            (),
+            r"emulator.phantom_motion: phantom motion times must increase",
+        ),
+        ({"emulator.phantom_motion": [[1.0]]}, (), r"emulator.phantom_motion\[0\]: .* list of 2"),
+        ({"control_socket": 7}, (), r"control_socket: 7; expected a path"),
+        ({"robot.tool_mass": -1}, (), r"robot.tool_mass: -1 must be >= 0"),
     ],
 )
 def test_bad_configs_name_the_field(write, patch, drop, match) -> None:  # type: ignore[no-untyped-def]

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from bridge import ctl
+from bridge import protocol as P
 from bridge.inproc import InprocTransport
 from bridge.service import Lifecycle, ServiceLoop
 from tests.test_service import Arm, FixedTorque
@@ -102,3 +103,36 @@ def test_meshimp_ctl_usage_errors_exit_2_with_the_reason(
 
     assert main(["ctl", "--socket", str(tmp_path / "x.sock"), *args]) == 2
     assert error in capsys.readouterr().err
+
+
+def test_a_request_the_loop_did_not_take_in_time_is_refused_and_never_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(ctl, "ANSWER_TIMEOUT", 0.2)
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, FixedTorque(), 3000.0)
+    server = ctl.ControlServer(tmp_path / "ctl.sock", loop.snapshot)
+    loop.requests = server.requests
+    loop.configure()
+    try:  # the loop is not cycling (stalled, say): the enable is withdrawn
+        answer = ctl.send(server.path, {"cmd": "enable"})
+        assert answer["ok"] is False and "not done" in answer["error"]
+        arm = Arm(theirs)
+        arm.send_state()
+        loop.run_cycle()  # the loop comes back and finds the withdrawn request
+        sent = [fid for fid, _ in arm.answers()]
+        assert P.LIFECYCLE_ID not in sent  # no enable went to the arm
+        arm.status = P.STATUS_ENABLED
+        arm.send_state()
+        loop.run_cycle()
+        assert loop.state is Lifecycle.INACTIVE
+    finally:
+        server.close()
+
+
+def test_a_service_config_with_the_inproc_transport_is_refused(tmp_path: Path) -> None:
+    from bridge.config import BusConfig
+    from bridge.transport import TransportError, open_link
+
+    with pytest.raises(TransportError, match="'inproc' joins two ends inside one process"):
+        open_link(BusConfig(transport="inproc"), "controller")
