@@ -419,9 +419,11 @@ def test_autonomous_lissajous_reaches_its_targets(tmp_path: Path) -> None:
     assert s["force_std_N"] < 0.3
 
 
-def test_realtime_timing_paces_the_arm_by_the_wall_clock(config: Path, tmp_path: Path) -> None:
-    """The emulator as a real arm: states every period of wall time whether or not the
-    answer came (a late one is dropped, counted, and the last torque held). 100 Hz: this
+def test_realtime_timing_runs_the_scan_over_udp(config: Path, tmp_path: Path) -> None:
+    """The emulator as a real arm over UDP: states every period of wall time whether or
+    not the answer came. Its pacing, late answers and resyncs are checked on a simulated
+    clock (tests/test_emulator_timing.py); this is the real pair of processes, and it
+    asserts outcomes and bookkeeping, not this machine's timing. 100 Hz: this
     shared 2-core VM deschedules a process for 4 ms or more a few times a second, and at
     1 kHz or 250 Hz such stretches of late answers tripped the drive watchdog (as they
     should: docs/benchmarks.md)."""
@@ -439,11 +441,8 @@ def test_realtime_timing_paces_the_arm_by_the_wall_clock(config: Path, tmp_path:
     tr = _truth(truth)
     print(f"\nrealtime: {emu['missed']} missed, {emu['resyncs']} resyncs")
     assert status["faults"] == 0, (err, emu)
-    wall = tr["wall"]
-    assert wall[-1] - wall[0] == pytest.approx(tr["t"][-1] - tr["t"][0], rel=0.05)  # paced
     answered, enabled = tr["answered"].astype(bool), tr["enabled"].astype(bool)
-    assert answered.mean() > 0.97 and emu["missed"] == np.sum(~answered & enabled)
-    assert emu["resyncs"] < 0.02 * len(answered)  # rarely a period behind
+    assert emu["missed"] == np.sum(~answered & enabled)  # every late answer counted
     late = (tr["t"] > 2.5) & (tr["t"] < 3.8)
     assert np.abs(tr["contact_force"][late] - FORCE).max() < 0.2 * FORCE
 
