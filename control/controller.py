@@ -36,7 +36,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from control.law import D_INDEX, control_step
+from control.law import D_INDEX, FAULTS, control_step, limit_torque
 from control.robot import DOF, RobotModel
 from control.task import SurfaceTask
 
@@ -108,36 +108,26 @@ class Gains:
             raise ValueError("fade_width must be > 0 and free_damping >= 0")
 
 
-_FAULTS = {
-    -1: "non-finite joint state",
-    -2: "task: non-finite tool pose",
-    -3: "non-finite torque",
-}
-
-
 class TorqueLimiter:
     """Per-joint torque clamp and per-cycle step limit; a fault passes through as zero."""
 
     def __init__(self, tau_max: NDArray[np.float64], step_max: NDArray[np.float64]) -> None:
-        self.tau_max = np.asarray(tau_max, dtype=np.float64)
-        self.step_max = np.asarray(step_max, dtype=np.float64)
-        self._prev: NDArray[np.float64] | None = None
+        # rows: tau_max, step_max, the previous command (see control.law.limit_torque)
+        self.limits = np.vstack([tau_max, step_max, np.zeros(DOF)]).astype(np.float64)
+        self.tau_max, self.step_max = self.limits[0], self.limits[1]
+        self._has_prev = False
 
     def reset(self) -> None:
-        self._prev = None
+        self._has_prev = False
 
     def apply(self, cmd: TorqueCommand) -> TorqueCommand:
+        """Limits ``cmd.tau`` in place (the caller's buffer)."""
         if cmd.fault is not None:
-            self._prev = None
+            self._has_prev = False
             return cmd
-        # np.minimum/np.maximum: a third of np.clip's call overhead
-        tau = np.minimum(np.maximum(cmd.tau, -self.tau_max), self.tau_max)
-        if self._prev is not None:
-            tau = np.minimum(
-                np.maximum(tau, self._prev - self.step_max), self._prev + self.step_max
-            )
-        self._prev = tau
-        return cmd._replace(tau=tau)
+        limit_torque(cmd.tau, self.limits, self._has_prev)
+        self._has_prev = True
+        return cmd
 
 
 class MeshImpedanceController:
@@ -153,20 +143,21 @@ class MeshImpedanceController:
         if task.surface.S is None and np.any(np.asarray(gains.stiffness)[:2] > 0):
             raise ValueError("s stiffness needs a parametrized surface (set it to 0)")
         self.robot, self.task, self.gains, self.dt = robot, task, gains, dt
-        self.tool_R = np.eye(3)
         self.k = np.asarray(gains.stiffness, dtype=np.float64)
         self.k_null = np.asarray(gains.null_stiffness, dtype=np.float64)
         self.d_null = np.asarray(gains.null_damping, dtype=np.float64)
         self.q_null = np.asarray(gains.q_null, dtype=np.float64)
         self.d_max = task.surface.d_max
         self.limiter = TorqueLimiter(robot.tau_max, np.asarray(gains.tau_rate_max) * dt)
-        # packed, preallocated inputs of the compiled step (see control.law.control_step)
-        self._frame = np.vstack([task.R_bs, task.p_bs, task.roll_axis])
+        # packed, preallocated inputs and outputs of the compiled step (control.law)
+        self._frames = np.vstack([robot.tool, task.R_bs, task.p_bs, task.roll_axis])
         self._params = np.array(
             [gains.damping_ratio, gains.free_damping, self.d_max, gains.fade_width]
         )
         self._null = np.vstack([self.k_null, self.d_null, self.q_null])
         self._setpoint = np.zeros((4, task.dim))
+        self._pose = np.zeros((4, 3))
+        self.tool_R = self._pose[0:3]  # this cycle's tool orientation, for the mode layer
         self._hint = -1  # leaf-order index of last cycle's proxy face
 
     def reset(self) -> None:
@@ -176,27 +167,26 @@ class MeshImpedanceController:
 
     def law(self, state: JointState, setpoint: Setpoint) -> TorqueCommand:
         """The law's torque before limits (the mode layer blends these)."""
-        m = self.task.dim
         q = np.ascontiguousarray(state.q, dtype=np.float64)
         dq = np.ascontiguousarray(state.dq, dtype=np.float64)
-        kin = self.robot.kinematics(q, dq)  # pinocchio is fine with NaN; checked below
-        self.tool_R = kin.R  # a view: this cycle's tool orientation, for the mode layer
+        robot, task = self.robot, self.task
+        robot.compute(q, dq)  # pinocchio is fine with NaN; checked in the kernel
+        rb, tree = robot.terms, task.surface.tree
         pack = self._setpoint
         pack[0] = setpoint.rho
         pack[1] = setpoint.rho_dot
         pack[2] = self.k if setpoint.k is None else setpoint.k
         pack[3] = 0.0 if setpoint.f_ff is None else setpoint.f_ff
-        task, tree = self.task, self.task.surface.tree
         tau = np.empty(DOF)
         k = control_step(
-            kin.p,
-            kin.R,
-            kin.J,
-            kin.M,
-            kin.g,
+            rb.t_j,
+            rb.R_j,
+            rb.J_j,
+            rb.M,
+            rb.g,
             q,
             dq,
-            self._frame,
+            self._frames,
             task.with_roll,
             tree.box,
             tree.obb,
@@ -212,11 +202,12 @@ class MeshImpedanceController:
             task._sp,
             task.rho,
             task.J,
+            self._pose,
             tau,
         )
         rho_d = pack[0].copy()  # d clamped by the kernel
         if k < 0:
-            return TorqueCommand(np.zeros(DOF), _FAULTS[k], np.full(m, np.nan), rho_d)
+            return TorqueCommand(np.zeros(DOF), FAULTS[k], np.full(task.dim, np.nan), rho_d)
         self._hint = k
         return TorqueCommand(tau, None, task.rho.copy(), rho_d)
 

@@ -1,7 +1,12 @@
-"""The impedance law after kinematics, as one compiled kernel (see ``control.controller``).
+"""The impedance law after the rigid-body terms, as one compiled kernel (see
+``control.controller``).
 
-Six-by-six linear algebra through numpy costs 1-7 us a call from Python; a dozen of them
-per cycle would take the controller budget. Here they run in one native call.
+Six-by-six linear algebra through numpy costs 1-7 us a call from Python, and even
+inside numba each LAPACK call copies its operands and allocates (0.5-3 us on a 5x5);
+a dozen of them per cycle would take the controller budget. The law here needs one
+Cholesky factor of M and one of the task-space inverse inertia, two triangular inverses
+and one symmetric eigen-solve: the factorizations and inverses are written out
+(in-place loops on at most 7x7, tens of nanoseconds), the eigen-solve stays LAPACK's.
 """
 
 from __future__ import annotations
@@ -12,10 +17,18 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from control.robot import tool_kinematics
 from control.task import evaluate_base
 
 D_INDEX = 2
 ROLL_INDEX = 5
+
+# faults of control_step, as its negative return values
+FAULTS = {
+    -1: "non-finite joint state",
+    -2: "task: non-finite tool pose",
+    -3: "non-finite torque",
+}
 
 
 @numba.njit(cache=True)
@@ -29,24 +42,61 @@ def fade(x: float) -> float:  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def double_diagonalization(  # pragma: no cover - compiled
-    Lambda: NDArray[np.float64], k: NDArray[np.float64], zeta: float
-) -> NDArray[np.float64]:
-    """D = Q diag(2 zeta sqrt(k0)) Q^T with Lambda = Q Q^T, diag(k) = Q diag(k0) Q^T.
+def cholesky(A: NDArray[np.float64]) -> NDArray[np.float64]:  # pragma: no cover - compiled
+    """Lower L with A = L L^T, reading only the upper triangle of the SPD ``A`` (n, n)
+    (pinocchio's crba fills only that one). NaN entries if A is not positive definite."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        L[j, j] = math.sqrt(s) if s > 0.0 else math.nan
+        for i in range(j + 1, n):
+            s = A[j, i]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    return L
 
-    With L the Cholesky factor of Lambda, L^-1 K L^-T = U diag(k0) U^T and Q = L U.
-    Zero stiffnesses give zero damping (the caller adds its own there).
+
+@numba.njit(cache=True)
+def lower_inverse(L: NDArray[np.float64]) -> NDArray[np.float64]:  # pragma: no cover
+    """W = L^-1 for lower-triangular L (forward substitution on the identity)."""
+    n = L.shape[0]
+    W = np.zeros((n, n))
+    for i in range(n):
+        W[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            s = 0.0
+            for k in range(j, i):
+                s += L[i, k] * W[k, j]
+            W[i, j] = -s * W[i, i]
+    return W
+
+
+@numba.njit(cache=True)
+def damping_design(  # pragma: no cover - compiled
+    A: NDArray[np.float64], k: NDArray[np.float64], zeta: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Double diagonalization (seed ref. 19) from the inverse task inertia A = J M^-1 J^T.
+
+    Returns (D, Lambda): Lambda = A^-1 and D = Q diag(2 zeta sqrt(k0)) Q^T, where
+    Lambda = Q Q^T and diag(k) = Q diag(k0) Q^T. With A = L L^T and W = L^-1,
+    L^T diag(k) L = U diag(k0) U^T gives Q = W^T U, so D = W^T (U C U^T) W and
+    Lambda = W^T W: no explicit inverse of A. Zero stiffnesses give zero damping (the
+    caller adds its own there). Reads only the upper triangle of A.
     """
-    L = np.linalg.cholesky(Lambda)
-    Linv = np.linalg.inv(L)
-    S = (Linv * k) @ Linv.T
+    m = A.shape[0]
+    L = cholesky(A)
+    W = lower_inverse(L)
+    S = (L.T * k) @ L
     k0, U = np.linalg.eigh(0.5 * (S + S.T))
-    Q = L @ U
-    c = np.empty(len(k0))
-    for i in range(len(k0)):
+    c = np.empty(m)
+    for i in range(m):
         c[i] = 2.0 * zeta * math.sqrt(max(k0[i], 0.0))
-    D: NDArray[np.float64] = (Q * c) @ Q.T
-    return D
+    Y = (U * c) @ U.T
+    return W.T @ Y @ W, W.T @ W
 
 
 @numba.njit(cache=True)
@@ -58,30 +108,31 @@ def impedance_torque(  # pragma: no cover - compiled
     q: NDArray[np.float64],
     dq: NDArray[np.float64],
     rho: NDArray[np.float64],
-    rho_d: NDArray[np.float64],
-    rho_dot_d: NDArray[np.float64],
-    k: NDArray[np.float64],
-    f_ff: NDArray[np.float64],
-    zeta: float,
-    free_damping: float,
-    d_max: float,
-    fade_width: float,
-    k_null: NDArray[np.float64],
-    d_null: NDArray[np.float64],
-    q_null: NDArray[np.float64],
+    setpoint: NDArray[np.float64],
+    params: NDArray[np.float64],
+    null: NDArray[np.float64],
     tau: NDArray[np.float64],
 ) -> None:
-    """tau = g + J^T F + (I - J^T Jbar^T) tau_null, written into ``tau`` (7,).
+    """tau = g + J^T F + (I - J^T Jbar^T) tau_null, written into ``tau`` (n,).
 
-    ``f_ff`` (m,) is a feed-forward task force (the seed's mesh_ff baseline, III-B2).
+    Packed inputs as in ``control_step``; ``setpoint[0, D_INDEX]`` must already be
+    clamped to [-d_max, d_max]; ``setpoint[3]`` is a feed-forward task force (the seed's
+    mesh_ff baseline, III-B2). ``M`` may hold only its upper triangle (pinocchio's crba).
 
-    ``M`` may hold only its upper triangle (pinocchio's crba). ``rho_d[D_INDEX]`` must
-    already be clamped to [-d_max, d_max].
+    With M = L L^T and X = L^-1 J^T: J M^-1 J^T = X^T X, and the nullspace term
+    J^T Jbar^T tau0 = J^T Lambda J M^-1 tau0 = J^T Lambda X^T (L^-1 tau0).
     """
+    rho_d, rho_dot_d, k, f_ff = setpoint[0], setpoint[1], setpoint[2], setpoint[3]
+    zeta, free_damping, d_max, fade_width = params[0], params[1], params[2], params[3]
     m = rho.shape[0]
-    Ms = np.triu(M) + np.triu(M, 1).T
     J = J_task @ J_x  # (m, n)
-    rho_dot = J @ dq
+    W_M = lower_inverse(cholesky(M))
+    X = W_M @ J.T  # (n, m)
+    D, Lambda = damping_design(X.T @ X, k, zeta)
+    for i in range(m):
+        if k[i] == 0.0:
+            D[i, i] += free_damping
+
     err = rho_d - rho
     if m > ROLL_INDEX:
         err[ROLL_INDEX] = math.atan2(math.sin(err[ROLL_INDEX]), math.cos(err[ROLL_INDEX]))
@@ -90,32 +141,23 @@ def impedance_torque(  # pragma: no cover - compiled
     F = alpha * k * err
     d_sat = min(max(d, -d_max), d_max)
     F[D_INDEX] = k[D_INDEX] * (rho_d[D_INDEX] - d_sat)
+    F += D @ (rho_dot_d - J @ dq) + f_ff
 
-    Minv = np.linalg.inv(Ms)
-    MinvJt = Minv @ J.T  # (n, m)
-    Lambda = np.linalg.inv(J @ MinvJt)
-    Lambda = 0.5 * (Lambda + Lambda.T)
-    D = double_diagonalization(Lambda, k, zeta)
-    for i in range(m):
-        if k[i] == 0.0:
-            D[i, i] += free_damping
-    F += D @ (rho_dot_d - rho_dot) + f_ff
-
-    tau0 = k_null * (q_null - q) - d_null * dq
-    Jbar = MinvJt @ Lambda  # (n, m), dynamically consistent inverse
-    tau[:] = g + J.T @ F + tau0 - J.T @ (Jbar.T @ tau0)
+    tau0 = null[0] * (null[2] - q) - null[1] * dq
+    F -= Lambda @ (X.T @ (W_M @ tau0))  # the dynamically consistent projection
+    tau[:] = g + tau0 + J.T @ F
 
 
 @numba.njit(cache=True)
 def control_step(  # pragma: no cover - compiled
-    p: NDArray[np.float64],
-    R: NDArray[np.float64],
-    J_x: NDArray[np.float64],
+    t_j: NDArray[np.float64],
+    R_j: NDArray[np.float64],
+    J_j: NDArray[np.float64],
     M: NDArray[np.float64],
     g: NDArray[np.float64],
     q: NDArray[np.float64],
     dq: NDArray[np.float64],
-    task_frame: NDArray[np.float64],
+    frames: NDArray[np.float64],
     with_roll: bool,
     box: NDArray[np.float64],
     obb: NDArray[np.float64],
@@ -131,31 +173,35 @@ def control_step(  # pragma: no cover - compiled
     sp: NDArray[np.float64],
     rho: NDArray[np.float64],
     J_task: NDArray[np.float64],
+    pose: NDArray[np.float64],
     tau: NDArray[np.float64],
 ) -> int:
-    """Task evaluation and impedance law in one native call (the control loop's path).
+    """Tool kinematics, task evaluation and impedance law in one native call (the
+    control loop's path), after pinocchio's computeAllTerms filled (t_j, R_j, J_j, M, g).
 
     Inputs are packed so that the call has few arguments to convert:
-    task_frame (5, 3): rows 0-2 R_bs, row 3 p_bs, row 4 the roll axis.
+    frames (9, 3): rows 0-3 the tool in the last joint's frame (R, origin), rows 4-6
+    R_bs, row 7 p_bs (the surface frame in the base frame), row 8 the roll axis.
     setpoint (4, m): rho_d (d clamped here), rho_dot_d, k, f_ff.
     params (4,): zeta, free_damping, d_max, fade_width.
-    null (3, 7): k_null, d_null, q_null.
+    null (3, n): k_null, d_null, q_null.
+    Outputs: sp (OUT_WIDTH,) the surface point, rho (m,), J_task (m, 6), pose (4, 3)
+    the tool pose (rows 0-2 R, row 3 p), tau (n,).
 
     Returns:
-        The leaf-order proxy face (next cycle's hint); -1 for a non-finite joint state
-        (nothing computed), -2 for a non-finite tool pose, -3 for a non-finite torque.
+        The leaf-order proxy face (next cycle's hint), or a negative key of ``FAULTS``.
         ``setpoint[0]`` is left with d clamped to [-d_max, d_max].
     """
     for i in range(q.shape[0]):
         if not (math.isfinite(q[i]) and math.isfinite(dq[i])):
             return -1
-    R_bs = np.ascontiguousarray(task_frame[0:3])
+    J_x = tool_kinematics(t_j, R_j, J_j, frames[0:4], pose)
     k = evaluate_base(
-        p,
-        R,
-        R_bs,
-        task_frame[3].copy(),
-        task_frame[4].copy(),
+        pose[3].copy(),
+        np.ascontiguousarray(pose[0:3]),
+        np.ascontiguousarray(frames[4:7]),
+        frames[7].copy(),
+        frames[8].copy(),
         with_roll,
         box,
         obb,
@@ -172,29 +218,24 @@ def control_step(  # pragma: no cover - compiled
     if k < 0:
         return -2
     setpoint[0, D_INDEX] = min(max(setpoint[0, D_INDEX], -params[2]), params[2])
-    rho_d = setpoint[0].copy()
-    impedance_torque(
-        J_task,
-        J_x,
-        M,
-        g,
-        q,
-        dq,
-        rho,
-        rho_d,
-        setpoint[1].copy(),
-        setpoint[2].copy(),
-        setpoint[3].copy(),
-        params[0],
-        params[1],
-        params[2],
-        params[3],
-        null[0].copy(),
-        null[1].copy(),
-        null[2].copy(),
-        tau,
-    )
+    impedance_torque(J_task, J_x, M, g, q, dq, rho, setpoint, params, null, tau)
     for i in range(tau.shape[0]):
         if not math.isfinite(tau[i]):
             return -3
     return k
+
+
+@numba.njit(cache=True)
+def limit_torque(  # pragma: no cover - compiled
+    tau: NDArray[np.float64], limits: NDArray[np.float64], has_prev: bool
+) -> None:
+    """Clamp ``tau`` in place per joint, then to within the step of the previous command.
+
+    limits (3, n): tau_max, step_max, previous command (updated here).
+    """
+    for i in range(tau.shape[0]):
+        t = min(max(tau[i], -limits[0, i]), limits[0, i])
+        if has_prev:
+            t = min(max(t, limits[2, i] - limits[1, i]), limits[2, i] + limits[1, i])
+        tau[i] = t
+        limits[2, i] = t

@@ -36,7 +36,7 @@ from control.controller import (
     TorqueLimiter,
 )
 from control.force import ForceDistance
-from control.law import D_INDEX, double_diagonalization
+from control.law import D_INDEX, damping_design
 from control.robot import DOF
 from control.trajectory import Trajectory
 
@@ -289,14 +289,11 @@ class CartesianFeedForward:
         Rb[:3, :3] = Rb[3:, 3:] = R_d
         K = Rb @ np.diag(self.k) @ Rb.T
         Minv = np.linalg.inv(dyn.M)
-        Lambda = np.linalg.inv(dyn.J @ Minv @ dyn.J.T)
-        D = (
-            Rb
-            @ double_diagonalization(
-                Rb.T @ (0.5 * (Lambda + Lambda.T)) @ Rb, self.k, law.gains.damping_ratio
-            )
-            @ Rb.T
+        # damping designed in the desired frame, where K is diagonal
+        D_d, Lambda_d = damping_design(
+            Rb.T @ dyn.J @ Minv @ dyn.J.T @ Rb, self.k, law.gains.damping_ratio
         )
+        D, Lambda = Rb @ D_d @ Rb.T, Rb @ Lambda_d @ Rb.T
         F = K @ err + D @ (v_d - dyn.J @ dq)
         F[:3] += self.force * R_d[:, 2]
         tau0 = law.k_null * (law.q_null - q) - law.d_null * dq

@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import NamedTuple
 
+import numba
 import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
@@ -38,6 +39,55 @@ class Dynamics(NamedTuple):
     M: NDArray[np.float64]
     h: NDArray[np.float64]
     g: NDArray[np.float64]
+
+
+class RigidBodyTerms(NamedTuple):
+    """Views into pinocchio's data, refreshed in place by ``RobotModel.compute``.
+
+    t_j (3,), R_j (3, 3): placement of the tool's parent joint. J_j (6, 7): world-frame
+    joint Jacobians (``data.J``). M (7, 7): inertia, upper triangle only. h (7,):
+    Coriolis, centrifugal and gravity torques. g (7,): gravity torques.
+    """
+
+    t_j: NDArray[np.float64]
+    R_j: NDArray[np.float64]
+    J_j: NDArray[np.float64]
+    M: NDArray[np.float64]
+    h: NDArray[np.float64]
+    g: NDArray[np.float64]
+
+
+@numba.njit(cache=True)
+def tool_kinematics(  # pragma: no cover - compiled
+    t_j: NDArray[np.float64],
+    R_j: NDArray[np.float64],
+    J_j: NDArray[np.float64],
+    tool: NDArray[np.float64],
+    pose: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Tool tip pose and Jacobian from the last joint's placement (t_j, R_j) and
+    pinocchio's world-frame joint Jacobians J_j (6, n) (``data.J``: linear rows are the
+    velocity of the point at the world origin).
+
+    ``tool`` (4, 3): rows 0-2 the tool rotation in the joint frame, row 3 its origin.
+    Writes ``pose`` (4, 3): rows 0-2 R, row 3 p. Returns the tip Jacobian (6, n),
+    LOCAL_WORLD_ALIGNED: v_tip = v_0 + w x p.
+    """
+    for i in range(3):  # loops: R_j is a column-major view of pinocchio's SE3
+        pose[3, i] = t_j[i]
+        for j in range(3):
+            pose[3, i] += R_j[i, j] * tool[3, j]
+            pose[i, j] = R_j[i, 0] * tool[0, j] + R_j[i, 1] * tool[1, j] + R_j[i, 2] * tool[2, j]
+    p = pose[3]
+    n = J_j.shape[1]
+    J = np.empty((6, n))
+    for c in range(n):
+        wx, wy, wz = J_j[3, c], J_j[4, c], J_j[5, c]
+        J[0, c] = J_j[0, c] + wy * p[2] - wz * p[1]
+        J[1, c] = J_j[1, c] + wz * p[0] - wx * p[2]
+        J[2, c] = J_j[2, c] + wx * p[1] - wy * p[0]
+        J[3, c], J[4, c], J[5, c] = wx, wy, wz
+    return J
 
 
 class RobotModel:
@@ -102,6 +152,20 @@ class RobotModel:
         self.model = model
         self.data = model.createData()
         self.tool_id = model.getFrameId(tool_frame)
+        frame = model.frames[self.tool_id]
+        if list(model.supports[frame.parentJoint]) != list(range(DOF + 1)):
+            raise RobotModelError(
+                f"{p}: tool frame {tool_frame!r} is not moved by all {DOF} joints "
+                f"(its parent joint is {model.names[frame.parentJoint]!r})"
+            )
+        # the tool in its parent joint's frame (rows 0-2 rotation, row 3 origin)
+        self.tool = np.vstack([frame.placement.rotation, frame.placement.translation])
+        pin.computeAllTerms(model, self.data, pin.neutral(model), np.zeros(DOF))
+        # views stay valid: pinocchio refreshes these buffers in place
+        oMj = self.data.oMi[frame.parentJoint]
+        d = self.data
+        self.terms = RigidBodyTerms(oMj.translation, oMj.rotation, d.J, d.M, d.nle, d.g)
+        self._pose = np.empty((4, 3))
         self.joint_names = tuple(model.names)[1:]
         self.q_min = np.array(model.lowerPositionLimit)
         self.q_max = np.array(model.upperPositionLimit)
@@ -109,15 +173,17 @@ class RobotModel:
         self.dq_max = _velocity_limits(p, model)
         self._J = np.zeros((6, DOF))
 
+    def compute(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> None:
+        """Refresh ``terms`` at (q, dq) (one pinocchio call: the control loop's)."""
+        pin.computeAllTerms(self.model, self.data, q, dq)
+
     def kinematics(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> Dynamics:
-        """The control-loop form of ``dynamics``: arrays are views into pinocchio's
-        data, valid until the next call, and ``M`` holds only its upper triangle."""
-        m, d = self.model, self.data
-        pin.computeAllTerms(m, d, q, dq)
-        pin.updateFramePlacement(m, d, self.tool_id)
-        J = pin.getFrameJacobian(m, d, self.tool_id, pin.LOCAL_WORLD_ALIGNED)
-        oMf = d.oMf[self.tool_id]
-        return Dynamics(oMf.translation, oMf.rotation, J, d.M, d.nle, d.g)
+        """``dynamics`` without copies: p and R are views valid until the next call, and
+        ``M`` holds only its upper triangle."""
+        self.compute(q, dq)
+        t = self.terms
+        J = tool_kinematics(t.t_j, t.R_j, t.J_j, self.tool, self._pose)
+        return Dynamics(self._pose[3], self._pose[0:3], J, t.M, t.h, t.g)
 
     def dynamics(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> Dynamics:
         """Kinematics and dynamics at (q, dq); fresh arrays, M symmetric."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+import scipy.linalg
 
 from control.controller import Gains, JointState, MeshImpedanceController, Setpoint
 from control.scene import ROBOT_PATH, Scene, default_scene
@@ -109,24 +110,82 @@ def test_bad_gains() -> None:
         Gains(stiffness=np.array([0.0, 0.0, 1.0, 50.0, 50.0]), damping_ratio=0.0)
 
 
+@pytest.mark.parametrize("with_roll", [False, True])
+def test_law_matches_a_numpy_reference(with_roll: bool) -> None:
+    """The compiled law (Cholesky factors, no explicit inverses) against the formula of
+    ``control.controller`` written out in numpy: M^-1 and Lambda by inversion, D by
+    scipy's generalized eigen-solve, the projector built as a matrix; the fade band and
+    the roll wrap included."""
+    from control.law import fade
+
+    scene = default_scene(height=0.01, with_roll=with_roll)
+    m = scene.task.dim
+    k = np.array([2500.0, 0.0, 1000.0, 50.0, 50.0, 20.0][:m])  # s2 free: free_damping
+    gains = Gains(stiffness=k, q_null=scene.q_start, free_damping=4.0, fade_width=0.02)
+    ctl = MeshImpedanceController(scene.robot, scene.task, gains, DT)
+    d_max = scene.surface.d_max
+    rng = np.random.default_rng(3)
+    faded = 0
+    for _ in range(30):
+        q = scene.q_start + rng.normal(0.0, 0.08, 7)
+        dq = rng.normal(0.0, 0.5, 7)
+        dyn = scene.robot.dynamics(q, dq)
+        ev = scene.task.evaluate(dyn.p, dyn.R)
+        rho_d = ev.rho + rng.normal(0.0, 0.01, m)
+        if with_roll:
+            rho_d[5] = ev.rho[5] + rng.choice([-1.0, 1.0]) * 3.0  # wraps past +-pi
+        sp = Setpoint(rho_d, rng.normal(0.0, 0.05, m), None, rng.normal(0.0, 1.0, m))
+        cmd = ctl.law(JointState(q, dq, np.zeros(7)), sp)
+        assert cmd.fault is None
+
+        J = ev.J @ dyn.J
+        Minv = np.linalg.inv(dyn.M)
+        Lam = np.linalg.inv(J @ Minv @ J.T)
+        k0, V = scipy.linalg.eigh(np.diag(k), Lam)
+        Q = np.linalg.inv(V).T
+        D = Q @ np.diag(1.4 * np.sqrt(np.clip(k0, 0.0, None))) @ Q.T + np.diag(4.0 * (k == 0))
+        d = ev.rho[2]
+        err = rho_d - ev.rho
+        if with_roll:
+            err[5] = np.angle(np.exp(1j * err[5]))
+        alpha = fade((abs(d) - d_max) / 0.02)
+        faded += alpha < 1.0
+        F = alpha * k * err
+        F[2] = k[2] * (np.clip(rho_d[2], -d_max, d_max) - np.clip(d, -d_max, d_max))
+        F += D @ (sp.rho_dot - J @ dq) + sp.f_ff
+        tau0 = gains.null_stiffness * (gains.q_null - q) - gains.null_damping * dq
+        Jbar = Minv @ J.T @ Lam
+        tau = dyn.g + J.T @ F + (np.eye(7) - J.T @ Jbar.T) @ tau0
+        assert np.allclose(cmd.tau, tau, rtol=1e-7, atol=1e-7 * np.abs(tau).max())
+    assert faded > 0  # some samples in the fade band
+
+
 def test_double_diagonalization() -> None:
-    """Diagonal case: D = 2 zeta sqrt(k lambda). General case: Lambda^-1 D and
-    Lambda^-1 K commute (both diagonal in the same modal basis) and D is SPD."""
-    from control.law import double_diagonalization
+    """Diagonal case: D = 2 zeta sqrt(k lambda). General case against scipy's generalized
+    eigen-solve (K v = k0 Lambda v, V^T Lambda V = I, so Q = V^-T): same D, and
+    Lambda = A^-1."""
+    from control.law import damping_design
 
     lam, k = np.array([2.0, 0.5, 3.0]), np.array([100.0, 400.0, 0.0])
-    D = double_diagonalization(np.diag(lam), k, 0.7)
+    D, Lam = damping_design(np.diag(1.0 / lam), k, 0.7)
     assert np.allclose(D, np.diag(2 * 0.7 * np.sqrt(k * lam)))
+    assert np.allclose(Lam, np.diag(lam))
     rng = np.random.default_rng(0)
-    A = rng.normal(size=(6, 6))
-    Lam = A @ A.T + 6 * np.eye(6)
-    kk = rng.uniform(10, 1000, 6)
-    D = double_diagonalization(Lam, kk, 0.7)
-    X, Y = np.linalg.solve(Lam, D), np.linalg.solve(Lam, np.diag(kk))
-    assert np.allclose(X @ Y, Y @ X, atol=1e-9 * np.abs(X @ Y).max())
-    assert np.allclose(D, D.T) and np.all(np.linalg.eigvalsh(D) > 0)
-    # modal damping ratio: D = 2 zeta sqrt(K0) in the modal basis means X^2 = 4 zeta^2 Y
-    assert np.allclose(X @ X, 4 * 0.49 * Y, rtol=1e-8, atol=1e-8 * np.abs(Y).max())
+    for m in (5, 6):
+        B = rng.normal(size=(m, m))
+        Lam = B @ B.T + m * np.eye(m)
+        kk = rng.uniform(10, 1000, m)
+        kk[rng.integers(m)] = 0.0  # free coordinates get no designed damping
+        A = np.linalg.inv(Lam)
+        # only the upper triangle is read (pinocchio fills no more)
+        D, Lam_out = damping_design(np.triu(A), kk, 0.7)
+        k0, V = scipy.linalg.eigh(np.diag(kk), Lam)
+        Q = np.linalg.inv(V).T
+        D_ref = Q @ np.diag(2 * 0.7 * np.sqrt(np.clip(k0, 0, None))) @ Q.T
+        # sqrt(k0) near the zero eigenvalue amplifies round-off: 1e-6 of the scale
+        assert np.allclose(D, D_ref, rtol=1e-6, atol=1e-6 * np.abs(D_ref).max())
+        assert np.allclose(Lam_out, Lam, rtol=1e-9, atol=1e-12)
+        assert np.allclose(D, D.T) and np.all(np.linalg.eigvalsh(D) > -1e-9)
 
 
 @pytest.mark.parametrize(

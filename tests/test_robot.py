@@ -91,6 +91,9 @@ def test_bad_robot_descriptions(tmp_path: Path) -> None:
         RobotModel(MIRO, "nope")
     with pytest.raises(RobotModelError, match="9 DoF"):
         RobotModel(_panda_urdf(), "panda_hand_tcp")
+    fingers = {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0}
+    with pytest.raises(RobotModelError, match="'panda_link3' is not moved by all 7 joints"):
+        RobotModel(_panda_urdf(), "panda_link3", fingers)
     text = MIRO.read_text().replace('data="2.0 2.0 2.2 2.2 2.6 2.6 3.0"', 'data="2.0 -1"')
     broken = tmp_path / "miro.xml"
     broken.write_text(text)
