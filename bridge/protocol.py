@@ -160,6 +160,10 @@ _Q_SCALE = 2.0**-21  # 24 bits: +-4 rad, 0.48 urad
 _DQ_SCALE = 1e-3
 _TAU_SCALE = 0.01
 _WRENCH_SCALE = np.array([0.02, 0.02, 0.02, 0.0025, 0.0025, 0.0025])
+# q, dq, tau, wrench: the decoded state's raw integers in order
+_STATE_SCALES = np.concatenate(
+    [np.full(7, _Q_SCALE), np.full(7, _DQ_SCALE), np.full(7, _TAU_SCALE), _WRENCH_SCALE]
+)
 _STATE_HEAD = struct.Struct("<BB")
 _STATE_MID = struct.Struct("<14h")  # dq, tau at bytes 23..50
 _TORQUE = struct.Struct("<BB7h")
@@ -237,14 +241,20 @@ def encode_state(state: ArmState) -> bytes:
 
 
 def decode_state(data: bytes | bytearray | memoryview) -> ArmState:
-    """Inverse of ``encode_state``. Raises ProtocolError for a frame not to act on."""
+    """Inverse of ``encode_state``. Raises ProtocolError for a frame not to act on.
+
+    On the control path: the 27 raw integers become one array, scaled by one multiply;
+    q, dq, tau and the wrench are views into it (numpy's per-call cost dominates here).
+    """
     _check(STATE_ID, data, 64)
     seq, status = _STATE_HEAD.unpack_from(data, 0)
     mv = memoryview(data)
-    q = np.array(_unpack_bits(mv[2:23], N_JOINTS, 24), dtype=np.float64) * _Q_SCALE
-    mid = np.array(_STATE_MID.unpack_from(data, 23), dtype=np.float64)
-    w = np.array(_unpack_bits(mv[51:60], 6, 12), dtype=np.float64) * _WRENCH_SCALE
-    return ArmState(seq, status, q, mid[:7] * _DQ_SCALE, mid[7:] * _TAU_SCALE, w)
+    raw = _unpack_bits(mv[2:23], N_JOINTS, 24)
+    raw.extend(_STATE_MID.unpack_from(data, 23))
+    raw.extend(_unpack_bits(mv[51:60], 6, 12))
+    v = np.array(raw, dtype=np.float64)
+    v *= _STATE_SCALES
+    return ArmState(seq, status, v[0:7], v[7:14], v[14:21], v[21:27])
 
 
 def encode_torque(cmd: TorqueFrame) -> bytes:

@@ -103,7 +103,8 @@ class ServiceLoop:
         self._enable_waited = 0  # cycles since enable() without the arm reporting enabled
         self._enable_every = max(round(0.01 * rate_hz), 1)  # resend at <= 100 Hz
         self._lifecycle_counter = 0
-        self._tau_step = np.asarray(self.limits.tau_rate_max) * self.period
+        # the allowed step per cycle, with room for the rounding of the limiter's clamp
+        self._tau_step = np.asarray(self.limits.tau_rate_max) * self.period + 1e-9
 
     # -- lifecycle commands (outside the loop; typed errors are fine here) ------------
 
@@ -234,9 +235,7 @@ class ServiceLoop:
             self._fault(f"controller: {cmd.fault}")
             self._answer(arm.seq, None)
             return
-        if self._tau_prev is not None and np.any(
-            np.abs(cmd.tau - self._tau_prev) > self._tau_step + 1e-9
-        ):
+        if self._tau_prev is not None and (np.abs(cmd.tau - self._tau_prev) > self._tau_step).any():
             self._fault("torque-rate limit exceeded")
             self._answer(arm.seq, None)
             return
