@@ -4,10 +4,16 @@ and controller, over UDP loopback between two processes.
 The arm process stamps each ArmState just before sending it and the matching
 TorqueCommand on arrival (same clock), one state at a time (lockstep), so the number is
 the loop's latency: receive, authenticate, decode, controller update, encode, send.
+
+The reference, in the same run: blocks of 100 states alternate with blocks of 100 bare
+UDP round trips between the same two processes (datagrams of the same sizes; no MAC,
+codec or controller; the same polling). That is the floor this machine puts under any
+two-process loop; what the bridge adds is the difference.
 """
 
 from __future__ import annotations
 
+import gc
 import multiprocessing as mp
 import socket
 import tempfile
@@ -19,7 +25,12 @@ import numpy as np
 
 from bridge import protocol as P
 from bridge.service import ServiceLoop, WatchdogLimits
-from bridge.udp import UdpTransport, write_key
+from bridge.transport import wait_readable
+from bridge.udp import OVERHEAD, UdpTransport, write_key
+
+BLOCK = 100
+STATE_BYTES = P.FRAMES_BY_ID[P.STATE_ID].length + OVERHEAD
+TORQUE_BYTES = P.FRAMES_BY_ID[P.TORQUE_ID].length + OVERHEAD
 
 
 def _free_port() -> int:
@@ -28,28 +39,67 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _bare_socket(port: int) -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", port))
+    s.setblocking(False)
+    return s
+
+
+def _bare_recv(sock: socket.socket, timeout: float, busy_poll: bool) -> bytes | None:
+    """What ``UdpTransport`` does to wait, without the checks."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return sock.recv(2048)
+        except BlockingIOError:
+            if not wait_readable(sock, deadline, busy_poll):
+                return None
+
+
 def _arm(
-    port_arm: int, port_ctl: int, key: str, q: list[float], cycles: int, out: Any, busy_poll: bool
+    ports: tuple[int, int, int, int],
+    key: str,
+    q: list[float],
+    blocks: int,
+    out: Any,
+    busy_poll: bool,
 ) -> None:
+    port_arm, port_ctl, bare_arm, bare_ctl = ports
     link = UdpTransport(("127.0.0.1", port_arm), ("127.0.0.1", port_ctl), key, busy_poll)
-    lat = []
+    bare = _bare_socket(bare_arm)
+    ping = bytes(STATE_BYTES)
+    lat: list[int] = []
+    ref: list[int] = []
     qa = np.array(q)
+    gc.disable()  # the harness's own collections would land in the measured latency
     time.sleep(0.5)  # let the service bind and settle
-    for seq in range(cycles):
-        frame = P.encode_state(
-            P.ArmState(seq % 256, P.STATUS_ENABLED, qa, np.zeros(7), np.zeros(7), np.zeros(6))
-        )
-        t0 = time.perf_counter_ns()
-        link.send(P.STATE_ID, frame)
-        while True:
-            f = link.recv(0.05)
-            if f is None:
-                break
-            if f[0] == P.TORQUE_ID and P.decode_torque(f[1]).seq == seq % 256:
-                lat.append(time.perf_counter_ns() - t0)
-                break
+    seq = 0
+    for block in range(blocks):
+        for _ in range(BLOCK):
+            if block % 2:
+                t0 = time.perf_counter_ns()
+                bare.sendto(ping, ("127.0.0.1", bare_ctl))
+                if _bare_recv(bare, 1.0, busy_poll) is None:
+                    raise RuntimeError("bare UDP reference: no echo within 1 s")
+                ref.append(time.perf_counter_ns() - t0)
+                continue
+            seq = (seq + 1) % 256
+            frame = P.encode_state(
+                P.ArmState(seq, P.STATUS_ENABLED, qa, np.zeros(7), np.zeros(7), np.zeros(6))
+            )
+            t0 = time.perf_counter_ns()
+            link.send(P.STATE_ID, frame)
+            while True:  # lifecycle frames may come first
+                f = link.recv(1.0)
+                if f is None:  # lockstep broken: the blocks would no longer pair up
+                    raise RuntimeError(f"no TorqueCommand for state {seq} within 1 s")
+                if f[0] == P.TORQUE_ID and P.decode_torque(f[1]).seq == seq:
+                    lat.append(time.perf_counter_ns() - t0)
+                    break
     link.close()
-    out.put(lat)
+    bare.close()
+    out.put((lat, ref))
 
 
 def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[str, Any]:
@@ -61,35 +111,49 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
     gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
     law = MeshImpedanceController(scene.robot, scene.task, gains, 1 / 3000)
     controller = Controller(law, {"hands_on": HandsOn(law, gains.stiffness, -0.003)}, "hands_on")
+    blocks = 2 * -(-(cycles + warmup) // BLOCK)  # alternating: state blocks, bare blocks
     with tempfile.TemporaryDirectory() as tmp:
         key = Path(tmp) / "udp.key"
         write_key(key)
-        pa, pc = _free_port(), _free_port()
+        ports = (_free_port(), _free_port(), _free_port(), _free_port())
         ctx = mp.get_context("spawn")
         result = ctx.Queue()
         arm = ctx.Process(
             target=_arm,
-            args=(pa, pc, str(key), scene.q_start.tolist(), cycles + warmup, result, busy_poll),
+            args=(ports, str(key), scene.q_start.tolist(), blocks, result, busy_poll),
         )
-        link = UdpTransport(("127.0.0.1", pc), ("127.0.0.1", pa), key, busy_poll)
+        link = UdpTransport(("127.0.0.1", ports[1]), ("127.0.0.1", ports[0]), key, busy_poll)
+        bare = _bare_socket(ports[3])
+        pong = bytes(TORQUE_BYTES)
         # generous watchdogs: the arm paces in lockstep, and this measures latency only
         limits = WatchdogLimits(missed_cycles=10_000, wait_factor=300.0, overrun_consecutive=10_000)
         loop = ServiceLoop(link, controller, 3000.0, limits)
         loop.configure()
         loop.enable()
         arm.start()
-        deadline = time.monotonic() + 60 + cycles * 0.01
-        while arm.is_alive() and time.monotonic() < deadline:
-            loop.run_cycle()
-            if loop.status.cycles >= cycles + warmup:
-                break
-        lat = np.array(result.get(timeout=30)[warmup:], dtype=np.float64) / 1e3
+        for block in range(blocks):
+            if block % 2 == 0:  # until BLOCK states are answered (waits return early)
+                end = loop.status.cycles + BLOCK
+                while loop.status.cycles < end and arm.is_alive():
+                    loop.run_cycle()
+                continue
+            for _ in range(BLOCK):
+                if _bare_recv(bare, 5.0, busy_poll) is None:
+                    break
+                bare.sendto(pong, ("127.0.0.1", ports[2]))
+        lat, ref = result.get(timeout=30)
         arm.join(timeout=10)
+        bare.close()
         loop.shutdown()
+    skip = warmup // BLOCK * BLOCK
+    lat_us = np.array(lat[skip:], dtype=np.float64) / 1e3
+    ref_us = np.array(ref[skip:], dtype=np.float64) / 1e3
     return {
-        "cycles": int(len(lat)),
-        "median_us": float(np.median(lat)),
-        "p99_us": float(np.percentile(lat, 99)),
+        "cycles": int(len(lat_us)),
+        "median_us": float(np.median(lat_us)),
+        "p99_us": float(np.percentile(lat_us, 99)),
+        "reference_median_us": float(np.median(ref_us)),
+        "reference_p99_us": float(np.percentile(ref_us, 99)),
         "faults": loop.status.faults,
         "busy_poll": busy_poll,
     }

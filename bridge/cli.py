@@ -100,7 +100,8 @@ def _bench_controller(args: argparse.Namespace) -> int:
         f"controller update over {row['cycles']} cycles: median {row['median_us']:.1f} us, "
         f"p99 {row['p99_us']:.1f} us | geometry (task evaluation) median "
         f"{row['geometry_median_us']:.1f} us, p99 {row['geometry_p99_us']:.1f} us, "
-        f"share {row['geometry_share']:.0%}"
+        f"share {row['geometry_share']:.0%} | fixed-work reference median "
+        f"{row['reference_median_us']:.1f} us, p99 {row['reference_p99_us']:.1f} us"
     )
     return 0
 
@@ -115,7 +116,9 @@ def _bench_bridge(args: argparse.Namespace) -> int:
         how = "busy-polling" if args.busy_poll else "blocking"
         print(
             f"bridge state-in to torque-out over UDP loopback ({how}), {row['cycles']} cycles: "
-            f"median {row['median_us']:.1f} us, p99 {row['p99_us']:.1f} us, faults {row['faults']}"
+            f"median {row['median_us']:.1f} us, p99 {row['p99_us']:.1f} us, "
+            f"faults {row['faults']} | bare UDP round trip (interleaved) median "
+            f"{row['reference_median_us']:.1f} us, p99 {row['reference_p99_us']:.1f} us"
         )
     return 0
 

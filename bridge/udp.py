@@ -28,6 +28,7 @@ _HEAD = struct.Struct("<2sBHQ")
 MAC_BYTES = 16
 WINDOW = 64
 MIN_KEY_BYTES = 16
+OVERHEAD = _HEAD.size + MAC_BYTES  # bytes a datagram adds to its frame
 
 
 def read_key(path: str | Path) -> bytes:

@@ -5,6 +5,11 @@ the phantom onto it), so the proxy moves as in use. The geometry share is the ti
 the task evaluation (closest point + every task quantity) at the same states, timed
 right after each update. The garbage collector is frozen and disabled during the timed
 loop, as the service loop will run it while ACTIVE.
+
+The reference is the machine itself: a compiled loop of fixed work (no memory, no
+branches, no calls), calibrated to the update's median and timed right after each
+update in the same loop. Its spread is what the host adds to any code of that length
+(interrupts, other tenants of a shared VM); the update's tail beyond it is ours.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from collections.abc import Callable
 from typing import Any
 
 import mujoco
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -24,6 +30,29 @@ from control.scene import ROBOT_PATH, Scene, default_scene
 DT = 1.0 / 3000.0
 
 
+@numba.njit(cache=True)
+def fixed_work(n: int) -> float:  # pragma: no cover - compiled
+    """n steps of a dependent floating-point recurrence: the same work on every call."""
+    x = 0.0
+    for _ in range(n):
+        x = x * 0.999999 + 1.0
+    return x
+
+
+def _calibrate(target_ns: float, clock: Callable[[], int]) -> int:
+    """Steps of ``fixed_work`` taking ``target_ns`` at the median."""
+    n = 10_000
+    fixed_work(n)
+    for _ in range(3):  # refine: the timer's own cost is not proportional to n
+        t = np.empty(300)
+        for i in range(len(t)):
+            t0 = clock()
+            fixed_work(n)
+            t[i] = clock() - t0
+        n = max(int(n * target_ns / float(np.median(t))), 1)
+    return n
+
+
 def _loop(
     cycles: int,
     ctl: MeshImpedanceController,
@@ -31,19 +60,23 @@ def _loop(
     setpoint: Setpoint,
     m: mujoco.MjModel,
     d: mujoco.MjData,
-    update: NDArray[np.float64],
-    geometry: NDArray[np.float64],
+    times: NDArray[np.float64],
+    n_ref: int,
     clock: Callable[[], int],
 ) -> None:
+    """Rows of ``times``: update, task evaluation, fixed-work reference (ns)."""
     for i in range(cycles):
         state = JointState(d.qpos.copy(), d.qvel.copy(), d.qfrc_actuator.copy())
         t = clock()
         cmd = ctl.update(state, setpoint)
-        update[i] = clock() - t
+        times[0, i] = clock() - t
         kin = scene.robot.kinematics(state.q, state.dq)
         t = clock()
         scene.task.evaluate_inplace(kin.p, kin.R, None)
-        geometry[i] = clock() - t
+        times[1, i] = clock() - t
+        t = clock()
+        fixed_work(n_ref)
+        times[2, i] = clock() - t
         if cmd.fault is not None:
             raise RuntimeError(f"controller fault during the benchmark: {cmd.fault}")
         d.ctrl[:] = cmd.tau
@@ -61,21 +94,26 @@ def run(cycles: int = 6000) -> dict[str, Any]:
     ctl = MeshImpedanceController(scene.robot, scene.task, gains, DT)
     rho_d = np.array([0.0, 0.0, 0.005, 0.0, 0.0])
     setpoint = Setpoint(rho_d, np.zeros(5))
-    update = np.empty(cycles)
-    geometry = np.empty(cycles)
     clock = time.perf_counter_ns
+    # a first pass: warms the caches and gives the length the reference is matched to
+    warm = np.empty((3, 500))
+    _loop(warm.shape[1], ctl, scene, setpoint, m, d, warm, 1, clock)
+    n_ref = _calibrate(float(np.median(warm[0])), clock)
+    mujoco.mj_resetData(m, d)
+    d.qpos[:] = scene.q_start
+    mujoco.mj_forward(m, d)
+    ctl.reset()
+    times = np.empty((3, cycles))
     # as the service loop runs while ACTIVE (bridge issue): collector frozen and off
     gc.collect()
     gc.freeze()
     gc.disable()
     try:
-        _loop(cycles, ctl, scene, setpoint, m, d, update, geometry, clock)
+        _loop(cycles, ctl, scene, setpoint, m, d, times, n_ref, clock)
     finally:
         gc.enable()
         gc.unfreeze()
-    update /= 1e3
-
-    geometry /= 1e3
+    update, geometry, reference = times / 1e3
     return {
         "cycles": cycles,
         "median_us": float(np.median(update)),
@@ -83,4 +121,6 @@ def run(cycles: int = 6000) -> dict[str, Any]:
         "geometry_median_us": float(np.median(geometry)),
         "geometry_p99_us": float(np.percentile(geometry, 99)),
         "geometry_share": float(np.median(geometry) / np.median(update)),
+        "reference_median_us": float(np.median(reference)),
+        "reference_p99_us": float(np.percentile(reference, 99)),
     }

@@ -1,0 +1,34 @@
+"""The benchmark commands run end to end and print what docs/benchmarks.md records
+(their numbers are not asserted: timing belongs in benchmarks, not tests)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from bridge.cli import main
+
+
+def _row(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, float]:
+    assert main(argv) == 0
+    row: dict[str, float] = json.loads(capsys.readouterr().out)
+    for key, value in row.items():
+        if key.endswith("_us"):
+            assert math.isfinite(value) and value > 0, key
+    return row
+
+
+def test_bench_controller_json(capsys: pytest.CaptureFixture[str]) -> None:
+    row = _row(capsys, ["bench", "controller", "--cycles", "300", "--json"])
+    assert row["cycles"] == 300
+    assert {"median_us", "p99_us", "geometry_share", "reference_median_us"} <= set(row)
+
+
+def test_bench_bridge_json(capsys: pytest.CaptureFixture[str]) -> None:
+    """Two processes over UDP, state blocks interleaved with bare round trips: every
+    state answered (the blocks stay paired), no fault."""
+    row = _row(capsys, ["bench", "bridge", "--cycles", "300", "--busy-poll", "--json"])
+    assert row["cycles"] == 300 and row["faults"] == 0
+    assert {"median_us", "p99_us", "reference_median_us", "reference_p99_us"} <= set(row)
