@@ -30,6 +30,8 @@ from numpy.typing import NDArray
 from geometry import SurfaceModel
 from geometry.query import OUT_WIDTH, project_into
 
+V3 = tuple[float, float, float]
+
 NAMES_BASE = ("s1", "s2", "d", "eps1", "eps2")
 NAMES_ROLL = (*NAMES_BASE, "roll")
 
@@ -51,104 +53,45 @@ class TaskEval(NamedTuple):
 
 
 @numba.njit(cache=True, inline="always")
-def _cross(
-    a: NDArray[np.float64], b: NDArray[np.float64]
-) -> NDArray[np.float64]:  # pragma: no cover
-    return np.array(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+def _dot(a: V3, b: V3) -> float:  # pragma: no cover - compiled
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@numba.njit(cache=True, inline="always")
+def _cross(a: V3, b: V3) -> V3:  # pragma: no cover - compiled
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@numba.njit(cache=True, inline="always")
+def _axpy(a: float, x: V3, y: V3) -> V3:  # pragma: no cover - compiled
+    """a x + y"""
+    return (a * x[0] + y[0], a * x[1] + y[1], a * x[2] + y[2])
+
+
+@numba.njit(cache=True, inline="always")
+def _scale(a: float, x: V3) -> V3:  # pragma: no cover - compiled
+    return (a * x[0], a * x[1], a * x[2])
+
+
+@numba.njit(cache=True, inline="always")
+def _rotate(R: NDArray[np.float64], v: V3) -> V3:  # pragma: no cover - compiled
+    """R v"""
+    return (
+        R[0, 0] * v[0] + R[0, 1] * v[1] + R[0, 2] * v[2],
+        R[1, 0] * v[0] + R[1, 1] * v[1] + R[1, 2] * v[2],
+        R[2, 0] * v[0] + R[2, 1] * v[1] + R[2, 2] * v[2],
     )
 
 
 @numba.njit(cache=True, inline="always")
-def _skew(a: NDArray[np.float64]) -> NDArray[np.float64]:  # pragma: no cover
-    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+def _sym2(b1: float, X1: V3, b2: float, X2: V3, v: V3) -> V3:  # pragma: no cover
+    """(b1 X1 X1^T + b2 X2 X2^T) v: the maps A and B of the module docstring."""
+    return _axpy(b1 * _dot(X1, v), X1, _scale(b2 * _dot(X2, v), X2))
 
 
-@numba.njit(cache=True)
-def evaluate_into(  # pragma: no cover - compiled
-    p: NDArray[np.float64],
-    R: NDArray[np.float64],
-    roll_axis: NDArray[np.float64],
-    with_roll: bool,
-    box: NDArray[np.float64],
-    obb: NDArray[np.float64],
-    link: NDArray[np.int64],
-    tri: NDArray[np.float64],
-    face_vertices: NDArray[np.int64],
-    adjacency: NDArray[np.int64],
-    vdata: NDArray[np.float64],
-    hint: int,
-    sp: NDArray[np.float64],
-    rho: NDArray[np.float64],
-    J: NDArray[np.float64],
-) -> int:
-    """Fill rho (m,) and J (m, 6) for tip position p (3,) and tool rotation R (3, 3).
-
-    ``sp`` (OUT_WIDTH,) receives the surface point. Returns the leaf-order face index,
-    or -1 for a non-finite pose.
-    """
-    k = project_into(p, box, obb, link, tri, face_vertices, adjacency, vdata, hint, sp)
-    if k < 0:
-        return -1
-    n = sp[6:9].copy()
-    d = sp[9]
-    k1, k2 = sp[10], sp[11]
-    X1 = sp[12:15].copy()
-    X2 = sp[15:18].copy()
-    G = sp[20:26].copy().reshape(2, 3)
-    # parallel-surface maps: chi_dot = A v, n_dot = B v (see module docstring)
-    a1 = 1.0 / (1.0 + d * k1)
-    a2 = 1.0 / (1.0 + d * k2)
-    A = np.empty((3, 3))
-    B = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            A[i, j] = a1 * X1[i] * X1[j] + a2 * X2[i] * X2[j]
-            B[i, j] = k1 * a1 * X1[i] * X1[j] + k2 * a2 * X2[i] * X2[j]
-
-    J[:, :] = 0.0
-    rho[0] = sp[18]
-    rho[1] = sp[19]
-    GA = G @ A
-    J[0:2, 0:3] = GA
-    rho[2] = d
-    J[2, 0:3] = n
-
-    xT = R[:, 0].copy()
-    yT = R[:, 1].copy()
-    u = -R[:, 2]
-    c = u[0] * n[0] + u[1] * n[1] + u[2] * n[2]
-    s = math.sqrt(max(2.0 * (1.0 + c), 1e-300))
-    w = _cross(u, n)
-    e = w / s
-    Su = _skew(u)
-    Sn = _skew(n)
-    # e_dot = E_v v + E_w w  (w here: angular velocity)
-    nSu = n @ Su  # row: n^T [u]x
-    uB = u @ B
-    E_v = Su @ B / s - np.outer(w, uB) / s**3
-    E_w = Sn @ Su / s + np.outer(w, nSu) / s**3
-    for r, t in enumerate((xT, yT)):
-        rho[3 + r] = 2.0 * (t[0] * e[0] + t[1] * e[1] + t[2] * e[2])
-        J[3 + r, 0:3] = 2.0 * (t @ E_v)
-        J[3 + r, 3:6] = 2.0 * (_cross(t, e) + t @ E_w)
-
-    if with_roll:
-        na = n[0] * roll_axis[0] + n[1] * roll_axis[1] + n[2] * roll_axis[2]
-        q = roll_axis - na * n
-        qn = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2)
-        r_t = q / qn
-        alpha = xT[0] * r_t[0] + xT[1] * r_t[1] + xT[2] * r_t[2]
-        beta = yT[0] * r_t[0] + yT[1] * r_t[1] + yT[2] * r_t[2]
-        rho[5] = math.atan2(beta, alpha)
-        # r_t_dot = (I - r r^T)(-(n.a) I - n a^T) B v / |q|
-        Pr = np.eye(3) - np.outer(r_t, r_t)
-        Q = -(na * np.eye(3) + np.outer(n, roll_axis))
-        Rv = Pr @ Q @ B / qn
-        g = 1.0 / (alpha * alpha + beta * beta)
-        J[5, 0:3] = g * (alpha * (yT @ Rv) - beta * (xT @ Rv))
-        J[5, 3:6] = g * (alpha * _cross(yT, r_t) - beta * _cross(xT, r_t))
-    return k
+@numba.njit(cache=True, inline="always")
+def _row(J: NDArray[np.float64], r: int, c: int, v: V3) -> None:  # pragma: no cover
+    J[r, c], J[r, c + 1], J[r, c + 2] = v[0], v[1], v[2]
 
 
 @numba.njit(cache=True)
@@ -171,34 +114,74 @@ def evaluate_base(  # pragma: no cover - compiled
     rho: NDArray[np.float64],
     J: NDArray[np.float64],
 ) -> int:
-    """``evaluate_into`` for a pose in the robot base frame; J maps base-frame twists.
+    """Fill rho (m,) and J (m, 6) for tip position p (3,) and tool rotation R (3, 3) in
+    the robot base frame; J maps base-frame twists.
 
-    The surface frame sits at (R_bs, p_bs) in the base frame; twists in the surface
-    frame are R_bs^T times those in the base frame.
+    The surface frame sits at (R_bs, p_bs) in the base frame; ``roll_axis`` is given in
+    the surface frame. The query runs in the surface frame (``sp`` (OUT_WIDTH,) receives
+    its surface point there); its vectors are rotated to the base frame, where every row
+    is formed. Scalar code on 3-tuples: small numpy arrays here would allocate dozens of
+    times per call. Returns the leaf-order face index, or -1 for a non-finite pose.
     """
-    p_s = R_bs.T @ (p - p_bs)
-    R_s = np.ascontiguousarray(R_bs.T @ R)
-    k = evaluate_into(
-        p_s,
-        R_s,
-        roll_axis,
-        with_roll,
-        box,
-        obb,
-        link,
-        tri,
-        face_vertices,
-        adjacency,
-        vdata,
-        hint,
-        sp,
-        rho,
-        J,
-    )
-    if k >= 0:
-        R_sb = np.ascontiguousarray(R_bs.T)
-        J[:, 0:3] = np.ascontiguousarray(J[:, 0:3]) @ R_sb
-        J[:, 3:6] = np.ascontiguousarray(J[:, 3:6]) @ R_sb
+    x = np.empty(3)
+    for i in range(3):  # R_bs^T (p - p_bs)
+        x[i] = (
+            R_bs[0, i] * (p[0] - p_bs[0])
+            + R_bs[1, i] * (p[1] - p_bs[1])
+            + R_bs[2, i] * (p[2] - p_bs[2])
+        )
+    k = project_into(x, box, obb, link, tri, face_vertices, adjacency, vdata, hint, sp)
+    if k < 0:
+        return -1
+    n = _rotate(R_bs, (sp[6], sp[7], sp[8]))
+    d, k1, k2 = sp[9], sp[10], sp[11]
+    X1 = _rotate(R_bs, (sp[12], sp[13], sp[14]))
+    X2 = _rotate(R_bs, (sp[15], sp[16], sp[17]))
+    # parallel-surface maps: chi_dot = A v, n_dot = B v (see module docstring)
+    a1 = 1.0 / (1.0 + d * k1)
+    a2 = 1.0 / (1.0 + d * k2)
+
+    J[:, :] = 0.0
+    rho[0], rho[1], rho[2] = sp[18], sp[19], d
+    # s rows: grad_s^T A (A symmetric)
+    _row(J, 0, 0, _sym2(a1, X1, a2, X2, _rotate(R_bs, (sp[20], sp[21], sp[22]))))
+    _row(J, 1, 0, _sym2(a1, X1, a2, X2, _rotate(R_bs, (sp[23], sp[24], sp[25]))))
+    _row(J, 2, 0, n)
+
+    xT = (R[0, 0], R[1, 0], R[2, 0])
+    yT = (R[0, 1], R[1, 1], R[2, 1])
+    u = (-R[0, 2], -R[1, 2], -R[2, 2])
+    s = math.sqrt(max(2.0 * (1.0 + _dot(u, n)), 1e-300))
+    w = _cross(u, n)
+    e = (w[0] / s, w[1] / s, w[2] / s)
+    s3 = s * s * s
+    for r in range(2):
+        t = xT if r == 0 else yT
+        tw = _dot(t, w)
+        rho[3 + r] = 2.0 * _dot(t, e)
+        # t^T E_v = B ((t x u) / s - (t . w) u / s^3)
+        tu = _cross(t, u)
+        g_v = _sym2(k1 * a1, X1, k2 * a2, X2, _axpy(-tw / s3, u, _scale(1.0 / s, tu)))
+        _row(J, 3 + r, 0, _scale(2.0, g_v))
+        # t x e + t^T E_w = t x e + ((t x n) x u) / s - (t . w) w / s^3
+        g_w = _axpy(-tw / s3, w, _axpy(1.0 / s, _cross(_cross(t, n), u), _cross(t, e)))
+        _row(J, 3 + r, 3, _scale(2.0, g_w))
+
+    if with_roll:
+        a = _rotate(R_bs, (roll_axis[0], roll_axis[1], roll_axis[2]))
+        na = _dot(n, a)
+        q = _axpy(-na, n, a)
+        qn = math.sqrt(_dot(q, q))
+        r_t = (q[0] / qn, q[1] / qn, q[2] / qn)
+        alpha, beta = _dot(xT, r_t), _dot(yT, r_t)
+        rho[5] = math.atan2(beta, alpha)
+        g = 1.0 / (alpha * alpha + beta * beta)
+        m = _axpy(alpha, yT, _scale(-beta, xT))
+        # r_t_dot = (I - r r^T)(-(n.a) I - n a^T) B v / |q|, and m . r = alpha beta -
+        # beta alpha = 0, so the v row is g / |q| B m2 with m2 = -((n.a) m + (m . n) a)
+        m2 = _axpy(-_dot(m, n), a, _scale(-na, m))
+        _row(J, 5, 0, _scale(g / qn, _sym2(k1 * a1, X1, k2 * a2, X2, m2)))
+        _row(J, 5, 3, _scale(g, _cross(m, r_t)))
     return k
 
 
@@ -223,8 +206,12 @@ class SurfaceTask:
     ):
         self.surface = surface
         T = np.eye(4) if T_base_surface is None else np.asarray(T_base_surface, dtype=np.float64)
-        if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9):
-            raise ValueError("T_base_surface must be a 4x4 rigid transform")
+        if (
+            T.shape != (4, 4)
+            or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+            or np.linalg.det(T[:3, :3]) < 0  # a reflection flips every cross product
+        ):
+            raise ValueError("T_base_surface must be a 4x4 rigid transform (a rotation)")
         self.R_bs = np.ascontiguousarray(T[:3, :3])  # surface frame in the base frame
         self.p_bs = np.ascontiguousarray(T[:3, 3])
         self.with_roll = roll_axis is not None

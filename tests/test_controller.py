@@ -156,7 +156,8 @@ def test_law_matches_a_numpy_reference(with_roll: bool) -> None:
         tau0 = gains.null_stiffness * (gains.q_null - q) - gains.null_damping * dq
         Jbar = Minv @ J.T @ Lam
         tau = dyn.g + J.T @ F + (np.eye(7) - J.T @ Jbar.T) @ tau0
-        assert np.allclose(cmd.tau, tau, rtol=1e-7, atol=1e-7 * np.abs(tau).max())
+        # 1e-6: sqrt(k0) at the free coordinate's zero eigenvalue amplifies round-off
+        assert np.allclose(cmd.tau, tau, rtol=1e-6, atol=1e-6 * np.abs(tau).max())
     assert faded > 0  # some samples in the fade band
 
 

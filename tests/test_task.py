@@ -184,3 +184,6 @@ def test_surface_pose_in_the_base_frame() -> None:
     twist = np.random.default_rng(4).normal(size=6)
     twist_base = np.concatenate([T[:3, :3] @ twist[:3], T[:3, :3] @ twist[3:]])
     assert np.allclose(a.J @ twist, b.J @ twist_base, atol=1e-9)
+    mirror = np.diag([1.0, 1.0, -1.0, 1.0])  # orthonormal, but not a rotation
+    with pytest.raises(ValueError, match="rigid transform"):
+        SurfaceTask(s, None, mirror)
