@@ -7,8 +7,11 @@ the loop's latency: receive, authenticate, decode, controller update, encode, se
 
 The reference, in the same run: blocks of 100 states alternate with blocks of 100 bare
 UDP round trips between the same two processes (datagrams of the same sizes; no MAC,
-codec or controller; the same polling). That is the floor this machine puts under any
-two-process loop; what the bridge adds is the difference.
+codec or controller; the same polling), where the service side does a fixed compiled
+work as long as the bridge's own share (the warm-up's median latency minus the bare
+round trip's) before it answers. The reference thus has the bridge's length and
+exposure to the host (interrupts, other tenants) without any of its code: its p99 is
+what this machine gives any loop of that length.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import gc
 import multiprocessing as mp
 import socket
+import struct
 import tempfile
 import time
 from pathlib import Path
@@ -29,6 +33,7 @@ from bridge.transport import wait_readable
 from bridge.udp import OVERHEAD, UdpTransport, write_key
 
 BLOCK = 100
+_WORK = struct.Struct("<q")
 STATE_BYTES = P.FRAMES_BY_ID[P.STATE_ID].length + OVERHEAD
 TORQUE_BYTES = P.FRAMES_BY_ID[P.TORQUE_ID].length + OVERHEAD
 
@@ -62,13 +67,14 @@ def _arm(
     key: str,
     q: list[float],
     blocks: int,
+    warm_pairs: int,
     out: Any,
     busy_poll: bool,
 ) -> None:
     port_arm, port_ctl, bare_arm, bare_ctl = ports
     link = UdpTransport(("127.0.0.1", port_arm), ("127.0.0.1", port_ctl), key, busy_poll)
     bare = _bare_socket(bare_arm)
-    ping = bytes(STATE_BYTES)
+    ping = bytes(STATE_BYTES)  # starts with the reference's work (ns, i64): none yet
     lat: list[int] = []
     ref: list[int] = []
     qa = np.array(q)
@@ -76,6 +82,9 @@ def _arm(
     time.sleep(0.5)  # let the service bind and settle
     seq = 0
     for block in range(blocks):
+        if block == 2 * warm_pairs - 1:  # the last warm-up bare block: the work is known
+            work = max(int(np.median(lat) - np.median(ref)), 0)
+            ping = _WORK.pack(work) + bytes(STATE_BYTES - _WORK.size)
         for _ in range(BLOCK):
             if block % 2:
                 t0 = time.perf_counter_ns()
@@ -103,6 +112,7 @@ def _arm(
 
 
 def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[str, Any]:
+    from control.benchmark import calibrate, fixed_work
     from control.controller import Gains, MeshImpedanceController
     from control.modes import Controller, HandsOn
     from control.scene import default_scene
@@ -111,7 +121,8 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
     gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
     law = MeshImpedanceController(scene.robot, scene.task, gains, 1 / 3000)
     controller = Controller(law, {"hands_on": HandsOn(law, gains.stiffness, -0.003)}, "hands_on")
-    blocks = 2 * -(-(cycles + warmup) // BLOCK)  # alternating: state blocks, bare blocks
+    warm_pairs = max(-(-warmup // BLOCK), 1)
+    blocks = 2 * (warm_pairs + -(-cycles // BLOCK))  # alternating: state blocks, bare blocks
     with tempfile.TemporaryDirectory() as tmp:
         key = Path(tmp) / "udp.key"
         write_key(key)
@@ -120,11 +131,12 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
         result = ctx.Queue()
         arm = ctx.Process(
             target=_arm,
-            args=(ports, str(key), scene.q_start.tolist(), blocks, result, busy_poll),
+            args=(ports, str(key), scene.q_start.tolist(), blocks, warm_pairs, result, busy_poll),
         )
         link = UdpTransport(("127.0.0.1", ports[1]), ("127.0.0.1", ports[0]), key, busy_poll)
         bare = _bare_socket(ports[3])
         pong = bytes(TORQUE_BYTES)
+        work_ns, steps = 0, 0
         # generous watchdogs: the arm paces in lockstep, and this measures latency only
         limits = WatchdogLimits(missed_cycles=10_000, wait_factor=300.0, overrun_consecutive=10_000)
         loop = ServiceLoop(link, controller, 3000.0, limits)
@@ -138,14 +150,19 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
                     loop.run_cycle()
                 continue
             for _ in range(BLOCK):
-                if _bare_recv(bare, 5.0, busy_poll) is None:
+                ping = _bare_recv(bare, 5.0, busy_poll)
+                if ping is None:
                     break
+                (work,) = _WORK.unpack_from(ping)
+                if work != work_ns:  # once, in the last warm-up block
+                    work_ns, steps = work, calibrate(work, time.perf_counter_ns) if work else 0
+                fixed_work(steps)
                 bare.sendto(pong, ("127.0.0.1", ports[2]))
         lat, ref = result.get(timeout=30)
         arm.join(timeout=10)
         bare.close()
         loop.shutdown()
-    skip = warmup // BLOCK * BLOCK
+    skip = warm_pairs * BLOCK
     lat_us = np.array(lat[skip:], dtype=np.float64) / 1e3
     ref_us = np.array(ref[skip:], dtype=np.float64) / 1e3
     return {
@@ -154,6 +171,7 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
         "p99_us": float(np.percentile(lat_us, 99)),
         "reference_median_us": float(np.median(ref_us)),
         "reference_p99_us": float(np.percentile(ref_us, 99)),
+        "reference_work_us": work_ns / 1e3,
         "faults": loop.status.faults,
         "busy_poll": busy_poll,
     }

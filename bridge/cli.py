@@ -117,7 +117,8 @@ def _bench_bridge(args: argparse.Namespace) -> int:
         print(
             f"bridge state-in to torque-out over UDP loopback ({how}), {row['cycles']} cycles: "
             f"median {row['median_us']:.1f} us, p99 {row['p99_us']:.1f} us, "
-            f"faults {row['faults']} | bare UDP round trip (interleaved) median "
+            f"faults {row['faults']} | reference (bare UDP round trip + "
+            f"{row['reference_work_us']:.0f} us fixed work, interleaved) median "
             f"{row['reference_median_us']:.1f} us, p99 {row['reference_p99_us']:.1f} us"
         )
     return 0

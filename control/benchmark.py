@@ -39,7 +39,7 @@ def fixed_work(n: int) -> float:  # pragma: no cover - compiled
     return x
 
 
-def _calibrate(target_ns: float, clock: Callable[[], int]) -> int:
+def calibrate(target_ns: float, clock: Callable[[], int]) -> int:
     """Steps of ``fixed_work`` taking ``target_ns`` at the median."""
     n = 10_000
     fixed_work(n)
@@ -98,7 +98,7 @@ def run(cycles: int = 6000) -> dict[str, Any]:
     # a first pass: warms the caches and gives the length the reference is matched to
     warm = np.empty((3, 500))
     _loop(warm.shape[1], ctl, scene, setpoint, m, d, warm, 1, clock)
-    n_ref = _calibrate(float(np.median(warm[0])), clock)
+    n_ref = calibrate(float(np.median(warm[0])), clock)
     mujoco.mj_resetData(m, d)
     d.qpos[:] = scene.q_start
     mujoco.mj_forward(m, d)
