@@ -346,7 +346,7 @@ class Controller:
         state = JointState(np.asarray(q, dtype=np.float64), np.zeros(DOF), np.zeros(DOF))
         for mode in self.modes.values():  # every mode's code path, kernels included
             mode.start(0.0, state)
-            mode.command(0.0, state)
+            self.limiter.apply(mode.command(0.0, state))
         self.law.reset()
         self.restart()
 

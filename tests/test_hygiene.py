@@ -74,3 +74,53 @@ def test_an_active_cycle_allocates_little_leaks_nothing_and_never_collects() -> 
     assert peak < 16_384  # small arrays and frames, nothing big
     assert grown < 4_096  # no per-cycle growth: 3000 cycles leave (almost) nothing
     loop.shutdown()
+
+
+def _kernel_signatures() -> dict[str, int]:
+    """Compiled signatures of every numba kernel in the control and geometry packages."""
+    import importlib
+    import pkgutil
+
+    import numba.core.registry
+
+    import control
+    import geometry
+
+    found = {}
+    for pkg in (control, geometry):
+        for info in pkgutil.iter_modules(pkg.__path__, pkg.__name__ + "."):
+            module = importlib.import_module(info.name)
+            for name, obj in vars(module).items():
+                if isinstance(obj, numba.core.registry.CPUDispatcher):
+                    found[f"{obj.py_func.__module__}.{name}"] = len(obj.signatures)
+    return found
+
+
+def test_warm_up_compiles_every_kernel_the_loop_runs() -> None:
+    """After ``Controller.warm_up`` the loop's cycles compile nothing: a kernel compiled
+    on first use would stall the first ACTIVE cycles (seconds on a fresh install, minutes
+    in the vcan tests' emulated guest, whose numba cache the host fills by warm_up)."""
+    scene = default_scene(height=0.005, tilt_rad=0.0)
+    gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
+    law = MeshImpedanceController(scene.robot, scene.task, gains, 1 / 3000)
+    controller = Controller(law, {"hands_on": HandsOn(law, gains.stiffness, -0.003)}, "hands_on")
+    controller.warm_up(scene.q_start)
+    before = _kernel_signatures()
+    ours, arm = InprocTransport.pair()
+    loop = ServiceLoop(ours, controller, 3000.0, WatchdogLimits(overrun_budget=0.01))
+    loop.configure()
+    loop.enable()
+    for k in range(20):
+        arm.send(
+            P.STATE_ID,
+            P.encode_state(
+                P.ArmState(
+                    k, P.STATUS_ENABLED, scene.q_start, np.zeros(7), np.zeros(7), np.zeros(6)
+                )
+            ),
+        )
+        loop.run_cycle()
+    assert loop.state is Lifecycle.ACTIVE, loop.status.last_fault
+    loop.disable()
+    after = _kernel_signatures()
+    assert after == before, {k: (before.get(k), v) for k, v in after.items() if before.get(k) != v}
