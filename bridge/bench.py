@@ -177,6 +177,31 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
     }
 
 
+def host_gaps(seconds: float = 3.0, threshold_us: float = 5.0) -> dict[str, Any]:
+    """How often and for how long this process loses the core: read the clock in a tight
+    loop and record every gap over ``threshold_us`` between two reads (a software
+    hwlatdetect). Interrupts, other threads and, on a VM, other tenants all show here."""
+    clock = time.perf_counter_ns
+    limit = int(threshold_us * 1e3)
+    gaps: list[int] = []
+    end = clock() + int(seconds * 1e9)
+    prev = clock()
+    while prev < end:
+        now = clock()
+        if now - prev > limit:
+            gaps.append(now - prev)
+        prev = now
+    g = np.array(gaps, dtype=np.float64) / 1e3
+    return {
+        "seconds": seconds,
+        "gaps_per_s": len(g) / seconds,
+        "gap_median_us": float(np.median(g)) if len(g) else 0.0,
+        "gap_p90_us": float(np.percentile(g, 90)) if len(g) else 0.0,
+        "gap_max_us": float(g.max()) if len(g) else 0.0,
+        "lost_share": float(g.sum() / (seconds * 1e6)),
+    }
+
+
 def run_socketcan(channel: str = "vcan0", frames: int = 5000) -> dict[str, Any]:
     """One 64-byte CAN FD frame sent and received on ``channel`` (the interface loops it
     back to the second socket): our raw-socket transport vs python-can's socketcan bus,

@@ -124,6 +124,22 @@ def _bench_bridge(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_host(args: argparse.Namespace) -> int:
+    from bridge import bench
+
+    row = bench.host_gaps(args.seconds)
+    if args.json:
+        print(json.dumps(row))
+    else:
+        print(
+            f"core lost for > 5 us {row['gaps_per_s']:.0f} times a second over "
+            f"{row['seconds']:g} s: gap median {row['gap_median_us']:.1f} us, p90 "
+            f"{row['gap_p90_us']:.1f} us, max {row['gap_max_us']:.0f} us, "
+            f"{row['lost_share']:.1%} of the time"
+        )
+    return 0
+
+
 def _bench_socketcan(args: argparse.Namespace) -> int:
     from bridge import bench
 
@@ -378,6 +394,10 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--frames", type=int, default=5000, help="frames per transport")
     sc.add_argument("--json", action="store_true", help="print one JSON object")
     sc.set_defaults(run=_bench_socketcan)
+    host = bench.add_parser("host", help="how often this machine takes the core away")
+    host.add_argument("--seconds", type=float, default=3.0, help="how long to watch")
+    host.add_argument("--json", action="store_true", help="print one JSON object")
+    host.set_defaults(run=_bench_host)
     ctl = bench.add_parser("controller", help="one full controller update on the phantom")
     ctl.add_argument("--cycles", type=int, default=6000, help="closed-loop cycles to time")
     ctl.add_argument("--json", action="store_true", help="print one JSON object")

@@ -32,3 +32,9 @@ def test_bench_bridge_json(capsys: pytest.CaptureFixture[str]) -> None:
     row = _row(capsys, ["bench", "bridge", "--cycles", "300", "--busy-poll", "--json"])
     assert row["cycles"] == 300 and row["faults"] == 0
     assert {"median_us", "p99_us", "reference_median_us", "reference_p99_us"} <= set(row)
+
+
+def test_bench_host_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "host", "--seconds", "0.2", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert row["seconds"] == 0.2 and row["gaps_per_s"] >= 0 and 0 <= row["lost_share"] < 1
