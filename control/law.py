@@ -5,8 +5,10 @@ Six-by-six linear algebra through numpy costs 1-7 us a call from Python, and eve
 inside numba each LAPACK call copies its operands and allocates (0.5-3 us on a 5x5);
 a dozen of them per cycle would take the controller budget. The law here needs one
 Cholesky factor of M and one of the task-space inverse inertia, two triangular inverses
-and one symmetric eigen-solve: the factorizations and inverses are written out
-(in-place loops on at most 7x7, tens of nanoseconds), the eigen-solve stays LAPACK's.
+and one symmetric eigen-solve: the factorizations and inverses are written out (plain
+loops on at most 7x7, tens of nanoseconds), the eigen-solve stays LAPACK's. A matrix
+that is not positive definite (J rank-deficient at a singularity) gives NaN, which the
+step reports as a fault instead of a torque.
 """
 
 from __future__ import annotations
@@ -85,11 +87,16 @@ def damping_design(  # pragma: no cover - compiled
     Lambda = Q Q^T and diag(k) = Q diag(k0) Q^T. With A = L L^T and W = L^-1,
     L^T diag(k) L = U diag(k0) U^T gives Q = W^T U, so D = W^T (U C U^T) W and
     Lambda = W^T W: no explicit inverse of A. Zero stiffnesses give zero damping (the
-    caller adds its own there). Reads only the upper triangle of A.
+    caller adds its own there). Reads only the upper triangle of A. If A is not positive
+    definite, both come back NaN.
     """
     m = A.shape[0]
     L = cholesky(A)
     W = lower_inverse(L)
+    if not (np.all(np.isfinite(L)) and np.all(np.isfinite(W))):
+        # A is not positive definite (a singular J): NaN, not LAPACK's exception
+        nan = np.full((m, m), np.nan)
+        return nan, nan.copy()
     S = (L.T * k) @ L
     k0, U = np.linalg.eigh(0.5 * (S + S.T))
     c = np.empty(m)

@@ -84,6 +84,35 @@ def test_non_finite_state_is_a_fault(scene: Scene) -> None:
     assert cmd.fault is not None and np.all(cmd.tau == 0.0)
 
 
+def test_a_singular_task_inertia_gives_nan_not_a_torque(scene: Scene) -> None:
+    """J rank-deficient (a singularity): J M^-1 J^T has no Cholesky factor, the law's
+    torque is NaN, which control_step reports as the fault "non-finite torque"."""
+    from control.law import impedance_torque
+
+    gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
+    ctl = MeshImpedanceController(scene.robot, scene.task, gains, DT)
+    dyn = scene.robot.dynamics(scene.q_start, np.zeros(7))
+    ev = scene.task.evaluate(dyn.p, dyn.R)
+    J_task = ev.J.copy()
+    J_task[4] = J_task[3]  # two equal rows
+    setpoint = np.vstack([ev.rho, np.zeros(5), gains.stiffness, np.zeros(5)])
+    tau = np.zeros(7)
+    impedance_torque(
+        J_task,
+        dyn.J,
+        dyn.M,
+        dyn.g,
+        scene.q_start,
+        np.zeros(7),
+        ev.rho,
+        setpoint,
+        ctl._params,
+        ctl._null,
+        tau,
+    )
+    assert np.isnan(tau).any()
+
+
 def test_torque_and_rate_limits(scene: Scene) -> None:
     gains = Gains(
         stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]),
