@@ -225,6 +225,20 @@ def _fraction(text: str) -> float:
     return v
 
 
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text} is not > 0")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    v = float(text)
+    if not v > 0.0:  # NaN too
+        raise argparse.ArgumentTypeError(f"{text} is not > 0")
+    return v
+
+
 def _count(text: str) -> int:
     v = int(text)
     if v < 0:
@@ -336,7 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="the service: controller and bridge loop")
     run.add_argument("--config", type=Path, required=True, help="service YAML (config/)")
     run.add_argument("--enable", action="store_true", help="enable the controller at start")
-    run.add_argument("--duration", type=float, default=None, help="stop after S s of arm time")
+    run.add_argument(
+        "--duration", type=_positive_float, default=None, help="stop after S s of arm time"
+    )
     run.add_argument("--telemetry", type=Path, default=None, help="write JSON lines here")
     run.set_defaults(run=_run)
     ctl = sub.add_parser("ctl", help="talk to a running service (its control_socket)")
@@ -346,7 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.set_defaults(run=_ctl)
     sim = sub.add_parser("sim", help="the MuJoCo arm emulator on the same protocol")
     sim.add_argument("--config", type=Path, required=True, help="service YAML (config/)")
-    sim.add_argument("--duration", type=float, default=None, help="stop after S s of sim time")
+    sim.add_argument(
+        "--duration", type=_positive_float, default=None, help="stop after S s of sim time"
+    )
     sim.add_argument("--truth", type=Path, default=None, help="write ground truth JSON here")
     inj = sim.add_argument_group("fault injection on the state frames (overrides emulator.faults)")
     inj.add_argument("--drop-rate", type=_fraction, help="fraction not sent")
@@ -361,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     dm = sub.add_parser("demo", help="emulator + service: a Lissajous scan with summary and plots")
     dm.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory")
-    dm.add_argument("--duration", type=float, default=25.0, help="seconds of arm time")
+    dm.add_argument("--duration", type=_positive_float, default=25.0, help="seconds of arm time")
     dm.set_defaults(run=_demo)
 
     bus = sub.add_parser("busload", help="worst-case CAN FD bus load of the protocol")
@@ -374,10 +392,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="target", required=True)
     geo = bench.add_parser("geometry", help="preprocessing and query time vs igl.AABB")
-    geo.add_argument("--points", type=int, default=5000, help="query points per mesh")
+    geo.add_argument("--points", type=_positive_int, default=5000, help="query points per mesh")
     geo.add_argument(
         "--sizes",
-        type=int,
+        type=_positive_int,
         nargs="*",
         default=[26_000, 260_000, 1_000_000],
         help="face counts of generated meshes",
@@ -385,21 +403,23 @@ def build_parser() -> argparse.ArgumentParser:
     geo.add_argument("--json", action="store_true", help="print one JSON list of rows")
     geo.set_defaults(run=_bench_geometry)
     br = bench.add_parser("bridge", help="service loop latency over UDP between two processes")
-    br.add_argument("--cycles", type=int, default=5000, help="timed cycles")
+    br.add_argument("--cycles", type=_positive_int, default=5000, help="timed cycles")
     br.add_argument("--busy-poll", action="store_true", help="both sides spin while waiting")
     br.add_argument("--json", action="store_true", help="print one JSON object")
     br.set_defaults(run=_bench_bridge)
     sc = bench.add_parser("socketcan", help="raw AF_CAN vs python-can per frame (vcan)")
     sc.add_argument("--channel", default="vcan0", help="CAN FD interface")
-    sc.add_argument("--frames", type=int, default=5000, help="frames per transport")
+    sc.add_argument("--frames", type=_positive_int, default=5000, help="frames per transport")
     sc.add_argument("--json", action="store_true", help="print one JSON object")
     sc.set_defaults(run=_bench_socketcan)
     host = bench.add_parser("host", help="how often this machine takes the core away")
-    host.add_argument("--seconds", type=float, default=3.0, help="how long to watch")
+    host.add_argument("--seconds", type=_positive_float, default=3.0, help="how long to watch")
     host.add_argument("--json", action="store_true", help="print one JSON object")
     host.set_defaults(run=_bench_host)
     ctl = bench.add_parser("controller", help="one full controller update on the phantom")
-    ctl.add_argument("--cycles", type=int, default=6000, help="closed-loop cycles to time")
+    ctl.add_argument(
+        "--cycles", type=_positive_int, default=6000, help="closed-loop cycles to time"
+    )
     ctl.add_argument("--json", action="store_true", help="print one JSON object")
     ctl.set_defaults(run=_bench_controller)
     return parser

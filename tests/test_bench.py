@@ -38,3 +38,23 @@ def test_bench_host_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "host", "--seconds", "0.2", "--json"]) == 0
     row = json.loads(capsys.readouterr().out)
     assert row["seconds"] == 0.2 and row["gaps_per_s"] >= 0 and 0 <= row["lost_share"] < 1
+
+
+@pytest.mark.parametrize(
+    ("argv", "why"),
+    [
+        (["bench", "host", "--seconds", "0"], "--seconds: 0 is not > 0"),
+        (["bench", "controller", "--cycles", "-1"], "--cycles: -1 is not > 0"),
+        (["bench", "bridge", "--cycles", "0"], "--cycles: 0 is not > 0"),
+        (["bench", "geometry", "--points", "0"], "--points: 0 is not > 0"),
+        (["bench", "socketcan", "--frames", "x"], "--frames: invalid"),
+        (["demo", "--duration", "nan"], "--duration: nan is not > 0"),
+    ],
+)
+def test_bad_counts_are_usage_errors(
+    capsys: pytest.CaptureFixture[str], argv: list[str], why: str
+) -> None:
+    """Not a traceback from an empty sample: argparse names the flag and exits 2."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and why in capsys.readouterr().err
