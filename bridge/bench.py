@@ -31,6 +31,7 @@ from bridge import protocol as P
 from bridge.service import ServiceLoop, WatchdogLimits
 from bridge.transport import wait_readable
 from bridge.udp import OVERHEAD, UdpTransport, write_key
+from geometry.benchmark import median_p99
 
 BLOCK = 100
 _WORK = struct.Struct("<q")
@@ -167,10 +168,8 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
     ref_us = np.array(ref[skip:], dtype=np.float64) / 1e3
     return {
         "cycles": int(len(lat_us)),
-        "median_us": float(np.median(lat_us)),
-        "p99_us": float(np.percentile(lat_us, 99)),
-        "reference_median_us": float(np.median(ref_us)),
-        "reference_p99_us": float(np.percentile(ref_us, 99)),
+        **median_p99(lat_us),
+        **median_p99(ref_us, "reference_"),
         "reference_work_us": work_ns / 1e3,
         "faults": loop.status.faults,
         "busy_poll": busy_poll,
@@ -250,8 +249,6 @@ def run_socketcan(channel: str = "vcan0", frames: int = 5000) -> dict[str, Any]:
     o, t = np.array(ours), np.array(theirs)
     return {
         "frames": int(len(o)),
-        "raw_median_us": float(np.median(o)),
-        "raw_p99_us": float(np.percentile(o, 99)),
-        "python_can_median_us": float(np.median(t)),
-        "python_can_p99_us": float(np.percentile(t, 99)),
+        **median_p99(o, "raw_"),
+        **median_p99(t, "python_can_"),
     }

@@ -120,7 +120,7 @@ class UdpTransport(Transport):
                 return frame
 
     def _authentic(self, data: bytes, addr: tuple[str, int]) -> tuple[int, bytes] | None:
-        if addr[:2] != self.peer or len(data) < _HEAD.size + MAC_BYTES:
+        if addr[:2] != self.peer or len(data) < OVERHEAD:
             self.counters.dropped_auth += 1
             return None
         body, mac = data[:-MAC_BYTES], data[-MAC_BYTES:]

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from control.controller import Gains, JointState, MeshImpedanceController, Setpoint
 from control.scene import ROBOT_PATH, Scene, default_scene
+from geometry.benchmark import median_p99
 
 DT = 1.0 / 3000.0
 
@@ -116,11 +117,8 @@ def run(cycles: int = 6000) -> dict[str, Any]:
     update, geometry, reference = times / 1e3
     return {
         "cycles": cycles,
-        "median_us": float(np.median(update)),
-        "p99_us": float(np.percentile(update, 99)),
-        "geometry_median_us": float(np.median(geometry)),
-        "geometry_p99_us": float(np.percentile(geometry, 99)),
+        **median_p99(update),
+        **median_p99(geometry, "geometry_"),
         "geometry_share": float(np.median(geometry) / np.median(update)),
-        "reference_median_us": float(np.median(reference)),
-        "reference_p99_us": float(np.percentile(reference, 99)),
+        **median_p99(reference, "reference_"),
     }

@@ -22,6 +22,15 @@ from geometry.surface import SurfaceModel
 SIZES = (26_000, 260_000, 1_000_000)
 
 
+def median_p99(us: Any, prefix: str = "") -> dict[str, float]:
+    """``{prefix}median_us`` and ``{prefix}p99_us`` of a sample in microseconds (every
+    benchmark reports these two)."""
+    return {
+        f"{prefix}median_us": float(np.median(us)),
+        f"{prefix}p99_us": float(np.percentile(us, 99)),
+    }
+
+
 def _query_times(model: SurfaceModel, n: int, seed: int) -> dict[str, float]:
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, len(model.V), n)
@@ -53,10 +62,8 @@ def _query_times(model: SurfaceModel, n: int, seed: int) -> dict[str, float]:
     ours /= 1e3
     raw /= 1e3
     return {
-        "query_median_us": float(np.median(ours)),
-        "query_p99_us": float(np.percentile(ours, 99)),
-        "igl_median_us": float(np.median(raw)),
-        "igl_p99_us": float(np.percentile(raw, 99)),
+        **median_p99(ours, "query_"),
+        **median_p99(raw, "igl_"),
         "ratio_median": float(np.median(ours) / np.median(raw)),
     }
 
