@@ -508,13 +508,18 @@ def _injection(data: Any) -> Injection:
         raise ConfigError(f"emulator.faults: {exc}") from exc
 
 
-def _hand(data: Any) -> Hand:
+def _items(data: Any, where: str, expected: str) -> list[Any]:
+    """The entries of an optional YAML list (none if absent)."""
     if data is None:
-        return Hand()
+        return []
     if not isinstance(data, list):
-        raise ConfigError(f"emulator.hand: {data!r}; expected a list of {{start, end, force}}")
+        raise ConfigError(f"{where}: {data!r}; expected a list of {expected}")
+    return data
+
+
+def _hand(data: Any) -> Hand:
     pushes = []
-    for i, item in enumerate(data):
+    for i, item in enumerate(_items(data, "emulator.hand", "{start, end, force}")):
         where = f"emulator.hand[{i}]"
         p = _keys(item, where, ("start", "end", "force"))
         missing = [k for k in ("start", "end", "force") if k not in p]
@@ -528,12 +533,8 @@ def _hand(data: Any) -> Hand:
 
 
 def _motion(data: Any) -> PhantomMotion:
-    if data is None:
-        return PhantomMotion()
-    if not isinstance(data, list):
-        raise ConfigError(f"emulator.phantom_motion: {data!r}; expected a list of [t, dz]")
     points = []
-    for i, p in enumerate(data):
+    for i, p in enumerate(_items(data, "emulator.phantom_motion", "[t, dz]")):
         t, dz = _vector(p, f"emulator.phantom_motion[{i}]", (2,))
         points.append((t, dz))
     try:
