@@ -123,6 +123,8 @@ def test_bundled_configs_load(write, name: str) -> None:  # type: ignore[no-unty
             r"emulator.phantom_motion: phantom motion times must increase",
         ),
         ({"emulator.phantom_motion": [[1.0]]}, (), r"emulator.phantom_motion\[0\]: .* list of 2"),
+        ({"emulator.hand": 3}, (), r"emulator.hand: 3; expected a list of \{start, end, force\}"),
+        ({"emulator.phantom_motion": "up"}, (), r"emulator.phantom_motion: 'up'; expected a list"),
         ({"control_socket": 7}, (), r"control_socket: 7; expected a path"),
         ({"robot.tool_mass": -1}, (), r"robot.tool_mass: -1 must be >= 0"),
     ],
