@@ -1,23 +1,31 @@
 """``meshimp bench bridge``: state-in to torque-out latency through the real service loop
 and controller, over UDP loopback between two processes.
 
-The arm process stamps each ArmState just before sending it and the matching
-TorqueCommand on arrival (same clock), one state at a time (lockstep), so the number is
-the loop's latency: receive, authenticate, decode, controller update, encode, send.
+The arm process takes the kernel's time stamps of each ArmState leaving its socket and
+of the matching TorqueCommand arriving there (``SO_TIMESTAMPING``, software stamps),
+one state at a time (lockstep): the number is the loop's latency (the kernel's delivery
+both ways, receive, authenticate, decode, controller update, encode, send) without the
+arm's own wake-up, codec and checks. The arm waits as the service does (``--busy-poll``:
+both spin).
 
-The reference, in the same run: blocks of 100 states alternate with blocks of 100 bare
+The reference, in the same run: blocks of 200 states alternate with blocks of 200 bare
 UDP round trips between the same two processes (datagrams of the same sizes; no MAC,
 codec or controller; the same polling), where the service side does a fixed compiled
 work as long as the bridge's own share (the warm-up's median latency minus the bare
 round trip's) before it answers. The reference thus has the bridge's length and
 exposure to the host (interrupts, other tenants) without any of its code: its p99 is
-what this machine gives any loop of that length.
+what this machine gives any loop of that length. The first ``SETTLE`` cycles of every
+block, of both kinds, are not timed: the alternation itself evicts the other block's
+working set, which the real loop never does (measured: the first state after a reference
+block took 270-350 us on average, the second 100-130, the fifth and later 70-95; with
+those cycles in, 1% of the sample, they alone set the p99).
 """
 
 from __future__ import annotations
 
 import gc
 import multiprocessing as mp
+import os
 import socket
 import struct
 import tempfile
@@ -26,14 +34,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from bridge import protocol as P
 from bridge.service import ServiceLoop, WatchdogLimits
 from bridge.transport import wait_readable
-from bridge.udp import OVERHEAD, UdpTransport, write_key
+from bridge.udp import (
+    OVERHEAD,
+    STAMP_SPACE,
+    UdpTransport,
+    enable_timestamps,
+    kernel_stamp,
+    sent_stamp,
+    write_key,
+)
 from geometry.benchmark import median_p99
 
-BLOCK = 100
+BLOCK = 200
+SETTLE = 10  # untimed cycles at the start of each block
 _WORK = struct.Struct("<q")
 STATE_BYTES = P.FRAMES_BY_ID[P.STATE_ID].length + OVERHEAD
 TORQUE_BYTES = P.FRAMES_BY_ID[P.TORQUE_ID].length + OVERHEAD
@@ -52,12 +70,15 @@ def _bare_socket(port: int) -> socket.socket:
     return s
 
 
-def _bare_recv(sock: socket.socket, timeout: float, busy_poll: bool) -> bytes | None:
-    """What ``UdpTransport`` does to wait, without the checks."""
+def _bare_recv(
+    sock: socket.socket, timeout: float, busy_poll: bool
+) -> tuple[bytes, list[tuple[int, int, bytes]]] | None:
+    """What ``UdpTransport`` does to wait, without the checks: (datagram, ancillary)."""
     deadline = time.monotonic() + timeout
     while True:
         try:
-            return sock.recv(2048)
+            data, ancdata, _, _ = sock.recvmsg(2048, STAMP_SPACE)
+            return data, ancdata
         except BlockingIOError:
             if not wait_readable(sock, deadline, busy_poll):
                 return None
@@ -71,10 +92,14 @@ def _arm(
     warm_pairs: int,
     out: Any,
     busy_poll: bool,
+    cpu: int | None,
 ) -> None:
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
     port_arm, port_ctl, bare_arm, bare_ctl = ports
-    link = UdpTransport(("127.0.0.1", port_arm), ("127.0.0.1", port_ctl), key, busy_poll)
+    link = UdpTransport(("127.0.0.1", port_arm), ("127.0.0.1", port_ctl), key, busy_poll, True)
     bare = _bare_socket(bare_arm)
+    enable_timestamps(bare)
     ping = bytes(STATE_BYTES)  # starts with the reference's work (ns, i64): none yet
     lat: list[int] = []
     ref: list[int] = []
@@ -88,24 +113,24 @@ def _arm(
             ping = _WORK.pack(work) + bytes(STATE_BYTES - _WORK.size)
         for _ in range(BLOCK):
             if block % 2:
-                t0 = time.perf_counter_ns()
                 bare.sendto(ping, ("127.0.0.1", bare_ctl))
-                if _bare_recv(bare, 1.0, busy_poll) is None:
+                t0 = sent_stamp(bare)
+                echo = _bare_recv(bare, 1.0, busy_poll)
+                if echo is None:
                     raise RuntimeError("bare UDP reference: no echo within 1 s")
-                ref.append(time.perf_counter_ns() - t0)
+                ref.append(kernel_stamp(echo[1]) - t0)
                 continue
             seq = (seq + 1) % 256
             frame = P.encode_state(
                 P.ArmState(seq, P.STATUS_ENABLED, qa, np.zeros(7), np.zeros(7), np.zeros(6))
             )
-            t0 = time.perf_counter_ns()
             link.send(P.STATE_ID, frame)
             while True:  # lifecycle frames may come first
                 f = link.recv(1.0)
                 if f is None:  # lockstep broken: the blocks would no longer pair up
                     raise RuntimeError(f"no TorqueCommand for state {seq} within 1 s")
                 if f[0] == P.TORQUE_ID and P.decode_torque(f[1]).seq == seq:
-                    lat.append(time.perf_counter_ns() - t0)
+                    lat.append(link.rx_time_ns - link.tx_time_ns)
                     break
     link.close()
     bare.close()
@@ -113,6 +138,21 @@ def _arm(
 
 
 def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[str, Any]:
+    """The service in this process, the arm in a spawned one; with two CPUs or more each
+    has its own (the service the last, the arm the first), as on a robot PC whose service
+    is pinned and whose arm is another computer: left to the scheduler, the arm waking
+    from its wait is placed on the service's CPU, and the two take turns on one."""
+    here = sorted(os.sched_getaffinity(0))
+    cpus = (here[-1], here[0]) if len(here) >= 2 else None
+    if cpus is not None:
+        os.sched_setaffinity(0, {cpus[0]})
+    try:
+        return _run(cycles, warmup, busy_poll, cpus)
+    finally:
+        os.sched_setaffinity(0, here)
+
+
+def _run(cycles: int, warmup: int, busy_poll: bool, cpus: tuple[int, int] | None) -> dict[str, Any]:
     from control.benchmark import calibrate, fixed_work
     from control.controller import Gains, MeshImpedanceController
     from control.modes import Controller, HandsOn
@@ -123,7 +163,8 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
     law = MeshImpedanceController(scene.robot, scene.task, gains, 1 / 3000)
     controller = Controller(law, {"hands_on": HandsOn(law, gains.stiffness, -0.003)}, "hands_on")
     warm_pairs = max(-(-warmup // BLOCK), 1)
-    blocks = 2 * (warm_pairs + -(-cycles // BLOCK))  # alternating: state blocks, bare blocks
+    # alternating: state blocks, bare blocks
+    blocks = 2 * (warm_pairs + -(-cycles // (BLOCK - SETTLE)))
     with tempfile.TemporaryDirectory() as tmp:
         key = Path(tmp) / "udp.key"
         write_key(key)
@@ -132,7 +173,16 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
         result = ctx.Queue()
         arm = ctx.Process(
             target=_arm,
-            args=(ports, str(key), scene.q_start.tolist(), blocks, warm_pairs, result, busy_poll),
+            args=(
+                ports,
+                str(key),
+                scene.q_start.tolist(),
+                blocks,
+                warm_pairs,
+                result,
+                busy_poll,
+                cpus and cpus[1],
+            ),
         )
         link = UdpTransport(("127.0.0.1", ports[1]), ("127.0.0.1", ports[0]), key, busy_poll)
         bare = _bare_socket(ports[3])
@@ -151,9 +201,10 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
                     loop.run_cycle()
                 continue
             for _ in range(BLOCK):
-                ping = _bare_recv(bare, 5.0, busy_poll)
-                if ping is None:
+                got = _bare_recv(bare, 5.0, busy_poll)
+                if got is None:
                     break
+                ping = got[0]
                 (work,) = _WORK.unpack_from(ping)
                 if work != work_ns:  # once, in the last warm-up block
                     work_ns, steps = work, calibrate(work, time.perf_counter_ns) if work else 0
@@ -163,9 +214,12 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
         arm.join(timeout=10)
         bare.close()
         loop.shutdown()
-    skip = warm_pairs * BLOCK
-    lat_us = np.array(lat[skip:], dtype=np.float64) / 1e3
-    ref_us = np.array(ref[skip:], dtype=np.float64) / 1e3
+
+    def timed(ns: list[int]) -> NDArray[np.float64]:
+        per_block = np.array(ns, dtype=np.float64).reshape(-1, BLOCK) / 1e3
+        return per_block[warm_pairs:, SETTLE:].ravel()[:cycles]
+
+    lat_us, ref_us = timed(lat), timed(ref)
     return {
         "cycles": int(len(lat_us)),
         **median_p99(lat_us),
@@ -173,6 +227,7 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
         "reference_work_us": work_ns / 1e3,
         "faults": loop.status.faults,
         "busy_poll": busy_poll,
+        "cpus": {"service": cpus[0], "arm": cpus[1]} if cpus else None,
     }
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import os
+import select
 import socket
 import stat
 import struct
@@ -29,6 +30,42 @@ MAC_BYTES = 16
 WINDOW = 64
 MIN_KEY_BYTES = 16
 OVERHEAD = _HEAD.size + MAC_BYTES  # bytes a datagram adds to its frame
+# the kernel's software time stamps of datagrams sent and received (Documentation/
+# networking/timestamping.rst; Python names none of these)
+SO_TIMESTAMPING = 37  # also the ancillary data's type, SCM_TIMESTAMPING
+_STAMP_FLAGS = (
+    (1 << 1)  # SOF_TIMESTAMPING_TX_SOFTWARE: when the datagram leaves for the device
+    | (1 << 3)  # SOF_TIMESTAMPING_RX_SOFTWARE: when it enters the stack
+    | (1 << 4)  # SOF_TIMESTAMPING_SOFTWARE: report software stamps
+    | (1 << 11)  # SOF_TIMESTAMPING_OPT_TSONLY: the send stamp without a copy of the datagram
+)
+_TIMESPEC = struct.Struct("@qq")
+STAMP_SPACE = socket.CMSG_SPACE(3 * _TIMESPEC.size)  # software, legacy, hardware
+
+
+def enable_timestamps(sock: socket.socket) -> None:
+    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPING, _STAMP_FLAGS)
+
+
+def kernel_stamp(ancdata: list[tuple[int, int, bytes]]) -> int:
+    """The kernel's time stamp (CLOCK_REALTIME, ns) in ``recvmsg``'s ancillary data on a
+    socket with ``enable_timestamps``."""
+    for level, kind, data in ancdata:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPING:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec * 1_000_000_000 + nsec
+    raise TransportError("datagram without a kernel time stamp (SO_TIMESTAMPING not enabled?)")
+
+
+def sent_stamp(sock: socket.socket, timeout: float = 1.0) -> int:
+    """The kernel's send time of the last datagram sent on ``sock`` (from its error
+    queue, where the kernel reports it; on loopback before ``sendto`` returns)."""
+    for _ in range(2):
+        try:
+            return kernel_stamp(sock.recvmsg(1, STAMP_SPACE, socket.MSG_ERRQUEUE)[1])
+        except BlockingIOError:
+            select.select([sock], [], [], timeout)  # an error-queue entry reads as readable
+    raise TransportError(f"no send time stamp within {timeout:g} s")
 
 
 def read_key(path: str | Path) -> bytes:
@@ -74,8 +111,11 @@ class ReplayWindow:
 
 
 class UdpTransport(Transport):
-    """Args: local (host, port) to bind, peer (host, port), key_file path, and
-    busy_poll: spin on the socket while waiting (lower wake-up latency, one core busy)."""
+    """Args: local (host, port) to bind, peer (host, port), key_file path,
+    busy_poll: spin on the socket while waiting (lower wake-up latency, one core busy),
+    timestamps: keep the kernel's time stamps (CLOCK_REALTIME, ns) of the last frame
+    sent (``tx_time_ns``) and returned by ``recv`` (``rx_time_ns``): a peer measures the
+    other end's latency without its own wake-up and checks in it."""
 
     def __init__(
         self,
@@ -83,6 +123,7 @@ class UdpTransport(Transport):
         peer: tuple[str, int],
         key_file: str | Path,
         busy_poll: bool = False,
+        timestamps: bool = False,
     ):
         super().__init__()
         self.busy_poll = busy_poll  # spin instead of sleeping in select (an isolated core)
@@ -94,6 +135,10 @@ class UdpTransport(Transport):
         except OSError as exc:
             raise TransportError(f"UDP {local} -> {peer}: {exc.strerror or exc}") from exc
         self._sock.setblocking(False)
+        self._stamps = timestamps
+        if timestamps:
+            enable_timestamps(self._sock)
+        self.tx_time_ns = self.rx_time_ns = 0
         self.local = self._sock.getsockname()
         self._counter = time.time_ns() // 1000
         self._window = ReplayWindow()
@@ -105,18 +150,25 @@ class UdpTransport(Transport):
         self._counter += 1
         body = _HEAD.pack(MAGIC, VERSION, frame_id, self._counter) + payload
         self._sock.sendto(body + self._mac(body), self.peer)
+        if self._stamps:
+            self.tx_time_ns = sent_stamp(self._sock)
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
         deadline = time.monotonic() + max(timeout, 0.0)
         while True:
             try:
-                data, addr = self._sock.recvfrom(2048)
+                if self._stamps:
+                    data, ancdata, _, addr = self._sock.recvmsg(2048, STAMP_SPACE)
+                else:
+                    data, addr = self._sock.recvfrom(2048)
             except BlockingIOError:
                 if not wait_readable(self._sock, deadline, self.busy_poll):
                     return None
                 continue
             frame = self._authentic(data, addr)
             if frame is not None:
+                if self._stamps:
+                    self.rx_time_ns = kernel_stamp(ancdata)
                 return frame
 
     def _authentic(self, data: bytes, addr: tuple[str, int]) -> tuple[int, bytes] | None:

@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,30 @@ def test_round_trip(pair) -> None:  # type: ignore[no-untyped-def]
     fid, data = b.recv(1.0)
     assert fid == P.STATE_ID and P.decode_state(data).seq == 7
     assert b.recv(0.01) is None
+
+
+def test_kernel_time_stamps_bracket_the_exchange(key: Path) -> None:
+    """With ``timestamps``, each end keeps the kernel's stamps of its last frame out and
+    in (what ``bench bridge`` measures with): in order, and within the wall clock read
+    around the exchange."""
+    pa, pb = _free_port(), _free_port()
+    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key, timestamps=True)
+    b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key, timestamps=True)
+    plain = UdpTransport(("127.0.0.1", 0), ("127.0.0.1", pa), key)
+    try:
+        before = time.time_ns()
+        a.send(P.STATE_ID, _state(1))
+        assert b.recv(1.0) is not None
+        b.send(P.STATE_ID, _state(2))
+        assert a.recv(1.0) is not None
+        after = time.time_ns()
+        plain.send(P.STATE_ID, _state(3))
+        stamps = [a.tx_time_ns, b.rx_time_ns, b.tx_time_ns, a.rx_time_ns]
+        assert before <= stamps[0] <= stamps[1] <= stamps[2] <= stamps[3] <= after, stamps
+        assert plain.tx_time_ns == plain.rx_time_ns == 0
+    finally:
+        for t in (a, b, plain):
+            t.close()
 
 
 def test_forged_foreign_truncated_are_dropped(pair) -> None:  # type: ignore[no-untyped-def]
