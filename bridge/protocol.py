@@ -21,7 +21,9 @@ import struct
 import zlib
 from typing import NamedTuple
 
+import numba
 import numpy as np
+from numba import types
 from numpy.typing import NDArray
 
 N_JOINTS = 7
@@ -185,9 +187,53 @@ class TorqueFrame(NamedTuple):
     tau: NDArray[np.float64]  # (7,) Nm
 
 
+def _id_crc(frame_id: int) -> int:
+    return zlib.crc32(frame_id.to_bytes(2, "little"))
+
+
+_ID_CRC = {fid: _id_crc(fid) for fid in FRAMES_BY_ID}
+
+
 def crc(frame_id: int, payload: bytes | bytearray | memoryview) -> int:
     """CRC-32 over the frame id (2 bytes, little endian) and ``payload``."""
-    return zlib.crc32(payload, zlib.crc32(frame_id.to_bytes(2, "little"))) & 0xFFFFFFFF
+    seed = _ID_CRC.get(frame_id)
+    return zlib.crc32(payload, _id_crc(frame_id) if seed is None else seed)
+
+
+# The control path's two conversions, compiled when this module is imported (an explicit
+# signature: never a compilation inside the loop). In Python they took 5.3 and 2.5 us,
+# most of it per-call overhead of int and list operations on 27 and 7 values.
+@numba.njit(numba.void(types.Bytes(types.uint8, 1, "C"), numba.float64[::1]), cache=True)
+def _unpack_state(data: bytes, out: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
+    """Bytes 2..59 of an ArmState into its 27 scaled values (q, dq, tau, wrench)."""
+    for i in range(N_JOINTS):  # 24-bit signed, bytes 2..22
+        o = 2 + 3 * i
+        v = np.int64(data[o]) | np.int64(data[o + 1]) << 8 | np.int64(data[o + 2]) << 16
+        out[i] = (v - (1 << 24) if v & (1 << 23) else v) * _Q_SCALE
+    for i in range(2 * N_JOINTS):  # dq, tau: 16-bit signed, bytes 23..50
+        o = 23 + 2 * i
+        v = np.int64(data[o]) | np.int64(data[o + 1]) << 8
+        out[7 + i] = (v - (1 << 16) if v & (1 << 15) else v) * _STATE_SCALES[7 + i]
+    for i in range(6):  # wrench: 12-bit signed from byte 51, bit 12 i
+        o = 51 + (12 * i) // 8
+        v = (np.int64(data[o]) | np.int64(data[o + 1]) << 8) >> ((12 * i) % 8) & 0xFFF
+        out[21 + i] = (v - (1 << 12) if v & (1 << 11) else v) * _WRENCH_SCALE[i]
+
+
+@numba.njit(numba.boolean(numba.float64[::1], numba.uint8[::1]), cache=True)
+def _pack_torque(
+    tau: NDArray[np.float64], out: NDArray[np.uint8]
+) -> bool:  # pragma: no cover - compiled
+    """Seven torques into bytes 2..15 of a TorqueCommand; False if one is not finite or
+    outside the 16-bit range (NaN fails both comparisons)."""
+    for i in range(N_JOINTS):
+        r = np.rint(tau[i] / _TAU_SCALE)
+        if not (-32768.0 <= r <= 32767.0):
+            return False
+        v = np.int64(r) & 0xFFFF
+        out[2 + 2 * i] = v & 0xFF
+        out[3 + 2 * i] = v >> 8
+    return True
 
 
 def _check(frame_id: int, data: bytes | bytearray | memoryview, length: int) -> None:
@@ -216,18 +262,6 @@ def _pack_bits(raw: NDArray[np.int64], bits: int) -> bytes:
     return acc.to_bytes(len(raw) * bits // 8, "little")
 
 
-def _unpack_bits(data: bytes | memoryview, count: int, bits: int) -> list[int]:
-    acc = int.from_bytes(data, "little")
-    mask = (1 << bits) - 1
-    sign = 1 << (bits - 1)
-    out = []
-    for _ in range(count):
-        v = acc & mask
-        out.append(v - (1 << bits) if v & sign else v)
-        acc >>= bits
-    return out
-
-
 def encode_state(state: ArmState) -> bytes:
     """64-byte ArmState payload. Raises ProtocolError for values out of range."""
     q = _pack_bits(_quantize(state.q, _Q_SCALE, 24, "q"), 24)
@@ -247,26 +281,21 @@ def decode_state(data: bytes | bytearray | memoryview) -> ArmState:
     q, dq, tau and the wrench are views into it (numpy's per-call cost dominates here).
     """
     _check(STATE_ID, data, 64)
-    seq, status = _STATE_HEAD.unpack_from(data, 0)
-    mv = memoryview(data)
-    raw = _unpack_bits(mv[2:23], N_JOINTS, 24)
-    raw.extend(_STATE_MID.unpack_from(data, 23))
-    raw.extend(_unpack_bits(mv[51:60], 6, 12))
-    v = np.array(raw, dtype=np.float64)
-    v *= _STATE_SCALES
-    return ArmState(seq, status, v[0:7], v[7:14], v[14:21], v[21:27])
+    data = bytes(data)  # (a no-op for bytes, which is what the transports deliver)
+    v = np.empty(27)
+    _unpack_state(data, v)
+    return ArmState(data[0], data[1], v[0:7], v[7:14], v[14:21], v[21:27])
 
 
 def encode_torque(cmd: TorqueFrame) -> bytes:
-    """20-byte TorqueCommand payload (on the control path: plain Python on 7 floats is
-    faster than numpy's per-call overhead)."""
-    try:
-        raw = [round(x * 100.0) for x in np.asarray(cmd.tau, dtype=np.float64).tolist()]
-    except (ValueError, OverflowError):  # NaN, inf
-        raw = [1 << 20]
-    if len(raw) != N_JOINTS or not all(-32768 <= r <= 32767 for r in raw):
+    """20-byte TorqueCommand payload. Raises ProtocolError for torques that are not 7
+    finite values within the 16-bit range."""
+    tau = np.ascontiguousarray(cmd.tau, dtype=np.float64)
+    out = np.empty(16, np.uint8)
+    if tau.shape != (N_JOINTS,) or not _pack_torque(tau, out):
         raise ProtocolError(f"tau out of the 16-bit range: {np.asarray(cmd.tau).tolist()}")
-    body = _TORQUE.pack(cmd.seq & 0xFF, cmd.flags & 0xFF, *raw)
+    out[0], out[1] = cmd.seq & 0xFF, cmd.flags & 0xFF
+    body = out.tobytes()
     return body + _CRC.pack(crc(TORQUE_ID, body))
 
 

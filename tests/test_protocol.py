@@ -62,9 +62,16 @@ def test_codec_matches_cantools_both_ways(db: cantools.database.Database) -> Non
         assert np.allclose(
             back.wrench, [dec[n] for n in ("fx", "fy", "fz", "mx", "my", "mz")], atol=1e-12
         )
-    cmd = P.TorqueFrame(5, P.FLAG_ENABLE, rng.uniform(-300, 300, 7))
-    dec = db.decode_message(P.TORQUE_ID, P.encode_torque(cmd))
-    assert [dec[f"tau{i + 1}"] for i in range(7)] == pytest.approx(cmd.tau.tolist(), abs=5e-3)
+    for n in range(500):
+        tau = rng.uniform(-327.67, 327.67, 7)
+        if n % 5 == 0:  # on the grid and half-way between: the rounding itself
+            tau = (rng.integers(-32767, 32767, 7) + 0.5 * (n % 2)) * 0.01
+        cmd = P.TorqueFrame(n % 256, P.FLAG_ENABLE, tau)
+        payload = P.encode_torque(cmd)
+        dec = db.decode_message(P.TORQUE_ID, payload)
+        assert (dec["seq"], dec["flags"]) == (n % 256, P.FLAG_ENABLE)
+        assert [dec[f"tau{i + 1}"] for i in range(7)] == pytest.approx(tau.tolist(), abs=5e-3 + 1e-9)
+        assert np.array_equal(P.decode_torque(payload).tau, np.rint(tau / 0.01) * 0.01)
     hb = db.decode_message(P.HEARTBEAT_ID, P.encode_small(P.HEARTBEAT_ID, 0x21, 513, 7))
     assert (hb["status"], hb["fault_code"], hb["counter"]) == (0x21, 513, 7)
 
@@ -83,8 +90,13 @@ def test_out_of_range_values_are_refused() -> None:
     st = _random_state(np.random.default_rng(2))
     with pytest.raises(P.ProtocolError, match="q out of the 24-bit range"):
         P.encode_state(st._replace(q=np.full(7, 5.0)))
+    edge = P.decode_torque(P.encode_torque(P.TorqueFrame(0, 1, [-327.68, 327.67, 0, 0, 0, 0, 0])))
+    assert edge.tau[:2].tolist() == [-327.68, 327.67]
+    for bad in (np.full(7, np.nan), [np.inf, 0, 0, 0, 0, 0, 0], [0, 327.685, 0, 0, 0, 0, 0]):
+        with pytest.raises(P.ProtocolError, match="tau"):
+            P.encode_torque(P.TorqueFrame(0, 1, np.asarray(bad, dtype=float)))
     with pytest.raises(P.ProtocolError, match="tau"):
-        P.encode_torque(P.TorqueFrame(0, 1, np.full(7, np.nan)))
+        P.encode_torque(P.TorqueFrame(0, 1, np.zeros(6)))
 
 
 def test_fuzz_only_protocol_errors_never_a_wrong_frame() -> None:
