@@ -90,9 +90,12 @@ def _bench_geometry(args: argparse.Namespace) -> int:
 
 
 def _bench_controller(args: argparse.Namespace) -> int:
+    from bridge import realtime
     from control import benchmark
 
-    row = benchmark.run(cycles=args.cycles)
+    with realtime.locked_memory() as refused:
+        row = benchmark.run(cycles=args.cycles)
+    row["memory_locked"] = refused is None
     if args.json:
         print(json.dumps(row))
         return 0
@@ -102,14 +105,21 @@ def _bench_controller(args: argparse.Namespace) -> int:
         f"{row['geometry_median_us']:.1f} us, p99 {row['geometry_p99_us']:.1f} us, "
         f"share {row['geometry_share']:.0%} | fixed-work reference median "
         f"{row['reference_median_us']:.1f} us, p99 {row['reference_p99_us']:.1f} us"
+        f"{_unlocked(refused)}"
     )
     return 0
 
 
-def _bench_bridge(args: argparse.Namespace) -> int:
-    from bridge import bench
+def _unlocked(refused: str | None) -> str:
+    return "" if refused is None else f" | memory not locked ({refused}): page faults included"
 
-    row = bench.run(cycles=args.cycles, busy_poll=args.busy_poll)
+
+def _bench_bridge(args: argparse.Namespace) -> int:
+    from bridge import bench, realtime
+
+    with realtime.locked_memory() as refused:
+        row = bench.run(cycles=args.cycles, busy_poll=args.busy_poll)
+    row["memory_locked"] = refused is None
     if args.json:
         print(json.dumps(row))
     else:
@@ -120,6 +130,7 @@ def _bench_bridge(args: argparse.Namespace) -> int:
             f"faults {row['faults']} | reference (bare UDP round trip + "
             f"{row['reference_work_us']:.0f} us fixed work, interleaved) median "
             f"{row['reference_median_us']:.1f} us, p99 {row['reference_p99_us']:.1f} us"
+            f"{_unlocked(refused)}"
         )
     return 0
 

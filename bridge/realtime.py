@@ -3,10 +3,12 @@ the system does not permit it (no CAP_SYS_NICE, no memlock limit, no such CPU)."
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import logging
 import os
+from collections.abc import Iterator
 
 from bridge.config import RealtimeConfig
 
@@ -32,12 +34,36 @@ def apply(cfg: RealtimeConfig) -> list[str]:
                 f"CAP_SYS_NICE or an rtprio limit (deploy/README.md)"
             )
     if cfg.mlockall:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+        refused = _lock_all()
+        if refused is not None:
             problems.append(
-                f"realtime.mlockall: {os.strerror(ctypes.get_errno())}; raise the memlock limit "
+                f"realtime.mlockall: {refused}; raise the memlock limit "
                 f"(LimitMEMLOCK=infinity in the unit)"
             )
     for p in problems:
         log.warning("%s", p)
     return problems
+
+
+@contextlib.contextmanager
+def locked_memory() -> Iterator[str | None]:
+    """The process's memory locked for the duration, as ``realtime.mlockall`` locks the
+    service's (the benchmarks measure it so: on this VM, unlocked, the kernel takes back
+    mapped pages and a cycle in ~100 faults them in again). Yields None, or why the
+    kernel refused."""
+    refused = _lock_all()
+    try:
+        yield refused
+    finally:
+        if refused is None:
+            _libc().munlockall()
+
+
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
+def _lock_all() -> str | None:
+    if _libc().mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+        return os.strerror(ctypes.get_errno())
+    return None

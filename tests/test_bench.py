@@ -5,15 +5,19 @@ from __future__ import annotations
 
 import json
 import math
+import os
+from pathlib import Path
+from typing import Any
 
 import pytest
 
+from bridge import realtime
 from bridge.cli import main
 
 
-def _row(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, float]:
+def _row(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, Any]:
     assert main(argv) == 0
-    row: dict[str, float] = json.loads(capsys.readouterr().out)
+    row: dict[str, Any] = json.loads(capsys.readouterr().out)
     for key, value in row.items():
         if key.endswith("_us"):
             assert math.isfinite(value) and value > 0, key
@@ -24,14 +28,34 @@ def test_bench_controller_json(capsys: pytest.CaptureFixture[str]) -> None:
     row = _row(capsys, ["bench", "controller", "--cycles", "300", "--json"])
     assert row["cycles"] == 300
     assert {"median_us", "p99_us", "geometry_share", "reference_median_us"} <= set(row)
+    assert isinstance(row["memory_locked"], bool)
 
 
 def test_bench_bridge_json(capsys: pytest.CaptureFixture[str]) -> None:
     """Two processes over UDP, state blocks interleaved with bare round trips: every
     state answered (the blocks stay paired), no fault."""
+    affinity = os.sched_getaffinity(0)
     row = _row(capsys, ["bench", "bridge", "--cycles", "300", "--busy-poll", "--json"])
     assert row["cycles"] == 300 and row["faults"] == 0
     assert {"median_us", "p99_us", "reference_median_us", "reference_p99_us"} <= set(row)
+    assert isinstance(row["memory_locked"], bool)
+    if len(os.sched_getaffinity(0)) >= 2:  # one CPU each, and this process's set restored
+        assert row["cpus"]["service"] != row["cpus"]["arm"]
+    assert os.sched_getaffinity(0) == affinity
+
+
+def _locked_kb() -> int:
+    status = Path("/proc/self/status").read_text()
+    return int(next(ln.split()[1] for ln in status.splitlines() if ln.startswith("VmLck:")))
+
+
+def test_locked_memory_locks_for_the_duration_only() -> None:
+    """The benchmarks lock memory as the deployed service does, and give it back."""
+    with realtime.locked_memory() as refused:
+        locked = _locked_kb()
+    if refused is not None:
+        pytest.skip(f"mlockall refused here ({refused}); CI runs as root, where it is not")
+    assert locked > 10_000 and _locked_kb() == 0
 
 
 def test_bench_host_json(capsys: pytest.CaptureFixture[str]) -> None:

@@ -70,7 +70,8 @@ def test_codec_matches_cantools_both_ways(db: cantools.database.Database) -> Non
         payload = P.encode_torque(cmd)
         dec = db.decode_message(P.TORQUE_ID, payload)
         assert (dec["seq"], dec["flags"]) == (n % 256, P.FLAG_ENABLE)
-        assert [dec[f"tau{i + 1}"] for i in range(7)] == pytest.approx(tau.tolist(), abs=5e-3 + 1e-9)
+        got = [dec[f"tau{i + 1}"] for i in range(7)]
+        assert got == pytest.approx(tau.tolist(), abs=5e-3 + 1e-9)
         assert np.array_equal(P.decode_torque(payload).tau, np.rint(tau / 0.01) * 0.01)
     hb = db.decode_message(P.HEARTBEAT_ID, P.encode_small(P.HEARTBEAT_ID, 0x21, 513, 7))
     assert (hb["status"], hb["fault_code"], hb["counter"]) == (0x21, 513, 7)
