@@ -92,10 +92,10 @@ def _arm(
     warm_pairs: int,
     out: Any,
     busy_poll: bool,
-    cpu: int | None,
 ) -> None:
-    if cpu is not None:
-        os.sched_setaffinity(0, {cpu})
+    # the arm is another computer: none of the priority a `chrt` gave the service (which
+    # would let the two spin each other out of a CPU)
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     port_arm, port_ctl, bare_arm, bare_ctl = ports
     link = UdpTransport(("127.0.0.1", port_arm), ("127.0.0.1", port_ctl), key, busy_poll, True)
     bare = _bare_socket(bare_arm)
@@ -142,10 +142,8 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
     has its own (the service the last, the arm the first), as on a robot PC whose service
     is pinned and whose arm is another computer: left to the scheduler, the arm waking
     from its wait is placed on the service's CPU, and the two take turns on one."""
-    here = sorted(os.sched_getaffinity(0))
-    cpus = (here[-1], here[0]) if len(here) >= 2 else None
-    if cpus is not None:
-        os.sched_setaffinity(0, {cpus[0]})
+    here = os.sched_getaffinity(0)
+    cpus = (max(here), min(here)) if len(here) >= 2 else None
     try:
         return _run(cycles, warmup, busy_poll, cpus)
     finally:
@@ -181,7 +179,6 @@ def _run(cycles: int, warmup: int, busy_poll: bool, cpus: tuple[int, int] | None
                 warm_pairs,
                 result,
                 busy_poll,
-                cpus and cpus[1],
             ),
         )
         link = UdpTransport(("127.0.0.1", ports[1]), ("127.0.0.1", ports[0]), key, busy_poll)
@@ -194,11 +191,17 @@ def _run(cycles: int, warmup: int, busy_poll: bool, cpus: tuple[int, int] | None
         loop.configure()
         loop.enable()
         arm.start()
+        if cpus is not None:
+            os.sched_setaffinity(arm.pid or 0, {cpus[1]})
+            os.sched_setaffinity(0, {cpus[0]})
         for block in range(blocks):
             if block % 2 == 0:  # until BLOCK states are answered (waits return early)
-                end = loop.status.cycles + BLOCK
+                end, give_up = loop.status.cycles + BLOCK, time.monotonic() + 30.0
                 while loop.status.cycles < end and arm.is_alive():
                     loop.run_cycle()
+                    if time.monotonic() > give_up:
+                        arm.kill()
+                        raise RuntimeError("the arm process answered no state for 30 s")
                 continue
             for _ in range(BLOCK):
                 got = _bare_recv(bare, 5.0, busy_poll)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +44,23 @@ def test_bench_bridge_json(capsys: pytest.CaptureFixture[str]) -> None:
     if len(os.sched_getaffinity(0)) >= 2:  # one CPU each, and this process's set restored
         assert row["cpus"]["service"] != row["cpus"]["arm"]
     assert os.sched_getaffinity(0) == affinity
+
+
+def test_bench_bridge_under_sched_fifo(tmp_path: Path) -> None:
+    """`chrt -f N meshimp bench bridge --busy-poll` (how deploy/README.md says to measure
+    a real-time service) completes: the arm, spawned by a SCHED_FIFO spinner, takes none
+    of its priority (it did, and the two spun each other out of the CPUs)."""
+    if subprocess.run(["chrt", "-f", "10", "true"], capture_output=True).returncode != 0:
+        pytest.skip("SCHED_FIFO not permitted to this user; CI runs as root, where it is")
+    cmd = ["chrt", "-f", "10", sys.executable, "-m", "bridge.cli", "bench", "bridge"]
+    out = subprocess.run(
+        [*cmd, "--cycles", "300", "--busy-poll", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["faults"] == 0
 
 
 def _locked_kb() -> int:
