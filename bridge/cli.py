@@ -202,6 +202,14 @@ def _run(args: argparse.Namespace) -> int:
     from bridge.config import load
     from bridge.run import run_service
 
+    if args.telemetry is not None:  # the writer process fills it; a bad path stops us here
+        try:
+            args.telemetry.open("w").close()
+        except OSError as exc:
+            print(
+                f"meshimp run: error: --telemetry {args.telemetry}: {exc.strerror}", file=sys.stderr
+            )
+            return 2
     status = run_service(load(args.config), args.enable, args.duration, args.telemetry)
     print(json.dumps(status))
     return 0 if status["faults"] == 0 else 1

@@ -147,7 +147,7 @@ class ServiceConfig:
     bus: BusConfig = BusConfig()
     watchdog: WatchdogLimits = WatchdogLimits()  # tau_rate_max: control.tau_rate_max
     realtime: RealtimeConfig = RealtimeConfig()
-    telemetry_queue: int = 1024
+    telemetry_queue: int = 1024  # records the telemetry ring holds (bridge.telemetry)
     emulator: EmulatorSection = EmulatorSection()
     control_socket: Path | None = None  # bridge.ctl; None: no runtime control
 

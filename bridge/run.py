@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import queue
 import signal
 import threading
 from pathlib import Path
@@ -16,18 +14,8 @@ from bridge.build import build_controller
 from bridge.config import ServiceConfig
 from bridge.ctl import ControlServer
 from bridge.service import ServiceLoop
+from bridge.telemetry import TelemetryWriter
 from bridge.transport import open_link
-
-
-def _writer(q: queue.Queue[dict[str, Any] | None], path: Path) -> None:
-    with open(path, "w") as fh:
-        while (rec := q.get()) is not None:
-            fh.write(
-                json.dumps(
-                    {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in rec.items()}
-                )
-                + "\n"
-            )
 
 
 def run_service(
@@ -37,14 +25,9 @@ def run_service(
     controller = build_controller(cfg)
     controller.warm_up(np.array(cfg.emulator.q_start))  # compile before any state arrives
     link = open_link(cfg.bus, "controller")
-    tele: queue.Queue[dict[str, Any] | None] = queue.Queue(maxsize=cfg.telemetry_queue)
-    writer = None
-    if telemetry is not None:
-        writer = threading.Thread(target=_writer, args=(tele, telemetry), daemon=True)
-        writer.start()
-    loop = ServiceLoop(
-        link, controller, cfg.control.rate_hz, cfg.watchdog, tele if telemetry is not None else None
-    )  # type: ignore[arg-type]
+    writer = None if telemetry is None else TelemetryWriter(telemetry, cfg.telemetry_queue)
+    ring = None if writer is None else writer.ring
+    loop = ServiceLoop(link, controller, cfg.control.rate_hz, cfg.watchdog, ring)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -54,6 +37,8 @@ def run_service(
         loop.requests = server.requests
     loop.configure()
     realtime.apply(cfg.realtime)
+    if writer is not None and cfg.realtime.cpus is not None:
+        writer.keep_off(cfg.realtime.cpus)
     if enable:
         loop.enable()
     while not stop.is_set() and (duration is None or loop.arm_time < duration):
@@ -62,6 +47,5 @@ def run_service(
     if server is not None:
         server.close()
     if writer is not None:
-        tele.put(None)
-        writer.join(timeout=5)
+        writer.close()
     return loop.snapshot()

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from bridge import protocol as P
 from bridge.config import WatchdogLimits
+from bridge.telemetry import TelemetryRing
 from bridge.transport import Transport
 from control.controller import JointState, TorqueCommand
 
@@ -71,8 +72,8 @@ class ServiceLoop:
         controller: ``update(state, t) -> TorqueCommand``, pure.
         rate_hz: the arm's state rate.
         limits: watchdog limits.
-        telemetry: bounded queue that receives one dict per active cycle; a full
-            queue drops the record and counts it, never blocks the loop.
+        telemetry: ring that receives one record per active cycle (``bridge.telemetry``);
+            a full ring drops the record and counts it, never blocks the loop.
     """
 
     def __init__(
@@ -81,7 +82,7 @@ class ServiceLoop:
         controller: Controller,
         rate_hz: float,
         limits: WatchdogLimits | None = None,
-        telemetry: queue.Queue[dict[str, Any]] | None = None,
+        telemetry: TelemetryRing | None = None,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
@@ -241,21 +242,10 @@ class ServiceLoop:
             return
         self._tau_prev = cmd.tau
         self._answer(arm.seq, cmd.tau)
-        if self.telemetry is not None:
-            try:
-                self.telemetry.put_nowait(
-                    {
-                        "t": self._t,
-                        "seq": arm.seq,
-                        "q": arm.q,
-                        "tau": cmd.tau,
-                        "rho": cmd.rho,
-                        "rho_d": cmd.rho_d,
-                        "wrench": wrench,
-                    }
-                )
-            except queue.Full:
-                self.status.telemetry_drops += 1
+        if self.telemetry is not None and not self.telemetry.put(
+            self._t, arm.seq, arm.q, cmd.tau, cmd.rho, cmd.rho_d, wrench
+        ):
+            self.status.telemetry_drops += 1
 
     def snapshot(self) -> dict[str, Any]:
         """Status and counters, safe to read from another thread."""

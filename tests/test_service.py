@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import queue
 import time
 
 import numpy as np
@@ -11,6 +10,7 @@ import pytest
 from bridge import protocol as P
 from bridge.inproc import InprocTransport
 from bridge.service import Lifecycle, ServiceLoop, WatchdogLimits
+from bridge.telemetry import TelemetryRing
 from control.controller import JointState, TorqueCommand
 
 RATE = 3000.0
@@ -195,15 +195,19 @@ def test_torque_rate_watchdog() -> None:
 
 def test_telemetry_is_bounded_and_counts_drops() -> None:
     ours, theirs = InprocTransport.pair()
-    tele: queue.Queue[dict[str, object]] = queue.Queue(maxsize=2)
-    loop = ServiceLoop(ours, FixedTorque(), RATE, telemetry=tele)  # type: ignore[arg-type]
+    ring = TelemetryRing(2)
+    loop = ServiceLoop(ours, FixedTorque(), RATE, telemetry=ring)  # type: ignore[arg-type]
     loop.configure()
     loop.enable()
     arm = Arm(theirs)
-    for _ in range(5):
-        arm.send_state()
-        loop.run_cycle()
-    assert tele.qsize() == 2 and loop.status.telemetry_drops == 3
+    try:
+        for _ in range(5):
+            arm.send_state()
+            loop.run_cycle()
+        kept = ring.take()
+    finally:
+        ring.close()
+    assert [r["seq"] for r in kept] == [0, 1] and loop.status.telemetry_drops == 3
     snap = loop.snapshot()
     assert snap["state"] == "active" and snap["cycles"] == 5 and snap["counters"]["sent"] >= 5
 

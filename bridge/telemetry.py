@@ -1,0 +1,167 @@
+"""Telemetry out of the loop: a ring of fixed-size records in shared memory, written by
+the loop and read by a writer *process*.
+
+Why not a queue to a side thread: the thread needs the GIL for every record it formats,
+and the loop then waits for it. Measured with ``bench bridge --busy-poll`` and a writer
+thread formatting JSON lines to /dev/null (2026-12-14, docs/benchmarks.md): p99 461-498
+us against 198-265 us without it. Here the loop's share is a few stores into shared
+memory; the formatting and the file are another process's.
+
+One producer (the loop), one consumer (the writer): the producer writes a record, then
+advances ``head``; the consumer copies records up to ``head``, then advances ``tail``.
+Each counter has one writer and is one aligned 8-byte store, which x86-64 and AArch64
+make atomic; numpy's stores happen in program order, and x86-64 keeps stores in order
+(on a weakly ordered machine a record could be read before it is complete: this is
+telemetry, not control). A full ring drops the record, and the loop counts it.
+"""
+
+from __future__ import annotations
+
+import json
+import mmap
+import multiprocessing as mp
+import os
+import tempfile
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.protocol import N_JOINTS
+
+# a record: t, seq, q, tau, rho, rho_d (6 wide: 5 coordinates, 6 with roll), wrench,
+# then how many task coordinates there are and whether the wrench is valid
+Q, TAU = slice(2, 2 + N_JOINTS), slice(9, 9 + N_JOINTS)
+RHO, RHO_D, WRENCH = 16, 22, slice(28, 34)
+N_TASK, WRENCH_VALID = 34, 35
+WIDTH = 36
+POLL_S = 0.002  # the writer's sleep between reads
+# shared memory as a file in RAM where there is one (Linux), else the temp directory
+_SHM_DIR = "/dev/shm" if os.path.isdir("/dev/shm") else None
+
+
+class TelemetryRing:
+    """Shared-memory ring of ``capacity`` records; ``put`` (the loop) never blocks."""
+
+    def __init__(self, capacity: int, path: str | None = None) -> None:
+        if capacity < 1:
+            raise ValueError(f"telemetry capacity must be >= 1, got {capacity}")
+        size = 8 * (2 + capacity * WIDTH)
+        self.owner = path is None
+        if path is None:
+            fd, path = tempfile.mkstemp(prefix="meshimp-telemetry-", dir=_SHM_DIR)
+            os.ftruncate(fd, size)  # zeros: head = tail = 0
+        else:
+            fd = os.open(path, os.O_RDWR)
+        try:
+            self._map = mmap.mmap(fd, size)
+        finally:
+            os.close(fd)
+        self.path, self.capacity = path, capacity
+        self._counters: NDArray[np.int64] = np.ndarray((2,), np.int64, self._map)  # head, tail
+        self._rows: NDArray[np.float64] = np.ndarray(
+            (capacity, WIDTH), np.float64, self._map, offset=16
+        )
+
+    def put(
+        self,
+        t: float,
+        seq: int,
+        q: NDArray[np.float64],
+        tau: NDArray[np.float64],
+        rho: NDArray[np.float64],
+        rho_d: NDArray[np.float64],
+        wrench: NDArray[np.float64] | None,
+    ) -> bool:
+        """Store one record; False (nothing stored) when the ring is full."""
+        head = int(self._counters[0])
+        if head - int(self._counters[1]) >= self.capacity:
+            return False
+        row = self._rows[head % self.capacity]
+        row[0], row[1] = t, seq
+        row[Q], row[TAU] = q, tau
+        n = len(rho)
+        row[RHO : RHO + n], row[RHO_D : RHO_D + n] = rho, rho_d
+        if wrench is not None:
+            row[WRENCH] = wrench
+        row[N_TASK], row[WRENCH_VALID] = n, wrench is not None
+        self._counters[0] = head + 1
+        return True
+
+    def take(self) -> list[dict[str, Any]]:
+        """The consumer's side: every record stored since the last ``take``, in order."""
+        head, tail = int(self._counters[0]), int(self._counters[1])
+        idx = np.arange(tail, head) % self.capacity
+        rows = self._rows[idx].copy()
+        self._counters[1] = head
+        return [_record(r) for r in rows]
+
+    def close(self) -> None:
+        del self._counters, self._rows  # views must go before the map
+        self._map.close()
+        if self.owner:
+            os.unlink(self.path)
+
+
+def _record(r: NDArray[np.float64]) -> dict[str, Any]:
+    n = int(r[N_TASK])
+    return {
+        "t": float(r[0]),
+        "seq": int(r[1]),
+        "q": r[Q].tolist(),
+        "tau": r[TAU].tolist(),
+        "rho": r[RHO : RHO + n].tolist(),
+        "rho_d": r[RHO_D : RHO_D + n].tolist(),
+        "wrench": r[WRENCH].tolist() if r[WRENCH_VALID] else None,
+    }
+
+
+def _write(ring_path: str, capacity: int, path: str, stop: Any) -> None:
+    """The writer process: JSON lines to ``path`` until ``stop`` is set, then the rest."""
+    ring = TelemetryRing(capacity, ring_path)
+    try:
+        with open(path, "w") as fh:
+            while True:
+                done = stop.is_set()  # read before the last take: nothing is left behind
+                for rec in ring.take():
+                    fh.write(json.dumps(rec) + "\n")
+                if done:
+                    break
+                time.sleep(POLL_S)
+    finally:
+        ring.close()
+
+
+class TelemetryWriter:
+    """A ring and the process that empties it into a JSON-lines file."""
+
+    def __init__(self, path: Path, capacity: int) -> None:
+        self.ring = TelemetryRing(capacity)
+        ctx = mp.get_context("spawn")
+        self._stop = ctx.Event()
+        self._proc = ctx.Process(
+            target=_write, args=(self.ring.path, capacity, str(path), self._stop), daemon=True
+        )
+        self._proc.start()
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid or 0
+
+    def keep_off(self, cpus: Iterable[int]) -> None:
+        """Run the writer on any CPU but these (the loop's), if there is another."""
+        pid = self.pid
+        rest = os.sched_getaffinity(pid) - set(cpus)
+        if rest:
+            os.sched_setaffinity(pid, rest)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Let the writer empty the ring and finish the file."""
+        self._stop.set()
+        self._proc.join(timeout)
+        if self._proc.is_alive():
+            self._proc.kill()
+        self.ring.close()
