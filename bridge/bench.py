@@ -191,8 +191,8 @@ def _run(cycles: int, warmup: int, busy_poll: bool, cpus: tuple[int, int] | None
         loop.configure()
         loop.enable()
         arm.start()
-        if cpus is not None:
-            os.sched_setaffinity(arm.pid or 0, {cpus[1]})
+        if cpus is not None and arm.pid is not None:
+            os.sched_setaffinity(arm.pid, {cpus[1]})
             os.sched_setaffinity(0, {cpus[0]})
         for block in range(blocks):
             if block % 2 == 0:  # until BLOCK states are answered (waits return early)

@@ -32,20 +32,22 @@ def run_service(
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     server = None
-    if cfg.control_socket is not None:
-        server = ControlServer(cfg.control_socket, loop.snapshot)
-        loop.requests = server.requests
-    loop.configure()
-    realtime.apply(cfg.realtime)
-    if writer is not None and cfg.realtime.cpus is not None:
-        writer.keep_off(cfg.realtime.cpus)
-    if enable:
-        loop.enable()
-    while not stop.is_set() and (duration is None or loop.arm_time < duration):
-        loop.run_cycle()
-    loop.shutdown()
-    if server is not None:
-        server.close()
-    if writer is not None:
-        writer.close()
+    try:
+        if cfg.control_socket is not None:
+            server = ControlServer(cfg.control_socket, loop.snapshot)
+            loop.requests = server.requests
+        loop.configure()
+        realtime.apply(cfg.realtime)
+        if writer is not None and cfg.realtime.cpus is not None:
+            writer.keep_off(cfg.realtime.cpus)
+        if enable:
+            loop.enable()
+        while not stop.is_set() and (duration is None or loop.arm_time < duration):
+            loop.run_cycle()
+    finally:  # (brake request and link closed, whatever ended the loop)
+        loop.shutdown()
+        if server is not None:
+            server.close()
+        if writer is not None:
+            writer.close()
     return loop.snapshot()

@@ -119,13 +119,16 @@ def _record(r: NDArray[np.float64]) -> dict[str, Any]:
     }
 
 
-def _write(ring_path: str, capacity: int, path: str, stop: Any) -> None:
-    """The writer process: JSON lines to ``path`` until ``stop`` is set, then the rest."""
+def _write(ring_path: str, capacity: int, path: str, stop: Any, parent: int) -> None:
+    """The writer process: JSON lines to ``path`` until ``stop`` is set, then the rest;
+    if the service dies without setting it, the rest and the ring's file too."""
     ring = TelemetryRing(capacity, ring_path)
+    orphan = False
     try:
         with open(path, "w") as fh:
             while True:
-                done = stop.is_set()  # read before the last take: nothing is left behind
+                orphan = os.getppid() != parent
+                done = stop.is_set() or orphan  # read before the last take: nothing is left
                 for rec in ring.take():
                     fh.write(json.dumps(rec) + "\n")
                 if done:
@@ -133,6 +136,8 @@ def _write(ring_path: str, capacity: int, path: str, stop: Any) -> None:
                 time.sleep(POLL_S)
     finally:
         ring.close()
+        if orphan:
+            os.unlink(ring_path)
 
 
 class TelemetryWriter:
@@ -143,13 +148,17 @@ class TelemetryWriter:
         ctx = mp.get_context("spawn")
         self._stop = ctx.Event()
         self._proc = ctx.Process(
-            target=_write, args=(self.ring.path, capacity, str(path), self._stop), daemon=True
+            target=_write,
+            args=(self.ring.path, capacity, str(path), self._stop, os.getpid()),
+            daemon=True,
         )
         self._proc.start()
 
     @property
     def pid(self) -> int:
-        return self._proc.pid or 0
+        pid = self._proc.pid
+        assert pid is not None  # (started in __init__)
+        return pid
 
     def keep_off(self, cpus: Iterable[int]) -> None:
         """Run the writer on any CPU but these (the loop's), if there is another."""

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
+import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +67,32 @@ def test_writer_process_writes_every_record_by_close(tmp_path: Path) -> None:
     assert len(recs) == sent == 500
     assert [r["seq"] for r in recs] == [i % 256 for i in range(500)]
     assert recs[-1]["wrench"] == [249.5] * 6
+
+
+def test_writer_of_a_dead_service_finishes_and_removes_the_ring(tmp_path: Path) -> None:
+    """A service killed without closing (SIGKILL, os._exit): its writer still writes
+    what was in the ring, removes the ring's file and ends."""
+    out = tmp_path / "telemetry.jsonl"
+    service = textwrap.dedent(
+        f"""
+        import os, numpy as np
+        from pathlib import Path
+        from bridge.telemetry import TelemetryWriter
+        w = TelemetryWriter(Path({str(out)!r}), 16)
+        for i in range(3):
+            w.ring.put(i, i, np.zeros(7), np.zeros(7), np.zeros(5), np.zeros(5), None)
+        print(w.ring.path, w.pid, flush=True)
+        os._exit(0)
+        """
+    )
+    done = subprocess.run([sys.executable, "-c", service], capture_output=True, text=True)
+    ring_path, pid = done.stdout.split()
+    deadline = time.monotonic() + 30  # (a hang guard: the writer polls every 2 ms)
+    while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not Path(f"/proc/{pid}").exists(), "the orphaned writer did not end"
+    assert not Path(ring_path).exists()
+    assert [json.loads(line)["seq"] for line in out.read_text().splitlines()] == [0, 1, 2]
 
 
 def test_run_refuses_a_telemetry_path_it_cannot_write(
