@@ -202,7 +202,9 @@ def crc(frame_id: int, payload: bytes | bytearray | memoryview) -> int:
 
 # The control path's two conversions, compiled when this module is imported (an explicit
 # signature: never a compilation inside the loop). In Python they took 5.3 and 2.5 us,
-# most of it per-call overhead of int and list operations on 27 and 7 values.
+# most of it per-call overhead of int and list operations on 27 and 7 values. They spell
+# out the layout of ``FRAMES``; the cantools cross-check (tests/test_protocol.py) holds
+# them to the DBC generated from it.
 @numba.njit(numba.void(types.Bytes(types.uint8, 1, "C"), numba.float64[::1]), cache=True)
 def _unpack_state(data: bytes, out: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
     """Bytes 2..59 of an ArmState into its 27 scaled values (q, dq, tau, wrench)."""
@@ -277,8 +279,8 @@ def encode_state(state: ArmState) -> bytes:
 def decode_state(data: bytes | bytearray | memoryview) -> ArmState:
     """Inverse of ``encode_state``. Raises ProtocolError for a frame not to act on.
 
-    On the control path: the 27 raw integers become one array, scaled by one multiply;
-    q, dq, tau and the wrench are views into it (numpy's per-call cost dominates here).
+    On the control path: one compiled call fills one array; q, dq, tau and the wrench
+    are views into it.
     """
     _check(STATE_ID, data, 64)
     data = bytes(data)  # (a no-op for bytes, which is what the transports deliver)
