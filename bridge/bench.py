@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge import protocol as P
+from bridge import realtime
 from bridge.service import ServiceLoop, WatchdogLimits
 from bridge.transport import wait_readable
 from bridge.udp import (
@@ -139,18 +140,9 @@ def _arm(
 
 def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[str, Any]:
     """The service in this process, the arm in a spawned one; with two CPUs or more each
-    has its own (the service the last, the arm the first), as on a robot PC whose service
-    is pinned and whose arm is another computer: left to the scheduler, the arm waking
-    from its wait is placed on the service's CPU, and the two take turns on one."""
-    here = os.sched_getaffinity(0)
-    cpus = (max(here), min(here)) if len(here) >= 2 else None
-    try:
-        return _run(cycles, warmup, busy_poll, cpus)
-    finally:
-        os.sched_setaffinity(0, here)
-
-
-def _run(cycles: int, warmup: int, busy_poll: bool, cpus: tuple[int, int] | None) -> dict[str, Any]:
+    has its own (the service the last, pinned as the deployed loop is, the arm the
+    first), as on a robot PC whose arm is another computer: left to the scheduler, the
+    arm waking from its wait is placed on the service's CPU, and the two take turns."""
     from control.benchmark import calibrate, fixed_work
     from control.controller import Gains, MeshImpedanceController
     from control.modes import Controller, HandsOn
@@ -191,28 +183,30 @@ def _run(cycles: int, warmup: int, busy_poll: bool, cpus: tuple[int, int] | None
         loop.configure()
         loop.enable()
         arm.start()
-        if cpus is not None and arm.pid is not None:
-            os.sched_setaffinity(arm.pid, {cpus[1]})
-            os.sched_setaffinity(0, {cpus[0]})
-        for block in range(blocks):
-            if block % 2 == 0:  # until BLOCK states are answered (waits return early)
-                end, give_up = loop.status.cycles + BLOCK, time.monotonic() + 30.0
-                while loop.status.cycles < end and arm.is_alive():
-                    loop.run_cycle()
-                    if time.monotonic() > give_up:
-                        arm.kill()
-                        raise RuntimeError("the arm process answered no state for 30 s")
-                continue
-            for _ in range(BLOCK):
-                got = _bare_recv(bare, 5.0, busy_poll)
-                if got is None:
-                    break
-                ping = got[0]
-                (work,) = _WORK.unpack_from(ping)
-                if work != work_ns:  # once, in the last warm-up block
-                    work_ns, steps = work, calibrate(work, time.perf_counter_ns) if work else 0
-                fixed_work(steps)
-                bare.sendto(pong, ("127.0.0.1", ports[2]))
+        here = os.sched_getaffinity(0)
+        arm_cpu = min(here) if len(here) > 1 else None
+        if arm_cpu is not None and arm.pid is not None:
+            os.sched_setaffinity(arm.pid, {arm_cpu})
+        with realtime.pinned() as service_cpu:
+            for block in range(blocks):
+                if block % 2 == 0:  # until BLOCK states are answered (waits return early)
+                    end, give_up = loop.status.cycles + BLOCK, time.monotonic() + 30.0
+                    while loop.status.cycles < end and arm.is_alive():
+                        loop.run_cycle()
+                        if time.monotonic() > give_up:
+                            arm.kill()
+                            raise RuntimeError("the arm process answered no state for 30 s")
+                    continue
+                for _ in range(BLOCK):
+                    got = _bare_recv(bare, 5.0, busy_poll)
+                    if got is None:
+                        break
+                    ping = got[0]
+                    (work,) = _WORK.unpack_from(ping)
+                    if work != work_ns:  # once, in the last warm-up block
+                        work_ns, steps = work, calibrate(work, time.perf_counter_ns) if work else 0
+                    fixed_work(steps)
+                    bare.sendto(pong, ("127.0.0.1", ports[2]))
         lat, ref = result.get(timeout=30)
         arm.join(timeout=10)
         bare.close()
@@ -230,7 +224,7 @@ def _run(cycles: int, warmup: int, busy_poll: bool, cpus: tuple[int, int] | None
         "reference_work_us": work_ns / 1e3,
         "faults": loop.status.faults,
         "busy_poll": busy_poll,
-        "cpus": {"service": cpus[0], "arm": cpus[1]} if cpus else None,
+        "cpus": {"service": service_cpu, "arm": arm_cpu},
     }
 
 

@@ -93,9 +93,9 @@ def _bench_controller(args: argparse.Namespace) -> int:
     from bridge import realtime
     from control import benchmark
 
-    with realtime.locked_memory() as refused:
+    with realtime.locked_memory() as refused, realtime.pinned() as cpu:
         row = benchmark.run(cycles=args.cycles)
-    row["memory_locked"] = refused is None
+    row["memory_locked"], row["cpu"] = refused is None, cpu
     if args.json:
         print(json.dumps(row))
         return 0

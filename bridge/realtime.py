@@ -59,6 +59,22 @@ def locked_memory() -> Iterator[str | None]:
             _libc().munlockall()
 
 
+@contextlib.contextmanager
+def pinned() -> Iterator[int | None]:
+    """The calling thread on one CPU for the duration, the last it may use, as
+    ``realtime.cpus`` pins the service's loop (the benchmarks measure it so: no migration
+    to a CPU with cold caches); then its CPUs as before. Yields the CPU, or None when
+    there is only one."""
+    here = os.sched_getaffinity(0)
+    cpu = max(here) if len(here) > 1 else None
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
+    try:
+        yield cpu
+    finally:
+        os.sched_setaffinity(0, here)
+
+
 def _libc() -> ctypes.CDLL:
     return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 

@@ -31,6 +31,9 @@ def test_bench_controller_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert row["cycles"] == 300
     assert {"median_us", "p99_us", "geometry_share", "reference_median_us"} <= set(row)
     assert isinstance(row["memory_locked"], bool)
+    assert row["cpu"] == (
+        max(os.sched_getaffinity(0)) if len(os.sched_getaffinity(0)) > 1 else None
+    )
 
 
 def test_bench_bridge_json(capsys: pytest.CaptureFixture[str]) -> None:
@@ -75,6 +78,14 @@ def test_locked_memory_locks_for_the_duration_only() -> None:
     if refused is not None:
         pytest.skip(f"mlockall refused here ({refused}); CI runs as root, where it is not")
     assert locked > 10_000 and _locked_kb() == 0
+
+
+def test_pinned_for_the_duration_only() -> None:
+    here = os.sched_getaffinity(0)
+    with realtime.pinned() as cpu:
+        inside = os.sched_getaffinity(0)
+    assert os.sched_getaffinity(0) == here
+    assert inside == ({cpu} if len(here) > 1 else here)
 
 
 def test_bench_host_json(capsys: pytest.CaptureFixture[str]) -> None:
