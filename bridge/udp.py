@@ -32,6 +32,7 @@ MIN_KEY_BYTES = 16
 OVERHEAD = _HEAD.size + MAC_BYTES  # bytes a datagram adds to its frame
 # the kernel's software time stamps of datagrams sent and received (Documentation/
 # networking/timestamping.rst; Python names none of these)
+SO_TIMESTAMPNS = 35
 SO_TIMESTAMPING = 37  # also the ancillary data's type, SCM_TIMESTAMPING
 _STAMP_FLAGS = (
     (1 << 1)  # SOF_TIMESTAMPING_TX_SOFTWARE: when the datagram leaves for the device
@@ -40,11 +41,17 @@ _STAMP_FLAGS = (
     | (1 << 11)  # SOF_TIMESTAMPING_OPT_TSONLY: the send stamp without a copy of the datagram
 )
 _TIMESPEC = struct.Struct("@qq")
-STAMP_SPACE = socket.CMSG_SPACE(3 * _TIMESPEC.size)  # software, legacy, hardware
+# SCM_TIMESTAMPNS, then SCM_TIMESTAMPING (software, legacy, hardware)
+STAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(3 * _TIMESPEC.size)
 
 
 def enable_timestamps(sock: socket.socket) -> None:
     sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPING, _STAMP_FLAGS)
+    # The kernel stamps arrivals only once its first time-stamping socket has switched
+    # stamping on, which it does a little later (deferred work): until then datagrams
+    # came without a stamp (59 of 60 fresh socket pairs here). With SO_TIMESTAMPNS too,
+    # such a datagram is stamped when it is read instead, a little late, never missing.
+    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
 
 
 def kernel_stamp(ancdata: list[tuple[int, int, bytes]]) -> int:

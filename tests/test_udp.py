@@ -77,6 +77,23 @@ def test_kernel_time_stamps_bracket_the_exchange(key: Path) -> None:
             t.close()
 
 
+def test_the_first_datagram_of_fresh_sockets_is_stamped(key: Path) -> None:
+    """The kernel switches arrival stamps on a little after the first time-stamping
+    socket asks (and off after the last closes): a datagram in between still gets one."""
+    for _ in range(5):
+        pa, pb = _free_port(), _free_port()
+        a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key, timestamps=True)
+        b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key, timestamps=True)
+        try:
+            a.send(P.STATE_ID, _state(1))
+            assert b.recv(1.0) is not None  # (a missing stamp raises TransportError)
+            assert b.rx_time_ns >= a.tx_time_ns > 0
+        finally:
+            a.close()
+            b.close()
+        time.sleep(0.05)  # the kernel's switch-off runs: the next pair starts unstamped
+
+
 def test_forged_foreign_truncated_are_dropped(pair) -> None:  # type: ignore[no-untyped-def]
     a, b = pair
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
