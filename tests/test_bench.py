@@ -49,7 +49,7 @@ def test_bench_bridge_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert os.sched_getaffinity(0) == affinity
 
 
-def test_bench_bridge_under_sched_fifo(tmp_path: Path) -> None:
+def test_bench_bridge_under_sched_fifo() -> None:
     """`chrt -f N meshimp bench bridge --busy-poll` (how deploy/README.md says to measure
     a real-time service) completes: the arm, spawned by a SCHED_FIFO spinner, takes none
     of its priority (it did, and the two spun each other out of the CPUs)."""
