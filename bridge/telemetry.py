@@ -18,6 +18,7 @@ telemetry, not control). A full ring drops the record, and the loop counts it.
 from __future__ import annotations
 
 import json
+import logging
 import mmap
 import multiprocessing as mp
 import os
@@ -36,9 +37,11 @@ from bridge.protocol import N_JOINTS
 # then how many task coordinates there are and whether the wrench is valid
 Q, TAU = slice(2, 2 + N_JOINTS), slice(9, 9 + N_JOINTS)
 RHO, RHO_D, WRENCH = 16, 22, slice(28, 34)
+MAX_TASK = RHO_D - RHO
 N_TASK, WRENCH_VALID = 34, 35
 WIDTH = 36
 POLL_S = 0.002  # the writer's sleep between reads
+log = logging.getLogger("meshimp.bridge")
 # shared memory as a file in RAM where there is one (Linux), else the temp directory
 _SHM_DIR = "/dev/shm" if os.path.isdir("/dev/shm") else None
 
@@ -77,13 +80,15 @@ class TelemetryRing:
         wrench: NDArray[np.float64] | None,
     ) -> bool:
         """Store one record; False (nothing stored) when the ring is full."""
+        n = len(rho)
+        if n > MAX_TASK:  # (it would run into rho_d's columns)
+            raise ValueError(f"telemetry: {n} task coordinates; a record holds {MAX_TASK}")
         head = int(self._counters[0])
         if head - int(self._counters[1]) >= self.capacity:
             return False
         row = self._rows[head % self.capacity]
         row[0], row[1] = t, seq
         row[Q], row[TAU] = q, tau
-        n = len(rho)
         row[RHO : RHO + n], row[RHO_D : RHO_D + n] = rho, rho_d
         if wrench is not None:
             row[WRENCH] = wrench
@@ -144,6 +149,7 @@ class TelemetryWriter:
     """A ring and the process that empties it into a JSON-lines file."""
 
     def __init__(self, path: Path, capacity: int) -> None:
+        self.path = path
         self.ring = TelemetryRing(capacity)
         ctx = mp.get_context("spawn")
         self._stop = ctx.Event()
@@ -173,4 +179,12 @@ class TelemetryWriter:
         self._proc.join(timeout)
         if self._proc.is_alive():
             self._proc.kill()
+            self._proc.join()
+        if self._proc.exitcode != 0:  # the loop counted what it could not store
+            log.error(
+                "telemetry writer ended with exit code %s: %s is incomplete (the service's "
+                "telemetry_drops counts the records it could not store)",
+                self._proc.exitcode,
+                self.path,
+            )
         self.ring.close()

@@ -45,6 +45,9 @@ def test_ring_keeps_order_wraps_and_refuses_when_full() -> None:
             assert rec["rho_d"] == list(np.arange(n) - float(i))
             assert rec["wrench"] == ([0.5 * i] * 6 if i % 3 else None)
         assert ring.take() == []
+        with pytest.raises(ValueError, match="7 task coordinates; a record holds 6"):
+            _put(ring, 11, n_task=7)
+        assert ring.take() == []  # nothing half-written
     finally:
         ring.close()
     assert not os.path.exists(ring.path)
@@ -93,6 +96,12 @@ def test_writer_of_a_dead_service_finishes_and_removes_the_ring(tmp_path: Path) 
     assert not Path(f"/proc/{pid}").exists(), "the orphaned writer did not end"
     assert not Path(ring_path).exists()
     assert [json.loads(line)["seq"] for line in out.read_text().splitlines()] == [0, 1, 2]
+
+
+def test_a_writer_that_fails_is_reported(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    writer = TelemetryWriter(tmp_path, capacity=4)  # a directory: the writer cannot open it
+    writer.close()
+    assert f"telemetry writer ended with exit code 1: {tmp_path} is incomplete" in caplog.text
 
 
 def test_run_refuses_a_telemetry_path_it_cannot_write(
