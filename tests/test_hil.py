@@ -243,7 +243,11 @@ def test_teleop_through_the_control_socket_moves_along_s_and_holds_on_deadman(
     sock, tele = tmp_path / "ctl.sock", tmp_path / "telemetry.jsonl"
     cfg = yaml.safe_load(config.read_text())
     cfg["control"]["stiffness"] = [2500, 2500, 1000, 50, 50]
-    cfg["control"]["modes"]["teleop"] = {"force_n": FORCE, "k_object": 3000, "deadman": 0.2}
+    # the commands below are paced by the wall clock, the deadman counts arm time, and the
+    # lockstep arm runs faster than real time: with a 0.2 s deadman, s_d once moved at 0.56
+    # of the commanded speed on average (CI, 2026-12-14), the deadman tripping between
+    # commands when this process stalled
+    cfg["control"]["modes"]["teleop"] = {"force_n": FORCE, "k_object": 3000, "deadman": 0.5}
     cfg["control_socket"] = str(sock)
     config.write_text(yaml.safe_dump(cfg))
     run = _start_service(config, "--telemetry", str(tele))
@@ -258,8 +262,8 @@ def test_teleop_through_the_control_socket_moves_along_s_and_holds_on_deadman(
         start = _arm_time(sock)
         while _arm_time(sock) < start + 1.5:
             assert ctl.send(sock, {"cmd": "teleop", "v": [0.01, 0.0]})["ok"]
-            time.sleep(0.02)  # well inside the 0.2 s deadman, in arm time too
-        _wait_arm_time(sock, start + 2.3)  # released: the deadman holds s_d
+            time.sleep(0.02)  # well inside the 0.5 s deadman, in arm time too
+        _wait_arm_time(sock, start + 2.8)  # released: the deadman holds s_d
     finally:
         run.send_signal(signal.SIGTERM)
         out, err = run.communicate(timeout=60)
