@@ -5,10 +5,14 @@ Six-by-six linear algebra through numpy costs 1-7 us a call from Python, and eve
 inside numba each LAPACK call copies its operands and allocates (0.5-3 us on a 5x5);
 a dozen of them per cycle would take the controller budget. The law here needs one
 Cholesky factor of M and one of the task-space inverse inertia, two triangular inverses
-and one symmetric eigen-solve: the factorizations and inverses are written out (plain
-loops on at most 7x7, tens of nanoseconds), the eigen-solve stays LAPACK's. A matrix
-that is not positive definite (J rank-deficient at a singularity) gives NaN, which the
-step reports as a fault instead of a torque.
+and one symmetric eigen-solve, all written out as plain loops on at most 7x7, and so
+are the products (numba's @ calls BLAS). What that buys is mostly cold-cache time, the
+cost of a cycle after the host took the core (docs/benchmarks.md, "Cold caches"):
+measured on a 6x6 after evicting the L2 cache, LAPACK's dsyevd through numba took
+13-18 us more than an empty call and cyclic Jacobi 4 us (warm 3.6-5.1 vs 3.0-3.3 us);
+a BLAS product 4-5 us and the loops 2 us. A matrix that is not positive definite (J
+rank-deficient at a singularity) gives NaN, which the step reports as a fault instead
+of a torque.
 """
 
 from __future__ import annotations
@@ -78,6 +82,92 @@ def lower_inverse(L: NDArray[np.float64]) -> NDArray[np.float64]:  # pragma: no 
 
 
 @numba.njit(cache=True)
+def matmul(  # pragma: no cover - compiled
+    A: NDArray[np.float64], B: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """A @ B for small matrices (see the module docstring for why not BLAS)."""
+    n, r = A.shape
+    C = np.zeros((n, B.shape[1]))
+    for i in range(n):
+        for k in range(r):
+            a = A[i, k]
+            for j in range(B.shape[1]):
+                C[i, j] += a * B[k, j]
+    return C
+
+
+@numba.njit(cache=True)
+def matvec(  # pragma: no cover - compiled
+    A: NDArray[np.float64], x: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """A @ x for a small matrix, as ``matmul``."""
+    y = np.zeros(A.shape[0])
+    for i in range(A.shape[0]):
+        for k in range(A.shape[1]):
+            y[i] += A[i, k] * x[k]
+    return y
+
+
+# Jacobi converges quadratically: 6x6 inertia-scaled stiffnesses need 5-8 sweeps
+JACOBI_SWEEPS = 30
+
+
+@numba.njit(cache=True)
+def symmetric_eigen(  # pragma: no cover - compiled
+    S: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(w, U) with S = U diag(w) U^T, U orthonormal, for a small symmetric ``S``
+    (cyclic Jacobi; eigenvalues unsorted). Reads the full matrix.
+
+    Each rotation zeroes A[p, q] with the smaller of the two angles (the classical
+    Jacobi method, Golub & Van Loan sec. 8.5); sweeps stop when the off-diagonal part
+    is below 1e-16 of the diagonal in Frobenius norm, which leaves eigen-pairs accurate
+    to round-off relative to |S|.
+    """
+    m = S.shape[0]
+    A = S.copy()
+    U = np.eye(m)
+    for _ in range(JACOBI_SWEEPS):
+        off = 0.0
+        diag = 0.0
+        for p in range(m):
+            diag += A[p, p] * A[p, p]
+            for q in range(p + 1, m):
+                off += A[p, q] * A[p, q]
+        if off <= 1e-32 * diag or off == 0.0:
+            break
+        for p in range(m - 1):
+            for q in range(p + 1, m):
+                apq = A[p, q]
+                if apq == 0.0:
+                    continue
+                theta = 0.5 * (A[q, q] - A[p, p]) / apq
+                if abs(theta) > 1e150:  # theta^2 would overflow: t ~ 1 / (2 theta)
+                    t = 0.5 / theta
+                else:
+                    t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                    if theta < 0.0:
+                        t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(m):  # A <- A P, U <- U P
+                    akp, akq = A[k, p], A[k, q]
+                    A[k, p] = c * akp - s * akq
+                    A[k, q] = s * akp + c * akq
+                    ukp, ukq = U[k, p], U[k, q]
+                    U[k, p] = c * ukp - s * ukq
+                    U[k, q] = s * ukp + c * ukq
+                for k in range(m):  # A <- P^T A
+                    apk, aqk = A[p, k], A[q, k]
+                    A[p, k] = c * apk - s * aqk
+                    A[q, k] = s * apk + c * aqk
+    w = np.empty(m)
+    for i in range(m):
+        w[i] = A[i, i]
+    return w, U
+
+
+@numba.njit(cache=True)
 def damping_design(  # pragma: no cover - compiled
     A: NDArray[np.float64], k: NDArray[np.float64], zeta: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -97,13 +187,13 @@ def damping_design(  # pragma: no cover - compiled
         # A is not positive definite (a singular J): NaN, not LAPACK's exception
         nan = np.full((m, m), np.nan)
         return nan, nan.copy()
-    S = (L.T * k) @ L
-    k0, U = np.linalg.eigh(0.5 * (S + S.T))
+    S = matmul(L.T * k, L)
+    k0, U = symmetric_eigen(0.5 * (S + S.T))
     c = np.empty(m)
     for i in range(m):
         c[i] = 2.0 * zeta * math.sqrt(max(k0[i], 0.0))
-    Y = (U * c) @ U.T
-    return W.T @ Y @ W, W.T @ W
+    Y = matmul(U * c, U.T)
+    return matmul(matmul(W.T, Y), W), matmul(W.T, W)
 
 
 @numba.njit(cache=True)
@@ -132,10 +222,10 @@ def impedance_torque(  # pragma: no cover - compiled
     rho_d, rho_dot_d, k, f_ff = setpoint[0], setpoint[1], setpoint[2], setpoint[3]
     zeta, free_damping, d_max, fade_width = params[0], params[1], params[2], params[3]
     m = rho.shape[0]
-    J = J_task @ J_x  # (m, n)
+    J = matmul(J_task, J_x)  # (m, n)
     W_M = lower_inverse(cholesky(M))
-    X = W_M @ J.T  # (n, m)
-    D, Lambda = damping_design(X.T @ X, k, zeta)
+    X = matmul(W_M, J.T)  # (n, m)
+    D, Lambda = damping_design(matmul(X.T, X), k, zeta)
     for i in range(m):
         if k[i] == 0.0:
             D[i, i] += free_damping
@@ -148,11 +238,11 @@ def impedance_torque(  # pragma: no cover - compiled
     F = alpha * k * err
     d_sat = min(max(d, -d_max), d_max)
     F[D_INDEX] = k[D_INDEX] * (rho_d[D_INDEX] - d_sat)
-    F += D @ (rho_dot_d - J @ dq) + f_ff
+    F += matvec(D, rho_dot_d - matvec(J, dq)) + f_ff
 
     tau0 = null[0] * (null[2] - q) - null[1] * dq
-    F -= Lambda @ (X.T @ (W_M @ tau0))  # the dynamically consistent projection
-    tau[:] = g + tau0 + J.T @ F
+    F -= matvec(Lambda, matvec(X.T, matvec(W_M, tau0)))  # the dynamically consistent projection
+    tau[:] = g + tau0 + matvec(J.T, F)
 
 
 @numba.njit(cache=True)

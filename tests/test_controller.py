@@ -190,6 +190,28 @@ def test_law_matches_a_numpy_reference(with_roll: bool) -> None:
     assert faded > 0  # some samples in the fade band
 
 
+def test_symmetric_eigen_against_lapack() -> None:
+    """Jacobi eigen-pairs of 1x1 to 6x6 symmetric matrices: dense, rank-deficient, with
+    repeated eigenvalues, diagonal, scaled over 12 decades; against numpy's eigh."""
+    from control.law import symmetric_eigen
+
+    rng = np.random.default_rng(3)
+    for trial in range(600):
+        m = int(rng.integers(1, 7))
+        B = rng.normal(size=(m, m)) * 10.0 ** rng.uniform(-6, 6)
+        S = B @ B.T if trial % 4 else B + B.T  # PSD (the damping design's) or indefinite
+        if trial % 5 == 0:
+            V = rng.normal(size=(m, max(m - 2, 1)))
+            S = V @ V.T  # rank-deficient: zero stiffness on free coordinates
+        if trial % 7 == 0:
+            S = np.diag(rng.choice([0.0, 1.0, 3.0], size=m))  # repeated, already diagonal
+        w, U = symmetric_eigen(S)
+        scale = max(np.abs(S).max(), 1e-300)
+        assert np.abs(U.T @ U - np.eye(m)).max() < 1e-13, trial
+        assert np.abs(U @ np.diag(w) @ U.T - S).max() < 1e-13 * scale, trial
+        assert np.abs(np.sort(w) - np.linalg.eigvalsh(S)).max() < 1e-13 * scale, trial
+
+
 def test_double_diagonalization() -> None:
     """Diagonal case: D = 2 zeta sqrt(k lambda). General case against scipy's generalized
     eigen-solve (K v = k0 Lambda v, V^T Lambda V = I, so Q = V^-T): same D, and
