@@ -105,7 +105,11 @@ def _bench_controller(args: argparse.Namespace) -> int:
         f"{row['geometry_median_us']:.1f} us, p99 {row['geometry_p99_us']:.1f} us, "
         f"share {row['geometry_share']:.0%} | fixed-work reference median "
         f"{row['reference_median_us']:.1f} us, p99 {row['reference_p99_us']:.1f} us"
-        f"{_unlocked(refused)}"
+        f"{_unlocked(refused)}\n"
+        f"  with the L2 cache evicted before each call ({row['evict_bytes'] >> 10} KiB "
+        f"written): update median {row['cold_median_us']:.1f} us, geometry "
+        f"{row['geometry_cold_median_us']:.1f} us, reference "
+        f"{row['reference_cold_median_us']:.1f} us"
     )
     return 0
 

@@ -10,6 +10,11 @@ The reference is the machine itself: a compiled loop of fixed work (no memory, n
 branches, no calls), calibrated to the update's median and timed right after each
 update in the same loop. Its spread is what the host adds to any code of that length
 (interrupts, other tenants of a shared VM); the update's tail beyond it is ours.
+
+A second, shorter pass writes a buffer of twice the L2 cache before each timed call:
+the cost of a cycle that finds its code and data evicted, as after the host ran
+something else on the core. The reference hardly changes there; the update's rise is
+the part of its tail that comes from its memory footprint, not from the host's gap.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import gc
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -29,6 +35,19 @@ from control.scene import ROBOT_PATH, Scene, default_scene
 from geometry.benchmark import median_p99
 
 DT = 1.0 / 3000.0
+COLD_CYCLES = 1000
+
+
+def l2_bytes() -> int:
+    """This CPU's L2 cache size (sysfs), or 4 MiB where the kernel does not say."""
+    for index in sorted(Path("/sys/devices/system/cpu/cpu0/cache").glob("index*")):
+        try:
+            if (index / "level").read_text().strip() == "2":
+                size = (index / "size").read_text().strip()  # e.g. "2048K"
+                return int(size.rstrip("KMG")) * {"K": 1 << 10, "M": 1 << 20}.get(size[-1], 1)
+        except (OSError, ValueError):
+            break
+    return 4 << 20
 
 
 @numba.njit(cache=True)
@@ -64,17 +83,25 @@ def _loop(
     times: NDArray[np.float64],
     n_ref: int,
     clock: Callable[[], int],
+    evict: NDArray[np.float64] | None = None,
 ) -> None:
-    """Rows of ``times``: update, task evaluation, fixed-work reference (ns)."""
+    """Rows of ``times``: update, task evaluation, fixed-work reference (ns); with
+    ``evict``, that buffer is written before each of them."""
     for i in range(cycles):
         state = JointState(d.qpos.copy(), d.qvel.copy(), d.qfrc_actuator.copy())
+        if evict is not None:
+            evict += 1.0
         t = clock()
         cmd = ctl.update(state, setpoint)
         times[0, i] = clock() - t
         kin = scene.robot.kinematics(state.q, state.dq)
+        if evict is not None:
+            evict += 1.0
         t = clock()
         scene.task.evaluate_inplace(kin.p, kin.R, None)
         times[1, i] = clock() - t
+        if evict is not None:
+            evict += 1.0
         t = clock()
         fixed_work(n_ref)
         times[2, i] = clock() - t
@@ -105,20 +132,28 @@ def run(cycles: int = 6000) -> dict[str, Any]:
     mujoco.mj_forward(m, d)
     ctl.reset()
     times = np.empty((3, cycles))
+    cold = np.empty((3, min(cycles, COLD_CYCLES)))
+    evict = np.zeros(2 * l2_bytes() // 8)
     # as the service loop runs while ACTIVE (bridge issue): collector frozen and off
     gc.collect()
     gc.freeze()
     gc.disable()
     try:
         _loop(cycles, ctl, scene, setpoint, m, d, times, n_ref, clock)
+        _loop(cold.shape[1], ctl, scene, setpoint, m, d, cold, n_ref, clock, evict)
     finally:
         gc.enable()
         gc.unfreeze()
     update, geometry, reference = times / 1e3
+    cold_update, cold_geometry, cold_reference = cold / 1e3
     return {
         "cycles": cycles,
         **median_p99(update),
         **median_p99(geometry, "geometry_"),
         "geometry_share": float(np.median(geometry) / np.median(update)),
         **median_p99(reference, "reference_"),
+        "evict_bytes": evict.nbytes,
+        "cold_median_us": float(np.median(cold_update)),
+        "geometry_cold_median_us": float(np.median(cold_geometry)),
+        "reference_cold_median_us": float(np.median(cold_reference)),
     }

@@ -15,6 +15,7 @@ import pytest
 
 from bridge import realtime
 from bridge.cli import main
+from control.benchmark import l2_bytes
 
 
 def _row(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, Any]:
@@ -30,6 +31,9 @@ def test_bench_controller_json(capsys: pytest.CaptureFixture[str]) -> None:
     row = _row(capsys, ["bench", "controller", "--cycles", "300", "--json"])
     assert row["cycles"] == 300
     assert {"median_us", "p99_us", "geometry_share", "reference_median_us"} <= set(row)
+    assert {"cold_median_us", "geometry_cold_median_us", "reference_cold_median_us"} <= set(row)
+    # twice the L2 cache this machine's kernel reports (2 MiB per core here)
+    assert row["evict_bytes"] == 2 * l2_bytes() and l2_bytes() % 1024 == 0
     assert isinstance(row["memory_locked"], bool)
     assert row["cpu"] == (
         max(os.sched_getaffinity(0)) if len(os.sched_getaffinity(0)) > 1 else None
