@@ -118,9 +118,15 @@ class WatchdogLimits:
 
 @dataclass(frozen=True)
 class RealtimeConfig:
-    priority: int | None = None  # SCHED_FIFO priority 1..99
+    """priority: SCHED_FIFO 1..99; cpus: the loop's CPUs; mlockall: lock all memory;
+    busy_poll: spin on the socket while waiting for the state instead of sleeping in
+    select (saves the wake-up, 150-200 us here; needs ``cpus``, the isolated core it
+    takes)."""
+
+    priority: int | None = None
     cpus: tuple[int, ...] | None = None
     mlockall: bool = False
+    busy_poll: bool = False
 
 
 @dataclass(frozen=True)
@@ -175,6 +181,12 @@ def _number(
     return float(v)
 
 
+def _flag(v: Any, where: str) -> bool:
+    if not isinstance(v, bool):
+        raise ConfigError(f"{where}: {v!r}; true/false")
+    return v
+
+
 def _vector(
     v: Any, where: str, sizes: tuple[int, ...], lo: float | None = None
 ) -> tuple[float, ...]:
@@ -227,9 +239,8 @@ def _mode(name: str, data: Any, where: str) -> ModeConfig:
     )
     kw: dict[str, Any] = {}
     if "estimate_k_object" in d:
-        if not isinstance(d["estimate_k_object"], bool):
-            raise ConfigError(f"{where}.estimate_k_object: {d['estimate_k_object']!r}; true/false")
-        if d["estimate_k_object"] and (name not in ("hands_on", "teleop") or "force_n" not in d):
+        estimate = _flag(d["estimate_k_object"], f"{where}.estimate_k_object")
+        if estimate and (name not in ("hands_on", "teleop") or "force_n" not in d):
             raise ConfigError(
                 f"{where}.estimate_k_object: needs force_n, in hands_on or teleop (k_object "
                 "is the prior)"
@@ -332,7 +343,7 @@ def load(path: str | Path) -> ServiceConfig:
     surface = SurfaceConfig(
         _path(s["mesh"], "surface.mesh", base),
         s.get("units", "m"),
-        bool(s.get("parametrize", True)),
+        _flag(s.get("parametrize", True), "surface.parametrize"),
         None
         if s.get("d_max") is None
         else _number(s["d_max"], "surface.d_max", 0.0, strict_lo=True),
@@ -446,7 +457,7 @@ def load(path: str | Path) -> ServiceConfig:
         ),
         tuple(control.tau_rate_max),
     )
-    rt = _keys(top.get("realtime"), "realtime", ("priority", "cpus", "mlockall"))
+    rt = _keys(top.get("realtime"), "realtime", tuple(RealtimeConfig.__dataclass_fields__))
     realtime = RealtimeConfig(
         None
         if rt.get("priority") is None
@@ -454,8 +465,14 @@ def load(path: str | Path) -> ServiceConfig:
         None
         if rt.get("cpus") is None
         else tuple(int(x) for x in _vector(rt["cpus"], "realtime.cpus", tuple(range(1, 257)), 0)),
-        bool(rt.get("mlockall", False)),
+        _flag(rt.get("mlockall", False), "realtime.mlockall"),
+        _flag(rt.get("busy_poll", False), "realtime.busy_poll"),
     )
+    if realtime.busy_poll and realtime.cpus is None:
+        raise ConfigError(
+            "realtime.busy_poll: spinning takes a whole core; set realtime.cpus to the "
+            "isolated core it may take"
+        )
     queue_size = int(_number(top.get("telemetry_queue", 1024), "telemetry_queue", 1))
     em = _keys(top.get("emulator"), "emulator", tuple(EmulatorSection.__dataclass_fields__))
     ed = EmulatorSection()

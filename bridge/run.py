@@ -24,7 +24,7 @@ def run_service(
     """Run until SIGINT/SIGTERM or ``duration`` seconds of arm time; returns the status."""
     controller = build_controller(cfg)
     controller.warm_up(np.array(cfg.emulator.q_start))  # compile before any state arrives
-    link = open_link(cfg.bus, "controller")
+    link = open_link(cfg.bus, "controller", cfg.realtime.busy_poll)
     writer = None if telemetry is None else TelemetryWriter(telemetry, cfg.telemetry_queue)
     ring = None if writer is None else writer.ring
     loop = ServiceLoop(link, controller, cfg.control.rate_hz, cfg.watchdog, ring)

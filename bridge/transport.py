@@ -112,17 +112,22 @@ def open_transport(name: str, **options: Any) -> Transport:
     return transport
 
 
-def open_link(bus: BusConfig, side: str) -> Transport:
+def open_link(bus: BusConfig, side: str, busy_poll: bool = False) -> Transport:
     """The configured transport as seen from ``side``: "controller" (the service) or
-    "arm" (the emulator, which swaps the UDP addresses and reads the other frames)."""
+    "arm" (the emulator, which swaps the UDP addresses and reads the other frames);
+    ``busy_poll``: spin while waiting (``realtime.busy_poll``)."""
     if side not in ("controller", "arm"):
         raise ValueError(f"side must be 'controller' or 'arm', not {side!r}")
     if bus.transport == "udp":
         local, peer = (bus.local, bus.peer) if side == "controller" else (bus.peer, bus.local)
-        return open_transport("udp", local=local, peer=peer, key_file=bus.key_file)
+        return open_transport(
+            "udp", local=local, peer=peer, key_file=bus.key_file, busy_poll=busy_poll
+        )
     if bus.transport == "socketcan":
         sender = "ARM" if side == "controller" else "CONTROLLER"
-        return open_transport("socketcan", channel=bus.channel, receive_from=sender)
+        return open_transport(
+            "socketcan", channel=bus.channel, receive_from=sender, busy_poll=busy_poll
+        )
     raise TransportError(
         f"bus.transport {bus.transport!r} joins two ends inside one process (tests: "
         "InprocTransport.pair()); a service and an emulator need udp or socketcan"

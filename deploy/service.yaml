@@ -29,4 +29,5 @@ realtime:
   priority: 80       # SCHED_FIFO; the unit grants CAP_SYS_NICE
   cpus: [1]          # an isolated core (isolcpus=1 nohz_full=1 on the kernel command line)
   mlockall: true
+  busy_poll: false   # true: spin for states on that core (deploy/README.md, "Real time")
 control_socket: /run/meshimp/ctl.sock

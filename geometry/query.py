@@ -187,7 +187,7 @@ PROJECTION_MAX_STEPS = 32
 def _dot3(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:  # pragma: no cover
     """a @ b of 3-vectors without numba's call into BLAS (ddot: a function call and its
     code to fetch, for three products)."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    return float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
 
 
 @numba.njit(cache=True)

@@ -127,6 +127,14 @@ def test_bundled_configs_load(write, name: str) -> None:  # type: ignore[no-unty
         ({"emulator.phantom_motion": "up"}, (), r"emulator.phantom_motion: 'up'; expected a list"),
         ({"control_socket": 7}, (), r"control_socket: 7; expected a path"),
         ({"robot.tool_mass": -1}, (), r"robot.tool_mass: -1 must be >= 0"),
+        # a quoted "false" is a true-ish string in Python: flags must be YAML booleans
+        ({"realtime.mlockall": "false"}, (), r"realtime.mlockall: 'false'; true/false"),
+        ({"surface.parametrize": "no"}, (), r"surface.parametrize: 'no'; true/false"),
+        (
+            {"realtime.busy_poll": True},
+            (),
+            r"realtime.busy_poll: spinning takes a whole core; set realtime.cpus",
+        ),
     ],
 )
 def test_bad_configs_name_the_field(write, patch, drop, match) -> None:  # type: ignore[no-untyped-def]
@@ -141,6 +149,21 @@ def test_unreadable_and_bad_yaml(tmp_path: Path) -> None:
     bad.write_text("robot: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load(bad)
+
+
+def test_busy_poll_reaches_the_service_link(write) -> None:  # type: ignore[no-untyped-def]
+    """``realtime.busy_poll`` with its core: the service's link spins, the arm's does not."""
+    from bridge.transport import open_link
+
+    cfg = load(write("hands_on.yaml", {"realtime.busy_poll": True, "realtime.cpus": [0]}))
+    assert cfg.realtime.busy_poll and cfg.realtime.cpus == (0,)
+    for side, spins in (("controller", True), ("arm", False)):
+        link = open_link(cfg.bus, side, side == "controller" and cfg.realtime.busy_poll)
+        try:
+            assert link.busy_poll is spins  # type: ignore[attr-defined]
+        finally:
+            link.close()
+    assert not load(write("hands_on.yaml")).realtime.busy_poll  # off by default
 
 
 def test_config_builds_a_working_controller(write) -> None:  # type: ignore[no-untyped-def]

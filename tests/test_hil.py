@@ -117,6 +117,40 @@ def test_hands_on_holds_the_force_and_a_hand_slides_the_probe(config: Path, tmp_
     assert np.abs(pen[pushed] - FORCE / 3000).max() < 0.002  # d held within 2 mm
 
 
+def _voluntary_switches(pid: int) -> int:
+    """Times the process's main thread (the loop) gave up the CPU by blocking."""
+    status = Path(f"/proc/{pid}/status").read_text()
+    return int(next(ln for ln in status.splitlines() if ln.startswith("voluntary_ctxt")).split()[1])
+
+
+def test_a_busy_polling_service_never_sleeps_and_holds_the_force(
+    config: Path, tmp_path: Path
+) -> None:
+    """``realtime.busy_poll`` on the last CPU: while states arrive, the loop never blocks
+    (a waiting loop blocks once a cycle, some hundreds in the window here), and the
+    probe reaches the force as with a waiting loop."""
+    cpu = max(os.sched_getaffinity(0))
+    _with(config, realtime={"busy_poll": True, "cpus": [cpu]})
+    truth = tmp_path / "truth.json"
+    sim = _meshimp("sim", "--config", str(config), "--duration", "2.1", "--truth", str(truth))
+    run = _start_service(config, "--duration", "2.0")
+    assert run.stderr is not None
+    for line in run.stderr:
+        if "-> active" in line:
+            break
+    before = _voluntary_switches(run.pid)
+    time.sleep(0.5)
+    slept = _voluntary_switches(run.pid) - before
+    out, err = run.communicate(timeout=300)
+    status = json.loads(out)
+    sim.communicate(timeout=300)
+    assert status["faults"] == 0 and status["cycles"] > 5000, err
+    assert slept < 20, f"the loop blocked {slept} times in 0.5 s while busy-polling"
+    tr = _truth(truth)
+    settled = (tr["t"] > 1.5) & (tr["t"] < 2.0)
+    assert np.abs(tr["contact_force"][settled] - FORCE).max() < 0.1 * FORCE
+
+
 LISSAJOUS = {"type": "lissajous", "amplitude": 0.02, "omega0": 0.12, "d0": -0.004}
 
 
