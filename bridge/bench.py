@@ -38,7 +38,8 @@ from numpy.typing import NDArray
 
 from bridge import protocol as P
 from bridge import realtime
-from bridge.service import ServiceLoop, WatchdogLimits
+from bridge.config import WatchdogLimits
+from bridge.service import ServiceLoop
 from bridge.transport import wait_readable
 from bridge.udp import (
     OVERHEAD,
@@ -274,7 +275,8 @@ def run_socketcan(channel: str = "vcan0", frames: int = 5000) -> dict[str, Any]:
         bitrate_switch=True,
         is_extended_id=False,
     )
-    ours, theirs = [], []
+    ours: list[float] = []
+    theirs: list[float] = []
     try:
         for block in range(2 * frames // 100):
             for _ in range(100):

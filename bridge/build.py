@@ -35,7 +35,7 @@ def trajectory(spec: dict[str, Any], where: str) -> Trajectory:
             return Lissajous(
                 float(spec.get("amplitude", 0.045)),
                 float(spec.get("omega0", 0.12)),
-                centre=tuple(spec.get("centre", (0.0, 0.0))),  # type: ignore[arg-type]
+                centre=tuple(spec.get("centre", (0.0, 0.0))),
                 d0=float(spec.get("d0", -0.003)),
                 d_amplitude=float(spec.get("d_amplitude", 0.0)),
             )
@@ -47,7 +47,7 @@ def trajectory(spec: dict[str, Any], where: str) -> Trajectory:
                 float(spec.get("d0", -0.003)),
                 float(spec.get("speed", 0.02)),
                 tuple(spec.get("centre", (0.0, 0.0))),
-            )  # type: ignore[arg-type]
+            )
         return waypoints_csv(spec["file"], float(spec.get("speed", 0.02)))
     except KeyError as exc:
         raise ConfigError(f"{where}.trajectory: {kind} needs {exc.args[0]!r}") from exc

@@ -219,8 +219,16 @@ def _run(args: argparse.Namespace) -> int:
     return 0 if status["faults"] == 0 else 1
 
 
-_FAULT_FLAGS = ("drop_rate", "gap_every", "gap_cycles", "delay_rate", "delay_s")
-_FAULT_FLAGS += ("duplicate_rate", "corrupt_rate", "seed")
+_FAULT_FLAGS = (
+    "drop_rate",
+    "gap_every",
+    "gap_cycles",
+    "delay_rate",
+    "delay_s",
+    "duplicate_rate",
+    "corrupt_rate",
+    "seed",
+)
 
 
 def _sim(args: argparse.Namespace) -> int:

@@ -516,7 +516,9 @@ def _injection(data: Any) -> Injection:
     def count(name: str) -> int:
         return int(_number(f.get(name, getattr(dflt, name)), f"emulator.faults.{name}", 0))
 
-    kw = {n: rate(n) for n in ("drop_rate", "delay_rate", "duplicate_rate", "corrupt_rate")}
+    kw: dict[str, Any] = {
+        n: rate(n) for n in ("drop_rate", "delay_rate", "duplicate_rate", "corrupt_rate")
+    }
     kw.update({n: count(n) for n in ("gap_every", "gap_cycles", "seed")})
     kw["delay_s"] = _number(f.get("delay_s", 0.0), "emulator.faults.delay_s", 0.0, 1.0)
     try:

@@ -60,7 +60,7 @@ def kernel_stamp(ancdata: list[tuple[int, int, bytes]]) -> int:
     for level, kind, data in ancdata:
         if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPING:
             sec, nsec = _TIMESPEC.unpack_from(data)
-            return sec * 1_000_000_000 + nsec
+            return int(sec * 1_000_000_000 + nsec)
     raise TransportError("datagram without a kernel time stamp (SO_TIMESTAMPING not enabled?)")
 
 

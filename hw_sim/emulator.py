@@ -151,7 +151,8 @@ class Emulator:
     def _wrench(self) -> NDArray[np.float64]:
         f = self.d.sensordata[0:3]
         t = self.d.sensordata[3:6]
-        return np.clip(np.concatenate([f, t]), [-40.9] * 3 + [-5.1] * 3, [40.9] * 3 + [5.1] * 3)
+        lim = np.array([40.9] * 3 + [5.1] * 3)  # the protocol's wrench range
+        return np.asarray(np.clip(np.concatenate([f, t]), -lim, lim), dtype=np.float64)
 
     def _send_state(self) -> None:
         st = P.ArmState(
@@ -176,7 +177,7 @@ class Emulator:
         except P.ProtocolError:
             return False
         if fid == P.LIFECYCLE_ID:
-            command = msg[0]  # type: ignore[index]
+            command = msg[0]
             if command == P.CMD_ENABLE and not self.watchdog:
                 self.enabled, self.braked, self.since_torque = True, False, 0.0
             elif command == P.CMD_RESET:
