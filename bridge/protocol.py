@@ -222,12 +222,15 @@ def _unpack_state(data: bytes, out: NDArray[np.float64]) -> None:  # pragma: no 
         out[21 + i] = (v - (1 << 12) if v & (1 << 11) else v) * _WRENCH_SCALE[i]
 
 
-@numba.njit(numba.boolean(numba.float64[::1], numba.uint8[::1]), cache=True)
+@numba.njit(
+    numba.boolean(numba.float64[::1], numba.int64, numba.int64, numba.uint8[::1]), cache=True
+)
 def _pack_torque(
-    tau: NDArray[np.float64], out: NDArray[np.uint8]
+    tau: NDArray[np.float64], seq: int, flags: int, out: NDArray[np.uint8]
 ) -> bool:  # pragma: no cover - compiled
-    """Seven torques into bytes 2..15 of a TorqueCommand; False if one is not finite or
-    outside the 16-bit range (NaN fails both comparisons)."""
+    """Bytes 0..15 of a TorqueCommand: seq, flags and seven torques; False if a torque is
+    not finite or outside the 16-bit range (NaN fails both comparisons)."""
+    out[0], out[1] = seq & 0xFF, flags & 0xFF
     for i in range(N_JOINTS):
         r = np.rint(tau[i] / _TAU_SCALE)
         if not (-32768.0 <= r <= 32767.0):
@@ -294,9 +297,8 @@ def encode_torque(cmd: TorqueFrame) -> bytes:
     finite values within the 16-bit range."""
     tau = np.ascontiguousarray(cmd.tau, dtype=np.float64)
     out = np.empty(16, np.uint8)
-    if tau.shape != (N_JOINTS,) or not _pack_torque(tau, out):
+    if tau.shape != (N_JOINTS,) or not _pack_torque(tau, cmd.seq, cmd.flags, out):
         raise ProtocolError(f"tau out of the 16-bit range: {np.asarray(cmd.tau).tolist()}")
-    out[0], out[1] = cmd.seq & 0xFF, cmd.flags & 0xFF
     body = out.tobytes()
     return body + _CRC.pack(crc(TORQUE_ID, body))
 

@@ -20,6 +20,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -30,6 +31,19 @@ from bridge.transport import Transport
 from control.controller import JointState, TorqueCommand
 
 log = logging.getLogger("meshimp.bridge")
+
+
+# compiled at import (explicit signature): as three numpy calls the check took 3.4 us a
+# cycle, 20 us with cold caches (docs/benchmarks.md, "Cold caches")
+@numba.njit(numba.boolean(numba.float64[:], numba.float64[:], numba.float64[:]), cache=True)
+def _step_exceeds(  # pragma: no cover - compiled
+    tau: NDArray[np.float64], prev: NDArray[np.float64], step: NDArray[np.float64]
+) -> bool:
+    """Whether any |tau - prev| exceeds its step (or is not a number)."""
+    for i in range(tau.shape[0]):
+        if not abs(tau[i] - prev[i]) <= step[i]:
+            return True
+    return False
 
 
 class Lifecycle(enum.Enum):
@@ -236,7 +250,7 @@ class ServiceLoop:
             self._fault(f"controller: {cmd.fault}")
             self._answer(arm.seq, None)
             return
-        if self._tau_prev is not None and (np.abs(cmd.tau - self._tau_prev) > self._tau_step).any():
+        if self._tau_prev is not None and _step_exceeds(cmd.tau, self._tau_prev, self._tau_step):
             self._fault("torque-rate limit exceeded")
             self._answer(arm.seq, None)
             return

@@ -16,6 +16,7 @@ extended ids are dropped and counted by the base class.
 from __future__ import annotations
 
 import errno
+import select
 import socket
 import struct
 import time
@@ -75,6 +76,8 @@ class SocketCanTransport(Transport):
             self._sock.close()
             raise TransportError(f"socketcan {channel}: {exc.strerror or exc}") from exc
         self._sock.setblocking(False)
+        self._queued = select.poll()  # the drain's check, as in bridge.udp
+        self._queued.register(self._sock, select.POLLIN)
         self._tx = bytearray(CANFD_MTU)
         self._rx = bytearray(CANFD_MTU)
 
@@ -86,6 +89,8 @@ class SocketCanTransport(Transport):
             raise OSError(errno.ENOBUFS, "CAN tx queue full") from exc
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
+        if timeout <= 0.0 and not self._queued.poll(0):
+            return None
         deadline = time.monotonic() + max(timeout, 0.0)
         while True:
             try:

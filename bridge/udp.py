@@ -142,6 +142,8 @@ class UdpTransport(Transport):
         except OSError as exc:
             raise TransportError(f"UDP {local} -> {peer}: {exc.strerror or exc}") from exc
         self._sock.setblocking(False)
+        self._queued = select.poll()  # the drain's check, see _recv_raw
+        self._queued.register(self._sock, select.POLLIN)
         self._stamps = timestamps
         if timestamps:
             enable_timestamps(self._sock)
@@ -161,6 +163,8 @@ class UdpTransport(Transport):
             self.tx_time_ns = sent_stamp(self._sock)
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
+        if timeout <= 0.0 and not self._queued.poll(0):
+            return None  # the usual answer to a drain, without a failed read's exception
         deadline = time.monotonic() + max(timeout, 0.0)
         while True:
             try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -191,6 +192,19 @@ def test_torque_rate_watchdog() -> None:
     loop.run_cycle()
     assert loop.state is Lifecycle.FAULT and "torque-rate" in (loop.status.last_fault or "")
     assert len(_enabled(arm.answers())) == 1
+
+
+@pytest.mark.parametrize(
+    ("tau", "exceeds"),
+    [([0.1] * 7, False), ([0.0] * 6 + [-0.1], False), ([0.0] * 6 + [0.10001], True)]
+    + [([0.0] * 3 + [bad] + [0.0] * 3, True) for bad in (math.nan, math.inf)],
+)
+def test_torque_step_check_at_the_limit_and_on_non_numbers(tau: list[float], exceeds: bool) -> None:
+    """A step equal to the limit passes, beyond it or not a number trips the watchdog."""
+    from bridge.service import _step_exceeds
+
+    step = np.full(7, 0.1)
+    assert _step_exceeds(np.array(tau), np.zeros(7), step) is exceeds
 
 
 def test_telemetry_is_bounded_and_counts_drops() -> None:

@@ -53,6 +53,24 @@ def test_round_trip(pair) -> None:  # type: ignore[no-untyped-def]
     assert b.recv(0.01) is None
 
 
+def test_a_drain_returns_what_is_queued_then_none(pair) -> None:  # type: ignore[no-untyped-def]
+    """``recv(0.0)`` (the service's drain to the newest state): every queued frame in
+    order, then None at once; a queued forgery is read, dropped and counted, not
+    mistaken for an empty socket."""
+    a, b = pair
+    for seq in (1, 2, 3):
+        assert a.send(P.STATE_ID, _state(seq))
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.bind(("127.0.0.1", 0))
+    raw.sendto(bytes(80), b.local)  # not from the peer, no MAC
+    raw.close()
+    got = []
+    while (f := b.recv(0.0)) is not None:
+        got.append(P.decode_state(f[1]).seq)
+    assert got == [1, 2, 3] and b.counters.dropped_auth == 1
+    assert b.recv(0.0) is None
+
+
 def test_kernel_time_stamps_bracket_the_exchange(key: Path) -> None:
     """With ``timestamps``, each end keeps the kernel's stamps of its last frame out and
     in (what ``bench bridge`` measures with): in order, and within the wall clock read
