@@ -120,8 +120,8 @@ class WatchdogLimits:
 class RealtimeConfig:
     """priority: SCHED_FIFO 1..99; cpus: the loop's CPUs; mlockall: lock all memory;
     busy_poll: spin on the socket while waiting for the state instead of sleeping in
-    select (saves the wake-up, 150-200 us here; needs ``cpus``, the isolated core it
-    takes)."""
+    select (saves the wake-up: 110-200 us at the median here, docs/benchmarks.md; needs
+    ``cpus``, the isolated core it takes)."""
 
     priority: int | None = None
     cpus: tuple[int, ...] | None = None

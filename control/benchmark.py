@@ -44,7 +44,8 @@ def l2_bytes() -> int:
         try:
             if (index / "level").read_text().strip() == "2":
                 size = (index / "size").read_text().strip()  # e.g. "2048K"
-                return int(size.rstrip("KMG")) * {"K": 1 << 10, "M": 1 << 20}.get(size[-1], 1)
+                unit = {"K": 1 << 10, "M": 1 << 20}.get(size[-1])
+                return int(size) if unit is None else int(size[:-1]) * unit
         except (OSError, ValueError):
             break
     return 4 << 20

@@ -10,7 +10,7 @@ are the products (numba's @ calls BLAS). What that buys is mostly cold-cache tim
 cost of a cycle after the host took the core (docs/benchmarks.md, "Cold caches"):
 measured on a 6x6 after evicting the L2 cache, LAPACK's dsyevd through numba took
 13-18 us more than an empty call and cyclic Jacobi 4 us (warm 3.6-5.1 vs 3.0-3.3 us);
-a BLAS product 4-5 us and the loops 2 us. A matrix that is not positive definite (J
+a BLAS product 3.5-5 us and the loops 2 us. A matrix that is not positive definite (J
 rank-deficient at a singularity) gives NaN, which the step reports as a fault instead
 of a torque.
 """
@@ -108,7 +108,8 @@ def matvec(  # pragma: no cover - compiled
     return y
 
 
-# Jacobi converges quadratically: 6x6 inertia-scaled stiffnesses need 5-8 sweeps
+# Jacobi converges quadratically: the damping design's matrices on the phantom took 3-5
+# sweeps, random 5x5 and 6x6 ones 4-6; the cap only bounds a pathological input
 JACOBI_SWEEPS = 30
 
 
