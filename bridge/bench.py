@@ -126,7 +126,8 @@ def _arm(
             frame = P.encode_state(
                 P.ArmState(seq, P.STATUS_ENABLED, qa, np.zeros(7), np.zeros(7), np.zeros(6))
             )
-            link.send(P.STATE_ID, frame)
+            if not link.send(P.STATE_ID, frame):
+                raise RuntimeError(f"state {seq}: not sent, or no send time stamp")
             while True:  # lifecycle frames may come first
                 f = link.recv(1.0)
                 if f is None:  # lockstep broken: the blocks would no longer pair up

@@ -122,7 +122,9 @@ class UdpTransport(Transport):
     busy_poll: spin on the socket while waiting (lower wake-up latency, one core busy),
     timestamps: keep the kernel's time stamps (CLOCK_REALTIME, ns) of the last frame
     sent (``tx_time_ns``) and returned by ``recv`` (``rx_time_ns``): a peer measures the
-    other end's latency without its own wake-up and checks in it."""
+    other end's latency without its own wake-up and checks in it. A send whose stamp the
+    kernel does not report counts as failed (``send`` returns False), so that no
+    measurement uses the previous frame's."""
 
     def __init__(
         self,
@@ -159,7 +161,8 @@ class UdpTransport(Transport):
         self._counter += 1
         body = _HEAD.pack(MAGIC, VERSION, frame_id, self._counter) + payload
         self._sock.sendto(body + self._mac(body), self.peer)
-        if self._stamps:
+        if self._stamps:  # no stale stamp if this one cannot be read (a failed send then)
+            self.tx_time_ns = 0
             self.tx_time_ns = sent_stamp(self._sock)
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:

@@ -95,6 +95,22 @@ def test_kernel_time_stamps_bracket_the_exchange(key: Path) -> None:
             t.close()
 
 
+def test_a_send_without_its_time_stamp_fails_and_leaves_no_stale_one(key: Path) -> None:
+    """The kernel reports no send stamp (stamping switched off under the transport): the
+    send counts as failed and ``tx_time_ns`` is 0, not the previous frame's stamp."""
+    from bridge.udp import SO_TIMESTAMPING
+
+    pa, pb = _free_port(), _free_port()
+    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key, timestamps=True)
+    try:
+        assert a.send(P.STATE_ID, _state(1)) and a.tx_time_ns > 0
+        a._sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPING, 0)
+        assert not a.send(P.STATE_ID, _state(2))
+        assert a.tx_time_ns == 0 and a.counters.send_errors == 1
+    finally:
+        a.close()
+
+
 def test_the_first_datagram_of_fresh_sockets_is_stamped(key: Path) -> None:
     """The kernel switches arrival stamps on a little after the first time-stamping
     socket asks (and off after the last closes): a datagram in between still gets one."""
