@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from geometry import SurfaceModel
-from geometry.query import OUT_WIDTH, project_into
+from geometry.query import OUT_WIDTH, dot3, project_into
 
 V3 = tuple[float, float, float]
 
@@ -50,11 +50,6 @@ class TaskEval(NamedTuple):
     J: NDArray[np.float64]
     names: tuple[str, ...]
     face: int
-
-
-@numba.njit(cache=True, inline="always")
-def _dot(a: V3, b: V3) -> float:  # pragma: no cover - compiled
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 @numba.njit(cache=True, inline="always")
@@ -86,7 +81,7 @@ def _rotate(R: NDArray[np.float64], v: V3) -> V3:  # pragma: no cover - compiled
 @numba.njit(cache=True, inline="always")
 def _sym2(b1: float, X1: V3, b2: float, X2: V3, v: V3) -> V3:  # pragma: no cover
     """(b1 X1 X1^T + b2 X2 X2^T) v: the maps A and B of the module docstring."""
-    return _axpy(b1 * _dot(X1, v), X1, _scale(b2 * _dot(X2, v), X2))
+    return _axpy(b1 * dot3(X1, v), X1, _scale(b2 * dot3(X2, v), X2))
 
 
 @numba.njit(cache=True, inline="always")
@@ -151,14 +146,14 @@ def evaluate_base(  # pragma: no cover - compiled
     xT = (R[0, 0], R[1, 0], R[2, 0])
     yT = (R[0, 1], R[1, 1], R[2, 1])
     u = (-R[0, 2], -R[1, 2], -R[2, 2])
-    s = math.sqrt(max(2.0 * (1.0 + _dot(u, n)), 1e-300))
+    s = math.sqrt(max(2.0 * (1.0 + dot3(u, n)), 1e-300))
     w = _cross(u, n)
     e = (w[0] / s, w[1] / s, w[2] / s)
     s3 = s * s * s
     for r in range(2):
         t = xT if r == 0 else yT
-        tw = _dot(t, w)
-        rho[3 + r] = 2.0 * _dot(t, e)
+        tw = dot3(t, w)
+        rho[3 + r] = 2.0 * dot3(t, e)
         # t^T E_v = B ((t x u) / s - (t . w) u / s^3)
         tu = _cross(t, u)
         g_v = _sym2(k1 * a1, X1, k2 * a2, X2, _axpy(-tw / s3, u, _scale(1.0 / s, tu)))
@@ -169,17 +164,17 @@ def evaluate_base(  # pragma: no cover - compiled
 
     if with_roll:
         a = _rotate(R_bs, (roll_axis[0], roll_axis[1], roll_axis[2]))
-        na = _dot(n, a)
+        na = dot3(n, a)
         q = _axpy(-na, n, a)
-        qn = math.sqrt(_dot(q, q))
+        qn = math.sqrt(dot3(q, q))
         r_t = (q[0] / qn, q[1] / qn, q[2] / qn)
-        alpha, beta = _dot(xT, r_t), _dot(yT, r_t)
+        alpha, beta = dot3(xT, r_t), dot3(yT, r_t)
         rho[5] = math.atan2(beta, alpha)
         g = 1.0 / (alpha * alpha + beta * beta)
         m = _axpy(alpha, yT, _scale(-beta, xT))
         # r_t_dot = (I - r r^T)(-(n.a) I - n a^T) B v / |q|, and m . r = alpha beta -
         # beta alpha = 0, so the v row is g / |q| B m2 with m2 = -((n.a) m + (m . n) a)
-        m2 = _axpy(-_dot(m, n), a, _scale(-na, m))
+        m2 = _axpy(-dot3(m, n), a, _scale(-na, m))
         _row(J, 5, 0, _scale(g / qn, _sym2(k1 * a1, X1, k2 * a2, X2, m2)))
         _row(J, 5, 3, _scale(g, _cross(m, r_t)))
     return k

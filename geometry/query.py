@@ -184,9 +184,12 @@ PROJECTION_MAX_STEPS = 32
 
 
 @numba.njit(cache=True, inline="always")
-def _dot3(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:  # pragma: no cover
-    """a @ b of 3-vectors without numba's call into BLAS (ddot: a function call and its
-    code to fetch, for three products)."""
+def dot3(
+    a: tuple[float, float, float] | NDArray[np.float64],
+    b: tuple[float, float, float] | NDArray[np.float64],
+) -> float:  # pragma: no cover - compiled
+    """a . b of 3-vectors (tuples or arrays), inline: numba's @ on arrays calls BLAS ddot
+    (a function call and its code to fetch, for three products)."""
     return float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
 
 
@@ -218,12 +221,12 @@ def _prism(  # pragma: no cover - compiled
     A = np.cross(e1, e2)
     B = np.cross(e1, m2) + np.cross(m1, e2)
     C = np.cross(m1, m2)
-    c0 = _dot3(a, A)
-    c1 = _dot3(a, B) + _dot3(c, A)
-    c2 = _dot3(a, C) + _dot3(c, B)
-    c3 = _dot3(c, C)
+    c0 = dot3(a, A)
+    c1 = dot3(a, B) + dot3(c, A)
+    c2 = dot3(a, C) + dot3(c, B)
+    c3 = dot3(c, C)
     # start from the distance to the face's plane along n0 (exact for equal normals)
-    n0A = _dot3(n0, A)
+    n0A = dot3(n0, A)
     t = c0 / n0A if abs(n0A) > 0.0 else 0.0
     for _ in range(30):
         f = ((c3 * t + c2) * t + c1) * t + c0
@@ -238,11 +241,11 @@ def _prism(  # pragma: no cover - compiled
     u = e1 + t * m1
     z = e2 + t * m2
     uz = np.cross(u, z)
-    den = _dot3(uz, uz)
+    den = dot3(uz, uz)
     if den <= 0.0:
         return False, 0.0, 0.0, 0.0, 0.0
-    b1 = _dot3(np.cross(w, z), uz) / den
-    b2 = _dot3(np.cross(u, w), uz) / den
+    b1 = dot3(np.cross(w, z), uz) / den
+    b2 = dot3(np.cross(u, w), uz) / den
     return True, 1.0 - b1 - b2, b1, b2, t
 
 
