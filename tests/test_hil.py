@@ -138,6 +138,8 @@ def test_a_busy_polling_service_never_sleeps_and_holds_the_force(
     for line in run.stderr:
         if "-> active" in line:
             break
+    else:
+        raise AssertionError(f"the service never went active: {run.communicate()}")
     before = _voluntary_switches(run.pid)
     time.sleep(0.5)
     slept = _voluntary_switches(run.pid) - before
