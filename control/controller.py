@@ -156,6 +156,7 @@ class MeshImpedanceController:
         )
         self._null = np.vstack([self.k_null, self.d_null, self.q_null])
         self._setpoint = np.zeros((4, task.dim))
+        self._no_force = np.zeros(task.dim)
         self._pose = np.zeros((4, 3))
         self.tool_R = self._pose[0:3]  # this cycle's tool orientation, for the mode layer
         self._hint = -1  # leaf-order index of last cycle's proxy face
@@ -172,11 +173,6 @@ class MeshImpedanceController:
         robot, task = self.robot, self.task
         robot.compute(q, dq)  # pinocchio is fine with NaN; checked in the kernel
         rb, tree = robot.terms, task.surface.tree
-        pack = self._setpoint
-        pack[0] = setpoint.rho
-        pack[1] = setpoint.rho_dot
-        pack[2] = self.k if setpoint.k is None else setpoint.k
-        pack[3] = 0.0 if setpoint.f_ff is None else setpoint.f_ff
         tau = np.empty(DOF)
         k = control_step(
             rb.t_j,
@@ -196,7 +192,11 @@ class MeshImpedanceController:
             task.surface.adjacency,
             task.vdata,
             self._hint,
-            pack,
+            setpoint.rho,
+            setpoint.rho_dot,
+            self.k if setpoint.k is None else setpoint.k,
+            self._no_force if setpoint.f_ff is None else setpoint.f_ff,
+            self._setpoint,
             self._params,
             self._null,
             task._sp,
@@ -205,7 +205,7 @@ class MeshImpedanceController:
             self._pose,
             tau,
         )
-        rho_d = pack[0].copy()  # d clamped by the kernel
+        rho_d = self._setpoint[0].copy()  # d clamped by the kernel
         if k < 0:
             return TorqueCommand(np.zeros(DOF), FAULTS[k], np.full(task.dim, np.nan), rho_d)
         self._hint = k

@@ -34,7 +34,24 @@ FAULTS = {
     -1: "non-finite joint state",
     -2: "task: non-finite tool pose",
     -3: "non-finite torque",
+    -4: "set-point of the wrong length",
 }
+
+
+# compiled at import (explicit signature): the mode layer asks it every cycle, where
+# numpy's `q @ q + dq @ dq` (BLAS) cost 1.5 us warm and about 10 us more with cold caches
+@numba.njit(numba.boolean(numba.float64[:], numba.float64[:]), cache=True)
+def finite_state(  # pragma: no cover - compiled
+    q: NDArray[np.float64], dq: NDArray[np.float64]
+) -> bool:
+    """Whether every q and dq is a finite number."""
+    for i in range(q.shape[0]):
+        if not math.isfinite(q[i]):
+            return False
+    for i in range(dq.shape[0]):
+        if not math.isfinite(dq[i]):
+            return False
+    return True
 
 
 @numba.njit(cache=True)
@@ -265,6 +282,10 @@ def control_step(  # pragma: no cover - compiled
     adjacency: NDArray[np.int64],
     vdata: NDArray[np.float64],
     hint: int,
+    rho_d: NDArray[np.float64],
+    rho_dot_d: NDArray[np.float64],
+    k: NDArray[np.float64],
+    f_ff: NDArray[np.float64],
     setpoint: NDArray[np.float64],
     params: NDArray[np.float64],
     null: NDArray[np.float64],
@@ -280,7 +301,8 @@ def control_step(  # pragma: no cover - compiled
     Inputs are packed so that the call has few arguments to convert:
     frames (9, 3): rows 0-3 the tool in the last joint's frame (R, origin), rows 4-6
     R_bs, row 7 p_bs (the surface frame in the base frame), row 8 the roll axis.
-    setpoint (4, m): rho_d (d clamped here), rho_dot_d, k, f_ff.
+    rho_d, rho_dot_d, k, f_ff (m,): the set-point, copied (one call instead of four numpy
+    assignments, 1.3 us) into setpoint (4, m), where rho_d's d is left clamped.
     params (4,): zeta, free_damping, d_max, fade_width.
     null (3, n): k_null, d_null, q_null.
     Outputs: sp (OUT_WIDTH,) the surface point, rho (m,), J_task (m, 6), pose (4, 3)
@@ -290,11 +312,18 @@ def control_step(  # pragma: no cover - compiled
         The leaf-order proxy face (next cycle's hint), or a negative key of ``FAULTS``.
         ``setpoint[0]`` is left with d clamped to [-d_max, d_max].
     """
-    for i in range(q.shape[0]):
-        if not (math.isfinite(q[i]) and math.isfinite(dq[i])):
-            return -1
+    m = rho.shape[0]
+    if not (rho_d.shape[0] == rho_dot_d.shape[0] == k.shape[0] == f_ff.shape[0] == m):
+        return -4
+    for i in range(m):
+        setpoint[0, i] = rho_d[i]
+        setpoint[1, i] = rho_dot_d[i]
+        setpoint[2, i] = k[i]
+        setpoint[3, i] = f_ff[i]
+    if not finite_state(q, dq):
+        return -1
     J_x = tool_kinematics(t_j, R_j, J_j, frames[0:4], pose)
-    k = evaluate_base(
+    face = evaluate_base(
         pose[3].copy(),
         np.ascontiguousarray(pose[0:3]),
         np.ascontiguousarray(frames[4:7]),
@@ -313,14 +342,14 @@ def control_step(  # pragma: no cover - compiled
         rho,
         J_task,
     )
-    if k < 0:
+    if face < 0:
         return -2
     setpoint[0, D_INDEX] = min(max(setpoint[0, D_INDEX], -params[2]), params[2])
     impedance_torque(J_task, J_x, M, g, q, dq, rho, setpoint, params, null, tau)
     for i in range(tau.shape[0]):
         if not math.isfinite(tau[i]):
             return -3
-    return k
+    return face
 
 
 @numba.njit(cache=True)

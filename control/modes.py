@@ -36,7 +36,7 @@ from control.controller import (
     TorqueLimiter,
 )
 from control.force import ForceDistance
-from control.law import D_INDEX, damping_design
+from control.law import D_INDEX, damping_design, finite_state
 from control.robot import DOF
 from control.trajectory import Trajectory
 
@@ -372,7 +372,7 @@ class Controller:
 
     def update(self, state: JointState, t: float) -> TorqueCommand:
         q, dq = np.asarray(state.q, dtype=np.float64), np.asarray(state.dq, dtype=np.float64)
-        if not math.isfinite(q @ q + dq @ dq):  # NaN/Inf anywhere (one call, not four)
+        if not finite_state(q, dq):
             self.limiter.reset()
             return TorqueCommand(
                 np.zeros(DOF), "non-finite joint state", np.array([]), np.array([])

@@ -84,6 +84,21 @@ def test_non_finite_state_is_a_fault(scene: Scene) -> None:
     assert cmd.fault is not None and np.all(cmd.tau == 0.0)
 
 
+@pytest.mark.parametrize("field", ["rho", "rho_dot", "k", "f_ff"])
+def test_a_set_point_of_the_wrong_length_is_a_fault(scene: Scene, field: str) -> None:
+    """The kernel copies the set-point itself: a short one must not be read past its end."""
+    gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
+    ctl = MeshImpedanceController(scene.robot, scene.task, gains, DT)
+    dyn = scene.robot.dynamics(scene.q_start, np.zeros(7))
+    values = {"rho": scene.task.evaluate(dyn.p, dyn.R).rho, "rho_dot": np.zeros(5)}
+    values |= {"k": gains.stiffness, "f_ff": np.zeros(5)}
+    state = JointState(scene.q_start, np.zeros(7), np.zeros(7))
+    assert ctl.update(state, Setpoint(**values)).fault is None
+    values[field] = values[field][:4].copy()
+    cmd = ctl.update(state, Setpoint(**values))
+    assert cmd.fault == "set-point of the wrong length" and np.all(cmd.tau == 0.0)
+
+
 def test_a_singular_task_inertia_gives_nan_not_a_torque(scene: Scene) -> None:
     """J rank-deficient (a singularity): J M^-1 J^T has no Cholesky factor, the law's
     torque is NaN, which control_step reports as the fault "non-finite torque"."""
