@@ -81,8 +81,12 @@ def contact_force(
     (z = probe axis, flange to tip). Quasi-static balance of the tool: flange force +
     weight + contact force = 0, and the contact pushes back along -z.
     """
-    f_contact = -(R_tool @ wrench[:3]) - tool_mass * GRAVITY
-    return float(-(f_contact @ R_tool[:, 2]))
+    # along the probe axis z = R e3: -f_contact . z = (R w) . (R e3) + m G . z = w_z + m G . z
+    # (scalars: numpy's small products go through BLAS, ~10 us a cycle with cold caches)
+    g_along_z = float(
+        GRAVITY[0] * R_tool[0, 2] + GRAVITY[1] * R_tool[1, 2] + GRAVITY[2] * R_tool[2, 2]
+    )
+    return float(wrench[2]) + tool_mass * g_along_z
 
 
 class ForceDistance:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from control.force import (
@@ -61,6 +62,22 @@ def test_contact_force_takes_the_tool_weight_out_along_the_probe_axis() -> None:
     # pressing 3 N: the flange pushes the tool down by 3 N more than it holds it up
     pressing = R.T @ np.array([0.0, 0.0, m * 9.81 - 3.0])
     assert contact_force(np.r_[pressing, 0, 0, 0], R, m) == pytest.approx(3.0)
+
+
+def test_contact_force_of_a_tilted_probe_is_the_push_along_its_axis() -> None:
+    """Any tool orientation, and a lateral (friction) force the sensor also feels: the
+    result is the contact force's component along the probe axis."""
+    rng = np.random.default_rng(3)
+    m = 0.4
+    for _ in range(20):
+        R = pin.exp3(rng.normal(0.0, 1.0, 3))
+        z = R[:, 2]
+        lateral = np.cross(z, rng.normal(0.0, 1.0, 3))  # perpendicular to the axis
+        f = rng.uniform(0.5, 10.0)
+        contact = -f * z + lateral  # what the patient exerts on the tool (world)
+        flange = -contact - m * np.array([0.0, 0.0, -9.81])  # the tool at rest
+        wrench = np.r_[R.T @ flange, 0.0, 0.0, 0.0]  # the sensor reads in the tool frame
+        assert contact_force(wrench, R, m) == pytest.approx(f, rel=1e-12)
 
 
 def test_force_distance_moves_d_towards_the_estimated_stiffness_at_a_bounded_rate() -> None:
