@@ -123,27 +123,30 @@ class Autonomous:
         )
         self.t0 = 0.0
         self.rho0 = np.zeros(law.task.dim)
+        self._start = [0.0] * law.task.dim  # rho0 with the tilt zeroed, as floats
 
     def start(self, t: float, state: JointState) -> None:
         self.t0, self.rho0 = t, _rho_now(self.law, state)
+        self._start = [float(r) for r in self.rho0]
+        self._start[3:5] = [0.0, 0.0]
 
     def setpoint(self, t: float) -> Setpoint:
+        # in floats, two arrays at the end: every cycle of a scan runs this, and numpy's
+        # slicing and arithmetic on 5-vectors took 7-11 us of a 25 us update
         tau = t - self.t0
         smp = self.traj.sample(tau)
-        rho = np.zeros_like(self.rho0)
-        rho_dot = np.zeros_like(self.rho0)
-        rho[:2], rho[D_INDEX] = smp.s, smp.d
-        rho_dot[:2], rho_dot[D_INDEX] = smp.s_dot, smp.d_dot
-        if len(rho) > 5:
-            rho[5] = self.rho0[5]
+        s, s_dot = smp.s, smp.s_dot
+        roll = self._start[5:]  # held where the mode started ([] without the roll)
+        rho = [float(s[0]), float(s[1]), smp.d, 0.0, 0.0, *roll]
+        rho_dot = [float(s_dot[0]), float(s_dot[1]), smp.d_dot, 0.0, 0.0, *(0.0 for _ in roll)]
         if tau < self.approach:
             x = tau / self.approach
             a, da = x * x * (3 - 2 * x), 6 * x * (1 - x) / self.approach
-            start = self.rho0.copy()
-            start[3:5] = 0.0
-            rho_dot = a * rho_dot + da * (rho - start)
-            rho = start + a * (rho - start)
-        return Setpoint(rho, rho_dot, self.k)
+            rho_dot = [
+                a * v + da * (r - r0) for v, r, r0 in zip(rho_dot, rho, self._start, strict=True)
+            ]
+            rho = [r0 + a * (r - r0) for r, r0 in zip(rho, self._start, strict=True)]
+        return Setpoint(np.array(rho), np.array(rho_dot), self.k)
 
     def command(self, t: float, state: JointState) -> TorqueCommand:
         return self.law.law(state, self.setpoint(t))

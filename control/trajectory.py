@@ -46,13 +46,16 @@ class Lissajous:
         if amplitude < 0 or omega0 <= 0:
             raise ValueError("Lissajous amplitude must be >= 0 and omega0 > 0")
         self.A, self.w, self.h = amplitude, omega0, harmonics
-        self.c = np.asarray(centre, dtype=np.float64)
+        self.c = (float(centre[0]), float(centre[1]))
         self.d0, self.Ad = d0, d_amplitude
+        self._freq = tuple(float(k * omega0) for k in harmonics)
 
     def sample(self, t: float) -> Sample:
-        a, b, c = (k * self.w for k in self.h)
-        s = self.c + self.A * np.array([math.sin(a * t), math.sin(b * t)])
-        s_dot = self.A * np.array([a * math.cos(a * t), b * math.cos(b * t)])
+        # scalar math, one array each for s and s_dot: it runs every cycle of a scan,
+        # where numpy's arithmetic on 2-vectors took 3 us of a 25 us update
+        (a, b, c), A = self._freq, self.A
+        s = np.array([self.c[0] + A * math.sin(a * t), self.c[1] + A * math.sin(b * t)])
+        s_dot = np.array([A * a * math.cos(a * t), A * b * math.cos(b * t)])
         return Sample(s, self.d0 + self.Ad * math.sin(c * t), s_dot, self.Ad * c * math.cos(c * t))
 
 

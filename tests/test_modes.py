@@ -102,6 +102,35 @@ def test_autonomous_lissajous_tracks(scene: Scene) -> None:
     assert np.all(rmse < 2.5e-3), f"RMSE (s1, s2, d) = {rmse}"
 
 
+@pytest.mark.parametrize("with_roll", [False, True])
+def test_autonomous_set_point_starts_at_the_state_and_its_rate_is_its_derivative(
+    with_roll: bool,
+) -> None:
+    """The approach blends from rho at the start (tilt zeroed, roll held) onto the
+    trajectory; rho_dot is the derivative of rho throughout (central differences)."""
+    scene = default_scene(height=0.005, tilt_rad=0.1, with_roll=with_roll)
+    k = np.r_[K, [20.0] * with_roll]
+    law = MeshImpedanceController(scene.robot, scene.task, Gains(k, q_null=scene.q_start), DT)
+    traj = Lissajous(amplitude=0.02, omega0=0.5, d0=0.004, d_amplitude=0.001)
+    auto = Autonomous(law, k, traj, approach=0.5)
+    auto.start(2.0, JointState(scene.q_start, np.zeros(7), np.zeros(7)))
+    start = auto.rho0.copy()
+    start[3:5] = 0.0
+    assert np.allclose(auto.setpoint(2.0).rho, start, atol=1e-15)
+    assert np.allclose(auto.setpoint(2.0).rho_dot, 0.0, atol=1e-15)
+    h = 1e-6
+    for t in np.linspace(2.0 + h, 3.5, 40):
+        sp = auto.setpoint(t)
+        fd = (auto.setpoint(t + h).rho - auto.setpoint(t - h).rho) / (2 * h)
+        assert np.allclose(sp.rho_dot, fd, rtol=1e-5, atol=1e-7), t
+        if with_roll:
+            assert sp.rho[5] == auto.rho0[5]
+        if t >= 2.5:  # the approach is over: on the trajectory
+            smp = traj.sample(t - 2.0)
+            assert np.allclose(sp.rho[:3], [*smp.s, smp.d], atol=1e-15)
+            assert np.all(sp.rho[3:5] == 0.0)
+
+
 def test_teleop_integrates_commands_and_the_deadman_stops(scene: Scene) -> None:
     law = _law(scene)
     tele = Teleop(law, K, d=0.005, v_max=0.05, deadman=0.2)
