@@ -6,6 +6,7 @@ their rates. Velocity limits are respected by construction (tested).
 
 from __future__ import annotations
 
+import bisect
 import csv
 import math
 from pathlib import Path
@@ -77,23 +78,29 @@ class Polyline:
         lengths = np.linalg.norm(np.diff(W, axis=0), axis=1)
         self.durations = 1.5 * lengths / speed
         self.starts = np.concatenate([[0.0], np.cumsum(self.durations)])
+        # floats for sample(), which runs every cycle of a scan (numpy's searchsorted and
+        # 3-vector arithmetic took 5.5 us of it)
+        self._rows = W.tolist()
+        self._starts = self.starts.tolist()
+        self._durations = self.durations.tolist()
 
     @property
     def duration(self) -> float:
         return float(self.starts[-1])
 
     def sample(self, t: float) -> Sample:
-        i = int(np.searchsorted(self.starts, t, side="right")) - 1
-        if i >= len(self.durations) or len(self.durations) == 0:
-            w = self.W[-1]
-            return Sample(w[:2].copy(), float(w[2]), np.zeros(2), 0.0)
+        i = bisect.bisect_right(self._starts, t) - 1
+        if i >= len(self._durations) or not self._durations:
+            s1, s2, d = self._rows[-1]
+            return Sample(np.array([s1, s2]), d, np.zeros(2), 0.0)
         i = max(i, 0)
-        T = self.durations[i]
-        x = min(max((t - self.starts[i]) / T, 0.0), 1.0) if T > 0 else 1.0
+        T = self._durations[i]
+        x = min(max((t - self._starts[i]) / T, 0.0), 1.0) if T > 0 else 1.0
         blend, rate = x * x * (3 - 2 * x), (6 * x * (1 - x) / T if T > 0 else 0.0)
-        a, b = self.W[i], self.W[i + 1]
-        p, v = a + (b - a) * blend, (b - a) * rate
-        return Sample(p[:2], float(p[2]), v[:2], float(v[2]))
+        (a1, a2, ad), (b1, b2, bd) = self._rows[i], self._rows[i + 1]
+        s = np.array([a1 + (b1 - a1) * blend, a2 + (b2 - a2) * blend])
+        s_dot = np.array([(b1 - a1) * rate, (b2 - a2) * rate])
+        return Sample(s, ad + (bd - ad) * blend, s_dot, (bd - ad) * rate)
 
 
 def raster(

@@ -36,6 +36,10 @@ def test_polyline_respects_the_speed_and_ends_at_rest() -> None:
     for tt in (0.3, 2.0, 4.1):
         a, b = traj.sample(tt + h), traj.sample(tt - h)
         assert np.allclose(traj.sample(tt).s_dot, (a.s - b.s) / (2 * h), atol=1e-7)
+    one = Polyline(W[:1], speed=0.02)  # a single waypoint is held, at any time
+    for tt in (-1.0, 0.0, 5.0):
+        smp = one.sample(tt)
+        assert np.allclose(smp.s, W[0, :2]) and smp.d == W[0, 2] and not smp.s_dot.any()
 
 
 def test_raster_covers_the_rectangle() -> None:
