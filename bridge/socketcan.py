@@ -76,7 +76,7 @@ class SocketCanTransport(Transport):
             self._sock.close()
             raise TransportError(f"socketcan {channel}: {exc.strerror or exc}") from exc
         self._sock.setblocking(False)
-        self._queued = select.poll()  # the drain's check, as in bridge.udp
+        self._queued = select.poll()  # the wait's and the drain's check, as in bridge.udp
         self._queued.register(self._sock, select.POLLIN)
         self._tx = bytearray(CANFD_MTU)
         self._rx = bytearray(CANFD_MTU)
@@ -89,15 +89,15 @@ class SocketCanTransport(Transport):
             raise OSError(errno.ENOBUFS, "CAN tx queue full") from exc
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
-        if timeout <= 0.0 and not self._queued.poll(0):
-            return None
-        deadline = time.monotonic() + max(timeout, 0.0)
+        deadline = time.monotonic() + timeout
         while True:
+            if not self._queued.poll(0) and (  # as in bridge.udp
+                timeout <= 0.0 or not wait_readable(self._queued, deadline, self.busy_poll)
+            ):
+                return None
             try:
                 n = self._sock.recv_into(self._rx)
             except BlockingIOError:
-                if not wait_readable(self._sock, deadline, self.busy_poll):
-                    return None
                 continue
             can_id, length = _HEAD.unpack_from(self._rx)
             if can_id & _EFF_RTR_ERR or length > n - 8:

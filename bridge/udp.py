@@ -144,7 +144,7 @@ class UdpTransport(Transport):
         except OSError as exc:
             raise TransportError(f"UDP {local} -> {peer}: {exc.strerror or exc}") from exc
         self._sock.setblocking(False)
-        self._queued = select.poll()  # the drain's check, see _recv_raw
+        self._queued = select.poll()  # the wait's and the drain's check, see _recv_raw
         self._queued.register(self._sock, select.POLLIN)
         self._stamps = timestamps
         if timestamps:
@@ -166,18 +166,20 @@ class UdpTransport(Transport):
             self.tx_time_ns = sent_stamp(self._sock)
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
-        if timeout <= 0.0 and not self._queued.poll(0):
-            return None  # the usual answer to a drain, without a failed read's exception
-        deadline = time.monotonic() + max(timeout, 0.0)
+        deadline = time.monotonic() + timeout
         while True:
+            # ask before reading: a drain's usual answer, and a busy wait's every turn,
+            # without a failed read's exception
+            if not self._queued.poll(0) and (
+                timeout <= 0.0 or not wait_readable(self._queued, deadline, self.busy_poll)
+            ):
+                return None
             try:
                 if self._stamps:
                     data, ancdata, _, addr = self._sock.recvmsg(2048, STAMP_SPACE)
                 else:
                     data, addr = self._sock.recvfrom(2048)
-            except BlockingIOError:
-                if not wait_readable(self._sock, deadline, self.busy_poll):
-                    return None
+            except BlockingIOError:  # readable, yet nothing to read (a dropped datagram)
                 continue
             frame = self._authentic(data, addr)
             if frame is not None:

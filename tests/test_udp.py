@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -69,6 +70,40 @@ def test_a_drain_returns_what_is_queued_then_none(pair) -> None:  # type: ignore
         got.append(P.decode_state(f[1]).seq)
     assert got == [1, 2, 3] and b.counters.dropped_auth == 1
     assert b.recv(0.0) is None
+
+
+@pytest.mark.parametrize("busy_poll", [False, True])
+def test_a_wait_returns_the_frame_when_it_comes_and_none_at_its_timeout(
+    key: Path, busy_poll: bool
+) -> None:
+    """Blocking and busy-polling waits alike: a frame sent 50 ms into a 2 s wait ends
+    it then, a forgery in between does not, and a wait for nothing lasts its timeout."""
+    pa, pb = _free_port(), _free_port()
+    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key)
+    b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key, busy_poll=busy_poll)
+
+    def later() -> None:
+        time.sleep(0.025)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.sendto(bytes(80), b.local)  # wakes the wait, is dropped, the wait goes on
+        time.sleep(0.025)
+        a.send(P.STATE_ID, _state(9))
+
+    sender = threading.Thread(target=later)
+    try:
+        t0 = time.monotonic()
+        sender.start()
+        frame = b.recv(2.0)
+        waited = time.monotonic() - t0
+        assert frame is not None and P.decode_state(frame[1]).seq == 9
+        assert 0.045 < waited < 1.0 and b.counters.dropped_auth == 1
+        t0 = time.monotonic()
+        assert b.recv(0.1) is None
+        assert time.monotonic() - t0 >= 0.1
+    finally:
+        sender.join()
+        a.close()
+        b.close()
 
 
 def test_kernel_time_stamps_bracket_the_exchange(key: Path) -> None:
