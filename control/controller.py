@@ -171,7 +171,7 @@ class MeshImpedanceController:
         q = np.ascontiguousarray(state.q, dtype=np.float64)
         dq = np.ascontiguousarray(state.dq, dtype=np.float64)
         robot, task = self.robot, self.task
-        robot.compute(q, dq)  # pinocchio is fine with NaN; checked in the kernel
+        robot.compute(q)  # pinocchio is fine with NaN; checked in the kernel
         rb, tree = robot.terms, task.surface.tree
         tau = np.empty(DOF)
         k = control_step(

@@ -296,7 +296,7 @@ def control_step(  # pragma: no cover - compiled
     tau: NDArray[np.float64],
 ) -> int:
     """Tool kinematics, task evaluation and impedance law in one native call (the
-    control loop's path), after pinocchio's computeAllTerms filled (t_j, R_j, J_j, M, g).
+    control loop's path), after ``RobotModel.compute`` filled (t_j, R_j, J_j, M, g).
 
     Inputs are packed so that the call has few arguments to convert:
     frames (9, 3): rows 0-3 the tool in the last joint's frame (R, origin), rows 4-6

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from control.robot import RobotModel, RobotModelError
+from control.robot import RobotModel, RobotModelError, tool_kinematics
 
 MIRO = Path(__file__).resolve().parent.parent / "config" / "robots" / "miro.xml"
 
@@ -34,6 +34,14 @@ def test_pinocchio_matches_mujoco() -> None:
         mujoco.mj_forward(m, d)
         mujoco.mj_fullM(m, d, M_mj)  # mujoco 4: (m, d, dst); includes armature
         mujoco.mj_jacSite(m, d, jacp, jacr, site)
+        # the control loop's call alone refreshes the views the law reads
+        robot.compute(q)
+        t = robot.terms
+        pose = np.empty((4, 3))
+        J = tool_kinematics(t.t_j, t.R_j, t.J_j, robot.tool, pose)
+        assert _rel(np.triu(t.M), np.triu(M_mj)) < 1e-6 and _rel(t.g, d.qfrc_bias) < 1e-6
+        assert _rel(pose[3], d.site_xpos[site]) < 1e-6
+        assert _rel(J, np.vstack([jacp, jacr])) < 1e-6
         dyn = robot.dynamics(q, np.zeros(7))
         assert _rel(dyn.M, M_mj) < 1e-6
         assert _rel(dyn.g, d.qfrc_bias) < 1e-6  # qvel = 0: bias is gravity alone
