@@ -28,9 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from geometry import SurfaceModel
-from geometry.query import OUT_WIDTH, dot3, project_into
-
-V3 = tuple[float, float, float]
+from geometry.query import OUT_WIDTH, V3, axpy3, cross3, dot3, project_into, scale3
 
 NAMES_BASE = ("s1", "s2", "d", "eps1", "eps2")
 NAMES_ROLL = (*NAMES_BASE, "roll")
@@ -53,22 +51,6 @@ class TaskEval(NamedTuple):
 
 
 @numba.njit(cache=True, inline="always")
-def _cross(a: V3, b: V3) -> V3:  # pragma: no cover - compiled
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-@numba.njit(cache=True, inline="always")
-def _axpy(a: float, x: V3, y: V3) -> V3:  # pragma: no cover - compiled
-    """a x + y"""
-    return (a * x[0] + y[0], a * x[1] + y[1], a * x[2] + y[2])
-
-
-@numba.njit(cache=True, inline="always")
-def _scale(a: float, x: V3) -> V3:  # pragma: no cover - compiled
-    return (a * x[0], a * x[1], a * x[2])
-
-
-@numba.njit(cache=True, inline="always")
 def _rotate(R: NDArray[np.float64], v: V3) -> V3:  # pragma: no cover - compiled
     """R v"""
     return (
@@ -81,7 +63,7 @@ def _rotate(R: NDArray[np.float64], v: V3) -> V3:  # pragma: no cover - compiled
 @numba.njit(cache=True, inline="always")
 def _sym2(b1: float, X1: V3, b2: float, X2: V3, v: V3) -> V3:  # pragma: no cover
     """(b1 X1 X1^T + b2 X2 X2^T) v: the maps A and B of the module docstring."""
-    return _axpy(b1 * dot3(X1, v), X1, _scale(b2 * dot3(X2, v), X2))
+    return axpy3(b1 * dot3(X1, v), X1, scale3(b2 * dot3(X2, v), X2))
 
 
 @numba.njit(cache=True, inline="always")
@@ -147,7 +129,7 @@ def evaluate_base(  # pragma: no cover - compiled
     yT = (R[0, 1], R[1, 1], R[2, 1])
     u = (-R[0, 2], -R[1, 2], -R[2, 2])
     s = math.sqrt(max(2.0 * (1.0 + dot3(u, n)), 1e-300))
-    w = _cross(u, n)
+    w = cross3(u, n)
     e = (w[0] / s, w[1] / s, w[2] / s)
     s3 = s * s * s
     for r in range(2):
@@ -155,28 +137,28 @@ def evaluate_base(  # pragma: no cover - compiled
         tw = dot3(t, w)
         rho[3 + r] = 2.0 * dot3(t, e)
         # t^T E_v = B ((t x u) / s - (t . w) u / s^3)
-        tu = _cross(t, u)
-        g_v = _sym2(k1 * a1, X1, k2 * a2, X2, _axpy(-tw / s3, u, _scale(1.0 / s, tu)))
-        _row(J, 3 + r, 0, _scale(2.0, g_v))
+        tu = cross3(t, u)
+        g_v = _sym2(k1 * a1, X1, k2 * a2, X2, axpy3(-tw / s3, u, scale3(1.0 / s, tu)))
+        _row(J, 3 + r, 0, scale3(2.0, g_v))
         # t x e + t^T E_w = t x e + ((t x n) x u) / s - (t . w) w / s^3
-        g_w = _axpy(-tw / s3, w, _axpy(1.0 / s, _cross(_cross(t, n), u), _cross(t, e)))
-        _row(J, 3 + r, 3, _scale(2.0, g_w))
+        g_w = axpy3(-tw / s3, w, axpy3(1.0 / s, cross3(cross3(t, n), u), cross3(t, e)))
+        _row(J, 3 + r, 3, scale3(2.0, g_w))
 
     if with_roll:
         a = _rotate(R_bs, (roll_axis[0], roll_axis[1], roll_axis[2]))
         na = dot3(n, a)
-        q = _axpy(-na, n, a)
+        q = axpy3(-na, n, a)
         qn = math.sqrt(dot3(q, q))
         r_t = (q[0] / qn, q[1] / qn, q[2] / qn)
         alpha, beta = dot3(xT, r_t), dot3(yT, r_t)
         rho[5] = math.atan2(beta, alpha)
         g = 1.0 / (alpha * alpha + beta * beta)
-        m = _axpy(alpha, yT, _scale(-beta, xT))
+        m = axpy3(alpha, yT, scale3(-beta, xT))
         # r_t_dot = (I - r r^T)(-(n.a) I - n a^T) B v / |q|, and m . r = alpha beta -
         # beta alpha = 0, so the v row is g / |q| B m2 with m2 = -((n.a) m + (m . n) a)
-        m2 = _axpy(-dot3(m, n), a, _scale(-na, m))
-        _row(J, 5, 0, _scale(g / qn, _sym2(k1 * a1, X1, k2 * a2, X2, m2)))
-        _row(J, 5, 3, _scale(g, _cross(m, r_t)))
+        m2 = axpy3(-dot3(m, n), a, scale3(-na, m))
+        _row(J, 5, 0, scale3(g / qn, _sym2(k1 * a1, X1, k2 * a2, X2, m2)))
+        _row(J, 5, 3, scale3(g, cross3(m, r_t)))
     return k
 
 

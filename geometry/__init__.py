@@ -1,6 +1,7 @@
 """Patient surfaces as triangle meshes: validation, differential quantities, ARAP
 parametrization and the closest-point query of the seed paper (Sec. II-C)."""
 
+from geometry import kernel_cache  # noqa: F401, I001 - first: before any kernel is defined
 from geometry.errors import (
     ComponentError,
     DegenerateFaceError,

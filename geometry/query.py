@@ -183,14 +183,33 @@ def fill(  # pragma: no cover - compiled
 PROJECTION_MAX_STEPS = 32
 
 
+# 3-vectors as tuples in compiled code: numba keeps them in registers, where each small
+# array would be an allocation (the normal-field projection below made 40 a query), and
+# numba's @ on arrays calls BLAS (a function call and its code to fetch, for three
+# products)
+V3 = tuple[float, float, float]
+
+
 @numba.njit(cache=True, inline="always")
-def dot3(
-    a: tuple[float, float, float] | NDArray[np.float64],
-    b: tuple[float, float, float] | NDArray[np.float64],
-) -> float:  # pragma: no cover - compiled
-    """a . b of 3-vectors (tuples or arrays), inline: numba's @ on arrays calls BLAS ddot
-    (a function call and its code to fetch, for three products)."""
+def dot3(a: V3 | NDArray[np.float64], b: V3 | NDArray[np.float64]) -> float:  # pragma: no cover
+    """a . b (tuples or arrays)"""
     return float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+
+
+@numba.njit(cache=True, inline="always")
+def cross3(a: V3, b: V3) -> V3:  # pragma: no cover - compiled
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@numba.njit(cache=True, inline="always")
+def axpy3(a: float, x: V3, y: V3) -> V3:  # pragma: no cover - compiled
+    """a x + y"""
+    return (a * x[0] + y[0], a * x[1] + y[1], a * x[2] + y[2])
+
+
+@numba.njit(cache=True, inline="always")
+def scale3(a: float, x: V3) -> V3:  # pragma: no cover - compiled
+    return (a * x[0], a * x[1], a * x[2])
 
 
 @numba.njit(cache=True)
@@ -210,17 +229,17 @@ def _prism(  # pragma: no cover - compiled
     cubic det(w, u, z) = 0 nearest the plane distance, then (b1, b2) solve b1 u + b2 z = w.
     """
     i0, i1, i2 = face_vertices[k, 0], face_vertices[k, 1], face_vertices[k, 2]
-    v0 = np.array([tri[k, 0], tri[k, 1], tri[k, 2]])
-    e1 = np.array([tri[k, 3], tri[k, 4], tri[k, 5]]) - v0
-    e2 = np.array([tri[k, 6], tri[k, 7], tri[k, 8]]) - v0
-    n0 = vdata[i0, 0:3].copy()
-    m1 = vdata[i1, 0:3] - n0
-    m2 = vdata[i2, 0:3] - n0
-    a = np.array([px, py, pz]) - v0
-    c = -n0
-    A = np.cross(e1, e2)
-    B = np.cross(e1, m2) + np.cross(m1, e2)
-    C = np.cross(m1, m2)
+    v0 = (tri[k, 0], tri[k, 1], tri[k, 2])
+    e1 = (tri[k, 3] - v0[0], tri[k, 4] - v0[1], tri[k, 5] - v0[2])
+    e2 = (tri[k, 6] - v0[0], tri[k, 7] - v0[1], tri[k, 8] - v0[2])
+    n0 = (vdata[i0, 0], vdata[i0, 1], vdata[i0, 2])
+    m1 = (vdata[i1, 0] - n0[0], vdata[i1, 1] - n0[1], vdata[i1, 2] - n0[2])
+    m2 = (vdata[i2, 0] - n0[0], vdata[i2, 1] - n0[1], vdata[i2, 2] - n0[2])
+    a = (px - v0[0], py - v0[1], pz - v0[2])
+    c = (-n0[0], -n0[1], -n0[2])
+    A = cross3(e1, e2)
+    B = axpy3(1.0, cross3(e1, m2), cross3(m1, e2))
+    C = cross3(m1, m2)
     c0 = dot3(a, A)
     c1 = dot3(a, B) + dot3(c, A)
     c2 = dot3(a, C) + dot3(c, B)
@@ -237,15 +256,15 @@ def _prism(  # pragma: no cover - compiled
         t -= step
         if abs(step) <= 1e-15 * (1.0 + abs(t)):
             break
-    w = a + t * c
-    u = e1 + t * m1
-    z = e2 + t * m2
-    uz = np.cross(u, z)
+    w = axpy3(t, c, a)
+    u = axpy3(t, m1, e1)
+    z = axpy3(t, m2, e2)
+    uz = cross3(u, z)
     den = dot3(uz, uz)
     if den <= 0.0:
         return False, 0.0, 0.0, 0.0, 0.0
-    b1 = dot3(np.cross(w, z), uz) / den
-    b2 = dot3(np.cross(u, w), uz) / den
+    b1 = dot3(cross3(w, z), uz) / den
+    b2 = dot3(cross3(u, w), uz) / den
     return True, 1.0 - b1 - b2, b1, b2, t
 
 

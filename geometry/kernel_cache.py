@@ -1,0 +1,62 @@
+"""Where numba keeps the compiled kernels: one directory per version of their sources.
+
+numba checks a cached kernel against its own file's time stamp only, so a kernel that
+inlines kernels of other modules (``control.law.control_step`` inlines the task code,
+the normal-field projection and the BVH search of ``geometry``) would load stale machine
+code after a change there: seen while developing, the step kept running a replaced
+projection. The directory is keyed by a digest of every kernel source in ``geometry``
+and ``control``, so a new version compiles afresh. It lives under the preprocessing
+cache (``geometry.cache.default_dir``; ``/var/cache/meshimp`` for the systemd service),
+which also gives the deployed service a place it may write: its install tree is
+read-only there and it has no home, where numba refuses to cache a kernel and so the
+import fails. ``bridge``'s kernels call nothing outside their module; numba's own check
+suffices for them, and they are cached in the same directory.
+
+Importing this module configures numba; every package with kernels imports it before
+defining any.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import tempfile
+from pathlib import Path
+
+import numba
+
+from geometry.cache import default_dir
+
+log = logging.getLogger("meshimp.geometry")
+
+_ROOT = Path(__file__).resolve().parent.parent
+_PACKAGES = ("geometry", "control")  # kernels that call kernels of other modules
+
+
+def source_digest(root: Path = _ROOT) -> str:
+    """Digest of the sources in ``root``'s geometry/ and control/ that define kernels."""
+    h = hashlib.sha256()
+    for package in _PACKAGES:
+        for path in sorted((root / package).glob("*.py")):
+            text = path.read_bytes()
+            if b"numba.njit" in text:
+                h.update(f"{package}/{path.name}\0".encode())
+                h.update(text)
+    return h.hexdigest()[:16]
+
+
+def configure() -> Path | None:
+    """Point numba's cache at this version's directory; None (numba's default places,
+    with a warning) if it cannot be written."""
+    directory = default_dir() / "numba" / source_digest()
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=directory).close()
+    except OSError as exc:
+        log.warning("kernel cache %s is not writable (%s); numba's default places", directory, exc)
+        return None
+    numba.config.CACHE_DIR = str(directory)  # type: ignore[attr-defined]
+    return directory
+
+
+CACHE_DIR = configure()

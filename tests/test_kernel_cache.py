@@ -1,0 +1,66 @@
+"""The compiled-kernel cache: one directory per version of the kernel sources."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from geometry.kernel_cache import source_digest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _copy_sources(dst: Path) -> None:
+    for package in ("geometry", "control"):
+        (dst / package).mkdir(parents=True)
+        for path in (ROOT / package).glob("*.py"):
+            shutil.copy(path, dst / package / path.name)
+
+
+def test_the_digest_follows_the_kernel_sources_only(tmp_path: Path) -> None:
+    """A change in a callee's module (the projection, inlined into the control step)
+    must give a new directory; a change in a module without kernels must not."""
+    _copy_sources(tmp_path)
+    original = source_digest(tmp_path)
+    assert original == source_digest(ROOT)
+    errors = tmp_path / "geometry" / "errors.py"
+    errors.write_text(errors.read_text() + "\n# no kernels here\n")
+    assert source_digest(tmp_path) == original
+    query = tmp_path / "geometry" / "query.py"
+    query.write_text(query.read_text() + "\n# a changed kernel module\n")
+    assert source_digest(tmp_path) != original
+
+
+def _import_kernels(cache: Path) -> subprocess.CompletedProcess[str]:
+    code = (
+        "import numba, control.law, bridge.protocol\n"
+        "from geometry import kernel_cache\n"
+        "print(kernel_cache.CACHE_DIR, numba.config.CACHE_DIR, sep='\\n')\n"
+    )
+    env = {**os.environ, "MESHIMP_CACHE_DIR": str(cache)}
+    return subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+    )
+
+
+def test_kernels_are_cached_in_the_directory_of_this_version(tmp_path: Path) -> None:
+    run = _import_kernels(tmp_path)
+    assert run.returncode == 0, run.stderr
+    expected = tmp_path / "numba" / source_digest()
+    ours, numbas = run.stdout.split()
+    assert Path(ours) == expected and Path(numbas) == expected
+    # the kernels compiled at import (explicit signatures) were written there
+    names = {p.name.split("-")[0] for p in expected.rglob("*.nbi")}
+    assert {"law.finite_state", "protocol._unpack_state", "protocol._pack_torque"} <= names
+
+
+def test_an_unwritable_cache_leaves_numba_its_default_with_a_warning(tmp_path: Path) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    run = _import_kernels(blocker / "cache")  # under a regular file: mkdir fails, even as root
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split()[0] == "None"
+    assert "kernel cache" in run.stderr and "not writable" in run.stderr
