@@ -81,14 +81,13 @@ def _bare_recv(
 ) -> tuple[bytes, list[tuple[int, int, bytes]]] | None:
     """What ``UdpTransport`` does to wait, without the checks: (datagram, ancillary)."""
     deadline = time.monotonic() + timeout
-    while True:
-        if not poller.poll(0) and not wait_readable(poller, deadline, busy_poll):
-            return None
+    while wait_readable(poller, deadline, busy_poll):
         try:
             data, ancdata, _, _ = sock.recvmsg(2048, STAMP_SPACE)
             return data, ancdata
         except BlockingIOError:
             continue
+    return None
 
 
 def _arm(

@@ -76,7 +76,7 @@ class SocketCanTransport(Transport):
             self._sock.close()
             raise TransportError(f"socketcan {channel}: {exc.strerror or exc}") from exc
         self._sock.setblocking(False)
-        self._queued = select.poll()  # the wait's and the drain's check, as in bridge.udp
+        self._queued = select.poll()  # asked before every read (wait_readable)
         self._queued.register(self._sock, select.POLLIN)
         self._tx = bytearray(CANFD_MTU)
         self._rx = bytearray(CANFD_MTU)
@@ -90,11 +90,7 @@ class SocketCanTransport(Transport):
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
         deadline = time.monotonic() + timeout
-        while True:
-            if not self._queued.poll(0) and (  # as in bridge.udp
-                timeout <= 0.0 or not wait_readable(self._queued, deadline, self.busy_poll)
-            ):
-                return None
+        while wait_readable(self._queued, deadline, self.busy_poll):
             try:
                 n = self._sock.recv_into(self._rx)
             except BlockingIOError:
@@ -103,6 +99,7 @@ class SocketCanTransport(Transport):
             if can_id & _EFF_RTR_ERR or length > n - 8:
                 return (-1, b"")  # not one of ours: the base class drops and counts it
             return can_id, bytes(self._rx[8 : 8 + length])
+        return None
 
     def close(self) -> None:
         self._sock.close()

@@ -85,17 +85,18 @@ class Transport(ABC):
 
 
 def wait_readable(poller: select.poll, deadline: float, busy_poll: bool) -> bool:
-    """Wait until the socket registered with ``poller`` is readable (True) or
-    ``deadline`` (monotonic) has passed (False). Busy-polling spins on ``poll(0)``
-    (on an isolated core, rather than pay a wake-up): 0.6 us a turn here, where a
-    non-blocking read failing with an exception took 1.6 us and allocated."""
-    if busy_poll:
-        while not poller.poll(0):
-            if time.monotonic() >= deadline:
-                return False
-        return True
-    left = deadline - time.monotonic()
-    return left > 0 and bool(poller.poll(left * 1e3))  # ms, rounded up by poll
+    """True as soon as the socket registered with ``poller`` is readable (at once if it
+    is), False once ``deadline`` (monotonic) has passed. A receive loop asks this before
+    every read, so that no read fails: a failing non-blocking read raised an exception
+    (1.6 us a busy-poll turn, against 0.6 us for ``poll(0)``). Busy-polling spins (on an
+    isolated core, rather than pay a wake-up); otherwise ``poll`` sleeps."""
+    while not poller.poll(0):
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return False
+        if not busy_poll:
+            return bool(poller.poll(left * 1e3))  # ms, rounded up by poll
+    return True
 
 
 def open_transport(name: str, **options: Any) -> Transport:

@@ -144,7 +144,7 @@ class UdpTransport(Transport):
         except OSError as exc:
             raise TransportError(f"UDP {local} -> {peer}: {exc.strerror or exc}") from exc
         self._sock.setblocking(False)
-        self._queued = select.poll()  # the wait's and the drain's check, see _recv_raw
+        self._queued = select.poll()  # asked before every read (wait_readable)
         self._queued.register(self._sock, select.POLLIN)
         self._stamps = timestamps
         if timestamps:
@@ -167,13 +167,7 @@ class UdpTransport(Transport):
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
         deadline = time.monotonic() + timeout
-        while True:
-            # ask before reading: a drain's usual answer, and a busy wait's every turn,
-            # without a failed read's exception
-            if not self._queued.poll(0) and (
-                timeout <= 0.0 or not wait_readable(self._queued, deadline, self.busy_poll)
-            ):
-                return None
+        while wait_readable(self._queued, deadline, self.busy_poll):
             try:
                 if self._stamps:
                     data, ancdata, _, addr = self._sock.recvmsg(2048, STAMP_SPACE)
@@ -186,6 +180,7 @@ class UdpTransport(Transport):
                 if self._stamps:
                     self.rx_time_ns = kernel_stamp(ancdata)
                 return frame
+        return None
 
     def _authentic(self, data: bytes, addr: tuple[str, int]) -> tuple[int, bytes] | None:
         if addr[:2] != self.peer or len(data) < OVERHEAD:
