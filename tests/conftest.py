@@ -7,15 +7,20 @@ from pathlib import Path
 
 import pytest
 
-from geometry import SurfaceModel
+from geometry import SurfaceModel, kernel_cache
 from geometry.phantom import DEFAULT_PATH
 
 
 @pytest.fixture(autouse=True, scope="session")
 def _isolated_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """Keep the tests' preprocessing cache out of the user's home."""
+    """Keep the tests' preprocessing cache out of the user's home. The compiled kernels
+    stay shared: the processes the tests start (service, emulator, CLI) find this
+    process's kernel cache through a link instead of compiling their own each session."""
+    cache = tmp_path_factory.mktemp("cache")
+    if kernel_cache.CACHE_DIR is not None:
+        (cache / "numba").symlink_to(kernel_cache.CACHE_DIR.parent, target_is_directory=True)
     mp = pytest.MonkeyPatch()
-    mp.setenv("MESHIMP_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+    mp.setenv("MESHIMP_CACHE_DIR", str(cache))
     yield
     mp.undo()
 

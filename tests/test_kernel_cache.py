@@ -64,3 +64,38 @@ def test_an_unwritable_cache_leaves_numba_its_default_with_a_warning(tmp_path: P
     assert run.returncode == 0, run.stderr
     assert run.stdout.split()[0] == "None"
     assert "kernel cache" in run.stderr and "not writable" in run.stderr
+
+
+def test_a_read_only_install_without_a_home_caches_in_the_service_cache_dir(
+    tmp_path: Path,
+) -> None:
+    """The deployed service (deploy/meshimp.service): the install tree is read-only and
+    the home (/opt/meshimp) too, so numba finds no place to cache a kernel and refuses to
+    import it; the unit's MESHIMP_CACHE_DIR (/var/cache/meshimp) is that place. As root,
+    which ignores permission bits, a read-only place is a path under a regular file."""
+    tree = tmp_path / "opt"
+    for package in ("geometry", "control", "bridge"):
+        shutil.copytree(
+            ROOT / package, tree / package, ignore=shutil.ignore_patterns("__pycache__")
+        )
+        (tree / package / "__pycache__").write_text("")  # no cache beside the sources
+    home = tmp_path / "home"
+    home.write_text("")  # no cache in the home either
+    env = {**os.environ, "PYTHONPATH": str(tree), "HOME": str(home)}
+    env["XDG_CACHE_HOME"] = str(home / "cache")
+    code = "import bridge.protocol, control.law, geometry; print(geometry.__file__)"
+
+    def run(cache: Path) -> subprocess.CompletedProcess[str]:
+        env["MESHIMP_CACHE_DIR"] = str(cache)
+        cmd = [sys.executable, "-c", code]
+        # (cwd: `python -c` puts the working directory before PYTHONPATH)
+        return subprocess.run(
+            cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600
+        )
+
+    refused = run(home / "meshimp")
+    assert refused.returncode != 0 and "no locator available" in refused.stderr
+    service = run(tmp_path / "var-cache")
+    assert service.returncode == 0, service.stderr
+    assert service.stdout.strip() == str(tree / "geometry" / "__init__.py")
+    assert any((tmp_path / "var-cache" / "numba").rglob("*.nbi"))
