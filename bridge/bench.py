@@ -159,7 +159,7 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
     law = MeshImpedanceController(scene.robot, scene.task, gains, 1 / 3000)
     controller = Controller(law, {"hands_on": HandsOn(law, gains.stiffness, -0.003)}, "hands_on")
     # compile (or load) the kernels before the arm starts: on a fresh install the first
-    # update compiles for tens of seconds, and the arm gives up after 1 s
+    # update compiles for seconds (15-20 here), and the arm gives up after 1 s
     controller.warm_up(scene.q_start)
     warm_pairs = max(-(-warmup // BLOCK), 1)
     # alternating: state blocks, bare blocks
