@@ -1,16 +1,17 @@
 """Where numba keeps the compiled kernels: one directory per version of their sources.
 
 numba checks a cached kernel against its own file's time stamp only, so a kernel that
-inlines kernels of other modules (``control.law.control_step`` inlines the task code,
-the normal-field projection and the BVH search of ``geometry``) would load stale machine
-code after a change there: seen while developing, the step kept running a replaced
-projection. The directory is keyed by a digest of every kernel source in ``geometry``
-and ``control``, so a new version compiles afresh. It lives under the preprocessing
-cache (``geometry.cache.default_dir``; ``/var/cache/meshimp`` for the systemd service),
-which also gives the deployed service a place it may write: its install tree is
-read-only there and it has no home, where numba refuses to cache a kernel and so the
-import fails. ``bridge``'s kernels call nothing outside their module; numba's own check
-suffices for them, and they are cached in the same directory.
+calls kernels of other modules (their machine code is linked into its cache entry:
+``control.law.control_step`` holds the task code, the normal-field projection and the
+BVH search of ``geometry``) would load stale code after a change there: seen while
+developing, the step kept running a replaced projection. The directory is keyed by a
+digest of every kernel source in ``geometry`` and ``control``, so a new version
+compiles afresh. It lives under the preprocessing cache (``geometry.cache.default_dir``;
+``/var/cache/meshimp`` for the systemd service), which also gives the deployed service a
+place it may write: its install tree and its home (/opt/meshimp) are read-only to it,
+and with nowhere to cache, numba refuses a ``cache=True`` kernel, so the import fails.
+``bridge``'s kernels call nothing outside their module; numba's own check suffices for
+them, and they are cached in the same directory.
 
 Importing this module configures numba; every package with kernels imports it before
 defining any.
