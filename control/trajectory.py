@@ -75,18 +75,16 @@ class Polyline:
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
         self.W = W
-        lengths = np.linalg.norm(np.diff(W, axis=0), axis=1)
-        self.durations = 1.5 * lengths / speed
-        self.starts = np.concatenate([[0.0], np.cumsum(self.durations)])
+        durations = 1.5 * np.linalg.norm(np.diff(W, axis=0), axis=1) / speed
         # floats for sample(), which runs every cycle of a scan (numpy's searchsorted and
         # 3-vector arithmetic took 5.5 us of it)
         self._rows = W.tolist()
-        self._starts = self.starts.tolist()
-        self._durations = self.durations.tolist()
+        self._durations = durations.tolist()
+        self._starts = np.concatenate([[0.0], np.cumsum(durations)]).tolist()
 
     @property
     def duration(self) -> float:
-        return float(self.starts[-1])
+        return float(self._starts[-1])
 
     def sample(self, t: float) -> Sample:
         i = bisect.bisect_right(self._starts, t) - 1
