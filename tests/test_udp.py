@@ -76,7 +76,7 @@ def test_a_drain_returns_what_is_queued_then_none(pair) -> None:  # type: ignore
 def test_a_wait_returns_the_frame_when_it_comes_and_none_at_its_timeout(
     key: Path, busy_poll: bool
 ) -> None:
-    """Blocking and busy-polling waits alike: a frame sent 50 ms into a 2 s wait ends
+    """Blocking and busy-polling waits alike: a frame sent 50 ms into a 30 s wait ends
     it then, a forgery in between does not, and a wait for nothing lasts its timeout."""
     pa, pb = _free_port(), _free_port()
     a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key)
@@ -93,10 +93,11 @@ def test_a_wait_returns_the_frame_when_it_comes_and_none_at_its_timeout(
     try:
         t0 = time.monotonic()
         sender.start()
-        frame = b.recv(2.0)
+        frame = b.recv(30.0)
         waited = time.monotonic() - t0
         assert frame is not None and P.decode_state(frame[1]).seq == 9
-        assert 0.045 < waited < 1.0 and b.counters.dropped_auth == 1
+        # ended by the frame, not by the timeout (a bound no loaded machine comes near)
+        assert 0.045 < waited < 10.0 and b.counters.dropped_auth == 1
         t0 = time.monotonic()
         assert b.recv(0.1) is None
         assert time.monotonic() - t0 >= 0.1
