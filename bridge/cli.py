@@ -121,8 +121,11 @@ def _unlocked(refused: str | None) -> str:
 def _bench_bridge(args: argparse.Namespace) -> int:
     from bridge import bench, realtime
 
-    with realtime.locked_memory() as refused:
+    # as deploy/service.yaml has it (realtime.cpu_latency_us: 0), unless told otherwise
+    latency = None if args.allow_idle else 0
+    with realtime.locked_memory() as refused, realtime.cpu_latency(latency):
         row = bench.run(cycles=args.cycles, busy_poll=args.busy_poll)
+        row["cpu_latency_us"] = realtime.cpu_latency_in_force()
     row["memory_locked"] = refused is None
     if args.json:
         print(json.dumps(row))
@@ -135,6 +138,7 @@ def _bench_bridge(args: argparse.Namespace) -> int:
             f"{row['reference_work_us']:.0f} us fixed work, interleaved) median "
             f"{row['reference_median_us']:.1f} us, p99 {row['reference_p99_us']:.1f} us"
             f"{_unlocked(refused)}"
+            f"{'' if row['cpu_latency_us'] == 0 else ' | idle CPUs may halt'}"
         )
     return 0
 
@@ -436,6 +440,11 @@ def build_parser() -> argparse.ArgumentParser:
     br = bench.add_parser("bridge", help="service loop latency over UDP between two processes")
     br.add_argument("--cycles", type=_positive_int, default=5000, help="timed cycles")
     br.add_argument("--busy-poll", action="store_true", help="both sides spin while waiting")
+    br.add_argument(
+        "--allow-idle",
+        action="store_true",
+        help="let idle CPUs halt (by default the run holds realtime.cpu_latency_us: 0)",
+    )
     br.add_argument("--json", action="store_true", help="print one JSON object")
     br.set_defaults(run=_bench_bridge)
     sc = bench.add_parser("socketcan", help="raw AF_CAN vs python-can per frame (vcan)")

@@ -121,12 +121,15 @@ class RealtimeConfig:
     """priority: SCHED_FIFO 1..99; cpus: the loop's CPUs; mlockall: lock all memory;
     busy_poll: spin on the socket while waiting for the state instead of sleeping in
     select (saves the wake-up: 110-200 us at the median here, docs/benchmarks.md; needs
-    ``cpus``, the isolated core it takes)."""
+    ``cpus``, the isolated core it takes); cpu_latency_us: while the service runs, no
+    CPU idles in a state slower to leave (a PM QoS request, ``bridge.realtime.
+    cpu_latency``; 0: idle CPUs poll, the wake-up of a sleeping loop is short)."""
 
     priority: int | None = None
     cpus: tuple[int, ...] | None = None
     mlockall: bool = False
     busy_poll: bool = False
+    cpu_latency_us: int | None = None
 
 
 @dataclass(frozen=True)
@@ -179,6 +182,12 @@ def _number(
     if hi is not None and v > hi:
         raise ConfigError(f"{where}: {v!r} must be <= {hi}")
     return float(v)
+
+
+def _integer(v: Any, where: str, lo: int, hi: int | None = None) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ConfigError(f"{where}: {v!r} is not an integer")
+    return int(_number(v, where, lo, hi))
 
 
 def _flag(v: Any, where: str) -> bool:
@@ -437,17 +446,13 @@ def load(path: str | Path) -> ServiceConfig:
     wd = WatchdogLimits()
     w = _keys(top.get("watchdog"), "watchdog", tuple(WatchdogLimits.__dataclass_fields__)[:-1])
     watchdog = WatchdogLimits(
-        int(_number(w.get("missed_cycles", wd.missed_cycles), "watchdog.missed_cycles", 1)),
+        _integer(w.get("missed_cycles", wd.missed_cycles), "watchdog.missed_cycles", 1),
         _number(w.get("wait_factor", wd.wait_factor), "watchdog.wait_factor", 0.0, strict_lo=True),
         None
         if w.get("overrun_budget") is None
         else _number(w["overrun_budget"], "watchdog.overrun_budget", 0.0, strict_lo=True),
-        int(
-            _number(
-                w.get("overrun_consecutive", wd.overrun_consecutive),
-                "watchdog.overrun_consecutive",
-                1,
-            )
+        _integer(
+            w.get("overrun_consecutive", wd.overrun_consecutive), "watchdog.overrun_consecutive", 1
         ),
         _number(
             w.get("enable_timeout", wd.enable_timeout),
@@ -461,19 +466,20 @@ def load(path: str | Path) -> ServiceConfig:
     realtime = RealtimeConfig(
         None
         if rt.get("priority") is None
-        else int(_number(rt["priority"], "realtime.priority", 1, 99)),
-        None
-        if rt.get("cpus") is None
-        else tuple(int(x) for x in _vector(rt["cpus"], "realtime.cpus", tuple(range(1, 257)), 0)),
+        else _integer(rt["priority"], "realtime.priority", 1, 99),
+        None if rt.get("cpus") is None else _cpus(rt["cpus"]),
         _flag(rt.get("mlockall", False), "realtime.mlockall"),
         _flag(rt.get("busy_poll", False), "realtime.busy_poll"),
+        None
+        if rt.get("cpu_latency_us") is None
+        else _integer(rt["cpu_latency_us"], "realtime.cpu_latency_us", 0, 2_000_000_000),
     )
     if realtime.busy_poll and realtime.cpus is None:
         raise ConfigError(
             "realtime.busy_poll: spinning takes a whole core; set realtime.cpus to the "
             "isolated core it may take"
         )
-    queue_size = int(_number(top.get("telemetry_queue", 1024), "telemetry_queue", 1))
+    queue_size = _integer(top.get("telemetry_queue", 1024), "telemetry_queue", 1)
     em = _keys(top.get("emulator"), "emulator", tuple(EmulatorSection.__dataclass_fields__))
     ed = EmulatorSection()
     if em.get("timing", ed.timing) not in ("lockstep", "realtime"):
@@ -506,6 +512,12 @@ def load(path: str | Path) -> ServiceConfig:
     )
 
 
+def _cpus(v: Any) -> tuple[int, ...]:
+    if not isinstance(v, list | tuple) or not 1 <= len(v) <= 256:
+        raise ConfigError(f"realtime.cpus: {v!r} must be a list of 1 to 256 CPU numbers")
+    return tuple(_integer(x, f"realtime.cpus[{i}]", 0) for i, x in enumerate(v))
+
+
 def _injection(data: Any) -> Injection:
     f = _keys(data, "emulator.faults", tuple(Injection.__dataclass_fields__))
     dflt = Injection()
@@ -514,7 +526,7 @@ def _injection(data: Any) -> Injection:
         return _number(f.get(name, getattr(dflt, name)), f"emulator.faults.{name}", 0.0, 1.0)
 
     def count(name: str) -> int:
-        return int(_number(f.get(name, getattr(dflt, name)), f"emulator.faults.{name}", 0))
+        return _integer(f.get(name, getattr(dflt, name)), f"emulator.faults.{name}", 0)
 
     kw: dict[str, Any] = {
         n: rate(n) for n in ("drop_rate", "delay_rate", "duplicate_rate", "corrupt_rate")

@@ -1,5 +1,6 @@
 """Optional real-time settings of the service process, each with a clear message when
-the system does not permit it (no CAP_SYS_NICE, no memlock limit, no such CPU)."""
+the system does not permit it (no CAP_SYS_NICE, no memlock limit, no such CPU, no write
+access to the PM QoS device)."""
 
 from __future__ import annotations
 
@@ -8,12 +9,17 @@ import ctypes
 import ctypes.util
 import logging
 import os
+import struct
 from collections.abc import Iterator
 
 from bridge.config import RealtimeConfig
 
 log = logging.getLogger("meshimp.bridge")
 MCL_CURRENT, MCL_FUTURE = 1, 2
+# the kernel's PM QoS interface (Documentation/power/pm_qos_interface.rst): a request
+# holds while the file stays open; read, it gives the limit in force
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+_S32 = struct.Struct("=i")
 
 
 def apply(cfg: RealtimeConfig) -> list[str]:
@@ -73,6 +79,49 @@ def pinned() -> Iterator[int | None]:
         yield cpu
     finally:
         os.sched_setaffinity(0, here)
+
+
+@contextlib.contextmanager
+def cpu_latency(limit_us: int | None) -> Iterator[str | None]:
+    """For the duration, no CPU enters an idle state that takes longer than ``limit_us``
+    to leave (``realtime.cpu_latency_us``; the kernel drops the request when the file is
+    closed, also when the process dies). 0 keeps idle CPUs polling instead of halting:
+    a loop that sleeps until the state arrives wakes without the exit from a halt (on
+    the development VM a halted virtual CPU is woken by the hypervisor: the blocking
+    wait's median went from about 190 to 64 us, docs/benchmarks.md). The price is an
+    idle CPU that never rests. Yields None, or why the request could not be made (also
+    logged); ``limit_us`` None makes none."""
+    if limit_us is None:
+        yield None
+        return
+    try:
+        fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY)
+    except OSError as exc:
+        refused = (
+            f"realtime.cpu_latency_us {limit_us}: {CPU_LATENCY_DEVICE}: {exc.strerror}; "
+            f"the service's user needs write access to it (deploy/README.md)"
+        )
+        log.warning("%s", refused)
+        yield refused
+        return
+    try:
+        os.write(fd, _S32.pack(limit_us))
+        yield None
+    finally:
+        os.close(fd)
+
+
+def cpu_latency_in_force() -> int | None:
+    """The idle-exit latency limit the kernel applies now (us; all requests together,
+    2,000,000,000 for none), or None where this user may not read it."""
+    try:
+        fd = os.open(CPU_LATENCY_DEVICE, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        return int(_S32.unpack(os.read(fd, _S32.size))[0])
+    finally:
+        os.close(fd)
 
 
 def _libc() -> ctypes.CDLL:

@@ -40,10 +40,11 @@ def run_service(
         realtime.apply(cfg.realtime)
         if writer is not None and cfg.realtime.cpus is not None:
             writer.keep_off(cfg.realtime.cpus)
-        if enable:
-            loop.enable()
-        while not stop.is_set() and (duration is None or loop.arm_time < duration):
-            loop.run_cycle()
+        with realtime.cpu_latency(cfg.realtime.cpu_latency_us):
+            if enable:
+                loop.enable()
+            while not stop.is_set() and (duration is None or loop.arm_time < duration):
+                loop.run_cycle()
     finally:  # (brake request and link closed, whatever ended the loop)
         loop.shutdown()
         if server is not None:

@@ -30,4 +30,5 @@ realtime:
   cpus: [1]          # an isolated core (isolcpus=1 nohz_full=1 on the kernel command line)
   mlockall: true
   busy_poll: false   # true: spin for states on that core (deploy/README.md, "Real time")
+  cpu_latency_us: 0  # idle CPUs poll instead of halting while the service runs (udev rule)
 control_socket: /run/meshimp/ctl.sock

@@ -22,7 +22,7 @@ def _row(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, Any]:
     assert main(argv) == 0
     row: dict[str, Any] = json.loads(capsys.readouterr().out)
     for key, value in row.items():
-        if key.endswith("_us"):
+        if key.endswith("_us") and key != "cpu_latency_us":  # times (that one: a setting)
             assert math.isfinite(value) and value > 0, key
     return row
 
@@ -48,6 +48,9 @@ def test_bench_bridge_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert row["cycles"] == 300 and row["faults"] == 0
     assert {"median_us", "p99_us", "reference_median_us", "reference_p99_us"} <= set(row)
     assert isinstance(row["memory_locked"], bool)
+    # held as the deployed service holds it, where this user may (root here)
+    if os.access(realtime.CPU_LATENCY_DEVICE, os.W_OK):
+        assert row["cpu_latency_us"] == 0
     if len(os.sched_getaffinity(0)) >= 2:  # one CPU each, and this process's set restored
         assert row["cpus"]["service"] != row["cpus"]["arm"]
     assert os.sched_getaffinity(0) == affinity
@@ -90,6 +93,34 @@ def test_pinned_for_the_duration_only() -> None:
         inside = os.sched_getaffinity(0)
     assert os.sched_getaffinity(0) == here
     assert inside == ({cpu} if len(here) > 1 else here)
+
+
+def test_cpu_latency_request_holds_for_the_duration_only() -> None:
+    before = realtime.cpu_latency_in_force()
+    if before is None or not os.access(realtime.CPU_LATENCY_DEVICE, os.W_OK):
+        pytest.skip(f"no access to {realtime.CPU_LATENCY_DEVICE}; CI runs as root, with it")
+    with realtime.cpu_latency(7) as refused:
+        inside = realtime.cpu_latency_in_force()
+    assert refused is None and inside == min(before, 7)
+    assert realtime.cpu_latency_in_force() == before
+    with realtime.cpu_latency(None) as refused:
+        assert refused is None and realtime.cpu_latency_in_force() == before
+
+
+def test_cpu_latency_refused_names_the_setting_and_the_device() -> None:
+    """As the unit's unprivileged user without the udev rule (deploy/README.md)."""
+    if os.geteuid() != 0:
+        pytest.skip("acting as another user needs root; CI runs as root")
+    os.seteuid(65534)  # nobody; the real uid stays root, so this is undone below
+    try:
+        with realtime.cpu_latency(0) as refused:
+            pass
+    finally:
+        os.seteuid(0)
+    assert refused == (
+        "realtime.cpu_latency_us 0: /dev/cpu_dma_latency: Permission denied; "
+        "the service's user needs write access to it (deploy/README.md)"
+    )
 
 
 def test_bench_host_json(capsys: pytest.CaptureFixture[str]) -> None:

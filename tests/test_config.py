@@ -135,6 +135,14 @@ def test_bundled_configs_load(write, name: str) -> None:  # type: ignore[no-unty
             (),
             r"realtime.busy_poll: spinning takes a whole core; set realtime.cpus",
         ),
+        ({"realtime.cpu_latency_us": -1}, (), r"realtime.cpu_latency_us: -1 must be >= 0"),
+        ({"realtime.cpu_latency_us": "0"}, (), r"realtime.cpu_latency_us: '0' is not an integer"),
+        # counts and ids are integers: 80.5 or 1.5 was once silently truncated
+        ({"realtime.priority": 80.5}, (), r"realtime.priority: 80.5 is not an integer"),
+        ({"realtime.cpus": [1.5]}, (), r"realtime.cpus\[0\]: 1.5 is not an integer"),
+        ({"realtime.cpus": []}, (), r"realtime.cpus: \[\] must be a list of 1 to 256"),
+        ({"watchdog.missed_cycles": 2.5}, (), r"watchdog.missed_cycles: 2.5 is not an integer"),
+        ({"telemetry_queue": 0}, (), r"telemetry_queue: 0 must be >= 1"),
     ],
 )
 def test_bad_configs_name_the_field(write, patch, drop, match) -> None:  # type: ignore[no-untyped-def]
@@ -164,6 +172,12 @@ def test_busy_poll_reaches_the_service_link(write) -> None:  # type: ignore[no-u
         finally:
             link.close()
     assert not load(write("hands_on.yaml")).realtime.busy_poll  # off by default
+
+
+def test_cpu_latency_is_left_alone_unless_asked(write) -> None:  # type: ignore[no-untyped-def]
+    assert load(write("hands_on.yaml")).realtime.cpu_latency_us is None
+    cfg = load(write("hands_on.yaml", {"realtime.cpu_latency_us": 0}))
+    assert cfg.realtime.cpu_latency_us == 0
 
 
 def test_config_builds_a_working_controller(write) -> None:  # type: ignore[no-untyped-def]

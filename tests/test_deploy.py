@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from bridge import realtime
 from bridge.cli import build_parser
 from bridge.config import load
 
@@ -49,6 +50,27 @@ def test_the_service_config_loads(tmp_path: Path) -> None:
     assert cfg.bus.transport == "socketcan" and cfg.bus.channel == "can0"
     assert cfg.control_socket == Path("/run/meshimp/ctl.sock")
     assert {m.name for m in cfg.control.modes} == {"hands_on", "teleop"}
+    assert cfg.realtime.cpu_latency_us == 0
+
+
+def test_the_udev_rule_lets_the_units_group_hold_the_latency_request() -> None:
+    """The rule names the device the service opens and the group the unit runs in."""
+    unit = dict(
+        ln.split("=", 1)
+        for ln in (DEPLOY / "meshimp.service").read_text().splitlines()
+        if "=" in ln
+    )
+    (rule,) = [
+        ln
+        for ln in (DEPLOY / "70-meshimp-cpu-latency.rules").read_text().splitlines()
+        if ln and not ln.startswith("#")
+    ]
+    keys = dict(kv.replace('"', "").split("==" if "==" in kv else "=") for kv in rule.split(", "))
+    assert keys == {
+        "KERNEL": Path(realtime.CPU_LATENCY_DEVICE).name,
+        "GROUP": unit["Group"],
+        "MODE": "0660",
+    }
 
 
 def test_can_setup_is_valid_shell() -> None:

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
-from bridge import ctl
+from bridge import ctl, realtime
 from bridge.udp import write_key
 from hw_sim import demo
 from hw_sim.faults import Injection, Injector
@@ -128,9 +128,11 @@ def test_a_busy_polling_service_never_sleeps_and_holds_the_force(
 ) -> None:
     """``realtime.busy_poll`` on the last CPU: while states arrive, the loop never blocks
     (a waiting loop blocks once a cycle, some hundreds in the window here), and the
-    probe reaches the force as with a waiting loop."""
+    probe reaches the force as with a waiting loop. ``realtime.cpu_latency_us`` holds
+    while the service runs, and ends with it."""
     cpu = max(os.sched_getaffinity(0))
-    _with(config, realtime={"busy_poll": True, "cpus": [cpu]})
+    _with(config, realtime={"busy_poll": True, "cpus": [cpu], "cpu_latency_us": 3})
+    before = realtime.cpu_latency_in_force()  # None: not readable by this user
     truth = tmp_path / "truth.json"
     sim = _meshimp("sim", "--config", str(config), "--duration", "2.1", "--truth", str(truth))
     run = _start_service(config, "--duration", "2.0")
@@ -140,14 +142,19 @@ def test_a_busy_polling_service_never_sleeps_and_holds_the_force(
             break
     else:
         raise AssertionError(f"the service never went active: {run.communicate()}")
-    before = _voluntary_switches(run.pid)
+    switches = _voluntary_switches(run.pid)
     time.sleep(0.5)
-    slept = _voluntary_switches(run.pid) - before
+    slept = _voluntary_switches(run.pid) - switches
+    held = realtime.cpu_latency_in_force()
     out, err = run.communicate(timeout=300)
     status = json.loads(out)
     sim.communicate(timeout=300)
     assert status["faults"] == 0 and status["cycles"] > 5000, err
     assert slept < 20, f"the loop blocked {slept} times in 0.5 s while busy-polling"
+    if before is not None:
+        assert held == min(before, 3) and realtime.cpu_latency_in_force() == before
+    else:
+        print(f"\n{realtime.CPU_LATENCY_DEVICE} not readable here: the request not checked")
     tr = _truth(truth)
     settled = (tr["t"] > 1.5) & (tr["t"] < 2.0)
     assert np.abs(tr["contact_force"][settled] - FORCE).max() < 0.1 * FORCE
