@@ -120,10 +120,11 @@ class WatchdogLimits:
 class RealtimeConfig:
     """priority: SCHED_FIFO 1..99; cpus: the loop's CPUs; mlockall: lock all memory;
     busy_poll: spin on the socket while waiting for the state instead of sleeping in
-    select (saves the wake-up: 110-200 us at the median here, docs/benchmarks.md; needs
-    ``cpus``, the isolated core it takes); cpu_latency_us: while the service runs, no
-    CPU idles in a state slower to leave (a PM QoS request, ``bridge.realtime.
-    cpu_latency``; 0: idle CPUs poll, the wake-up of a sleeping loop is short)."""
+    poll (saves the wake-up: 110-200 us at the median here where idle CPUs halt, about
+    10 us with ``cpu_latency_us`` 0, docs/benchmarks.md; needs ``cpus``, the isolated
+    core it takes); cpu_latency_us: while the service runs, no CPU idles in a state
+    slower to leave (a PM QoS request, ``bridge.realtime.cpu_latency``; 0: idle CPUs
+    poll instead of halting)."""
 
     priority: int | None = None
     cpus: tuple[int, ...] | None = None
