@@ -88,7 +88,7 @@ def cpu_latency(limit_us: int | None) -> Iterator[str | None]:
     closed, also when the process dies). 0 keeps idle CPUs polling instead of halting:
     a loop that sleeps until the state arrives wakes without the exit from a halt (on
     the development VM a halted virtual CPU is woken by the hypervisor: the blocking
-    wait's median went from about 190 to 64 us, docs/benchmarks.md). The price is an
+    wait's median went from 176 to 65 us, docs/benchmarks.md). The price is an
     idle CPU that never rests. Yields None, or why the request could not be made (also
     logged); ``limit_us`` None makes none."""
     if limit_us is None:
