@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -288,6 +289,17 @@ def _seconds(text: str) -> float:
     return v
 
 
+def _demo_seconds(text: str) -> float:
+    from hw_sim.demo import SETTLE_S
+
+    v = _positive_float(text)
+    if v <= SETTLE_S:
+        raise argparse.ArgumentTypeError(
+            f"{text} s: the first {SETTLE_S:g} s are the landing, which is not scored"
+        )
+    return v
+
+
 def _demo(args: argparse.Namespace) -> int:
     from hw_sim import demo
 
@@ -295,15 +307,27 @@ def _demo(args: argparse.Namespace) -> int:
         f"meshimp demo: emulator + service over UDP loopback, Lissajous scan, {args.duration:g} s"
     )
 
-    def progress(done: float, wall: float) -> None:
-        print(
-            f"\r  scanning: {done:5.1f} / {args.duration:g} s of arm time ({wall:4.0f} s wall)",
-            end="",
-            flush=True,
-        )
+    tty = sys.stdout.isatty()
+    shown = [-math.inf]  # wall time of the last line written to a log
 
-    s = demo.run(args.out, args.duration, progress)
-    print()
+    def progress(done: float, wall: float) -> None:
+        if done > 0:
+            what = f"scanning: {done:5.1f} / {args.duration:g} s of arm time"
+        else:  # no state answered yet: the service is still warming up
+            what = "starting (a first run compiles the kernels, about 45 s)"
+        if tty:
+            print(f"\r  {what} ({wall:4.0f} s wall)".ljust(72), end="", flush=True)
+        elif wall - shown[0] >= 10.0:  # a log: a line every 10 s, not a carriage return a second
+            shown[0] = wall
+            print(f"  {what} ({wall:.0f} s wall)", flush=True)
+
+    try:
+        s = demo.run(args.out, args.duration, progress)
+    except demo.DemoError as exc:
+        print(f"{chr(10) if tty else ''}meshimp demo: {exc}; logs in {args.out}", file=sys.stderr)
+        return 1
+    if tty:
+        print()
     print(f"  s tracking RMSE  {s['rmse_s1_mm']:.2f} / {s['rmse_s2_mm']:.2f} mm (s1 / s2)")
     print(f"  distance RMSE    {s['rmse_d_mm']:.2f} mm (d against d_d; d < 0 is in the tissue)")
     print(
@@ -414,7 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     dm = sub.add_parser("demo", help="emulator + service: a Lissajous scan with summary and plots")
     dm.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory")
-    dm.add_argument("--duration", type=_positive_float, default=25.0, help="seconds of arm time")
+    dm.add_argument("--duration", type=_demo_seconds, default=25.0, help="seconds of arm time")
     dm.set_defaults(run=_demo)
 
     bus = sub.add_parser("busload", help="worst-case CAN FD bus load of the protocol")

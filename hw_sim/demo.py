@@ -22,6 +22,11 @@ from bridge.udp import write_key
 ROOT = Path(__file__).resolve().parent.parent
 DEMO_CONFIG = ROOT / "config" / "demo.yaml"
 CONTACT_N = 0.2  # force above which the probe counts as in contact
+SETTLE_S = 3.0  # the probe's landing and the mode's approach: not scored
+
+
+class DemoError(RuntimeError):
+    """The demo ran, but produced nothing to score (the message says why)."""
 
 
 def _port() -> int:
@@ -60,6 +65,13 @@ def summarize(
     emulator: dict[str, Any],
 ) -> dict[str, Any]:
     t = np.array([r["t"] for r in telemetry])
+    if not np.any(t > approach_s):
+        ran = f"{t[-1]:.1f} s" if len(t) else "no cycle"
+        raise DemoError(
+            f"nothing to score: the service's telemetry ends at {ran}, the scan is scored "
+            f"after {approach_s:g} s (service: {service['faults']} faults, last: "
+            f"{service.get('last_fault')})"
+        )
     rho = np.array([r["rho"] for r in telemetry])
     rho_d = np.array([r["rho_d"] for r in telemetry])
     scan = t > approach_s
@@ -158,7 +170,7 @@ def run(out: Path, duration: float, progress: Callable[[float, float], None]) ->
         emulator = json.loads((out / "sim.log").read_text().strip().splitlines()[-1])
     telemetry = [json.loads(line) for line in open(tele_path)]
     truth = json.loads(truth_path.read_text())
-    summary = summarize(telemetry, truth, 3.0, service, emulator)
+    summary = summarize(telemetry, truth, SETTLE_S, service, emulator)
     summary["plots"] = [p.name for p in plots(out, telemetry, truth)]
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

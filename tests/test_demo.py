@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hw_sim.demo import summarize
+from bridge.cli import main
+from hw_sim.demo import SETTLE_S, DemoError, summarize
 
 
 def test_summary_metrics() -> None:
@@ -23,3 +24,20 @@ def test_summary_metrics() -> None:
     assert s["rmse_d_mm"] == pytest.approx(3.0)
     assert s["contact_loss_events"] == 1 and s["deadline_misses"] == 5
     assert s["force_mean_N"] == pytest.approx(3.0 * (1 - 100 / 7000), rel=1e-3)
+
+
+def test_a_run_that_ends_before_the_scan_is_an_error_not_nan() -> None:
+    """A service that faulted during the landing: a message, not NaN metrics."""
+    tele = [{"t": 0.001 * i, "rho": [0, 0, 0, 0, 0], "rho_d": [0, 0, 0, 0, 0]} for i in range(900)]
+    truth = {"t": [0.0], "contact_force": [0.0]}
+    service = {"cycles": 900, "missed": 0, "faults": 1, "last_fault": "torque-rate limit exceeded"}
+    with pytest.raises(DemoError, match=r"ends at 0.9 s, .* after 3 s .* torque-rate limit"):
+        summarize(tele, truth, SETTLE_S, service, {})
+
+
+def test_a_demo_shorter_than_the_landing_is_a_usage_error(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["demo", "--duration", "2"])
+    assert exc.value.code == 2 and "the first 3 s are the landing" in capsys.readouterr().err
