@@ -94,9 +94,13 @@ def cpu_latency(limit_us: int | None) -> Iterator[str | None]:
     if limit_us is None:
         yield None
         return
+    fd = None
     try:
         fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY)
+        os.write(fd, _S32.pack(limit_us))
     except OSError as exc:
+        if fd is not None:
+            os.close(fd)
         refused = (
             f"realtime.cpu_latency_us {limit_us}: {CPU_LATENCY_DEVICE}: {exc.strerror}; "
             f"the service's user needs write access to it (deploy/README.md)"
@@ -105,7 +109,6 @@ def cpu_latency(limit_us: int | None) -> Iterator[str | None]:
         yield refused
         return
     try:
-        os.write(fd, _S32.pack(limit_us))
         yield None
     finally:
         os.close(fd)
