@@ -324,7 +324,8 @@ def _demo(args: argparse.Namespace) -> int:
     try:
         s = demo.run(args.out, args.duration, progress)
     except demo.DemoError as exc:
-        print(f"{chr(10) if tty else ''}meshimp demo: {exc}; logs in {args.out}", file=sys.stderr)
+        end_line = "\n" if tty else ""  # (a progress line is open on a terminal)
+        print(f"{end_line}meshimp demo: {exc}; logs in {args.out}", file=sys.stderr)
         return 1
     if tty:
         print()

@@ -66,10 +66,10 @@ def summarize(
 ) -> dict[str, Any]:
     t = np.array([r["t"] for r in telemetry])
     if not np.any(t > approach_s):
-        ran = f"{t[-1]:.1f} s" if len(t) else "no cycle"
+        ran = f"ends at {t[-1]:.1f} s" if len(t) else "is empty"
         raise DemoError(
-            f"nothing to score: the service's telemetry ends at {ran}, the scan is scored "
-            f"after {approach_s:g} s (service: {service['faults']} faults, last: "
+            f"nothing to score: the service's telemetry {ran}, the scan is scored after "
+            f"{approach_s:g} s (service: {service['faults']} faults, last: "
             f"{service.get('last_fault')})"
         )
     rho = np.array([r["rho"] for r in telemetry])
