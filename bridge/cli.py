@@ -308,17 +308,18 @@ def _demo(args: argparse.Namespace) -> int:
     )
 
     tty = sys.stdout.isatty()
-    shown = [-math.inf]  # wall time of the last line written to a log
+    shown = -math.inf  # wall time of the last line written to a log
 
     def progress(done: float, wall: float) -> None:
+        nonlocal shown
         if done > 0:
             what = f"scanning: {done:5.1f} / {args.duration:g} s of arm time"
         else:  # no state answered yet: the service is still warming up
             what = "starting (a first run compiles the kernels, about 45 s)"
         if tty:
             print(f"\r  {what} ({wall:4.0f} s wall)".ljust(72), end="", flush=True)
-        elif wall - shown[0] >= 10.0:  # a log: a line every 10 s, not a carriage return a second
-            shown[0] = wall
+        elif wall - shown >= 10.0:  # a log: a line every 10 s, not a carriage return a second
+            shown = wall
             print(f"  {what} ({wall:.0f} s wall)", flush=True)
 
     try:

@@ -56,6 +56,14 @@ def test_bench_bridge_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert os.sched_getaffinity(0) == affinity
 
 
+def test_bench_bridge_allow_idle_makes_no_request(capsys: pytest.CaptureFixture[str]) -> None:
+    before = realtime.cpu_latency_in_force()
+    if before is None:
+        pytest.skip(f"{realtime.CPU_LATENCY_DEVICE} not readable here; CI runs as root")
+    row = _row(capsys, ["bench", "bridge", "--cycles", "300", "--allow-idle", "--json"])
+    assert row["faults"] == 0 and row["cpu_latency_us"] == before
+
+
 def test_bench_bridge_under_sched_fifo() -> None:
     """`chrt -f N meshimp bench bridge --busy-poll` (how deploy/README.md says to measure
     a real-time service) completes: the arm, spawned by a SCHED_FIFO spinner, takes none
