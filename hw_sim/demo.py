@@ -146,6 +146,7 @@ def run(out: Path, duration: float, progress: Callable[[float, float], None]) ->
         tmp = Path(tmpdir)
         cfg = _config(tmp)
         truth_path, tele_path = out / "truth.json", out / "telemetry.jsonl"
+        tele_path.unlink(missing_ok=True)  # a last run's: the progress would count its lines
         sim = _spawn("sim", "--config", str(cfg), "--truth", str(truth_path), log=out / "sim.log")
         svc = _spawn(
             "run",
