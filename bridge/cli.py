@@ -210,16 +210,23 @@ def _ctl(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from bridge.config import load
     from bridge.run import run_service
+    from bridge.viewer import is_live
 
-    if args.telemetry is not None:  # the writer process fills it; a bad path stops us here
+    dest = args.telemetry
+    if dest is not None and "://" in dest and not is_live(dest):
+        print(
+            f"meshimp run: error: --telemetry {dest}: not a Rerun viewer's address "
+            "(rerun+http://HOST:PORT/proxy) nor a file",
+            file=sys.stderr,
+        )
+        return 2
+    if dest is not None and not is_live(dest):  # the writer fills it; a bad path stops us here
         try:
-            args.telemetry.open("w").close()
+            open(dest, "w").close()
         except OSError as exc:
-            print(
-                f"meshimp run: error: --telemetry {args.telemetry}: {exc.strerror}", file=sys.stderr
-            )
+            print(f"meshimp run: error: --telemetry {dest}: {exc.strerror}", file=sys.stderr)
             return 2
-    status = run_service(load(args.config), args.enable, args.duration, args.telemetry)
+    status = run_service(load(args.config), args.enable, args.duration, dest)
     print(json.dumps(status))
     return 0 if status["faults"] == 0 else 1
 
@@ -414,7 +421,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--duration", type=_positive_float, default=None, help="stop after S s of arm time"
     )
-    run.add_argument("--telemetry", type=Path, default=None, help="write JSON lines here")
+    run.add_argument(
+        "--telemetry",
+        default=None,
+        metavar="DEST",
+        help="F.jsonl: JSON lines; F.rrd: a Rerun recording; "
+        "rerun+http://HOST:PORT/proxy: a live Rerun viewer",
+    )
     run.set_defaults(run=_run)
     ctl = sub.add_parser("ctl", help="talk to a running service (its control_socket)")
     ctl.add_argument("--socket", type=Path, required=True, help="the service's control_socket")

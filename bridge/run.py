@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import signal
 import threading
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,16 +15,35 @@ from bridge.ctl import ControlServer
 from bridge.service import ServiceLoop
 from bridge.telemetry import TelemetryWriter
 from bridge.transport import open_link
+from bridge.viewer import Scene
+from control.modes import Controller
+
+
+def scene(cfg: ServiceConfig, controller: Controller) -> Scene:
+    """What a Rerun viewer draws of this service (``bridge.viewer``)."""
+    task, robot = controller.law.task, controller.law.robot
+    surface = task.surface
+    return Scene(
+        str(cfg.robot.model),
+        cfg.robot.tool_frame,
+        surface.V @ task.R_bs.T + task.p_bs,
+        surface.F,
+        task.names,
+        robot.joint_names,
+    )
 
 
 def run_service(
-    cfg: ServiceConfig, enable: bool, duration: float | None, telemetry: Path | None
+    cfg: ServiceConfig, enable: bool, duration: float | None, telemetry: str | None
 ) -> dict[str, Any]:
-    """Run until SIGINT/SIGTERM or ``duration`` seconds of arm time; returns the status."""
+    """Run until SIGINT/SIGTERM or ``duration`` seconds of arm time; returns the status.
+    ``telemetry``: a JSON-lines file, a Rerun ``.rrd`` file or a Rerun viewer's address."""
     controller = build_controller(cfg)
     controller.warm_up(np.array(cfg.emulator.q_start))  # compile before any state arrives
     link = open_link(cfg.bus, "controller", cfg.realtime.busy_poll)
-    writer = None if telemetry is None else TelemetryWriter(telemetry, cfg.telemetry_queue)
+    writer = None
+    if telemetry is not None:
+        writer = TelemetryWriter(telemetry, cfg.telemetry_queue, scene(cfg, controller))
     ring = None if writer is None else writer.ring
     loop = ServiceLoop(link, controller, cfg.control.rate_hz, cfg.watchdog, ring)
     stop = threading.Event()

@@ -1,5 +1,6 @@
 """Telemetry out of the loop: a ring of fixed-size records in shared memory, written by
-the loop and read by a writer *process*.
+the loop and read by a writer *process*, which writes them as JSON lines or, through
+``bridge.viewer``, to a Rerun recording or a live Rerun viewer.
 
 Why not a queue to a side thread: the thread needs the GIL for every record it formats,
 and the loop then waits for it. Measured with ``bench bridge --busy-poll`` and a writer
@@ -26,12 +27,15 @@ import tempfile
 import time
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from bridge.protocol import N_JOINTS
+
+if TYPE_CHECKING:
+    from bridge.viewer import RerunSink, Scene
 
 # a record: t, seq, q, tau, rho, rho_d (6 wide: 5 coordinates, 6 with roll), wrench,
 # then how many task coordinates there are and whether the wrench is valid
@@ -41,6 +45,7 @@ MAX_TASK = RHO_D - RHO
 N_TASK, WRENCH_VALID = 34, 35
 WIDTH = 36
 POLL_S = 0.002  # the writer's sleep between reads
+START_TIMEOUT_S = 60.0  # the longest the service waits for its writer to start
 log = logging.getLogger("meshimp.bridge")
 # shared memory as a file in RAM where there is one (Linux), else the temp directory
 _SHM_DIR = "/dev/shm" if os.path.isdir("/dev/shm") else None
@@ -96,13 +101,14 @@ class TelemetryRing:
         self._counters[0] = head + 1
         return True
 
-    def take(self) -> list[dict[str, Any]]:
-        """The consumer's side: every record stored since the last ``take``, in order."""
+    def take(self) -> NDArray[np.float64]:
+        """The consumer's side: every record stored since the last ``take``, in order,
+        one row each (columns as in this module's header; ``record`` reads one)."""
         head, tail = int(self._counters[0]), int(self._counters[1])
         idx = np.arange(tail, head) % self.capacity
         rows = self._rows[idx].copy()
         self._counters[1] = head
-        return [_record(r) for r in rows]
+        return rows
 
     def close(self) -> None:
         del self._counters, self._rows  # views must go before the map
@@ -111,7 +117,8 @@ class TelemetryRing:
             os.unlink(self.path)
 
 
-def _record(r: NDArray[np.float64]) -> dict[str, Any]:
+def record(r: NDArray[np.float64]) -> dict[str, Any]:
+    """One row of ``take`` as the JSON-lines file has it."""
     n = int(r[N_TASK])
     return {
         "t": float(r[0]),
@@ -124,21 +131,57 @@ def _record(r: NDArray[np.float64]) -> dict[str, Any]:
     }
 
 
-def _write(ring_path: str, capacity: int, path: str, stop: Any, parent: int) -> None:
-    """The writer process: JSON lines to ``path`` until ``stop`` is set, then the rest;
-    if the service dies without setting it, the rest and the ring's file too."""
+class JsonLines:
+    """The JSON-lines sink: a record a line."""
+
+    def __init__(self, path: str) -> None:
+        self._fh = open(path, "w")
+
+    def write(self, rows: NDArray[np.float64]) -> None:
+        for r in rows:
+            self._fh.write(json.dumps(record(r)) + "\n")
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def open_sink(dest: str, scene: Scene | None) -> JsonLines | RerunSink:
+    """Rerun for a ``.rrd`` file or a viewer's address (``bridge.viewer``), else JSON lines."""
+    from bridge.viewer import RerunSink, is_rerun
+
+    if not is_rerun(dest):
+        return JsonLines(dest)
+    if scene is None:
+        raise ValueError(f"telemetry {dest}: a Rerun recording needs the scene to draw")
+    return RerunSink(dest, scene)
+
+
+def _write(
+    ring_path: str,
+    capacity: int,
+    dest: str,
+    scene: Scene | None,
+    stop: Any,
+    ready: Any,
+    parent: int,
+) -> None:
+    """The writer process: records to ``dest`` until ``stop`` is set, then the rest; if
+    the service dies without setting it, the rest and the ring's file too."""
     ring = TelemetryRing(capacity, ring_path)
     orphan = False
     try:
-        with open(path, "w") as fh:
+        sink = open_sink(dest, scene)
+        ready.set()
+        try:
             while True:
                 orphan = os.getppid() != parent
                 done = stop.is_set() or orphan  # read before the last take: nothing is left
-                for rec in ring.take():
-                    fh.write(json.dumps(rec) + "\n")
+                sink.write(ring.take())
                 if done:
                     break
                 time.sleep(POLL_S)
+        finally:
+            sink.close()
     finally:
         ring.close()
         if orphan:
@@ -146,19 +189,25 @@ def _write(ring_path: str, capacity: int, path: str, stop: Any, parent: int) -> 
 
 
 class TelemetryWriter:
-    """A ring and the process that empties it into a JSON-lines file."""
+    """A ring and the process that empties it into ``dest``: a JSON-lines file, or with
+    ``scene`` a Rerun recording (``.rrd``) or a live Rerun viewer (``bridge.viewer``)."""
 
-    def __init__(self, path: Path, capacity: int) -> None:
-        self.path = path
+    def __init__(self, dest: str | Path, capacity: int, scene: Scene | None = None) -> None:
+        self.dest = str(dest)
         self.ring = TelemetryRing(capacity)
         ctx = mp.get_context("spawn")
-        self._stop = ctx.Event()
+        self._stop, ready = ctx.Event(), ctx.Event()
         self._proc = ctx.Process(
             target=_write,
-            args=(self.ring.path, capacity, str(path), self._stop, os.getpid()),
+            args=(self.ring.path, capacity, self.dest, scene, self._stop, ready, os.getpid()),
             daemon=True,
         )
         self._proc.start()
+        # until its sink is open: a Rerun writer takes a second or two to start, in which
+        # the ring (1024 records: 0.34 s at 3 kHz) filled and the loop dropped the rest
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not ready.wait(0.05) and self._proc.is_alive() and time.monotonic() < deadline:
+            pass
 
     @property
     def pid(self) -> int:
@@ -185,6 +234,6 @@ class TelemetryWriter:
                 "telemetry writer ended with exit code %s: %s is incomplete (the service's "
                 "telemetry_drops counts the records it could not store)",
                 self._proc.exitcode,
-                self.path,
+                self.dest,
             )
         self.ring.close()

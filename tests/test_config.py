@@ -198,3 +198,23 @@ def test_config_builds_a_working_controller(write) -> None:  # type: ignore[no-u
     hands_on = build_controller(load(write("hands_on.yaml"))).modes["hands_on"]
     # 3 N on k_O = 3000 N/m with k_d = 1000 N/m: d_d = -3 (1/1000 + 1/3000) m = -4 mm
     assert hands_on.d == pytest.approx(-0.004)  # type: ignore[attr-defined]
+
+
+def test_the_viewer_draws_the_surface_where_the_controller_has_it(write) -> None:  # type: ignore[no-untyped-def]
+    """``bridge.run.scene``: the surface's vertices in the base frame, as the task places
+    it (a moved and turned phantom), lie on the surface the controller sees: d = 0."""
+    import numpy as np
+
+    from bridge.build import build_controller
+    from bridge.run import scene
+
+    placed = {"surface.position": [0.5, 0.1, -0.05], "surface.rpy": [0.3, -0.2, 1.0]}
+    cfg = load(write("hands_on.yaml", placed))
+    ctl = build_controller(cfg)
+    drawn = scene(cfg, ctl)
+    assert drawn.faces.shape == ctl.law.task.surface.F.shape
+    assert drawn.task_names == ("s1", "s2", "d", "eps1", "eps2") and len(drawn.joint_names) == 7
+    for v in drawn.vertices[:: len(drawn.vertices) // 50]:
+        assert ctl.law.task.evaluate(v, np.eye(3)).rho[2] == pytest.approx(0.0, abs=1e-9)
+    moved = drawn.vertices - np.array([0.5, 0.1, -0.05])
+    assert not np.allclose(moved, ctl.law.task.surface.V)  # (turned: not only shifted)

@@ -21,6 +21,7 @@ from bridge import ctl, realtime
 from bridge.udp import write_key
 from hw_sim import demo
 from hw_sim.faults import Injection, Injector
+from tests.recordings import columns
 
 ROOT = Path(__file__).resolve().parent.parent
 FORCE = 3.0
@@ -115,6 +116,38 @@ def test_hands_on_holds_the_force_and_a_hand_slides_the_probe(config: Path, tmp_
     )
     assert slid > 0.01  # s is free in hands-on: the hand moves the probe along
     assert np.abs(pen[pushed] - FORCE / 3000).max() < 0.002  # d held within 2 mm
+
+
+def test_a_rerun_recording_draws_the_probe_where_the_emulator_has_it(
+    config: Path, tmp_path: Path
+) -> None:
+    """``meshimp run --telemetry F.rrd``: the service's recording (tool poses from the
+    measured q through its own robot model) against the emulator's MuJoCo truth of the
+    tip, at the same arm times."""
+    truth, rrd = tmp_path / "truth.json", tmp_path / "telemetry.rrd"
+    sim = _meshimp("sim", "--config", str(config), "--duration", "2.1", "--truth", str(truth))
+    run = _start_service(config, "--duration", "2.0", "--telemetry", str(rrd))
+    out, err = run.communicate(timeout=300)
+    status = json.loads(out)
+    assert status["faults"] == 0 and status["telemetry_drops"] == 0, err
+    sim.communicate(timeout=300)
+    tr = _truth(truth)
+    tip = columns(rrd, "/world/tip")
+    step = np.rint(np.array([x.total_seconds() for x in tip["time"]]) * 3000).astype(int)
+    p = np.array([row[0] for row in tip["positions"]])
+    assert np.all(np.diff(step) == 1) and len(step) > 5000  # every ACTIVE cycle, 3 kHz
+    # The service counts arm time from the first state it reads; the emulator had been
+    # stepping (braked) before that: find the emulator step of the service's first cycle.
+    # The emulator records site_xpos after mj_step, i.e. of the state it had just sent.
+    truth_tip = tr["tip"]
+    errors = [
+        np.abs(p - truth_tip[step + m]).max()
+        for m in range(-step[0], len(truth_tip) - step[-1])
+    ]
+    assert min(errors) < 1e-5, f"{min(errors)} m at best"  # (float32 in the recording)
+    d = np.array(columns(rrd, "/task/d")["scalars"])
+    # settled: d at the force's penetration f / k_O, d_d deeper by the spring's f / k_d
+    assert d[-1] == pytest.approx([-FORCE / 3000, -FORCE / 3000 - FORCE / 1000], abs=2e-4)
 
 
 def _voluntary_switches(pid: int) -> int:

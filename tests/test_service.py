@@ -11,7 +11,7 @@ import pytest
 from bridge import protocol as P
 from bridge.inproc import InprocTransport
 from bridge.service import Lifecycle, ServiceLoop, WatchdogLimits
-from bridge.telemetry import TelemetryRing
+from bridge.telemetry import TelemetryRing, record
 from control.controller import JointState, TorqueCommand
 
 RATE = 3000.0
@@ -221,7 +221,7 @@ def test_telemetry_is_bounded_and_counts_drops() -> None:
         kept = ring.take()
     finally:
         ring.close()
-    assert [r["seq"] for r in kept] == [0, 1] and loop.status.telemetry_drops == 3
+    assert [record(r)["seq"] for r in kept] == [0, 1] and loop.status.telemetry_drops == 3
     snap = loop.snapshot()
     assert snap["state"] == "active" and snap["cycles"] == 5 and snap["counters"]["sent"] >= 5
 

@@ -1,9 +1,12 @@
-"""Telemetry: the shared-memory ring (bounded, ordered, wraps) and its writer process."""
+"""Telemetry: the shared-memory ring (bounded, ordered, wraps), its writer process and
+its sinks (JSON lines, a Rerun recording, a live Rerun viewer)."""
 
 from __future__ import annotations
 
 import json
 import os
+import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -14,7 +17,10 @@ import numpy as np
 import pytest
 
 from bridge.cli import main
-from bridge.telemetry import TelemetryRing, TelemetryWriter
+from bridge.telemetry import TelemetryRing, TelemetryWriter, record
+from bridge.viewer import Scene
+from control.task import NAMES_BASE as NAMES
+from tests.recordings import columns
 
 
 def _put(ring: TelemetryRing, i: int, n_task: int = 5, wrench: bool = True) -> bool:
@@ -34,20 +40,21 @@ def test_ring_keeps_order_wraps_and_refuses_when_full() -> None:
     try:
         assert all(_put(ring, i) for i in range(4))
         assert not _put(ring, 4)  # full: dropped, nothing overwritten
-        assert [r["seq"] for r in ring.take()] == [0, 1, 2, 3]
+        assert [record(r)["seq"] for r in ring.take()] == [0, 1, 2, 3]
         for i in range(5, 11):  # across the end of the buffer, emptied as it goes
             assert _put(ring, i, n_task=6 if i % 2 else 5, wrench=i % 3 != 0)
-            (rec,) = ring.take()
+            (row,) = ring.take()
+            rec = record(row)
             assert rec["seq"] == i and rec["t"] == pytest.approx(0.001 * i)
             assert rec["q"] == [float(i)] * 7 and rec["tau"] == [float(-i)] * 7
             n = 6 if i % 2 else 5
             assert rec["rho"] == list(np.arange(n) + float(i))
             assert rec["rho_d"] == list(np.arange(n) - float(i))
             assert rec["wrench"] == ([0.5 * i] * 6 if i % 3 else None)
-        assert ring.take() == []
+        assert len(ring.take()) == 0
         with pytest.raises(ValueError, match="7 task coordinates; a record holds 6"):
             _put(ring, 11, n_task=7)
-        assert ring.take() == []  # nothing half-written
+        assert len(ring.take()) == 0  # nothing half-written
     finally:
         ring.close()
     assert not os.path.exists(ring.path)
@@ -110,3 +117,123 @@ def test_run_refuses_a_telemetry_path_it_cannot_write(
     bad = tmp_path / "missing-dir" / "t.jsonl"
     assert main(["run", "--config", "config/hands_on.yaml", "--telemetry", str(bad)]) == 2
     assert f"--telemetry {bad}: No such file or directory" in capsys.readouterr().err
+
+
+# -- Rerun: a recording file and a live viewer, read back with Rerun's own query API ---
+
+ROBOT = Path(__file__).resolve().parent.parent / "config" / "robots" / "miro.xml"
+Q0 = np.array([0.0, 0.5, 0.0, -1.2, 0.0, 1.0, 0.0])
+
+
+def _scene() -> Scene:
+    from control.robot import RobotModel
+
+    square = np.array([[0.4, -0.1, 0.0], [0.7, -0.1, 0.0], [0.7, 0.1, 0.0], [0.4, 0.1, 0.0]])
+    names = RobotModel(ROBOT).joint_names
+    return Scene(str(ROBOT), "tool_tip", square, np.array([[0, 1, 2], [0, 2, 3]]), NAMES, names)
+
+
+def _put_moving(ring: TelemetryRing, i: int) -> bool:
+    """Record i: q moves, so that each record has its own tool pose."""
+    return ring.put(
+        i / 3000,
+        i % 256,
+        Q0 + 0.002 * i,
+        np.full(7, float(i)),
+        np.arange(5) + i,
+        np.arange(5) - i,
+        np.full(6, 0.5 * i) if i % 2 else None,
+    )
+
+
+def _check_recording(rrd: Path, n: int) -> None:
+    import mujoco
+
+    t = [i / 3000 for i in range(n)]
+    d = columns(rrd, "/task/d")  # d is coordinate 2: rho = i + 2, rho_d = 2 - i
+    assert [x.total_seconds() for x in d["time"]] == pytest.approx(t, abs=1e-6)
+    assert [v for v in d["scalars"]] == [[i + 2.0, 2.0 - i] for i in range(n)]
+    tau = columns(rrd, "/joints/tau")["scalars"]
+    assert tau == [[float(i)] * 7 for i in range(n)]
+    force = columns(rrd, "/wrench/force")  # only where the arm reported a valid reading
+    assert [round(x.total_seconds() * 3000) for x in force["time"]] == list(range(1, n, 2))
+    assert force["scalars"] == [[0.5 * i] * 3 for i in range(1, n, 2)]
+    # the probe's pose against MuJoCo's kinematics of the same MJCF (independent of
+    # pinocchio); Rerun keeps poses in float32 and its 3x3 matrices column-major
+    probe = columns(rrd, "/world/probe")
+    model = mujoco.MjModel.from_xml_path(str(ROBOT))
+    data = mujoco.MjData(model)
+    site = model.site("tool_tip").id
+    for i in range(0, n, 37):
+        data.qpos[:7] = Q0 + 0.002 * i
+        mujoco.mj_kinematics(model, data)
+        (p,), (R,) = probe["translation"][i], probe["mat3x3"][i]
+        assert p == pytest.approx(data.site_xpos[site], abs=1e-6)
+        R_probe = np.array(R).reshape(3, 3, order="F")
+        assert R_probe == pytest.approx(data.site_xmat[site].reshape(3, 3), abs=1e-6)
+    tip = columns(rrd, "/world/tip")["positions"]
+    assert len(tip) == n and tip[5] == probe["translation"][5]
+
+
+def test_rerun_recording_holds_every_record(tmp_path: Path) -> None:
+    out = tmp_path / "telemetry.rrd"
+    writer = TelemetryWriter(out, capacity=64, scene=_scene())
+    for i in range(400):  # more than the ring holds, and several of the sink's batches
+        while not _put_moving(writer.ring, i):
+            pass
+    writer.close()
+    _check_recording(out, 400)
+
+
+def test_rerun_live_viewer_receives_every_record(tmp_path: Path) -> None:
+    """Streamed to a running Rerun gRPC server (what a viewer listens with), which saves
+    what it receives."""
+    cli = Path(sys.executable).parent / "rerun"
+    with socket.socket() as free:
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    saved = tmp_path / "received.rrd"
+    server = subprocess.Popen(
+        [str(cli), "--port", str(port), "--save", str(saved)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # until it listens
+            with socket.socket() as probe:
+                if probe.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        writer = TelemetryWriter(f"rerun+http://127.0.0.1:{port}/proxy", 64, _scene())
+        for i in range(200):
+            while not _put_moving(writer.ring, i):
+                pass
+        writer.close()
+    finally:
+        server.send_signal(signal.SIGINT)  # (it finishes the file on Ctrl-C)
+        server.wait(timeout=30)
+    _check_recording(saved, 200)
+
+
+def test_a_rerun_recording_needs_the_scene(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    writer = TelemetryWriter(tmp_path / "t.rrd", capacity=4)
+    writer.close()
+    assert "telemetry writer ended with exit code 1" in caplog.text
+
+
+@pytest.mark.parametrize(
+    "dest, message",
+    [
+        ("http://127.0.0.1:9876", "not a Rerun viewer's address (rerun+http://HOST:PORT/proxy)"),
+        ("{tmp}/missing-dir/t.rrd", "No such file or directory"),
+    ],
+)
+def test_run_refuses_a_telemetry_destination_it_cannot_use(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], dest: str, message: str
+) -> None:
+    dest = dest.format(tmp=tmp_path)
+    assert main(["run", "--config", "config/hands_on.yaml", "--telemetry", dest]) == 2
+    assert f"--telemetry {dest}: {message}" in capsys.readouterr().err
