@@ -138,11 +138,9 @@ def test_a_rerun_recording_draws_the_probe_where_the_emulator_has_it(
     assert np.all(np.diff(step) == 1) and len(step) > 5000  # every ACTIVE cycle, 3 kHz
     # The service counts arm time from the first state it reads; the emulator had been
     # stepping (braked) before that: find the emulator step of the service's first cycle.
-    # The emulator records site_xpos after mj_step, i.e. of the state it had just sent.
     truth_tip = tr["tip"]
     errors = [
-        np.abs(p - truth_tip[step + m]).max()
-        for m in range(-step[0], len(truth_tip) - step[-1])
+        np.abs(p - truth_tip[step + m]).max() for m in range(-step[0], len(truth_tip) - step[-1])
     ]
     assert min(errors) < 1e-5, f"{min(errors)} m at best"  # (float32 in the recording)
     d = np.array(columns(rrd, "/task/d")["scalars"])
