@@ -20,6 +20,8 @@ took a whole CPU at 3 kHz (measured: docs/benchmarks.md, "Telemetry").
 
 from __future__ import annotations
 
+import logging
+import time
 from typing import NamedTuple
 
 import numpy as np
@@ -29,6 +31,13 @@ from bridge import telemetry as T
 
 LIVE_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 BATCH_S = 0.05  # arm time a send covers (the live view lags by as much)
+# A viewer that does not answer: Rerun's client buffers what it cannot deliver without
+# bound (2.5 MiB a second of these records, measured) and retries in the background. So
+# the sink checks each send (a delivered batch flushes in about 1 ms), drops and counts
+# what comes while the viewer is away, and asks again every RETRY_S.
+FLUSH_S = 0.05
+RETRY_S = 2.0
+log = logging.getLogger("meshimp.bridge")
 
 
 class Scene(NamedTuple):
@@ -64,12 +73,15 @@ class RerunSink:
         self._robot = RobotModel(scene.robot, scene.tool_frame)
         self._scene = scene
         rec = rr.RecordingStream("meshimp")
-        if is_live(dest):
+        self.dest, self.live = dest, is_live(dest)
+        if self.live:
             rec.connect_grpc(dest)
         else:
             rec.save(dest)
         self._rec = rec
         self._pending: list[NDArray[np.float64]] = []
+        self.dropped = 0  # records not sent while a live viewer did not answer
+        self._away_until: float | None = None  # (monotonic) no sends before then
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         rec.log(
             "world/surface",
@@ -94,13 +106,23 @@ class RerunSink:
     def _send(self) -> None:
         rows = np.concatenate(self._pending)
         self._pending.clear()
+        if self._away_until is not None:
+            if time.monotonic() < self._away_until or not self._delivered():
+                self.dropped += len(rows)
+                return
+            log.warning(
+                "telemetry: the Rerun viewer at %s answers again (%d records dropped so far)",
+                self.dest,
+                self.dropped,
+            )
+            self._away_until = None
         rr, send = self._rr, self._rec.send_columns
-        time = [rr.TimeColumn("time", duration=rows[:, 0])]
+        now = [rr.TimeColumn("time", duration=rows[:, 0])]
         for i, name in enumerate(self._scene.task_names):
             pair = rows[:, [T.RHO + i, T.RHO_D + i]]
-            send(f"task/{name}", indexes=time, columns=rr.Scalars.columns(scalars=pair))
-        send("joints/q", indexes=time, columns=rr.Scalars.columns(scalars=rows[:, T.Q]))
-        send("joints/tau", indexes=time, columns=rr.Scalars.columns(scalars=rows[:, T.TAU]))
+            send(f"task/{name}", indexes=now, columns=rr.Scalars.columns(scalars=pair))
+        send("joints/q", indexes=now, columns=rr.Scalars.columns(scalars=rows[:, T.Q]))
+        send("joints/tau", indexes=now, columns=rr.Scalars.columns(scalars=rows[:, T.TAU]))
         valid = rows[:, T.WRENCH_VALID] > 0
         if valid.any():
             w = rows[valid][:, T.WRENCH]
@@ -108,8 +130,23 @@ class RerunSink:
             send("wrench/force", indexes=at, columns=rr.Scalars.columns(scalars=w[:, :3]))
             send("wrench/torque", indexes=at, columns=rr.Scalars.columns(scalars=w[:, 3:]))
         p, R = self._poses(rows[:, T.Q])
-        send("world/probe", indexes=time, columns=rr.Transform3D.columns(translation=p, mat3x3=R))
-        send("world/tip", indexes=time, columns=rr.Points3D.columns(positions=p))
+        send("world/probe", indexes=now, columns=rr.Transform3D.columns(translation=p, mat3x3=R))
+        send("world/tip", indexes=now, columns=rr.Points3D.columns(positions=p))
+        if self.live and not self._delivered():
+            log.warning(
+                "telemetry: the Rerun viewer at %s does not answer; records are dropped "
+                "(and counted) until it does",
+                self.dest,
+            )
+
+    def _delivered(self) -> bool:
+        """Whether everything sent has reached the viewer; if not, ask again later."""
+        try:
+            self._rec.flush(timeout_sec=FLUSH_S)
+        except RuntimeError:  # "Flush timed out - not all log messages were sent"
+            self._away_until = time.monotonic() + RETRY_S
+            return False
+        return True
 
     def _poses(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         p, R = np.empty((len(q), 3)), np.empty((len(q), 3, 3))
@@ -122,5 +159,14 @@ class RerunSink:
     def close(self) -> None:
         if self._pending:
             self._send()
-        self._rec.flush()
-        self._rec.disconnect()
+        if self.live and not self._delivered():
+            log.warning("telemetry: the Rerun viewer at %s missed the last records", self.dest)
+        else:
+            self._rec.flush()
+        if self.dropped:
+            log.warning(
+                "telemetry: %d records not sent to the Rerun viewer at %s (it did not answer)",
+                self.dropped,
+                self.dest,
+            )
+        self._rec.disconnect()  # (waits up to 5 s for a viewer that is away)

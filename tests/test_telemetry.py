@@ -18,7 +18,7 @@ import pytest
 
 from bridge.cli import main
 from bridge.telemetry import TelemetryRing, TelemetryWriter, record
-from bridge.viewer import Scene
+from bridge.viewer import BATCH_S, Scene
 from control.task import NAMES_BASE as NAMES
 from tests.recordings import columns
 
@@ -185,35 +185,92 @@ def test_rerun_recording_holds_every_record(tmp_path: Path) -> None:
     _check_recording(out, 400)
 
 
-def test_rerun_live_viewer_receives_every_record(tmp_path: Path) -> None:
-    """Streamed to a running Rerun gRPC server (what a viewer listens with), which saves
-    what it receives."""
-    cli = Path(sys.executable).parent / "rerun"
+def _free_tcp_port() -> int:
     with socket.socket() as free:
         free.bind(("127.0.0.1", 0))
-        port = free.getsockname()[1]
-    saved = tmp_path / "received.rrd"
+        return int(free.getsockname()[1])
+
+
+def _rerun_server(port: int, saved: Path) -> subprocess.Popen[bytes]:
+    """A Rerun gRPC server (what a viewer listens with) saving what it receives, once it
+    listens."""
+    cli = Path(sys.executable).parent / "rerun"
     server = subprocess.Popen(
         [str(cli), "--port", str(port), "--save", str(saved)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        with socket.socket() as probe:
+            if probe.connect_ex(("127.0.0.1", port)) == 0:
+                return server
+        time.sleep(0.1)
+    server.kill()
+    raise AssertionError(f"rerun --port {port} did not listen within 30 s")
+
+
+def _stop(server: subprocess.Popen[bytes]) -> None:
+    server.send_signal(signal.SIGINT)  # (it finishes the file on Ctrl-C)
+    server.wait(timeout=30)
+
+
+def test_rerun_live_viewer_receives_every_record(tmp_path: Path) -> None:
+    port, saved = _free_tcp_port(), tmp_path / "received.rrd"
+    server = _rerun_server(port, saved)
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:  # until it listens
-            with socket.socket() as probe:
-                if probe.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)
         writer = TelemetryWriter(f"rerun+http://127.0.0.1:{port}/proxy", 64, _scene())
         for i in range(200):
             while not _put_moving(writer.ring, i):
                 pass
         writer.close()
     finally:
-        server.send_signal(signal.SIGINT)  # (it finishes the file on Ctrl-C)
-        server.wait(timeout=30)
+        _stop(server)
     _check_recording(saved, 200)
+
+
+def test_a_viewer_that_is_away_is_not_sent_to_and_gets_the_records_once_back(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Nothing listens at first: the sink stops sending (Rerun would buffer without
+    bound), counts what it drops, asks again every RETRY_S and resumes once a viewer
+    answers. Every record is either received or counted."""
+    from bridge import telemetry as T
+    from bridge.viewer import RETRY_S, RerunSink
+
+    port, saved = _free_tcp_port(), tmp_path / "received.rrd"
+    sink = RerunSink(f"rerun+http://127.0.0.1:{port}/proxy", _scene())
+    batch, sent = round(BATCH_S * 3000) + 1, 0  # (a batch spans BATCH_S: 151 at 3 kHz)
+
+    def write() -> None:
+        nonlocal sent
+        rows = np.zeros((batch, T.WIDTH))
+        rows[:, 0] = (sent + np.arange(batch)) / 3000
+        rows[:, T.Q] = Q0
+        sink.write(rows)
+        sent += batch
+
+    write()  # sent, not delivered: the viewer is away from now
+    assert "does not answer; records are dropped (and counted)" in caplog.text
+    for _ in range(3):
+        write()
+    assert sink.dropped == 3 * batch
+    server = _rerun_server(port, saved)
+    try:
+        time.sleep(RETRY_S)
+        deadline = time.monotonic() + 30
+        while "answers again" not in caplog.text:
+            assert time.monotonic() < deadline, "the sink did not resume"
+            write()
+            time.sleep(0.2)
+        for _ in range(3):
+            write()
+        sink.close()
+    finally:
+        _stop(server)
+    received = columns(saved, "/joints/q")["time"]
+    assert len(received) + sink.dropped == sent
+    assert len(received) >= 4 * batch  # the first batch and the three after resuming
 
 
 def test_a_rerun_recording_needs_the_scene(
