@@ -160,6 +160,24 @@ def _bench_host(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_telemetry(args: argparse.Namespace) -> int:
+    from bridge import bench
+
+    row = bench.telemetry(args.seconds)
+    if args.json:
+        print(json.dumps(row))
+        return 0
+    print(f"telemetry writer, {row['seconds']:g} s of records at {row['rate_hz']:g} Hz:")
+    for name in ("json_lines", "rerun"):
+        r = row[name]
+        print(
+            f"  {name:10s} {r['cpu_share']:6.1%} of a core ({r['cpu_us_per_record']:.1f} us a "
+            f"record), a read of {row['read_every']}: median {r['read_median_us']:.0f} us, "
+            f"p99 {r['read_p99_us']:.0f} us"
+        )
+    return 0
+
+
 def _bench_socketcan(args: argparse.Namespace) -> int:
     from bridge import bench
 
@@ -491,6 +509,12 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--frames", type=_positive_int, default=5000, help="frames per transport")
     sc.add_argument("--json", action="store_true", help="print one JSON object")
     sc.set_defaults(run=_bench_socketcan)
+    tele = bench.add_parser("telemetry", help="the telemetry writer's cost, per sink")
+    tele.add_argument(
+        "--seconds", type=_positive_float, default=3.0, help="records of this much arm time"
+    )
+    tele.add_argument("--json", action="store_true", help="print one JSON object")
+    tele.set_defaults(run=_bench_telemetry)
     host = bench.add_parser("host", help="how often this machine takes the core away")
     host.add_argument("--seconds", type=_positive_float, default=3.0, help="how long to watch")
     host.add_argument("--json", action="store_true", help="print one JSON object")

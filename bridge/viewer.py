@@ -15,7 +15,7 @@ What is logged, on the timeline ``time`` (the service's arm time):
 
 Records leave in batches of ``BATCH_S`` of arm time, one columnar send per entity: a send
 costs about 0.2 ms whatever its length, so the writer's 2 ms reads, sent as they came,
-took a whole CPU at 3 kHz (measured: docs/benchmarks.md, "Telemetry").
+took a whole core at 3 kHz; batched, 8% (``meshimp bench telemetry``, docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -150,10 +150,8 @@ class RerunSink:
 
     def _poses(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         p, R = np.empty((len(q), 3)), np.empty((len(q), 3, 3))
-        rest = np.zeros(q.shape[1])
         for i, qi in enumerate(q):
-            k = self._robot.kinematics(np.ascontiguousarray(qi), rest)
-            p[i], R[i] = k.p, k.R
+            p[i], R[i] = self._robot.tool_pose(np.ascontiguousarray(qi))
         return p, R
 
     def close(self) -> None:

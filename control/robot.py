@@ -190,6 +190,14 @@ class RobotModel:
         J = tool_kinematics(t.t_j, t.R_j, t.J_j, self.tool, self._pose)
         return Dynamics(self._pose[3], self._pose[0:3], J, t.M, h, t.g)
 
+    def tool_pose(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The tool's position and orientation (fresh arrays) at q, kinematics only: 0.6 us
+        where ``kinematics`` takes 15 (telemetry poses every record; bridge.viewer). It
+        moves the joint placements in ``terms`` to q."""
+        pin.forwardKinematics(self.model, self.data, q)
+        pose = pin.updateFramePlacement(self.model, self.data, self.tool_id)
+        return pose.translation.copy(), pose.rotation.copy()
+
     def dynamics(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> Dynamics:
         """Kinematics and dynamics at (q, dq); fresh arrays, M symmetric."""
         k = self.kinematics(q, dq)

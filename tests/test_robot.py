@@ -48,6 +48,9 @@ def test_pinocchio_matches_mujoco() -> None:
         assert _rel(dyn.p, d.site_xpos[site]) < 1e-6
         assert _rel(dyn.R, d.site_xmat[site].reshape(3, 3)) < 1e-6
         assert _rel(dyn.J, np.vstack([jacp, jacr])) < 1e-6
+        p, R = robot.tool_pose(q)  # (telemetry's kinematics-only pose)
+        assert _rel(p, d.site_xpos[site]) < 1e-6
+        assert _rel(R, d.site_xmat[site].reshape(3, 3)) < 1e-6
         # with velocity: Coriolis + gravity against MuJoCo's bias (no passive forces there)
         d.qvel[:] = dq
         mujoco.mj_forward(m, d)
