@@ -51,7 +51,7 @@ from bridge.udp import (
     sent_stamp,
     write_key,
 )
-from bridge.viewer import Scene
+from bridge.viewer import scene_of
 from geometry.benchmark import median_p99
 
 BLOCK = 200
@@ -273,15 +273,7 @@ def telemetry(seconds: float = 3.0, rate_hz: float = 3000.0) -> dict[str, Any]:
     from control.scene import default_scene
 
     sc = default_scene(height=0.005, tilt_rad=0.0)
-    task, surface = sc.task, sc.task.surface
-    scene = Scene(
-        str(sc.robot.path),
-        "tool_tip",
-        surface.V @ task.R_bs.T + task.p_bs,
-        surface.F,
-        task.names,
-        sc.robot.joint_names,
-    )
+    scene, task = scene_of(sc.robot, sc.task), sc.task
     per_read = max(round(T.POLL_S * rate_hz), 1)
     n = int(seconds * rate_hz) // per_read * per_read
     rows = np.zeros((n, T.WIDTH))

@@ -15,22 +15,7 @@ from bridge.ctl import ControlServer
 from bridge.service import ServiceLoop
 from bridge.telemetry import TelemetryWriter
 from bridge.transport import open_link
-from bridge.viewer import Scene
-from control.modes import Controller
-
-
-def scene(cfg: ServiceConfig, controller: Controller) -> Scene:
-    """What a Rerun viewer draws of this service (``bridge.viewer``)."""
-    task, robot = controller.law.task, controller.law.robot
-    surface = task.surface
-    return Scene(
-        str(cfg.robot.model),
-        cfg.robot.tool_frame,
-        surface.V @ task.R_bs.T + task.p_bs,
-        surface.F,
-        task.names,
-        robot.joint_names,
-    )
+from bridge.viewer import scene_of
 
 
 def run_service(
@@ -43,7 +28,8 @@ def run_service(
     link = open_link(cfg.bus, "controller", cfg.realtime.busy_poll)
     writer = None
     if telemetry is not None:
-        writer = TelemetryWriter(telemetry, cfg.telemetry_queue, scene(cfg, controller))
+        law = controller.law
+        writer = TelemetryWriter(telemetry, cfg.telemetry_queue, scene_of(law.robot, law.task))
     ring = None if writer is None else writer.ring
     loop = ServiceLoop(link, controller, cfg.control.rate_hz, cfg.watchdog, ring)
     stop = threading.Event()

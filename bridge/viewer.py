@@ -21,15 +21,21 @@ took a whole core at 3 kHz; batched, 8% (``meshimp bench telemetry``, docs/bench
 from __future__ import annotations
 
 import logging
+import re
 import time
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from bridge import telemetry as T
 
-LIVE_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+if TYPE_CHECKING:
+    from control.robot import RobotModel
+    from control.task import SurfaceTask
+
+# a viewer's address, as Rerun takes it: scheme, host, port and the path /proxy
+LIVE_ADDRESS = re.compile(r"rerun(\+https?)?://(\[[0-9a-fA-F:]+\]|[^/:\[\]]+):[0-9]+/proxy")
 BATCH_S = 0.05  # arm time a send covers (the live view lags by as much)
 # A viewer that does not answer: Rerun's client buffers what it cannot deliver without
 # bound (2.5 MiB a second of these records, measured) and retries in the background. So
@@ -51,9 +57,22 @@ class Scene(NamedTuple):
     joint_names: tuple[str, ...]
 
 
+def scene_of(robot: RobotModel, task: SurfaceTask) -> Scene:
+    """The scene of a controller's robot and task: the surface placed in the base frame."""
+    surface = task.surface
+    return Scene(
+        str(robot.path),
+        robot.tool_frame,
+        surface.V @ task.R_bs.T + task.p_bs,
+        surface.F,
+        task.names,
+        robot.joint_names,
+    )
+
+
 def is_live(dest: str) -> bool:
     """True for a live viewer's address (``rerun+http://HOST:PORT/proxy``)."""
-    return dest.startswith(LIVE_SCHEMES)
+    return LIVE_ADDRESS.fullmatch(dest) is not None
 
 
 def is_rerun(dest: str) -> bool:

@@ -148,7 +148,7 @@ class RobotModel:
         if not model.existFrame(tool_frame):
             frames = [f.name for f in model.frames]
             raise RobotModelError(f"{p}: no frame {tool_frame!r}; frames: {frames}")
-        self.path = p
+        self.path, self.tool_frame = p, tool_frame
         self.model = model
         self.data = model.createData()
         self.tool_id = model.getFrameId(tool_frame)

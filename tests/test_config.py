@@ -201,17 +201,17 @@ def test_config_builds_a_working_controller(write) -> None:  # type: ignore[no-u
 
 
 def test_the_viewer_draws_the_surface_where_the_controller_has_it(write) -> None:  # type: ignore[no-untyped-def]
-    """``bridge.run.scene``: the surface's vertices in the base frame, as the task places
+    """``bridge.viewer.scene_of``: the surface's vertices in the base frame, as the task places
     it (a moved and turned phantom), lie on the surface the controller sees: d = 0."""
     import numpy as np
 
     from bridge.build import build_controller
-    from bridge.run import scene
+    from bridge.viewer import scene_of
 
     placed = {"surface.position": [0.5, 0.1, -0.05], "surface.rpy": [0.3, -0.2, 1.0]}
     cfg = load(write("hands_on.yaml", placed))
     ctl = build_controller(cfg)
-    drawn = scene(cfg, ctl)
+    drawn = scene_of(ctl.law.robot, ctl.law.task)
     assert drawn.faces.shape == ctl.law.task.surface.F.shape
     assert drawn.task_names == ("s1", "s2", "d", "eps1", "eps2") and len(drawn.joint_names) == 7
     for v in drawn.vertices[:: len(drawn.vertices) // 50]:

@@ -285,6 +285,8 @@ def test_a_rerun_recording_needs_the_scene(
     "dest, message",
     [
         ("http://127.0.0.1:9876", "not a Rerun viewer's address (rerun+http://HOST:PORT/proxy)"),
+        ("rerun+http://127.0.0.1:9876", "not a Rerun viewer's address"),
+        ("rerun+http://:9876/proxy", "not a Rerun viewer's address"),
         ("{tmp}/missing-dir/t.rrd", "No such file or directory"),
     ],
 )
