@@ -84,7 +84,7 @@ class RerunSink:
     """One recording, saved to ``dest`` (a file) or streamed to it (a viewer's URL)."""
 
     def __init__(self, dest: str, scene: Scene) -> None:
-        import rerun as rr  # (half a second to import; only the writer process needs it)
+        import rerun as rr  # (0.5-0.9 s to import here; only the writer process needs it)
 
         from control.robot import RobotModel
 
