@@ -230,21 +230,21 @@ def _run(args: argparse.Namespace) -> int:
     from bridge.run import run_service
     from bridge.viewer import is_live
 
-    dest = args.telemetry
-    if dest is not None and "://" in dest and not is_live(dest):
-        print(
-            f"meshimp run: error: --telemetry {dest}: not a Rerun viewer's address "
-            "(rerun+http://HOST:PORT/proxy) nor a file",
-            file=sys.stderr,
-        )
-        return 2
-    if dest is not None and not is_live(dest):  # the writer fills it; a bad path stops us here
-        try:
-            open(dest, "w").close()
-        except OSError as exc:
-            print(f"meshimp run: error: --telemetry {dest}: {exc.strerror}", file=sys.stderr)
+    for dest in args.telemetry:
+        if "://" in dest and not is_live(dest):
+            print(
+                f"meshimp run: error: --telemetry {dest}: not a Rerun viewer's address "
+                "(rerun+http://HOST:PORT/proxy) nor a file",
+                file=sys.stderr,
+            )
             return 2
-    status = run_service(load(args.config), args.enable, args.duration, dest)
+        if not is_live(dest):  # the writer fills it; a bad path stops us here
+            try:
+                open(dest, "w").close()
+            except OSError as exc:
+                print(f"meshimp run: error: --telemetry {dest}: {exc.strerror}", file=sys.stderr)
+                return 2
+    status = run_service(load(args.config), args.enable, args.duration, args.telemetry)
     print(json.dumps(status))
     return 0 if status["faults"] == 0 else 1
 
@@ -363,6 +363,7 @@ def _demo(args: argparse.Namespace) -> int:
     )
     print(f"  cycles {s['cycles']}, deadline misses {s['deadline_misses']}, faults {s['faults']}")
     print(f"  wrote {args.out / 'summary.json'} and {', '.join(s['plots'])}")
+    print(f"  the scan in Rerun: rerun {args.out / 'telemetry.rrd'}")
     return 0 if s["faults"] == 0 else 1
 
 
@@ -441,10 +442,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--telemetry",
-        default=None,
+        action="append",
+        default=[],
         metavar="DEST",
         help="F.jsonl: JSON lines; F.rrd: a Rerun recording; "
-        "rerun+http://HOST:PORT/proxy: a live Rerun viewer",
+        "rerun+http://HOST:PORT/proxy: a live Rerun viewer (repeat for several)",
     )
     run.set_defaults(run=_run)
     ctl = sub.add_parser("ctl", help="talk to a running service (its control_socket)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import signal
 import threading
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -19,15 +20,16 @@ from bridge.viewer import scene_of
 
 
 def run_service(
-    cfg: ServiceConfig, enable: bool, duration: float | None, telemetry: str | None
+    cfg: ServiceConfig, enable: bool, duration: float | None, telemetry: Sequence[str] = ()
 ) -> dict[str, Any]:
     """Run until SIGINT/SIGTERM or ``duration`` seconds of arm time; returns the status.
-    ``telemetry``: a JSON-lines file, a Rerun ``.rrd`` file or a Rerun viewer's address."""
+    ``telemetry``: where records go, each a JSON-lines file, a Rerun ``.rrd`` file or a
+    Rerun viewer's address."""
     controller = build_controller(cfg)
     controller.warm_up(np.array(cfg.emulator.q_start))  # compile before any state arrives
     link = open_link(cfg.bus, "controller", cfg.realtime.busy_poll)
     writer = None
-    if telemetry is not None:
+    if telemetry:
         law = controller.law
         writer = TelemetryWriter(telemetry, cfg.telemetry_queue, scene_of(law.robot, law.task))
     ring = None if writer is None else writer.ring

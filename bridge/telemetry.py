@@ -25,7 +25,8 @@ import multiprocessing as mp
 import os
 import tempfile
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
+from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -159,29 +160,31 @@ def open_sink(dest: str, scene: Scene | None) -> JsonLines | RerunSink:
 def _write(
     ring_path: str,
     capacity: int,
-    dest: str,
+    dests: list[str],
     scene: Scene | None,
     stop: Any,
     ready: Any,
     parent: int,
 ) -> None:
-    """The writer process: records to ``dest`` until ``stop`` is set, then the rest; if
+    """The writer process: records to every sink until ``stop`` is set, then the rest; if
     the service dies without setting it, the rest and the ring's file too."""
     ring = TelemetryRing(capacity, ring_path)
     orphan = False
     try:
-        sink = open_sink(dest, scene)
-        ready.set()
-        try:
+        with ExitStack() as opened:
+            sinks = [open_sink(d, scene) for d in dests]
+            for sink in sinks:
+                opened.callback(sink.close)
+            ready.set()
             while True:
                 orphan = os.getppid() != parent
                 done = stop.is_set() or orphan  # read before the last take: nothing is left
-                sink.write(ring.take())
+                rows = ring.take()
+                for sink in sinks:
+                    sink.write(rows)
                 if done:
                     break
                 time.sleep(POLL_S)
-        finally:
-            sink.close()
     finally:
         ring.close()
         if orphan:
@@ -189,17 +192,19 @@ def _write(
 
 
 class TelemetryWriter:
-    """A ring and the process that empties it into ``dest``: a JSON-lines file, or with
-    ``scene`` a Rerun recording (``.rrd``) or a live Rerun viewer (``bridge.viewer``)."""
+    """A ring and the process that empties it into each of ``dests``: JSON-lines files,
+    or with ``scene`` Rerun recordings (``.rrd``) and live Rerun viewers (``bridge.viewer``)."""
 
-    def __init__(self, dest: str | Path, capacity: int, scene: Scene | None = None) -> None:
-        self.dest = str(dest)
+    def __init__(
+        self, dests: Sequence[str | Path], capacity: int, scene: Scene | None = None
+    ) -> None:
+        self.dests = [str(d) for d in dests]
         self.ring = TelemetryRing(capacity)
         ctx = mp.get_context("spawn")
         self._stop, ready = ctx.Event(), ctx.Event()
         self._proc = ctx.Process(
             target=_write,
-            args=(self.ring.path, capacity, self.dest, scene, self._stop, ready, os.getpid()),
+            args=(self.ring.path, capacity, self.dests, scene, self._stop, ready, os.getpid()),
             daemon=True,
         )
         self._proc.start()
@@ -231,9 +236,9 @@ class TelemetryWriter:
             self._proc.join()
         if self._proc.exitcode != 0:  # the loop counted what it could not store
             log.error(
-                "telemetry writer ended with exit code %s: %s is incomplete (the service's "
+                "telemetry writer ended with exit code %s; incomplete: %s (the service's "
                 "telemetry_drops counts the records it could not store)",
                 self._proc.exitcode,
-                self.dest,
+                ", ".join(self.dests),
             )
         self.ring.close()

@@ -1,5 +1,6 @@
 """``meshimp demo``: emulator and service as two processes over UDP loopback (lockstep),
-the seed's Lissajous scan (eq. 23) at a negative distance, a summary and plots."""
+the seed's Lissajous scan (eq. 23) at a negative distance, a summary, plots and a Rerun
+recording."""
 
 from __future__ import annotations
 
@@ -157,6 +158,8 @@ def run(out: Path, duration: float, progress: Callable[[float, float], None]) ->
             str(duration),
             "--telemetry",
             str(tele_path),
+            "--telemetry",
+            str(out / "telemetry.rrd"),
             log=out / "service.log",
         )
         rate = yaml.safe_load(cfg.read_text())["control"]["rate_hz"]

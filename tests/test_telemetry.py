@@ -62,7 +62,7 @@ def test_ring_keeps_order_wraps_and_refuses_when_full() -> None:
 
 def test_writer_process_writes_every_record_by_close(tmp_path: Path) -> None:
     out = tmp_path / "telemetry.jsonl"
-    writer = TelemetryWriter(out, capacity=64)
+    writer = TelemetryWriter([out], capacity=64)
     cpus = os.sched_getaffinity(0)
     writer.keep_off({min(cpus)})
     if len(cpus) > 1:  # (with one CPU it stays where it is)
@@ -88,7 +88,7 @@ def test_writer_of_a_dead_service_finishes_and_removes_the_ring(tmp_path: Path) 
         import os, numpy as np
         from pathlib import Path
         from bridge.telemetry import TelemetryWriter
-        w = TelemetryWriter(Path({str(out)!r}), 16)
+        w = TelemetryWriter([Path({str(out)!r})], 16)
         for i in range(3):
             w.ring.put(i, i, np.zeros(7), np.zeros(7), np.zeros(5), np.zeros(5), None)
         print(w.ring.path, w.pid, flush=True)
@@ -106,9 +106,9 @@ def test_writer_of_a_dead_service_finishes_and_removes_the_ring(tmp_path: Path) 
 
 
 def test_a_writer_that_fails_is_reported(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    writer = TelemetryWriter(tmp_path, capacity=4)  # a directory: the writer cannot open it
+    writer = TelemetryWriter([tmp_path], capacity=4)  # a directory: the writer cannot open it
     writer.close()
-    assert f"telemetry writer ended with exit code 1: {tmp_path} is incomplete" in caplog.text
+    assert f"telemetry writer ended with exit code 1; incomplete: {tmp_path}" in caplog.text
 
 
 def test_run_refuses_a_telemetry_path_it_cannot_write(
@@ -176,13 +176,17 @@ def _check_recording(rrd: Path, n: int) -> None:
 
 
 def test_rerun_recording_holds_every_record(tmp_path: Path) -> None:
-    out = tmp_path / "telemetry.rrd"
-    writer = TelemetryWriter(out, capacity=64, scene=_scene())
+    """One writer, two sinks (a recording and JSON lines): each gets every record."""
+    out, lines = tmp_path / "telemetry.rrd", tmp_path / "telemetry.jsonl"
+    writer = TelemetryWriter([out, lines], capacity=64, scene=_scene())
     for i in range(400):  # more than the ring holds, and several of the sink's batches
         while not _put_moving(writer.ring, i):
             pass
     writer.close()
     _check_recording(out, 400)
+    assert [json.loads(r)["seq"] for r in lines.read_text().splitlines()] == [
+        i % 256 for i in range(400)
+    ]
 
 
 def _free_tcp_port() -> int:
@@ -219,7 +223,7 @@ def test_rerun_live_viewer_receives_every_record(tmp_path: Path) -> None:
     port, saved = _free_tcp_port(), tmp_path / "received.rrd"
     server = _rerun_server(port, saved)
     try:
-        writer = TelemetryWriter(f"rerun+http://127.0.0.1:{port}/proxy", 64, _scene())
+        writer = TelemetryWriter([f"rerun+http://127.0.0.1:{port}/proxy"], 64, _scene())
         for i in range(200):
             while not _put_moving(writer.ring, i):
                 pass
@@ -276,7 +280,7 @@ def test_a_viewer_that_is_away_is_not_sent_to_and_gets_the_records_once_back(
 def test_a_rerun_recording_needs_the_scene(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    writer = TelemetryWriter(tmp_path / "t.rrd", capacity=4)
+    writer = TelemetryWriter([tmp_path / "t.rrd"], capacity=4)
     writer.close()
     assert "telemetry writer ended with exit code 1" in caplog.text
 
