@@ -275,7 +275,7 @@ def telemetry(seconds: float = 3.0, rate_hz: float = 3000.0) -> dict[str, Any]:
     sc = default_scene(height=0.005, tilt_rad=0.0)
     scene, task = scene_of(sc.robot, sc.task), sc.task
     per_read = max(round(T.POLL_S * rate_hz), 1)
-    n = int(seconds * rate_hz) // per_read * per_read
+    n = max(int(seconds * rate_hz) // per_read, 1) * per_read  # (at least one read)
     rows = np.zeros((n, T.WIDTH))
     rows[:, 0] = np.arange(n) / rate_hz
     rows[:, T.Q] = sc.q_start + np.outer(np.linspace(0.0, 0.2, n), np.ones(7))

@@ -137,10 +137,22 @@ def test_bench_host_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert row["seconds"] == 0.2 and row["gaps_per_s"] >= 0 and 0 <= row["lost_share"] < 1
 
 
+def test_bench_telemetry_json(capsys: pytest.CaptureFixture[str]) -> None:
+    """Both sinks, JSON lines (the reference) and Rerun, fed the same records."""
+    assert main(["bench", "telemetry", "--seconds", "0.2", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert row["seconds"] == 0.2 and row["rate_hz"] == 3000 and row["read_every"] == 6
+    for sink in ("json_lines", "rerun"):
+        r = row[sink]
+        assert r["cpu_share"] > 0 and r["cpu_us_per_record"] > 0, sink
+        assert 0 < r["read_median_us"] <= r["read_p99_us"], sink
+
+
 @pytest.mark.parametrize(
     ("argv", "why"),
     [
         (["bench", "host", "--seconds", "0"], "--seconds: 0 is not > 0"),
+        (["bench", "telemetry", "--seconds", "0"], "--seconds: 0 is not > 0"),
         (["bench", "controller", "--cycles", "-1"], "--cycles: -1 is not > 0"),
         (["bench", "bridge", "--cycles", "0"], "--cycles: 0 is not > 0"),
         (["bench", "geometry", "--points", "0"], "--points: 0 is not > 0"),
