@@ -15,10 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from bridge.cli import main
 from bridge.telemetry import TelemetryRing, TelemetryWriter, record
-from bridge.viewer import BATCH_S, Scene
+from bridge.viewer import ARM_EVERY, BATCH_S, Scene
 from control.task import NAMES_BASE as NAMES
 from tests.recordings import columns
 
@@ -130,7 +131,9 @@ def _scene() -> Scene:
 
     square = np.array([[0.4, -0.1, 0.0], [0.7, -0.1, 0.0], [0.7, 0.1, 0.0], [0.4, 0.1, 0.0]])
     names = RobotModel(ROBOT).joint_names
-    return Scene(str(ROBOT), "tool_tip", square, np.array([[0, 1, 2], [0, 2, 3]]), NAMES, names)
+    up = np.tile([0.0, 0.0, 1.0], (4, 1))
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    return Scene(str(ROBOT), "tool_tip", square, up, faces, NAMES, names)
 
 
 def _put_moving(ring: TelemetryRing, i: int) -> bool:
@@ -173,6 +176,22 @@ def _check_recording(rrd: Path, n: int) -> None:
         assert R_probe == pytest.approx(data.site_xmat[site].reshape(3, 3), abs=1e-6)
     tip = columns(rrd, "/world/tip")["positions"]
     assert len(tip) == n and tip[5] == probe["translation"][5]
+    # the arm, posed by each joint's transform from its parent body's frame to its own
+    # body's (every ARM_EVERY-th record): against MuJoCo's body poses at the same q
+    for name in ("joint1", "joint4", "joint7"):
+        joint = columns(rrd, f"/world/arm/joints/{name}")
+        drawn = [round(x.total_seconds() * 3000) for x in joint["time"]]
+        assert len(drawn) >= n // ARM_EVERY and set(drawn) <= set(range(n))
+        for k in range(0, len(drawn), 7):
+            data.qpos[:7] = Q0 + 0.002 * drawn[k]
+            mujoco.mj_kinematics(model, data)
+            (parent,), (child,) = joint["parent_frame"][k], joint["child_frame"][k]
+            a, b = model.body(parent).id, model.body(child).id
+            R_a = data.xmat[a].reshape(3, 3)
+            R_ab = R_a.T @ data.xmat[b].reshape(3, 3)
+            (t_ab,), (quat,) = joint["translation"][k], joint["quaternion"][k]
+            assert t_ab == pytest.approx(R_a.T @ (data.xpos[b] - data.xpos[a]), abs=1e-6)
+            assert Rotation.from_quat(quat).as_matrix() == pytest.approx(R_ab, abs=1e-6)
 
 
 def test_rerun_recording_holds_every_record(tmp_path: Path) -> None:
