@@ -172,9 +172,15 @@ def _write(
     orphan = False
     try:
         with ExitStack() as opened:
-            sinks = [open_sink(d, scene) for d in dests]
-            for sink in sinks:
+            sinks = []
+            for dest in dests:
+                try:
+                    sink = open_sink(dest, scene)
+                except (OSError, ValueError) as exc:  # one line, not a traceback
+                    log.error("telemetry writer: cannot write to %s: %s", dest, exc)
+                    raise SystemExit(1) from None
                 opened.callback(sink.close)
+                sinks.append(sink)
             ready.set()
             while True:
                 orphan = os.getppid() != parent

@@ -18,7 +18,8 @@ What is logged, on the timeline ``time`` (the service's arm time):
 The viewer opens on a layout of its own (``_layout``): the 3D scene beside the plots of d,
 s, the orientation, the F/T force and, in tabs, the joints. Checked by eye on a rendered
 frame of the viewer (``rerun F.rrd --screenshot-to``, under Xvfb with Mesa's software
-Vulkan): the arm, the probe's axes at its tip, the shaded surface under it.
+Vulkan): the arm, the probe's axes at its tip, the shaded surface under it, and the tip's
+path up to the time cursor.
 
 Records leave in batches of ``BATCH_S`` of arm time, one columnar send per entity: a send
 costs about 0.2 ms whatever its length, so the writer's 2 ms reads, sent as they came,
@@ -225,10 +226,10 @@ class RerunSink:
             send("wrench/force", at, rr.Scalars.columns(scalars=w[:, :3]))
             send("wrench/torque", at, rr.Scalars.columns(scalars=w[:, 3:]))
         q = rows[:, T.Q]
-        some = [rr.TimeColumn("time", duration=rows[::ARM_EVERY, 0])]
+        decimated = [rr.TimeColumn("time", duration=rows[::ARM_EVERY, 0])]
         for j, joint in enumerate(self._joints):  # (the recorded q, beyond the limits too)
             angles = joint.compute_transform_columns(q[::ARM_EVERY, j], clamp=False)
-            send(f"world/arm/joints/{joint.name}", some, angles)
+            send(f"world/arm/joints/{joint.name}", decimated, angles)
         p, R = self._poses(q)
         n = len(rows)
         frames = {"parent_frame": ["world"] * n, "child_frame": ["tool"] * n}

@@ -106,10 +106,15 @@ def test_writer_of_a_dead_service_finishes_and_removes_the_ring(tmp_path: Path) 
     assert [json.loads(line)["seq"] for line in out.read_text().splitlines()] == [0, 1, 2]
 
 
-def test_a_writer_that_fails_is_reported(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_a_writer_that_fails_is_reported(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, capfd: pytest.CaptureFixture[str]
+) -> None:
     writer = TelemetryWriter([tmp_path], capacity=4)  # a directory: the writer cannot open it
     writer.close()
     assert f"telemetry writer ended with exit code 1; incomplete: {tmp_path}" in caplog.text
+    err = capfd.readouterr().err  # the writer process's own line, no traceback
+    assert f"telemetry writer: cannot write to {tmp_path}: [Errno 21] Is a directory" in err
+    assert "Traceback" not in err
 
 
 def test_run_refuses_a_telemetry_path_it_cannot_write(
@@ -263,7 +268,7 @@ def test_a_viewer_that_is_away_is_not_sent_to_and_gets_the_records_once_back(
 
     port, saved = _free_tcp_port(), tmp_path / "received.rrd"
     sink = RerunSink(f"rerun+http://127.0.0.1:{port}/proxy", _scene())
-    batch, sent = round(BATCH_S * 3000) + 1, 0  # (a batch spans BATCH_S: 151 at 3 kHz)
+    batch, sent = round(BATCH_S * 3000) + 1, 0  # (a batch spans BATCH_S: 301 at 3 kHz)
 
     def write() -> None:
         nonlocal sent
@@ -297,11 +302,13 @@ def test_a_viewer_that_is_away_is_not_sent_to_and_gets_the_records_once_back(
 
 
 def test_a_rerun_recording_needs_the_scene(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, capfd: pytest.CaptureFixture[str]
 ) -> None:
     writer = TelemetryWriter([tmp_path / "t.rrd"], capacity=4)
     writer.close()
     assert "telemetry writer ended with exit code 1" in caplog.text
+    err = capfd.readouterr().err
+    assert "a Rerun recording needs the scene to draw" in err and "Traceback" not in err
 
 
 @pytest.mark.parametrize(
