@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from numpy.typing import NDArray
 
 from meshimp.bridge.udp import write_key
 from meshimp.config import path as data_path
@@ -30,17 +31,18 @@ class DemoError(RuntimeError):
     """The demo ran, but produced nothing to score (the message says why)."""
 
 
-def _config(tmp: Path) -> Path:
-    """The bundled demo config with a fresh key and free loopback ports."""
-    cfg = yaml.safe_load(DEMO_CONFIG.read_text())
+def loopback_config(tmp: Path, source: Path = DEMO_CONFIG) -> Path:
+    """The config ``source`` (the demo's, or an experiment's) written into ``tmp`` with a
+    fresh key and free loopback ports, its robot and mesh paths made absolute."""
+    cfg = yaml.safe_load(source.read_text())
     key = tmp / "udp.key"
     write_key(key)
-    cfg["robot"]["model"] = str(data_path(cfg["robot"]["model"]))
-    cfg["surface"]["mesh"] = str(data_path(cfg["surface"]["mesh"]))
+    for section, field in (("robot", "model"), ("surface", "mesh")):
+        cfg[section][field] = str(source.parent / cfg[section][field])  # relative to the file
     cfg["bus"].update(
         local=["127.0.0.1", free_port()], peer=["127.0.0.1", free_port()], key_file=str(key)
     )
-    p = tmp / "demo.yaml"
+    p = tmp / source.name
     p.write_text(yaml.safe_dump(cfg))
     return p
 
@@ -88,6 +90,12 @@ def _last_json(log: Path) -> dict[str, Any] | None:
     return last if isinstance(last, dict) else None
 
 
+def contact_losses(force: NDArray[np.float64]) -> int:
+    """How often the contact force (N, a time series) fell from above ``CONTACT_N``."""
+    touching = force > CONTACT_N
+    return int(np.sum(touching[:-1] & ~touching[1:]))
+
+
 def summarize(
     telemetry: list[dict[str, Any]],
     truth: dict[str, Any],
@@ -110,15 +118,13 @@ def summarize(
     force = np.array(truth["contact_force"])
     ft = np.array(truth["t"])
     f_scan = force[(ft > approach_s) & (ft <= t[-1])]
-    touching = f_scan > CONTACT_N
-    losses = int(np.sum(touching[:-1] & ~touching[1:]))
     return {
         "rmse_s1_mm": float(np.sqrt(np.mean(err[:, 0] ** 2)) * 1e3),
         "rmse_s2_mm": float(np.sqrt(np.mean(err[:, 1] ** 2)) * 1e3),
         "rmse_d_mm": float(np.sqrt(np.mean(err[:, 2] ** 2)) * 1e3),
         "force_mean_N": float(f_scan.mean()),
         "force_std_N": float(f_scan.std()),
-        "contact_loss_events": losses,
+        "contact_loss_events": contact_losses(f_scan),
         "cycles": int(service["cycles"]),
         "deadline_misses": int(service["missed"] + emulator.get("missed", 0)),
         "faults": int(service["faults"]),
@@ -170,52 +176,66 @@ def plots(out: Path, telemetry: list[dict[str, Any]], truth: dict[str, Any]) -> 
     return files
 
 
+def run_pair(
+    config: Path,
+    out: Path,
+    duration: float,
+    progress: Callable[[float, float], None],
+    recording: bool = True,
+) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """Emulator and service on ``config`` (``loopback_config``'s) for ``duration`` s of
+    arm time, their logs, ground truth and telemetry (JSON lines, and a Rerun recording
+    if ``recording``) written into ``out``; ``progress(arm_seconds_done, wall_seconds)``
+    is called every second. Returns the telemetry records, the emulator's ground truth
+    and the last status of service and emulator."""
+    truth_path, tele_path = out / "truth.json", out / "telemetry.jsonl"
+    tele_path.unlink(missing_ok=True)  # a last run's: the progress would count its lines
+    sim = _spawn("sim", "--config", str(config), "--truth", str(truth_path), log=out / "sim.log")
+    sinks = ["--telemetry", str(tele_path)]
+    if recording:
+        sinks += ["--telemetry", str(out / "telemetry.rrd")]
+    svc = _spawn(
+        "run",
+        "--config",
+        str(config),
+        "--enable",
+        "--duration",
+        str(duration),
+        *sinks,
+        log=out / "service.log",
+    )
+    rate = yaml.safe_load(config.read_text())["control"]["rate_hz"]
+    t0 = time.monotonic()
+    try:
+        while svc.poll() is None:
+            if sim.poll() is not None:  # the service would wait for states for ever
+                raise _died("emulator", "sim", sim, out / "sim.log")
+            time.sleep(1.0)
+            done = sum(1 for _ in open(tele_path)) / rate if tele_path.exists() else 0.0
+            progress(done, time.monotonic() - t0)
+        service = _last_json(out / "service.log")
+        if service is None:
+            raise _died("service", "run", svc, out / "service.log")
+        sim.send_signal(signal.SIGTERM)
+        sim.wait(timeout=120)
+        emulator = _last_json(out / "sim.log")
+        if emulator is None:
+            raise _died("emulator", "sim", sim, out / "sim.log")
+    finally:
+        for proc in (svc, sim):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    telemetry = [json.loads(line) for line in open(tele_path)]
+    return telemetry, json.loads(truth_path.read_text()), service, emulator
+
+
 def run(out: Path, duration: float, progress: Callable[[float, float], None]) -> dict[str, Any]:
     """Run the demo; ``progress(arm_seconds_done, wall_seconds)`` is called every second."""
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmpdir:
-        tmp = Path(tmpdir)
-        cfg = _config(tmp)
-        truth_path, tele_path = out / "truth.json", out / "telemetry.jsonl"
-        tele_path.unlink(missing_ok=True)  # a last run's: the progress would count its lines
-        sim = _spawn("sim", "--config", str(cfg), "--truth", str(truth_path), log=out / "sim.log")
-        svc = _spawn(
-            "run",
-            "--config",
-            str(cfg),
-            "--enable",
-            "--duration",
-            str(duration),
-            "--telemetry",
-            str(tele_path),
-            "--telemetry",
-            str(out / "telemetry.rrd"),
-            log=out / "service.log",
-        )
-        rate = yaml.safe_load(cfg.read_text())["control"]["rate_hz"]
-        t0 = time.monotonic()
-        try:
-            while svc.poll() is None:
-                if sim.poll() is not None:  # the service would wait for states for ever
-                    raise _died("emulator", "sim", sim, out / "sim.log")
-                time.sleep(1.0)
-                done = sum(1 for _ in open(tele_path)) / rate if tele_path.exists() else 0.0
-                progress(done, time.monotonic() - t0)
-            service = _last_json(out / "service.log")
-            if service is None:
-                raise _died("service", "run", svc, out / "service.log")
-            sim.send_signal(signal.SIGTERM)
-            sim.wait(timeout=120)
-            emulator = _last_json(out / "sim.log")
-            if emulator is None:
-                raise _died("emulator", "sim", sim, out / "sim.log")
-        finally:
-            for proc in (svc, sim):
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
-    telemetry = [json.loads(line) for line in open(tele_path)]
-    truth = json.loads(truth_path.read_text())
+        cfg = loopback_config(Path(tmpdir))
+        telemetry, truth, service, emulator = run_pair(cfg, out, duration, progress)
     summary = summarize(telemetry, truth, SETTLE_S, service, emulator)
     summary["plots"] = [p.name for p in plots(out, telemetry, truth)]
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
