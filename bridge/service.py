@@ -37,24 +37,12 @@ from meshimp.control.controller import JointState, TorqueCommand
 
 log = logging.getLogger("meshimp.bridge")
 
+_F8 = numba.float64[::1]
+
 
 # compiled at import (explicit signature): as numpy calls the check cost more than the
 # compare it does, the more so with cold caches (docs/benchmarks-log.md, 2026-12-15,
 # "Bridge: first series")
-@numba.njit(numba.boolean(numba.float64[:], numba.float64[:], numba.float64[:]), cache=True)
-def _step_exceeds(  # pragma: no cover - compiled
-    tau: NDArray[np.float64], prev: NDArray[np.float64], step: NDArray[np.float64]
-) -> bool:
-    """Whether any |tau - prev| exceeds its step (or is not a number)."""
-    for i in range(tau.shape[0]):
-        if not abs(tau[i] - prev[i]) <= step[i]:
-            return True
-    return False
-
-
-_F8 = numba.float64[::1]
-
-
 @numba.njit(numba.int64(_F8, _F8, _F8, _F8, _F8), cache=True)
 def _second_line(  # pragma: no cover - compiled
     tau: NDArray[np.float64],
@@ -456,20 +444,19 @@ class ServiceLoop:
         if gap == 0:
             self.status.duplicates += 1
             s.duplicates += 1
-            if self.state is Lifecycle.ACTIVE and s.duplicates >= self.limits.duplicate_cycles:
-                self._fault(
-                    f"{s.duplicates} consecutive duplicate states (seq {arm.seq}; limit "
-                    f"{self.limits.duplicate_cycles})"
-                )
+            self._run_limit(
+                s.duplicates, self.limits.duplicate_cycles, "duplicate states", f"seq {arm.seq}"
+            )
             return None
         if gap > 128:
             self.status.out_of_order += 1
             s.out_of_order += 1
-            if self.state is Lifecycle.ACTIVE and s.out_of_order >= self.limits.out_of_order_cycles:
-                self._fault(
-                    f"{s.out_of_order} consecutive out-of-order states (seq {arm.seq} after "
-                    f"{s.last_seq}; limit {self.limits.out_of_order_cycles})"
-                )
+            self._run_limit(
+                s.out_of_order,
+                self.limits.out_of_order_cycles,
+                "out-of-order states",
+                f"seq {arm.seq} after {s.last_seq}",
+            )
             return None
         s.last_seq, s.gap = arm.seq, gap
         s.deadline = time.monotonic() + self._wait
@@ -627,11 +614,12 @@ class ServiceLoop:
         s = self._stream
         self.status.missed += n
         s.missed += n
-        if self.state is Lifecycle.ACTIVE and s.missed >= self.limits.missed_cycles:
-            self._fault(
-                f"{why}: {s.missed} consecutive cycles without a valid state "
-                f"(limit {self.limits.missed_cycles})"
-            )
+        self._run_limit(s.missed, self.limits.missed_cycles, "cycles without a valid state", why)
+
+    def _run_limit(self, run: int, limit: int, what: str, where: str) -> None:
+        """FAULT, while ACTIVE, once a run of bad cycles reaches its limit."""
+        if self.state is Lifecycle.ACTIVE and run >= limit:
+            self._fault(f"{where}: {run} consecutive {what} (limit {limit})")
 
     def _fault(self, reason: str) -> None:
         if self.state is Lifecycle.FAULT:

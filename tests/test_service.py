@@ -202,10 +202,11 @@ def test_torque_rate_watchdog() -> None:
 )
 def test_torque_step_check_at_the_limit_and_on_non_numbers(tau: list[float], exceeds: bool) -> None:
     """A step equal to the limit passes, beyond it or not a number trips the watchdog."""
-    from meshimp.bridge.service import _step_exceeds
+    from meshimp.bridge.service import _second_line
 
-    step = np.full(7, 0.1)
-    assert _step_exceeds(np.array(tau), np.zeros(7), step) is exceeds
+    step, tau_max = np.full(7, 0.1), np.full(7, 1e3)  # (inf is clamped, then a step)
+    result = _second_line(np.array(tau), np.zeros(7), step, tau_max, np.zeros(7))
+    assert (result < 0) is exceeds
 
 
 def test_telemetry_is_bounded_and_counts_drops() -> None:
