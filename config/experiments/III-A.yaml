@@ -1,0 +1,32 @@
+# Seed Sec. III-A (Dyck et al. 2022): eq. (23) in s AND d, eps_d = 0, Table I row III-A,
+# damping ratio 0.7. d_d = 45 mm sin(4 w0 t) swings far beyond d_max, which clamps it.
+# `meshimp experiment III-A` runs it (emulator + service over UDP loopback, lockstep);
+# it fills in a fresh key and free ports. Paths are relative to this file.
+robot: {model: ../robots/miro.xml}
+surface:
+  mesh: ../phantoms/torso.obj
+  position: [0.55, 0.0, 0.0]
+  roll_axis: [1.0, 0.0, 0.0]   # the seed's eps_3: the probe's roll about the normal is held too
+control:
+  rate_hz: 3000                # the seed's 3 kHz
+  damping_ratio: 0.7
+  # Table I, III-A: k_s1, k_s2, k_d = 2500, 2500, 1000 N/m; k_eps1..3 = 50 Nm/rad on the
+  # seed's eps (a quaternion's vector part, ~ half the angle), which is 50 / 4 = 12.5
+  # Nm/rad on our eps and roll (angles): docs/derivations.md, "Orientation stiffness units"
+  stiffness: [2500, 2500, 1000, 12.5, 12.5, 12.5]
+  initial_mode: autonomous
+  modes:
+    autonomous:
+      # eq. (23): s = 45 mm (sin 3 w0 t, sin 4 w0 t), d = 45 mm sin 4 w0 t, w0 = 0.12 1/s
+      trajectory:
+        type: lissajous
+        amplitude: 0.045
+        omega0: 0.12
+        harmonics: [3, 4, 4]
+        d0: 0.0
+        d_amplitude: 0.045
+bus: {transport: udp, local: [127.0.0.1, 47001], peer: [127.0.0.1, 47002], key_file: udp.key}
+# lockstep: the wall-clock waits are generous (seq gaps check arm time)
+watchdog: {missed_cycles: 3, wait_factor: 300, overrun_budget: 0.01}
+# the emulated phantom: a silicone-like 3000 N/m, 30 N s/m, Coulomb 0.3
+emulator: {timing: lockstep, wait_s: 0.1, t_wd: 0.01, k_object: 3000, d_object: 30}

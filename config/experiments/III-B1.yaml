@@ -1,0 +1,21 @@
+# Seed Sec. III-B1 (Dyck et al. 2022): classical 6-D Cartesian impedance, eq. (24), along
+# the poses of eq. (23)'s Lissajous in s mapped onto the surface, K_z = 0 and a
+# feed-forward F_z,d = -2 N into the surface (Table I row III-B1), damping ratio 0.7.
+# `meshimp experiment III-B1` runs it; paths are relative to this file.
+robot: {model: ../robots/miro.xml}
+surface: {mesh: ../phantoms/torso.obj, position: [0.55, 0.0, 0.0]}
+control:
+  rate_hz: 3000
+  damping_ratio: 0.7
+  stiffness: [2500, 2500, 1000, 12.5, 12.5]  # (the mesh law's: not used by cartesian_ff)
+  initial_mode: cartesian_ff
+  modes:
+    cartesian_ff:
+      feedforward_n: 2.0
+      # Table I, III-B1: k_x, k_y, k_z = 2500, 2500, 0 N/m; k_alpha..gamma = 50 Nm/rad
+      # (rotation angles, as pin.log3 measures them), in the desired frame (z: probe axis)
+      cartesian_stiffness: [2500, 2500, 0, 50, 50, 50]
+      trajectory: {type: lissajous, amplitude: 0.045, omega0: 0.12, harmonics: [3, 4, 4], d0: 0.0}
+bus: {transport: udp, local: [127.0.0.1, 47001], peer: [127.0.0.1, 47002], key_file: udp.key}
+watchdog: {missed_cycles: 3, wait_factor: 300, overrun_budget: 0.01}
+emulator: {timing: lockstep, wait_s: 0.1, t_wd: 0.01, k_object: 3000, d_object: 30}

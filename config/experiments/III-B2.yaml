@@ -1,0 +1,23 @@
+# Seed Sec. III-B2 (Dyck et al. 2022): the mesh impedance with k_d = 0 and a feed-forward
+# F_d,d = -2 N along d (Table I row III-B2), the Lissajous of eq. (23) in s, eps_d = 0,
+# damping ratio 0.7. `meshimp experiment III-B2` runs it; paths are relative to this file.
+robot: {model: ../robots/miro.xml}
+surface:
+  mesh: ../phantoms/torso.obj
+  position: [0.55, 0.0, 0.0]
+  roll_axis: [1.0, 0.0, 0.0]
+control:
+  rate_hz: 3000
+  damping_ratio: 0.7
+  # Table I, III-B2: 2500, 2500, 0 N/m, 50 Nm/rad on the seed's eps (12.5 on ours, see
+  # III-A.yaml). The mode mesh_ff sets k_d = 0 itself (the schema keeps K positive
+  # definite on d for the other modes), so the 1000 here is not used.
+  stiffness: [2500, 2500, 1000, 12.5, 12.5, 12.5]
+  initial_mode: mesh_ff
+  modes:
+    mesh_ff:
+      feedforward_n: 2.0
+      trajectory: {type: lissajous, amplitude: 0.045, omega0: 0.12, harmonics: [3, 4, 4], d0: 0.0}
+bus: {transport: udp, local: [127.0.0.1, 47001], peer: [127.0.0.1, 47002], key_file: udp.key}
+watchdog: {missed_cycles: 3, wait_factor: 300, overrun_budget: 0.01}
+emulator: {timing: lockstep, wait_s: 0.1, t_wd: 0.01, k_object: 3000, d_object: 30}

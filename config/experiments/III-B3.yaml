@@ -1,0 +1,23 @@
+# Seed Sec. III-B3 (Dyck et al. 2022): the mesh impedance at d_d = -10 mm (the parallel
+# surface S_-10mm) with Table I's lower k_d = 250 N/m, the Lissajous of eq. (23) in s,
+# eps_d = 0, damping ratio 0.7. The force it should rest at: k_d and the tissue k_O as
+# springs in series, f = k_d k_O / (k_d + k_O) |d_d| (docs/derivations.md, "Contact
+# force set-point"): 2.31 N on the 3000 N/m phantom below.
+# `meshimp experiment III-B3` runs it; paths are relative to this file.
+robot: {model: ../robots/miro.xml}
+surface:
+  mesh: ../phantoms/torso.obj
+  position: [0.55, 0.0, 0.0]
+  roll_axis: [1.0, 0.0, 0.0]
+control:
+  rate_hz: 3000
+  damping_ratio: 0.7
+  # Table I, III-B3: 2500, 2500, 250 N/m, 50 Nm/rad on the seed's eps (12.5 on ours)
+  stiffness: [2500, 2500, 250, 12.5, 12.5, 12.5]
+  initial_mode: autonomous
+  modes:
+    autonomous:
+      trajectory: {type: lissajous, amplitude: 0.045, omega0: 0.12, harmonics: [3, 4, 4], d0: -0.010}
+bus: {transport: udp, local: [127.0.0.1, 47001], peer: [127.0.0.1, 47002], key_file: udp.key}
+watchdog: {missed_cycles: 3, wait_factor: 300, overrun_budget: 0.01}
+emulator: {timing: lockstep, wait_s: 0.1, t_wd: 0.01, k_object: 3000, d_object: 30}
