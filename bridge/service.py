@@ -82,8 +82,9 @@ class WatchdogLimits(BaseModel):
         3 kHz; libfranka tolerates 20 misses at 1 kHz, UR 20 ms; we stop sooner because
         the probe may be in contact with a patient, docs/protocol.md). At most 100:
         below 128, so that the 8-bit seq cannot alias before the FAULT.
-    wait_factor: periods since the last valid state (whatever else arrives) after which
-        each further wait of as long counts a miss.
+    wait_factor: the window of a state, in periods: the next state is due a period
+        after the last valid one (whatever else arrives), and each window that passes
+        without it counts a miss (a state late by less is answered, not missed).
     duplicate_cycles, out_of_order_cycles: consecutive duplicate / out-of-order states
         (no new state between them) -> FAULT.
     heartbeat_timeout: s of arm time without a fresh heartbeat -> FAULT while ACTIVE
@@ -275,6 +276,9 @@ class ServiceLoop:
         self._heartbeat = _Heartbeat()
         self._late: list[bytes] = []  # heartbeats queued behind the cycle's state
         self._wait = self.period * self.limits.wait_factor
+        # the next state is due a period after a valid one; its window opens then, so a
+        # state late by less than a wait is answered, not counted missed
+        self._next_missed = self.period + self._wait
         self._overrun_run = 0
         self._t = 0.0
         self.arm_time = 0.0  # seconds of arm time seen, in any lifecycle state
@@ -382,8 +386,9 @@ class ServiceLoop:
     def _take_state(self) -> P.ArmState | None:
         """The state watchdog: the newest valid, new state, or None. Time counts from the
         last valid state, whatever else arrives (heartbeats are consumed on the way):
-        each ``wait_factor`` periods past it without one is a miss, as is an undecodable
-        state frame; duplicates and out-of-order states count towards their limits."""
+        the next is due a period after it, and each ``wait_factor`` periods past that
+        without one is a miss, as is an undecodable state frame; duplicates and
+        out-of-order states count towards their limits."""
         s = self._stream
         now = time.monotonic()
         give_back = now + STOP_SLICE
@@ -434,8 +439,8 @@ class ServiceLoop:
             self.status.bad_frames += 1
             if s.missed == 0:  # (the first of a run; the FAULT line says how many)
                 log.warning("dropped state frame: %s", exc)
-            # it was this cycle's state: the next is due a wait from now
-            s.deadline = time.monotonic() + self._wait
+            # it was this cycle's state: the next is due a period from now
+            s.deadline = time.monotonic() + self._next_missed
             self._miss(1, "undecodable state frame")
             return None
         if s.missed >= SEQ_AMBIGUOUS:
@@ -459,7 +464,7 @@ class ServiceLoop:
             )
             return None
         s.last_seq, s.gap = arm.seq, gap
-        s.deadline = time.monotonic() + self._wait
+        s.deadline = time.monotonic() + self._next_missed
         s.duplicates = s.out_of_order = 0
         dt = gap * self.period
         self.arm_time += dt

@@ -12,6 +12,7 @@ from meshimp.bridge import protocol as P
 from meshimp.bridge.inproc import InprocTransport
 from meshimp.bridge.service import Lifecycle, ServiceLoop, WatchdogLimits
 from meshimp.bridge.telemetry import TelemetryRing, record
+from meshimp.bridge.transport import Transport
 from meshimp.control.controller import JointState, TorqueCommand
 
 RATE = 3000.0
@@ -601,3 +602,75 @@ def test_the_bridge_clamps_every_command_to_its_own_absolute_limit() -> None:
     assert loop.state is Lifecycle.ACTIVE and len(sent) == 30 and ctl.calls == 30
     assert np.abs(np.array(sent)).max() == pytest.approx(1.0)
     assert loop.status.clamped == 20  # 1.1 Nm and up
+
+
+# -- issue 15 section 6: a late state is not a missed one ------------------------------
+
+
+class VirtualLink(Transport):
+    """The service's end of a link on a virtual clock (the service module's ``time``):
+    each state arrives at the time the test gives it, a wait moves the clock on."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.now = 0.0
+        self.due: list[tuple[float, int]] = []  # (arrival time, seq), in order
+
+    def monotonic(self) -> float:
+        return self.now
+
+    perf_counter = monotonic
+
+    def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
+        if self.due and self.due[0][0] <= self.now + timeout:
+            t, seq = self.due.pop(0)
+            self.now = max(self.now, t)
+            st = P.ArmState(seq, P.STATUS_ENABLED, *[np.zeros(7)] * 3, np.zeros(6))
+            return P.STATE_ID, P.encode_state(st)
+        self.now += timeout
+        return None
+
+    def _send_raw(self, frame_id: int, payload: bytes) -> None:
+        pass
+
+
+def _virtual(arrivals: list[float], monkeypatch: pytest.MonkeyPatch) -> ServiceLoop:
+    """An ACTIVE loop at 3 kHz (deployed limits: wait_factor 1, 3 missed cycles) fed
+    states 0, 1, ... at ``arrivals`` (in periods), run until they are used up."""
+    from meshimp.bridge import service
+
+    link = VirtualLink()
+    monkeypatch.setattr(service, "time", link)
+    link.due = [(t / RATE, k % 256) for k, t in enumerate(arrivals)]
+    loop = ServiceLoop(link, FixedTorque(), RATE)
+    loop.configure()
+    loop.enable()
+    while link.due:
+        loop.run_cycle()
+    return loop
+
+
+def test_a_state_late_within_its_window_is_not_a_missed_cycle(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A state is due a period after the last valid one and missed once a wait_factor
+    period has passed since it was due without it: one half a period late is answered
+    and not counted (it was counted a miss when the window ran from the last state)."""
+    on_time = [float(k) for k in range(10)]
+    loop = _virtual([*on_time[:5], 5.5, 6.4, *on_time[7:]], monkeypatch)
+    assert loop.state is Lifecycle.ACTIVE and loop.status.cycles == 10
+    assert loop.status.missed == 0 and loop.status.timeouts == 0
+
+
+def test_missed_cycles_are_periods_since_the_last_valid_state(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Past its window a late state is a miss (its answer is too late for the arm); the
+    FAULT comes when missed_cycles states in a row have not come within their windows:
+    3 at 3 kHz, 4 periods after the last valid state."""
+    loop = _virtual([0.0, 1.0, 2.0, 4.5, 5.0], monkeypatch)  # state 3 a period and a half late
+    assert loop.state is Lifecycle.ACTIVE and (loop.status.missed, loop.status.timeouts) == (1, 1)
+    loop = _virtual([0.0, 1.0, 2.0, 5.9], monkeypatch)  # within 4 periods of state 2
+    assert loop.state is Lifecycle.ACTIVE and loop.status.missed == 2
+    loop = _virtual([0.0, 1.0, 2.0, 6.1], monkeypatch)
+    assert loop.state is Lifecycle.FAULT and "3 consecutive cycles" in str(loop.status.last_fault)
