@@ -8,11 +8,23 @@ import logging
 import sys
 
 from meshimp.bridge.transport import TransportError
-from meshimp.cli import bench, busload, config, ctl, demo, mesh, register, run, sim, soak
+from meshimp.cli import (
+    bench,
+    busload,
+    config,
+    ctl,
+    demo,
+    experiment,
+    mesh,
+    register,
+    run,
+    sim,
+    soak,
+)
 from meshimp.geometry import MeshError
 from meshimp.schema import ConfigError
 
-COMMANDS = (mesh, register, run, ctl, sim, demo, busload, config, bench, soak)
+COMMANDS = (mesh, register, run, ctl, sim, demo, experiment, busload, config, bench, soak)
 
 
 def build_parser() -> argparse.ArgumentParser:

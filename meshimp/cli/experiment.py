@@ -1,0 +1,60 @@
+"""``meshimp experiment``: the seed's Sec. III experiments in the emulator, beside its
+numbers (meshimp/experiment.py)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from meshimp.cli.demo import _demo_seconds, _unwritable
+from meshimp.experiment import EXPERIMENTS
+
+
+def command(args: argparse.Namespace) -> int:
+    from meshimp import demo, experiment
+
+    problem = _unwritable(args.out)
+    if problem is not None:
+        print(f"meshimp experiment: error: --out {args.out}: {problem}", file=sys.stderr)
+        return 2
+    names = EXPERIMENTS if args.name == "all" else (args.name,)
+    shown = {n: -10.0 for n in names}
+
+    def progress(name: str, done: float, wall: float) -> None:
+        if wall - shown[name] >= 10.0:  # a line every 10 s, on stderr (stdout: --json)
+            shown[name] = wall
+            print(f"  {name}: {done:5.1f} s of arm time ({wall:.0f} s wall)", file=sys.stderr)
+
+    try:
+        results = experiment.run(names, args.out, args.seconds, progress)
+    except demo.DemoError as exc:
+        head, _, tail = str(exc).partition("\n")  # the reason, then a log's last lines
+        print(f"meshimp experiment: {head}; logs in {args.out}", file=sys.stderr)
+        if tail:
+            print(tail, file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(results))
+    else:
+        print((args.out / "table.md").read_text(), end="")
+        print(f"wrote {args.out}/table.md and the plots in {args.out}/<experiment>/")
+    return 0 if all(r["faults"] == 0 for r in results.values()) else 1
+
+
+def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    ex = sub.add_parser(
+        "experiment",
+        help="the paper's Sec. III experiments (emulator + service), beside its numbers",
+    )
+    ex.add_argument("name", choices=(*EXPERIMENTS, "all"), help="which experiment")
+    ex.add_argument("--out", type=Path, default=Path("out/experiment"), help="output directory")
+    ex.add_argument("--json", action="store_true", help="print one JSON object")
+    ex.add_argument(
+        "--seconds",
+        type=_demo_seconds,
+        default=None,
+        help="arm seconds each (default: one period of the Lissajous, 52.4 s)",
+    )
+    ex.set_defaults(run=command)

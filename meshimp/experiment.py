@@ -1,0 +1,386 @@
+"""``meshimp experiment``: the seed's Sec. III (Dyck et al. 2022) in the emulator, as the
+paper describes it, beside the paper's numbers.
+
+Each experiment is a bundled service config (``config/experiments/<name>.yaml``: the
+trajectory of eq. 23, the gains of Table I, damping ratio 0.7) run by the demo's
+machinery (``meshimp.demo.run_pair``): the MuJoCo emulator and the service as two
+processes over authenticated UDP loopback, lockstep at 3 kHz. The metrics are those of
+the paper (Sec. III-A's RMSEs, Table II's force mean and std) from the service's
+telemetry and the emulator's ground truth, after the landing (the first ``SETTLE_S``):
+
+- ``rmse_s1_mm``, ``rmse_s2_mm``: s against s_d (the mode's set-point; for
+  ``cartesian_ff``, which has none in s, the trajectory's s at the mode's time);
+- ``rmse_d_mm``: d against the clamped d_d where d_d > 0 (Sec. III-A), else None;
+- ``d_peak_mm``: the largest d; ``d_max_mm``: the surface's distance bound;
+- ``force_mean_N``, ``force_std_N``: the contact force the phantom exerts on the probe
+  (ground truth, the normal component, >= 0: pressing); the paper's F_z is the F/T
+  sensor's z reading, negative when pressing (Table II);
+- ``force_model_N``: for a constant d_d < 0 under the mesh impedance (III-B3), the force
+  of k_d and the tissue's k_O as springs in series (``control.force.force_at_distance``:
+  at rest k_d (d - d_d) = k_O (-d), so f = k_d k_O / (k_d + k_O) |d_d|; the
+  derivation: docs/derivations.md, "Contact force set-point"), else None;
+- ``contact_loss_events``: how often the force fell from above ``demo.CONTACT_N``;
+- ``tilt_rms_deg``: the probe axis against the surface normal at its proxy (from eps,
+  |eps| = 2 sin(theta / 2)).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from meshimp.config import path as data_path
+from meshimp.demo import SETTLE_S, DemoError, contact_losses, loopback_config, run_pair
+
+EXPERIMENTS = ("III-A", "III-B1", "III-B2", "III-B3")
+
+# The seed's values (Dyck et al. 2022, Sec. III), quoted as printed. Table II's F_z is
+# the F/T sensor's z reading, negative when the probe presses on the phantom.
+PAPER: dict[str, dict[str, Any]] = {
+    "III-A": {
+        "rmse_s1_mm": 0.917,
+        "rmse_s2_mm": 1.465,
+        "rmse_d_mm": 0.871,
+        "d_max_mm": 15.0,
+        "where": "Sec. III-A: 'RMSE_s1 = 0.917 mm, RMSE_s2 = 1.465 mm', 'For sections where "
+        "d_d > 0 mm we achieve a RMSE_d = 0.871 mm'; 'we set our allowed distance "
+        "cautiously to d_max = 15 mm'",
+    },
+    "III-B1": {
+        "F_z_mean_N": -2.178,
+        "F_z_std_N": 0.521,
+        "contact_loss": "t ~ 23 s",
+        "where": "Table II, III-B1; Sec. III-B1: 'The high peak in the distance plot at "
+        "t ~ 23 sec represents loss of contact'",
+    },
+    "III-B2": {
+        "F_z_mean_N": -2.183,
+        "F_z_std_N": 0.495,
+        "contact_loss": "t ~ 7 s",
+        "where": "Table II, III-B2; Sec. III-B2: 'the tool clearly loses contact to the "
+        "surface at t ~ 7 sec'",
+    },
+    "III-B3": {
+        "F_z_mean_N": -2.403,
+        "F_z_std_N": 0.498,
+        "contact_loss": "none ('almost continuous contact')",
+        "where": "Table II, III-B3; Sec. III-B3: 'our control results in almost continuous "
+        "contact between tool and phantom'",
+    },
+}
+
+
+def config_path(name: str) -> Path:
+    """The bundled config of experiment ``name``."""
+    return data_path(f"experiments/{name}.yaml")
+
+
+def period(cfg: Any) -> float:
+    """One period of the experiment's Lissajous (s), 2 pi / omega0 for eq. (23)'s integer
+    harmonics: the default length of a run."""
+    return float(2 * math.pi / _mode(cfg).trajectory.omega0)
+
+
+@dataclass(frozen=True)
+class Series:
+    """An experiment's time series, in SI units.
+
+    t (N,) the service's records; s, s_d (N, 2); d, d_d (N,) with d_d as the controller
+    clamped it (None: no d set-point, cartesian_ff); eps (N, 2); truth_t (M,) and
+    force (M,) the emulator's contact force.
+    """
+
+    t: NDArray[np.float64]
+    s: NDArray[np.float64]
+    s_d: NDArray[np.float64]
+    d: NDArray[np.float64]
+    d_d: NDArray[np.float64] | None
+    eps: NDArray[np.float64]
+    truth_t: NDArray[np.float64]
+    force: NDArray[np.float64]
+
+
+def _rms_mm(x: NDArray[np.float64]) -> float | None:
+    return float(np.sqrt(np.mean(x**2)) * 1e3) if len(x) else None
+
+
+def metrics(
+    series: Series, settle: float, d_max: float, force_model: float | None
+) -> dict[str, Any]:
+    """The module docstring's metrics over ``settle`` < t <= the last record.
+
+    Raises:
+        DemoError: nothing to score (the run ended within the landing).
+    """
+    t = series.t
+    if not np.any(t > settle):
+        ran = f"ends at {t[-1]:.1f} s" if len(t) else "is empty"
+        raise DemoError(f"nothing to score: the telemetry {ran}, scored after {settle:g} s")
+    scan = t > settle
+    err_s = (series.s - series.s_d)[scan]
+    d = series.d[scan]
+    rmse_d = None
+    if series.d_d is not None:
+        d_d = series.d_d[scan]
+        rmse_d = _rms_mm((d - d_d)[d_d > 0])
+    ft = series.truth_t
+    f = series.force[(ft > settle) & (ft <= t[-1])]
+    tilt = 2 * np.arcsin(np.clip(np.linalg.norm(series.eps[scan], axis=1) / 2, 0, 1))
+    return {
+        "rmse_s1_mm": _rms_mm(err_s[:, 0]),
+        "rmse_s2_mm": _rms_mm(err_s[:, 1]),
+        "rmse_d_mm": rmse_d,
+        "d_peak_mm": float(d.max() * 1e3),
+        "d_max_mm": d_max * 1e3,
+        "force_mean_N": float(f.mean()),
+        "force_std_N": float(f.std()),
+        "force_model_N": force_model,
+        "contact_loss_events": contact_losses(f),
+        "tilt_rms_deg": float(np.degrees(np.sqrt(np.mean(tilt**2)))),
+    }
+
+
+def _mode(cfg: Any) -> Any:
+    return cfg.control.modes[cfg.control.initial_mode]
+
+
+def _series(cfg: Any, telemetry: list[dict[str, Any]], truth: dict[str, Any]) -> Series:
+    from meshimp.build import trajectory
+
+    t = np.array([r["t"] for r in telemetry])
+    rho = np.array([r["rho"] for r in telemetry])
+    rho_d = np.array([r["rho_d"] for r in telemetry])
+    if cfg.control.initial_mode == "cartesian_ff":
+        # no set-point in task coordinates (its telemetry's rho_d is rho): the trajectory
+        # at the mode's own time, which starts with the first active cycle (the first
+        # record); the first second's blend from the start pose is within the landing
+        traj = trajectory(_mode(cfg).trajectory, "experiment")
+        s_d = np.array([traj.sample(x - t[0]).s for x in t])
+        d_d = None
+    else:
+        s_d, d_d = rho_d[:, :2], rho_d[:, 2]
+    return Series(
+        t,
+        rho[:, :2],
+        s_d,
+        rho[:, 2],
+        d_d,
+        rho[:, 3:5],
+        np.array(truth["t"]),
+        np.array(truth["contact_force"]),
+    )
+
+
+def force_model(cfg: Any) -> float | None:
+    """The series-spring force for a mesh impedance at a constant d_d < 0 (III-B3)."""
+    from meshimp.control.force import force_at_distance
+
+    traj = _mode(cfg).trajectory
+    if cfg.control.initial_mode != "autonomous" or traj.d_amplitude != 0 or traj.d0 >= 0:
+        return None
+    return force_at_distance(traj.d0, cfg.control.stiffness[2], cfg.emulator.k_object)
+
+
+def run_one(
+    name: str, out: Path, seconds: float | None, progress: Callable[[float, float], None]
+) -> tuple[dict[str, Any], Series]:
+    """Run experiment ``name`` for ``seconds`` of arm time (default: one period of its
+    Lissajous); logs, telemetry, ground truth, plots and ``result.json`` in ``out/name``.
+    Returns the result and the series it was computed from."""
+    from meshimp.geometry import SurfaceModel
+    from meshimp.schema import load
+
+    where = out / name
+    where.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        config = loopback_config(Path(tmp), config_path(name))
+        cfg = load(config)
+        duration = period(cfg) if seconds is None else seconds
+        telemetry, truth, service, emulator = run_pair(
+            config, where, duration, progress, recording=False
+        )
+    s = cfg.surface
+    surface = SurfaceModel.from_file(s.mesh, units=s.units, d_max=s.d_max)
+    series = _series(cfg, telemetry, truth)
+    result = metrics(series, SETTLE_S, surface.d_max, force_model(cfg))
+    result.update(
+        seconds=duration,
+        cycles=int(service["cycles"]),
+        faults=int(service["faults"]),
+        deadline_misses=int(service["missed"] + emulator.get("missed", 0)),
+        paper=PAPER[name],
+    )
+    result["plots"] = [p.name for p in plots(where, name, cfg, surface, series, telemetry, truth)]
+    (where / "result.json").write_text(json.dumps(result, indent=2))
+    return result, series
+
+
+def run(
+    names: tuple[str, ...],
+    out: Path,
+    seconds: float | None,
+    progress: Callable[[str, float, float], None],
+) -> dict[str, dict[str, Any]]:
+    """Run the experiments one after the other; ``table.md`` (and ``fig8.png`` with all
+    three of III-B) in ``out``."""
+    results, series = {}, {}
+    for name in names:
+        results[name], series[name] = run_one(
+            name, out, seconds, lambda done, wall, n=name: progress(n, done, wall)
+        )
+    (out / "table.md").write_text(table(results))
+    if all(n in results for n in EXPERIMENTS[1:]):
+        fig8(out, {n: series[n] for n in EXPERIMENTS[1:]})
+    return results
+
+
+def _num(x: float | None, fmt: str = ".3f") -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def table(results: dict[str, dict[str, Any]]) -> str:
+    """A markdown table: the paper's numbers beside ours."""
+    rows = [
+        "| experiment | quantity | paper (MIRO, silicone phantom) | here (emulator) |",
+        "| --- | --- | --- | --- |",
+    ]
+    for name, r in results.items():
+        p = r["paper"]
+        force = f"{r['force_mean_N']:.3f} +- {r['force_std_N']:.3f} N"
+        if name == "III-A":
+            rows += [
+                f"| {name} | RMSE s1 / s2 | {p['rmse_s1_mm']} / {p['rmse_s2_mm']} mm | "
+                f"{_num(r['rmse_s1_mm'])} / {_num(r['rmse_s2_mm'])} mm |",
+                f"| {name} | RMSE d where d_d > 0 | {p['rmse_d_mm']} mm | "
+                f"{_num(r['rmse_d_mm'])} mm |",
+                f"| {name} | peak d / d_max | - / {p['d_max_mm']:g} mm | "
+                f"{r['d_peak_mm']:.2f} / {r['d_max_mm']:.2f} mm |",
+                f"| {name} | contact force (d_d < 0 parts) | (Fig. 7a, not tabulated) | {force} |",
+            ]
+        else:
+            rows.append(
+                f"| {name} | force mean +- std | F_z = {p['F_z_mean_N']} +- {p['F_z_std_N']} N "
+                f"| {force} |"
+            )
+            if r["force_model_N"] is not None:
+                rows.append(
+                    f"| {name} | series-spring model | - | {r['force_model_N']:.3f} N "
+                    f"({100 * (r['force_mean_N'] / r['force_model_N'] - 1):+.1f}%) |"
+                )
+            rows.append(
+                f"| {name} | RMSE s1 / s2 | - | {_num(r['rmse_s1_mm'])} / "
+                f"{_num(r['rmse_s2_mm'])} mm |"
+            )
+            rows.append(f"| {name} | peak d | - | {r['d_peak_mm']:.2f} mm |")
+        rows += [
+            f"| {name} | contact losses | {p.get('contact_loss', '-')} | "
+            f"{r['contact_loss_events']} |",
+            f"| {name} | tilt RMS | - | {r['tilt_rms_deg']:.2f} deg |",
+        ]
+    return "\n".join(rows) + "\n"
+
+
+# -- plots (Figs. 7 and 8) ------------------------------------------------------------------
+
+
+def plots(
+    out: Path,
+    name: str,
+    cfg: Any,
+    surface: Any,
+    series: Series,
+    telemetry: list[dict[str, Any]],
+    truth: dict[str, Any],
+) -> list[Path]:
+    """Fig. 7: s1, s2, d and the force over time (``coordinates.png``), the Lissajous in s
+    and on the surface (the demo's ``trajectory.png``, ``distance_force.png``) and the
+    Gauss map of n(s_d) and the probe axis (``gauss_map.png``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from meshimp.build import surface_pose
+    from meshimp.control.robot import RobotModel
+    from meshimp.demo import plots as demo_plots
+
+    # the demo's plots draw rho_d as the desired s: ours (cartesian_ff has none of its own)
+    shown = [
+        {**r, "rho_d": [*sd, *r["rho_d"][2:]]}
+        for r, sd in zip(telemetry, series.s_d.tolist(), strict=True)
+    ]
+    files = demo_plots(out, shown, truth)
+
+    t = series.t
+    fig, ax = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    for i, label in enumerate(("s1", "s2")):
+        ax[i].plot(t, series.s_d[:, i] * 1e3, "k--", lw=1, label="desired")
+        ax[i].plot(t, series.s[:, i] * 1e3, "C0", lw=1, label="actual")
+        ax[i].set(ylabel=f"{label} (mm)")
+    ax[0].legend(loc="upper right")
+    if series.d_d is not None:
+        ax[2].plot(t, series.d_d * 1e3, "k--", lw=1, label="d_d (clamped)")
+    ax[2].plot(t, series.d * 1e3, "C0", lw=1, label="d")
+    ax[2].axhline(surface.d_max * 1e3, color="C3", lw=0.8, ls=":", label="d_max")
+    ax[2].set(ylabel="d (mm)")
+    ax[2].legend(loc="upper right")
+    ax[3].plot(series.truth_t, series.force, "C3", lw=1)
+    ax[3].set(xlabel="t (s)", ylabel="contact force (N)")
+    for a in ax:
+        a.axvspan(0, SETTLE_S, color="0.9", lw=0)  # the landing, not scored
+    fig.suptitle(f"{name}: task coordinates and contact force (cf. the seed's Fig. 7a / 8)")
+    fig.tight_layout()
+    files.append(out / "coordinates.png")
+    fig.savefig(files[-1], dpi=120)
+    plt.close(fig)
+
+    # Gauss map (Fig. 7c): the desired normal n(s_d) and the probe's back axis -z_T,
+    # which the controller aligns with the normal, on the unit sphere (base frame)
+    robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
+    R_bs = surface_pose(cfg)[:3, :3]
+    every = max(len(t) // 3000, 1)
+    n_d = np.array([R_bs @ surface.at_s(sd)[1] for sd in series.s_d[::every]])
+    u = np.array([-robot.tool_pose(np.array(r["q"]))[1][:, 2] for r in telemetry[::every]])
+    fig = plt.figure(figsize=(6, 6))
+    ax3 = fig.add_subplot(projection="3d")
+    a, b = np.mgrid[0 : 2 * np.pi : 40j, 0 : np.pi / 2 : 20j]
+    ax3.plot_wireframe(
+        np.cos(a) * np.sin(b), np.sin(a) * np.sin(b), np.cos(b), color="0.85", lw=0.4
+    )
+    ax3.plot(*n_d.T, "k--", lw=1, label="n(s_d)")
+    ax3.plot(*u.T, "C0", lw=1, label="-z_T (probe)")
+    ax3.set(xlabel="x", ylabel="y", zlabel="z", title=f"{name}: Gauss map (cf. Fig. 7c)")
+    ax3.set_box_aspect((1, 1, 0.5))
+    ax3.legend()
+    files.append(out / "gauss_map.png")
+    fig.savefig(files[-1], dpi=120)
+    plt.close(fig)
+    return files
+
+
+def fig8(out: Path, series: dict[str, Series]) -> Path:
+    """The seed's Fig. 8: d and the contact force over time, a column per experiment."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, len(series), figsize=(4.5 * len(series), 6), sharex=True)
+    for j, (name, x) in enumerate(series.items()):
+        ax[0, j].plot(x.t, x.d * 1e3, "C0", lw=1)
+        ax[0, j].set(title=name, ylabel="d (mm)")
+        ax[1, j].plot(x.truth_t, x.force, "C3", lw=1)
+        ax[1, j].set(xlabel="t (s)", ylabel="contact force (N)")
+    fig.tight_layout()
+    path = out / "fig8.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
