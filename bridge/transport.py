@@ -58,6 +58,9 @@ def _existing_file(value: object, info: ValidationInfo) -> Path:
 ExistingFile = Annotated[Path, BeforeValidator(_existing_file)]
 
 
+Port = Annotated[int, Field(ge=0, le=65535, strict=True)]
+
+
 class BusConfig(BaseModel):
     """The link to the arm (the ``bus`` section of the service config).
 
@@ -74,14 +77,18 @@ class BusConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
 
     transport: str = Field(default="udp", json_schema_extra={"enum": list(BACKENDS)})
-    local: tuple[str, int] = Field(default=("127.0.0.1", 47001), strict=False, description="udp")
-    peer: tuple[str, int] = Field(default=("127.0.0.1", 47002), strict=False, description="udp")
+    local: tuple[str, Port] = Field(default=("127.0.0.1", 47001), strict=False, description="udp")
+    peer: tuple[str, Port] = Field(default=("127.0.0.1", 47002), strict=False, description="udp")
     key_file: ExistingFile | None = Field(
         default=None, description="udp: the shared key (chmod 600)"
     )
     channel: str = Field(default="can0", description="socketcan, python-can: the CAN interface")
-    bitrate_nominal: float = Field(default=1e6, gt=0, description="bit/s, arbitration phase")
-    bitrate_data: float = Field(default=5e6, gt=0, description="bit/s, data phase")
+    # ISO 11898-1: arbitration at 10 kbit/s to 1 Mbit/s; CAN FD transceivers carry the
+    # data phase at up to 8 Mbit/s (ISO 11898-2:2016 specifies 2 and 5, SIC parts 8)
+    bitrate_nominal: float = Field(
+        default=1e6, ge=10e3, le=1e6, description="bit/s, arbitration phase"
+    )
+    bitrate_data: float = Field(default=5e6, ge=10e3, le=8e6, description="bit/s, data phase")
     interface: str | None = Field(default=None, description="python-can: the interface name")
     options: dict[str, Any] = Field(
         default_factory=dict, description="python-can: further arguments of the interface"
@@ -101,19 +108,13 @@ class BusConfig(BaseModel):
     @field_validator("local", "peer", mode="before")
     @classmethod
     def _address(cls, value: object) -> object:
-        if not (
-            isinstance(value, list | tuple)
-            and len(value) == 2
-            and isinstance(value[0], str)
-            and type(value[1]) is int
-            and 0 <= value[1] <= 65535
-        ):
+        if not (isinstance(value, list | tuple) and len(value) == 2 and isinstance(value[0], str)):
             raise PydanticCustomError(
                 "address",
                 "{value} must be [host, port] with 0 <= port <= 65535",
                 {"value": reprlib.repr(value)},
             )
-        return value
+        return value  # the port: ``Port``
 
 
 class TransportError(OSError):

@@ -12,6 +12,7 @@ check`` validates a file.
 
 from __future__ import annotations
 
+import math
 import os
 import reprlib
 import stat
@@ -53,6 +54,13 @@ STIFFNESS_MAX = (10_000.0, 10_000.0, 10_000.0, 500.0)
 STIFFNESS_UNIT = ("N/m", "N/m", "N/m", "Nm/rad", "Nm/rad", "Nm/rad")
 STIFFNESS_NAME = ("s1", "s2", "d", "eps1", "eps2", "the roll axis")
 MAX_WAIT_S = 1.0  # a state wait longer than this is no watchdog
+# Ranges of the numbers below: what a 7-DoF arm with a probe on a patient can sensibly be
+# set to, wide enough for any such arm and narrow enough that a slip (mm for m, degrees
+# for radians, a dropped decimal point, 1e300) is refused by name.
+REACH = 3.0  # m: no arm of this class reaches further (MIRO, LWR, iiwa: about 1 m)
+SCAN_SPEED = 0.25  # m/s: ISO 10218-1's reduced speed, the most a probe on a patient moves
+MAX_DEPTH = 0.05  # m below the surface: reflex.max_penetration's ceiling
+MAX_FORCE = 40.0  # N: reflex.max_force's ceiling (the protocol's wrench range)
 
 
 class ConfigError(ValueError):
@@ -114,10 +122,22 @@ def _relative_path(value: object, info: ValidationInfo) -> Path:
 
 # a path the service creates (a socket): relative to the config file, need not exist
 RelativePath = Annotated[Path, BeforeValidator(_relative_path)]
-NonNegative = Annotated[float, Field(ge=0.0)]
-Vec2 = Annotated[tuple[float, float], Field(strict=False)]
-Vec3 = Annotated[tuple[float, float, float], Field(strict=False)]
-PerJoint = Annotated[tuple[NonNegative, ...], Field(min_length=7, max_length=7, strict=False)]
+Position = Annotated[float, Field(ge=-REACH, le=REACH)]  # m
+Vec3 = Annotated[tuple[Position, Position, Position], Field(strict=False)]
+# rad: more than a turn either way is degrees written for radians
+Angle = Annotated[float, Field(ge=-2 * math.pi, le=2 * math.pi)]
+# s, in m on the mesh: a patient's surface is smaller than a metre each way
+Coordinate = Annotated[float, Field(ge=-1.0, le=1.0)]
+Vec2 = Annotated[tuple[Coordinate, Coordinate], Field(strict=False)]
+# a direction's component (it is normalized where it is used): [-1, 1] names any direction
+Unit = Annotated[float, Field(ge=-1.0, le=1.0)]
+# m, d from the surface: deeper than the reflex's ceiling is no scan, 0.5 m above it is
+# out of reach of the surface's closest point
+Distance = Annotated[float, Field(ge=-MAX_DEPTH, le=0.5)]
+Translation = Annotated[float, Field(ge=0.0, le=STIFFNESS_MAX[0])]  # N/m
+Rotation = Annotated[float, Field(ge=0.0, le=STIFFNESS_MAX[3])]  # Nm/rad
+PerJoint = Annotated[tuple[Rotation, ...], Field(min_length=7, max_length=7, strict=False)]
+Harmonic = Annotated[float, Field(ge=0.0, le=100.0)]  # a Lissajous frequency ratio
 
 
 class RobotConfig(Section):
@@ -125,8 +145,9 @@ class RobotConfig(Section):
 
     model: ExistingFile = Field(description="the arm: an MJCF or URDF file")
     tool_frame: str = Field(default="tool_tip", description="the probe tip's frame in the model")
+    # 15 kg: above the payload of any arm of this class (KUKA iiwa 14: 14 kg)
     tool_mass: float | None = Field(
-        default=None, ge=0.0, description="kg beyond the F/T sensor (its load calibration)"
+        default=None, ge=0.0, le=15.0, description="kg beyond the F/T sensor (its load calibration)"
     )
 
 
@@ -136,12 +157,16 @@ class SurfaceConfig(Section):
     mesh: ExistingFile = Field(description="the patient surface: an STL, OBJ or PLY file")
     units: Literal["m", "cm", "mm"] = Field(default="m", description="of the mesh file")
     parametrize: bool = Field(default=True, description="ARAP coordinates s (else d only)")
-    d_max: float | None = Field(default=None, gt=0.0, description="m; default: from the curvature")
+    d_max: float | None = Field(
+        default=None, gt=0.0, le=0.5, description="m; default: from the curvature"
+    )
     position: Vec3 = Field(
         default=(0.55, 0.0, 0.0), description="m, the mesh frame in the base frame"
     )
-    rpy: Vec3 = Field(default=(0.0, 0.0, 0.0), description="rad, roll-pitch-yaw of the mesh frame")
-    roll_axis: Vec3 | None = Field(
+    rpy: Annotated[tuple[Angle, Angle, Angle], Field(strict=False)] = Field(
+        default=(0.0, 0.0, 0.0), description="rad, roll-pitch-yaw of the mesh frame"
+    )
+    roll_axis: Annotated[tuple[Unit, Unit, Unit], Field(strict=False)] | None = Field(
         default=None, description="mesh frame; adds the roll coordinate (a 6th stiffness)"
     )
 
@@ -162,25 +187,25 @@ class LissajousConfig(Section):
     negative distance (A_d = 0), as the demo does."""
 
     type: Literal["lissajous"]
-    amplitude: float = Field(default=0.045, ge=0.0, description="m, A")
-    omega0: float = Field(default=0.12, gt=0.0, description="1/s, w")
-    harmonics: tuple[float, float, float] = Field(
-        default=(3.0, 4.0, 4.0), strict=False, description="(a, b, c)"
+    amplitude: float = Field(default=0.045, ge=0.0, le=0.5, description="m, A")
+    omega0: float = Field(default=0.12, gt=0.0, le=10.0, description="1/s, w")
+    harmonics: Annotated[tuple[Harmonic, Harmonic, Harmonic], Field(strict=False)] = Field(
+        default=(3.0, 4.0, 4.0), description="(a, b, c)"
     )
     centre: Vec2 = Field(default=(0.0, 0.0), description="m, in s")
-    d0: float = Field(default=-0.003, description="m")
-    d_amplitude: float = Field(default=0.0, description="m, A_d")
+    d0: Distance = Field(default=-0.003, description="m")
+    d_amplitude: float = Field(default=0.0, ge=-0.5, le=0.5, description="m, A_d")
 
 
 class RasterConfig(Section):
     """Boustrophedon lines along s1, ``spacing`` apart in s2, at distance d0."""
 
     type: Literal["raster"]
-    width: float = Field(gt=0.0, description="m, along s1")
-    height: float = Field(ge=0.0, description="m, along s2")
-    spacing: float = Field(gt=0.0, description="m, between lines")
-    d0: float = Field(default=-0.003, description="m")
-    speed: float = Field(default=0.02, gt=0.0, description="m/s at most")
+    width: float = Field(gt=0.0, le=1.0, description="m, along s1")
+    height: float = Field(ge=0.0, le=1.0, description="m, along s2")
+    spacing: float = Field(gt=0.0, le=1.0, description="m, between lines")
+    d0: Distance = Field(default=-0.003, description="m")
+    speed: float = Field(default=0.02, gt=0.0, le=SCAN_SPEED, description="m/s at most")
     centre: Vec2 = Field(default=(0.0, 0.0), description="m, in s")
 
 
@@ -189,7 +214,7 @@ class WaypointsConfig(Section):
 
     type: Literal["waypoints"]
     file: ExistingFile = Field(description="CSV with a header s1,s2,d (m)")
-    speed: float = Field(default=0.02, gt=0.0, description="m/s at most")
+    speed: float = Field(default=0.02, gt=0.0, le=SCAN_SPEED, description="m/s at most")
 
 
 TrajectoryConfig = Annotated[
@@ -201,21 +226,26 @@ TrajectoryConfig = Annotated[
 class ModeConfig(Section):
     """One mode's settings (each mode reads the fields it uses)."""
 
-    d: float = Field(default=-0.003, description="m, the distance set-point (or from force_n)")
+    d: Distance = Field(default=-0.003, description="m, the distance set-point (or from force_n)")
     force_n: float | None = Field(
-        default=None, ge=0.0, description="N, contact force; needs k_object"
+        default=None, ge=0.0, le=MAX_FORCE, description="N, contact force; needs k_object"
     )
-    k_object: float | None = Field(default=None, gt=0.0, description="N/m, the tissue stiffness")
+    # soft tissue is 0.1-10 kN/m; 100 kN/m is harder than any phantom
+    k_object: float | None = Field(
+        default=None, gt=0.0, le=100_000.0, description="N/m, the tissue stiffness"
+    )
     trajectory: TrajectoryConfig | None = Field(
         default=None, description="autonomous, mesh_ff, cartesian_ff"
     )
-    v_max: float = Field(default=0.05, gt=0.0, description="m/s, teleop")
-    deadman: float = Field(default=0.2, gt=0.0, description="s without a command, teleop")
+    v_max: float = Field(default=0.05, gt=0.0, le=SCAN_SPEED, description="m/s, teleop")
+    # longer than a second without a command is no deadman
+    deadman: float = Field(default=0.2, gt=0.0, le=1.0, description="s without a command, teleop")
     feedforward_n: float = Field(
-        default=2.0, ge=0.0, description="N, the mesh_ff / cartesian_ff push"
+        default=2.0, ge=0.0, le=MAX_FORCE, description="N, the mesh_ff / cartesian_ff push"
     )
     cartesian_stiffness: Annotated[
-        tuple[NonNegative, ...], Field(min_length=6, max_length=6, strict=False)
+        tuple[Translation, Translation, Translation, Rotation, Rotation, Rotation],
+        Field(strict=False),
     ] = Field(
         default=(2500.0, 2500.0, 0.0, 50.0, 50.0, 50.0), description="cartesian_ff (N/m, Nm/rad)"
     )
@@ -235,18 +265,27 @@ class ControlConfig(Section):
     rate_hz: float = Field(
         default=3000.0, ge=100.0, le=4000.0, description="the loop's rate (the arm's clock)"
     )
-    stiffness: tuple[NonNegative, ...] = Field(
+    # (the orientations' own ceiling, 500 Nm/rad, is checked with the others below)
+    stiffness: tuple[Translation, ...] = Field(
         default=(2500.0, 2500.0, 1000.0, 50.0, 50.0),
         strict=False,
         description="s1, s2, d (N/m), eps1, eps2 (Nm/rad)[, roll (Nm/rad)]",
     )
     damping_ratio: float = Field(default=0.7, gt=0.0, le=2.0)
+    # above the critical damping of the stiffest s on the arm's few kg (2 sqrt(k m) at
+    # 10 kN/m and 10 kg: 630 N s/m)
     free_damping: float = Field(
-        default=5.0, ge=0.0, description="N s/m on a free (zero-stiffness) s"
+        default=5.0, ge=0.0, le=1000.0, description="N s/m on a free (zero-stiffness) s"
     )
+    # the nullspace holds a posture softly, below the task's orientation ceiling; its
+    # damping at most critical for that on a 1 kg m^2 link (2 sqrt(500) = 45)
     null_stiffness: PerJoint = Field(default=(5.0,) * 7, description="Nm/rad")
-    null_damping: PerJoint = Field(default=(0.5,) * 7, description="Nm s/rad")
-    fade_width: float = Field(default=0.01, gt=0.0, description="m")
+    null_damping: Annotated[
+        tuple[Annotated[float, Field(ge=0.0, le=50.0)], ...],
+        Field(min_length=7, max_length=7, strict=False),
+    ] = Field(default=(0.5,) * 7, description="Nm s/rad")
+    # a band beyond d_max (which is at most 0.5 m)
+    fade_width: float = Field(default=0.01, gt=0.0, le=0.1, description="m")
     tau_rate_max: Annotated[
         tuple[Annotated[float, Field(gt=0.0, le=100_000.0)], ...],
         Field(min_length=7, max_length=7, strict=False),
@@ -256,7 +295,8 @@ class ControlConfig(Section):
     free_orientation: bool = Field(
         default=False, description="an orientation stiffness of 0 is meant (the probe tilts freely)"
     )
-    ramp_time: float = Field(default=0.5, gt=0.0, description="s, bumpless switching")
+    # a switch slower than 10 s is a stall, not a ramp
+    ramp_time: float = Field(default=0.5, gt=0.0, le=10.0, description="s, bumpless switching")
     initial_mode: str = Field(
         default="hands_on",
         json_schema_extra={"enum": list(MODES)},
@@ -286,6 +326,15 @@ class ControlConfig(Section):
                 "surface.roll_axis",
                 {"k": _show(list(k))},
             )
+        if isinstance(k, list | tuple):
+            # the ceilings with their units, before the numbers' own check (which knows
+            # only the translations' 10 kN/m)
+            over = [
+                ((i,), f"{_show(x)} must be <= {STIFFNESS_MAX[min(i, 3)]:g} ({STIFFNESS_UNIT[i]})")
+                for i, x in enumerate(k)
+                if type(x) in (int, float) and math.isfinite(x) and x > STIFFNESS_MAX[min(i, 3)]
+            ]
+            _refuse(*over)
         return k
 
     @field_validator("modes", mode="before")
@@ -310,11 +359,6 @@ class ControlConfig(Section):
                 (("stiffness", 2), "the d stiffness must be > 0 (positive definite on d)")
             )
         for i, k in enumerate(self.stiffness):
-            top = STIFFNESS_MAX[min(i, 3)]
-            if k > top:
-                problems.append(
-                    (("stiffness", i), f"{_show(k)} must be <= {top:g} ({STIFFNESS_UNIT[i]})")
-                )
             if i >= 3 and k == 0 and not self.free_orientation:
                 problems.append(
                     (
@@ -680,7 +724,8 @@ def _line(err: ErrorDetails, loc: tuple[Any, ...], where: str) -> str:
         number = f"{float(err['input']):.6e}"
         return f"{path}: {value} is a string, not a number (YAML wants a dot: {number})"
     if kind in _MESSAGES:
-        return f"{path}: {value}{_MESSAGES[kind]}"
+        allowed = _interval(node, field) if kind in _NUMBER_TYPES else ""
+        return f"{path}: {value}{_MESSAGES[kind]}" + (f"; allowed: {allowed}" if allowed else "")
     if kind in _BOUNDS:
         op, key = _BOUNDS[kind]
         return f"{path}: {value} must be {op} {_number(ctx[key])}"
@@ -718,6 +763,7 @@ _MESSAGES = {
     "bool_type": "; true/false",
     "string_type": " is not a string",
 }
+_NUMBER_TYPES = ("float_type", "finite_number", "int_type")
 _BOUNDS = {
     "greater_than": (">", "gt"),
     "greater_than_equal": (">=", "ge"),
@@ -786,6 +832,20 @@ def _tag(model: Any) -> Any:
     return get_args(model.model_fields["type"].annotation)[0]
 
 
+def _metadata(node: Any, field: Any) -> list[Any]:
+    """The constraints on the type at ``node`` (of ``field``): the field's, its
+    Annotated layers' (inside ``| None`` too) and theirs in turn."""
+    bare = _bare(node)
+    metadata = list(getattr(field, "metadata", ()))
+    while node is not bare:
+        if get_origin(node) is Annotated:
+            metadata += node.__metadata__
+            node = get_args(node)[0]
+        else:
+            node = next(a for a in get_args(node) if a is not type(None))
+    return [*metadata, *(inner for outer in metadata for inner in getattr(outer, "metadata", ()))]
+
+
 def _length(node: Any, field: Any) -> str:
     """How many numbers the list at ``node`` (of ``field``) holds."""
     bare = _bare(node)
@@ -793,20 +853,29 @@ def _length(node: Any, field: Any) -> str:
     if get_origin(bare) is tuple and args and args[-1] is not Ellipsis:
         return f"{len(args)} numbers"
     lo = hi = None
-    metadata = list(getattr(field, "metadata", ()))
-    while node is not bare:  # Annotated (inside ``| None`` too): its metadata
-        if get_origin(node) is Annotated:
-            metadata += node.__metadata__
-            node = get_args(node)[0]
-        else:
-            node = next(a for a in get_args(node) if a is not type(None))
-    for m in [
-        *metadata,
-        *(inner for outer in metadata for inner in getattr(outer, "metadata", ())),
-    ]:
+    for m in _metadata(node, field):
         lo = getattr(m, "min_length", lo)
         hi = getattr(m, "max_length", hi)
     return f"{lo} numbers" if lo == hi else f"{lo} to {hi} numbers"
+
+
+def _interval(node: Any, field: Any) -> str:
+    """The range of the number at ``node`` (of ``field``): ``[100, 4000]``, ``(0, 1]``,
+    ``>= 0``; empty if it has none."""
+    bound: dict[str, Any] = {}
+    for m in _metadata(node, field):
+        for key in ("gt", "ge", "lt", "le"):
+            if getattr(m, key, None) is not None:
+                bound[key] = getattr(m, key)
+    lo = ("(", bound["gt"]) if "gt" in bound else ("[", bound["ge"]) if "ge" in bound else None
+    hi = (")", bound["lt"]) if "lt" in bound else ("]", bound["le"]) if "le" in bound else None
+    if lo and hi:
+        return f"{lo[0]}{_number(lo[1])}, {_number(hi[1])}{hi[0]}"
+    if lo:
+        return f"{'>' if lo[0] == '(' else '>='} {_number(lo[1])}"
+    if hi:
+        return f"{'<' if hi[0] == ')' else '<='} {_number(hi[1])}"
+    return ""
 
 
 def _items(bare: Any) -> str:

@@ -77,7 +77,8 @@ def test_bundled_configs_load(write, name: str) -> None:  # type: ignore[no-unty
             (),
             r"4000 Hz loads the CAN FD bus to 10[0-9]%",
         ),
-        ({"bus.local": ["127.0.0.1", 99999]}, (), r"bus.local: .* 0 <= port <= 65535"),
+        ({"bus.local": ["127.0.0.1", 99999]}, (), r"bus.local\[1\]: 99999 must be <= 65535"),
+        ({"bus.local": [1, 99]}, (), r"bus.local: \[1, 99\] must be \[host, port\]"),
         (
             {"control.damping_ratio": "high"},
             (),

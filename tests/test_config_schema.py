@@ -37,6 +37,7 @@ from meshimp.schema import (
     SurfaceConfig,
     WaypointsConfig,
     load,
+    validate,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -124,23 +125,44 @@ HOSTILE = [
     ("realtime.priority", 10**30, r"^realtime.priority: 10+ must be <= 99$"),
     ("telemetry_queue", 10**30, r"^telemetry_queue: 10+ must be <= 1048576$"),
     ("realtime.cpus", [10**20], r"^realtime.cpus\[0\]: 10+ must be <= 65535$"),
-    ("control.rate_hz", 10**400, r"^control.rate_hz: \d+\.\.\.\d+ is not a finite number$"),
-    ("watchdog.wait_factor", 1e308 * 10, r"^watchdog.wait_factor: inf is not a finite number$"),
+    (
+        "control.rate_hz",
+        10**400,
+        r"^control.rate_hz: \d+\.\.\.\d+ is not a finite number; allowed: \[100, 4000\]$",
+    ),
+    (
+        "watchdog.wait_factor",
+        1e308 * 10,
+        r"^watchdog.wait_factor: inf is not a finite number; allowed: \[1, 10000\]$",
+    ),
     # NaN and infinities (YAML's .nan, .inf, -.inf)
     ("control.damping_ratio", float("nan"), r"^control.damping_ratio: nan is not a finite"),
     ("control.stiffness", [float("inf"), 0, 1000, 50, 50], r"^control.stiffness\[0\]: inf is"),
     ("surface.position", [0.5, float("-inf"), 0], r"^surface.position\[1\]: -inf is not a finite"),
     ("emulator.faults.delay_s", float("nan"), r"^emulator.faults.delay_s: nan is not a finite"),
     # booleans for numbers, numbers for booleans, fractions for integers
-    ("control.rate_hz", True, r"^control.rate_hz: True is not a finite number$"),
-    ("realtime.priority", True, r"^realtime.priority: True is not an integer$"),
-    ("watchdog.missed_cycles", False, r"^watchdog.missed_cycles: False is not an integer$"),
+    (
+        "control.rate_hz",
+        True,
+        r"^control.rate_hz: True is not a finite number; allowed: \[100, 4000\]$",
+    ),
+    ("realtime.priority", True, r"^realtime.priority: True is not an integer; allowed: \[1, 99\]$"),
+    (
+        "watchdog.missed_cycles",
+        False,
+        r"^watchdog.missed_cycles: False is not an integer; allowed: \[1, 100\]$",
+    ),
     ("watchdog.tau_rate_max", [True] * 7, r"^watchdog.tau_rate_max\[0\]: True is not a finite"),
-    ("emulator.faults.seed", 1.0, r"^emulator.faults.seed: 1.0 is not an integer$"),
+    ("emulator.faults.seed", 1.0, r"^emulator.faults.seed: 1.0 is not an integer; allowed: >= 0$"),
     ("surface.parametrize", 1, r"^surface.parametrize: 1; true/false$"),
     ("realtime.mlockall", 0, r"^realtime.mlockall: 0; true/false$"),
     ("bus.bitrate_data", "5e6", r"^bus.bitrate_data: '5e6' is a string, not a number \(YAML"),
-    ("bus.peer", ["127.0.0.1", 47002.0], r"^bus.peer: .* must be \[host, port\]"),
+    (
+        "bus.peer",
+        ["127.0.0.1", 47002.0],
+        r"^bus.peer\[1\]: 47002.0 is not an integer; allowed: \[0, 65535\]$",
+    ),
+    ("bus.peer", ["127.0.0.1"], r"^bus.peer: \['127.0.0.1'\] must be \[host, port\]"),
     ("robot.tool_frame", 7, r"^robot.tool_frame: 7 is not a string$"),
     # shapes
     ("surface.rpy", [0, 0], r"^surface.rpy: \[0, 0\] must be a list of 3 numbers$"),
@@ -525,7 +547,7 @@ def test_config_check_passes_every_bundled_config(
             "control.stiffness[2]: the d stiffness must be > 0 (positive definite on d)",
         ),
         ({"watchdog.missed_cycles": 0}, "watchdog.missed_cycles: 0 must be >= 1"),
-        ({"surface.d_max": 1.0}, "surface: "),  # only shows when the surface is built
+        ({"surface.d_max": 0.4}, "surface: "),  # only shows when the surface is built
         (
             {"control.modes.autonomous": {"trajectory": {"type": "waypoints", "file": "w.csv"}}},
             "control.modes.autonomous.trajectory: ",  # the file's content: at build
@@ -652,3 +674,214 @@ def test_a_number_yaml_reads_as_a_string_says_how_to_write_it(
     p.write_text(p.read_text().replace("control:", "") + "control: {damping_ratio: 1e300}\n")
     (line,) = _refused(p).problems
     assert re.search(r"control.damping_ratio: '1e300' is a string, not a number .*1.0+e\+300", line)
+
+
+# ---- every number has a range ---------------------------------------------------------
+
+SCHEMA = ServiceConfig.model_json_schema()
+# Numbers of the emulator section (hw_sim/faults.py, owned there) that have no range
+# yet; any other number without both bounds fails the test below.
+EMULATOR_UNBOUNDED = {
+    "emulator.wait_s",
+    "emulator.t_wd",
+    "emulator.k_object",
+    "emulator.d_object",
+    "emulator.friction",
+    "emulator.q_start[0]",
+    "emulator.faults.gap_every",
+    "emulator.faults.gap_cycles",
+    "emulator.faults.seed",
+    "emulator.hand[0].start",
+    "emulator.hand[0].end",
+    "emulator.hand[0].force[0]",
+    "emulator.phantom_motion[0][0]",
+    "emulator.events[0].at",
+    "emulator.events[0].until",
+}
+
+
+def _deref(node: dict[str, Any]) -> dict[str, Any]:
+    while "$ref" in node:
+        node = {
+            **SCHEMA["$defs"][node["$ref"].split("/")[-1]],
+            **{k: v for k, v in node.items() if k != "$ref"},
+        }
+    return node
+
+
+def _numbers(
+    node: dict[str, Any], path: tuple[str | int, ...] = (), kind: str | None = None
+) -> Any:
+    """Every number of the JSON Schema: (its location, its schema, the trajectory type
+    it belongs to). A list's items are at index 0, a mapping's values at "*"."""
+    node = _deref(node)
+    if node.get("type") in ("number", "integer"):
+        yield path, node, kind
+        return
+    for sub in node.get("anyOf", []):  # (``| None``)
+        yield from _numbers(sub, path, kind)
+    for sub in node.get("oneOf", []):  # a tagged union: each member with its tag
+        tag = _deref(sub)["properties"]["type"]
+        yield from _numbers(sub, path, tag.get("const", (tag.get("enum") or [None])[0]))
+    for key, sub in node.get("properties", {}).items():
+        yield from _numbers(sub, (*path, key), kind)
+    for i, sub in enumerate(node.get("prefixItems", [])):
+        yield from _numbers(sub, (*path, i), kind)
+    if isinstance(node.get("items"), dict):
+        yield from _numbers(node["items"], (*path, 0), kind)
+    if isinstance(node.get("additionalProperties"), dict):
+        yield from _numbers(node["additionalProperties"], (*path, "*"), kind)
+
+
+def _dotted(path: tuple[str | int, ...]) -> str:
+    return "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in path).lstrip(".")
+
+
+NUMBERS = list(_numbers(SCHEMA))
+
+
+def test_every_number_in_the_schema_has_both_bounds() -> None:
+    """A field added without a range fails here (the schema is what editors and
+    ``meshimp config check`` see)."""
+    unbounded = {
+        _dotted(path)
+        for path, node, _ in NUMBERS
+        if not ({"minimum", "exclusiveMinimum"} & set(node))
+        or not ({"maximum", "exclusiveMaximum"} & set(node))
+    }
+    assert len(NUMBERS) > 80  # (the walk found them)
+    assert sorted(unbounded - EMULATOR_UNBOUNDED) == []
+
+
+# a valid example of what a location needs where the defaults have none (an optional
+# list, a list of mappings, a trajectory of each type)
+EXAMPLES: dict[str, Any] = {
+    "surface.roll_axis": [0.0, 0.0, 1.0],
+    "watchdog.tau_max": [100.0] * 7,
+    "realtime.cpus": [0],
+    "emulator.hand": [{"start": 0.0, "end": 1.0, "force": [0.0, 0.0, 1.0]}],
+    "emulator.phantom_motion": [[0.0, 0.0]],
+    "emulator.events": [{"kind": "estop", "at": 1.0}],
+    "lissajous": {"type": "lissajous"},
+    "raster": {"type": "raster", "width": 0.1, "height": 0.05, "spacing": 0.01},
+    "waypoints": {"type": "waypoints", "file": "w.csv"},  # (relative: written by _full)
+}
+
+
+def _full(minimal: dict[str, Any], tmp_path: Path) -> dict[str, Any]:
+    """``minimal`` with every default written out (the locations to set a number at),
+    and the waypoints file of the example in ``tmp_path``."""
+    (tmp_path / "w.csv").write_text("s1,s2,d\n0,0,0\n0.01,0,0\n")
+    data: dict[str, Any] = load(_file(tmp_path, minimal)).model_dump(mode="json")
+    return data
+
+
+def _set(
+    data: dict[str, Any], path: tuple[str | int, ...], kind: str | None, value: Any, base: Path
+) -> str:
+    """Put ``value`` at ``path`` (a mode's "*": hands_on, or autonomous with a trajectory
+    of type ``kind``, its file relative to ``base``); the dotted path the error names."""
+    path = list(path)
+    if path[:3] == ["control", "modes", "*"]:
+        mode = "hands_on" if kind is None else "autonomous"
+        path[2] = mode
+        if kind is not None:
+            model = {"lissajous": LissajousConfig, "raster": RasterConfig}.get(
+                kind, WaypointsConfig
+            )
+            full = model.model_validate(EXAMPLES[kind], context={"base": base}).model_dump(
+                mode="json"
+            )
+            data["control"]["modes"] = {"autonomous": {"trajectory": full}}
+            data["control"]["initial_mode"] = "autonomous"
+    node: Any = data
+    for i, key in enumerate(path[:-1]):
+        here = _dotted(tuple(path[: i + 1]))
+        if node[key] is None or node[key] == []:
+            node[key] = json.loads(json.dumps(EXAMPLES[here]))
+        node = node[key]
+    node[path[-1]] = value
+    return _dotted(tuple(path))
+
+
+def _bad_values(node: dict[str, Any]) -> list[tuple[Any, str]]:
+    """Out-of-range and non-finite values for a number, with what the error must say."""
+    integer = node["type"] == "integer"
+    lo = node.get("minimum", node.get("exclusiveMinimum"))
+    hi = node.get("maximum", node.get("exclusiveMaximum"))
+    out: list[tuple[Any, str]] = []
+    if lo is not None:
+        below = lo if "exclusiveMinimum" in node else lo - max(1, abs(lo))
+        op = ">" if "exclusiveMinimum" in node else ">="
+        out.append((int(below) if integer else float(below), f"must be {op} {_fmt(lo)}"))
+    if hi is not None:
+        above = hi if "exclusiveMaximum" in node else hi + max(1, abs(hi))
+        op = "<" if "exclusiveMaximum" in node else "<="
+        out.append((int(above) if integer else float(above), f"must be {op} {_fmt(hi)}"))
+    what = "is not an integer" if integer else "is not a finite number"
+    allowed = _interval(node)
+    for x in (float("nan"), float("inf"), float("-inf"), 1e300 if integer else None):
+        if x is not None:
+            out.append((x, what + (f"; allowed: {allowed}" if allowed else "")))
+    return out
+
+
+def _fmt(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else repr(x)
+
+
+def _interval(node: dict[str, Any]) -> str:
+    lo = node.get("minimum", node.get("exclusiveMinimum"))
+    hi = node.get("maximum", node.get("exclusiveMaximum"))
+    if lo is not None and hi is not None:
+        left = "(" if "exclusiveMinimum" in node else "["
+        right = ")" if "exclusiveMaximum" in node else "]"
+        return f"{left}{_fmt(lo)}, {_fmt(hi)}{right}"
+    if lo is not None:
+        return f"{'>' if 'exclusiveMinimum' in node else '>='} {_fmt(lo)}"
+    if hi is not None:
+        return f"{'<' if 'exclusiveMaximum' in node else '<='} {_fmt(hi)}"
+    return ""
+
+
+RANGE_CASES = [
+    (path, kind, value, says) for path, node, kind in NUMBERS for value, says in _bad_values(node)
+]
+
+
+@pytest.mark.parametrize(
+    ("path", "kind", "value", "says"),
+    RANGE_CASES,
+    ids=[f"{_dotted(p)}{'-' + k if k else ''}={v!r}" for p, k, v, _ in RANGE_CASES],
+)
+def test_each_number_out_of_range_or_not_finite_is_one_line_with_field_value_and_range(
+    tmp_path: Path,
+    minimal: dict[str, Any],
+    path: tuple[str | int, ...],
+    kind: str | None,
+    value: Any,
+    says: str,
+) -> None:
+    data = _full(minimal, tmp_path)
+    dotted = _set(data, path, kind, value, tmp_path)
+    with pytest.raises(ConfigError) as info:
+        validate(data, base=tmp_path)
+    (line,) = info.value.problems
+    assert line.startswith(f"{dotted}: {value!r} {says}"), line  # (a unit may follow)
+
+
+def test_the_written_out_defaults_are_a_valid_config(
+    tmp_path: Path, minimal: dict[str, Any]
+) -> None:
+    """(the base of the range cases above, and their examples)"""
+    data = _full(minimal, tmp_path)
+    assert validate(data, base=tmp_path) == load(_file(tmp_path, minimal))
+    for key, example in EXAMPLES.items():
+        if key in ("lissajous", "raster", "waypoints"):
+            trial = _with(data, "control.modes", {"autonomous": {"trajectory": example}})
+            trial["control"]["initial_mode"] = "autonomous"
+        else:
+            trial = _with(data, key, example)
+            if key == "surface.roll_axis":
+                trial["control"]["stiffness"] = [*trial["control"]["stiffness"], 50.0]
+        validate(trial, base=tmp_path)
