@@ -1,8 +1,25 @@
-"""Argument types of the command line: each refuses a bad value with a message naming it."""
+"""Argument types of the command line (each refuses a bad value with a message naming
+it) and the one way to declare a command."""
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
+
+
+def command(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser],
+    name: str,
+    help: str,
+    run: Callable[[argparse.Namespace], int],
+    json_help: str = "print one JSON object",
+) -> argparse.ArgumentParser:
+    """The parser of command ``name``, which ``run`` carries out; every command prints
+    text for a reader or, with ``--json``, the same result for a program."""
+    parser = sub.add_parser(name, help=help)
+    parser.add_argument("--json", action="store_true", help=json_help)
+    parser.set_defaults(run=run)
+    return parser
 
 
 def fraction(text: str) -> float:

@@ -3,10 +3,35 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
+from collections.abc import Callable
+from typing import Any
 
 from meshimp.cli import args as args_
 from meshimp.geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
+
+
+def _show(args: argparse.Namespace, row: dict[str, Any], text: str) -> int:
+    """A benchmark's one way out: with ``--json`` its row as one JSON object, else ``text``
+    (the same numbers, rounded, for a reader)."""
+    print(json.dumps(row) if args.json else text)
+    return 0
+
+
+def _bench(
+    name: str, text: Callable[[dict[str, Any], argparse.Namespace], str]
+) -> Callable[[argparse.Namespace], int]:
+    """The command of benchmark ``meshimp.bench.<name>`` (imported when it runs): its
+    ``run`` given the command's options in the order ``add`` declares them, its row shown
+    with ``text``."""
+
+    def command(args: argparse.Namespace) -> int:
+        bench = importlib.import_module(f"meshimp.bench.{name}")
+        row = bench.run(*(getattr(args, dest) for dest in args.options))
+        return _show(args, row, text(row, args))
+
+    return command
 
 
 def bench_geometry(args: argparse.Namespace) -> int:
@@ -41,22 +66,22 @@ def bench_controller(args: argparse.Namespace) -> int:
     with realtime.locked_memory() as refused, realtime.pinned() as cpu:
         row = controller.run(cycles=args.cycles)
     row["memory_locked"], row["cpu"] = refused is None, cpu
-    if args.json:
-        print(json.dumps(row))
-        return 0
-    print(
-        f"controller update over {row['cycles']} cycles: median {row['median_us']:.1f} us, "
-        f"p99 {row['p99_us']:.1f} us | geometry (task evaluation) median "
-        f"{row['geometry_median_us']:.1f} us, p99 {row['geometry_p99_us']:.1f} us, "
-        f"share {row['geometry_share']:.0%} | fixed-work reference median "
-        f"{row['reference_median_us']:.1f} us, p99 {row['reference_p99_us']:.1f} us"
-        f"{_unlocked(refused)}\n"
+    return _show(
+        args,
+        row,
+        f"controller update over {row['cycles']} cycles: {_us(row)} | geometry (task "
+        f"evaluation) {_us(row, 'geometry_')}, share {row['geometry_share']:.0%} | "
+        f"fixed-work reference {_us(row, 'reference_')}{_unlocked(refused)}\n"
         f"  with the L2 cache evicted before each call ({row['evict_bytes'] >> 10} KiB "
         f"written): update median {row['cold_median_us']:.1f} us, geometry "
         f"{row['geometry_cold_median_us']:.1f} us, reference "
-        f"{row['reference_cold_median_us']:.1f} us"
+        f"{row['reference_cold_median_us']:.1f} us",
     )
-    return 0
+
+
+def _us(row: dict[str, Any], prefix: str = "", fmt: str = ".1f") -> str:
+    """The text of what ``meshimp.bench.median_p99(..., prefix)`` put in ``row``."""
+    return f"median {row[prefix + 'median_us']:{fmt}} us, p99 {row[prefix + 'p99_us']:{fmt}} us"
 
 
 def _unlocked(refused: str | None) -> str:
@@ -73,121 +98,88 @@ def bench_bridge(args: argparse.Namespace) -> int:
         row = bridge.run(cycles=args.cycles, busy_poll=args.busy_poll)
         row["cpu_latency_us"] = realtime.cpu_latency_in_force()
     row["memory_locked"] = refused is None
-    if args.json:
-        print(json.dumps(row))
-    else:
-        how = "busy-polling" if args.busy_poll else "blocking"
-        print(
-            f"bridge state-in to torque-out over UDP loopback ({how}), {row['cycles']} cycles: "
-            f"median {row['median_us']:.1f} us, p99 {row['p99_us']:.1f} us, "
-            f"faults {row['faults']} | reference (bare UDP round trip + "
-            f"{row['reference_work_us']:.0f} us fixed work, interleaved) median "
-            f"{row['reference_median_us']:.1f} us, p99 {row['reference_p99_us']:.1f} us"
-            f"{_unlocked(refused)}"
-            f"{'' if row['cpu_latency_us'] == 0 else ' | idle CPUs may halt'}"
-        )
-    return 0
+    how = "busy-polling" if args.busy_poll else "blocking"
+    return _show(
+        args,
+        row,
+        f"bridge state-in to torque-out over UDP loopback ({how}), {row['cycles']} cycles: "
+        f"{_us(row)}, faults {row['faults']} | reference (bare UDP round trip + "
+        f"{row['reference_work_us']:.0f} us fixed work, interleaved) "
+        f"{_us(row, 'reference_')}{_unlocked(refused)}"
+        f"{'' if row['cpu_latency_us'] == 0 else ' | idle CPUs may halt'}",
+    )
 
 
-def bench_hil(args: argparse.Namespace) -> int:
-    from meshimp.bench import hil
-
-    row = hil.run(args.rate, args.seconds, args.wait_factor)
-    if args.json:
-        print(json.dumps(row))
-    else:
-        print(
-            f"realtime HIL over UDP at {row['rate_hz']:g} Hz, {row['seconds']:g} s: answered "
-            f"within the period {row['on_time']:.2%} (first {hil.WARM_S:g} s "
-            f"{row['startup_on_time']:.2%}), faults {row['faults']}, drive-watchdog runs "
-            f"{row['watchdog_trips']} | reference (the same datagrams, no work) "
-            f"{row['reference_on_time']:.2%} (first {hil.WARM_S:g} s "
-            f"{row['reference_startup_on_time']:.2%}), drive-watchdog runs "
-            f"{row['reference_watchdog_trips']}"
-        )
-    return 0
+def _socketcan_text(row: dict[str, Any], args: argparse.Namespace) -> str:
+    return (
+        f"64-byte CAN FD frame send + recv on {args.channel}, {row['frames']} frames each, "
+        f"interleaved: raw AF_CAN {_us(row, 'raw_')} | python-can {_us(row, 'python_can_')}"
+    )
 
 
-def bench_host(args: argparse.Namespace) -> int:
-    from meshimp.bench import host
-
-    row = host.run(args.seconds)
-    if args.json:
-        print(json.dumps(row))
-    else:
-        print(
-            f"core lost for > 5 us {row['gaps_per_s']:.0f} times a second over "
-            f"{row['seconds']:g} s: gap median {row['gap_median_us']:.1f} us, p90 "
-            f"{row['gap_p90_us']:.1f} us, max {row['gap_max_us']:.0f} us, "
-            f"{row['lost_share']:.1%} of the time"
-        )
-    return 0
-
-
-def bench_telemetry(args: argparse.Namespace) -> int:
-    from meshimp.bench import telemetry
-
-    row = telemetry.run(args.seconds)
-    if args.json:
-        print(json.dumps(row))
-        return 0
-    print(f"telemetry writer, {row['seconds']:g} s of records at {row['rate_hz']:g} Hz:")
+def _telemetry_text(row: dict[str, Any], args: argparse.Namespace) -> str:
+    lines = [f"telemetry writer, {row['seconds']:g} s of records at {row['rate_hz']:g} Hz:"]
     for name in ("json_lines", "rerun"):
         r = row[name]
-        print(
+        lines.append(
             f"  {name:10s} {r['cpu_share']:6.1%} of a core ({r['cpu_us_per_record']:.1f} us a "
-            f"record), a read of {row['read_every']}: median {r['read_median_us']:.0f} us, "
-            f"p99 {r['read_p99_us']:.0f} us"
+            f"record), a read of {row['read_every']}: {_us(r, 'read_', '.0f')}"
         )
-    return 0
+    return "\n".join(lines)
 
 
-def bench_socketcan(args: argparse.Namespace) -> int:
-    from meshimp.bench import socketcan
+def _host_text(row: dict[str, Any], args: argparse.Namespace) -> str:
+    return (
+        f"core lost for > 5 us {row['gaps_per_s']:.0f} times a second over "
+        f"{row['seconds']:g} s: gap median {row['gap_median_us']:.1f} us, p90 "
+        f"{row['gap_p90_us']:.1f} us, max {row['gap_max_us']:.0f} us, "
+        f"{row['lost_share']:.1%} of the time"
+    )
 
-    row = socketcan.run(args.channel, args.frames)
-    if args.json:
-        print(json.dumps(row))
-    else:
-        print(
-            f"64-byte CAN FD frame send + recv on {args.channel}, {row['frames']} frames each, "
-            f"interleaved: raw AF_CAN median {row['raw_median_us']:.1f} us, p99 "
-            f"{row['raw_p99_us']:.1f} us | python-can median {row['python_can_median_us']:.1f} "
-            f"us, p99 {row['python_can_p99_us']:.1f} us"
+
+def _hil_text(row: dict[str, Any], args: argparse.Namespace) -> str:
+    from meshimp.bench import hil
+
+    def side(prefix: str, faults: str = "") -> str:
+        """The on-time shares and the drive-watchdog runs of one of the pair."""
+        return (
+            f"{row[prefix + 'on_time']:.2%} (first {hil.WARM_S:g} s "
+            f"{row[prefix + 'startup_on_time']:.2%}){faults}, drive-watchdog runs "
+            f"{row[prefix + 'watchdog_trips']}"
         )
-    return 0
+
+    faults = f", faults {row['faults']}"
+    return (
+        f"realtime HIL over UDP at {row['rate_hz']:g} Hz, {row['seconds']:g} s: answered "
+        f"within the period {side('', faults)} | reference (the same datagrams, no work) "
+        f"{side('reference_')}"
+    )
 
 
-def bench_collision(args: argparse.Namespace) -> int:
-    from meshimp.bench import collision
-
-    row = collision.run(args.calls)
-    if args.json:
-        print(json.dumps(row))
-        return 0
-    print(
+def _collision_text(row: dict[str, Any], args: argparse.Namespace) -> str:
+    lines = [
         f"one link against the phantom ({row['faces']['full']} faces; clustered "
         f"{row['faces']['clustered']}), {row['calls']} calls each:"
-    )
+    ]
     for r in row["rows"]:
         d = f" (distance {r['distance_m'] * 1e3:.1f} mm)" if "distance_m" in r else ""
-        print(
-            f"  {r['library']:<10} {r['case']:<8} {r['mesh']:<9} median {r['median_us']:8.1f} "
-            f"us, p99 {r['p99_us']:8.1f} us{d}"
-        )
+        lines.append(f"  {r['library']:<10} {r['case']:<8} {r['mesh']:<9} {_us(r, fmt='8.1f')}{d}")
     if not row["fcl_installed"]:
-        print("  python-fcl is not installed (pip install python-fcl): coal only")
+        lines.append("  python-fcl is not installed (pip install python-fcl): coal only")
     ref = row["reference"]
-    print(
-        f"  fixed-work reference ({ref['target_us']:g} us): median {ref['median_us']:.1f} us, "
-        f"p99 {ref['p99_us']:.1f} us"
-    )
-    return 0
+    lines.append(f"  fixed-work reference ({ref['target_us']:g} us): {_us(ref)}")
+    return "\n".join(lines)
 
 
 def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="target", required=True)
-    geo = bench.add_parser("geometry", help="preprocessing and query time vs igl.AABB")
+    geo = args_.command(
+        bench,
+        "geometry",
+        "preprocessing and query time vs igl.AABB",
+        bench_geometry,
+        json_help="print one JSON list of rows",
+    )
     geo.add_argument(
         "--points", type=args_.positive_int, default=5000, help="query points per mesh"
     )
@@ -198,9 +190,9 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=[26_000, 260_000, 1_000_000],
         help="face counts of generated meshes",
     )
-    geo.add_argument("--json", action="store_true", help="print one JSON list of rows")
-    geo.set_defaults(run=bench_geometry)
-    br = bench.add_parser("bridge", help="service loop latency over UDP between two processes")
+    br = args_.command(
+        bench, "bridge", "service loop latency over UDP between two processes", bench_bridge
+    )
     br.add_argument("--cycles", type=args_.positive_int, default=5000, help="timed cycles")
     br.add_argument("--busy-poll", action="store_true", help="both sides spin while waiting")
     br.add_argument(
@@ -208,45 +200,56 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="store_true",
         help="let idle CPUs halt (by default the run holds realtime.cpu_latency_us: 0)",
     )
-    br.add_argument("--json", action="store_true", help="print one JSON object")
-    br.set_defaults(run=bench_bridge)
-    sc = bench.add_parser("socketcan", help="raw AF_CAN vs python-can per frame (vcan)")
-    sc.add_argument("--channel", default="vcan0", help="CAN FD interface")
-    sc.add_argument("--frames", type=args_.positive_int, default=5000, help="frames per transport")
-    sc.add_argument("--json", action="store_true", help="print one JSON object")
-    sc.set_defaults(run=bench_socketcan)
-    tele = bench.add_parser("telemetry", help="the telemetry writer's cost, per sink")
-    tele.add_argument(
-        "--seconds", type=args_.positive_float, default=3.0, help="records of this much arm time"
-    )
-    tele.add_argument("--json", action="store_true", help="print one JSON object")
-    tele.set_defaults(run=bench_telemetry)
-    host = bench.add_parser("host", help="how often this machine takes the core away")
-    host.add_argument("--seconds", type=args_.positive_float, default=3.0, help="how long to watch")
-    host.add_argument("--json", action="store_true", help="print one JSON object")
-    host.set_defaults(run=bench_host)
-    hil = bench.add_parser(
-        "hil", help="realtime emulator + service over UDP vs a bare datagram reference"
-    )
-    hil.add_argument("--rate", type=args_.positive_float, default=3000.0, help="state rate (Hz)")
-    hil.add_argument(
-        "--seconds", type=args_.positive_float, default=5.0, help="timed seconds of each pair"
-    )
-    hil.add_argument(
-        "--wait-factor",
-        type=args_.positive_float,
-        default=1.0,
-        help="the service's watchdog.wait_factor (periods; deploy/service.yaml's 1.0)",
-    )
-    hil.add_argument("--json", action="store_true", help="print one JSON object")
-    hil.set_defaults(run=bench_hil)
-    ctl = bench.add_parser("controller", help="one full controller update on the phantom")
-    ctl.add_argument(
-        "--cycles", type=args_.positive_int, default=6000, help="closed-loop cycles to time"
-    )
-    ctl.add_argument("--json", action="store_true", help="print one JSON object")
-    ctl.set_defaults(run=bench_controller)
-    col = bench.add_parser("collision", help="collision monitor queries: coal vs python-fcl")
-    col.add_argument("--calls", type=args_.positive_int, default=2000, help="calls per case")
-    col.add_argument("--json", action="store_true", help="print one JSON object")
-    col.set_defaults(run=bench_collision)
+    # for each: its name, help and command, then its options (flag, type, default, help)
+    for name, what, command, *options in (
+        (
+            "controller",
+            "one full controller update on the phantom",
+            bench_controller,
+            ("--cycles", args_.positive_int, 6000, "closed-loop cycles to time"),
+        ),
+        (
+            "socketcan",
+            "raw AF_CAN vs python-can per frame (vcan)",
+            _bench("socketcan", _socketcan_text),
+            ("--channel", str, "vcan0", "CAN FD interface"),
+            ("--frames", args_.positive_int, 5000, "frames per transport"),
+        ),
+        (
+            "telemetry",
+            "the telemetry writer's cost, per sink",
+            _bench("telemetry", _telemetry_text),
+            ("--seconds", args_.positive_float, 3.0, "records of this much arm time"),
+        ),
+        (
+            "host",
+            "how often this machine takes the core away",
+            _bench("host", _host_text),
+            ("--seconds", args_.positive_float, 3.0, "how long to watch"),
+        ),
+        (
+            "hil",
+            "realtime emulator + service over UDP vs a bare datagram reference",
+            _bench("hil", _hil_text),
+            ("--rate", args_.positive_float, 3000.0, "state rate (Hz)"),
+            ("--seconds", args_.positive_float, 5.0, "timed seconds of each pair"),
+            (
+                "--wait-factor",
+                args_.positive_float,
+                1.0,
+                "the service's watchdog.wait_factor (periods; deploy/service.yaml's 1.0)",
+            ),
+        ),
+        (
+            "collision",
+            "collision monitor queries: coal vs python-fcl",
+            _bench("collision", _collision_text),
+            ("--calls", args_.positive_int, 2000, "calls per case"),
+        ),
+    ):
+        parser = args_.command(bench, name, what, command)
+        dests = [
+            parser.add_argument(flag, type=kind, default=default, help=help).dest
+            for flag, kind, default, help in options
+        ]
+        parser.set_defaults(options=dests)
