@@ -23,10 +23,7 @@ def command(
 
 
 def fraction(text: str) -> float:
-    v = float(text)
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"{text} is not in [0, 1]")
-    return v
+    return _zero_to_one(text, "")
 
 
 def positive_int(text: str) -> int:
@@ -51,7 +48,12 @@ def count(text: str) -> int:
 
 
 def seconds(text: str) -> float:
+    """A delay of at most a second."""
+    return _zero_to_one(text, " s")
+
+
+def _zero_to_one(text: str, unit: str) -> float:
     v = float(text)
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"{text} s is not in [0, 1]")
+    if not 0.0 <= v <= 1.0:  # NaN too
+        raise argparse.ArgumentTypeError(f"{text}{unit} is not in [0, 1]")
     return v
