@@ -23,6 +23,7 @@ from typing import Annotated, Any, Literal, TypeGuard, Union, get_args, get_orig
 
 import yaml
 from pydantic import (
+    AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -122,6 +123,44 @@ def _relative_path(value: object, info: ValidationInfo) -> Path:
 
 # a path the service creates (a socket): relative to the config file, need not exist
 RelativePath = Annotated[Path, BeforeValidator(_relative_path)]
+SUN_PATH_MAX = 107  # bytes: sockaddr_un's sun_path holds 108 with the closing NUL
+RUNTIME_ROOT = Path("/run")  # systemd's RuntimeDirectory= makes its folders at start
+
+
+def _bindable(path: Path) -> Path:
+    """A path the service can bind its control socket at (``bridge.ctl``, which refuses
+    the same at start, and a live service's socket too): short enough, in a directory
+    (or one systemd makes at start, in /run), free or a stale socket, never another
+    file (left as it is)."""
+
+    def refuse(why: str) -> PydanticCustomError:
+        return PydanticCustomError(
+            "control_socket", "{path}: {why}", {"path": str(path), "why": why}
+        )
+
+    size = len(os.fsencode(path))
+    if size > SUN_PATH_MAX:
+        raise refuse(f"{size} bytes; a Unix socket's path holds at most {SUN_PATH_MAX}")
+    try:
+        st = path.lstat()
+    except OSError as exc:
+        parent = path.parent
+        if parent.is_dir():
+            if isinstance(exc, FileNotFoundError):
+                return path
+            raise refuse(f"cannot check: {exc.strerror}") from None
+        if parent.exists():
+            raise refuse(f"not a directory: {parent}") from None
+        if parent.parent == RUNTIME_ROOT:
+            return path
+        raise refuse(f"no such directory {parent}") from None
+    if not stat.S_ISSOCK(st.st_mode):
+        kind = "a directory" if stat.S_ISDIR(st.st_mode) else "a file"
+        raise refuse(f"{kind} is there, not a socket; left as it is (name another path)")
+    return path
+
+
+SocketPath = Annotated[RelativePath, AfterValidator(_bindable)]
 Position = Annotated[float, Field(ge=-REACH, le=REACH)]  # m
 Vec3 = Annotated[tuple[Position, Position, Position], Field(strict=False)]
 # rad: more than a turn either way is degrees written for radians
@@ -455,7 +494,7 @@ class ServiceConfig(Section):
         default=1024, ge=1, le=1 << 20, description="records the telemetry ring holds"
     )
     emulator: EmulatorSection = EmulatorSection()
-    control_socket: RelativePath | None = Field(
+    control_socket: SocketPath | None = Field(
         default=None, description="bridge.ctl's socket; none: no runtime control"
     )
 

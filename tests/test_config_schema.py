@@ -885,3 +885,61 @@ def test_the_written_out_defaults_are_a_valid_config(
             if key == "surface.roll_axis":
                 trial["control"]["stiffness"] = [*trial["control"]["stiffness"], 50.0]
         validate(trial, base=tmp_path)
+
+
+# ---- the control socket's path --------------------------------------------------------
+
+
+def _long_path(tmp_path: Path, size: int) -> Path:
+    """A path of ``size`` bytes in ``tmp_path`` (whose directory exists)."""
+    return tmp_path / ("s" * (size - len(os.fsencode(tmp_path)) - 1))
+
+
+@pytest.mark.parametrize(
+    ("make", "match"),
+    [
+        (lambda d: d / "no" / "ctl.sock", r"no such directory .*/no$"),
+        (lambda d: d / "f" / "ctl.sock", r"not a directory: .*/f$"),  # (f: a file)
+        (lambda d: d / "f", r"a file is there, not a socket; left as it is"),
+        (lambda d: d, r"a directory is there, not a socket; left as it is"),
+        (lambda d: _long_path(d, 108), r"108 bytes; a Unix socket's path holds at most 107"),
+    ],
+    ids=["missing-directory", "parent-a-file", "a-file", "a-directory", "too-long"],
+)
+def test_a_control_socket_that_cannot_be_bound_is_refused_at_config_check(
+    installed: Path,
+    tmp_path: Path,
+    minimal: dict[str, Any],
+    make: Any,
+    match: str,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    (tmp_path / "f").write_text("keep me\n")
+    sock = make(tmp_path)
+    p = _file(installed, _with(minimal, "control_socket", str(sock)), "bad.yaml")
+    assert main(["config", "check", str(p)]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert re.search(rf"^meshimp: error: control_socket: {re.escape(str(sock))}: {match}", line)
+    assert (tmp_path / "f").read_text() == "keep me\n"  # untouched
+
+
+def test_a_free_path_a_stale_socket_and_a_runtime_directory_are_accepted(
+    tmp_path: Path, minimal: dict[str, Any]
+) -> None:
+    """A free path in an existing directory, a socket left by a previous run (the
+    service removes it if nobody listens), the longest path there is room for, and one
+    in a directory of /run that systemd's RuntimeDirectory= makes when the unit starts
+    (deploy/meshimp.service)."""
+    import socket
+
+    stale = tmp_path / "stale.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.bind(str(stale))
+    for path in (
+        tmp_path / "ctl.sock",
+        stale,
+        _long_path(tmp_path, 107),
+        Path("/run/meshimp-not-made-yet/ctl.sock"),
+    ):
+        cfg = validate(_with(minimal, "control_socket", str(path)), base=tmp_path)
+        assert cfg.control_socket == path
