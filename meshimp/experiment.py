@@ -30,6 +30,7 @@ import json
 import math
 import tempfile
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,7 @@ from meshimp.config import path as data_path
 from meshimp.demo import SETTLE_S, DemoError, contact_losses, loopback_config, run_pair
 
 EXPERIMENTS = ("III-A", "III-B1", "III-B2", "III-B3")
+JOBS = 2  # experiments run at once
 
 # The seed's values (Dyck et al. 2022, Sec. III), quoted as printed. Table II's F_z is
 # the F/T sensor's z reading, negative when the probe presses on the phantom.
@@ -229,13 +231,20 @@ def run(
     seconds: float | None,
     progress: Callable[[str, float, float], None],
 ) -> dict[str, dict[str, Any]]:
-    """Run the experiments one after the other; ``table.md`` (and ``fig8.png`` with all
+    """Run the experiments, ``JOBS`` at a time; ``table.md`` (and ``fig8.png`` with all
     three of III-B) in ``out``."""
-    results, series = {}, {}
-    for name in names:
-        results[name], series[name] = run_one(
-            name, out, seconds, lambda done, wall, n=name: progress(n, done, wall)
-        )
+    # a lockstep pair keeps about one core busy (each process waits for the other):
+    # JOBS pairs at a time fill the machine's two
+    with ThreadPoolExecutor(JOBS) as pool:
+        runs = {
+            name: pool.submit(
+                run_one, name, out, seconds, lambda done, wall, n=name: progress(n, done, wall)
+            )
+            for name in names
+        }
+        done = {name: run.result() for name, run in runs.items()}
+    results = {name: r for name, (r, _) in done.items()}
+    series = {name: x for name, (_, x) in done.items()}
     (out / "table.md").write_text(table(results))
     if all(n in results for n in EXPERIMENTS[1:]):
         fig8(out, {n: series[n] for n in EXPERIMENTS[1:]})
@@ -343,23 +352,30 @@ def plots(
     plt.close(fig)
 
     # Gauss map (Fig. 7c): the desired normal n(s_d) and the probe's back axis -z_T,
-    # which the controller aligns with the normal, on the unit sphere (base frame)
+    # which the controller aligns with the normal, on the unit sphere (base frame); the
+    # cap they trace is small, so it is drawn from above (x, y of the unit vectors)
     robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
     R_bs = surface_pose(cfg)[:3, :3]
     every = max(len(t) // 3000, 1)
     n_d = np.array([R_bs @ surface.at_s(sd)[1] for sd in series.s_d[::every]])
     u = np.array([-robot.tool_pose(np.array(r["q"]))[1][:, 2] for r in telemetry[::every]])
-    fig = plt.figure(figsize=(6, 6))
-    ax3 = fig.add_subplot(projection="3d")
-    a, b = np.mgrid[0 : 2 * np.pi : 40j, 0 : np.pi / 2 : 20j]
-    ax3.plot_wireframe(
-        np.cos(a) * np.sin(b), np.sin(a) * np.sin(b), np.cos(b), color="0.85", lw=0.4
+    fig, ax2 = plt.subplots(figsize=(6, 6))
+    for deg in (10, 20, 30, 40):  # circles of equal tilt from the base frame's z
+        r = math.sin(math.radians(deg))
+        ax2.add_patch(plt.Circle((0, 0), r, fill=False, color="0.8", lw=0.6))
+        ax2.annotate(f"{deg} deg", (r * 0.71, r * 0.71), color="0.6", fontsize=7)
+    ax2.plot(n_d[:, 0], n_d[:, 1], "k--", lw=1, label="n(s_d)")
+    ax2.plot(u[:, 0], u[:, 1], "C0", lw=1, label="-z_T (probe axis, reversed)")
+    lim = 1.1 * max(np.abs(n_d[:, :2]).max(), np.abs(u[:, :2]).max(), 0.2)
+    ax2.set(
+        xlim=(-lim, lim),
+        ylim=(-lim, lim),
+        aspect="equal",
+        xlabel="x",
+        ylabel="y",
+        title=f"{name}: Gauss map from above (base frame; cf. Fig. 7c)",
     )
-    ax3.plot(*n_d.T, "k--", lw=1, label="n(s_d)")
-    ax3.plot(*u.T, "C0", lw=1, label="-z_T (probe)")
-    ax3.set(xlabel="x", ylabel="y", zlabel="z", title=f"{name}: Gauss map (cf. Fig. 7c)")
-    ax3.set_box_aspect((1, 1, 0.5))
-    ax3.legend()
+    ax2.legend(loc="upper right")
     files.append(out / "gauss_map.png")
     fig.savefig(files[-1], dpi=120)
     plt.close(fig)

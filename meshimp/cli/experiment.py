@@ -19,7 +19,7 @@ def command(args: argparse.Namespace) -> int:
     if problem is not None:
         print(f"meshimp experiment: error: --out {args.out}: {problem}", file=sys.stderr)
         return 2
-    names = EXPERIMENTS if args.name == "all" else (args.name,)
+    names = EXPERIMENTS if "all" in args.name else tuple(dict.fromkeys(args.name))
     shown = {n: -10.0 for n in names}
 
     def progress(name: str, done: float, wall: float) -> None:
@@ -48,7 +48,9 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "experiment",
         help="the paper's Sec. III experiments (emulator + service), beside its numbers",
     )
-    ex.add_argument("name", choices=(*EXPERIMENTS, "all"), help="which experiment")
+    ex.add_argument(
+        "name", nargs="+", choices=(*EXPERIMENTS, "all"), help="which experiments (all: the four)"
+    )
     ex.add_argument("--out", type=Path, default=Path("out/experiment"), help="output directory")
     ex.add_argument("--json", action="store_true", help="print one JSON object")
     ex.add_argument(

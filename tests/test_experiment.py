@@ -1,0 +1,147 @@
+"""``meshimp experiment``: the metrics against series with known answers, the CLI's
+refusals, and a short run of two experiments over the real two-process protocol. The
+full run (`meshimp experiment all`, about 15 minutes) is by command: docs/results.md."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from meshimp.build import trajectory
+from meshimp.cli import main
+from meshimp.control.force import force_at_distance
+from meshimp.demo import CONTACT_N, DemoError
+from meshimp.experiment import EXPERIMENTS, PAPER, Series, config_path, metrics
+from meshimp.schema import LissajousConfig
+
+KEYS = {
+    "rmse_s1_mm": float,
+    "rmse_s2_mm": float,
+    "rmse_d_mm": (float, type(None)),
+    "d_peak_mm": float,
+    "d_max_mm": float,
+    "force_mean_N": float,
+    "force_std_N": float,
+    "force_model_N": (float, type(None)),
+    "contact_loss_events": int,
+    "paper": dict,
+}
+
+
+def _series(d_d: np.ndarray | None) -> Series:
+    """10 s at 1 kHz: s errors of known RMS, d = d_d + 2 mm (d_d > 0 half of the time),
+    a force of 2 N with one dip to zero during the scan and one during the landing."""
+    t = np.arange(1, 10001) * 1e-3
+    w = 2 * math.pi * 0.5  # whole periods over the scored 7 s
+    s_d = np.column_stack([0.04 * np.sin(w * t), 0.03 * np.cos(w * t)])
+    err = np.column_stack([0.003 * np.sin(3 * w * t), np.full_like(t, -0.001)])
+    d_true = (0.0 if d_d is None else d_d) + 0.002
+    d = np.where(t > 8.0, 0.02, d_true) if d_d is None else d_true  # a peak of 20 mm
+    force = np.full_like(t, 2.0)
+    force[6000:6050] = 0.0  # a contact loss during the scan
+    force[1000:1050] = 0.0  # one in the landing: not counted
+    force[-1] = CONTACT_N  # the last sample at the threshold: not in contact
+    eps = np.column_stack([np.full_like(t, 2 * math.sin(math.radians(3) / 2)), 0 * t])
+    return Series(t, s_d + err, s_d, np.asarray(d, float), d_d, eps, t, force)
+
+
+def test_metrics_of_a_series_with_known_errors() -> None:
+    t = np.arange(1, 10001) * 1e-3
+    d_d = 0.01 * np.sin(2 * math.pi * 0.25 * t)
+    m = metrics(_series(d_d), 3.0, 0.012, 2.31)
+    assert m["rmse_s1_mm"] == pytest.approx(3.0 / math.sqrt(2), rel=1e-3)
+    assert m["rmse_s2_mm"] == pytest.approx(1.0, rel=1e-9)
+    assert m["rmse_d_mm"] == pytest.approx(2.0, rel=1e-9)  # only where d_d > 0 counts
+    assert m["d_peak_mm"] == pytest.approx(12.0, abs=1e-3) and m["d_max_mm"] == 12.0
+    scored = np.full(7000, 2.0)
+    scored[3000:3050], scored[-1] = 0.0, CONTACT_N
+    assert m["force_mean_N"] == pytest.approx(scored.mean())
+    assert m["force_std_N"] == pytest.approx(scored.std())
+    assert m["contact_loss_events"] == 2  # the dip, and the end at the threshold
+    assert m["force_model_N"] == 2.31
+    assert m["tilt_rms_deg"] == pytest.approx(3.0)
+
+
+def test_metrics_without_a_d_set_point_and_with_nothing_to_score() -> None:
+    m = metrics(_series(None), 3.0, 0.012, None)
+    assert m["rmse_d_mm"] is None and m["force_model_N"] is None
+    assert m["d_peak_mm"] == pytest.approx(20.0)
+    # a d set-point that is never positive: no RMSE of d, not NaN
+    never = metrics(_series(np.full(10000, -0.01)), 3.0, 0.012, None)
+    assert never["rmse_d_mm"] is None
+    s = _series(None)
+    short = Series(
+        s.t[:2000], s.s[:2000], s.s_d[:2000], s.d[:2000], None, s.eps[:2000], s.t, s.force
+    )
+    with pytest.raises(DemoError, match=r"ends at 2.0 s, scored after 3 s"):
+        metrics(short, 3.0, 0.012, None)
+
+
+def test_the_papers_values_are_quoted_for_every_experiment() -> None:
+    assert set(PAPER) == set(EXPERIMENTS)
+    assert (PAPER["III-A"]["rmse_s1_mm"], PAPER["III-A"]["rmse_s2_mm"]) == (0.917, 1.465)
+    assert PAPER["III-A"]["rmse_d_mm"] == 0.871
+    table2 = {"III-B1": (-2.178, 0.521), "III-B2": (-2.183, 0.495), "III-B3": (-2.403, 0.498)}
+    for name, (mean, std) in table2.items():
+        assert (PAPER[name]["F_z_mean_N"], PAPER[name]["F_z_std_N"]) == (mean, std)
+        assert "Table II" in PAPER[name]["where"]
+
+
+def test_an_unknown_experiment_is_a_usage_error_naming_the_valid_ones(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["experiment", "III-C"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "'III-C'" in err
+    assert all(f"'{n}'" in err for n in (*EXPERIMENTS, "all")), err
+
+
+def test_an_unwritable_out_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert main(["experiment", "III-A", "--out", str(afile / "sub")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "--out" in lines[0] and str(afile) in lines[0], lines
+
+
+def test_short_runs_over_the_two_process_protocol(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """III-B3 and III-B1 for 8 s each (5 s scored), at once, through the CLI: the JSON's
+    keys and types, the files, and sanity bounds a broken run fails (no contact, s not
+    tracked, the force far from its model)."""
+    out = tmp_path / "exp"
+    code = main(["experiment", "III-B3", "III-B1", "--seconds", "8", "--out", str(out), "--json"])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    results = json.loads(printed)
+    assert list(results) == ["III-B3", "III-B1"]
+    for name, r in results.items():
+        for key, kind in KEYS.items():
+            assert isinstance(r[key], kind), (name, key, r[key])
+        assert r["paper"] == PAPER[name] and r["faults"] == 0
+        for plot in ("coordinates.png", "gauss_map.png", "trajectory.png"):
+            assert (out / name / plot).stat().st_size > 10_000, plot
+    b3, b1 = results["III-B3"], results["III-B1"]
+    assert b3["force_model_N"] == pytest.approx(force_at_distance(-0.010, 250.0, 3000.0))
+    assert b3["force_mean_N"] == pytest.approx(b3["force_model_N"], rel=0.25), b3
+    assert b3["contact_loss_events"] == 0 and b3["rmse_d_mm"] is None
+    assert max(b3["rmse_s1_mm"], b3["rmse_s2_mm"]) < 3.0, b3
+    # the Cartesian baseline presses with its 2 N feed-forward once it has landed
+    assert b1["force_model_N"] is None and b1["rmse_d_mm"] is None
+    assert b1["force_mean_N"] > 0.5 and max(b1["rmse_s1_mm"], b1["rmse_s2_mm"]) < 5.0, b1
+    # its s_d is rebuilt from the trajectory at the mode's time: where the mesh mode has
+    # a set-point of its own (III-B3), the same rebuild gives it
+    tele = [json.loads(line) for line in open(out / "III-B3" / "telemetry.jsonl")]
+    spec = yaml.safe_load(config_path("III-B3").read_text())["control"]["modes"]["autonomous"]
+    traj = trajectory(LissajousConfig.model_validate(spec["trajectory"]), "test")
+    t0 = tele[0]["t"]
+    late = [r for r in tele if r["t"] - t0 > 1.0][::300]  # after the approach's blend
+    gap = max(np.abs(traj.sample(r["t"] - t0).s - np.array(r["rho_d"][:2])).max() for r in late)
+    assert gap < 1e-9, gap
