@@ -6,9 +6,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from meshimp.cli import args as args_
 from meshimp.geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
 
 
@@ -74,14 +76,15 @@ def mesh_prepare(args: argparse.Namespace) -> int:
     if (roi_centre is None) != (args.roi_radius is None):
         print("meshimp: error: --roi-center and --roi-radius go together", file=sys.stderr)
         return 2
-    defaults = Options()
+    # the lengths are given in mm; what is not given is Options' default
+    mm = {"edge_length": args.edge, "max_hole": args.max_hole, "tolerance": args.tolerance}
+    given: dict[str, Any] = {k: v * 1e-3 for k, v in mm.items() if v is not None}
+    if args.smooth is not None:
+        given["smooth_iterations"] = args.smooth
     options = Options(
         roi_center=None if roi_centre is None else (roi_centre[0], roi_centre[1], roi_centre[2]),
         roi_radius=args.roi_radius,
-        edge_length=None if args.edge is None else args.edge * 1e-3,
-        smooth_iterations=defaults.smooth_iterations if args.smooth is None else args.smooth,
-        max_hole=defaults.max_hole if args.max_hole is None else args.max_hole * 1e-3,
-        tolerance=defaults.tolerance if args.tolerance is None else args.tolerance * 1e-3,
+        **given,
     )
     report = prepare_file(args.path, args.out, args.units, options)
     if args.json:
@@ -147,41 +150,46 @@ def _print_prepare(r: dict[str, Any]) -> None:
         )
 
 
-def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    mesh = sub.add_parser("mesh", help="surface meshes").add_subparsers(
-        dest="action", required=True
-    )
-    inspect = mesh.add_parser("inspect", help="load, validate, preprocess and summarize a mesh")
-    inspect.add_argument(
+def _command(
+    mesh: argparse._SubParsersAction[argparse.ArgumentParser],
+    name: str,
+    help: str,
+    run: Callable[[argparse.Namespace], int],
+) -> argparse.ArgumentParser:
+    """A command on one mesh file, given in its units."""
+    parser = args_.command(mesh, name, help, run)
+    parser.add_argument(
         "path",
         nargs="?",
         type=Path,
         default=PHANTOM_PATH,
         help=f"STL/OBJ/PLY file (default: the bundled phantom {PHANTOM_PATH.name})",
     )
-    inspect.add_argument("--units", default="m", help="units of the file: m, cm or mm")
+    parser.add_argument("--units", default="m", help="units of the file: m, cm or mm")
+    return parser
+
+
+def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    mesh = sub.add_parser("mesh", help="surface meshes").add_subparsers(
+        dest="action", required=True
+    )
+    inspect = _command(
+        mesh, "inspect", "load, validate, preprocess and summarize a mesh", mesh_inspect
+    )
     inspect.add_argument(
         "--no-parametrize",
         action="store_true",
         help="skip the ARAP parametrization (meshes that are not disks)",
     )
     inspect.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
-    inspect.add_argument("--json", action="store_true", help="print one JSON object")
-    inspect.set_defaults(run=mesh_inspect)
 
-    prep = mesh.add_parser(
+    prep = _command(
+        mesh,
         "prepare",
-        help="repair, cut a region of interest, fill holes, remesh and denoise a scan",
-    )
-    prep.add_argument(
-        "path",
-        nargs="?",
-        type=Path,
-        default=PHANTOM_PATH,
-        help=f"STL/OBJ/PLY file (default: the bundled phantom {PHANTOM_PATH.name})",
+        "repair, cut a region of interest, fill holes, remesh and denoise a scan",
+        mesh_prepare,
     )
     prep.add_argument("--out", type=Path, required=True, help="output STL/OBJ/PLY (same units)")
-    prep.add_argument("--units", default="m", help="units of the file: m, cm or mm")
     prep.add_argument(
         "--roi-center",
         nargs=3,
@@ -190,24 +198,13 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="centre of the region of interest, m, in the file's frame (after units)",
     )
     prep.add_argument("--roi-radius", type=float, metavar="R", help="geodesic radius, m")
-    prep.add_argument(
-        "--edge",
-        type=float,
-        metavar="MM",
-        help="target edge length, mm (default: the input's median, at least 2)",
-    )
+    for flag, what in (
+        ("--edge", "target edge length, mm (default: the input's median, at least 2)"),
+        ("--max-hole", "fill holes up to this diameter, mm (default 30)"),
+        (
+            "--tolerance",
+            "largest distance of the remeshed surface from the input, mm (default 0.5)",
+        ),
+    ):
+        prep.add_argument(flag, type=float, metavar="MM", help=what)
     prep.add_argument("--smooth", type=int, metavar="N", help="Taubin steps (default 40; 0: off)")
-    prep.add_argument(
-        "--max-hole",
-        type=float,
-        metavar="MM",
-        help="fill holes up to this diameter, mm (default 30)",
-    )
-    prep.add_argument(
-        "--tolerance",
-        type=float,
-        metavar="MM",
-        help="largest distance of the remeshed surface from the input, mm (default 0.5)",
-    )
-    prep.add_argument("--json", action="store_true", help="print one JSON object")
-    prep.set_defaults(run=mesh_prepare)
