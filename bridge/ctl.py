@@ -8,7 +8,10 @@ connection carries one JSON request line and gets one JSON answer line:
     {"cmd": "mode", "name": "teleop"}       -> {"ok": true, "state": "..."}
     {"cmd": "teleop", "v": [v1, v2]}        (m/s in s; the mode's deadman applies)
 
-and ``{"ok": false, "error": "..."}`` for anything refused. A server thread parses and
+and ``{"ok": false, "error": "..."}`` for anything refused. The status carries the
+counters, the lifecycle state and ``tip``: the tool tip position of the newest valid
+state (m, robot base frame; ``ServiceLoop.snapshot``), null while there is none;
+``meshimp ctl touch`` appends it to a CSV for ``meshimp register``. A server thread parses and
 queues requests; the loop thread executes them between cycles (``ServiceLoop.run_cycle``
 hands each to ``ServiceLoop.execute``), so the loop's state is only ever touched by the
 loop. A request the loop has not taken within ``ANSWER_TIMEOUT`` is withdrawn and

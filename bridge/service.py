@@ -272,6 +272,13 @@ class ServiceLoop:
         self.state = Lifecycle.UNCONFIGURED
         self.status = Status()
         self.hold_torque = hold_torque
+        # the tool tip in the base frame as the controller's last update had it (its law's
+        # pose buffer, row 3: the forward kinematics of that state's q), NaN while there
+        # is none. Copied whole each way by one numpy call (under the GIL): a reader in
+        # another thread never gets half of one cycle's position
+        law = getattr(controller, "law", None)
+        self._tip_source = None if law is None else law.buffers.pose[3]
+        self._tip = np.full(3, math.nan)
         self._stream = _Stream()
         self._heartbeat = _Heartbeat()
         self._late: list[bytes] = []  # heartbeats queued behind the cycle's state
@@ -362,8 +369,11 @@ class ServiceLoop:
                 # several times the overrun budget and trip the overrun watchdog at once:
                 # docs/benchmarks-log.md, 2026-12-14)
                 self.controller.update(state, self._t)
+                self._copy_tip()
             return
         cmd = self._control(state)
+        if cmd is not None:  # (None: FAULTed, the tip cleared)
+            self._copy_tip()
         tau = None if cmd is None else self._limit(arm, cmd.tau)
         self._answer(arm.seq, tau)
         if (
@@ -561,10 +571,14 @@ class ServiceLoop:
         return g.out
 
     def snapshot(self) -> dict[str, Any]:
-        """Status and counters, safe to read from another thread."""
+        """Status and counters, safe to read from another thread; ``tip``: the tool tip
+        position (m, base frame) of the newest valid state, or None (no valid state, no
+        such state for ``missed_cycles`` cycles, FAULT, or a controller without a law)."""
         snap = asdict(self.status)
         snap["state"] = self.state.value
         snap["counters"] = asdict(self.transport.counters)
+        tip = self._tip.tolist()
+        snap["tip"] = tip if all(map(math.isfinite, tip)) else None
         return snap
 
     def execute(self, msg: dict[str, Any]) -> dict[str, Any]:
@@ -608,6 +622,12 @@ class ServiceLoop:
         elif self._enable_waited % self._enable_every < gap:
             self._lifecycle(P.CMD_ENABLE)
 
+    def _copy_tip(self) -> None:
+        """The tip of this cycle's update: the law computes the pose before anything in
+        it can fault, and a state off the wire has a finite q (a quantized one)."""
+        if self._tip_source is not None:
+            np.copyto(self._tip, self._tip_source)
+
     def _answer(self, seq: int, tau: NDArray[np.float64] | None) -> None:
         if tau is None:
             frame = P.TorqueFrame(seq, 0, np.zeros(P.N_JOINTS))
@@ -619,6 +639,8 @@ class ServiceLoop:
         s = self._stream
         self.status.missed += n
         s.missed += n
+        if s.missed >= self.limits.missed_cycles:
+            self._tip.fill(math.nan)  # (whatever the lifecycle state) not reading states
         self._run_limit(s.missed, self.limits.missed_cycles, "cycles without a valid state", why)
 
     def _run_limit(self, run: int, limit: int, what: str, where: str) -> None:
@@ -630,6 +652,7 @@ class ServiceLoop:
         if self.state is Lifecycle.FAULT:
             return
         log.error("FAULT: %s", reason)
+        self._tip.fill(math.nan)  # (the controller no longer runs)
         self.status.faults += 1
         self.status.last_fault = reason
         self._leave_active()

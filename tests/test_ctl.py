@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import socket
 import stat
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from meshimp.bridge import ctl
 from meshimp.bridge import protocol as P
@@ -135,3 +138,195 @@ def test_a_service_config_with_the_inproc_transport_is_refused(tmp_path: Path) -
 
     with pytest.raises(TransportError, match="'inproc' joins two ends inside one process"):
         open_link(BusConfig(transport="inproc"), "controller")
+
+
+# -- meshimp ctl touch: the tip position for meshimp register (issue 17 section 3) -----
+
+
+class StatesSeen(InprocTransport):
+    """The service's end, keeping the last state frame it read (the reported q)."""
+
+    last_state: bytes = b""
+
+    def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
+        frame = super()._recv_raw(timeout)
+        if frame is not None and frame[0] == P.STATE_ID:
+            self.last_state = frame[1]
+        return frame
+
+
+class Touching:
+    """The real hands-on controller in a service loop, the MuJoCo emulator at the other
+    end of an in-process link (INACTIVE, brakes on: the arm placed where a test puts
+    it), the real control socket; the test drives the cycles."""
+
+    def __init__(self, tmp: Path) -> None:
+        import dataclasses
+
+        import yaml
+
+        from meshimp.build import build_controller
+        from meshimp.hw_sim.emulator import Emulator
+        from meshimp.loopback import hands_on_config
+        from meshimp.schema import load
+        from meshimp.sim import emulator_config
+
+        (tmp / "svc.yaml").write_text(yaml.safe_dump(hands_on_config(tmp, 1000.0)))
+        cfg = load(tmp / "svc.yaml")
+        a, b = InprocTransport.pair()
+        self.seen = StatesSeen(a._inbox, a._outbox)
+        self.controller = build_controller(cfg)
+        self.loop = ServiceLoop(self.seen, self.controller, cfg.control.rate_hz)
+        # no wait for an answer: the test runs both ends in turn, in one thread
+        self.emu = Emulator(dataclasses.replace(emulator_config(cfg), wait_s=0.0), b)
+        self.server = ctl.ControlServer(tmp / "ctl.sock", self.loop.snapshot)
+        self.loop.requests = self.server.requests
+        self.loop.configure()
+
+    def place(self, dq: list[float], cycles: int = 3) -> NDArray[np.float64]:
+        """Put the arm at q_start + dq and run ``cycles``; the q of the last state sent."""
+        q = np.array(self.emu.cfg.q_start) + dq
+        self.emu.d.qpos[:], self.emu.d.qvel[:] = q, 0.0
+        self.emu.m.eq_data[:, 0] = q - self.emu.m.qpos0  # the holding brakes hold it there
+        for _ in range(cycles):
+            q = self.emu.d.qpos.copy()  # what the next state carries (before quantizing)
+            self.emu.step()
+            self.loop.run_cycle()
+        return q
+
+    def truth_tip(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """MuJoCo's tool_tip site at q: the emulator's ground truth."""
+        import mujoco
+
+        d = mujoco.MjData(self.emu.m)
+        d.qpos[:] = q
+        mujoco.mj_kinematics(self.emu.m, d)
+        return np.array(d.site(self.emu.m.site("tool_tip").id).xpos)
+
+    def close(self) -> None:
+        self.server.close()
+
+
+@pytest.fixture()
+def touching(tmp_path: Path) -> Iterator[Touching]:
+    t = Touching(tmp_path)
+    yield t
+    t.close()
+
+
+def _touch(t: Touching, out: Path, capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    from meshimp.cli import main
+
+    code = main(["ctl", "--socket", str(t.server.path), "touch", "--out", str(out)])
+    cap = capsys.readouterr()
+    return code, cap.out + cap.err
+
+
+POSTURES = [
+    [0.0] * 7,
+    [0.3, -0.2, 0.1, 0.2, -0.3, 0.1, 0.5],
+    [-0.4, 0.1, 0.3, -0.3, 0.2, -0.2, -0.5],
+    [0.6, 0.3, -0.2, 0.1, 0.4, 0.3, 0.0],
+    [-0.2, -0.3, -0.4, 0.3, -0.1, 0.2, 1.0],
+    [0.1, 0.2, 0.5, -0.2, 0.3, -0.3, -1.0],
+]
+
+
+def test_touch_appends_the_tip_of_the_current_state_in_the_base_frame(
+    touching: Touching, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Two touches at two postures: the CSV gets the header once and a row each, the
+    model's FK of the q the service read (to the CSV's 1e-9 m) and the emulator's own
+    tip within what the 24-bit q of the state frame allows."""
+    out = tmp_path / "touches.csv"
+    expected = []
+    for dq in POSTURES[:2]:
+        q = touching.place(dq)
+        code, said = _touch(touching, out, capsys)
+        assert code == 0, said
+        reported = P.decode_state(touching.seen.last_state).q
+        fk, _ = touching.controller.law.robot.tool_pose(reported)
+        J = touching.controller.law.robot.dynamics(reported, np.zeros(7)).J[:3]
+        # |q - reported| <= half a step of 2^-21 rad on each joint
+        bound = float(np.linalg.norm(J, axis=0).sum()) * 2.0**-22 + 1e-9
+        expected.append((fk, touching.truth_tip(q), bound))
+    lines = out.read_text().splitlines()
+    assert lines[0] == "x,y,z" and len(lines) == 3
+    rows = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+    for row, (fk, truth, bound) in zip(rows, expected, strict=True):
+        assert np.abs(row - fk).max() <= 1e-9
+        assert np.linalg.norm(row - truth) <= bound, (row - truth, bound)
+    assert np.linalg.norm(rows[0] - rows[1]) > 0.05  # (the postures differ)
+
+
+def test_touches_feed_meshimp_register(
+    touching: Touching, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from meshimp.cli import main
+
+    out = tmp_path / "points.csv"
+    for dq in POSTURES:
+        touching.place(dq)
+        assert _touch(touching, out, capsys)[0] == 0
+    code = main(
+        ["register", "--points", str(out), "--init", "0.55", "0", "0", "0", "0", "0", "--json"]
+    )
+    result = json.loads(capsys.readouterr().out)
+    assert code == 0 and len(result["residuals_mm"]) == len(POSTURES), result
+
+
+def test_touch_is_refused_before_the_first_valid_state(
+    touching: Touching, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "touches.csv"
+    code, said = _touch(touching, out, capsys)
+    assert code == 1 and not out.exists()
+    assert said.strip() == (
+        "meshimp ctl: error: touch: no tip position: the service is not reading states "
+        "(state inactive, 0 valid states, 0 missed)"
+    )
+
+
+@pytest.mark.parametrize(
+    ("where", "error"),
+    [
+        ("dir", "is a directory, not a CSV file"),
+        ("missing/t.csv", "no such directory"),
+        ("other.csv", "its first line is not the header x,y,z"),
+    ],
+)
+def test_touch_refuses_a_path_it_cannot_append_to_in_one_line(
+    touching: Touching, tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str, error: str
+) -> None:
+    (tmp_path / "dir").mkdir()
+    (tmp_path / "other.csv").write_text("a,b\n1,2\n")
+    touching.place(POSTURES[0])
+    code, said = _touch(touching, tmp_path / where, capsys)
+    assert code == 2 and len(said.strip().splitlines()) == 1 and error in said, said
+    assert (tmp_path / "other.csv").read_text() == "a,b\n1,2\n"  # untouched
+
+
+def test_touch_is_refused_once_the_states_stop(
+    touching: Touching, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The tip of a state missed_cycles old is no current position: refused, not the
+    last one repeated."""
+    out = tmp_path / "touches.csv"
+    touching.place(POSTURES[0])
+    assert _touch(touching, out, capsys)[0] == 0
+    for _ in range(3):  # the arm is silent: each wait a missed cycle
+        touching.loop.run_cycle()
+    code, said = _touch(touching, out, capsys)
+    assert code == 1 and "not reading states" in said and "3 missed" in said, said
+    assert len(out.read_text().splitlines()) == 2
+
+
+def test_touch_appends_after_a_last_line_without_its_newline(
+    touching: Touching, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "touches.csv"
+    out.write_text("x,y,z\n0.5,0,0.1")  # edited by hand
+    touching.place(POSTURES[0])
+    assert _touch(touching, out, capsys)[0] == 0
+    lines = out.read_text().splitlines()
+    assert lines[:2] == ["x,y,z", "0.5,0,0.1"] and len(lines) == 3

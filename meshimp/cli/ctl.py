@@ -4,17 +4,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
+
+HEADER = "x,y,z"  # what ``meshimp register --points`` reads (geometry.register.read_points)
 
 
 def command(args: argparse.Namespace) -> int:
     from meshimp.bridge import ctl
 
-    msg: dict[str, Any] = {"cmd": args.cmd}
+    msg: dict[str, Any] = {"cmd": "status" if args.cmd == "touch" else args.cmd}
+    out = args.out or Path("touches.csv")
     usage = None
-    if args.cmd == "mode":
+    if args.out is not None and args.cmd != "touch":
+        usage = f"--out is for touch, not {args.cmd}"
+    elif args.cmd == "mode":
         if len(args.args) != 1:
             usage = "mode needs one name"
         else:
@@ -28,6 +34,8 @@ def command(args: argparse.Namespace) -> int:
             usage = "teleop needs two velocities (m/s in s1, s2)"
     elif args.args:
         usage = f"{args.cmd} takes no arguments"
+    elif args.cmd == "touch":
+        usage = _touch_file_refusal(out)
     if usage is not None:
         print(f"meshimp ctl: error: {usage}", file=sys.stderr)
         return 2
@@ -36,13 +44,71 @@ def command(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"meshimp ctl: error: no service at {args.socket}: {exc}", file=sys.stderr)
         return 2
+    if args.cmd == "touch" and answer.get("ok"):
+        return _touch(answer["status"], out)
     print(json.dumps(answer))
     return 0 if answer.get("ok") else 1
+
+
+def _touch_file_refusal(out: Path) -> str | None:
+    """Why ``out`` cannot take a touch (checked before asking the service), or None."""
+    if out.is_dir():
+        return f"--out {out}: is a directory, not a CSV file"
+    if not out.parent.is_dir():
+        return f"--out {out}: no such directory {out.parent}"
+    if out.exists():
+        if not os.access(out, os.W_OK):
+            return f"--out {out}: not writable"
+        with out.open("rb") as f:
+            first = f.readline().strip()
+        if first and first.decode(errors="replace").replace(" ", "").lower() != HEADER:
+            return f"--out {out}: its first line is not the header {HEADER}: not a touch CSV"
+    elif not os.access(out.parent, os.W_OK):
+        return f"--out {out}: directory {out.parent} not writable"
+    return None
+
+
+def _touch(status: dict[str, Any], out: Path) -> int:
+    """Append the service's current tip position to ``out`` (with the header if new)."""
+    tip = status.get("tip")
+    if tip is None:
+        why = "this service does not report one"
+        if "tip" in status:
+            why = (
+                f"the service is not reading states (state {status['state']}, "
+                f"{status['cycles']} valid states, {status['missed']} missed)"
+            )
+        print(f"meshimp ctl: error: touch: no tip position: {why}", file=sys.stderr)
+        return 1
+    row = ",".join(f"{x:.9f}" for x in tip) + "\n"  # (nm: the CSV loses nothing real)
+    try:
+        with out.open("a+b") as f:  # (appends go to the end, wherever it reads)
+            size = f.seek(0, os.SEEK_END)
+            if size == 0:
+                row = HEADER + "\n" + row
+            else:
+                f.seek(size - 1)
+                if f.read(1) != b"\n":  # a last line without its newline (edited by hand)
+                    row = "\n" + row
+            f.write(row.encode())
+    except OSError as exc:
+        print(f"meshimp ctl: error: --out {out}: {exc.strerror}", file=sys.stderr)
+        return 2
+    print(json.dumps({"ok": True, "tip": tip, "out": str(out)}))
+    return 0
 
 
 def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ctl = sub.add_parser("ctl", help="talk to a running service (its control_socket)")
     ctl.add_argument("--socket", type=Path, required=True, help="the service's control_socket")
-    ctl.add_argument("cmd", choices=("status", "enable", "disable", "reset", "mode", "teleop"))
+    ctl.add_argument(
+        "cmd", choices=("status", "enable", "disable", "reset", "mode", "teleop", "touch")
+    )
     ctl.add_argument("args", nargs="*", help="mode: NAME; teleop: V1 V2 (m/s in s)")
+    ctl.add_argument(
+        "--out",
+        type=Path,
+        help="touch: the CSV the tip position (m, base frame) is appended to "
+        "(default touches.csv; header x,y,z if new), for meshimp register --points",
+    )
     ctl.set_defaults(run=command)
