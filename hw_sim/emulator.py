@@ -8,12 +8,18 @@ configured physical k_O (N/m) and d_O (N s/m) and regularized Coulomb friction. 
 own soft contact scales its stiffness by the effective mass and impedance, measured
 here at about 4e5 N/m for solref = (-3000, -30): not a physical k_O.)
 
-The emulator is the clock: each cycle it sends an ArmState, waits for the answer
-(``lockstep``: until the torque arrives or ``wait_s`` passes, which counts as a missed
-cycle; ``realtime``: until the period has elapsed on the wall clock), applies it and
-steps the physics. Drive-side watchdog, as on a real arm: no valid enabled torque for
-``t_wd`` of simulated time -> brakes engage (joints come to rest and hold) and status
-reports it; only a Lifecycle reset followed by enable releases them.
+The emulator is the clock: each cycle it sends an ArmState, waits for the answer,
+applies it and steps the physics. ``lockstep``: it waits until the torque arrives or
+``wait_s`` passes (a missed cycle). ``realtime``: the states leave on an absolute
+schedule, one a period, and the physics step runs as soon as the answer is in, so that
+the next state is ready at its tick; when no answer has come by the last moment that
+still lets the step end before the next tick (the period less twice the step's running
+cost, at most a quarter period), it steps with the torque it holds, and an answer in
+the rest of the period still counts as on time and drives the next step. Drive-side
+watchdog, as on a real arm: no valid enabled torque for ``t_wd`` of simulated time ->
+brakes engage (joints come to rest and hold) and status reports it; only a Lifecycle
+reset followed by enable releases them. ``t_wd`` shorter than one period would trip
+after every cycle: ``meshimp.sim.emulator_config`` refuses it.
 """
 
 from __future__ import annotations
@@ -129,7 +135,8 @@ class Emulator:
         self._tip_geom = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_GEOM, "probe_tip")
         self._tip_radius = float(self.m.geom_size[self._tip_geom, 0])
         self._contact = (0.0, 0.0)  # normal force (N), penetration (m)
-        self._answered = False
+        self._answered = False  # the current state's answer has been taken
+        self._physics_s = 0.0  # realtime: the physics step's wall-clock cost, averaged
         self._cycle = (0.0, False)  # wall clock at the state's send, drives enabled
         self._friction = self.m.dof_frictionloss.copy()
         self._braking = 0.0  # s since the brakes engaged, while they slip
@@ -212,8 +219,9 @@ class Emulator:
             return False
         if fid == P.TORQUE_ID:
             cmd: P.TorqueFrame = msg  # type: ignore[assignment]
-            if cmd.seq != (self.seq - 1) % 256:
-                return False  # an answer to an older state
+            if cmd.seq != (self.seq - 1) % 256 or self._answered:
+                return False  # an answer to an older state, or a copy of the one taken
+            self._answered = True
             if cmd.flags & P.FLAG_ENABLE and self.enabled and not self.braked:
                 self.tau = np.clip(cmd.tau, -self._tau_max, self._tau_max)
                 self.since_torque = 0.0
@@ -222,48 +230,58 @@ class Emulator:
 
     def step(self) -> None:
         """One cycle: state out, torque in (per the timing mode), physics step."""
-        start = time.monotonic()
-        if self.cfg.timing == "realtime":
-            # ticks on an absolute schedule, so the physics step after each wait does not
-            # stretch the period. Behind by a period or more (this process was not
-            # scheduled: the emulator's hiccup, not the arm's), start the schedule again
-            # from now and count it, rather than catch up with a burst of states nobody
-            # could answer in time
+        realtime = self.cfg.timing == "realtime"
+        if realtime:
+            # ticks on an absolute schedule. Behind by a period or more (this process
+            # was not scheduled: the emulator's hiccup, not the arm's), start the
+            # schedule again from now and count it, rather than catch up with a burst
+            # of states nobody could answer in time
             self._tick += self.dt
-            if start - self._tick >= self.dt:
-                self._tick = start
+            if time.monotonic() - self._tick >= self.dt:
+                self._tick = time.monotonic()
                 self.resyncs += 1
-            start = self._tick
         self._events()
+        sent = time.monotonic()
+        self._answered = False
         self._send_state()
         if self.seq % self._heartbeat_every == 0:  # 100 Hz, also while not enabled
             self._heartbeats = (self._heartbeats + 1) % 256
             beat = P.encode_small(P.HEARTBEAT_ID, self.status(), self.drive_fault, self._heartbeats)
             self.link.send(P.HEARTBEAT_ID, beat)
-        answered = False
-        deadline = start + (self.cfg.wait_s if self.cfg.timing == "lockstep" else self.dt)
-        while True:
-            left = deadline - time.monotonic()
-            frame = self.link.recv(max(left, 0.0))
-            if frame is None:
-                break
-            if self._handle(*frame):
-                answered = True
-                if self.cfg.timing == "lockstep":
-                    break
-        if not answered and self.enabled:
-            self.missed += 1  # a deadline miss only counts while the drives take torque
-        self._cycle = (start, self.enabled)
-        if self.cfg.timing == "realtime":
-            time.sleep(max(deadline - time.monotonic(), 0.0))
-        self._answered = answered
+        next_tick = self._tick + self.dt  # realtime
+        if realtime:  # the last moment the physics step can start and end before the tick
+            self._receive(next_tick - min(2.0 * self._physics_s, self.dt / 4), to_answer=True)
+        else:
+            self._receive(sent + self.cfg.wait_s, to_answer=True)
+        enabled = self.enabled
+        began = time.monotonic()
         self.since_torque += self.dt
         if self.enabled and not self.braked and self.since_torque > self.cfg.t_wd:
             self.braked, self.watchdog, self.enabled = True, True, False
         self._brakes()
         self._apply_contact()
         mujoco.mj_step(self.m, self.d)
+        if realtime:
+            # an answer after the step began is still on time and drives the next step,
+            # as a drive takes a torque that came after its sample at the next one
+            cost = min(time.monotonic() - began, self.dt / 4)  # a preemption is no cost
+            self._physics_s += 0.1 * (cost - self._physics_s)
+            self._receive(next_tick, to_answer=False)
+            if (left := next_tick - time.monotonic()) > 0.0:  # sleep(0) would yield the CPU
+                time.sleep(left)
+        if not self._answered and enabled:
+            self.missed += 1  # a deadline miss only counts while the drives take torque
+        self._cycle = (sent, enabled)
         self._record()
+
+    def _receive(self, deadline: float, to_answer: bool) -> None:
+        """Take the frames that come before ``deadline`` (monotonic clock); with
+        ``to_answer``, stop at the answer to the current state."""
+        while not (to_answer and self._answered):
+            frame = self.link.recv(max(deadline - time.monotonic(), 0.0))
+            if frame is None:
+                return
+            self._handle(*frame)
 
     def _brakes(self) -> None:
         if not self.braked:

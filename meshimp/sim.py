@@ -11,12 +11,24 @@ from typing import Any
 
 from meshimp.bridge.transport import open_link
 from meshimp.hw_sim.emulator import Emulator, EmulatorConfig
-from meshimp.schema import ServiceConfig
+from meshimp.schema import ConfigError, ServiceConfig
 
 
 def emulator_config(cfg: ServiceConfig) -> EmulatorConfig:
     """The emulator's settings: its config section by name, with the fields it shares
-    with the service (the arm's model, the rate, where the phantom lies)."""
+    with the service (the arm's model, the rate, where the phantom lies).
+
+    Raises:
+        ConfigError: a drive watchdog ``emulator.t_wd`` shorter than one period of
+            ``control.rate_hz`` (it would trip after every cycle).
+    """
+    period = 1.0 / cfg.control.rate_hz
+    if cfg.emulator.t_wd < period:
+        raise ConfigError(
+            f"emulator.t_wd: {cfg.emulator.t_wd:g} s is shorter than one period at "
+            f"control.rate_hz {cfg.control.rate_hz:g} ({period:.3g} s): the drive "
+            "watchdog would trip after every cycle; allowed >= one period"
+        )
     return EmulatorConfig(
         robot=cfg.robot.model,
         rate_hz=cfg.control.rate_hz,
@@ -27,8 +39,9 @@ def emulator_config(cfg: ServiceConfig) -> EmulatorConfig:
 
 def run_emulator(cfg: ServiceConfig, duration: float | None, truth: Path | None) -> dict[str, Any]:
     """Run the arm side (local and peer swapped) until a signal or ``duration``."""
+    emu_cfg = emulator_config(cfg)
     link = open_link(cfg.bus, "arm")
-    emu = Emulator(emulator_config(cfg), link)
+    emu = Emulator(emu_cfg, link)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

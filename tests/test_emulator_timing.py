@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from meshimp.bridge import protocol as P
 from meshimp.bridge.transport import Transport
@@ -33,24 +34,31 @@ class Clock:
 
 class ScriptedController(Transport):
     """Answers each ArmState with an enabled torque after ``latency(seq)`` seconds of
-    the clock; enables the drives at the first state."""
+    the clock (never if None; the torque on joint 1 is the state's count in 0.01 Nm, so
+    the torque the arm applies tells which answer it took); enables the drives at the
+    first state. Records when each state went out on the clock."""
 
-    def __init__(self, clock: Clock, latency: dict[int, float]):
+    def __init__(self, clock: Clock, latency: dict[int, float | None]):
         super().__init__()
         self.clock, self.latency = clock, latency
         self.inbox: list[tuple[float, int, bytes]] = []  # (due, id, payload)
         self.n_state = 0
+        self.sent_at: list[float] = []
 
     def _send_raw(self, frame_id: int, payload: bytes) -> None:
         if frame_id != P.STATE_ID:
             return
+        self.sent_at.append(self.clock.now)
         seq = P.decode_state(payload).seq
-        due = self.clock.now + self.latency.get(self.n_state, 1e-4)
+        latency = self.latency.get(self.n_state, 1e-4)
         if self.n_state == 0:
             enable = P.encode_small(P.LIFECYCLE_ID, P.CMD_ENABLE, 1, 0)
             self.inbox.append((self.clock.now, P.LIFECYCLE_ID, enable))
-        tau = P.TorqueFrame(seq, P.FLAG_ENABLE, np.zeros(P.N_JOINTS))
-        self.inbox.append((due, P.TORQUE_ID, P.encode_torque(tau)))
+        if latency is not None:
+            tau = np.zeros(P.N_JOINTS)
+            tau[0] = self.n_state * 0.01
+            frame = P.encode_torque(P.TorqueFrame(seq, P.FLAG_ENABLE, tau))
+            self.inbox.append((self.clock.now + latency, P.TORQUE_ID, frame))
         self.inbox.sort(key=lambda f: f[0])
         self.n_state += 1
 
@@ -70,7 +78,7 @@ def clock(monkeypatch: pytest.MonkeyPatch) -> Clock:
     return c
 
 
-def _emulator(clock: Clock, latency: dict[int, float]) -> E.Emulator:
+def _emulator(clock: Clock, latency: dict[int, float | None]) -> E.Emulator:
     robot = Path(__file__).resolve().parent.parent / "config/robots/miro.xml"
     cfg = E.EmulatorConfig(robot=robot, rate_hz=RATE, timing="realtime", t_wd=0.003)
     return E.Emulator(cfg, ScriptedController(clock, latency))
@@ -114,3 +122,93 @@ def test_a_stall_of_the_emulator_restarts_the_schedule_without_a_burst(
     assert emu.summary()["resyncs"] == 1
     assert gaps.min() == pytest.approx(DT)  # never two states closer than a period
     assert all(emu.truth.answered)
+
+
+PHYSICS = 0.2 * DT  # what the emulator's physics step costs of the clock, in the tests below
+
+
+@pytest.fixture()
+def slow_physics(clock: Clock, monkeypatch: pytest.MonkeyPatch) -> list[float]:
+    """The physics step takes PHYSICS of the clock; returns the torque on joint 1 at
+    each step (which answer the arm applied)."""
+    applied: list[float] = []
+    step = E.mujoco.mj_step
+
+    def slow(m: object, d: object) -> None:
+        applied.append(float(d.ctrl[0]))  # type: ignore[attr-defined]
+        clock.now += PHYSICS
+        step(m, d)
+
+    monkeypatch.setattr(E.mujoco, "mj_step", slow)
+    return applied
+
+
+def test_the_physics_step_does_not_delay_the_next_state(
+    clock: Clock, slow_physics: list[float]
+) -> None:
+    """A slow-ish controller (answers after 0.6 of the period) and a physics step of
+    0.2: the state of tick k still leaves at tick k, every answer is taken in its own
+    cycle."""
+    emu = _emulator(clock, dict.fromkeys(range(50), 0.6 * DT))
+    for _ in range(50):
+        emu.step()
+    sent = np.array(emu.link.sent_at)  # type: ignore[attr-defined]
+    assert np.allclose(sent - sent[0], DT * np.arange(50), rtol=0, atol=1e-9)
+    assert np.allclose(emu.truth.wall, sent, rtol=0, atol=1e-12)
+    assert all(emu.truth.answered) and emu.missed == 0 and emu.summary()["resyncs"] == 0
+    # the answer to state k drives the step after state k (from the first enabled one)
+    assert slow_physics[2:] == pytest.approx([k * 0.01 for k in range(2, 50)])
+
+
+def test_misses_and_answers_at_the_end_of_the_period_keep_the_schedule(
+    clock: Clock, slow_physics: list[float]
+) -> None:
+    """No answer at all, or one in the last tenth of the period (after the physics step
+    must have started for the next state to leave on its tick): the states stay on
+    the schedule; the late-in-period answer counts as answered and drives the next
+    step instead, a miss holds the last torque."""
+    latency: dict[int, float | None] = dict.fromkeys(range(60), 0.3 * DT)
+    latency.update({30: None, 31: None, 40: 0.95 * DT, 41: None})
+    emu = _emulator(clock, latency)
+    for _ in range(60):
+        emu.step()
+    sent = np.array(emu.link.sent_at)  # type: ignore[attr-defined]
+    assert np.allclose(sent - sent[0], DT * np.arange(60), rtol=0, atol=1e-9)
+    assert list(np.flatnonzero(~np.array(emu.truth.answered))) == [30, 31, 41]
+    assert emu.missed == 3 and not emu.watchdog and emu.summary()["resyncs"] == 0
+    assert slow_physics[30:33] == pytest.approx([0.29, 0.29, 0.32])  # held, then new
+    assert slow_physics[40:43] == pytest.approx([0.39, 0.40, 0.42])  # one step later
+
+
+def test_a_duplicate_answer_does_not_feed_the_drive_watchdog(clock: Clock) -> None:
+    """The answer to a state taken once: a second copy in the same period is not a new
+    torque (the watchdog counts from the first)."""
+    emu = _emulator(clock, {})
+    emu.step()
+    emu.step()
+    tau = P.encode_torque(P.TorqueFrame(1, P.FLAG_ENABLE, np.zeros(P.N_JOINTS)))
+    assert not emu._handle(P.TORQUE_ID, tau)  # the answer to state 1 came already
+
+
+def test_a_drive_watchdog_shorter_than_a_period_is_refused_naming_both(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """t_wd 3 ms at 250 Hz (a 4 ms period) would trip after the first enabled cycle,
+    however the timing: ``meshimp sim`` refuses it in one line naming both values."""
+    from meshimp.bridge.udp import write_key
+    from meshimp.cli import main
+
+    config = Path(__file__).resolve().parent.parent / "config"
+    write_key(tmp_path / "k.key")
+    cfg = {
+        "robot": {"model": str(config / "robots/miro.xml")},
+        "surface": {"mesh": str(config / "phantoms/torso.obj")},
+        "bus": {"key_file": str(tmp_path / "k.key")},
+        "control": {"rate_hz": 250},
+        "emulator": {"timing": "realtime", "t_wd": 0.003},
+    }
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    assert main(["sim", "--config", str(tmp_path / "c.yaml"), "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "emulator.t_wd" in err and "0.003" in err and "250" in err and "0.004" in err
