@@ -25,8 +25,10 @@ for a silent bus, and the service's watchdog counts the missed cycle.
 from __future__ import annotations
 
 import errno
+import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,21 +36,10 @@ from typing import Any
 import can
 
 from meshimp.bridge.protocol import FRAMES
-from meshimp.bridge.transport import Counters, Transport, TransportError
+from meshimp.bridge.transport import PYTHON_CAN_SET_BY, Counters, Transport, TransportError
 
 VALID_INTERFACES = sorted(can.VALID_INTERFACES)
 _CANFD_MTU = 72  # sizeof(struct canfd_frame)
-# can.Bus arguments the transport sets itself, and where they are set instead (the
-# constructor's argument, the service config's field)
-_OURS = {
-    "interface": "interface (bus.interface)",
-    "channel": "channel (bus.channel)",
-    "bitrate": "bitrate (bus.bitrate_nominal)",
-    "data_bitrate": "data_bitrate (bus.bitrate_data)",
-    "fd": "the transport (always CAN FD)",
-    "can_filters": "the transport (its filter by sender)",
-    "receive_own_messages": "the transport (off: a node does not read its own frames)",
-}
 
 
 @dataclass
@@ -102,7 +93,7 @@ class PythonCanTransport(Transport):
                 f"{where}: the protocol needs CAN FD (20- and 64-byte frames); fd must be true"
             )
         kwargs = dict(options or {})
-        for key, instead in _OURS.items():
+        for key, instead in PYTHON_CAN_SET_BY.items():
             if key in kwargs:
                 raise TransportError(f"{where}: options: {key!r} is set by {instead}, not here")
         if receive_from is None:
@@ -117,16 +108,19 @@ class PythonCanTransport(Transport):
             kwargs["data_bitrate"] = int(data_bitrate)
         if interface == "virtual":  # a test bus: it carries what it is given, FD included
             kwargs.setdefault("protocol", can.CanProtocol.CAN_FD)
-        try:
-            self._bus = can.Bus(
-                channel=channel, interface=interface, fd=True, ignore_config=True, **kwargs
-            )
-        except Exception as exc:  # drivers raise anything (Kvaser without canlib: NameError)
-            raise TransportError(
-                f"{where} cannot be opened: {type(exc).__name__}: {exc} "
-                f"(valid interfaces: {', '.join(VALID_INTERFACES)}; the driver and adapter "
-                "must be installed, see python-can's docs for the interface)"
-            ) from exc
+        with _held_logs() as said:
+            try:
+                self._bus = can.Bus(
+                    channel=channel, interface=interface, fd=True, ignore_config=True, **kwargs
+                )
+            except Exception as exc:  # drivers raise anything (Kvaser without canlib: NameError)
+                logged = "; ".join(r.getMessage() for r in said)
+                raise TransportError(
+                    f"{where} cannot be opened: {type(exc).__name__}: {' '.join(str(exc).split())}"
+                    + (f" (python-can: {logged})" if logged else "")
+                    + f" (valid interfaces: {', '.join(VALID_INTERFACES)}; the driver and "
+                    "adapter must be installed, see python-can's docs for the interface)"
+                ) from exc
         mtu = _socketcan_mtu(channel) if interface == "socketcan" else None
         if mtu is not None and mtu != _CANFD_MTU:  # the kernel would refuse every FD frame
             self._bus.shutdown()
@@ -190,6 +184,26 @@ class PythonCanTransport(Transport):
         if self._open:
             self._open = False
             self._bus.shutdown()
+
+
+@contextmanager
+def _held_logs() -> Iterator[list[logging.LogRecord]]:
+    """python-can's log records while a bus opens: a failed open's error line takes them
+    in (a driver's "canlib is unavailable" would be a line of its own before it); after
+    the block they go on as logged."""
+    records: list[logging.LogRecord] = []
+    held = logging.Handler()
+    held.emit = records.append  # type: ignore[method-assign, assignment]
+    logger = logging.getLogger("can")
+    propagate, logger.propagate = logger.propagate, False
+    logger.addHandler(held)
+    try:
+        yield records
+    finally:
+        logger.removeHandler(held)
+        logger.propagate = propagate
+    for record in records:  # (not reached when the open failed: the error has them)
+        logging.getLogger(record.name).handle(record)
 
 
 def _socketcan_mtu(channel: str | int | None) -> int | None:

@@ -9,6 +9,7 @@ a kernel without CAN) never breaks ``import bridge``.
 from __future__ import annotations
 
 import importlib
+import math
 import reprlib
 import select
 import time
@@ -17,8 +18,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationInfo, field_validator
-from pydantic_core import PydanticCustomError
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from meshimp.bridge.protocol import FRAMES_BY_ID, ProtocolError
 
@@ -59,6 +69,83 @@ ExistingFile = Annotated[Path, BeforeValidator(_existing_file)]
 
 
 Port = Annotated[int, Field(ge=0, le=65535, strict=True)]
+# can.Bus arguments the python-can transport sets itself, and what sets them instead
+PYTHON_CAN_SET_BY = {
+    "interface": "bus.interface",
+    "channel": "bus.channel",
+    "bitrate": "bus.bitrate_nominal",
+    "data_bitrate": "bus.bitrate_data",
+    "fd": "the transport (always CAN FD)",
+    "can_filters": "the transport (its filter by sender)",
+    "receive_own_messages": "the transport (off: a node does not read its own frames)",
+}
+# python-can's bit-timing arguments (can.BitTiming, can.BitTimingFd; PCAN's clock in
+# MHz): it takes int() of each, so 1.5 would be 1 without a word
+BIT_TIMING = (
+    "f_clock",
+    "f_clock_mhz",
+    "brp",
+    "tseg1",
+    "tseg2",
+    "sjw",
+    "nof_samples",
+    *(f"{phase}_{x}" for phase in ("nom", "data") for x in ("brp", "tseg1", "tseg2", "sjw")),
+)
+
+
+def refuse(*problems: tuple[tuple[str | int, ...], str]) -> None:
+    """Raise the problems found between fields, each at its location below the model
+    (``meshimp.schema`` words them as every other: ``bus.options.port: ...``)."""
+    if problems:
+        raise ValidationError.from_exception_data(
+            "config",
+            [
+                InitErrorDetails(
+                    type=PydanticCustomError("rule", "{reason}", {"reason": reason}),
+                    loc=loc,
+                    input=None,
+                )
+                for loc, reason in problems
+            ],
+        )
+
+
+def _option_problem(key: str, value: Any) -> str | None:
+    """What is wrong with one python-can option, as far as python-can's own handling of
+    it is known (``can.util._create_bus_config``); None: passed through to the
+    interface."""
+    shown = reprlib.repr(value)
+    if key in PYTHON_CAN_SET_BY:
+        return f"{shown}; set by {PYTHON_CAN_SET_BY[key]}, not here"
+    scalars = (bool, int, float, str, type(None))
+    if not (
+        isinstance(value, scalars)
+        or isinstance(value, list)
+        and all(isinstance(x, scalars) for x in value)
+    ):
+        return f"{shown}; expected a number, a string, true/false, null or a list of them"
+    if any(isinstance(x, float) and not math.isfinite(x) for x in _as_list(value)):
+        return f"{shown} is not a finite number"
+    if key in BIT_TIMING and not (type(value) is int and value > 0):
+        return f"{shown} must be a positive integer (a bit-timing value)"
+    if key == "port" and not (type(value) is int and 0 < value < 65535):
+        return f"{shown} must be an integer in [1, 65534]"
+    return None
+
+
+def _as_list(value: Any) -> list[Any]:
+    return value if isinstance(value, list) else [value]
+
+
+def _fd_timing(options: dict[str, Any]) -> tuple[float, float] | None:
+    """The (nominal, data) bit rates of a complete CAN FD bit timing in ``options``, as
+    python-can builds it (bit/s), or None if there is none."""
+    clock = options.get("f_clock", options.get("f_clock_mhz", 0) * 1e6)
+    phases = [[options.get(f"{p}_{x}") for x in ("brp", "tseg1", "tseg2")] for p in ("nom", "data")]
+    if not clock or any(x is None for phase in phases for x in phase):
+        return None
+    nominal, data = (clock / (brp * (1 + t1 + t2)) for brp, t1, t2 in phases)
+    return nominal, data
 
 
 class BusConfig(BaseModel):
@@ -115,6 +202,41 @@ class BusConfig(BaseModel):
                 {"value": reprlib.repr(value)},
             )
         return value  # the port: ``Port``
+
+    @model_validator(mode="after")
+    def _python_can_takes_it(self) -> BusConfig:
+        if self.transport != "python-can":
+            return self
+        import can  # (only for this transport: a missing python-can breaks nothing else)
+
+        problems = []
+        if self.interface is not None and self.interface not in can.VALID_INTERFACES:
+            problems.append(
+                (
+                    ("interface",),
+                    f"{self.interface!r} is not a python-can interface; valid: "
+                    + ", ".join(sorted(can.VALID_INTERFACES)),
+                )
+            )
+        for key, value in self.options.items():
+            why = _option_problem(key, value)
+            if why is not None:
+                problems.append((("options", key), why))
+        rates = None if problems else _fd_timing(self.options)
+        if rates is not None and not all(
+            math.isclose(a, b, rel_tol=1e-6)
+            for a, b in zip(rates, (self.bitrate_nominal, self.bitrate_data), strict=True)
+        ):
+            problems.append(
+                (
+                    ("options",),
+                    f"the bit timing makes {rates[0] / 1e6:g} / {rates[1] / 1e6:g} Mbit/s; "
+                    f"bus.bitrate_nominal / bus.bitrate_data say {self.bitrate_nominal / 1e6:g}"
+                    f" / {self.bitrate_data / 1e6:g} Mbit/s (the bus load is checked at those)",
+                )
+            )
+        refuse(*problems)
+        return self
 
 
 class TransportError(OSError):

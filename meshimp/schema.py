@@ -34,13 +34,14 @@ from pydantic import (
     field_validator,
     model_validator,
 )
-from pydantic_core import ErrorDetails, InitErrorDetails, PydanticCustomError
+from pydantic_core import ErrorDetails, PydanticCustomError
 
 from meshimp.bridge import busload
 from meshimp.bridge.collision import CollisionLimits
 from meshimp.bridge.reflexes import ReflexLimits
 from meshimp.bridge.service import WatchdogLimits
 from meshimp.bridge.transport import BusConfig, ExistingFile
+from meshimp.bridge.transport import refuse as _refuse
 from meshimp.hw_sim.faults import EmulatorSection
 
 ModeName = Literal["hands_on", "autonomous", "teleop", "mesh_ff", "cartesian_ff"]
@@ -96,22 +97,6 @@ _repr.maxlevel = 2  # nested lists (YAML aliases can nest deeply) as [...]
 def _show(value: object) -> str:
     """A value as the file has it, cut short if long (a message stays one line)."""
     return _repr.repr(value)
-
-
-def _refuse(*problems: tuple[tuple[str | int, ...], str]) -> None:
-    """Raise the problems found between fields, each at its location below the model."""
-    if problems:
-        raise ValidationError.from_exception_data(
-            "config",
-            [
-                InitErrorDetails(
-                    type=PydanticCustomError("rule", "{reason}", {"reason": reason}),
-                    loc=loc,
-                    input=None,
-                )
-                for loc, reason in problems
-            ],
-        )
 
 
 def _relative_path(value: object, info: ValidationInfo) -> Path:

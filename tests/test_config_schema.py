@@ -943,3 +943,100 @@ def test_a_free_path_a_stale_socket_and_a_runtime_directory_are_accepted(
     ):
         cfg = validate(_with(minimal, "control_socket", str(path)), base=tmp_path)
         assert cfg.control_socket == path
+
+
+# ---- python-can's options -------------------------------------------------------------
+
+# PCAN's CAN FD bit timing at 1 and 5 Mbit/s (docs/protocol.md, "python-can")
+PCAN_TIMING = {
+    "f_clock_mhz": 80,
+    "nom_brp": 1,
+    "nom_tseg1": 63,
+    "nom_tseg2": 16,
+    "nom_sjw": 16,
+    "data_brp": 1,
+    "data_tseg1": 11,
+    "data_tseg2": 4,
+    "data_sjw": 4,
+}
+
+
+def _python_can(minimal: dict[str, Any], **bus: Any) -> dict[str, Any]:
+    return {**minimal, "bus": {"transport": "python-can", "interface": "virtual", **bus}}
+
+
+@pytest.mark.parametrize(
+    ("bus", "expected"),
+    [
+        (
+            {"options": {"bitrate": float("nan")}},
+            "bus.options.bitrate: nan; set by bus.bitrate_nominal, not here",
+        ),
+        (
+            {"options": {"data_bitrate": "fast"}},
+            "bus.options.data_bitrate: 'fast'; set by bus.bitrate_data, not here",
+        ),
+        ({"options": {"fd": False}}, "bus.options.fd: False; set by the transport (always CAN FD)"),
+        (
+            {"options": {"rx_queue_size": float("inf")}},
+            "bus.options.rx_queue_size: inf is not a finite number",
+        ),
+        (
+            {"options": {"f_clock_mhz": "80"}},
+            "bus.options.f_clock_mhz: '80' must be a positive integer (a bit-timing value)",
+        ),
+        (
+            {"options": {"nom_brp": 1.5}},
+            "bus.options.nom_brp: 1.5 must be a positive integer (a bit-timing value)",
+        ),
+        (
+            {"options": {"data_sjw": 0}},
+            "bus.options.data_sjw: 0 must be a positive integer (a bit-timing value)",
+        ),
+        (
+            {"options": {"nom_tseg1": True}},
+            "bus.options.nom_tseg1: True must be a positive integer (a bit-timing value)",
+        ),
+        ({"options": {"port": 70000}}, "bus.options.port: 70000 must be an integer in [1, 65534]"),
+        (
+            {"options": {"extra": {"a": 1}}},
+            "bus.options.extra: {'a': 1}; expected a number, a string, true/false, null or a "
+            "list of them",
+        ),
+        (
+            {"options": {**PCAN_TIMING, "data_tseg1": 15}},
+            "bus.options: the bit timing makes 1 / 4 Mbit/s; bus.bitrate_nominal / "
+            "bus.bitrate_data say 1 / 5 Mbit/s (the bus load is checked at those)",
+        ),
+        (
+            {"interface": "peak"},
+            "bus.interface: 'peak' is not a python-can interface; valid: ",
+        ),
+    ],
+    ids=lambda x: next(iter(x.get("options", x))) if isinstance(x, dict) else None,
+)
+def test_python_can_options_are_checked_as_python_can_reads_them(
+    tmp_path: Path, minimal: dict[str, Any], bus: dict[str, Any], expected: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        validate(_python_can(minimal, **bus), base=tmp_path)
+    (line,) = info.value.problems
+    assert line.startswith(expected), line
+
+
+def test_python_can_options_it_reads_pass_through(tmp_path: Path, minimal: dict[str, Any]) -> None:
+    options = {**PCAN_TIMING, "rx_queue_size": 64, "app_name": "meshimp", "auto_reset": True}
+    cfg = validate(_python_can(minimal, options=options), base=tmp_path)
+    assert cfg.bus.options == options
+    cfg = validate(_python_can(minimal, options={"port": 43113, "hop_limit": 1}), base=tmp_path)
+    assert cfg.bus.options["port"] == 43113
+
+
+def test_config_check_catches_a_python_can_option(
+    installed: Path, minimal: dict[str, Any], capsys: pytest.CaptureFixture[str]
+) -> None:
+    p = _file(installed, _python_can(minimal, options={"nom_brp": 0.5}), "bad.yaml")
+    p.write_text(p.read_text())
+    assert main(["config", "check", str(p)]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("meshimp: error: bus.options.nom_brp: 0.5 must be a positive integer")

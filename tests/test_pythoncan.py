@@ -120,6 +120,37 @@ def test_an_unavailable_driver_is_a_transport_error_naming_interface_and_valid_o
     pytest.skip(f"{interface} {channel} opened here: its driver and adapter are present")
 
 
+@pytest.mark.parametrize(
+    ("interface", "channel", "said"),
+    [
+        ("kvaser", "0", "Kvaser canlib is unavailable"),  # logged by python-can on import
+        ("slcan", "/dev/ttyACM0", "without the serial module"),
+    ],
+)
+def test_an_open_failure_is_one_line_with_what_python_can_logged(
+    interface: str, channel: str, said: str
+) -> None:
+    """What python-can logs while a driver fails to load (a warning per module, in a
+    fresh process) is part of the one error line, not lines of its own around it."""
+    code = f"""
+        import logging
+        logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")
+        from meshimp.bridge.pythoncan import PythonCanTransport
+        from meshimp.bridge.transport import TransportError
+        try:
+            PythonCanTransport({interface!r}, {channel!r})
+        except TransportError as exc:
+            print(exc)
+    """
+    out = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, cwd=ROOT
+    )
+    assert out.stderr == ""
+    (line,) = out.stdout.splitlines()
+    assert line.startswith(f"python-can interface {interface!r} on channel {channel!r} cannot")
+    assert said in line
+
+
 def test_classic_can_and_options_that_collide_with_ours_are_refused(channel: str) -> None:
     with pytest.raises(TransportError, match="needs CAN FD"):
         PythonCanTransport("virtual", channel, fd=False)
@@ -499,10 +530,9 @@ def test_open_link_gives_each_side_the_other_sides_frames(channel: str) -> None:
         arm.close()
     with pytest.raises(TransportError, match=r"no python-can interface \(bus.interface\)"):
         open_link(BusConfig(transport="python-can", channel=channel), "controller")
-    with pytest.raises(TransportError, match=r"'bitrate' is set by bitrate \(bus.bitrate_nominal"):
-        open_link(
-            BusConfig(transport="python-can", interface="virtual", options={"bitrate": 5}), "arm"
-        )
+    # (the service config refuses what the transport sets: tests/test_config_schema.py)
+    with pytest.raises(ValueError, match=r"set by bus.bitrate_nominal, not here"):
+        BusConfig(transport="python-can", interface="virtual", options={"bitrate": 5})
 
 
 @_MULTICAST
