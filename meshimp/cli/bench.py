@@ -11,6 +11,8 @@ from typing import Any
 from meshimp.cli import args as args_
 from meshimp.geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
 
+_Option = tuple[str, Callable[[str], Any], Any, str]
+
 
 def _show(args: argparse.Namespace, row: dict[str, Any], text: str) -> int:
     """A benchmark's one way out: with ``--json`` its row as one JSON object, else ``text``
@@ -201,52 +203,58 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="let idle CPUs halt (by default the run holds realtime.cpu_latency_us: 0)",
     )
     # for each: its name, help and command, then its options (flag, type, default, help)
-    for name, what, command, *options in (
+    table: tuple[tuple[str, str, Callable[[argparse.Namespace], int], tuple[_Option, ...]], ...]
+    table = (
         (
             "controller",
             "one full controller update on the phantom",
             bench_controller,
-            ("--cycles", args_.positive_int, 6000, "closed-loop cycles to time"),
+            (("--cycles", args_.positive_int, 6000, "closed-loop cycles to time"),),
         ),
         (
             "socketcan",
             "raw AF_CAN vs python-can per frame (vcan)",
             _bench("socketcan", _socketcan_text),
-            ("--channel", str, "vcan0", "CAN FD interface"),
-            ("--frames", args_.positive_int, 5000, "frames per transport"),
+            (
+                ("--channel", str, "vcan0", "CAN FD interface"),
+                ("--frames", args_.positive_int, 5000, "frames per transport"),
+            ),
         ),
         (
             "telemetry",
             "the telemetry writer's cost, per sink",
             _bench("telemetry", _telemetry_text),
-            ("--seconds", args_.positive_float, 3.0, "records of this much arm time"),
+            (("--seconds", args_.positive_float, 3.0, "records of this much arm time"),),
         ),
         (
             "host",
             "how often this machine takes the core away",
             _bench("host", _host_text),
-            ("--seconds", args_.positive_float, 3.0, "how long to watch"),
+            (("--seconds", args_.positive_float, 3.0, "how long to watch"),),
         ),
         (
             "hil",
             "realtime emulator + service over UDP vs a bare datagram reference",
             _bench("hil", _hil_text),
-            ("--rate", args_.positive_float, 3000.0, "state rate (Hz)"),
-            ("--seconds", args_.positive_float, 5.0, "timed seconds of each pair"),
             (
-                "--wait-factor",
-                args_.positive_float,
-                1.0,
-                "the service's watchdog.wait_factor (periods; deploy/service.yaml's 1.0)",
+                ("--rate", args_.positive_float, 3000.0, "state rate (Hz)"),
+                ("--seconds", args_.positive_float, 5.0, "timed seconds of each pair"),
+                (
+                    "--wait-factor",
+                    args_.positive_float,
+                    1.0,
+                    "the service's watchdog.wait_factor (periods; deploy/service.yaml's 1.0)",
+                ),
             ),
         ),
         (
             "collision",
             "collision monitor queries: coal vs python-fcl",
             _bench("collision", _collision_text),
-            ("--calls", args_.positive_int, 2000, "calls per case"),
+            (("--calls", args_.positive_int, 2000, "calls per case"),),
         ),
-    ):
+    )
+    for name, what, command, options in table:
         parser = args_.command(bench, name, what, command)
         dests = [
             parser.add_argument(flag, type=kind, default=default, help=help).dest
