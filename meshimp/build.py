@@ -42,25 +42,14 @@ def trajectory(spec: TrajectoryConfig, where: str) -> Trajectory:
     Raises:
         ConfigError: what the schema cannot see (a waypoints file's content).
     """
+    # the section's fields are the trajectory's arguments (raster names its distance d)
+    fields = spec.model_dump(exclude={"type"})
     try:
         if isinstance(spec, LissajousConfig):
-            return Lissajous(
-                amplitude=spec.amplitude,
-                omega0=spec.omega0,
-                harmonics=spec.harmonics,
-                centre=spec.centre,
-                d0=spec.d0,
-                d_amplitude=spec.d_amplitude,
-            )
+            return Lissajous(**fields)
         if isinstance(spec, RasterConfig):
-            return raster(
-                width=spec.width,
-                height=spec.height,
-                spacing=spec.spacing,
-                d=spec.d0,
-                speed=spec.speed,
-                centre=spec.centre,
-            )
+            fields["d"] = fields.pop("d0")
+            return raster(**fields)
         return waypoints_csv(spec.file, speed=spec.speed)
     except ValueError as exc:
         raise ConfigError(f"{where}.trajectory: {exc}") from exc
