@@ -13,17 +13,13 @@ from pathlib import Path
 from meshimp import soak
 from meshimp.hw_sim.faults import Injection
 
-# rates high enough that a short run injects each kind several times; the gap stays
-# below the 3-cycle limit, so nothing here is a reason to FAULT
-FAULTS = Injection(
-    drop_rate=2e-3,
-    corrupt_rate=2e-3,
-    duplicate_rate=3e-3,
-    delay_rate=3e-3,
-    delay_s=0.0005,
-    gap_every=1000,
-    gap_cycles=2,
-    seed=7,
+# the soak's faults thirty times as often and its gap every 1000 cycles, so that a short
+# run injects each kind several times; the gap stays the soak's, below the 3-cycle limit
+RATES = ("drop_rate", "corrupt_rate", "duplicate_rate", "delay_rate")
+FAULTS = Injection.model_validate(
+    soak.LOW_RATES.model_dump()
+    | {"gap_every": 1000}
+    | {k: 30 * getattr(soak.LOW_RATES, k) for k in RATES}
 )
 
 
