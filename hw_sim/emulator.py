@@ -18,8 +18,7 @@ cost, at most a quarter period), it steps with the torque it holds, and an answe
 the rest of the period still counts as on time and drives the next step. Drive-side
 watchdog, as on a real arm: no valid enabled torque for ``t_wd`` of simulated time ->
 brakes engage (joints come to rest and hold) and status reports it; only a Lifecycle
-reset followed by enable releases them. ``t_wd`` shorter than one period would trip
-after every cycle: ``meshimp.sim.emulator_config`` refuses it.
+reset followed by enable releases them (``t_wd`` at least one period: ``EmulatorConfig``).
 """
 
 from __future__ import annotations
@@ -33,11 +32,13 @@ from typing import Any
 import mujoco
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import Field, model_validator
+from pydantic_core import PydanticCustomError
 
 from meshimp.bridge import protocol as P
 from meshimp.bridge.transport import Transport
 from meshimp.geometry import phantom
-from meshimp.hw_sim.faults import ArmEvent, Hand, Injection, Injector, PhantomMotion
+from meshimp.hw_sim.faults import EmulatorSection, Injector
 
 HFIELD_SAMPLES = (401, 301)  # columns (x), rows (y)
 # Brakes, as a holding brake behaves: engaged on a moving arm they slip with their
@@ -50,22 +51,32 @@ BRAKE_HOLD_SPEED = 0.05  # rad/s: slower than this on every joint, the brakes ho
 BRAKE_SLIP_MAX = 0.1  # s: they hold after this long at the latest
 
 
-@dataclass(frozen=True)
-class EmulatorConfig:
+class EmulatorConfig(EmulatorSection):
+    """The emulator's config section (every default is the section's) with the fields
+    it shares with the service, given by the caller: the arm's MJCF, the rate and where
+    the phantom lies (``meshimp.sim.emulator_config`` takes them from the service's
+    config).
+
+    Raises:
+        pydantic.ValidationError: a drive watchdog ``t_wd`` shorter than one period
+            (it would trip after every cycle, whatever the timing).
+    """
+
     robot: Path
-    rate_hz: float = 3000.0
-    timing: str = "lockstep"  # or "realtime"
-    wait_s: float = 0.05  # lockstep: wall-clock wait for a torque before a miss
-    t_wd: float = 0.003  # drive-side watchdog (simulated seconds)
-    k_object: float = 3000.0  # N/m, silicone-like
-    d_object: float = 30.0  # N s/m
-    friction: float = 0.3
-    phantom_position: tuple[float, float, float] = (0.55, 0.0, 0.0)
-    q_start: tuple[float, ...] = (0.0, 0.5, 0.0, 1.7, 0.0, 0.9, 0.0)
-    faults: Injection = Injection()
-    hand: Hand = Hand()  # a scripted external force on the probe
-    phantom_motion: PhantomMotion = PhantomMotion()
-    events: tuple[ArmEvent, ...] = ()  # e-stops and drive faults, scripted
+    rate_hz: float = Field(gt=0.0, description="Hz")
+    phantom_position: tuple[float, float, float] = Field(strict=False, description="m")
+
+    @model_validator(mode="after")
+    def _watchdog_spans_a_period(self) -> EmulatorConfig:
+        period = 1.0 / self.rate_hz
+        if self.t_wd < period:
+            raise PydanticCustomError(
+                "t_wd",
+                "t_wd: {t_wd} s is shorter than one period at rate_hz {rate} ({period} s): "
+                "the drive watchdog would trip after every cycle; allowed >= one period",
+                {"t_wd": f"{self.t_wd:g}", "rate": f"{self.rate_hz:g}", "period": f"{period:.3g}"},
+            )
+        return self
 
 
 @dataclass

@@ -9,6 +9,8 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from pydantic import ValidationError
+
 from meshimp.bridge.transport import open_link
 from meshimp.hw_sim.emulator import Emulator, EmulatorConfig
 from meshimp.schema import ConfigError, ServiceConfig
@@ -22,19 +24,15 @@ def emulator_config(cfg: ServiceConfig) -> EmulatorConfig:
         ConfigError: a drive watchdog ``emulator.t_wd`` shorter than one period of
             ``control.rate_hz`` (it would trip after every cycle).
     """
-    period = 1.0 / cfg.control.rate_hz
-    if cfg.emulator.t_wd < period:
-        raise ConfigError(
-            f"emulator.t_wd: {cfg.emulator.t_wd:g} s is shorter than one period at "
-            f"control.rate_hz {cfg.control.rate_hz:g} ({period:.3g} s): the drive "
-            "watchdog would trip after every cycle; allowed >= one period"
+    try:
+        return EmulatorConfig(
+            robot=cfg.robot.model,
+            rate_hz=cfg.control.rate_hz,
+            phantom_position=cfg.surface.position,
+            **dict(cfg.emulator),
         )
-    return EmulatorConfig(
-        robot=cfg.robot.model,
-        rate_hz=cfg.control.rate_hz,
-        phantom_position=cfg.surface.position,
-        **dict(cfg.emulator),
-    )
+    except ValidationError as exc:  # the section was valid: what it and the rest imply
+        raise ConfigError("; ".join(f"emulator.{e['msg']}" for e in exc.errors())) from None
 
 
 def run_emulator(cfg: ServiceConfig, duration: float | None, truth: Path | None) -> dict[str, Any]:

@@ -161,8 +161,6 @@ class Touching:
     it), the real control socket; the test drives the cycles."""
 
     def __init__(self, tmp: Path) -> None:
-        import dataclasses
-
         import yaml
 
         from meshimp.build import build_controller
@@ -178,7 +176,7 @@ class Touching:
         self.controller = build_controller(cfg)
         self.loop = ServiceLoop(self.seen, self.controller, cfg.control.rate_hz)
         # no wait for an answer: the test runs both ends in turn, in one thread
-        self.emu = Emulator(dataclasses.replace(emulator_config(cfg), wait_s=0.0), b)
+        self.emu = Emulator(emulator_config(cfg).model_copy(update={"wait_s": 0.0}), b)
         self.server = ctl.ControlServer(tmp / "ctl.sock", self.loop.snapshot)
         self.loop.requests = self.server.requests
         self.loop.configure()

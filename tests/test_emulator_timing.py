@@ -80,7 +80,9 @@ def clock(monkeypatch: pytest.MonkeyPatch) -> Clock:
 
 def _emulator(clock: Clock, latency: dict[int, float | None]) -> E.Emulator:
     robot = Path(__file__).resolve().parent.parent / "config/robots/miro.xml"
-    cfg = E.EmulatorConfig(robot=robot, rate_hz=RATE, timing="realtime", t_wd=0.003)
+    cfg = E.EmulatorConfig(
+        robot=robot, rate_hz=RATE, phantom_position=(0.55, 0.0, 0.0), timing="realtime", t_wd=0.003
+    )
     return E.Emulator(cfg, ScriptedController(clock, latency))
 
 
