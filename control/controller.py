@@ -31,6 +31,7 @@ result with zero torque, never a torque. Torque and torque-rate limits are not t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -81,6 +82,8 @@ class Gains:
     null_stiffness, null_damping: (7,) posture joint impedance (Nm/rad, Nm s/rad).
     q_null: (7,) posture the nullspace is pulled to.
     fade_width: distance beyond d_max over which s and orientation springs fade (m).
+    d_margin: how far inside d_max the commanded d is clamped (m): beyond d_max the
+        distance spring then pulls back with at least k_d d_margin.
     tau_rate_max: (7,) torque rate limit (Nm/s), applied by ``control.modes.Controller``.
     """
 
@@ -91,6 +94,7 @@ class Gains:
     null_damping: NDArray[np.float64] = field(default_factory=lambda: np.full(DOF, 0.5))
     q_null: NDArray[np.float64] = field(default_factory=lambda: np.zeros(DOF))
     fade_width: float = 0.01
+    d_margin: float = 0.002
     tau_rate_max: NDArray[np.float64] = field(default_factory=lambda: np.full(DOF, 1000.0))
 
     def __post_init__(self) -> None:
@@ -107,6 +111,8 @@ class Gains:
                 raise ValueError(f"{name} must be {DOF} finite values, got {v!r}")
         if self.fade_width <= 0 or self.free_damping < 0:
             raise ValueError("fade_width must be > 0 and free_damping >= 0")
+        if not (math.isfinite(self.d_margin) and self.d_margin > 0):
+            raise ValueError(f"d_margin must be > 0, got {self.d_margin}")
 
 
 class MeshImpedanceLaw:
@@ -128,10 +134,16 @@ class MeshImpedanceLaw:
         self.d_null = np.asarray(gains.null_damping, dtype=np.float64)
         self.q_null = np.asarray(gains.q_null, dtype=np.float64)
         self.d_max = task.surface.d_max
+        if gains.d_margin >= self.d_max:
+            raise ValueError(
+                f"d_margin {gains.d_margin:g} m must be below the surface's "
+                f"d_max {self.d_max:.6g} m"
+            )
         self.params = LawParams(
             zeta=float(gains.damping_ratio),
             free_damping=float(gains.free_damping),
             d_max=float(self.d_max),
+            d_setpoint_max=float(self.d_max - gains.d_margin),
             fade_width=float(gains.fade_width),
             k_null=self.k_null,
             d_null=self.d_null,

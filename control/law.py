@@ -36,7 +36,9 @@ class LawParams(NamedTuple):
 
     zeta: damping ratio of the double-diagonalization design.
     free_damping: damping on coordinates with zero stiffness.
-    d_max: the distance bound (m); the commanded d is clamped to it.
+    d_max: the distance bound (m), beyond which the distance spring is linear.
+    d_setpoint_max: d_max less the margin (m): the commanded d is clamped to
+        [-d_setpoint_max, d_setpoint_max] and its rate is 0 where clamped.
     fade_width: the band beyond d_max where the s and orientation springs fade (m).
     k_null, d_null, q_null: (n,) posture stiffness, damping and target.
     """
@@ -44,6 +46,7 @@ class LawParams(NamedTuple):
     zeta: float
     free_damping: float
     d_max: float
+    d_setpoint_max: float
     fade_width: float
     k_null: NDArray[np.float64]
     d_null: NDArray[np.float64]
@@ -54,7 +57,8 @@ class StepBuffers(NamedTuple):
     """What ``control_step`` writes besides the torque, preallocated by the law.
 
     task: the fields of the task's ``control.task.TaskBuffers`` (surface point, rho, J).
-    setpoint: (4, m) the cycle's set-point rows rho_d (d clamped), rho_dot_d, k, f_ff.
+    setpoint: (4, m) the cycle's set-point rows rho_d, rho_dot_d, k, f_ff (d and its
+        rate clamped: ``clamp_distance``).
     pose: (4, 3) the tool pose, rows 0-2 R, row 3 p.
     """
 
@@ -267,8 +271,8 @@ def impedance_torque(  # pragma: no cover - compiled
 
     J_task (m, 6) and rho (m,) from the task, J_x (6, n) the tool Jacobian, M (n, n)
     (only its upper triangle is read: pinocchio's crba fills no more), g (n,) gravity.
-    ``setpoint`` (4, m) as ``StepBuffers.setpoint``, its d already clamped to
-    [-d_max, d_max]; its last row is a feed-forward task force (the seed's mesh_ff
+    ``setpoint`` (4, m) as ``StepBuffers.setpoint``, its d already clamped
+    (``clamp_distance``); its last row is a feed-forward task force (the seed's mesh_ff
     baseline, III-B2). ``params``: the fields of ``LawParams``.
 
     With M = L L^T and X = L^-1 J^T: J M^-1 J^T = X^T X, and the nullspace term
@@ -298,6 +302,19 @@ def impedance_torque(  # pragma: no cover - compiled
     tau0 = gains.k_null * (gains.q_null - q) - gains.d_null * dq
     F -= matvec(Lambda, matvec(X.T, matvec(W_M, tau0)))  # the dynamically consistent projection
     tau[:] = g + tau0 + matvec(J.T, F)
+
+
+@numba.njit(cache=True)
+def clamp_distance(setpoint: NDArray[np.float64], limit: float) -> None:  # pragma: no cover
+    """d_d clamped to [-limit, limit] in the set-point rows (4, m), and its rate with
+    it: where the commanded d is beyond the limit the clamped set-point stands still,
+    so its rate is 0 (the clamped trajectory's derivative), not the mode's rate, which
+    the damping would otherwise track past d_max (docs/derivations.md, "Beyond d_max").
+    A NaN d_d stays NaN (the torque is then a fault)."""
+    d_d = setpoint[0, D_INDEX]
+    if d_d > limit or d_d < -limit:
+        setpoint[0, D_INDEX] = limit if d_d > 0.0 else -limit
+        setpoint[1, D_INDEX] = 0.0
 
 
 @numba.njit(cache=True)
@@ -333,7 +350,8 @@ def control_step(  # pragma: no cover - compiled
 
     Returns:
         The leaf-order proxy face (next cycle's hint), or a negative key of ``FAULTS``.
-        The set-point rows of ``out`` are left with d clamped to [-d_max, d_max].
+        The set-point rows of ``out`` are left with d and its rate clamped
+        (``clamp_distance``).
     """
     buffers = StepBuffers(*out)
     setpoint = buffers.setpoint
@@ -352,8 +370,7 @@ def control_step(  # pragma: no cover - compiled
     face = task_coordinates(pose[3], pose[0:3], frame, tree, tables, hint, buffers.task)
     if face < 0:
         return -2
-    d_max = LawParams(*params).d_max
-    setpoint[0, D_INDEX] = min(max(setpoint[0, D_INDEX], -d_max), d_max)
+    clamp_distance(setpoint, LawParams(*params).d_setpoint_max)
     terms = RigidBodyTerms(*robot)
     task = TaskBuffers(*buffers.task)
     impedance_torque(task.J, J_x, terms.M, terms.g, q, dq, task.rho, setpoint, params, tau)

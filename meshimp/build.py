@@ -149,9 +149,13 @@ def build_controller(cfg: ServiceConfig) -> Controller:
         null_damping=np.array(c.null_damping),
         q_null=np.array(Q_NULL_DEFAULT),
         fade_width=c.fade_width,
+        d_margin=c.d_margin,
         tau_rate_max=np.array(c.tau_rate_max),
     )
-    law = MeshImpedanceLaw(robot, task, gains, 1.0 / c.rate_hz)
+    try:
+        law = MeshImpedanceLaw(robot, task, gains, 1.0 / c.rate_hz)
+    except ValueError as exc:  # what only shows with the surface (d_margin against d_max)
+        raise ConfigError(f"control.{exc}") from exc
     k = np.array(c.stiffness)
     k_d = float(k[D_INDEX])
     modes: dict[str, Mode] = {}

@@ -310,6 +310,12 @@ class ControlConfig(Section):
     ] = Field(default=(0.5,) * 7, description="Nm s/rad")
     # a band beyond d_max (which is at most 0.5 m)
     fade_width: float = Field(default=0.01, gt=0.0, le=0.1, description="m")
+    d_margin: float = Field(
+        default=0.002,
+        gt=0.0,
+        le=0.05,
+        description="m: the commanded d is clamped this far inside d_max (below surface.d_max)",
+    )
     tau_rate_max: Annotated[
         tuple[Annotated[float, Field(gt=0.0, le=100_000.0)], ...],
         Field(min_length=7, max_length=7, strict=False),

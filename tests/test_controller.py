@@ -156,11 +156,11 @@ def test_torque_and_rate_limits(scene: Scene) -> None:
         tau_rate_max=np.full(7, 300.0),
     )
     law = MeshImpedanceLaw(scene.robot, scene.task, gains, DT)
-    far = Setpoint(np.array([0, 0, -1.0, 0, 0]), np.zeros(5))  # clamped to -d_max
+    far = Setpoint(np.array([0, 0, -1.0, 0, 0]), np.zeros(5))  # clamped inside -d_max
     ctl = _hold(law, far)
     state = JointState(scene.q_start, np.zeros(7), np.zeros(7))
     first = ctl.update(state, 0.0)
-    assert first.rho_d[2] == pytest.approx(-scene.surface.d_max)
+    assert first.rho_d[2] == pytest.approx(-(scene.surface.d_max - gains.d_margin))
     assert np.all(np.abs(first.tau) <= scene.robot.tau_max)
     fast = JointState(scene.q_start, np.full(7, 1.5), np.zeros(7))  # big damping torque
     unlimited = law.torque(fast, far).tau
@@ -320,8 +320,8 @@ def test_bad_gains() -> None:
 def test_law_matches_a_numpy_reference(with_roll: bool) -> None:
     """The compiled law (Cholesky factors, no explicit inverses) against the formula of
     ``control.controller`` written out in numpy: M^-1 and Lambda by inversion, D by
-    scipy's generalized eigen-solve, the projector built as a matrix; the fade band and
-    the roll wrap included."""
+    scipy's generalized eigen-solve, the projector built as a matrix; the fade band, the
+    clamped distance set-point (its rate 0 there) and the roll wrap included."""
     from meshimp.control.law import fade
 
     scene = default_scene(height=0.01, with_roll=with_roll)
@@ -330,8 +330,9 @@ def test_law_matches_a_numpy_reference(with_roll: bool) -> None:
     gains = Gains(stiffness=k, q_null=scene.q_start, free_damping=4.0, fade_width=0.02)
     law = MeshImpedanceLaw(scene.robot, scene.task, gains, DT)
     d_max = scene.surface.d_max
+    limit = d_max - gains.d_margin
     rng = np.random.default_rng(3)
-    faded = 0
+    faded = clamped = 0
     for _ in range(30):
         q = scene.q_start + rng.normal(0.0, 0.08, 7)
         dq = rng.normal(0.0, 0.5, 7)
@@ -357,14 +358,18 @@ def test_law_matches_a_numpy_reference(with_roll: bool) -> None:
         alpha = fade((abs(d) - d_max) / 0.02)
         faded += alpha < 1.0
         F = alpha * k * err
-        F[2] = k[2] * (np.clip(rho_d[2], -d_max, d_max) - np.clip(d, -d_max, d_max))
-        F += D @ (sp.rho_dot - J @ dq) + sp.f_ff
+        F[2] = k[2] * (np.clip(rho_d[2], -limit, limit) - np.clip(d, -d_max, d_max))
+        rho_dot_d = sp.rho_dot.copy()
+        if abs(rho_d[2]) > limit:  # the clamped set-point stands still
+            rho_dot_d[2] = 0.0
+            clamped += 1
+        F += D @ (rho_dot_d - J @ dq) + sp.f_ff
         tau0 = gains.null_stiffness * (gains.q_null - q) - gains.null_damping * dq
         Jbar = Minv @ J.T @ Lam
         tau = dyn.g + J.T @ F + (np.eye(7) - J.T @ Jbar.T) @ tau0
         # 1e-6: sqrt(k0) at the free coordinate's zero eigenvalue amplifies round-off
         assert np.allclose(cmd.tau, tau, rtol=1e-6, atol=1e-6 * np.abs(tau).max())
-    assert faded > 0  # some samples in the fade band
+    assert faded > 0 and clamped > 0  # some samples in the fade band, some clamped
 
 
 def test_symmetric_eigen_against_lapack() -> None:
