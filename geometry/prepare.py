@@ -21,7 +21,6 @@ Everything here works on arrays in metres; I/O and the before/after statistics a
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -41,6 +40,7 @@ from meshimp.geometry.errors import (
     WindingError,
     preview,
 )
+from meshimp.geometry.surface import stopwatch
 from meshimp.geometry.validate import DEGENERATE_AREA_RATIO
 
 Float = NDArray[np.float64]
@@ -650,14 +650,7 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
     o = options if options is not None else Options()
     report: dict[str, Any] = {"input": {"vertices": len(V), "faces": len(F)}}
     timings: dict[str, float] = {}
-    t = time.perf_counter()
-
-    def lap(stage: str) -> None:
-        nonlocal t
-        now = time.perf_counter()
-        timings[stage] = now - t
-        t = now
-
+    lap = stopwatch(timings)
     roi = o.roi_center is not None
     if roi != (o.roi_radius is not None):
         raise PrepareError(f"{where}: a region of interest needs both a centre and a radius")

@@ -392,6 +392,20 @@ class SurfaceModel:
         return int(self._rank[face])
 
 
+def stopwatch(timings: dict[str, float]) -> Callable[[str], None]:
+    """``lap(stage)``, which records in ``timings[stage]`` the seconds since the previous
+    lap (the first: since this call)."""
+    t = time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal t
+        now = time.perf_counter()
+        timings[stage] = now - t
+        t = now
+
+    return lap
+
+
 def _preprocess(
     V: NDArray[np.float64],
     F: NDArray[np.int64],
@@ -401,14 +415,7 @@ def _preprocess(
     timings: dict[str, float],
     curvature_radius: float | None = None,
 ) -> tuple[dict[str, NDArray[np.generic]], list[str]]:
-    t = time.perf_counter()
-
-    def lap(stage: str) -> None:
-        nonlocal t
-        now = time.perf_counter()
-        timings[stage] = now - t
-        t = now
-
+    lap = stopwatch(timings)
     mesh = validate.clean(V, F, name, repair_winding=repair, require_disk=parametrized)
     V, F = mesh.V, mesh.F
     lap("validate")
