@@ -32,6 +32,7 @@ import tempfile
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -237,9 +238,7 @@ def run(
     # JOBS pairs at a time fill the machine's two
     with ThreadPoolExecutor(JOBS) as pool:
         runs = {
-            name: pool.submit(
-                run_one, name, out, seconds, lambda done, wall, n=name: progress(n, done, wall)
-            )
+            name: pool.submit(run_one, name, out, seconds, partial(progress, name))
             for name in names
         }
         done = {name: run.result() for name, run in runs.items()}
@@ -272,7 +271,7 @@ def table(results: dict[str, dict[str, Any]]) -> str:
                 f"{_num(r['rmse_d_mm'])} mm |",
                 f"| {name} | peak d / d_max | - / {p['d_max_mm']:g} mm | "
                 f"{r['d_peak_mm']:.2f} / {r['d_max_mm']:.2f} mm |",
-                f"| {name} | contact force (d_d < 0 parts) | (Fig. 7a, not tabulated) | {force} |",
+                f"| {name} | contact force mean +- std | (Fig. 7a; not tabulated) | {force} |",
             ]
         else:
             rows.append(
@@ -313,6 +312,7 @@ def plots(
     and on the surface (the demo's ``trajectory.png``, ``distance_force.png``) and the
     Gauss map of n(s_d) and the probe axis (``gauss_map.png``)."""
     import matplotlib
+    import matplotlib.patches
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -362,7 +362,7 @@ def plots(
     fig, ax2 = plt.subplots(figsize=(6, 6))
     for deg in (10, 20, 30, 40):  # circles of equal tilt from the base frame's z
         r = math.sin(math.radians(deg))
-        ax2.add_patch(plt.Circle((0, 0), r, fill=False, color="0.8", lw=0.6))
+        ax2.add_patch(matplotlib.patches.Circle((0, 0), r, fill=False, color="0.8", lw=0.6))
         ax2.annotate(f"{deg} deg", (r * 0.71, r * 0.71), color="0.6", fontsize=7)
     ax2.plot(n_d[:, 0], n_d[:, 1], "k--", lw=1, label="n(s_d)")
     ax2.plot(u[:, 0], u[:, 1], "C0", lw=1, label="-z_T (probe axis, reversed)")
