@@ -1,4 +1,4 @@
-"""Shared fixtures: an isolated cache and the bundled phantom."""
+"""Shared fixtures: an isolated cache, the bundled phantom and a UDP key."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from meshimp.bridge.udp import write_key
 from meshimp.geometry import SurfaceModel, kernel_cache
 from meshimp.geometry.phantom import DEFAULT_PATH
 
@@ -33,3 +34,11 @@ def phantom_path() -> Path:
 @pytest.fixture(scope="session")
 def phantom(phantom_path: Path) -> SurfaceModel:
     return SurfaceModel.from_file(phantom_path)
+
+
+@pytest.fixture()
+def udp_key(tmp_path: Path) -> Path:
+    """A fresh pre-shared key of the UDP transport, in the test's own directory."""
+    p = tmp_path / "udp.key"
+    write_key(p)
+    return p

@@ -16,27 +16,15 @@ import pytest
 
 from meshimp.bridge import protocol as P
 from meshimp.bridge.transport import TransportError, open_transport
-from meshimp.bridge.udp import MAC_BYTES, ReplayWindow, UdpTransport, connect, write_key
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from meshimp.bridge.udp import MAC_BYTES, ReplayWindow, UdpTransport, connect
+from meshimp.loopback import free_port
 
 
 @pytest.fixture()
-def key(tmp_path: Path) -> Path:
-    p = tmp_path / "udp.key"
-    write_key(p)
-    return p
-
-
-@pytest.fixture()
-def pair(key: Path):  # type: ignore[no-untyped-def]
-    pa, pb = _free_port(), _free_port()
-    a = open_transport("udp", local=("127.0.0.1", pa), peer=("127.0.0.1", pb), key_file=key)
-    b = open_transport("udp", local=("127.0.0.1", pb), peer=("127.0.0.1", pa), key_file=key)
+def pair(udp_key: Path):  # type: ignore[no-untyped-def]
+    pa, pb = free_port(), free_port()
+    a = open_transport("udp", local=("127.0.0.1", pa), peer=("127.0.0.1", pb), key_file=udp_key)
+    b = open_transport("udp", local=("127.0.0.1", pb), peer=("127.0.0.1", pa), key_file=udp_key)
     connect([a, b])
     yield a, b
     a.close()
@@ -75,13 +63,13 @@ def test_a_drain_returns_what_is_queued_then_none(pair) -> None:  # type: ignore
 
 @pytest.mark.parametrize("busy_poll", [False, True])
 def test_a_wait_returns_the_frame_when_it_comes_and_none_at_its_timeout(
-    key: Path, busy_poll: bool
+    udp_key: Path, busy_poll: bool
 ) -> None:
     """Blocking and busy-polling waits alike: a frame sent 50 ms into a 30 s wait ends
     it then, a forgery in between does not, and a wait for nothing lasts its timeout."""
-    pa, pb = _free_port(), _free_port()
-    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key)
-    b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key, busy_poll=busy_poll)
+    pa, pb = free_port(), free_port()
+    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), udp_key)
+    b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), udp_key, busy_poll=busy_poll)
     connect([a, b])
 
     def later() -> None:
@@ -109,14 +97,14 @@ def test_a_wait_returns_the_frame_when_it_comes_and_none_at_its_timeout(
         b.close()
 
 
-def test_kernel_time_stamps_bracket_the_exchange(key: Path) -> None:
+def test_kernel_time_stamps_bracket_the_exchange(udp_key: Path) -> None:
     """With ``timestamps``, each end keeps the kernel's stamps of its last frame out and
     in (what ``bench bridge`` measures with): in order, and within the wall clock read
     around the exchange."""
-    pa, pb = _free_port(), _free_port()
-    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key, timestamps=True)
-    b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key, timestamps=True)
-    plain = UdpTransport(("127.0.0.1", 0), ("127.0.0.1", pa), key)
+    pa, pb = free_port(), free_port()
+    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), udp_key, timestamps=True)
+    b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), udp_key, timestamps=True)
+    plain = UdpTransport(("127.0.0.1", 0), ("127.0.0.1", pa), udp_key)
     connect([a, b])
     try:
         before = time.time_ns()
@@ -134,14 +122,14 @@ def test_kernel_time_stamps_bracket_the_exchange(key: Path) -> None:
             t.close()
 
 
-def test_a_send_without_its_time_stamp_fails_and_leaves_no_stale_one(key: Path) -> None:
+def test_a_send_without_its_time_stamp_fails_and_leaves_no_stale_one(udp_key: Path) -> None:
     """The kernel reports no send stamp (stamping switched off under the transport): the
     send counts as failed and ``tx_time_ns`` is 0, not the previous frame's stamp."""
     from meshimp.bridge.udp import SO_TIMESTAMPING
 
-    pa, pb = _free_port(), _free_port()
-    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key, timestamps=True)
-    b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key)
+    pa, pb = free_port(), free_port()
+    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), udp_key, timestamps=True)
+    b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), udp_key)
     connect([a, b])
     try:
         assert a.send(P.STATE_ID, _state(1)) and a.tx_time_ns > 0
@@ -153,13 +141,13 @@ def test_a_send_without_its_time_stamp_fails_and_leaves_no_stale_one(key: Path) 
         b.close()
 
 
-def test_the_first_datagram_of_fresh_sockets_is_stamped(key: Path) -> None:
+def test_the_first_datagram_of_fresh_sockets_is_stamped(udp_key: Path) -> None:
     """The kernel switches arrival stamps on a little after the first time-stamping
     socket asks (and off after the last closes): a datagram in between still gets one."""
     for _ in range(5):
-        pa, pb = _free_port(), _free_port()
-        a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key, timestamps=True)
-        b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key, timestamps=True)
+        pa, pb = free_port(), free_port()
+        a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), udp_key, timestamps=True)
+        b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), udp_key, timestamps=True)
         connect([a, b])  # (its hellos are the first datagrams, stamped the same way)
         try:
             a.send(P.STATE_ID, _state(1))
@@ -216,14 +204,14 @@ def test_key_file_permissions(tmp_path: Path) -> None:
         open_transport("can")
 
 
-def test_between_two_processes(key: Path) -> None:
+def test_between_two_processes(udp_key: Path) -> None:
     """A separate Python process plays the arm: states out, torques back."""
-    pa, pb = _free_port(), _free_port()
+    pa, pb = free_port(), free_port()
     arm = textwrap.dedent(f"""
         import numpy as np
         from meshimp.bridge import protocol as P
         from meshimp.bridge.udp import UdpTransport
-        t = UdpTransport(("127.0.0.1", {pa}), ("127.0.0.1", {pb}), {str(key)!r})
+        t = UdpTransport(("127.0.0.1", {pa}), ("127.0.0.1", {pb}), {str(udp_key)!r})
         assert t.connect(30.0), "no session"
         got = 0
         for seq in range(50):
@@ -240,7 +228,7 @@ def test_between_two_processes(key: Path) -> None:
         text=True,
         cwd=Path(__file__).resolve().parent.parent,
     )
-    ctl = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key)
+    ctl = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), udp_key)
     assert ctl.connect(60.0), "no session with the arm process"  # (its start-up: seconds)
     answered = 0
     while answered < 50:

@@ -18,13 +18,8 @@ import numpy as np
 import pytest
 
 from meshimp.bridge import protocol as P
-from meshimp.bridge.udp import UdpTransport, connect, write_key
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from meshimp.bridge.udp import UdpTransport, connect
+from meshimp.loopback import free_port
 
 
 class Tap:
@@ -81,25 +76,18 @@ class Tap:
 
 
 @pytest.fixture()
-def key(tmp_path: Path) -> Path:
-    p = tmp_path / "udp.key"
-    write_key(p)
-    return p
-
-
-@pytest.fixture()
 def tap() -> Iterator[Tap]:
-    t = Tap(_free_port(), _free_port())
+    t = Tap(free_port(), free_port())
     yield t
     t.close()
 
 
-def _service(tap: Tap, key: Path) -> UdpTransport:
-    return UdpTransport(tap.a, ("127.0.0.1", tap.port_for_a), key)
+def _service(tap: Tap, udp_key: Path) -> UdpTransport:
+    return UdpTransport(tap.a, ("127.0.0.1", tap.port_for_a), udp_key)
 
 
-def _arm(tap: Tap, key: Path) -> UdpTransport:
-    return UdpTransport(tap.b, ("127.0.0.1", tap.port_for_b), key)
+def _arm(tap: Tap, udp_key: Path) -> UdpTransport:
+    return UdpTransport(tap.b, ("127.0.0.1", tap.port_for_b), udp_key)
 
 
 def _state(seq: int) -> bytes:
@@ -163,19 +151,21 @@ def _record_session(tap: Tap, service: UdpTransport, arm: UdpTransport) -> tuple
 
 
 @pytest.mark.parametrize("restarts", ["arm", "service", "both"])
-def test_a_recorded_session_is_refused_after_a_restart(tap: Tap, key: Path, restarts: str) -> None:
+def test_a_recorded_session_is_refused_after_a_restart(
+    tap: Tap, udp_key: Path, restarts: str
+) -> None:
     """Every datagram of session 1 (its handshake, RESET, ENABLE, a 20 Nm torque, a
     state) replayed into session 2, after the arm (receiver of the commands), the
     service (their sender) or both restarted: none is delivered, each command counted,
     and session 2 still carries fresh frames."""
-    service, arm = _service(tap, key), _arm(tap, key)
+    service, arm = _service(tap, udp_key), _arm(tap, udp_key)
     old_ab, old_ba = _record_session(tap, service, arm)
     if restarts in ("arm", "both"):
         arm.close()
-        arm = _arm(tap, key)
+        arm = _arm(tap, udp_key)
     if restarts in ("service", "both"):
         service.close()
-        service = _service(tap, key)
+        service = _service(tap, udp_key)
     _connect(service, arm)
     _drain(arm)
     _drain(service)
@@ -198,9 +188,9 @@ def test_a_recorded_session_is_refused_after_a_restart(tap: Tap, key: Path, rest
 
 
 def test_a_replay_within_the_session_is_refused_once_and_the_session_survives(
-    tap: Tap, key: Path
+    tap: Tap, udp_key: Path
 ) -> None:
-    service, arm = _service(tap, key), _arm(tap, key)
+    service, arm = _service(tap, udp_key), _arm(tap, udp_key)
     old_ab, _ = _record_session(tap, service, arm)
     before = arm.counters.dropped_auth
     tap.replay_to_b(old_ab[-3:])
@@ -213,13 +203,13 @@ def test_a_replay_within_the_session_is_refused_once_and_the_session_survives(
     arm.close()
 
 
-def test_a_fuzz_of_100k_datagrams_accepts_none_and_raises_nothing(key: Path) -> None:
+def test_a_fuzz_of_100k_datagrams_accepts_none_and_raises_nothing(udp_key: Path) -> None:
     """Random, truncated, bit-flipped, re-addressed, forged and replayed datagrams fed to
     a session's parser in-process (genuine ones taken off the receiver's socket): none
     is accepted, none raises, each is counted; the genuine ones then pass, once."""
-    pa, pb = _free_port(), _free_port()
-    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key)
-    b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key)
+    pa, pb = free_port(), free_port()
+    a = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), udp_key)
+    b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), udp_key)
     connect([a, b])
     frames = [(P.STATE_ID, _state(1)), (P.TORQUE_ID, _torque(1, 20.0))]
     frames += [(P.LIFECYCLE_ID, _lifecycle(1, 1)), (P.HEARTBEAT_ID, P.encode_small(0x200, 1, 0, 1))]
@@ -271,12 +261,12 @@ def test_a_fuzz_of_100k_datagrams_accepts_none_and_raises_nothing(key: Path) -> 
     b.close()
 
 
-def test_a_first_send_completes_the_handshake_its_peer_began(key: Path) -> None:
+def test_a_first_send_completes_the_handshake_its_peer_began(udp_key: Path) -> None:
     """The arm of ``bench bridge`` opens, sleeps while the service answers its hello,
     then sends: the send finishes the handshake (a round trip) and the frame goes."""
-    pa, pb = _free_port(), _free_port()
-    service = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), key)
-    arm = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), key)  # its hello: to service
+    pa, pb = free_port(), free_port()
+    service = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), udp_key)
+    arm = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), udp_key)  # its hello: to service
     assert service.recv(0.2) is None  # the service challenges it meanwhile
     result: list[bool] = []
     sender = threading.Thread(target=lambda: result.append(arm.send(P.STATE_ID, _state(1))))
