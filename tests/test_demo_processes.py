@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ from typing import Any
 import pytest
 
 from meshimp import demo
+from tests.test_user_errors import _meshimp, _one_clear_line
 
 
 @pytest.mark.parametrize(("victim", "name"), [("run", "service"), ("sim", "emulator")])
@@ -53,13 +53,5 @@ def test_demo_out_where_nothing_can_be_written_is_one_line_exit_2(tmp_path: Path
     afile = tmp_path / "afile"
     afile.write_text("x")
     for out in (afile, afile / "sub"):
-        res = subprocess.run(
-            [sys.executable, "-m", "meshimp", "demo", "--out", str(out)],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert res.returncode == 2, res.stderr
-        lines = res.stderr.strip().splitlines()
-        assert len(lines) == 1 and "--out" in lines[0] and str(out) in lines[0], res.stderr
+        _one_clear_line(_meshimp("demo", "--out", str(out)), "--out", str(out))
     assert afile.read_text() == "x"

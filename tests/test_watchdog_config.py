@@ -3,8 +3,6 @@ refused with the field, the value and the range (issue 15, section 2)."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +11,7 @@ import yaml
 
 from meshimp.config import path
 from meshimp.schema import ConfigError, validate
+from tests.test_user_errors import _meshimp, _one_clear_line
 
 
 def _config(**dotted: Any) -> dict[str, Any]:
@@ -112,12 +111,5 @@ def test_a_zero_orientation_stiffness_is_accepted_when_the_config_says_so() -> N
 def test_config_check_says_it_in_one_line_and_exits_2(tmp_path: Path) -> None:
     f = tmp_path / "c.yaml"
     f.write_text(yaml.safe_dump(_config(watchdog__missed_cycles=255)))
-    run = subprocess.run(
-        [sys.executable, "-m", "meshimp", "config", "check", str(f)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert run.returncode == 2, run.stderr
-    assert "Traceback" not in run.stderr
-    assert "watchdog.missed_cycles: 255 must be <= 100" in run.stderr + run.stdout
+    run = _meshimp("config", "check", str(f))
+    _one_clear_line(run, "watchdog.missed_cycles: 255 must be <= 100")
