@@ -13,19 +13,23 @@ from meshimp.bridge.inproc import InprocTransport
 from meshimp.bridge.service import Lifecycle, ServiceLoop, WatchdogLimits
 from meshimp.control.controller import Gains, MeshImpedanceLaw
 from meshimp.control.modes import Controller, HandsOn
-from meshimp.control.scene import default_scene
+from meshimp.control.scene import Scene, default_scene
 from meshimp.run import gravity_torque
 
 
-def test_an_active_cycle_allocates_little_leaks_nothing_and_never_collects() -> None:
-    scene = default_scene(height=0.005, tilt_rad=0.0)
+def _controller(scene: Scene) -> Controller:
+    """Hands-on at d = -3 mm, 3 kHz, warmed up as the service warms it."""
     gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
     law = MeshImpedanceLaw(scene.robot, scene.task, gains, 1 / 3000)
-    hands_on = HandsOn(law, gains.stiffness, -0.003)
-    controller = Controller(law, {"hands_on": hands_on}, "hands_on")
+    controller = Controller(law, {"hands_on": HandsOn(law, gains.stiffness, -0.003)}, "hands_on")
     controller.warm_up(scene.q_start)
+    return controller
+
+
+def _enabled_loop(scene: Scene, controller: Controller) -> tuple[ServiceLoop, InprocTransport]:
+    """The service loop on ``controller``, enabled, and the arm's end of its link."""
     ours, arm = InprocTransport.pair()
-    # the budget is not under test here (docs/benchmarks.md: this VM's tails); allocations are
+    # the budget is not under test here (docs/benchmarks.md: this VM's tails)
     loop = ServiceLoop(
         ours,
         controller,
@@ -35,6 +39,12 @@ def test_an_active_cycle_allocates_little_leaks_nothing_and_never_collects() -> 
     )
     loop.configure()
     loop.enable()
+    return loop, arm
+
+
+def test_an_active_cycle_allocates_little_leaks_nothing_and_never_collects() -> None:
+    scene = default_scene(height=0.005, tilt_rad=0.0)
+    loop, arm = _enabled_loop(scene, _controller(scene))
     rng = np.random.default_rng(0)
     frames = [
         P.encode_state(
@@ -107,21 +117,9 @@ def test_warm_up_compiles_every_kernel_the_loop_runs() -> None:
     on first use would stall the first ACTIVE cycles (seconds on a fresh install, minutes
     in the vcan tests' emulated guest, whose numba cache the host fills by warm_up)."""
     scene = default_scene(height=0.005, tilt_rad=0.0)
-    gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
-    law = MeshImpedanceLaw(scene.robot, scene.task, gains, 1 / 3000)
-    controller = Controller(law, {"hands_on": HandsOn(law, gains.stiffness, -0.003)}, "hands_on")
-    controller.warm_up(scene.q_start)
+    controller = _controller(scene)
     before = _kernel_signatures()
-    ours, arm = InprocTransport.pair()
-    loop = ServiceLoop(
-        ours,
-        controller,
-        3000.0,
-        WatchdogLimits(overrun_budget=0.01),
-        hold_torque=gravity_torque(scene.robot),  # as meshimp run wires it
-    )
-    loop.configure()
-    loop.enable()
+    loop, arm = _enabled_loop(scene, controller)
     for k in range(20):
         arm.send(
             P.STATE_ID,
