@@ -7,11 +7,19 @@ the same absolute schedule and the same deadline; the reference's controller ans
 each state with a torque frame it encoded before the run, its arm steps no physics.
 What the reference misses, this machine took away; what ours misses beyond that, our
 start-up or our cycle did.
+
+Run under ``chrt -f P`` (as ``meshimp bench bridge`` is for the deployed set-up), each of
+the four processes gets SCHED_FIFO priority P for its loop, not for its start-up (the
+service's takes minutes of CPU while its kernels load, which at a real-time priority
+would starve everything else on the machine): the service through its
+``realtime.priority``, the emulator once the service is built, the reference's two
+after opening their links. Without it all run at the normal priority.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -29,13 +37,31 @@ WARM_S = 0.5  # after the drives enable: the start-up share, reported apart
 T_WD = 0.003  # the drive's watchdog: this long without an answer trips it
 
 
-def _config(tmp: Path, rate_hz: float, wait_factor: float) -> Path:
+def _priority() -> int | None:
+    """The SCHED_FIFO priority this process runs at (``chrt -f P``), else None."""
+    if os.sched_getscheduler(0) != os.SCHED_FIFO:
+        return None
+    return int(os.sched_getparam(0).sched_priority)
+
+
+def _normal() -> None:  # pragma: no cover - runs in the child before exec
+    """A child's start-up at the normal priority, whatever this process runs at."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _realtime(priority: int | None, pid: int = 0) -> None:
+    if priority is not None:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+
+
+def _config(tmp: Path, rate_hz: float, wait_factor: float, priority: int | None) -> Path:
     cfg = hands_on_config(tmp, rate_hz)
     cfg |= {
         # the deployed limits (deploy/service.yaml), not the lockstep tests' long waits
         "watchdog": {"wait_factor": wait_factor},
         "emulator": {"timing": "realtime", "t_wd": T_WD, "k_object": 3000},
-        "realtime": {"cpu_latency_us": 0},
+        "realtime": {"cpu_latency_us": 0, "priority": priority},
+        "control_socket": str(tmp / "ctl.sock"),  # (there once the service is built)
     }
     p = tmp / "hil.yaml"
     p.write_text(yaml.safe_dump(cfg))
@@ -52,7 +78,9 @@ def _trips(answered: np.ndarray, rate_hz: float) -> int:
     return trips
 
 
-def _ours(config: Path, tmp: Path, rate_hz: float, seconds: float) -> dict[str, Any]:
+def _ours(
+    config: Path, tmp: Path, rate_hz: float, seconds: float, priority: int | None
+) -> dict[str, Any]:
     truth = tmp / "truth.json"
     py = [sys.executable, "-m", "meshimp"]
     sim = subprocess.Popen(
@@ -60,13 +88,24 @@ def _ours(config: Path, tmp: Path, rate_hz: float, seconds: float) -> dict[str, 
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_normal,
     )
-    run = subprocess.run(
+    service = subprocess.Popen(
         [*py, "run", "--config", str(config), "--enable", "--duration", repr(seconds + WARM_S)],
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        timeout=600,
+        preexec_fn=_normal,
     )
+    if priority is not None:  # the emulator's start-up is over by the time the service's is
+        end = time.monotonic() + 600
+        while not (tmp / "ctl.sock").exists() and service.poll() is None:
+            if time.monotonic() > end:
+                break
+            time.sleep(0.1)
+        _realtime(priority, sim.pid)
+    out, err = service.communicate(timeout=600)
+    run = subprocess.CompletedProcess(service.args, service.returncode, out, err)
     sim.send_signal(signal.SIGTERM)
     emu = json.loads(sim.communicate(timeout=60)[0])
     try:
@@ -91,10 +130,12 @@ def _ours(config: Path, tmp: Path, rate_hz: float, seconds: float) -> dict[str, 
 def _reference(config: Path, tmp: Path, rate_hz: float, seconds: float) -> dict[str, Any]:
     out = tmp / "reference.json"
     me = [sys.executable, "-m", "meshimp.bench.hil"]
-    ctl = subprocess.Popen([*me, "ref-controller", str(config)])
+    ctl = subprocess.Popen([*me, "ref-controller", str(config)], preexec_fn=_normal)
     time.sleep(0.5)  # (it binds its socket; a state before that is the arm's start-up)
     arm = subprocess.run(
-        [*me, "ref-arm", str(config), repr(seconds + WARM_S), str(out)], timeout=600
+        [*me, "ref-arm", str(config), repr(seconds + WARM_S), str(out)],
+        timeout=600,
+        preexec_fn=_normal,
     )
     ctl.send_signal(signal.SIGTERM)
     ctl.wait(10)
@@ -112,16 +153,19 @@ def _reference(config: Path, tmp: Path, rate_hz: float, seconds: float) -> dict[
 
 def run(rate_hz: float, seconds: float, wait_factor: float = 1.0) -> dict[str, Any]:
     """The reference first, then ours, on the same config and ports; ``wait_factor``:
-    the service's ``watchdog.wait_factor`` (the deployed 1.0 by default)."""
+    the service's ``watchdog.wait_factor`` (the deployed 1.0 by default). ``priority``
+    (in the result): the SCHED_FIFO priority of the loops, this process's own."""
+    priority = _priority()
     with tempfile.TemporaryDirectory(prefix="meshimp-bench-hil-") as scratch:
         tmp = Path(scratch)
-        config = _config(tmp, rate_hz, wait_factor)
+        config = _config(tmp, rate_hz, wait_factor, priority)
         ref = _reference(config, tmp, rate_hz, seconds)
-        ours = _ours(config, tmp, rate_hz, seconds)
+        ours = _ours(config, tmp, rate_hz, seconds, priority)
     return {
         "rate_hz": rate_hz,
         "seconds": seconds,
         "wait_factor": wait_factor,
+        "priority": priority,
         "on_time": ours["on_time"],
         "reference_on_time": ref["on_time"],
         "faults": ours["faults"],
@@ -146,6 +190,7 @@ def _ref_controller(config: Path) -> None:
 
     cfg = load(config)
     link = open_link(cfg.bus, "controller")
+    _realtime(cfg.realtime.priority)
     answers = [P.encode_torque(P.TorqueFrame(s, 0, np.zeros(P.N_JOINTS))) for s in range(256)]
     stop: list[int] = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
@@ -163,6 +208,7 @@ def _ref_arm(config: Path, seconds: float, out: Path) -> None:
 
     cfg = load(config)
     link = open_link(cfg.bus, "arm")
+    _realtime(cfg.realtime.priority)
     dt = 1.0 / cfg.control.rate_hz
     z = np.zeros(P.N_JOINTS)
     states = [P.encode_state(P.ArmState(s, 0, z, z, z, np.zeros(6))) for s in range(256)]
