@@ -68,12 +68,15 @@ class TaskFrame(NamedTuple):
     roll_axis (3,): the direction, in the surface frame, whose tangent projection is
         roll = 0 (zeros without the roll).
     with_roll: whether rho has the sixth coordinate.
+    with_s: whether the surface has a parametrization (else the s rows are tangent
+        velocities, ``SurfaceTask``).
     """
 
     R_bs: NDArray[np.float64]
     p_bs: NDArray[np.float64]
     roll_axis: NDArray[np.float64]
     with_roll: bool
+    with_s: bool
 
 
 class TaskBuffers(NamedTuple):
@@ -96,9 +99,32 @@ def _rotate(R: NDArray[np.float64], v: V3) -> V3:  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, inline="always")
-def _sym2(b1: float, X1: V3, b2: float, X2: V3, v: V3) -> V3:  # pragma: no cover
-    """(b1 X1 X1^T + b2 X2 X2^T) v: the maps A and B of the module docstring."""
-    return axpy3(b1 * dot3(X1, v), X1, scale3(b2 * dot3(X2, v), X2))
+def _rotate_t(R: NDArray[np.float64], v: V3) -> V3:  # pragma: no cover - compiled
+    """R^T v"""
+    return (
+        R[0, 0] * v[0] + R[1, 0] * v[1] + R[2, 0] * v[2],
+        R[0, 1] * v[0] + R[1, 1] * v[1] + R[2, 1] * v[2],
+        R[0, 2] * v[0] + R[1, 2] * v[1] + R[2, 2] * v[2],
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def _rate_t(sp: NDArray[np.float64], at: int, y: V3) -> V3:  # pragma: no cover - compiled
+    """M^T y for the row-major 3x3 rate M = sp[at : at + 9] (``geometry.query``)."""
+    return (
+        sp[at] * y[0] + sp[at + 3] * y[1] + sp[at + 6] * y[2],
+        sp[at + 1] * y[0] + sp[at + 4] * y[1] + sp[at + 7] * y[2],
+        sp[at + 2] * y[0] + sp[at + 5] * y[1] + sp[at + 8] * y[2],
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def _normal_rate_t(  # pragma: no cover - compiled
+    R_bs: NDArray[np.float64], sp: NDArray[np.float64], y: V3
+) -> V3:
+    """B^T y with B = dn / dp in the base frame: R_bs B_s^T R_bs^T y, B_s the query's
+    normal rate in the surface frame."""
+    return _rotate(R_bs, _rate_t(sp, 35, _rotate_t(R_bs, y)))
 
 
 @numba.njit(cache=True, inline="always")
@@ -141,19 +167,17 @@ def task_coordinates(  # pragma: no cover - compiled
     if k < 0:
         return -1
     n = _rotate(R_bs, (sp[6], sp[7], sp[8]))
-    d, k1, k2 = sp[9], sp[10], sp[11]
-    X1 = _rotate(R_bs, (sp[12], sp[13], sp[14]))
-    X2 = _rotate(R_bs, (sp[15], sp[16], sp[17]))
-    # parallel-surface maps: chi_dot = A v, n_dot = B v (see module docstring)
-    a1 = 1.0 / (1.0 + d * k1)
-    a2 = 1.0 / (1.0 + d * k2)
+    d = sp[9]
 
     J[:, :] = 0.0
     rho[0], rho[1], rho[2] = sp[18], sp[19], d
-    # s rows: grad_s^T A (A symmetric)
-    _row(J, 0, 0, _sym2(a1, X1, a2, X2, _rotate(R_bs, (sp[20], sp[21], sp[22]))))
-    _row(J, 1, 0, _sym2(a1, X1, a2, X2, _rotate(R_bs, (sp[23], sp[24], sp[25]))))
-    _row(J, 2, 0, n)
+    for r in range(2):
+        if f.with_s:  # the derivative of the interpolated s
+            g_s = (sp[47 + 3 * r], sp[48 + 3 * r], sp[49 + 3 * r])
+        else:  # the velocity of the proxy along the tangent frame: grad_s^T d chi / dx
+            g_s = _rate_t(sp, 26, (sp[20 + 3 * r], sp[21 + 3 * r], sp[22 + 3 * r]))
+        _row(J, r, 0, _rotate(R_bs, g_s))
+    _row(J, 2, 0, _rotate(R_bs, (sp[44], sp[45], sp[46])))
 
     xT = (R[0, 0], R[1, 0], R[2, 0])
     yT = (R[0, 1], R[1, 1], R[2, 1])
@@ -166,9 +190,9 @@ def task_coordinates(  # pragma: no cover - compiled
         t = xT if r == 0 else yT
         tw = dot3(t, w)
         rho[3 + r] = 2.0 * dot3(t, e)
-        # t^T E_v = B ((t x u) / s - (t . w) u / s^3)
+        # t^T E_v = B^T ((t x u) / s - (t . w) u / s^3)
         tu = cross3(t, u)
-        g_v = _sym2(k1 * a1, X1, k2 * a2, X2, axpy3(-tw / s3, u, scale3(1.0 / s, tu)))
+        g_v = _normal_rate_t(R_bs, sp, axpy3(-tw / s3, u, scale3(1.0 / s, tu)))
         _row(J, 3 + r, 0, scale3(2.0, g_v))
         # t x e + t^T E_w = t x e + ((t x n) x u) / s - (t . w) w / s^3
         g_w = axpy3(-tw / s3, w, axpy3(1.0 / s, cross3(cross3(t, n), u), cross3(t, e)))
@@ -185,9 +209,9 @@ def task_coordinates(  # pragma: no cover - compiled
         g = 1.0 / (alpha * alpha + beta * beta)
         m = axpy3(alpha, yT, scale3(-beta, xT))
         # r_t_dot = (I - r r^T)(-(n.a) I - n a^T) B v / |q|, and m . r = alpha beta -
-        # beta alpha = 0, so the v row is g / |q| B m2 with m2 = -((n.a) m + (m . n) a)
+        # beta alpha = 0, so the v row is g / |q| B^T m2 with m2 = -((n.a) m + (m . n) a)
         m2 = axpy3(-dot3(m, n), a, scale3(-na, m))
-        _row(J, 5, 0, scale3(g / qn, _sym2(k1 * a1, X1, k2 * a2, X2, m2)))
+        _row(J, 5, 0, scale3(g / qn, _normal_rate_t(R_bs, sp, m2)))
         _row(J, 5, 3, scale3(g, cross3(m, r_t)))
     return k
 
@@ -230,7 +254,9 @@ class SurfaceTask:
         self.roll_axis = axis
         self.names = NAMES_ROLL if self.with_roll else NAMES_BASE
         self.dim = len(self.names)
-        self.frame = TaskFrame(self.R_bs, self.p_bs, self.roll_axis, self.with_roll)
+        self.frame = TaskFrame(
+            self.R_bs, self.p_bs, self.roll_axis, self.with_roll, surface.S is not None
+        )
         self.tables = surface.tables
         if surface.S is None:
             # s rows become tangent velocities along (dir1, dir2): copy the directions

@@ -41,7 +41,14 @@ OUT_DIR1 = slice(12, 15)
 OUT_DIR2 = slice(15, 18)
 OUT_S = slice(18, 20)
 OUT_GRAD_S = slice(20, 26)  # row-major (2, 3)
-OUT_WIDTH = 26
+# the derivatives of what the query returns with respect to x, row-major (rows: the
+# quantity's components): d chi / dx (3, 3), d n / dx (3, 3), d d / dx (3,), d s / dx
+# (2, 3); exact for the proxy's map on its face (``proxy_rates``, docs/derivations.md)
+OUT_POINT_RATE = slice(26, 35)
+OUT_NORMAL_RATE = slice(35, 44)
+OUT_DISTANCE_RATE = slice(44, 47)
+OUT_S_RATE = slice(47, 53)
+OUT_WIDTH = 53
 
 
 class SurfaceTables(NamedTuple):
@@ -94,6 +101,8 @@ def query_into(  # pragma: no cover - compiled
         return -1
     k, _, u, v, w = closest_triangle(px, py, pz, tree, hint)
     interpolate(px, py, pz, k, u, v, w, tree, tables, out)
+    r1, r2, rd = _closest_rates(px, py, pz, k, tree, out)
+    write_rates(k, r1, r2, rd, tree, tables, out)
     return k
 
 
@@ -302,18 +311,20 @@ def project_into(  # pragma: no cover - compiled
     foot is continuous across faces (neighbouring prisms share the ruled surface over
     their edge) and moves with x, as the closest point of the smooth surface does;
     for a smooth surface both coincide. Search: start on the closest face, walk across
-    the edge with the most negative barycentric until all are >= 0; at the rim, or if
-    the walk does not settle, fall back to the closest point. Arguments as
-    ``query_into``.
+    the edge with the most negative barycentric until all are >= 0. Past the rim the
+    last face's prism is continued (barycentrics < 0: chi, n and s extrapolated): the
+    map stays continuous and its rates full rank, where the closest point of a rim
+    edge or vertex would freeze s. If the prism has no solution or the walk does not
+    settle, fall back to the closest point. Arguments as ``query_into``.
     """
     px, py, pz = x[0], x[1], x[2]
     if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
         return -1
     adjacency = SurfaceTables(*tables).adjacency
     k0, _, u0, v0, w0 = closest_triangle(px, py, pz, tree, hint)
-    k = k0
+    k, previous = k0, -1
     for _ in range(PROJECTION_MAX_STEPS):
-        ok, b0, b1, b2, _t = _prism_coordinates(px, py, pz, k, tree, tables)
+        ok, b0, b1, b2, t = _prism_coordinates(px, py, pz, k, tree, tables)
         if not ok:
             break
         j = 0
@@ -322,23 +333,132 @@ def project_into(  # pragma: no cover - compiled
             j, bmin = 1, b1
         if b2 < bmin:
             j, bmin = 2, b2
-        if bmin >= -1e-12:
-            interpolate(
-                px,
-                py,
-                pz,
-                k,
-                max(b0, 0.0),
-                max(b1, 0.0),
-                max(b2, 0.0),
-                tree,
-                tables,
-                out,
-            )
-            return k
         nb = adjacency[k, (j + 1) % 3]
-        if nb < 0:
-            break
-        k = nb
+        if bmin >= -1e-12 or nb < 0 or nb == previous:
+            if bmin >= -1e-12:
+                b0, b1, b2 = max(b0, 0.0), max(b1, 0.0), max(b2, 0.0)
+            # else past a rim edge (or turning back, beyond a rim corner): face k's
+            # prism continued outside the face, continuous across the rim prism's side
+            interpolate(px, py, pz, k, b0, b1, b2, tree, tables, out)
+            r1, r2, rd = _foot_rates(k, t, tree, tables, out)
+            write_rates(k, r1, r2, rd, tree, tables, out)
+            return k
+        previous, k = k, nb
     interpolate(px, py, pz, k0, u0, v0, w0, tree, tables, out)
+    r1, r2, rd = _closest_rates(px, py, pz, k0, tree, out)
+    write_rates(k0, r1, r2, rd, tree, tables, out)
     return k0
+
+
+@numba.njit(cache=True)
+def _foot_rates(  # pragma: no cover - compiled
+    k: int, t: float, tree: Fields, tables: Fields, out: NDArray[np.float64]
+) -> tuple[V3, V3, V3]:
+    """d b1 / dx, d b2 / dx and d d / dx of the normal-field foot on face k, whose
+    barycentrics ``interpolate`` wrote to ``out``, at prism height t.
+
+    x = chi(b) + t n~(b) with n~ = sum_i b_i n_i, so dx = a1 db1 + a2 db2 + n~ dt with
+    a_i = e_i + t m_i: the rates are the rows of [a1 a2 n~]^-1, and d = t |n~| gives
+    d d = |n~| dt + t n . dn~ (docs/derivations.md, "The exact Jacobian on a mesh").
+    """
+    tri = Tree(*tree).tri
+    tb = SurfaceTables(*tables)
+    face_vertices, vdata = tb.face_vertices, tb.vdata
+    i0, i1, i2 = face_vertices[k, 0], face_vertices[k, 1], face_vertices[k, 2]
+    n0 = (vdata[i0, 0], vdata[i0, 1], vdata[i0, 2])
+    m1 = (vdata[i1, 0] - n0[0], vdata[i1, 1] - n0[1], vdata[i1, 2] - n0[2])
+    m2 = (vdata[i2, 0] - n0[0], vdata[i2, 1] - n0[1], vdata[i2, 2] - n0[2])
+    a1 = (
+        tri[k, 3] - tri[k, 0] + t * m1[0],
+        tri[k, 4] - tri[k, 1] + t * m1[1],
+        tri[k, 5] - tri[k, 2] + t * m1[2],
+    )
+    a2 = (
+        tri[k, 6] - tri[k, 0] + t * m2[0],
+        tri[k, 7] - tri[k, 1] + t * m2[1],
+        tri[k, 8] - tri[k, 2] + t * m2[2],
+    )
+    nt = axpy3(out[4], m1, axpy3(out[5], m2, n0))
+    c1 = cross3(a2, nt)
+    inv = 1.0 / dot3(a1, c1)
+    r1 = scale3(inv, c1)
+    r2 = scale3(inv, cross3(nt, a1))
+    rt = scale3(inv, cross3(a1, a2))
+    norm = math.sqrt(dot3(nt, nt))
+    n = scale3(1.0 / norm, nt)
+    rd = axpy3(norm, rt, axpy3(t * dot3(m1, n), r1, scale3(t * dot3(m2, n), r2)))
+    return r1, r2, rd
+
+
+@numba.njit(cache=True)
+def _closest_rates(  # pragma: no cover - compiled
+    px: float, py: float, pz: float, k: int, tree: Fields, out: NDArray[np.float64]
+) -> tuple[V3, V3, V3]:
+    """d b1 / dx, d b2 / dx and d d / dx of the closest point of face k to x, whose
+    barycentrics ``interpolate`` wrote to ``out``, by its Voronoi region: inside the
+    face chi moves with the tangent part of x (the rows of [e1 e2 nf]^-1), on an edge
+    along the edge, at a vertex not at all; c = x - chi is orthogonal to the region,
+    so d d = sign(d) c^T dx / |c| in each (docs/derivations.md).
+    """
+    tri = Tree(*tree).tri
+    u, v, w = out[3], out[4], out[5]
+    e1 = (tri[k, 3] - tri[k, 0], tri[k, 4] - tri[k, 1], tri[k, 5] - tri[k, 2])
+    e2 = (tri[k, 6] - tri[k, 0], tri[k, 7] - tri[k, 1], tri[k, 8] - tri[k, 2])
+    zero = (0.0, 0.0, 0.0)
+    r1, r2 = zero, zero
+    if u > 0.0 and v > 0.0 and w > 0.0:
+        nf = cross3(e1, e2)
+        inv = 1.0 / dot3(nf, nf)
+        r1, r2 = scale3(inv, cross3(e2, nf)), scale3(inv, cross3(nf, e1))
+    elif u > 0.0 and v > 0.0:  # edge v0 v1 (b2 = 0)
+        r1 = scale3(1.0 / dot3(e1, e1), e1)
+    elif u > 0.0 and w > 0.0:  # edge v0 v2 (b1 = 0)
+        r2 = scale3(1.0 / dot3(e2, e2), e2)
+    elif v > 0.0 and w > 0.0:  # edge v1 v2 (b0 = 0): b2 = lambda, b1 = 1 - lambda
+        E = axpy3(-1.0, e1, e2)
+        r2 = scale3(1.0 / dot3(E, E), E)
+        r1 = scale3(-1.0, r2)
+    c = (px - out[0], py - out[1], pz - out[2])
+    sign = 1.0 if out[9] >= 0.0 else -1.0
+    norm = math.sqrt(dot3(c, c))
+    if norm > 0.0:
+        rd = scale3(sign / norm, c)
+    else:  # on the face: the side the normal chooses
+        nf = (tri[k, 9], tri[k, 10], tri[k, 11])
+        rd = nf if nf[0] * out[6] + nf[1] * out[7] + nf[2] * out[8] >= 0.0 else scale3(-1.0, nf)
+    return r1, r2, rd
+
+
+@numba.njit(cache=True)
+def write_rates(  # pragma: no cover - compiled
+    k: int, r1: V3, r2: V3, rd: V3, tree: Fields, tables: Fields, out: NDArray[np.float64]
+) -> None:
+    """The x-derivatives of chi, n and s (eq. 22 differentiated) from those of the
+    barycentrics on face k, r1 = d b1 / dx and r2 = d b2 / dx (b0 = 1 - b1 - b2), and
+    of d, rd, into ``out`` (OUT_POINT_RATE ... OUT_S_RATE): chi, n~ and s are linear in
+    b on the face, and dn = (I - n n^T) dn~ / |n~|.
+    """
+    tri = Tree(*tree).tri
+    tb = SurfaceTables(*tables)
+    face_vertices, vdata = tb.face_vertices, tb.vdata
+    i0, i1, i2 = face_vertices[k, 0], face_vertices[k, 1], face_vertices[k, 2]
+    n0 = (vdata[i0, 0], vdata[i0, 1], vdata[i0, 2])
+    m1 = (vdata[i1, 0] - n0[0], vdata[i1, 1] - n0[1], vdata[i1, 2] - n0[2])
+    m2 = (vdata[i2, 0] - n0[0], vdata[i2, 1] - n0[1], vdata[i2, 2] - n0[2])
+    nt = axpy3(out[4], m1, axpy3(out[5], m2, n0))
+    inv = 1.0 / math.sqrt(dot3(nt, nt))
+    n = scale3(inv, nt)
+    p1 = scale3(inv, axpy3(-dot3(n, m1), n, m1))  # (I - n n^T) m_i / |n~|
+    p2 = scale3(inv, axpy3(-dot3(n, m2), n, m2))
+    for i in range(3):
+        e1i = tri[k, 3 + i] - tri[k, i]
+        e2i = tri[k, 6 + i] - tri[k, i]
+        for j in range(3):
+            out[26 + 3 * i + j] = e1i * r1[j] + e2i * r2[j]
+            out[35 + 3 * i + j] = p1[i] * r1[j] + p2[i] * r2[j]
+        out[44 + i] = rd[i]
+    for r in range(2):
+        ds1 = vdata[i1, V_S + r] - vdata[i0, V_S + r]
+        ds2 = vdata[i2, V_S + r] - vdata[i0, V_S + r]
+        for j in range(3):
+            out[47 + 3 * r + j] = ds1 * r1[j] + ds2 * r2[j]

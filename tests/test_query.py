@@ -2,11 +2,26 @@
 
 from __future__ import annotations
 
+import igl
 import numpy as np
 import pytest
 from numpy.typing import NDArray
 
 from meshimp.geometry import SurfaceModel, phantom
+from meshimp.geometry.query import (
+    OUT_BARY,
+    OUT_DISTANCE,
+    OUT_DISTANCE_RATE,
+    OUT_NORMAL,
+    OUT_NORMAL_RATE,
+    OUT_POINT,
+    OUT_POINT_RATE,
+    OUT_S,
+    OUT_S_RATE,
+    OUT_WIDTH,
+    project_into,
+    query_into,
+)
 from tests.surfaces import sphere_cap
 
 
@@ -157,10 +172,119 @@ def test_projection_is_continuous_where_the_closest_point_sticks(phantom: Surfac
     assert np.all(dp > 0) and dp.max() < 2 * 2e-5
 
 
-def test_projection_falls_back_to_the_closest_point_beyond_the_rim(
-    coarse_phantom: SurfaceModel,
-) -> None:
-    x = np.array([0.5, 0.0, 0.05])  # far outside the footprint
-    assert np.allclose(coarse_phantom.project(x).point, coarse_phantom.query(x).point)
+def test_projection_continues_the_rim_face_beyond_the_rim(coarse_phantom: SurfaceModel) -> None:
+    """Past the rim the foot lies on the rim face's prism continued (x = chi + t n with
+    a barycentric < 0) and moves continuously from the inside out."""
+    m = coarse_phantom
+    a = phantom.SEMI_AXES_M[0]
+    inside = m.project([a - 0.01, 0.0, 0.0])
+    start = inside.point + 0.005 * inside.normal
+    steps = np.linspace(0.0, 0.03, 1501)  # 20 um steps across the rim at x = a
+    s = np.array([m.project(start + [dx, 0, 0]).s for dx in steps])
+    assert np.all(np.abs(np.diff(s[:, 0])) < 2 * 2e-5) and np.all(np.diff(s[:, 0]) != 0)
+    out = m.project(start + [0.03, 0, 0])
+    assert out.bary.min() < 0
+    c = start + [0.03, 0, 0] - out.point
+    assert np.linalg.norm(np.cross(c, out.normal)) < 1e-9
     with pytest.raises(ValueError, match="finite"):
-        coarse_phantom.project([np.nan, 0, 0])
+        m.project([np.nan, 0, 0])
+
+
+def _feature(out: NDArray[np.float64], corners: NDArray[np.int64]) -> tuple[int, ...]:
+    """The vertices of the face, edge or vertex holding the proxy (nonzero barycentrics)."""
+    return tuple(sorted(corners[out[OUT_BARY] != 0.0]))
+
+
+def _values(out: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.concatenate([out[OUT_POINT], out[OUT_NORMAL], [out[OUT_DISTANCE]], out[OUT_S]])
+
+
+def _rates(out: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(9, 3): the rows of d (chi, n, d, s) / dx as the kernel wrote them."""
+    return np.vstack(
+        [
+            out[OUT_POINT_RATE].reshape(3, 3),
+            out[OUT_NORMAL_RATE].reshape(3, 3),
+            out[OUT_DISTANCE_RATE][None],
+            out[OUT_S_RATE].reshape(2, 3),
+        ]
+    )
+
+
+def _rate_check(kernel, m: SurfaceModel, X: NDArray[np.float64]) -> tuple[list[float], list[int]]:  # type: ignore[no-untyped-def]
+    """Relative errors of the kernel's rates against Richardson-extrapolated central
+    differences (steps h, h/2, the largest h of 1e-4, 1e-5, 1e-6 m whose stencil keeps
+    the proxy on the same face, edge or vertex: between them the map is not
+    differentiable), and the kind of feature (0 face, 1 edge, 2 vertex) of each point
+    checked."""
+    tree, tables = tuple(m.tree), tuple(m.tables)
+    out = np.empty(OUT_WIDTH)
+
+    def at(x: NDArray[np.float64]) -> tuple[tuple[int, ...], NDArray[np.float64]]:
+        k = kernel(x, tree, tables, -1, out)
+        return _feature(out, m.tables.face_vertices[k]), _values(out)
+
+    errors, kinds = [], []
+    for x in X:
+        feature, _ = at(x)
+        rates = _rates(out)
+        for h in (1e-4, 1e-5, 1e-6):
+            cols, same = [], True
+            for i in range(3):
+                est = []
+                for step in (h, h / 2):
+                    fp, vp = at(x + step * np.eye(3)[i])
+                    fm, vm = at(x - step * np.eye(3)[i])
+                    same &= fp == fm == feature
+                    est.append((vp - vm) / (2 * step))
+                cols.append((4 * est[1] - est[0]) / 3)
+            if same:
+                fd = np.column_stack(cols)
+                # a floor per row: the normal's rate is ~1/edge where the others are ~1
+                floor = np.r_[1.0, 1.0, 1.0, [m.kappa_max] * 3, 1.0, 1.0, 1.0]
+                worst = np.abs(rates - fd).max(axis=1) / (np.abs(fd).max(axis=1) + floor)
+                errors.append(float(worst.max()))
+                kinds.append(3 - len(feature))
+                break
+    return errors, kinds
+
+
+def test_closest_point_rates_in_every_voronoi_region(coarse_phantom: SurfaceModel) -> None:
+    """The closest point's map is smooth inside each Voronoi region of a face, edge or
+    vertex and has a different derivative in each (docs/derivations.md)."""
+    m = coarse_phantom
+    rng = np.random.default_rng(5)
+    # above and below vertices and edge midpoints: one side is the convex one, where the
+    # closest point is the vertex or a point of the edge
+    v = rng.integers(0, len(m.V), 100)
+    f = m.F[rng.integers(0, len(m.F), 100)]
+    mid = 0.5 * (m.V[f[:, 0]] + m.V[f[:, 1]])
+    n_mid = m.normals[f[:, 0]] + m.normals[f[:, 1]]
+    n_mid /= np.linalg.norm(n_mid, axis=1, keepdims=True)
+    height = rng.uniform(0.001, 0.8 * m.d_max, (100, 1)) * rng.choice([-1.0, 1.0], (100, 1))
+    above = np.vstack([m.V[v] + height * m.normals[v], mid + height * n_mid])
+    # the concave side's points lie on the bisector of two faces, where the closest
+    # point jumps: keep those whose closest point is the vertex or on the edge
+    on_feature = [min(m.query(x).bary) == 0.0 for x in above]
+    X = np.vstack([_near_points(m, rng, 100), above[on_feature]])
+    errors, kinds = _rate_check(query_into, m, X)
+    assert len(errors) > 0.9 * len(X)
+    assert min(kinds.count(r) for r in (0, 1, 2)) >= 20, np.bincount(kinds)
+    assert max(errors) < 1e-6
+
+
+def test_foot_rates_on_the_faces_and_beyond_the_rim(coarse_phantom: SurfaceModel) -> None:
+    """The normal-field foot's rates, and the closest point's where the projection falls
+    back to it beyond the rim (``project_into``)."""
+    m = coarse_phantom
+    rng = np.random.default_rng(6)
+    rim = m.V[np.unique(igl.boundary_loop(m.F))]
+    outward = rim - rim.mean(axis=0)
+    outward[:, 2] = 0.0
+    outward /= np.linalg.norm(outward, axis=1, keepdims=True)
+    pick = rng.choice(len(rim), 100)
+    beyond = rim[pick] + rng.uniform(0.002, 0.01, (100, 1)) * outward[pick]
+    X = np.vstack([_near_points(m, rng, 200), beyond])
+    errors, _ = _rate_check(project_into, m, X)
+    assert len(errors) > 0.9 * len(X)
+    assert max(errors) < 1e-6
