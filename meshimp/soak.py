@@ -56,13 +56,15 @@ class Result:
 def _config(tmp: Path, rate_hz: float, faults: Injection) -> Path:
     cfg = hands_on_config(tmp, rate_hz)
     cfg |= {
-        # lockstep on a shared machine, where a process may wait 200 ms for a core: the
-        # arm waits 200 ms for each answer, the service 300 ms for each state before a
-        # miss; the 3-cycle limit as deployed
-        "watchdog": {"missed_cycles": 3, "wait_factor": 0.3 * rate_hz, "overrun_budget": 0.01},
+        # lockstep on a shared machine, where a process may wait most of a second for a
+        # core (docs/benchmarks-log.md: three 300 ms waits in a row while the arm was not
+        # scheduled FAULTed a run): the arm waits 0.5 s for each answer, the service the
+        # longest wait the schema allows (1 s) for each state before a miss; the 3-cycle
+        # limit as deployed
+        "watchdog": {"missed_cycles": 3, "wait_factor": 1.0 * rate_hz, "overrun_budget": 0.01},
         "emulator": {
             "timing": "lockstep",
-            "wait_s": 0.2,  # (each dropped state costs the run this long)
+            "wait_s": 0.5,  # (each dropped state costs the run this long)
             "t_wd": 0.003,
             "k_object": 3000,
             "faults": faults.model_dump(),
