@@ -217,9 +217,9 @@ def test_jacobian_is_the_derivative_of_the_task_coordinates(
 def test_jacobian_approximates_the_smooth_surface() -> None:
     """Against independent truth: on a sphere of radius R the task coordinates of the
     smooth surface (n = p / |p|, d = |p| - R) have the Jacobian the mesh's converges to.
-    On 1 mm edges (h / R = 0.01) the interpolated normal's per-face derivative differs
-    from the sphere's by about h / R: measured median 0.4%, max 1.3% in the orientation
-    rows' translation columns."""
+    On 1 mm edges (h / R = 0.01), measured at these 40 poses: the distance row 0.40%
+    median, 1.6% max (the interpolated normal is not the face's); the orientation rows'
+    translation columns 0.06%, 0.27%."""
     R_s = 0.1
     surface = SurfaceModel.from_arrays(*sphere_cap(R_s, 0.7, 161), parametrize=False)
     task = SurfaceTask(surface)
