@@ -4,6 +4,7 @@ WatchdogSec): a fake service manager on a real AF_UNIX datagram socket, the real
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import signal
@@ -11,6 +12,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -81,6 +83,20 @@ def _service(env: dict[str, str], *argv: str, hang: Path | None = None) -> subpr
     )
 
 
+@contextlib.contextmanager
+def _ended(manager: Manager, *procs: subprocess.Popen[str]) -> Iterator[None]:
+    """However the block ends: what still runs killed, every process reaped, the
+    manager's socket closed."""
+    try:
+        yield
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.communicate()
+        manager.sock.close()
+
+
 @pytest.mark.parametrize("abstract", [False, True], ids=["path", "abstract"])
 def test_ready_status_and_pets_come_from_the_running_loop(
     config: Path,  # noqa: F811
@@ -95,7 +111,7 @@ def test_ready_status_and_pets_come_from_the_running_loop(
     sim = _meshimp("sim", "--config", str(config), "--duration", "60")
     env = {"NOTIFY_SOCKET": address, "WATCHDOG_USEC": str(WATCHDOG_USEC)}
     run = _service(env, "run", "--config", str(config), "--enable")
-    try:
+    with _ended(manager, run, sim):
         manager.wait_for("READY=1", timeout=120)
         assert "STATUS=inactive" in manager.log[-1][1].splitlines()
         active = manager.wait_for("STATUS=active", timeout=10)
@@ -113,12 +129,6 @@ def test_ready_status_and_pets_come_from_the_running_loop(
         manager.wait_for("STOPPING=1", timeout=5)
         out, err = run.communicate(timeout=10)
         assert run.returncode == 0, err
-    finally:
-        for p in (run, sim):
-            if p.poll() is None:
-                p.kill()
-            p.communicate()
-        manager.sock.close()
 
 
 def test_a_hung_loop_stops_petting_while_the_process_lives(
@@ -135,7 +145,7 @@ def test_a_hung_loop_stops_petting_while_the_process_lives(
     sim = _meshimp("sim", "--config", str(config), "--duration", "60")
     env = {"NOTIFY_SOCKET": manager.address, "WATCHDOG_USEC": str(WATCHDOG_USEC)}
     run = _service(env, "run", "--config", str(config), "--enable", hang=flag)
-    try:
+    with _ended(manager, run, sim):
         manager.wait_for("STATUS=active", timeout=120)
         manager.read(until=time.monotonic() + 0.3)
         assert manager.pets(), manager.log
@@ -148,12 +158,6 @@ def test_a_hung_loop_stops_petting_while_the_process_lives(
         flag.unlink()  # the loop resumes, and so do the pets
         manager.read(until=time.monotonic() + 0.5)
         assert manager.pets(since=hung)
-    finally:
-        for p in (run, sim):
-            if p.poll() is None:
-                p.kill()
-            p.communicate()
-        manager.sock.close()
 
 
 def test_a_manager_that_never_reads_never_stalls_the_loop(tmp_path: Path) -> None:
