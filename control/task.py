@@ -2,12 +2,15 @@
 
 Seed eqs. (3), (6), (7), (15), (16); the derivation, and where it departs from the
 printed equations (10), (11), (13), (14), (17), (18), is in ``docs/derivations.md``.
-In short, with chi the closest point, n its normal, W the shape operator
-(dn(X) = W X), and A = sum_i X_i X_i^T / (1 + d k_i) the parallel-surface velocity map:
+Every row is the derivative of what this kernel computes from the mesh (the foot of the
+interpolated normal field, its interpolated normal and s): the query writes the exact
+rates d s / dx, d d / dx and B = d n / dx of its proxy (``geometry.query``), and
 
-    d_dot   = n^T v                         (not c^T / |c|: that flips sign inside)
-    chi_dot = A v,  n_dot = W A v,  s_dot = grad_s A v
-    eps     = 2 [x_T . e, y_T . e],  e = (u x n) / sqrt(2 (1 + u . n)),  u = -z_T
+    d_dot = (d d / dx) v,  s_dot = (d s / dx) v,  n_dot = B v
+    eps   = 2 [x_T . e, y_T . e],  e = (u x n) / sqrt(2 (1 + u . n)),  u = -z_T
+
+(for a smooth surface B = W A, A = sum_i X_i X_i^T / (1 + d k_i), and d d / dx = n^T;
+on a mesh these differ by a few percent per face, "The exact Jacobian on a mesh").
 
 eps is the vector part of the quaternion turning the probe's back axis u onto n,
 doubled and written in the tool's x-y plane where it always lies: two coordinates

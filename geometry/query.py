@@ -5,6 +5,10 @@ Python-to-native transition (see ``geometry.bvh`` for why). The control path cal
 ``project_into`` from its own compiled code (``control.task``); ``SurfaceModel.query``
 and ``SurfaceModel.project`` wrap the two kernels for everyone else.
 
+Beside each quantity the kernels write its exact derivative with respect to x for the
+proxy's map on its face (``write_rates``; docs/derivations.md, "The exact Jacobian on a
+mesh"): the control task's Jacobian is built from these.
+
 Per-vertex data are packed row-wise in ``vdata`` (N, VDATA_WIDTH):
 normal (3) | shape operator W = k1 d1 d1^T + k2 d2 d2^T as xx, xy, xz, yy, yz, zz (6) |
 s (2) | grad s1 (3) | grad s2 (3).
