@@ -6,7 +6,10 @@ from it is added for viewing, and the contact is a penalty force on the probe's 
 tip computed from the closed form, a spring-damper along the surface normal with the
 configured physical k_O (N/m) and d_O (N s/m) and regularized Coulomb friction. (MuJoCo's
 own soft contact scales its stiffness by the effective mass and impedance, measured
-here at about 4e5 N/m for solref = (-3000, -30): not a physical k_O.)
+here at about 4e5 N/m for solref = (-3000, -30): not a physical k_O.) With
+``emulator.realism`` (``hw_sim.realism``) the body is moved and deformed away from the
+mesh, the tissue is viscoelastic with stick-slip friction, the F/T reading is noisy and
+biased and the joints have friction.
 
 The emulator is the clock: each cycle it sends an ArmState, waits for the answer,
 applies it and steps the physics. ``lockstep``: it waits until the torque arrives or
@@ -34,11 +37,13 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, model_validator
 from pydantic_core import PydanticCustomError
+from scipy.spatial.transform import Rotation
 
 from meshimp.bridge import protocol as P
 from meshimp.bridge.transport import Transport
 from meshimp.geometry import phantom
 from meshimp.hw_sim.faults import EmulatorSection, Injector
+from meshimp.hw_sim.realism import Body, Realism, Sensor, Tissue
 
 HFIELD_SAMPLES = (401, 301)  # columns (x), rows (y)
 # Brakes, as a holding brake behaves: engaged on a moving arm they slip with their
@@ -91,13 +96,14 @@ class GroundTruth:
     wall: list[float] = field(default_factory=list)  # s, monotonic clock at the state's send
 
 
-def build_model(cfg: EmulatorConfig) -> mujoco.MjModel:
-    """The arm MJCF with the phantom height field added (for viewing)."""
+def build_model(cfg: EmulatorConfig, body: Body) -> mujoco.MjModel:
+    """The arm MJCF with the body's height field added (for viewing), its joint friction
+    the realism model's if there is one."""
     spec = mujoco.MjSpec.from_file(str(cfg.robot))
     a, b = phantom.SEMI_AXES_M
     nx, ny = HFIELD_SAMPLES
     X, Y = np.meshgrid(np.linspace(-a, a, nx), np.linspace(-b, b, ny))
-    Z = phantom.height(X, Y)
+    Z = body.height(X, Y)
     lo, hi = float(Z.min()), float(Z.max())
     hf = spec.add_hfield()
     hf.name, hf.nrow, hf.ncol = "phantom", ny, nx
@@ -107,7 +113,8 @@ def build_model(cfg: EmulatorConfig) -> mujoco.MjModel:
     g.name = "phantom"
     g.type = mujoco.mjtGeom.mjGEOM_HFIELD
     g.hfieldname = "phantom"
-    g.pos = [cfg.phantom_position[0], cfg.phantom_position[1], cfg.phantom_position[2] + lo]
+    g.pos = (body.origin + body.offset + body.R @ np.array([0.0, 0.0, lo])).tolist()
+    g.quat = Rotation.from_matrix(body.R).as_quat(scalar_first=True).tolist()
     g.contype = g.conaffinity = 0  # contact comes from ``Emulator._contact``
     for j in range(P.N_JOINTS):  # the holding brakes, inactive until engaged
         eq = spec.add_equality()
@@ -121,13 +128,19 @@ def build_model(cfg: EmulatorConfig) -> mujoco.MjModel:
         eq.solref = [0.005, 1.0]  # stiff: a holding brake sags by micrometres, not mm
     model = spec.compile()
     model.opt.timestep = 1.0 / cfg.rate_hz
+    joints = cfg.realism.joints if cfg.realism else None
+    if joints is not None:
+        model.dof_frictionloss[:] = joints.coulomb
+        model.dof_damping[:] = joints.viscous
     return model
 
 
 class Emulator:
     def __init__(self, cfg: EmulatorConfig, transport: Transport) -> None:
         self.cfg, self.link = cfg, transport
-        self.m = build_model(cfg)
+        real = cfg.realism
+        self.body = Body(real and real.body, cfg.phantom_position, (real or Realism()).rng("body"))
+        self.m = build_model(cfg, self.body)
         self.d = mujoco.MjData(self.m)
         self.d.qpos[:] = cfg.q_start
         mujoco.mj_forward(self.m, self.d)
@@ -146,6 +159,10 @@ class Emulator:
         self._tip_geom = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_GEOM, "probe_tip")
         self._tip_radius = float(self.m.geom_size[self._tip_geom, 0])
         self._contact = (0.0, 0.0)  # normal force (N), penetration (m)
+        self.tissue = Tissue(
+            cfg.k_object, cfg.d_object, cfg.friction, real and real.tissue, self.dt
+        )
+        self.sensor = Sensor(real and real.sensor, (real or Realism()).rng("sensor"))
         self._answered = False  # the current state's answer has been taken
         self._physics_s = 0.0  # realtime: the physics step's wall-clock cost, averaged
         self._cycle = (0.0, False)  # wall clock at the state's send, drives enabled
@@ -194,7 +211,8 @@ class Emulator:
         f = self.d.sensordata[0:3]
         t = self.d.sensordata[3:6]
         lim = np.array([40.9] * 3 + [5.1] * 3)  # the protocol's wrench range
-        return np.asarray(np.clip(np.concatenate([f, t]), -lim, lim), dtype=np.float64)
+        w = self.sensor.read(np.concatenate([f, t]))
+        return np.asarray(np.clip(w, -lim, lim), dtype=np.float64)
 
     def _send_state(self) -> None:
         st = P.ArmState(
@@ -311,28 +329,16 @@ class Emulator:
             self.d.eq_active[:] = 1
 
     def _apply_contact(self) -> None:
-        """Penalty contact of the tip sphere with the closed-form phantom, plus the
-        scripted external force, as a wrench on the probe body."""
+        """Penalty contact of the tip sphere with the body, plus the scripted external
+        force, as a wrench on the probe body."""
         c = self.d.geom_xpos[self._tip_geom]
-        x0, y0, z0 = self.cfg.phantom_position
-        z0 += self.cfg.phantom_motion.offset(float(self.d.time))
-        x, y = c[0] - x0, c[1] - y0
-        eps = 1e-5  # height and its central-difference gradient in one vectorized call
-        hs = phantom.height(x + np.array([0, eps, -eps, 0, 0]), y + np.array([0, 0, 0, eps, -eps]))
-        h = float(hs[0]) + z0
-        gx, gy = float(hs[1] - hs[2]) / (2 * eps), float(hs[3] - hs[4]) / (2 * eps)
-        n = np.array([-gx, -gy, 1.0]) / np.sqrt(1.0 + gx * gx + gy * gy)
-        depth = self._tip_radius - (c[2] - h) * n[2]  # distance of the centre along n
-        force = self.cfg.hand.force(float(self.d.time))
-        fn = 0.0
+        dz = self.cfg.phantom_motion.offset(float(self.d.time))
+        depth, n = self.body.contact(c, self._tip_radius, dz)
+        v = np.zeros(6)
         if depth > 0.0:
-            v = np.zeros(6)
             mujoco.mj_objectVelocity(self.m, self.d, mujoco.mjtObj.mjOBJ_GEOM, self._tip_geom, v, 0)
-            vel = v[3:]
-            fn = max(self.cfg.k_object * depth - self.cfg.d_object * float(vel @ n), 0.0)
-            vt = vel - (vel @ n) * n
-            ft = -self.cfg.friction * fn * vt / (np.linalg.norm(vt) + 1e-3)  # regularized
-            force = force + fn * n + ft
+        fn, contact = self.tissue.force(depth, n, v[3:])
+        force = self.cfg.hand.force(float(self.d.time)) + contact
         self._contact = (fn, max(depth, 0.0))
         arm = c - self.d.xipos[self._probe]
         self.d.xfrc_applied[self._probe, :3] = force
@@ -351,6 +357,13 @@ class Emulator:
         tr.enabled.append(self._cycle[1])
 
     def summary(self) -> dict[str, Any]:
+        realism = None
+        if self.cfg.realism is not None:  # what the seed drew
+            realism = {
+                "offset_m": self.body.offset.tolist(),
+                "rotation_rad": self.body.rotvec.tolist(),
+                "wrench_bias": self.sensor.bias.tolist(),
+            }
         return {
             "cycles": self.seq,
             "missed": self.missed,
@@ -361,4 +374,5 @@ class Emulator:
             "drive_fault": self.drive_fault,
             "link": vars(self.link.counters),
             "injected": vars(self.injector.counts),
+            "realism": realism,
         }

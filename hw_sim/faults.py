@@ -24,6 +24,8 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from meshimp.hw_sim.realism import Realism
+
 # numbers refuse strings and booleans, integers fractions, none is NaN or infinite
 _STRICT = ConfigDict(frozen=True, strict=True, allow_inf_nan=False)
 Rate = Annotated[float, Field(ge=0.0, le=1.0)]
@@ -210,8 +212,9 @@ class EmulatorSection(_Section):
     """What ``meshimp sim`` needs beyond the shared fields (``hw_sim.emulator``):
     timing (lockstep: wait up to ``wait_s`` of wall clock for each torque; realtime: one
     period of wall clock a cycle), the drive-side watchdog ``t_wd`` (simulated s), the
-    phantom's stiffness and damping, the probe's friction, the start pose, and the
-    faults, hand, phantom motion and arm events (e-stop, drive faults) to script."""
+    phantom's stiffness and damping, the probe's friction, the start pose, the faults,
+    hand, phantom motion and arm events (e-stop, drive faults) to script, and how far
+    from ideal the body, tissue, sensor and joints are (``realism``)."""
 
     timing: Literal["lockstep", "realtime"] = "lockstep"
     wait_s: float = Field(default=0.05, gt=0.0, description="s of wall clock (lockstep)")
@@ -233,6 +236,11 @@ class EmulatorSection(_Section):
     phantom_motion: PhantomMotion = Field(default=PhantomMotion(), description="a list of [t, dz]")
     events: tuple[ArmEvent, ...] = Field(
         default=(), strict=False, description="e-stops and drive faults: a list of {kind, at, ...}"
+    )
+    realism: Realism | None = Field(
+        default=None,
+        description="how the body, tissue, F/T sensor and joints differ from the ideal "
+        "(hw_sim.realism); {}: all at their defaults, absent: the ideal emulator",
     )
 
     @model_validator(mode="before")

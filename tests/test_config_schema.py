@@ -23,6 +23,7 @@ from meshimp.cli import main
 from meshimp.cli.config import json_schema
 from meshimp.control.trajectory import Lissajous, raster, waypoints_csv
 from meshimp.hw_sim.faults import EmulatorSection, Injection, Push
+from meshimp.hw_sim.realism import Realism
 from meshimp.schema import (
     MAX_CONFIG_BYTES,
     ROLL_STIFFNESS,
@@ -762,6 +763,7 @@ EXAMPLES: dict[str, Any] = {
     "emulator.hand": [{"start": 0.0, "end": 1.0, "force": [0.0, 0.0, 1.0]}],
     "emulator.phantom_motion": [[0.0, 0.0]],
     "emulator.events": [{"kind": "estop", "at": 1.0}],
+    "emulator.realism": Realism().model_dump(mode="json"),
     "lissajous": {"type": "lissajous"},
     "raster": {"type": "raster", "width": 0.1, "height": 0.05, "spacing": 0.01},
     "waypoints": {"type": "waypoints", "file": "w.csv"},  # (relative: written by _full)
