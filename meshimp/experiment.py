@@ -233,7 +233,8 @@ def run(
     progress: Callable[[str, float, float], None],
 ) -> dict[str, dict[str, Any]]:
     """Run the experiments, ``JOBS`` at a time; ``table.md`` (and ``fig8.png`` with all
-    three of III-B) in ``out``."""
+    three of III-B) in ``out``. One that produced nothing to score is ``{"error": why,
+    "paper": ...}`` and the others are still scored."""
     # a lockstep pair keeps about one core busy (each process waits for the other):
     # JOBS pairs at a time fill the machine's two
     with ThreadPoolExecutor(JOBS) as pool:
@@ -241,11 +242,14 @@ def run(
             name: pool.submit(run_one, name, out, seconds, partial(progress, name))
             for name in names
         }
-        done = {name: run.result() for name, run in runs.items()}
-    results = {name: r for name, (r, _) in done.items()}
-    series = {name: x for name, (_, x) in done.items()}
+        results, series = {}, {}
+        for name, job in runs.items():
+            try:
+                results[name], series[name] = job.result()
+            except DemoError as exc:
+                results[name] = {"error": str(exc).partition("\n")[0], "paper": PAPER[name]}
     (out / "table.md").write_text(table(results))
-    if all(n in results for n in EXPERIMENTS[1:]):
+    if all(n in series for n in EXPERIMENTS[1:]):
         fig8(out, {n: series[n] for n in EXPERIMENTS[1:]})
     return results
 
@@ -262,6 +266,9 @@ def table(results: dict[str, dict[str, Any]]) -> str:
     ]
     for name, r in results.items():
         p = r["paper"]
+        if "error" in r:
+            rows.append(f"| {name} | (failed) | - | {r['error']} |")
+            continue
         force = f"{r['force_mean_N']:.3f} +- {r['force_std_N']:.3f} N"
         if name == "III-A":
             rows += [
@@ -321,23 +328,25 @@ def plots(
     from meshimp.control.robot import RobotModel
     from meshimp.demo import plots as demo_plots
 
-    # the demo's plots draw rho_d as the desired s: ours (cartesian_ff has none of its own)
+    # lines of 6000 points at most (a scan has 157 000 records, which matplotlib draws
+    # slowly); the demo's plots draw rho_d as the desired s: ours (cartesian_ff has none)
+    k = slice(None, None, max(len(series.t) // 6000, 1))
     shown = [
         {**r, "rho_d": [*sd, *r["rho_d"][2:]]}
-        for r, sd in zip(telemetry, series.s_d.tolist(), strict=True)
+        for r, sd in zip(telemetry[k], series.s_d[k].tolist(), strict=True)
     ]
     files = demo_plots(out, shown, truth)
 
-    t = series.t
+    t = series.t[k]
     fig, ax = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
     for i, label in enumerate(("s1", "s2")):
-        ax[i].plot(t, series.s_d[:, i] * 1e3, "k--", lw=1, label="desired")
-        ax[i].plot(t, series.s[:, i] * 1e3, "C0", lw=1, label="actual")
+        ax[i].plot(t, series.s_d[k, i] * 1e3, "k--", lw=1, label="desired")
+        ax[i].plot(t, series.s[k, i] * 1e3, "C0", lw=1, label="actual")
         ax[i].set(ylabel=f"{label} (mm)")
     ax[0].legend(loc="upper right")
     if series.d_d is not None:
-        ax[2].plot(t, series.d_d * 1e3, "k--", lw=1, label="d_d (clamped)")
-    ax[2].plot(t, series.d * 1e3, "C0", lw=1, label="d")
+        ax[2].plot(t, series.d_d[k] * 1e3, "k--", lw=1, label="d_d (clamped)")
+    ax[2].plot(t, series.d[k] * 1e3, "C0", lw=1, label="d")
     ax[2].axhline(surface.d_max * 1e3, color="C3", lw=0.8, ls=":", label="d_max")
     ax[2].set(ylabel="d (mm)")
     ax[2].legend(loc="upper right")
@@ -356,9 +365,9 @@ def plots(
     # cap they trace is small, so it is drawn from above (x, y of the unit vectors)
     robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
     R_bs = surface_pose(cfg)[:3, :3]
-    every = max(len(t) // 3000, 1)
-    n_d = np.array([R_bs @ surface.at_s(sd)[1] for sd in series.s_d[::every]])
-    u = np.array([-robot.tool_pose(np.array(r["q"]))[1][:, 2] for r in telemetry[::every]])
+    g = slice(None, None, max(len(series.t) // 3000, 1))
+    n_d = np.array([R_bs @ surface.at_s(sd)[1] for sd in series.s_d[g]])
+    u = np.array([-robot.tool_pose(np.array(r["q"]))[1][:, 2] for r in telemetry[g]])
     fig, ax2 = plt.subplots(figsize=(6, 6))
     for deg in (10, 20, 30, 40):  # circles of equal tilt from the base frame's z
         r = math.sin(math.radians(deg))

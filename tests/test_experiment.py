@@ -145,3 +145,29 @@ def test_short_runs_over_the_two_process_protocol(
     late = [r for r in tele if r["t"] - t0 > 1.0][::300]  # after the approach's blend
     gap = max(np.abs(traj.sample(r["t"] - t0).s - np.array(r["rho_d"][:2])).max() for r in late)
     assert gap < 1e-9, gap
+
+
+def test_an_experiment_with_nothing_to_score_is_reported_and_the_others_kept(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import meshimp.experiment as experiment
+
+    t = np.arange(1, 10001) * 1e-3
+    series = _series(0.01 * np.sin(t))
+
+    def run_one(name: str, out: Path, seconds: float | None, progress: object) -> object:
+        if name == "III-B2":
+            raise DemoError("nothing to score: the telemetry is empty\nthe log's tail")
+        result = metrics(series, 3.0, 0.012, None)
+        return {**result, "faults": 0, "paper": PAPER[name]}, series
+
+    monkeypatch.setattr(experiment, "run_one", run_one)
+    results = experiment.run(EXPERIMENTS, tmp_path, None, lambda *a: None)
+    assert results["III-B2"] == {
+        "error": "nothing to score: the telemetry is empty",
+        "paper": PAPER["III-B2"],
+    }
+    assert results["III-A"]["rmse_s2_mm"] == pytest.approx(1.0)
+    table = (tmp_path / "table.md").read_text()
+    assert "| III-B2 | (failed) | - | nothing to score" in table and "| III-B3 |" in table
+    assert not (tmp_path / "fig8.png").exists()  # not without all three of III-B

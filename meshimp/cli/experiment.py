@@ -13,7 +13,7 @@ from meshimp.experiment import EXPERIMENTS
 
 
 def command(args: argparse.Namespace) -> int:
-    from meshimp import demo, experiment
+    from meshimp import experiment
 
     problem = _unwritable(args.out)
     if problem is not None:
@@ -27,20 +27,18 @@ def command(args: argparse.Namespace) -> int:
             shown[name] = wall
             print(f"  {name}: {done:5.1f} s of arm time ({wall:.0f} s wall)", file=sys.stderr)
 
-    try:
-        results = experiment.run(names, args.out, args.seconds, progress)
-    except demo.DemoError as exc:
-        head, _, tail = str(exc).partition("\n")  # the reason, then a log's last lines
-        print(f"meshimp experiment: {head}; logs in {args.out}", file=sys.stderr)
-        if tail:
-            print(tail, file=sys.stderr)
-        return 1
+    results = experiment.run(names, args.out, args.seconds, progress)
     if args.json:
         print(json.dumps(results))
     else:
         print((args.out / "table.md").read_text(), end="")
         print(f"wrote {args.out}/table.md and the plots in {args.out}/<experiment>/")
-    return 0 if all(r["faults"] == 0 for r in results.values()) else 1
+    failed = [n for n, r in results.items() if "error" in r or r["faults"]]
+    for name in failed:
+        r = results[name]
+        why = r.get("error") or f"{r['faults']} faults (see {args.out / name}/service.log)"
+        print(f"meshimp experiment: {name}: {why}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
