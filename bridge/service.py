@@ -72,7 +72,6 @@ def _second_line(  # pragma: no cover - compiled
 STOP_SLICE = 0.05  # s: run_cycle returns at least this often, so a stop flag takes effect
 SEQ_AMBIGUOUS = 128  # missed cycles after which an 8-bit seq cannot say how many were lost
 LIBFRANKA_RATE = 1000.0  # Nm/s: libfranka's kMaxTorqueRate, our default and ceiling
-_ONE = Field(ge=1, le=100)
 
 
 class WatchdogLimits(BaseModel):
