@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from numpy.typing import NDArray
 
 from meshimp.config import path as data_path
@@ -193,11 +194,16 @@ def force_model(cfg: Any) -> float | None:
 
 
 def run_one(
-    name: str, out: Path, seconds: float | None, progress: Callable[[float, float], None]
+    name: str,
+    out: Path,
+    seconds: float | None,
+    progress: Callable[[float, float], None],
+    ideal: bool = False,
 ) -> tuple[dict[str, Any], Series]:
     """Run experiment ``name`` for ``seconds`` of arm time (default: one period of its
-    Lissajous); logs, telemetry, ground truth, plots and ``result.json`` in ``out/name``.
-    Returns the result and the series it was computed from."""
+    Lissajous), on the ideal emulator if ``ideal`` (its config without
+    ``emulator.realism``); logs, telemetry, ground truth, plots and ``result.json`` in
+    ``out/name``. Returns the result and the series it was computed from."""
     from meshimp.geometry import SurfaceModel
     from meshimp.schema import load
 
@@ -205,6 +211,10 @@ def run_one(
     where.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         config = loopback_config(Path(tmp), config_path(name))
+        if ideal:
+            raw = yaml.safe_load(config.read_text())
+            raw["emulator"].pop("realism", None)
+            config.write_text(yaml.safe_dump(raw))
         cfg = load(config)
         duration = period(cfg) if seconds is None else seconds
         telemetry, truth, service, emulator = run_pair(
@@ -215,6 +225,7 @@ def run_one(
     series = _series(cfg, telemetry, truth)
     result = metrics(series, SETTLE_S, surface.d_max, force_model(cfg))
     result.update(
+        realism=cfg.emulator.realism is not None,
         seconds=duration,
         cycles=int(service["cycles"]),
         faults=int(service["faults"]),
@@ -231,6 +242,7 @@ def run(
     out: Path,
     seconds: float | None,
     progress: Callable[[str, float, float], None],
+    ideal: bool = False,
 ) -> dict[str, dict[str, Any]]:
     """Run the experiments, ``JOBS`` at a time; ``table.md`` (and ``fig8.png`` with all
     three of III-B) in ``out``. One that produced nothing to score is ``{"error": why,
@@ -239,7 +251,7 @@ def run(
     # JOBS pairs at a time fill the machine's two
     with ThreadPoolExecutor(JOBS) as pool:
         runs = {
-            name: pool.submit(run_one, name, out, seconds, partial(progress, name))
+            name: pool.submit(run_one, name, out, seconds, partial(progress, name), ideal)
             for name in names
         }
         results, series = {}, {}

@@ -126,6 +126,7 @@ def test_short_runs_over_the_two_process_protocol(
         for key, kind in KEYS.items():
             assert isinstance(r[key], kind), (name, key, r[key])
         assert r["paper"] == PAPER[name] and r["faults"] == 0
+        assert r["realism"] is True  # the bundled configs: the emulator's realism defaults
         for plot in ("coordinates.png", "gauss_map.png", "trajectory.png"):
             assert (out / name / plot).stat().st_size > 10_000, plot
     b3, b1 = results["III-B3"], results["III-B1"]
@@ -155,7 +156,9 @@ def test_an_experiment_with_nothing_to_score_is_reported_and_the_others_kept(
     t = np.arange(1, 10001) * 1e-3
     series = _series(0.01 * np.sin(t))
 
-    def run_one(name: str, out: Path, seconds: float | None, progress: object) -> object:
+    def run_one(
+        name: str, out: Path, seconds: float | None, progress: object, ideal: bool
+    ) -> object:
         if name == "III-B2":
             raise DemoError("nothing to score: the telemetry is empty\nthe log's tail")
         result = metrics(series, 3.0, 0.012, None)

@@ -24,4 +24,17 @@ bus: {transport: udp, local: [127.0.0.1, 47001], peer: [127.0.0.1, 47002], key_f
 # 1 s for each state, and the emulator gives up on a torque after 0.25 s (a miss, then
 # the next state), well inside that window; seq gaps and the heartbeat check arm time
 watchdog: {missed_cycles: 3, wait_factor: 3000, overrun_budget: 1.0}
-emulator: {timing: lockstep, wait_s: 0.25, t_wd: 0.01, k_object: 3000, d_object: 30}
+emulator:
+  timing: lockstep
+  wait_s: 0.25
+  t_wd: 0.01
+  # the phantom: silicone-like, 3000 N/m and 30 N s/m normal, Coulomb 0.3 on the probe
+  k_object: 3000
+  d_object: 30
+  friction: 0.3
+  # the patient and arm as they differ from what the controller assumes, every model at
+  # its defaults (hw_sim/realism.py; docs/derivations.md, "Emulator model"): registration
+  # error 3 mm / 2 deg, smooth shape error 1.5 mm rms, scan noise 0.25 mm rms, viscoelastic
+  # tissue with lateral compliance and friction, F/T noise and bias, joint friction.
+  # `meshimp experiment --ideal` drops it: the body is the mesh, the sensors perfect
+  realism: {}

@@ -27,7 +27,7 @@ def command(args: argparse.Namespace) -> int:
             shown[name] = wall
             print(f"  {name}: {done:5.1f} s of arm time ({wall:.0f} s wall)", file=sys.stderr)
 
-    results = experiment.run(names, args.out, args.seconds, progress)
+    results = experiment.run(names, args.out, args.seconds, progress, args.ideal)
     if args.json:
         print(json.dumps(results))
     else:
@@ -51,6 +51,11 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     ex.add_argument("--out", type=Path, default=Path("out/experiment"), help="output directory")
     ex.add_argument("--json", action="store_true", help="print one JSON object")
+    ex.add_argument(
+        "--ideal",
+        action="store_true",
+        help="the ideal emulator (the body is the mesh, perfect sensors): no emulator.realism",
+    )
     ex.add_argument(
         "--seconds",
         type=_demo_seconds,
