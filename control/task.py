@@ -104,11 +104,7 @@ def _rotate(R: NDArray[np.float64], v: V3) -> V3:  # pragma: no cover - compiled
 @numba.njit(cache=True, inline="always")
 def _rotate_t(R: NDArray[np.float64], v: V3) -> V3:  # pragma: no cover - compiled
     """R^T v"""
-    return (
-        R[0, 0] * v[0] + R[1, 0] * v[1] + R[2, 0] * v[2],
-        R[0, 1] * v[0] + R[1, 1] * v[1] + R[2, 1] * v[2],
-        R[0, 2] * v[0] + R[1, 2] * v[1] + R[2, 2] * v[2],
-    )
+    return _rotate(R.T, v)
 
 
 @numba.njit(cache=True, inline="always")

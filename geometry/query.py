@@ -240,6 +240,27 @@ def scale3(a: float, x: V3) -> V3:  # pragma: no cover - compiled
     return (a * x[0], a * x[1], a * x[2])
 
 
+@numba.njit(cache=True, inline="always")
+def _edges(tri: NDArray[np.float64], k: int) -> tuple[V3, V3]:  # pragma: no cover - compiled
+    """e1 = v1 - v0, e2 = v2 - v0 of leaf-order face k."""
+    return (
+        (tri[k, 3] - tri[k, 0], tri[k, 4] - tri[k, 1], tri[k, 5] - tri[k, 2]),
+        (tri[k, 6] - tri[k, 0], tri[k, 7] - tri[k, 1], tri[k, 8] - tri[k, 2]),
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def _normal_differences(tables: Fields, k: int) -> tuple[V3, V3, V3]:  # pragma: no cover
+    """n0 and m_i = n_i - n0 of the vertex normals of leaf-order face k."""
+    tb = SurfaceTables(*tables)
+    vdata = tb.vdata
+    i0, i1, i2 = tb.face_vertices[k, 0], tb.face_vertices[k, 1], tb.face_vertices[k, 2]
+    n0 = (vdata[i0, 0], vdata[i0, 1], vdata[i0, 2])
+    m1 = (vdata[i1, 0] - n0[0], vdata[i1, 1] - n0[1], vdata[i1, 2] - n0[2])
+    m2 = (vdata[i2, 0] - n0[0], vdata[i2, 1] - n0[1], vdata[i2, 2] - n0[2])
+    return n0, m1, m2
+
+
 @numba.njit(cache=True)
 def _prism_coordinates(  # pragma: no cover - compiled
     px: float,
@@ -256,15 +277,9 @@ def _prism_coordinates(  # pragma: no cover - compiled
     cubic det(w, u, z) = 0 nearest the plane distance, then (b1, b2) solve b1 u + b2 z = w.
     """
     tri = Tree(*tree).tri
-    tb = SurfaceTables(*tables)
-    face_vertices, vdata = tb.face_vertices, tb.vdata
-    i0, i1, i2 = face_vertices[k, 0], face_vertices[k, 1], face_vertices[k, 2]
     v0 = (tri[k, 0], tri[k, 1], tri[k, 2])
-    e1 = (tri[k, 3] - v0[0], tri[k, 4] - v0[1], tri[k, 5] - v0[2])
-    e2 = (tri[k, 6] - v0[0], tri[k, 7] - v0[1], tri[k, 8] - v0[2])
-    n0 = (vdata[i0, 0], vdata[i0, 1], vdata[i0, 2])
-    m1 = (vdata[i1, 0] - n0[0], vdata[i1, 1] - n0[1], vdata[i1, 2] - n0[2])
-    m2 = (vdata[i2, 0] - n0[0], vdata[i2, 1] - n0[1], vdata[i2, 2] - n0[2])
+    e1, e2 = _edges(tri, k)
+    n0, m1, m2 = _normal_differences(tables, k)
     a = (px - v0[0], py - v0[1], pz - v0[2])
     c = (-n0[0], -n0[1], -n0[2])
     A = cross3(e1, e2)
@@ -365,23 +380,9 @@ def _foot_rates(  # pragma: no cover - compiled
     a_i = e_i + t m_i: the rates are the rows of [a1 a2 n~]^-1, and d = t |n~| gives
     d d = |n~| dt + t n . dn~ (docs/derivations.md, "The exact Jacobian on a mesh").
     """
-    tri = Tree(*tree).tri
-    tb = SurfaceTables(*tables)
-    face_vertices, vdata = tb.face_vertices, tb.vdata
-    i0, i1, i2 = face_vertices[k, 0], face_vertices[k, 1], face_vertices[k, 2]
-    n0 = (vdata[i0, 0], vdata[i0, 1], vdata[i0, 2])
-    m1 = (vdata[i1, 0] - n0[0], vdata[i1, 1] - n0[1], vdata[i1, 2] - n0[2])
-    m2 = (vdata[i2, 0] - n0[0], vdata[i2, 1] - n0[1], vdata[i2, 2] - n0[2])
-    a1 = (
-        tri[k, 3] - tri[k, 0] + t * m1[0],
-        tri[k, 4] - tri[k, 1] + t * m1[1],
-        tri[k, 5] - tri[k, 2] + t * m1[2],
-    )
-    a2 = (
-        tri[k, 6] - tri[k, 0] + t * m2[0],
-        tri[k, 7] - tri[k, 1] + t * m2[1],
-        tri[k, 8] - tri[k, 2] + t * m2[2],
-    )
+    e1, e2 = _edges(Tree(*tree).tri, k)
+    n0, m1, m2 = _normal_differences(tables, k)
+    a1, a2 = axpy3(t, m1, e1), axpy3(t, m2, e2)
     nt = axpy3(out[4], m1, axpy3(out[5], m2, n0))
     c1 = cross3(a2, nt)
     inv = 1.0 / dot3(a1, c1)
@@ -406,8 +407,7 @@ def _closest_rates(  # pragma: no cover - compiled
     """
     tri = Tree(*tree).tri
     u, v, w = out[3], out[4], out[5]
-    e1 = (tri[k, 3] - tri[k, 0], tri[k, 4] - tri[k, 1], tri[k, 5] - tri[k, 2])
-    e2 = (tri[k, 6] - tri[k, 0], tri[k, 7] - tri[k, 1], tri[k, 8] - tri[k, 2])
+    e1, e2 = _edges(tri, k)
     zero = (0.0, 0.0, 0.0)
     r1, r2 = zero, zero
     if u > 0.0 and v > 0.0 and w > 0.0:
@@ -442,25 +442,21 @@ def write_rates(  # pragma: no cover - compiled
     of d, rd, into ``out`` (OUT_POINT_RATE ... OUT_S_RATE): chi, n~ and s are linear in
     b on the face, and dn = (I - n n^T) dn~ / |n~|.
     """
-    tri = Tree(*tree).tri
-    tb = SurfaceTables(*tables)
-    face_vertices, vdata = tb.face_vertices, tb.vdata
-    i0, i1, i2 = face_vertices[k, 0], face_vertices[k, 1], face_vertices[k, 2]
-    n0 = (vdata[i0, 0], vdata[i0, 1], vdata[i0, 2])
-    m1 = (vdata[i1, 0] - n0[0], vdata[i1, 1] - n0[1], vdata[i1, 2] - n0[2])
-    m2 = (vdata[i2, 0] - n0[0], vdata[i2, 1] - n0[1], vdata[i2, 2] - n0[2])
+    e1, e2 = _edges(Tree(*tree).tri, k)
+    n0, m1, m2 = _normal_differences(tables, k)
     nt = axpy3(out[4], m1, axpy3(out[5], m2, n0))
     inv = 1.0 / math.sqrt(dot3(nt, nt))
     n = scale3(inv, nt)
     p1 = scale3(inv, axpy3(-dot3(n, m1), n, m1))  # (I - n n^T) m_i / |n~|
     p2 = scale3(inv, axpy3(-dot3(n, m2), n, m2))
     for i in range(3):
-        e1i = tri[k, 3 + i] - tri[k, i]
-        e2i = tri[k, 6 + i] - tri[k, i]
         for j in range(3):
-            out[26 + 3 * i + j] = e1i * r1[j] + e2i * r2[j]
+            out[26 + 3 * i + j] = e1[i] * r1[j] + e2[i] * r2[j]
             out[35 + 3 * i + j] = p1[i] * r1[j] + p2[i] * r2[j]
         out[44 + i] = rd[i]
+    tb = SurfaceTables(*tables)
+    vdata = tb.vdata
+    i0, i1, i2 = tb.face_vertices[k, 0], tb.face_vertices[k, 1], tb.face_vertices[k, 2]
     for r in range(2):
         ds1 = vdata[i1, V_S + r] - vdata[i0, V_S + r]
         ds2 = vdata[i2, V_S + r] - vdata[i0, V_S + r]
