@@ -98,13 +98,7 @@ def test_lifecycle_inactive_active_fault_reset() -> None:
 
 @pytest.mark.parametrize("dropped", [1, 2, 3, 5])
 def test_missing_states_fault_at_exactly_the_limit(dropped: int) -> None:
-    loop, arm = _loop(FixedTorque(), missed_cycles=3)
-    loop.enable()
-    for _ in range(5):
-        arm.send_state()
-        loop.run_cycle()
-    assert loop.state is Lifecycle.ACTIVE
-    arm.answers()
+    loop, arm = _active(missed_cycles=3)
     faulted_at = None
     for i in range(dropped):  # the arm sends nothing for `dropped` cycles
         arm.seq += 1
@@ -280,13 +274,7 @@ def test_an_arm_that_does_not_enable_faults_after_the_timeout() -> None:
 
 
 def test_the_arm_leaving_the_enabled_state_faults_and_no_torque_follows() -> None:
-    loop, arm = _loop(FixedTorque())
-    loop.enable()
-    for _ in range(5):
-        arm.send_state()
-        loop.run_cycle()
-    assert loop.state is Lifecycle.ACTIVE
-    arm.answers()
+    loop, arm = _active()
     arm.status = P.STATUS_ESTOP
     for _ in range(3):
         arm.send_state()
