@@ -15,11 +15,10 @@ drain to the newest state short). Without ``receive_from`` (a bus monitor) exten
 remote and unknown frames are read and the base class drops and counts them.
 
 Errors in the loop are counted, never raised: a send the bus refuses (``CanError``) is a
-failed send (``send_errors``, ``send`` returns False); a read that raises and the error
-frames an adapter reports are ``bus_errors``. One failed read does not end the wait (an
-undecodable ``udp_multicast`` datagram, a driver's transient error); a second in a row
-does: the bus is failing, so the rest of the wait is slept and ``recv`` returns None, as
-for a silent bus, and the service's watchdog counts the missed cycle.
+failed send (``send_errors``, ``send`` returns False); the error frames an adapter
+reports are ``bus_errors``; a read that raises (an undecodable ``udp_multicast``
+datagram, a driver's error, a bus shut down) is a failed read, which the base class
+counts (``recv_errors``) and handles as it does for every backend (``Transport``).
 """
 
 from __future__ import annotations
@@ -44,7 +43,7 @@ _CANFD_MTU = 72  # sizeof(struct canfd_frame)
 
 @dataclass
 class PythonCanCounters(Counters):
-    bus_errors: int = 0  # reads that raised, error frames the adapter reported
+    bus_errors: int = 0  # error frames the adapter reported
 
 
 class PythonCanTransport(Transport):
@@ -152,19 +151,12 @@ class PythonCanTransport(Transport):
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
         deadline = time.monotonic() + timeout
-        failed = False
         while True:
             left = deadline - time.monotonic()
             try:
                 msg = self._bus.recv(0.0 if self.busy_poll or left <= 0 else left)
-            except (can.CanError, OSError):
-                self.counters.bus_errors += 1
-                if failed:  # twice in a row: the bus is failing, not one frame
-                    time.sleep(max(deadline - time.monotonic(), 0.0))
-                    return None
-                failed = True
-                continue
-            failed = False
+            except can.CanError as exc:  # a failed read: the base class's policy
+                raise OSError(errno.EIO, f"{self.interface}: {exc}") from exc
             if msg is None:
                 if self.busy_poll and time.monotonic() < deadline:
                     continue

@@ -11,7 +11,10 @@ Every frame goes out as CAN FD with bit-rate switching (the layout the bus-load 
 budgets). The kernel filters reception to the frames the other side sends
 (``receive_from``), so a second controller on the bus or our own frames looped back by
 the interface are never read. Frames of other lengths, remote and error frames and
-extended ids are dropped and counted by the base class.
+extended ids are dropped and counted by the base class. A read that fails (ENETDOWN
+once when the interface goes down, ENOBUFS, EBADF on a closed socket) raises here and is
+the base class's failed read: counted, the wait ended as for a silent bus, the errno
+named in ``failure`` (``Transport``).
 """
 
 from __future__ import annotations

@@ -1,13 +1,15 @@
 """Transports: one base class with the policy, backends with the device (python-can style).
 
-``Transport.recv`` and ``Transport.send`` own timeouts, decoding checks and counters;
-each backend implements only ``_recv_raw`` / ``_send_raw``. Backends are registered by
+``Transport.recv`` and ``Transport.send`` own timeouts, decoding checks, counters and
+what a failing link is; each backend implements only ``_recv_raw`` / ``_send_raw``, and
+raises OSError when the device fails. Backends are registered by
 name in ``BACKENDS`` and imported only when opened, so a missing driver (python-can,
 a kernel without CAN) never breaks ``import bridge``.
 """
 
 from __future__ import annotations
 
+import errno
 import importlib
 import math
 import reprlib
@@ -250,13 +252,24 @@ class Counters:
     dropped_malformed: int = 0  # wrong length, unknown id (the codec checks the rest)
     dropped_auth: int = 0  # UDP: bad MAC, foreign source, replay
     send_errors: int = 0
+    recv_errors: int = 0  # reads the link failed (OSError: link down, ENOBUFS, EBADF)
 
 
 class Transport(ABC):
-    """A bidirectional frame link: (frame id, payload bytes)."""
+    """A bidirectional frame link: (frame id, payload bytes).
+
+    A read that fails (the backend raises OSError) is counted, never raised: one failed
+    read does not end the wait (a dropped rx buffer, a driver's transient error); a
+    second in a row does, the rest of the wait slept as for a silent bus, so that the
+    service's state watchdog counts the missed cycles and FAULTs at its limit.
+    ``failure`` names the last error (``"ENETDOWN: Network is down"``) from then until
+    a frame is read again: a CAN link that goes down reports ENETDOWN once and is
+    silent after, and the silence has that cause.
+    """
 
     def __init__(self) -> None:
         self.counters = Counters()
+        self.failure: str | None = None
 
     def recv(self, timeout: float) -> tuple[int, bytes] | None:
         """The next frame of a known id and length, or None after ``timeout`` seconds.
@@ -264,15 +277,29 @@ class Transport(ABC):
         Frames with an unknown id or a wrong length are dropped and counted; the codec
         checks the CRC and values (``bridge.protocol``).
         """
-        frame = self._recv_raw(timeout)
+        frame = self._next_raw(timeout)
         while frame is not None:
+            self.failure = None
             fid, data = frame
             spec = FRAMES_BY_ID.get(fid)
             if spec is not None and len(data) == spec.length:
                 self.counters.received += 1
                 return fid, data
             self.counters.dropped_malformed += 1
-            frame = self._recv_raw(0.0)
+            frame = self._next_raw(0.0)
+        return None
+
+    def _next_raw(self, timeout: float) -> tuple[int, bytes] | None:
+        """``_recv_raw`` with the policy for failed reads (the class's docstring)."""
+        deadline = time.monotonic() + timeout
+        for _ in range(2):
+            try:
+                return self._recv_raw(max(deadline - time.monotonic(), 0.0))
+            except OSError as exc:
+                self.counters.recv_errors += 1
+                name = errno.errorcode.get(exc.errno or 0)
+                self.failure = f"{name}: {exc.strerror or exc}" if name else str(exc)
+        time.sleep(max(deadline - time.monotonic(), 0.0))
         return None
 
     def send(self, frame_id: int, payload: bytes) -> bool:

@@ -350,8 +350,11 @@ def test_a_bus_that_fails_on_read_is_counted_and_the_wait_ends_as_a_silent_one(
     t0 = time.monotonic()
     assert ctl.recv(0.1) is None
     assert time.monotonic() - t0 >= 0.1
-    assert ctl.counters.bus_errors == 2  # the error, once retried: then the wait is slept
-    assert ctl.recv(0.0) is None and ctl.counters.bus_errors == 4
+    # the base class's policy for failed reads (tests/test_transport.py): once retried,
+    # then the wait is slept; the failure named
+    assert ctl.counters.recv_errors == 2 and ctl.counters.bus_errors == 0
+    assert ctl.failure is not None and ctl.failure.startswith("EIO: virtual:")
+    assert ctl.recv(0.0) is None and ctl.counters.recv_errors == 4
     ctl.close()
 
 
@@ -373,7 +376,7 @@ def test_one_failed_read_costs_no_frame(
     monkeypatch.setattr(ctl._bus, "recv", flaky)
     arm.send(P.STATE_ID, _state(4))
     assert ctl.recv(1.0) == (P.STATE_ID, _state(4))
-    assert ctl.counters.bus_errors == 1
+    assert ctl.counters.recv_errors == 1 and ctl.failure is None
 
 
 # -- the service suite over python-can's virtual bus ------------------------------------
@@ -440,7 +443,7 @@ def test_between_two_processes_over_udp_multicast() -> None:
     """A separate process plays the arm on python-can's udp_multicast bus: states out,
     torques back. Each end also hears its own datagrams (multicast loops them back): the
     filter by sender keeps them out. An undecodable datagram sent to the group mid-run
-    is one counted bus error on each end, not a lost frame."""
+    is one counted failed read on each end, not a lost frame."""
     port = _multicast_port()
     arm = textwrap.dedent(f"""
         import numpy as np
@@ -457,7 +460,7 @@ def test_between_two_processes_over_udp_multicast() -> None:
             f = t.recv(2.0)
             if f and P.decode_torque(f[1]).seq == seq:
                 got += 1
-        print(got, t.counters.bus_errors, t.counters.received, flush=True)
+        print(got, t.counters.recv_errors, t.counters.received, flush=True)
         t.close()
     """)
     proc = subprocess.Popen(
@@ -492,7 +495,7 @@ def test_between_two_processes_over_udp_multicast() -> None:
             proc.kill()
     got, arm_errors, arm_received = (int(x) for x in out.split())
     assert (got, arm_received) == (50, 50)  # every answer, none of its own states read
-    assert arm_errors == 1 and ctl.counters.bus_errors == 1
+    assert arm_errors == 1 and ctl.counters.recv_errors == 1
     assert ctl.counters.received == 50 and ctl.counters.dropped_malformed == 0
 
 
@@ -567,7 +570,8 @@ def test_service_and_emulator_over_udp_multicast_hold_the_force(tmp_path: Path) 
     status = json.loads(out)
     assert status["faults"] == 0 and status["cycles"] > 0.9 * 2.4 * 3000, err
     c = status["counters"]
-    assert c["bus_errors"] == 0 and c["dropped_malformed"] == 0 and c["send_errors"] == 0
+    assert c["bus_errors"] == c["recv_errors"] == 0
+    assert c["dropped_malformed"] == 0 and c["send_errors"] == 0
     assert c["received"] >= status["cycles"] and status["timeouts"] <= 3, status
     tr = test_hil._truth(truth)
     settled = (tr["t"] > 1.5) & (tr["t"] < 2.3)

@@ -1,0 +1,117 @@
+"""The transport base class's policy for a link whose reads fail (OSError: ENETDOWN when
+a CAN link goes down, ENOBUFS, EBADF on a closed socket), once for every backend: the
+failed read is counted, never raised into the loop; it ends the wait (slept, not spun)
+once it fails twice in a row; ``failure`` names the errno until a frame comes again; the
+service's state watchdog sees missed cycles and FAULTs at its limit.
+
+The raw socketcan backend cannot open here (no AF_CAN in this kernel): its reads go
+through this policy unchanged (``_recv_raw`` raises, the base class handles it); the
+vcan suite in the QEMU guest (tests/vcan/) does not take an interface down mid-run.
+python-can's virtual bus shut down under its transport: tests/test_pythoncan.py."""
+
+from __future__ import annotations
+
+import errno
+import queue
+import time
+
+import numpy as np
+import pytest
+
+from meshimp.bridge import protocol as P
+from meshimp.bridge.inproc import InprocTransport
+from meshimp.bridge.service import Lifecycle, ServiceLoop
+from tests.test_service import RATE, Arm, FixedTorque
+
+
+class FailingLink(InprocTransport):
+    """An in-process link whose reads raise ``errors`` in turn (an int: that errno;
+    None: a read as usual) once ``fail`` is set."""
+
+    def __init__(
+        self, inbox: queue.Queue[tuple[int, bytes]], outbox: queue.Queue[tuple[int, bytes]]
+    ):
+        super().__init__(inbox, outbox)
+        self.errors: list[int | None] = []
+        self.forever: int | None = None  # raised on every read after ``errors``
+        self.reads = 0
+
+    def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
+        self.reads += 1
+        code = self.errors.pop(0) if self.errors else self.forever
+        if code is not None:
+            raise OSError(code, errno.errorcode[code])
+        return super()._recv_raw(timeout)
+
+
+def _pair() -> tuple[FailingLink, InprocTransport]:
+    a: queue.Queue[tuple[int, bytes]] = queue.Queue()
+    b: queue.Queue[tuple[int, bytes]] = queue.Queue()
+    return FailingLink(a, b), InprocTransport(b, a)
+
+
+def _state(seq: int) -> bytes:
+    z = np.zeros(7)
+    return P.encode_state(P.ArmState(seq, P.STATUS_ENABLED, z, z, z, np.zeros(6)))
+
+
+def test_one_failed_read_is_counted_and_the_frame_behind_it_is_read() -> None:
+    ours, theirs = _pair()
+    theirs.send(P.STATE_ID, _state(1))
+    ours.errors = [errno.ENOBUFS]
+    assert ours.recv(1.0) == (P.STATE_ID, _state(1))
+    assert ours.counters.recv_errors == 1 and ours.counters.received == 1
+    assert ours.failure is None  # a frame came: the link works
+
+
+@pytest.mark.parametrize("code", [errno.ENETDOWN, errno.ENOBUFS, errno.EBADF])
+def test_a_read_that_keeps_failing_is_no_frame_after_the_wait_never_an_exception(
+    code: int,
+) -> None:
+    ours, theirs = _pair()
+    ours.forever = code
+    t0 = time.monotonic()
+    assert ours.recv(0.05) is None
+    assert time.monotonic() - t0 >= 0.05  # the wait slept, not spun
+    assert ours.reads == 2 and ours.counters.recv_errors == 2  # once retried
+    assert ours.failure is not None and errno.errorcode[code] in ours.failure
+    assert ours.recv(0.0) is None and ours.counters.recv_errors == 4
+    # the link comes back: the next frame is read and the failure forgotten
+    ours.forever = None
+    theirs.send(P.STATE_ID, _state(2))
+    assert ours.recv(1.0) == (P.STATE_ID, _state(2)) and ours.failure is None
+
+
+def test_the_failure_is_kept_while_the_link_is_silent_after_it() -> None:
+    """A CAN raw socket reports ENETDOWN once when its interface goes down, then reads
+    nothing: the failure names the cause of the silence until a frame comes."""
+    ours, _ = _pair()
+    ours.errors = [errno.ENETDOWN, errno.ENETDOWN]
+    assert ours.recv(0.01) is None
+    assert ours.recv(0.01) is None  # silent, no error
+    assert ours.failure is not None and "ENETDOWN" in ours.failure
+
+
+def test_the_service_loop_counts_a_link_gone_down_as_missed_cycles_and_faults() -> None:
+    """The link goes down while ACTIVE: every read fails. Before the policy the OSError
+    came out of ``run_cycle`` (and out of ``meshimp run`` as a traceback)."""
+    ours, theirs = _pair()
+    loop = ServiceLoop(ours, FixedTorque(), RATE)
+    loop.configure()
+    arm = Arm(theirs)
+    arm.send_state()
+    loop.run_cycle()
+    loop.enable()
+    arm.send_state()
+    loop.run_cycle()
+    assert loop.state is Lifecycle.ACTIVE
+    ours.forever = errno.ENETDOWN
+    for _ in range(10):
+        loop.run_cycle()
+        if loop.state is Lifecycle.FAULT:
+            break
+    assert loop.state is Lifecycle.FAULT
+    assert "consecutive cycles without a valid state" in str(loop.status.last_fault)
+    snap = loop.snapshot()
+    assert snap["counters"]["recv_errors"] >= 2
+    assert "ENETDOWN" in str(ours.failure)
