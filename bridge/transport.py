@@ -143,11 +143,13 @@ def _fd_timing(options: dict[str, Any]) -> tuple[float, float] | None:
     """The (nominal, data) bit rates of a complete CAN FD bit timing in ``options``, as
     python-can builds it (bit/s), or None if there is none."""
     clock = options.get("f_clock", options.get("f_clock_mhz", 0) * 1e6)
-    phases = [[options.get(f"{p}_{x}") for x in ("brp", "tseg1", "tseg2")] for p in ("nom", "data")]
-    if not clock or any(x is None for phase in phases for x in phase):
+    keys = [[f"{p}_{x}" for x in ("brp", "tseg1", "tseg2")] for p in ("nom", "data")]
+    if not clock or any(k not in options for phase in keys for k in phase):
         return None
-    nominal, data = (clock / (brp * (1 + t1 + t2)) for brp, t1, t2 in phases)
-    return nominal, data
+    nominal, data = (
+        clock / (options[brp] * (1 + options[t1] + options[t2])) for brp, t1, t2 in keys
+    )
+    return float(nominal), float(data)
 
 
 class BusConfig(BaseModel):
@@ -211,7 +213,7 @@ class BusConfig(BaseModel):
             return self
         import can  # (only for this transport: a missing python-can breaks nothing else)
 
-        problems = []
+        problems: list[tuple[tuple[str | int, ...], str]] = []
         if self.interface is not None and self.interface not in can.VALID_INTERFACES:
             problems.append(
                 (
