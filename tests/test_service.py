@@ -67,6 +67,13 @@ def _loop(controller: FixedTorque, **limits: object) -> tuple[ServiceLoop, Arm]:
     return loop, Arm(theirs)
 
 
+def _cycles(loop: ServiceLoop, arm: Arm, n: int) -> None:
+    """``n`` cycles, each on a state the arm has just sent."""
+    for _ in range(n):
+        arm.send_state()
+        loop.run_cycle()
+
+
 def _enabled(answers: list[tuple[int, object]]) -> list[P.TorqueFrame]:
     return [a for fid, a in answers if fid == P.TORQUE_ID and a.flags & P.FLAG_ENABLE]  # type: ignore[union-attr]
 
@@ -105,9 +112,7 @@ def test_missing_states_fault_at_exactly_the_limit(dropped: int) -> None:
         loop.run_cycle()
         if faulted_at is None and loop.state is Lifecycle.FAULT:
             faulted_at = i + 1
-    for _ in range(3):
-        arm.send_state()
-        loop.run_cycle()
+    _cycles(loop, arm, 3)
     answers = arm.answers()
     if dropped < 3:
         assert loop.state is Lifecycle.ACTIVE and faulted_at is None
@@ -124,9 +129,7 @@ def test_duplicates_out_of_order_and_bad_frames_are_dropped_and_counted() -> Non
     ctl = FixedTorque()
     loop, arm = _loop(ctl)
     loop.enable()
-    for _ in range(3):
-        arm.send_state()
-        loop.run_cycle()
+    _cycles(loop, arm, 3)
     arm.send_state(seq=2)  # duplicate of the last
     loop.run_cycle()
     arm.send_state(seq=0)  # older
@@ -156,9 +159,7 @@ def test_controller_fault_latches_until_reset() -> None:
     ctl = FixedTorque(fault_at=3)
     loop, arm = _loop(ctl)
     loop.enable()
-    for _ in range(6):
-        arm.send_state()
-        loop.run_cycle()
+    _cycles(loop, arm, 6)
     answers = arm.answers()
     assert loop.state is Lifecycle.FAULT and ctl.calls == 3
     assert len(_enabled(answers)) == 2  # torques only before the fault
@@ -171,9 +172,7 @@ def test_compute_overruns_fault_after_k_consecutive() -> None:
     ctl = FixedTorque(delay=0.002)  # 2 ms against a 111 us budget
     loop, arm = _loop(ctl, overrun_consecutive=2)
     loop.enable()
-    for _ in range(4):
-        arm.send_state()
-        loop.run_cycle()
+    _cycles(loop, arm, 4)
     assert loop.state is Lifecycle.FAULT and loop.status.overruns == 2 and ctl.calls == 2
 
 
@@ -212,9 +211,7 @@ def test_telemetry_is_bounded_and_counts_drops() -> None:
     loop.enable()
     arm = Arm(theirs)
     try:
-        for _ in range(5):
-            arm.send_state()
-            loop.run_cycle()
+        _cycles(loop, arm, 5)
         kept = ring.take()
     finally:
         ring.close()
@@ -260,9 +257,7 @@ def test_an_arm_that_does_not_enable_faults_after_the_timeout() -> None:
     loop, arm = _loop(FixedTorque(), enable_timeout=0.01)
     arm.status = P.STATUS_BRAKED | P.STATUS_WATCHDOG
     loop.enable()
-    for _ in range(30):
-        arm.send_state()
-        loop.run_cycle()
+    _cycles(loop, arm, 30)
     assert loop.state is Lifecycle.INACTIVE
     arm.send_state()
     loop.run_cycle()
@@ -276,9 +271,7 @@ def test_an_arm_that_does_not_enable_faults_after_the_timeout() -> None:
 def test_the_arm_leaving_the_enabled_state_faults_and_no_torque_follows() -> None:
     loop, arm = _active()
     arm.status = P.STATUS_ESTOP
-    for _ in range(3):
-        arm.send_state()
-        loop.run_cycle()
+    _cycles(loop, arm, 3)
     answers = arm.answers()
     assert loop.state is Lifecycle.FAULT and not _enabled(answers)
     assert loop.status.last_fault == "the arm left the enabled state: status 0x04 (e-stop)"
@@ -332,9 +325,7 @@ def test_a_monitor_is_consulted_each_active_cycle_before_the_controller_and_faul
     loop.run_cycle()  # INACTIVE: not consulted
     assert wire.seen == []
     loop.enable()
-    for _ in range(5):
-        arm.send_state()
-        loop.run_cycle()
+    _cycles(loop, arm, 5)
     answers = arm.answers()
     assert len(wire.seen) == 3 and loop.state is Lifecycle.FAULT
     assert loop.status.last_fault == "tripwire: tripped"
@@ -356,9 +347,7 @@ def _corrupt(arm: Arm) -> None:
 def _active(controller: FixedTorque | None = None, **limits: object) -> tuple[ServiceLoop, Arm]:
     loop, arm = _loop(controller or FixedTorque(), **limits)
     loop.enable()
-    for _ in range(3):
-        arm.send_state()
-        loop.run_cycle()
+    _cycles(loop, arm, 3)
     assert loop.state is Lifecycle.ACTIVE
     arm.answers()
     return loop, arm
@@ -512,9 +501,7 @@ def test_heartbeats_do_not_feed_the_state_watchdog() -> None:
     loop.configure()
     arm = Arm(b)
     loop.enable()
-    for _ in range(3):
-        arm.send_state()
-        loop.run_cycle()
+    _cycles(loop, arm, 3)
     assert loop.state is Lifecycle.ACTIVE
     ours.flood = True
     end = time.monotonic() + 0.2  # 20 waits of 10 ms; 3 missed cycles FAULT
