@@ -12,7 +12,6 @@ import socket
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -29,6 +28,7 @@ from meshimp.bridge.pythoncan import PythonCanTransport
 from meshimp.bridge.service import ServiceLoop, WatchdogLimits
 from meshimp.bridge.transport import BACKENDS, BusConfig, TransportError, open_link, open_transport
 from tests import test_service as service_suite
+from tests.links import check_a_wait_ends_with_its_frame
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -292,25 +292,12 @@ def test_a_wait_returns_the_frame_when_it_comes_and_none_at_its_timeout(
     arm = PythonCanTransport("virtual", channel, receive_from="CONTROLLER")
     raw = can.Bus(interface="virtual", channel=channel, ignore_config=True)
 
-    def later() -> None:
-        time.sleep(0.025)
+    def foreign() -> None:
         raw.send(_frame(P.TORQUE_ID, _torque(1)))  # not for us: the wait goes on
-        time.sleep(0.025)
-        arm.send(P.STATE_ID, _state(9))
 
-    sender = threading.Thread(target=later)
     try:
-        t0 = time.monotonic()
-        sender.start()
-        frame = ctl.recv(30.0)
-        waited = time.monotonic() - t0
-        assert frame is not None and P.decode_state(frame[1]).seq == 9
-        assert 0.045 < waited < 10.0  # ended by the frame, not by the timeout
-        t0 = time.monotonic()
-        assert ctl.recv(0.1) is None
-        assert time.monotonic() - t0 >= 0.1
+        check_a_wait_ends_with_its_frame(ctl, arm, foreign)
     finally:
-        sender.join()
         for t in (ctl, arm):
             t.close()
         raw.shutdown()

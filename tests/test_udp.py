@@ -7,7 +7,6 @@ import socket
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from meshimp.bridge import protocol as P
 from meshimp.bridge.transport import TransportError, open_transport
 from meshimp.bridge.udp import MAC_BYTES, ReplayWindow, UdpTransport, connect
 from meshimp.loopback import free_port
+from tests.links import check_a_wait_ends_with_its_frame
 
 
 @pytest.fixture()
@@ -72,27 +72,14 @@ def test_a_wait_returns_the_frame_when_it_comes_and_none_at_its_timeout(
     b = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), udp_key, busy_poll=busy_poll)
     connect([a, b])
 
-    def later() -> None:
-        time.sleep(0.025)
+    def forge() -> None:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
             raw.sendto(bytes(80), b.local)  # wakes the wait, is dropped, the wait goes on
-        time.sleep(0.025)
-        a.send(P.STATE_ID, _state(9))
 
-    sender = threading.Thread(target=later)
     try:
-        t0 = time.monotonic()
-        sender.start()
-        frame = b.recv(30.0)
-        waited = time.monotonic() - t0
-        assert frame is not None and P.decode_state(frame[1]).seq == 9
-        # ended by the frame, not by the timeout (a bound no loaded machine comes near)
-        assert 0.045 < waited < 10.0 and b.counters.dropped_auth == 1
-        t0 = time.monotonic()
-        assert b.recv(0.1) is None
-        assert time.monotonic() - t0 >= 0.1
+        check_a_wait_ends_with_its_frame(b, a, forge)
+        assert b.counters.dropped_auth == 1
     finally:
-        sender.join()
         a.close()
         b.close()
 
