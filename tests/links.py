@@ -43,3 +43,29 @@ def check_a_wait_ends_with_its_frame(
         assert time.monotonic() - t0 >= 0.1
     finally:
         thread.join()
+
+
+def arm_sends_states(t: Transport, n: int, wait_s: float) -> int:
+    """The arm of a test between two processes: states 0..n-1 out, each answer awaited up
+    to ``wait_s``; how many of the answers were to their state."""
+    got = 0
+    for seq in range(n):
+        st = P.ArmState(seq, 0, np.full(7, 0.1), np.zeros(7), np.zeros(7), np.zeros(6))
+        t.send(P.STATE_ID, P.encode_state(st))
+        f = t.recv(wait_s)
+        if f and P.decode_torque(f[1]).seq == seq:
+            got += 1
+    return got
+
+
+def controller_answers(
+    ctl: Transport, n: int, before: Callable[[int], None] = lambda seq: None
+) -> None:
+    """Its controller: ``n`` states answered, each with a torque frame of its own seq (and
+    ``before(seq)`` called first); a wait of 5 s for one is the arm gone quiet."""
+    for _ in range(n):
+        f = ctl.recv(5.0)
+        assert f is not None, "the arm process went quiet"
+        st = P.decode_state(f[1])
+        before(st.seq)
+        ctl.send(P.TORQUE_ID, P.encode_torque(P.TorqueFrame(st.seq, 1, st.q)))

@@ -28,7 +28,7 @@ from meshimp.bridge.pythoncan import PythonCanTransport
 from meshimp.bridge.service import ServiceLoop, WatchdogLimits
 from meshimp.bridge.transport import BACKENDS, BusConfig, TransportError, open_link, open_transport
 from tests import test_service as service_suite
-from tests.links import check_a_wait_ends_with_its_frame
+from tests.links import check_a_wait_ends_with_its_frame, controller_answers
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -433,20 +433,13 @@ def test_between_two_processes_over_udp_multicast() -> None:
     is one counted failed read on each end, not a lost frame."""
     port = _multicast_port()
     arm = textwrap.dedent(f"""
-        import numpy as np
-        from meshimp.bridge import protocol as P
         from meshimp.bridge.pythoncan import PythonCanTransport
+        from tests.links import arm_sends_states
         t = PythonCanTransport("udp_multicast", {GROUP!r}, receive_from="CONTROLLER",
                                options={{"port": {port}}})
         print("ready", flush=True)
         input()
-        got = 0
-        for seq in range(50):
-            st = P.ArmState(seq, 0, np.full(7, 0.1), np.zeros(7), np.zeros(7), np.zeros(6))
-            t.send(P.STATE_ID, P.encode_state(st))
-            f = t.recv(2.0)
-            if f and P.decode_torque(f[1]).seq == seq:
-                got += 1
+        got = arm_sends_states(t, 50, 2.0)
         print(got, t.counters.recv_errors, t.counters.received, flush=True)
         t.close()
     """)
@@ -465,15 +458,12 @@ def test_between_two_processes_over_udp_multicast() -> None:
         assert proc.stdout.readline().strip() == "ready"
         proc.stdin.write("\n")
         proc.stdin.flush()
-        answered = 0
-        while answered < 50:
-            f = ctl.recv(5.0)
-            assert f is not None, "the arm process went quiet"
-            st = P.decode_state(f[1])
-            if st.seq == 25:
+
+        def junk_at_25(seq: int) -> None:
+            if seq == 25:
                 junk.sendto(b"\xc1 not msgpack", (GROUP, port))
-            ctl.send(P.TORQUE_ID, P.encode_torque(P.TorqueFrame(st.seq, 1, st.q)))
-            answered += 1
+
+        controller_answers(ctl, 50, before=junk_at_25)
         out, _ = proc.communicate(timeout=30)
     finally:
         junk.close()

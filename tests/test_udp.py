@@ -17,7 +17,7 @@ from meshimp.bridge import protocol as P
 from meshimp.bridge.transport import TransportError, open_transport
 from meshimp.bridge.udp import MAC_BYTES, ReplayWindow, UdpTransport, connect
 from meshimp.loopback import free_port
-from tests.links import check_a_wait_ends_with_its_frame
+from tests.links import check_a_wait_ends_with_its_frame, controller_answers
 
 
 @pytest.fixture()
@@ -195,19 +195,11 @@ def test_between_two_processes(udp_key: Path) -> None:
     """A separate Python process plays the arm: states out, torques back."""
     pa, pb = free_port(), free_port()
     arm = textwrap.dedent(f"""
-        import numpy as np
-        from meshimp.bridge import protocol as P
         from meshimp.bridge.udp import UdpTransport
+        from tests.links import arm_sends_states
         t = UdpTransport(("127.0.0.1", {pa}), ("127.0.0.1", {pb}), {str(udp_key)!r})
         assert t.connect(30.0), "no session"
-        got = 0
-        for seq in range(50):
-            st = P.ArmState(seq, 0, np.full(7, 0.1), np.zeros(7), np.zeros(7), np.zeros(6))
-            t.send(P.STATE_ID, P.encode_state(st))
-            f = t.recv(1.0)
-            if f and P.decode_torque(f[1]).seq == seq:
-                got += 1
-        print(got)
+        print(arm_sends_states(t, 50, 1.0))
     """)
     proc = subprocess.Popen(
         [sys.executable, "-c", arm],
@@ -217,13 +209,7 @@ def test_between_two_processes(udp_key: Path) -> None:
     )
     ctl = UdpTransport(("127.0.0.1", pb), ("127.0.0.1", pa), udp_key)
     assert ctl.connect(60.0), "no session with the arm process"  # (its start-up: seconds)
-    answered = 0
-    while answered < 50:
-        f = ctl.recv(5.0)
-        assert f is not None, "the arm process went quiet"
-        st = P.decode_state(f[1])
-        ctl.send(P.TORQUE_ID, P.encode_torque(P.TorqueFrame(st.seq, 1, st.q)))
-        answered += 1
+    controller_answers(ctl, 50)
     out, _ = proc.communicate(timeout=30)
     assert out.strip() == "50"
     ctl.close()
