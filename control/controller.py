@@ -6,15 +6,15 @@
 with -dV/drho the spring forces:
 
 - the distance spring is quadratic for |d| <= d_max and linear beyond, so the distance
-  force saturates at k_d (d_max + |d_d|) and never steps;
-- alpha(|d|) scales the s and orientation springs from 1 at |d| = d_max to 0 at
+  force saturates at k_d (d_max + |d_d|) and never steps; the commanded d is clamped to
+  d_max - d_margin (its rate 0 where clamped), so beyond d_max it pulls back with at
+  least k_d d_margin;
+- alpha scales the s and orientation springs from 1 at |d| = d_max towards 0 at
   |d| = d_max + fade_width (C1 smoothstep), where the closest point stops being a smooth
-  function of the tool position. Inside d_max (alpha = 1) the law is passive. In the fade
-  band the scaled springs are not the gradient of a potential: entering the band can add
-  at most the springs' energy there, sum_i k_i e_i^2 / 2. The conservative alternative
-  (adding alpha'(d) V_rest to the d row) is an energy barrier that pushes a misaligned
-  probe away from the surface, stronger than the saturated distance pull, so the probe
-  would not land (docs/derivations.md);
+  function of the tool position. alpha is a state with an energy tank
+  (``control.law.fade_tank``): it falls with alpha(|d|) and rises only as far as the
+  energy it releases and the damping dissipates pay for, so the law is passive
+  everywhere (docs/derivations.md, "Beyond d_max");
 - D(q) comes from double diagonalization (seed ref. 19) of the task inertia
   Lambda = (J M^-1 J^T)^-1 with the nominal stiffness: Lambda = Q Q^T, K = Q K0 Q^T,
   D = Q 2 zeta sqrt(K0) Q^T; coordinates with zero stiffness get ``free_damping``;
@@ -23,10 +23,11 @@ with -dV/drho the spring forces:
   consistent projector (seed ref. 32), Jbar = M^-1 J^T Lambda, so it does not disturb
   the task.
 
-The commanded distance is clamped to [-d_max, d_max]; anything non-finite gives a fault
-result with zero torque, never a torque. Torque and torque-rate limits are not the law's:
-``control.modes.Controller`` applies them to whatever its modes command
-(``control.limits``). The law is pure: no I/O, no threads, no clock of its own.
+Anything non-finite gives a fault result with zero torque, never a torque. Torque and
+torque-rate limits are not the law's: ``control.modes.Controller`` applies them to
+whatever its modes command (``control.limits``). The law keeps two pieces of state, the
+proxy's search hint and the fade's alpha and tank; no I/O, no threads, no clock of its
+own.
 """
 
 from __future__ import annotations
@@ -84,6 +85,8 @@ class Gains:
     fade_width: distance beyond d_max over which s and orientation springs fade (m).
     d_margin: how far inside d_max the commanded d is clamped (m): beyond d_max the
         distance spring then pulls back with at least k_d d_margin.
+    fade_tank: the energy (J) the faded springs may take back when the probe returns
+        into d_max before the damping has refilled it (``control.law.fade_tank``).
     tau_rate_max: (7,) torque rate limit (Nm/s), applied by ``control.modes.Controller``.
     """
 
@@ -95,6 +98,7 @@ class Gains:
     q_null: NDArray[np.float64] = field(default_factory=lambda: np.zeros(DOF))
     fade_width: float = 0.01
     d_margin: float = 0.002
+    fade_tank: float = 1.0
     tau_rate_max: NDArray[np.float64] = field(default_factory=lambda: np.full(DOF, 1000.0))
 
     def __post_init__(self) -> None:
@@ -113,6 +117,8 @@ class Gains:
             raise ValueError("fade_width must be > 0 and free_damping >= 0")
         if not (math.isfinite(self.d_margin) and self.d_margin > 0):
             raise ValueError(f"d_margin must be > 0, got {self.d_margin}")
+        if not (math.isfinite(self.fade_tank) and self.fade_tank >= 0):
+            raise ValueError(f"fade_tank must be >= 0, got {self.fade_tank}")
 
 
 class MeshImpedanceLaw:
@@ -145,13 +151,16 @@ class MeshImpedanceLaw:
             d_max=float(self.d_max),
             d_setpoint_max=float(self.d_max - gains.d_margin),
             fade_width=float(gains.fade_width),
+            tank_max=float(gains.fade_tank),
+            dt=float(dt),
             k_null=self.k_null,
             d_null=self.d_null,
             q_null=self.q_null,
         )
         self._setpoint = np.zeros((4, task.dim))
         self._pose = np.zeros((4, 3))
-        self.buffers = StepBuffers(tuple(task.buffers), self._setpoint, self._pose)
+        self.fade_state = np.full(4, np.nan)  # alpha, tank (control.law.StepBuffers.fade)
+        self.buffers = StepBuffers(tuple(task.buffers), self._setpoint, self._pose, self.fade_state)
         self._no_force = np.zeros(task.dim)
         # the compiled step's arguments, made once (geometry.bvh.Fields)
         self._robot, self._frame = tuple(robot.terms), tuple(task.frame)
@@ -161,8 +170,10 @@ class MeshImpedanceLaw:
         self._hint = -1  # leaf-order index of last cycle's proxy face
 
     def reset(self) -> None:
-        """Forget the search hint: the next query searches the whole tree."""
+        """Forget the search hint (the next query searches the whole tree) and the
+        fade's state (the next cycle starts with alpha(d) and a full tank)."""
         self._hint = -1
+        self.fade_state[:] = np.nan
 
     def torque(self, state: JointState, setpoint: Setpoint) -> TorqueCommand:
         """The law's torque before limits (the mode layer blends these, the controller

@@ -40,6 +40,8 @@ class LawParams(NamedTuple):
     d_setpoint_max: d_max less the margin (m): the commanded d is clamped to
         [-d_setpoint_max, d_setpoint_max] and its rate is 0 where clamped.
     fade_width: the band beyond d_max where the s and orientation springs fade (m).
+    tank_max: the fade's energy tank's capacity (J): ``fade_tank``.
+    dt: the control period (s), for the energy the damping takes out.
     k_null, d_null, q_null: (n,) posture stiffness, damping and target.
     """
 
@@ -48,6 +50,8 @@ class LawParams(NamedTuple):
     d_max: float
     d_setpoint_max: float
     fade_width: float
+    tank_max: float
+    dt: float
     k_null: NDArray[np.float64]
     d_null: NDArray[np.float64]
     q_null: NDArray[np.float64]
@@ -60,11 +64,15 @@ class StepBuffers(NamedTuple):
     setpoint: (4, m) the cycle's set-point rows rho_d, rho_dot_d, k, f_ff (d and its
         rate clamped: ``clamp_distance``).
     pose: (4, 3) the tool pose, rows 0-2 R, row 3 p.
+    fade: (4,) the fade's state: alpha and the tank's energy (J) in use, then this
+        cycle's new ones, taken by ``control_step`` when its torque is finite; alpha
+        NaN: none yet (the next cycle starts with alpha(d) and a full tank).
     """
 
     task: Fields
     setpoint: NDArray[np.float64]
     pose: NDArray[np.float64]
+    fade: NDArray[np.float64]
 
 
 # faults of control_step, as its negative return values
@@ -101,6 +109,41 @@ def fade(x: float) -> float:  # pragma: no cover - compiled
     if x >= 1.0:
         return 0.0
     return 1.0 - x * x * (3.0 - 2.0 * x)
+
+
+# the share of the damping's dissipation, estimated as this cycle's rho_dot^T D rho_dot dt,
+# that refills the fade's tank: the estimate can exceed what the force held over one
+# period takes out, where the velocity changes within the period (with all of it, the
+# energy balance test in tests/test_controller.py gained up to 1.4 mJ in a cycle)
+TANK_REFILL = 0.5
+
+
+@numba.njit(cache=True)
+def fade_tank(  # pragma: no cover - compiled
+    state: NDArray[np.float64], target: float, v_r: float, tank_max: float
+) -> float:
+    """The alpha this cycle's springs use, and the tank's energy, into ``state[2:4]``.
+
+    alpha V_r is stored energy: lowering alpha (leaving d_max) puts the energy it lets
+    go into the tank, raising it (coming back) takes (delta alpha) V_r out of it, and
+    alpha rises only as far as the tank pays; ``TANK_REFILL`` of the damping's
+    dissipation refills the tank (``impedance_torque``) up to ``tank_max``. So the fade
+    adds no energy that it did not take before (docs/derivations.md, "Beyond d_max").
+    """
+    a, tank = float(state[0]), float(state[1])
+    if not math.isfinite(a):  # the first cycle: the storage starts at alpha(d) V_r
+        a, tank = target, tank_max
+    if target <= a:
+        tank = min(tank + (a - target) * v_r, tank_max)
+        a = target
+    elif (target - a) * v_r <= tank:
+        tank -= (target - a) * v_r
+        a = target
+    else:  # (v_r > 0 here)
+        a += tank / v_r
+        tank = 0.0
+    state[2], state[3] = a, tank
+    return a
 
 
 @numba.njit(cache=True)
@@ -265,6 +308,7 @@ def impedance_torque(  # pragma: no cover - compiled
     rho: NDArray[np.float64],
     setpoint: NDArray[np.float64],
     params: Fields,
+    fade_state: NDArray[np.float64],
     tau: NDArray[np.float64],
 ) -> None:
     """tau = g + J^T F + (I - J^T Jbar^T) tau_null, written into ``tau`` (n,).
@@ -273,7 +317,8 @@ def impedance_torque(  # pragma: no cover - compiled
     (only its upper triangle is read: pinocchio's crba fills no more), g (n,) gravity.
     ``setpoint`` (4, m) as ``StepBuffers.setpoint``, its d already clamped
     (``clamp_distance``); its last row is a feed-forward task force (the seed's mesh_ff
-    baseline, III-B2). ``params``: the fields of ``LawParams``.
+    baseline, III-B2). ``params``: the fields of ``LawParams``; ``fade_state`` as
+    ``StepBuffers.fade`` (this cycle's new alpha and tank written to its last two).
 
     With M = L L^T and X = L^-1 J^T: J M^-1 J^T = X^T X, and the nullspace term
     J^T Jbar^T tau0 = J^T Lambda J M^-1 tau0 = J^T Lambda X^T (L^-1 tau0).
@@ -293,11 +338,23 @@ def impedance_torque(  # pragma: no cover - compiled
     if m > ROLL_INDEX:
         err[ROLL_INDEX] = math.atan2(math.sin(err[ROLL_INDEX]), math.cos(err[ROLL_INDEX]))
     d, d_max = rho[D_INDEX], gains.d_max
-    alpha = fade((abs(d) - d_max) / gains.fade_width)
+    v_r = 0.0  # the energy of the springs that fade
+    for i in range(m):
+        if i != D_INDEX:
+            v_r += 0.5 * k[i] * err[i] * err[i]
+    target = fade((abs(d) - d_max) / gains.fade_width)
+    alpha = fade_tank(fade_state, target, v_r, gains.tank_max)
     F = alpha * k * err
     d_sat = min(max(d, -d_max), d_max)
     F[D_INDEX] = k[D_INDEX] * (rho_d[D_INDEX] - d_sat)
-    F += matvec(D, rho_dot_d - matvec(J, dq)) + f_ff
+    rho_dot = matvec(J, dq)
+    F += matvec(D, rho_dot_d - rho_dot) + f_ff
+    dissipated = 0.0  # rho_dot^T D rho_dot, part of it into the tank
+    for i in range(m):
+        for j in range(m):
+            dissipated += rho_dot[i] * D[i, j] * rho_dot[j]
+    refill = TANK_REFILL * max(dissipated, 0.0) * gains.dt
+    fade_state[3] = min(fade_state[3] + refill, gains.tank_max)
 
     tau0 = gains.k_null * (gains.q_null - q) - gains.d_null * dq
     F -= matvec(Lambda, matvec(X.T, matvec(W_M, tau0)))  # the dynamically consistent projection
@@ -373,8 +430,12 @@ def control_step(  # pragma: no cover - compiled
     clamp_distance(setpoint, LawParams(*params).d_setpoint_max)
     terms = RigidBodyTerms(*robot)
     task = TaskBuffers(*buffers.task)
-    impedance_torque(task.J, J_x, terms.M, terms.g, q, dq, task.rho, setpoint, params, tau)
+    fade_state = buffers.fade
+    impedance_torque(
+        task.J, J_x, terms.M, terms.g, q, dq, task.rho, setpoint, params, fade_state, tau
+    )
     for i in range(tau.shape[0]):
         if not math.isfinite(tau[i]):
             return -3
+    fade_state[0], fade_state[1] = fade_state[2], fade_state[3]
     return face

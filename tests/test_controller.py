@@ -145,7 +145,8 @@ def test_a_singular_task_inertia_gives_nan_not_a_torque(scene: Scene) -> None:
     setpoint = np.vstack([ev.rho, np.zeros(5), gains.stiffness, np.zeros(5)])
     tau = np.zeros(7)
     q, dq = scene.q_start, np.zeros(7)
-    impedance_torque(J_task, dyn.J, dyn.M, dyn.g, q, dq, ev.rho, setpoint, law._params, tau)
+    fade = np.full(4, np.nan)
+    impedance_torque(J_task, dyn.J, dyn.M, dyn.g, q, dq, ev.rho, setpoint, law._params, fade, tau)
     assert np.isnan(tau).any()
 
 
@@ -342,6 +343,7 @@ def test_law_matches_a_numpy_reference(with_roll: bool) -> None:
         if with_roll:
             rho_d[5] = ev.rho[5] + rng.choice([-1.0, 1.0]) * 3.0  # wraps past +-pi
         sp = Setpoint(rho_d, rng.normal(0.0, 0.05, m), None, rng.normal(0.0, 1.0, m))
+        law.reset()  # unrelated samples: no tank carried between them, alpha = alpha(d)
         cmd = law.torque(JointState(q, dq, np.zeros(7)), sp)
         assert cmd.fault is None
 
@@ -516,3 +518,97 @@ def test_a_second_robot_runs_the_same_controller() -> None:
         q = q + DT * dq
     assert abs(cmd.rho[2] - 0.004) < 1e-3
     assert np.linalg.norm(cmd.rho[3:5]) < np.radians(1.0)
+
+
+def test_energy_balance_in_contact_with_a_moving_set_point_and_through_the_fade_band() -> None:
+    """The stored-energy argument (docs/derivations.md, "Beyond d_max") on the
+    emulator's plant (the arm without joint losses, its compliant phantom with
+    friction) in closed loop: a set-point moving in s and d in contact, then a hand
+    pulling the probe out past the fade band and letting it come back.
+
+    S = kinetic + V_d + alpha V_r + tank; every cycle dS <= (P_setpoint + P_external) dt,
+    P_setpoint = dV/drho_d rho_dot_d + rho_dot^T D rho_dot_d, P_external the contact's
+    and the hand's power at the tip. The probe comes back with more energy in V_r than
+    the tank holds: alpha lags alpha(d) for a while, then the springs are whole again.
+    """
+    from meshimp.bridge.inproc import InprocTransport
+    from meshimp.control.law import damping_design, fade
+    from meshimp.control.modes import Autonomous
+    from meshimp.control.trajectory import Lissajous
+    from meshimp.hw_sim.emulator import Emulator, EmulatorConfig
+    from meshimp.hw_sim.faults import Hand
+
+    near = default_scene(height=0.001, tilt_rad=0.02)
+    k = np.array([2500.0, 2500.0, 1000.0, 50.0, 50.0])
+    gains = Gains(
+        stiffness=k,
+        q_null=near.q_start,
+        null_stiffness=np.zeros(7),  # the projected posture spring: test above
+        null_damping=np.zeros(7),
+        tau_rate_max=np.full(7, 1e9),
+    )
+    law = MeshImpedanceLaw(near.robot, near.task, gains, DT)
+    rho0 = near.task.evaluate(*near.robot.dynamics(near.q_start, np.zeros(7))[:2]).rho
+    scan = Lissajous(0.004, 1.5, (3.0, 4.0, 4.0), (rho0[0], rho0[1]), -0.004, 0.002)
+    ctl = Controller(law, {"autonomous": Autonomous(law, k, scan, approach=0.2)}, "autonomous")
+    # 20 N up against the distance spring's 16 N pull back beyond d_max and 3 N sideways
+    # (the s error it leaves is V_r to pay for on the way back), then 12 N to let the
+    # probe come back slowly (the damping sets the speeds: some 50 mm/s)
+    pull = Hand.model_validate(
+        [
+            {"start": 1.2, "end": 1.9, "force": [3.0, 0.0, 20.0]},
+            {"start": 1.9, "end": 2.6, "force": [0.0, 0.0, 12.0]},
+        ]
+    )
+    cfg = EmulatorConfig(
+        robot=ROBOT_PATH,
+        rate_hz=1.0 / DT,
+        phantom_position=tuple(near.task.p_bs),
+        q_start=tuple(near.q_start),
+        hand=pull,
+    )
+    emu = Emulator(cfg, InprocTransport.pair()[0])  # its plant and contact only
+    m, d = emu.m, emu.d
+    m.dof_damping[:] = 0.0
+    emu._friction[:] = 0.0  # (the emulator restores its joint friction every step)
+    emu.braked = False
+    d_max, w = law.d_max, gains.fade_width
+    S, P, dist, alpha, lag, touch = [], [], [], [], [], []
+    for i in range(int(round(3.4 / DT))):
+        q, dq = d.qpos.copy(), d.qvel.copy()
+        cmd = ctl.update(JointState(q, dq, np.zeros(7)), i * DT)
+        assert cmd.fault is None, cmd.fault
+        emu.tau = cmd.tau
+        emu._brakes()
+        emu._apply_contact()
+        v = np.zeros(6)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_GEOM, emu._tip_geom, v, 0)
+        p_ext = float(d.xfrc_applied[emu._probe, :3] @ v[3:])
+        dyn = near.robot.dynamics(q, dq)
+        ev = near.task.evaluate(dyn.p, dyn.R)
+        rho, rho_d, rho_dot_d = ev.rho, cmd.rho_d, law.buffers.setpoint[1].copy()
+        J = ev.J @ dyn.J
+        rho_dot = J @ dq
+        D, _ = damping_design(J @ np.linalg.solve(dyn.M, J.T), k, gains.damping_ratio)
+        e = rho_d - rho
+        a, tank = law.fade_state[0], law.fade_state[1]
+        v_r = 0.5 * float(np.sum(np.delete(k * e * e, 2)))
+        dsat = np.clip(rho[2], -d_max, d_max)
+        v_d = 0.5 * k[2] * (dsat - rho_d[2]) ** 2 + k[2] * (dsat - rho_d[2]) * (rho[2] - dsat)
+        dV_drho_d = a * k * e
+        dV_drho_d[2] = k[2] * (rho_d[2] - rho[2])
+        S.append(0.5 * dq @ dyn.M @ dq + v_d + a * v_r + tank)
+        P.append(dV_drho_d @ rho_dot_d + rho_dot @ D @ rho_dot_d + p_ext)
+        dist.append(rho[2])
+        alpha.append(a)
+        lag.append(fade((abs(rho[2]) - d_max) / w) - a)
+        touch.append(emu._contact[0] > 0.0)
+        mujoco.mj_step(m, d)
+    S_, P_, dd = np.array(S), np.array(P), np.array(dist)
+    gain = np.diff(S_) - P_[:-1] * DT
+    scale = np.abs(P_).max() * DT
+    assert np.all(gain < 0.02 * scale), f"S rose by {gain.max():.3g} J beyond the supply"
+    assert np.mean(touch[int(0.3 / DT) : int(1.2 / DT)]) > 0.9  # in contact, moving
+    assert dd.max() > d_max + w and np.min(alpha) == 0.0  # out past the band
+    assert max(lag) > 0.2  # the tank ran dry: alpha rose as it refilled
+    assert dd[-1] < d_max and alpha[-1] == 1.0  # back, the springs whole again
