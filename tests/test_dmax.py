@@ -18,7 +18,6 @@ from meshimp.config import path as data_path
 from meshimp.control.controller import JointState, TorqueCommand
 from meshimp.control.modes import Controller
 from meshimp.hw_sim.emulator import Emulator
-from meshimp.run import bridge_limits, gravity_torque
 from meshimp.schema import validate
 from meshimp.sim import emulator_config
 
@@ -98,8 +97,8 @@ class Run(NamedTuple):
 
 
 def closed_loop(cfg_data: dict[str, Any], seconds: float) -> Run:
-    """Emulator and service (config, controller, bridge limits as ``meshimp run``) for
-    ``seconds`` of arm time."""
+    """Emulator and service loop (the config's controller, as ``meshimp run`` builds
+    it) for ``seconds`` of arm time."""
     cfg = validate(cfg_data)
     controller = build_controller(cfg)
     q0 = np.array(cfg.emulator.q_start)
@@ -108,14 +107,10 @@ def closed_loop(cfg_data: dict[str, Any], seconds: float) -> Run:
     ours, theirs = InprocTransport.pair()
     arm = ArmEnd(theirs._inbox, theirs._outbox)
     robot = controller.law.robot
-    loop = ServiceLoop(
-        ours,
-        recorder,
-        cfg.control.rate_hz,
-        bridge_limits(cfg.watchdog, robot),
-        hold_torque=gravity_torque(robot),
-    )
-    arm.loop = loop
+    # the bridge's torque-rate check takes the first command from g(q), as in the service
+    gravity = lambda q: robot.dynamics(q, 0 * q).g  # noqa: E731
+    arm.loop = ServiceLoop(ours, recorder, cfg.control.rate_hz, cfg.watchdog, hold_torque=gravity)
+    loop = arm.loop
     emu = Emulator(emulator_config(cfg), arm)
     loop.configure()
     loop.enable()
