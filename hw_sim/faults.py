@@ -8,6 +8,7 @@ sections without loading the simulator.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -29,7 +30,10 @@ from meshimp.hw_sim.realism import Realism
 # numbers refuse strings and booleans, integers fractions, none is NaN or infinite
 _STRICT = ConfigDict(frozen=True, strict=True, allow_inf_nan=False)
 Rate = Annotated[float, Field(ge=0.0, le=1.0)]
-Count = Annotated[int, Field(ge=0)]
+Count = Annotated[int, Field(ge=0, le=2**31 - 1)]
+# scripted times: a day of simulated time is longer than any run (a slip of ms for s is
+# still refused where it makes an end come before its start)
+SimTime = Annotated[float, Field(ge=0.0, le=86400.0, description="s of simulated time")]
 
 
 class _Section(BaseModel):
@@ -116,9 +120,10 @@ class Push(_Section):
     """A simulated hand: ``force`` (N, world frame) on the probe tip from ``start`` to
     ``end`` (s of simulated time)."""
 
-    start: float = Field(ge=0.0, description="s of simulated time")
-    end: float = Field(description="s of simulated time, after start")
-    force: tuple[float, ...] = Field(
+    start: SimTime
+    end: SimTime  # after start
+    # a hand pushes with up to a few hundred newtons; more is a unit slip
+    force: tuple[Annotated[float, Field(ge=-500.0, le=500.0)], ...] = Field(
         min_length=3, max_length=3, strict=False, description="N, world frame"
     )
 
@@ -158,7 +163,12 @@ class PhantomMotion(RootModel[tuple[tuple[float, ...], ...]]):
 
     model_config = _STRICT
     root: tuple[
-        Annotated[tuple[float, ...], Field(min_length=2, max_length=2, strict=False)], ...
+        # (t s of simulated time, dz m: a breath lifts the chest by centimetres)
+        Annotated[
+            tuple[Annotated[float, Field(ge=-86400.0, le=86400.0)], ...],
+            Field(min_length=2, max_length=2, strict=False),
+        ],
+        ...,
     ] = Field(default=(), strict=False)
 
     @model_validator(mode="after")
@@ -192,8 +202,8 @@ class ArmEvent(_Section):
     """
 
     kind: Literal["estop", "drive_fault"]
-    at: float = Field(ge=0.0, description="s of simulated time")
-    until: float | None = Field(default=None, description="s, estop: when it is released")
+    at: SimTime
+    until: SimTime | None = Field(default=None, description="s, estop: when it is released")
     joint: int = Field(default=1, ge=1, le=7, description="drive_fault: the joint")
     code: int = Field(default=0x2310, ge=1, le=0xFFFF, description="drive_fault: fault code")
 
@@ -217,14 +227,22 @@ class EmulatorSection(_Section):
     from ideal the body, tissue, sensor and joints are (``realism``)."""
 
     timing: Literal["lockstep", "realtime"] = "lockstep"
-    wait_s: float = Field(default=0.05, gt=0.0, description="s of wall clock (lockstep)")
-    t_wd: float = Field(default=0.003, gt=0.0, description="s, drive-side watchdog")
-    k_object: float = Field(default=3000.0, gt=0.0, description="N/m, the phantom's stiffness")
-    d_object: float = Field(default=30.0, ge=0.0, description="N s/m, the phantom's damping")
-    friction: float = Field(
-        default=0.3, ge=0.0, description="Coulomb coefficient, probe on phantom"
+    # (a lockstep peer that has not answered in 10 s is gone)
+    wait_s: float = Field(default=0.05, gt=0.0, le=10.0, description="s of wall clock (lockstep)")
+    # (drives watch their command stream over milliseconds; a second is no watchdog)
+    t_wd: float = Field(default=0.003, gt=0.0, le=1.0, description="s, drive-side watchdog")
+    # soft tissue and phantoms lie within 1e2-1e5 N/m; 1e6 leaves a margin for a stiff one
+    k_object: float = Field(
+        default=3000.0, gt=0.0, le=1e6, description="N/m, the phantom's stiffness"
     )
-    q_start: tuple[float, ...] = Field(
+    d_object: float = Field(
+        default=30.0, ge=0.0, le=1e4, description="N s/m, the phantom's damping"
+    )
+    friction: float = Field(
+        default=0.3, ge=0.0, le=2.0, description="Coulomb coefficient, probe on phantom"
+    )
+    # (a joint angle beyond a turn is degrees typed for radians)
+    q_start: tuple[Annotated[float, Field(ge=-2 * math.pi, le=2 * math.pi)], ...] = Field(
         default=(0.0, 0.5, 0.0, 1.7, 0.0, 0.9, 0.0),
         min_length=7,
         max_length=7,

@@ -154,7 +154,7 @@ HOSTILE = [
         r"^watchdog.missed_cycles: False is not an integer; allowed: \[1, 100\]$",
     ),
     ("watchdog.tau_rate_max", [True] * 7, r"^watchdog.tau_rate_max\[0\]: True is not a finite"),
-    ("emulator.faults.seed", 1.0, r"^emulator.faults.seed: 1.0 is not an integer; allowed: >= 0$"),
+    ("emulator.faults.seed", 1.0, r"^emulator.faults.seed: 1.0 is not an integer; allowed: \[0, 2147483647\]$"),
     ("surface.parametrize", 1, r"^surface.parametrize: 1; true/false$"),
     ("realtime.mlockall", 0, r"^realtime.mlockall: 0; true/false$"),
     ("bus.bitrate_data", "5e6", r"^bus.bitrate_data: '5e6' is a string, not a number \(YAML"),
@@ -680,25 +680,6 @@ def test_a_number_yaml_reads_as_a_string_says_how_to_write_it(
 # ---- every number has a range ---------------------------------------------------------
 
 SCHEMA = ServiceConfig.model_json_schema()
-# Numbers of the emulator section (hw_sim/faults.py, owned there) that have no range
-# yet; any other number without both bounds fails the test below.
-EMULATOR_UNBOUNDED = {
-    "emulator.wait_s",
-    "emulator.t_wd",
-    "emulator.k_object",
-    "emulator.d_object",
-    "emulator.friction",
-    "emulator.q_start[0]",
-    "emulator.faults.gap_every",
-    "emulator.faults.gap_cycles",
-    "emulator.faults.seed",
-    "emulator.hand[0].start",
-    "emulator.hand[0].end",
-    "emulator.hand[0].force[0]",
-    "emulator.phantom_motion[0][0]",
-    "emulator.events[0].at",
-    "emulator.events[0].until",
-}
 
 
 def _deref(node: dict[str, Any]) -> dict[str, Any]:
@@ -751,7 +732,7 @@ def test_every_number_in_the_schema_has_both_bounds() -> None:
         or not ({"maximum", "exclusiveMaximum"} & set(node))
     }
     assert len(NUMBERS) > 80  # (the walk found them)
-    assert sorted(unbounded - EMULATOR_UNBOUNDED) == []
+    assert sorted(unbounded) == []
 
 
 # a valid example of what a location needs where the defaults have none (an optional
