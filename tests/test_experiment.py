@@ -15,9 +15,9 @@ import yaml
 from meshimp.build import trajectory
 from meshimp.cli import main
 from meshimp.control.force import force_at_distance
-from meshimp.demo import CONTACT_N, DemoError
+from meshimp.demo import CONTACT_N, DemoError, loopback_config
 from meshimp.experiment import EXPERIMENTS, PAPER, Series, config_path, metrics
-from meshimp.schema import LissajousConfig
+from meshimp.schema import LissajousConfig, load
 
 KEYS = {
     "rmse_s1_mm": float,
@@ -92,6 +92,14 @@ def test_the_papers_values_are_quoted_for_every_experiment() -> None:
         assert "Table II" in PAPER[name]["where"]
 
 
+def test_the_bundled_experiments_run_on_the_realistic_emulator(tmp_path: Path) -> None:
+    for name in EXPERIMENTS:
+        (tmp_path / name).mkdir()
+        cfg = load(loopback_config(tmp_path / name, config_path(name)))
+        assert cfg.emulator.realism is not None, name
+        assert cfg.control.damping_ratio == 0.7 and cfg.control.rate_hz == 3000, name
+
+
 def test_an_unknown_experiment_is_a_usage_error_naming_the_valid_ones(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
@@ -113,11 +121,13 @@ def test_an_unwritable_out_is_one_line(tmp_path: Path, capsys: pytest.CaptureFix
 def test_short_runs_over_the_two_process_protocol(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """III-B3 and III-B1 for 8 s each (5 s scored), at once, through the CLI: the JSON's
-    keys and types, the files, and sanity bounds a broken run fails (no contact, s not
-    tracked, the force far from its model)."""
+    """III-B3 and III-B1 for 8 s each (5 s scored), at once, on the ideal emulator,
+    through the CLI: the JSON's keys and types, the files, and sanity bounds a broken run
+    fails (no contact, s not tracked, the force far from its model, which holds where
+    the body is the mesh: within 0.5% over the full III-B3, docs/results.md)."""
     out = tmp_path / "exp"
-    code = main(["experiment", "III-B3", "III-B1", "--seconds", "8", "--out", str(out), "--json"])
+    argv = ["experiment", "III-B3", "III-B1", "--ideal", "--seconds", "8", "--out", str(out)]
+    code = main([*argv, "--json"])
     printed = capsys.readouterr().out
     assert code == 0, printed
     results = json.loads(printed)
@@ -126,7 +136,7 @@ def test_short_runs_over_the_two_process_protocol(
         for key, kind in KEYS.items():
             assert isinstance(r[key], kind), (name, key, r[key])
         assert r["paper"] == PAPER[name] and r["faults"] == 0
-        assert r["realism"] is True  # the bundled configs: the emulator's realism defaults
+        assert r["realism"] is False  # --ideal: the body is the mesh, the force model holds
         for plot in ("coordinates.png", "gauss_map.png", "trajectory.png"):
             assert (out / name / plot).stat().st_size > 10_000, plot
     b3, b1 = results["III-B3"], results["III-B1"]
