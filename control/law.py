@@ -146,17 +146,22 @@ def fade_tank(  # pragma: no cover - compiled
     return a
 
 
+PIVOT_MIN = 1e-12  # a condition number past 1e12 is a singular matrix in doubles
+
+
 @numba.njit(cache=True)
 def cholesky(A: NDArray[np.float64]) -> NDArray[np.float64]:  # pragma: no cover - compiled
     """Lower L with A = L L^T, reading only the upper triangle of the SPD ``A`` (n, n)
-    (pinocchio's crba fills only that one). NaN entries if A is not positive definite."""
+    (pinocchio's crba fills only that one). NaN entries if A is not positive definite,
+    numerically: a pivot below ``PIVOT_MIN`` of its diagonal entry is rounding of a zero
+    (two equal Jacobian rows leave one of either sign, ulps of the diagonal)."""
     n = A.shape[0]
     L = np.zeros((n, n))
     for j in range(n):
         s = A[j, j]
         for k in range(j):
             s -= L[j, k] * L[j, k]
-        L[j, j] = math.sqrt(s) if s > 0.0 else math.nan
+        L[j, j] = math.sqrt(s) if s > PIVOT_MIN * A[j, j] and s > 0.0 else math.nan
         for i in range(j + 1, n):
             s = A[j, i]
             for k in range(j):
