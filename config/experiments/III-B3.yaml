@@ -21,12 +21,12 @@ control:
 bus: {transport: udp, local: [127.0.0.1, 47001], peer: [127.0.0.1, 47002], key_file: udp.key}
 # lockstep: the arm's clock waits for the controller, so the wall-clock watchdogs only
 # catch a dead peer (a loaded machine stalls either process for 100s of ms): a window of
-# 1 s for each state, and the emulator gives up on a torque after 0.25 s (a miss, then
+# 1 s for each state, and the emulator gives up on a torque after 0.9 s (a miss, then
 # the next state), well inside that window; seq gaps and the heartbeat check arm time
 watchdog: {missed_cycles: 3, wait_factor: 3000, overrun_budget: 1.0}
 emulator:
   timing: lockstep
-  wait_s: 0.25
+  wait_s: 0.9
   t_wd: 0.01
   # the phantom: silicone-like, 3000 N/m and 30 N s/m normal, Coulomb 0.3 on the probe
   k_object: 3000
