@@ -583,8 +583,8 @@ def test_the_bridge_clamps_every_command_to_its_own_absolute_limit() -> None:
 
 
 class VirtualLink(Transport):
-    """The service's end of a link on a virtual clock (the service module's ``time``):
-    each state arrives at the time the test gives it, a wait moves the clock on."""
+    """The service's end of a link on a virtual clock (the service's and the transport's
+    ``time``): each state arrives at the time the test gives it, a wait moves it on."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -595,6 +595,9 @@ class VirtualLink(Transport):
         return self.now
 
     perf_counter = monotonic
+
+    def sleep(self, seconds: float) -> None:
+        self.now += seconds
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
         if self.due and self.due[0][0] <= self.now + timeout:
@@ -612,10 +615,11 @@ class VirtualLink(Transport):
 def _virtual(arrivals: list[float], monkeypatch: pytest.MonkeyPatch) -> ServiceLoop:
     """An ACTIVE loop at 3 kHz (deployed limits: wait_factor 1, 3 missed cycles) fed
     states 0, 1, ... at ``arrivals`` (in periods), run until they are used up."""
-    from meshimp.bridge import service
+    from meshimp.bridge import service, transport
 
     link = VirtualLink()
     monkeypatch.setattr(service, "time", link)
+    monkeypatch.setattr(transport, "time", link)  # (Transport.recv's own deadline)
     link.due = [(t / RATE, k % 256) for k, t in enumerate(arrivals)]
     loop = ServiceLoop(link, FixedTorque(), RATE)
     loop.configure()
