@@ -20,14 +20,13 @@ named in ``failure`` (``Transport``).
 from __future__ import annotations
 
 import errno
-import select
 import socket
 import struct
 import time
 from pathlib import Path
 
 from meshimp.bridge.protocol import FRAMES
-from meshimp.bridge.transport import Transport, TransportError, wait_readable
+from meshimp.bridge.transport import Readable, Transport, TransportError
 
 _CANFD = struct.Struct("=IBBBB64s")  # struct canfd_frame: id, len, flags, res0, res1, data
 CANFD_MTU = _CANFD.size  # 72
@@ -80,8 +79,7 @@ class SocketCanTransport(Transport):
             self._sock.close()
             raise TransportError(f"socketcan {channel}: {exc.strerror or exc}") from exc
         self._sock.setblocking(False)
-        self._queued = select.poll()  # asked before every read (wait_readable)
-        self._queued.register(self._sock, select.POLLIN)
+        self._readable = Readable(self._sock)
         self._tx = bytearray(CANFD_MTU)
         self._rx = bytearray(CANFD_MTU)
 
@@ -94,7 +92,7 @@ class SocketCanTransport(Transport):
 
     def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
         deadline = time.monotonic() + timeout
-        while wait_readable(self._queued, deadline, self.busy_poll):
+        while self._readable(deadline, self.busy_poll):
             try:
                 n = self._sock.recv_into(self._rx)
             except BlockingIOError:

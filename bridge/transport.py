@@ -14,6 +14,7 @@ import importlib
 import math
 import reprlib
 import select
+import socket
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -327,20 +328,30 @@ class Transport(ABC):
     def _send_raw(self, frame_id: int, payload: bytes) -> None: ...
 
 
-def wait_readable(poller: select.poll, deadline: float, busy_poll: bool) -> bool:
-    """True as soon as the socket registered with ``poller`` is readable (at once if it
-    is), False once ``deadline`` (monotonic) has passed. A receive loop asks this before
-    every read, so that no read fails: a failing non-blocking read raises an exception,
-    which costs a busy-poll turn more than asking the poller (docs/benchmarks-log.md,
-    2026-12-15, "Bridge: second series"). Busy-polling spins (on an
-    isolated core, rather than pay a wake-up); otherwise ``poll`` sleeps."""
-    while not poller.poll(0):
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return False
-        if not busy_poll:
-            return bool(poller.poll(left * 1e3))  # ms, rounded up by poll
-    return True
+class Readable:
+    """Waits until a socket is readable. A receive loop asks this before every read, so
+    that no read fails: a failing non-blocking read raises an exception, which costs a
+    busy-poll turn more than asking ``poll`` (docs/benchmarks-log.md, 2026-12-15, "Bridge:
+    second series"). Busy-polling spins (on an isolated core, rather than pay a
+    wake-up); otherwise ``select`` sleeps, to the microsecond: ``poll``'s timeout is in
+    whole milliseconds, rounded up, so a wait for the rest of a 333 us period slept a
+    millisecond (docs/benchmarks-log.md, 2026-12-16, "Realtime HIL")."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self._poller = select.poll()
+        self._poller.register(sock, select.POLLIN)
+        self._fds = (sock.fileno(),)
+
+    def __call__(self, deadline: float, busy_poll: bool) -> bool:
+        """True as soon as the socket is readable (at once if it is), False once
+        ``deadline`` (monotonic) has passed."""
+        while not self._poller.poll(0):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            if not busy_poll:
+                return bool(select.select(self._fds, (), (), left)[0])
+        return True
 
 
 def open_transport(name: str, **options: Any) -> Transport:

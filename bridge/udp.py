@@ -28,7 +28,7 @@ import time
 from collections import deque
 from pathlib import Path
 
-from meshimp.bridge.transport import Transport, TransportError, wait_readable
+from meshimp.bridge.transport import Readable, Transport, TransportError
 
 MAGIC = b"MI"
 VERSION = 2  # 2: frames bound to a session (1 had no handshake)
@@ -170,8 +170,7 @@ class UdpTransport(Transport):
         except OSError as exc:
             raise TransportError(f"UDP {local} -> {peer}: {exc.strerror or exc}") from exc
         self._sock.setblocking(False)
-        self._queued = select.poll()  # asked before every read (wait_readable)
-        self._queued.register(self._sock, select.POLLIN)
+        self._readable = Readable(self._sock)
         self._stamps = timestamps
         if timestamps:
             enable_timestamps(self._sock)
@@ -304,7 +303,7 @@ class UdpTransport(Transport):
             else:  # wake up to repeat the hello
                 self._hello_due()
                 until = min(deadline, self._next_hello)
-            if not wait_readable(self._queued, until, self.busy_poll):
+            if not self._readable(until, self.busy_poll):
                 if until >= deadline:
                     return None
                 continue

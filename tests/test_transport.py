@@ -115,3 +115,26 @@ def test_the_service_loop_counts_a_link_gone_down_as_missed_cycles_and_faults() 
     snap = loop.snapshot()
     assert snap["counters"]["recv_errors"] >= 2
     assert "ENETDOWN" in str(ours.failure)
+
+
+def test_a_wait_shorter_than_a_millisecond_sleeps_that_long_not_a_millisecond() -> None:
+    """What is left of a 333 us period is waited to the microsecond (``poll`` rounds its
+    timeout up to whole milliseconds, so every such wait slept at least 1 ms and a
+    realtime emulator's states left late). The median of 40 waits of 0.2 ms with nothing
+    to read: a scheduler's wake-up adds tens of microseconds, not 0.8 ms."""
+    import socket
+    import statistics
+
+    from meshimp.bridge.transport import Readable
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        readable = Readable(sock)
+        took = []
+        for _ in range(40):
+            t0 = time.monotonic()
+            assert not readable(t0 + 2e-4, busy_poll=False)
+            took.append(time.monotonic() - t0)
+        assert 2e-4 <= statistics.median(took) < 9e-4
+        sock.sendto(b"x", sock.getsockname())
+        assert readable(time.monotonic() + 1.0, busy_poll=False)  # and data ends it

@@ -26,7 +26,6 @@ from __future__ import annotations
 import gc
 import multiprocessing as mp
 import os
-import select
 import socket
 import struct
 import tempfile
@@ -41,7 +40,7 @@ from meshimp import realtime
 from meshimp.bench import median_p99
 from meshimp.bridge import protocol as P
 from meshimp.bridge.service import ServiceLoop, WatchdogLimits
-from meshimp.bridge.transport import wait_readable
+from meshimp.bridge.transport import Readable
 from meshimp.bridge.udp import (
     OVERHEAD,
     STAMP_SPACE,
@@ -60,22 +59,20 @@ STATE_BYTES = P.FRAMES_BY_ID[P.STATE_ID].length + OVERHEAD
 TORQUE_BYTES = P.FRAMES_BY_ID[P.TORQUE_ID].length + OVERHEAD
 
 
-def _bare_socket(port: int) -> tuple[socket.socket, select.poll]:
-    """A non-blocking UDP socket on ``port`` and a poller of it, as the transport has."""
+def _bare_socket(port: int) -> tuple[socket.socket, Readable]:
+    """A non-blocking UDP socket on ``port`` and its wait, as the transport has."""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", port))
     s.setblocking(False)
-    poller = select.poll()
-    poller.register(s, select.POLLIN)
-    return s, poller
+    return s, Readable(s)
 
 
 def _bare_recv(
-    sock: socket.socket, poller: select.poll, timeout: float, busy_poll: bool
+    sock: socket.socket, readable: Readable, timeout: float, busy_poll: bool
 ) -> tuple[bytes, list[tuple[int, int, bytes]]] | None:
     """What ``UdpTransport`` does to wait, without the checks: (datagram, ancillary)."""
     deadline = time.monotonic() + timeout
-    while wait_readable(poller, deadline, busy_poll):
+    while readable(deadline, busy_poll):
         try:
             data, ancdata, _, _ = sock.recvmsg(2048, STAMP_SPACE)
             return data, ancdata
@@ -98,7 +95,7 @@ def _arm(
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     port_arm, port_ctl, bare_arm, bare_ctl = ports
     link = UdpTransport(("127.0.0.1", port_arm), ("127.0.0.1", port_ctl), key, busy_poll, True)
-    bare, bare_poll = _bare_socket(bare_arm)
+    bare, bare_wait = _bare_socket(bare_arm)
     enable_timestamps(bare)
     ping = bytes(STATE_BYTES)  # starts with the reference's work (ns, i64): none yet
     lat: list[int] = []
@@ -115,7 +112,7 @@ def _arm(
             if block % 2:
                 bare.sendto(ping, ("127.0.0.1", bare_ctl))
                 t0 = sent_stamp(bare)
-                echo = _bare_recv(bare, bare_poll, 1.0, busy_poll)
+                echo = _bare_recv(bare, bare_wait, 1.0, busy_poll)
                 if echo is None:
                     raise RuntimeError("bare UDP reference: no echo within 1 s")
                 ref.append(kernel_stamp(echo[1]) - t0)
@@ -178,7 +175,7 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
             ),
         )
         link = UdpTransport(("127.0.0.1", ports[1]), ("127.0.0.1", ports[0]), key, busy_poll)
-        bare, bare_poll = _bare_socket(ports[3])
+        bare, bare_wait = _bare_socket(ports[3])
         pong = bytes(TORQUE_BYTES)
         work_ns, steps = 0, 0
         # generous watchdogs: the arm paces in lockstep, and this measures latency only
@@ -203,7 +200,7 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
                             raise RuntimeError("the arm process answered no state for 30 s")
                     continue
                 for _ in range(BLOCK):
-                    got = _bare_recv(bare, bare_poll, 5.0, busy_poll)
+                    got = _bare_recv(bare, bare_wait, 5.0, busy_poll)
                     if got is None:
                         break
                     ping = got[0]
