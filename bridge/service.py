@@ -640,6 +640,8 @@ class ServiceLoop:
         s.missed += n
         if s.missed >= self.limits.missed_cycles:
             self._tip.fill(math.nan)  # (whatever the lifecycle state) not reading states
+        if self.transport.failure is not None:  # the operator reads why the link is silent
+            why = f"{why} (link: {self.transport.failure})"
         self._run_limit(s.missed, self.limits.missed_cycles, "cycles without a valid state", why)
 
     def _run_limit(self, run: int, limit: int, what: str, where: str) -> None:

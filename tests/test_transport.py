@@ -112,6 +112,7 @@ def test_the_service_loop_counts_a_link_gone_down_as_missed_cycles_and_faults() 
             break
     assert loop.state is Lifecycle.FAULT
     assert "consecutive cycles without a valid state" in str(loop.status.last_fault)
+    assert "link: ENETDOWN" in str(loop.status.last_fault)  # the FAULT line says why
     snap = loop.snapshot()
     assert snap["counters"]["recv_errors"] >= 2
     assert "ENETDOWN" in str(ours.failure)
