@@ -38,19 +38,14 @@ from meshimp.control.controller import JointState, TorqueCommand
 log = logging.getLogger("meshimp.bridge")
 
 _F8 = numba.float64[::1]
+Arr = NDArray[np.float64]  # (7,): one value a joint
 
 
 # compiled at import (explicit signature): as numpy calls the check cost more than the
 # compare it does, the more so with cold caches (docs/benchmarks-log.md, 2026-12-15,
 # "Bridge: first series")
 @numba.njit(numba.int64(_F8, _F8, _F8, _F8, _F8), cache=True)
-def _second_line(  # pragma: no cover - compiled
-    tau: NDArray[np.float64],
-    prev: NDArray[np.float64],
-    step: NDArray[np.float64],
-    tau_max: NDArray[np.float64],
-    out: NDArray[np.float64],
-) -> int:
+def _second_line(tau: Arr, prev: Arr, step: Arr, tau_max: Arr, out: Arr) -> int:  # pragma: no cover
     """``out`` = ``tau`` clamped to +-``tau_max``, checked against ``prev``: -1 - i if
     joint i's step exceeds its ``step`` (or is not a number), else how many joints were
     clamped; on success ``prev`` becomes ``out``."""
