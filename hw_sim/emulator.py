@@ -139,7 +139,8 @@ class Emulator:
     def __init__(self, cfg: EmulatorConfig, transport: Transport) -> None:
         self.cfg, self.link = cfg, transport
         real = cfg.realism
-        self.body = Body(real and real.body, cfg.phantom_position, (real or Realism()).rng("body"))
+        rng = (real or Realism()).rng
+        self.body = Body(real.body if real else None, cfg.phantom_position, rng("body"))
         self.m = build_model(cfg, self.body)
         self.d = mujoco.MjData(self.m)
         self.d.qpos[:] = cfg.q_start
@@ -160,9 +161,9 @@ class Emulator:
         self._tip_radius = float(self.m.geom_size[self._tip_geom, 0])
         self._contact = (0.0, 0.0)  # normal force (N), penetration (m)
         self.tissue = Tissue(
-            cfg.k_object, cfg.d_object, cfg.friction, real and real.tissue, self.dt
+            cfg.k_object, cfg.d_object, cfg.friction, real.tissue if real else None, self.dt
         )
-        self.sensor = Sensor(real and real.sensor, (real or Realism()).rng("sensor"))
+        self.sensor = Sensor(real.sensor if real else None, rng("sensor"))
         self._answered = False  # the current state's answer has been taken
         self._physics_s = 0.0  # realtime: the physics step's wall-clock cost, averaged
         self._cycle = (0.0, False)  # wall clock at the state's send, drives enabled

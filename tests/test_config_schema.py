@@ -154,7 +154,11 @@ HOSTILE = [
         r"^watchdog.missed_cycles: False is not an integer; allowed: \[1, 100\]$",
     ),
     ("watchdog.tau_rate_max", [True] * 7, r"^watchdog.tau_rate_max\[0\]: True is not a finite"),
-    ("emulator.faults.seed", 1.0, r"^emulator.faults.seed: 1.0 is not an integer; allowed: \[0, 2147483647\]$"),
+    (
+        "emulator.faults.seed",
+        1.0,
+        r"^emulator.faults.seed: 1.0 is not an integer; allowed: \[0, 2147483647\]$",
+    ),
     ("surface.parametrize", 1, r"^surface.parametrize: 1; true/false$"),
     ("realtime.mlockall", 0, r"^realtime.mlockall: 0; true/false$"),
     ("bus.bitrate_data", "5e6", r"^bus.bitrate_data: '5e6' is a string, not a number \(YAML"),
