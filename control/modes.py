@@ -279,6 +279,9 @@ class CartesianFeedForward:
         law = self.law
         q, dq = np.asarray(state.q, float), np.asarray(state.dq, float)
         dyn = law.robot.dynamics(q, dq)
+        # the law's pose buffer is the cycle's tool pose whichever mode ran (the service
+        # reports the tip from it, for meshimp ctl touch)
+        law.buffers.pose[0:3], law.buffers.pose[3] = dyn.R, dyn.p
         p_d, R_d = self.desired_pose(t)
         # velocity feed-forward from a finite difference of the pose trajectory
         h = 1e-3

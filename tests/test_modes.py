@@ -196,6 +196,30 @@ def test_cartesian_ff_reaches_the_pose(scene: Scene) -> None:
     assert np.degrees(2 * np.arcsin(np.linalg.norm(log[-1][1][3:5]) / 2)) < 1.0
 
 
+def test_every_mode_leaves_the_cycles_tool_pose_in_the_laws_pose_buffer(scene: Scene) -> None:
+    """The service reports the tip (``meshimp ctl touch``) from the law's pose buffer: a
+    mode that does not run the mesh law (cartesian_ff) writes its own forward kinematics
+    there too, or a touch would record zeros or a pose from before a switch."""
+    law = _law(scene)
+    rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
+    modes = {
+        "cartesian_ff": CartesianFeedForward(
+            law, np.array([2500, 2500, 0, 50, 50, 50.0]), _still(tuple(rho0[:2])), 0.0
+        ),
+        "hands_on": HandsOn(law, K_FREE_S, d=0.005),
+    }
+    ctl = Controller(law, modes, "cartesian_ff", ramp_time=0.01)
+    rng = np.random.default_rng(3)
+    for k in range(6):
+        if k == 3:
+            ctl.switch("hands_on")
+        q = scene.q_start + rng.uniform(-0.2, 0.2, 7)
+        ctl.update(JointState(q, np.zeros(7), np.zeros(7)), 0.1 * k)
+        p, R = scene.robot.tool_pose(q)
+        np.testing.assert_allclose(law.buffers.pose[3], p, atol=1e-12)
+        np.testing.assert_allclose(law.buffers.pose[0:3], R, atol=1e-12)
+
+
 def test_switches_are_bumpless(scene: Scene) -> None:
     """hands_on -> autonomous -> teleop -> hands_on with the rate limiter out of the way:
     the largest per-cycle torque change at a switch stays under 0.05 Nm."""
