@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import socket
 import stat
 import threading
@@ -291,6 +292,10 @@ def test_touch_is_refused_before_the_first_valid_state(
         ("dir", "is a directory, not a CSV file"),
         ("missing/t.csv", "no such directory"),
         ("other.csv", "its first line is not the header x,y,z"),
+        ("blank_first.csv", "its first line is not the header x,y,z"),  # (register's rule)
+        ("link.csv", "is a symlink"),
+        ("dangling.csv", "is a symlink"),  # (following it would create what it names)
+        ("fifo", "not a regular file"),  # (opening it would block)
     ],
 )
 def test_touch_refuses_a_path_it_cannot_append_to_in_one_line(
@@ -298,10 +303,52 @@ def test_touch_refuses_a_path_it_cannot_append_to_in_one_line(
 ) -> None:
     (tmp_path / "dir").mkdir()
     (tmp_path / "other.csv").write_text("a,b\n1,2\n")
+    (tmp_path / "blank_first.csv").write_text("\n1,2,3\n")
+    (tmp_path / "link.csv").symlink_to(tmp_path / "other.csv")
+    (tmp_path / "dangling.csv").symlink_to(tmp_path / "created_by_the_link.csv")
+    os.mkfifo(tmp_path / "fifo")
     touching.place(POSTURES[0])
     code, said = _touch(touching, tmp_path / where, capsys)
     assert code == 2 and len(said.strip().splitlines()) == 1 and error in said, said
     assert (tmp_path / "other.csv").read_text() == "a,b\n1,2\n"  # untouched
+    assert not (tmp_path / "created_by_the_link.csv").exists()
+
+
+@pytest.mark.parametrize(
+    ("answer", "error"),
+    [
+        (b"", "no valid answer"),  # (a service closing down drops its clients)
+        (b"[1, 2]\n", "the answer is not an object"),
+        (b'{"ok": true}\n', "no tip position"),
+        (b'{"ok": true, "status": {"tip": [NaN, 1e308, 0]}}\n', "not 3 finite numbers"),
+        (b'{"ok": true, "status": {"tip": [1.0]}}\n', "not 3 finite numbers"),
+    ],
+)
+def test_touch_with_a_foreign_or_broken_answer_is_one_line_and_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], answer: bytes, error: str
+) -> None:
+    from meshimp.cli import main
+
+    path = tmp_path / "ctl.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(str(path))
+    server.listen(1)
+
+    def answer_once() -> None:
+        conn, _ = server.accept()
+        with conn:
+            conn.makefile("rb").readline()
+            conn.sendall(answer)
+
+    thread = threading.Thread(target=answer_once)
+    thread.start()
+    out = tmp_path / "t.csv"
+    code = main(["ctl", "--socket", str(path), "touch", "--out", str(out)])
+    thread.join(5)
+    server.close()
+    said = capsys.readouterr().err
+    assert code == 1 and len(said.strip().splitlines()) == 1 and error in said, said
+    assert not out.exists()
 
 
 def test_touch_is_refused_once_the_states_stop(

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import stat
 import sys
 from pathlib import Path
 from typing import Any
@@ -44,45 +46,78 @@ def command(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"meshimp ctl: error: no service at {args.socket}: {exc}", file=sys.stderr)
         return 2
+    except (ValueError, RecursionError) as exc:  # (closed without an answer, not JSON)
+        print(f"meshimp ctl: error: no valid answer from {args.socket}: {exc}", file=sys.stderr)
+        return 1
+    if not isinstance(answer, dict):
+        print(f"meshimp ctl: error: the answer is not an object: {answer!r}"[:300], file=sys.stderr)
+        return 1
     if args.cmd == "touch" and answer.get("ok"):
-        return _touch(answer["status"], out)
+        return _touch(answer.get("status"), out)
     print(json.dumps(answer))
     return 0 if answer.get("ok") else 1
 
 
 def _touch_file_refusal(out: Path) -> str | None:
-    """Why ``out`` cannot take a touch (checked before asking the service), or None."""
-    if out.is_dir():
+    """Why ``out`` cannot take a touch (checked before asking the service), or None: it
+    must be a regular file (not a symlink, a FIFO or a device), empty or a touch CSV."""
+    try:
+        st = out.lstat()
+    except FileNotFoundError:
+        if not out.parent.is_dir():
+            return f"--out {out}: no such directory {out.parent}"
+        if not os.access(out.parent, os.W_OK):
+            return f"--out {out}: directory {out.parent} not writable"
+        return None
+    except OSError as exc:
+        return f"--out {out}: {exc.strerror}"
+    if stat.S_ISLNK(st.st_mode):
+        return f"--out {out}: is a symlink; give the file it points to"
+    if stat.S_ISDIR(st.st_mode):
         return f"--out {out}: is a directory, not a CSV file"
-    if not out.parent.is_dir():
-        return f"--out {out}: no such directory {out.parent}"
-    if out.exists():
-        if not os.access(out, os.W_OK):
-            return f"--out {out}: not writable"
-        with out.open("rb") as f:
-            first = f.readline().strip()
-        if first and first.decode(errors="replace").replace(" ", "").lower() != HEADER:
-            return f"--out {out}: its first line is not the header {HEADER}: not a touch CSV"
-    elif not os.access(out.parent, os.W_OK):
-        return f"--out {out}: directory {out.parent} not writable"
+    if not stat.S_ISREG(st.st_mode):
+        return f"--out {out}: not a regular file"
+    if not os.access(out, os.W_OK):
+        return f"--out {out}: not writable"
+    with out.open("rb") as f:
+        head = f.read(len(HEADER) + 64)  # (the header line, not the whole file)
+    first = head.split(b"\n", 1)[0].strip()
+    if head and first.decode(errors="replace").replace(" ", "").lower() != HEADER:
+        return f"--out {out}: its first line is not the header {HEADER}: not a touch CSV"
     return None
 
 
-def _touch(status: dict[str, Any], out: Path) -> int:
+def _touch(status: object, out: Path) -> int:
     """Append the service's current tip position to ``out`` (with the header if new)."""
-    tip = status.get("tip")
+    tip = status.get("tip") if isinstance(status, dict) else None
     if tip is None:
         why = "this service does not report one"
-        if "tip" in status:
+        if isinstance(status, dict) and "tip" in status:
             why = (
-                f"the service is not reading states (state {status['state']}, "
-                f"{status['cycles']} valid states, {status['missed']} missed)"
+                f"the service is not reading states (state {status.get('state')}, "
+                f"{status.get('cycles')} valid states, {status.get('missed')} missed)"
             )
         print(f"meshimp ctl: error: touch: no tip position: {why}", file=sys.stderr)
         return 1
+    if not (
+        isinstance(tip, list)
+        and len(tip) == 3
+        and all(isinstance(x, (int, float)) and math.isfinite(x) for x in tip)
+    ):
+        print(
+            f"meshimp ctl: error: touch: the service's tip is not 3 finite numbers: {tip!r}"[:300],
+            file=sys.stderr,
+        )
+        return 1
     row = ",".join(f"{x:.9f}" for x in tip) + "\n"  # (nm: the CSV loses nothing real)
     try:
-        with out.open("a+b") as f:  # (appends go to the end, wherever it reads)
+        # no symlink followed, and the file opened is checked again (it may have been
+        # replaced since the refusal check)
+        fd = os.open(out, os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_NOFOLLOW, 0o644)
+        with os.fdopen(fd, "r+b") as f:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                print(f"meshimp ctl: error: --out {out}: not a regular file", file=sys.stderr)
+                return 2
             size = f.seek(0, os.SEEK_END)
             if size == 0:
                 row = HEADER + "\n" + row
