@@ -96,7 +96,8 @@ def parse(line: bytes) -> dict[str, Any]:
             isinstance(v, list)
             and len(v) == 2
             and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
-            and all(math.isfinite(x) for x in v)
+            and all(math.isfinite(x) for x in v if isinstance(x, float))
+            and all(abs(x) < 2**53 for x in v if isinstance(x, int))  # (a float's range)
         ):
             raise ValueError("teleop needs 'v': [v1, v2] in m/s, finite numbers")
     return msg

@@ -190,6 +190,13 @@ def test_parse_raises_only_its_value_error(raw: object) -> None:
     assert msg["cmd"] in ctl.COMMANDS
 
 
+def test_an_integer_past_the_float_range_is_the_teleop_error_not_a_timeout() -> None:
+    """JSON integers have no size limit below Python's 4300 digits; 400 of them overflow
+    a float (an OverflowError escaped parse and the client waited out its timeout)."""
+    with pytest.raises(ValueError, match="teleop needs 'v'"):
+        ctl.parse(b'{"cmd": "teleop", "v": [' + b"9" * 400 + b", 0]}\n")
+
+
 def test_a_control_socket_over_a_file_is_refused_and_the_file_kept(tmp_path: Path) -> None:
     precious = tmp_path / "scan-notes.txt"
     precious.write_text("do not delete")
