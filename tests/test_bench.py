@@ -151,13 +151,16 @@ def test_bench_telemetry_json(capsys: pytest.CaptureFixture[str]) -> None:
 @pytest.mark.parametrize(
     ("argv", "why"),
     [
-        (["bench", "host", "--seconds", "0"], "--seconds: 0 is not > 0"),
-        (["bench", "telemetry", "--seconds", "0"], "--seconds: 0 is not > 0"),
+        (["bench", "host", "--seconds", "0"], "--seconds: 0 is not a finite number > 0"),
+        (["bench", "telemetry", "--seconds", "0"], "--seconds: 0 is not a finite number > 0"),
         (["bench", "controller", "--cycles", "-1"], "--cycles: -1 is not > 0"),
         (["bench", "bridge", "--cycles", "0"], "--cycles: 0 is not > 0"),
         (["bench", "geometry", "--points", "0"], "--points: 0 is not > 0"),
         (["bench", "socketcan", "--frames", "x"], "--frames: invalid"),
-        (["demo", "--duration", "nan"], "--duration: nan is not > 0"),
+        (["demo", "--duration", "nan"], "--duration: nan is not a finite number > 0"),
+        (["demo", "--duration", "inf"], "--duration: inf is not a finite number > 0"),
+        (["run", "--config", "x.yaml", "--duration", "1e309"], "--duration: 1e309 is not a"),
+        (["experiment", "III-A", "--seconds", "inf"], "--seconds: inf is not a finite"),
     ],
 )
 def test_bad_counts_are_usage_errors(

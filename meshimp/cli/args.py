@@ -4,6 +4,7 @@ it) and the one way to declare a command."""
 from __future__ import annotations
 
 import argparse
+import math
 from collections.abc import Callable
 
 
@@ -35,8 +36,8 @@ def positive_int(text: str) -> int:
 
 def positive_float(text: str) -> float:
     v = float(text)
-    if not v > 0.0:  # NaN too
-        raise argparse.ArgumentTypeError(f"{text} is not > 0")
+    if not 0.0 < v < math.inf:  # NaN too; inf: a run that never ends is no duration
+        raise argparse.ArgumentTypeError(f"{text} is not a finite number > 0")
     return v
 
 
