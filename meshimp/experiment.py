@@ -255,11 +255,15 @@ def run(
             for name in names
         }
         results, series = {}, {}
-        for name, job in runs.items():
-            try:
-                results[name], series[name] = job.result()
-            except DemoError as exc:
-                results[name] = {"error": str(exc).partition("\n")[0], "paper": PAPER[name]}
+        try:
+            for name, job in runs.items():
+                try:
+                    results[name], series[name] = job.result()
+                except DemoError as exc:
+                    results[name] = {"error": str(exc).partition("\n")[0], "paper": PAPER[name]}
+        except KeyboardInterrupt:  # the running pairs end with it; none queued may start
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
     (out / "table.md").write_text(table(results))
     if all(n in series for n in EXPERIMENTS[1:]):
         fig8(out, {n: series[n] for n in EXPERIMENTS[1:]})

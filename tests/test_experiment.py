@@ -184,3 +184,30 @@ def test_an_experiment_with_nothing_to_score_is_reported_and_the_others_kept(
     table = (tmp_path / "table.md").read_text()
     assert "| III-B2 | (failed) | - | nothing to score" in table and "| III-B3 |" in table
     assert not (tmp_path / "fig8.png").exists()  # not without all three of III-B
+
+
+def test_an_interrupt_starts_no_queued_experiment(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """Ctrl-C while the first two run: the other two never start (the pool's exit waited
+    for every queued one, each a full run)."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from meshimp import experiment
+
+    started: list[str] = []
+
+    def slow(name: str, *_: object) -> tuple[dict[str, object], dict[str, object]]:
+        started.append(name)
+        time.sleep(0.5)
+        return {}, {}
+
+    monkeypatch.setattr(experiment, "run_one", slow)
+    threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT)).start()  # a Ctrl-C
+    with pytest.raises(KeyboardInterrupt):
+        experiment.run(experiment.EXPERIMENTS, tmp_path, None, lambda *_: None)
+    time.sleep(0.7)  # (a queued one would have started by now)
+    assert sorted(started) == sorted(experiment.EXPERIMENTS[: experiment.JOBS])
