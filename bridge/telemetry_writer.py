@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
+import signal
 import time
 from collections.abc import Iterable, Sequence
 from contextlib import ExitStack
@@ -40,6 +41,9 @@ def _write(
 ) -> None:
     """The writer process: records to every sink until ``stop`` is set, then the rest; if
     the service dies without setting it, the rest and the ring's file too."""
+    # a terminal's Ctrl-C goes to the whole process group: the service stops, then sets
+    # ``stop``, and the writer drains rather than die with records in the ring
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     ring = TelemetryRing(capacity, ring_path)
     orphan = False
     try:

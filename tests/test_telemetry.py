@@ -81,6 +81,23 @@ def test_writer_process_writes_every_record_by_close(tmp_path: Path) -> None:
     assert recs[-1]["wrench"] == [249.5] * 6
 
 
+def test_a_ctrl_c_leaves_the_writer_to_drain_when_the_service_stops(tmp_path: Path) -> None:
+    """A terminal's Ctrl-C reaches the whole process group: the writer ignores it and
+    drains when the service closes it (it died with a traceback and the file lacked the
+    last records)."""
+    import signal
+
+    out = tmp_path / "telemetry.jsonl"
+    writer = TelemetryWriter([out], capacity=256)  # (room for all: no wait on a writer)
+    assert all(_put(writer.ring, i) for i in range(50))
+    os.kill(writer.pid, signal.SIGINT)
+    time.sleep(0.3)
+    assert all(_put(writer.ring, i) for i in range(50, 100))
+    writer.close()
+    assert writer._proc.exitcode == 0
+    assert len(out.read_text().splitlines()) == 100
+
+
 def test_writer_of_a_dead_service_finishes_and_removes_the_ring(tmp_path: Path) -> None:
     """A service killed without closing (SIGKILL, os._exit): its writer still writes
     what was in the ring, removes the ring's file and ends."""
