@@ -246,7 +246,7 @@ def _run(cycles: int, rate_hz: float, faults: Injection, tmp: Path, every: float
         svc["duplicates"] == inj["duplicated"],
         f"service: {svc['duplicates']} duplicates, {inj['duplicated']} duplicated",
     )
-    # telemetry: one record for each cycle answered with controller torque
+    # telemetry: one record for each cycle answered with controller torque, in time or late
     check(
         tel["records"] == emu["torque_answers"] and svc["telemetry_drops"] == 0,
         f"telemetry: {tel['records']} records, {emu['torque_answers']} torque answers, "
@@ -345,6 +345,7 @@ def _arm(config: Path, out: Path) -> None:
                     late = False
                 if late:
                     self.late += 1
+                    self.torque_answers += bool(data[1] & P.FLAG_ENABLE)  # (recorded too)
                     self._pending = None
             return answer
 
