@@ -118,24 +118,41 @@ def test_the_service_loop_counts_a_link_gone_down_as_missed_cycles_and_faults() 
     assert "ENETDOWN" in str(ours.failure)
 
 
-def test_a_wait_shorter_than_a_millisecond_sleeps_that_long_not_a_millisecond() -> None:
-    """What is left of a 333 us period is waited to the microsecond (``poll`` rounds its
-    timeout up to whole milliseconds, so every such wait slept at least 1 ms and a
-    realtime emulator's states left late). The median of 40 waits of 0.2 ms with nothing
-    to read: a scheduler's wake-up adds tens of microseconds, not 0.8 ms."""
+def test_a_wait_shorter_than_a_millisecond_is_slept_as_asked_not_rounded_to_one(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """What is left of a 333 us period is slept as asked: ``poll`` takes whole
+    milliseconds and rounds up (every such wait slept at least 1 ms, so a realtime
+    emulator's states left late), so the sleep is ``select``'s, given the seconds left,
+    and ``poll`` only ever asks without waiting. Checked on the calls, not the clock."""
+    import select
     import socket
-    import statistics
 
+    from meshimp.bridge import transport
     from meshimp.bridge.transport import Readable
 
+    slept: list[float] = []
+    real_select = select.select
+
+    def recording_select(r: object, w: object, x: object, timeout: float) -> object:
+        slept.append(timeout)
+        return real_select(r, w, x, timeout)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(transport.select, "select", recording_select)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
         readable = Readable(sock)
-        took = []
-        for _ in range(40):
-            t0 = time.monotonic()
-            assert not readable(t0 + 2e-4, busy_poll=False)
-            took.append(time.monotonic() - t0)
-        assert 2e-4 <= statistics.median(took) < 9e-4
+        polls: list[tuple[object, ...]] = []
+        poller = readable._poller
+
+        class RecordingPoll:
+            def poll(self, *args: object) -> object:
+                polls.append(args)
+                return poller.poll(*args)  # type: ignore[arg-type]
+
+        readable._poller = RecordingPoll()  # type: ignore[assignment]
+        assert not readable(time.monotonic() + 2e-4, busy_poll=False)
+        assert len(slept) == 1 and 0.0 < slept[0] <= 2e-4  # seconds, not rounded up
+        assert all(args == (0,) for args in polls)  # poll only asks
         sock.sendto(b"x", sock.getsockname())
         assert readable(time.monotonic() + 1.0, busy_poll=False)  # and data ends it
