@@ -218,7 +218,6 @@ def _run(cycles: int, rate_hz: float, faults: Injection, tmp: Path, every: float
     # the service's duration is arm time, in which a missed cycle counts
     ran = svc["cycles"] + svc["missed"]
     check(ran >= cycles - 1, f"{ran} cycles run or missed of {cycles}")
-    # every state frame: answered, or counted missed by both sides for a reason injected
     # every state frame: answered in time, answered late, or lost for a reason injected
     check(
         emu["answered"] + emu["late"] == svc["cycles"],
