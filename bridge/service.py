@@ -85,8 +85,10 @@ class WatchdogLimits(BaseModel):
         (CiA 301 consumer style: monitoring starts at the first heartbeat).
     overrun_budget: seconds an update may take (default: a third of the period).
     overrun_consecutive: consecutive overruns -> FAULT.
-    enable_timeout: seconds of arm time, after ``enable``, for the arm to report its
-        drives enabled (the enable command is repeated at 100 Hz meanwhile) -> FAULT.
+    enable_timeout: seconds of arm time, from the first state after ``enable``, for the
+        arm to report its drives enabled (the enable command is repeated at 100 Hz
+        meanwhile) -> FAULT; and seconds of wall-clock, from ``enable``, for that first
+        state: none by then and the request expires (nothing was sent: no FAULT).
     tau_max: (7,) Nm, the bridge's absolute clamp; none: the robot model's limits (the
         application fills them in), or the protocol's range without a model.
     tau_rate_max: (7,) Nm/s, a second line behind the controller's own limiter, set on
@@ -195,6 +197,7 @@ class Status:
     clamped: int = 0  # commands the bridge's absolute clamp cut
     telemetry_drops: int = 0
     faults: int = 0
+    # the last FAULT's reason, or an expired enable request's (no FAULT: nothing sent)
     last_fault: str | None = None
     counters: dict[str, int] = field(default_factory=dict)
 
@@ -291,6 +294,7 @@ class ServiceLoop:
         self._guard = _Guard(np.array(tau_max, dtype=np.float64), step)
         self._enable_requested = False
         self._enable_waited = 0  # cycles since the enable command (-1: not sent yet)
+        self._enable_by = math.inf  # monotonic: the request expires without a state by then
         self._enable_every = max(round(0.01 * rate_hz), 1)  # resend at <= 100 Hz
         self._lifecycle_counter = 0
 
@@ -300,9 +304,13 @@ class ServiceLoop:
         self._require(Lifecycle.UNCONFIGURED)
         self._set(Lifecycle.INACTIVE)
 
-    def enable(self) -> None:
-        """Request ACTIVE: the arm is told to enable; the controller takes over at the
-        next valid state."""
+    def enable(self, wait_for_arm: bool = False) -> None:
+        """Request ACTIVE: the arm is told to enable with the answer to the next valid
+        state; the controller takes over at the first that reports the drives enabled.
+        Without a state within ``enable_timeout`` s the request expires (an arm that
+        powers up later is not enabled with nobody expecting it to move), unless
+        ``wait_for_arm``: it waits for the first state however late (``meshimp run
+        --enable``, a unit started with the arm)."""
         self._require(Lifecycle.INACTIVE)
         # collect now, outside the cycle: a full collection of this process's heap takes
         # many cycles (docs/benchmarks-log.md, 2026-12-14), which at the transition to
@@ -313,6 +321,10 @@ class ServiceLoop:
         # watchdog runs from their enable, so not before the loop reads states in step
         self._enable_requested = True
         self._enable_waited = -1
+        # (from after the collection, which may take longer than the timeout)
+        self._enable_by = (
+            math.inf if wait_for_arm else time.monotonic() + self.limits.enable_timeout
+        )
 
     def disable(self) -> None:
         self._leave_active()  # also undoes the freeze of an enable() that never went ACTIVE
@@ -355,6 +367,8 @@ class ServiceLoop:
                 self._consume_heartbeat(beat)
             self._late.clear()
         if arm is None:
+            if self._enable_waited < 0 and self._enable_requested:  # (a silent arm only)
+                self._expire_enable()
             return
         wrench = arm.wrench if arm.status & P.STATUS_FT_VALID else None
         state = JointState(arm.q, arm.dq, arm.tau, wrench)
@@ -622,12 +636,16 @@ class ServiceLoop:
     def _await_enabled(self, status: int, gap: int) -> None:
         """ACTIVE once the arm reports enabled drives; until then repeat the command
         (a lost or early enable frame must not leave the arm unpowered while we think
-        we control it), and FAULT after ``enable_timeout``."""
+        we control it), and FAULT after ``enable_timeout`` of arm time; a first state
+        that comes after the request expired (``_expire_enable``) finds it dropped."""
+        first = self._enable_waited < 0  # the first state since enable()
+        if first and self._expire_enable():  # (even if the arm reports enabled drives)
+            return
         if _ready(status):
             self._enable_requested = False
             self._enter_active()
             return
-        if self._enable_waited < 0:  # the first state since enable()
+        if first:
             self._enable_waited = 0
             self._lifecycle(P.CMD_ENABLE)
             return
@@ -639,6 +657,23 @@ class ServiceLoop:
             )
         elif self._enable_waited % self._enable_every < gap:
             self._lifecycle(P.CMD_ENABLE)
+
+    def _expire_enable(self) -> bool:
+        """Drop an enable request no state has answered within ``enable_timeout`` s of
+        wall-clock; True if it expired. Not a FAULT: no enable command went out, and
+        there is nothing to brake; the loop stays INACTIVE, the reason in the status."""
+        if time.monotonic() <= self._enable_by:
+            return False
+        self._enable_requested = False
+        self._leave_active()  # (undoes enable's freeze, as disable does)
+        reason = (
+            f"enable request expired: no state from the arm within "
+            f"{self.limits.enable_timeout:g} s of it (watchdog.enable_timeout); "
+            "nothing was sent, the service stays inactive"
+        )
+        log.warning("%s", reason)
+        self.status.last_fault = reason
+        return True
 
     def _copy_tip(self) -> None:
         """The tip of this cycle's update: the law computes the pose before anything in

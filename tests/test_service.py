@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 
@@ -379,6 +380,87 @@ def test_enable_is_sent_from_the_loop_once_it_reads_states() -> None:
     arm.send_state()
     loop.run_cycle()
     assert _commands(arm.answers()) == [P.CMD_ENABLE]
+
+
+def _silence(loop: ServiceLoop, seconds: float) -> None:
+    """The loop runs while the arm sends nothing for ``seconds``."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        loop.run_cycle()
+
+
+@pytest.mark.parametrize("status", [P.STATUS_BRAKED, P.STATUS_ENABLED], ids=["braked", "enabled"])
+@pytest.mark.parametrize("seen", [False, True], ids=["never-seen", "gone-silent"])
+def test_an_enable_request_to_a_silent_arm_expires_and_nothing_moves_when_it_appears(
+    status: int, seen: bool
+) -> None:
+    """The operator's ``enable`` while no state comes (the arm off, or gone silent)
+    expires after ``enable_timeout`` of wall-clock: when the arm powers up later, with
+    its drives ready to enable or already enabled, it gets no enable command and no
+    controller torque. Not a FAULT: nothing was commanded; the reason is the status's."""
+    loop, arm = _loop(FixedTorque(), enable_timeout=0.01)
+    if seen:
+        _cycles(loop, arm, 3)
+    loop.enable()
+    _silence(loop, 0.06)  # more than one STOP_SLICE: the wait for states gave back
+    snap = loop.snapshot()
+    assert snap["state"] == "inactive" and snap["faults"] == 0
+    assert snap["last_fault"] == (
+        "enable request expired: no state from the arm within 0.01 s of it "
+        "(watchdog.enable_timeout); nothing was sent, the service stays inactive"
+    )
+    assert gc.get_freeze_count() == 0  # (enable's freeze undone, as by disable)
+    arm.status = status
+    arm.answers()
+    _cycles(loop, arm, 40)  # past the first state and a resend of the enable command
+    answers = arm.answers()
+    assert loop.state is Lifecycle.INACTIVE and P.CMD_ENABLE not in _commands(answers)
+    assert not _enabled(answers) and loop.status.faults == 0
+    loop.enable()  # asked again, with the arm there: the handshake as always
+    arm.status = P.STATUS_ENABLED
+    _cycles(loop, arm, 1)
+    assert loop.state is Lifecycle.ACTIVE and len(_enabled(arm.answers())) == 1
+
+
+@pytest.mark.parametrize("status", [P.STATUS_BRAKED, P.STATUS_ENABLED], ids=["braked", "enabled"])
+def test_an_enable_request_expires_at_a_state_that_comes_after_its_timeout(status: int) -> None:
+    """However the loop was held up (no cycle ran while the arm was silent), a first
+    state after ``enable_timeout`` finds the request expired."""
+    loop, arm = _loop(FixedTorque(), enable_timeout=0.01)
+    loop.enable()
+    time.sleep(0.02)
+    arm.status = status
+    _cycles(loop, arm, 3)
+    answers = arm.answers()
+    assert loop.state is Lifecycle.INACTIVE and _commands(answers) == []
+    assert not _enabled(answers)
+    assert "enable request expired" in str(loop.status.last_fault)
+
+
+def test_an_enable_request_survives_a_silence_shorter_than_its_timeout() -> None:
+    loop, arm = _loop(FixedTorque(), enable_timeout=1.0)
+    arm.status = P.STATUS_BRAKED
+    loop.enable()
+    _silence(loop, 0.06)
+    _cycles(loop, arm, 1)
+    assert _commands(arm.answers()) == [P.CMD_ENABLE]
+    arm.status = P.STATUS_ENABLED
+    _cycles(loop, arm, 1)
+    assert loop.state is Lifecycle.ACTIVE and loop.status.last_fault is None
+
+
+def test_an_enable_that_waits_for_the_arm_does_not_expire() -> None:
+    """``meshimp run --enable`` (a unit started with the arm): the request waits for the
+    arm's first state however late it comes; the handshake runs from there."""
+    loop, arm = _loop(FixedTorque(), enable_timeout=0.01)
+    arm.status = P.STATUS_BRAKED
+    loop.enable(wait_for_arm=True)
+    _silence(loop, 0.06)
+    _cycles(loop, arm, 1)
+    assert _commands(arm.answers()) == [P.CMD_ENABLE]
+    arm.status = P.STATUS_ENABLED
+    _cycles(loop, arm, 1)
+    assert loop.state is Lifecycle.ACTIVE and loop.status.last_fault is None
 
 
 # -- issue 15: the state watchdog and the frame stream --------------------------------
