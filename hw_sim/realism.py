@@ -25,6 +25,8 @@ from meshimp.geometry import phantom
 
 MODES = 32  # cosines in a random surface field: enough for a Gaussian-looking field
 FRICTION_REGULARIZATION = 1e-3  # m/s: the ideal tissue's Coulomb law, smoothed below this
+NEWTON_ITERATIONS = 20  # Body.along: a crossing on the default realism body takes 4
+NEWTON_TOL = 1e-10  # m: Body.along's last step, below which delta is the crossing
 
 
 class _Section(BaseModel):
@@ -141,6 +143,30 @@ class SurfaceField:
         return np.asarray(self.a * np.cos(arg).sum(axis=-1), dtype=np.float64)
 
 
+class NoCrossing(ValueError):
+    """``Body.along`` found no crossing on the line through point ``index`` (the first of
+    ``count`` such points)."""
+
+    def __init__(
+        self,
+        index: int,
+        points: NDArray[np.float64],
+        normals: NDArray[np.float64],
+        step: float,
+        count: int,
+    ):
+        def xyz(v: NDArray[np.float64]) -> str:
+            return ", ".join(f"{float(c):.6g}" for c in v)
+
+        super().__init__(
+            f"point {index} ({xyz(points[index])}) m along ({xyz(normals[index])}): "
+            f"no crossing of the body (Newton's step still {step:.3g} m after "
+            f"{NEWTON_ITERATIONS} iterations: the line misses the body, grazes it, or "
+            f"crosses it many times where it is rough); {count} such point(s) of {len(points)}"
+        )
+        self.index = index
+
+
 class Body:
     """The surface the emulator's probe touches: the phantom's closed form
     (``geometry.phantom.height``) plus the shape error and scan noise, in a body frame
@@ -173,17 +199,31 @@ class Body:
         the line p + delta n through each world point p (N, 3) along its unit n (N, 3);
         for a point on the controller's mesh and the mesh's normal there, how far the
         body stands out of the mesh (> 0: the body is above it). Newton on
-        g(delta) = u_z - z(u_x, u_y), u the body coordinates of p + delta n."""
+        g(delta) = u_z - z(u_x, u_y), u the body coordinates of p + delta n, from
+        delta = 0: the crossing nearest the mesh where the body is as smooth as the
+        realism's ranges make it (tests/test_emulator_realism.py, against brentq).
+
+        Raises:
+            NoCrossing: a line on which Newton's step has not fallen below
+                ``NEWTON_TOL`` in ``NEWTON_ITERATIONS`` (the line misses the body,
+                grazes it, or crosses it several times close together where the body
+                is rough): the value Newton stopped at is no crossing, and averaged in
+                (the experiment's force model) it would go unseen.
+        """
         up = (np.asarray(points, dtype=np.float64) - self.origin - self.offset) @ self.R
         un = np.asarray(normals, dtype=np.float64) @ self.R  # rows: R^T n
         delta = np.zeros(len(up))
-        for _ in range(20):
-            u = up + delta[:, None] * un
-            z, zx, zy = self._slope(u[:, 0], u[:, 1])
-            step = (u[:, 2] - z) / (un[:, 2] - zx * un[:, 0] - zy * un[:, 1])
-            delta -= step
-            if np.abs(step).max() < 1e-10:
-                break
+        step = np.full(len(up), math.inf)
+        with np.errstate(all="ignore"):  # a tangent line's step is inf, then NaN: caught below
+            for _ in range(NEWTON_ITERATIONS):
+                u = up + delta[:, None] * un
+                z, zx, zy = self._slope(u[:, 0], u[:, 1])
+                step = (u[:, 2] - z) / (un[:, 2] - zx * un[:, 0] - zy * un[:, 1])
+                delta -= step
+                if np.abs(step).max() < NEWTON_TOL:
+                    break
+        if len(bad := np.flatnonzero(~(np.abs(step) < NEWTON_TOL))):
+            raise NoCrossing(int(bad[0]), points, normals, float(step[bad[0]]), len(bad))
         return delta
 
     def _slope(

@@ -105,7 +105,8 @@ class Series:
     t (N,) the service's records; s, s_d (N, 2); d, d_d (N,) with d_d as the controller
     clamped it (None: no d set-point, cartesian_ff); eps (N, 2); truth_t (M,) and
     force (M,) the emulator's contact force; delta (N,) how far the emulator's body
-    stands out of the mesh along the normal at s (``Body.along``; 0 on the ideal one).
+    stands out of the mesh along the normal at s (``Body.along``; 0 on the ideal one),
+    None where the force model does not apply (``force_springs``: nothing uses it).
     """
 
     t: NDArray[np.float64]
@@ -116,7 +117,7 @@ class Series:
     eps: NDArray[np.float64]
     truth_t: NDArray[np.float64]
     force: NDArray[np.float64]
-    delta: NDArray[np.float64]
+    delta: NDArray[np.float64] | None
 
 
 def _rms_mm(x: NDArray[np.float64]) -> float | None:
@@ -146,7 +147,7 @@ def metrics(
     ft = series.truth_t
     f = series.force[(ft > settle) & (ft <= t[-1])]
     model = nominal = None
-    if springs is not None and series.d_d is not None:
+    if springs is not None and series.d_d is not None and series.delta is not None:
         k_d, k_o = springs
         k = k_d * k_o / (k_d + k_o)
         d_d = series.d_d[scan]
@@ -199,7 +200,9 @@ def _series(
         np.array(truth["t"]),
         np.array(truth["contact_force"]),
         # at 300 Hz, interpolated: the probe moves about 0.1 mm between samples
-        np.interp(t, t[::OFFSET_STRIDE], body_offset(cfg, surface, rho[::OFFSET_STRIDE, :2])),
+        np.interp(t, t[::OFFSET_STRIDE], body_offset(cfg, surface, rho[::OFFSET_STRIDE, :2]))
+        if force_springs(cfg) is not None
+        else None,
     )
 
 
@@ -208,14 +211,24 @@ def body_offset(cfg: Any, surface: Any, s: NDArray[np.float64]) -> NDArray[np.fl
     normal at each s (N, 2), m. The body is the one the emulator builds from the same
     config and seed (``hw_sim.realism.Body``, placed at ``surface.position`` as
     ``meshimp.sim.emulator_config`` places it); ``run_one`` checks its registration
-    against the one the emulator reports."""
+    against the one the emulator reports.
+
+    Raises:
+        DemoError: the normal line at some s has no crossing ``Body.along`` finds (a
+            body too rough for the force model's one crossing), naming that s.
+    """
     from meshimp.build import surface_pose
+    from meshimp.hw_sim.realism import NoCrossing
 
     T = surface_pose(cfg)
     at = [surface.at_s(x) for x in s]
     points = np.array([p for p, _ in at]) @ T[:3, :3].T + T[:3, 3]
     normals = np.array([n for _, n in at]) @ T[:3, :3].T
-    return np.asarray(emulated_body(cfg).along(points, normals))
+    try:
+        return np.asarray(emulated_body(cfg).along(points, normals))
+    except NoCrossing as exc:
+        x, y = (1e3 * v for v in s[exc.index])
+        raise DemoError(f"force model: the body at s = ({x:.1f}, {y:.1f}) mm: {exc}") from None
 
 
 def emulated_body(cfg: Any) -> Any:

@@ -21,7 +21,14 @@ from meshimp.bridge.transport import Transport
 from meshimp.geometry import phantom
 from meshimp.hw_sim import emulator as E
 from meshimp.hw_sim.faults import EmulatorSection
-from meshimp.hw_sim.realism import BodyModel, JointModel, Realism, SensorModel, TissueModel
+from meshimp.hw_sim.realism import (
+    BodyModel,
+    JointModel,
+    RandomSurface,
+    Realism,
+    SensorModel,
+    TissueModel,
+)
 
 ROBOT = Path(__file__).resolve().parent.parent / "config/robots/miro.xml"
 ORIGIN = (0.55, 0.0, 0.0)
@@ -327,3 +334,111 @@ def test_the_body_offset_along_the_normal_is_the_registration_where_it_is_known(
     u = (world + delta[:, None] * n - full.origin - full.offset) @ full.R
     assert np.abs(u[:, 2] - full.height(u[:, 0], u[:, 1])).max() < 1e-9
     assert np.abs(delta).max() > 0.001  # millimetres: the registration moved it
+
+
+def _on_the_phantom(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` random world points of the closed form inside the mesh's footprint (a
+    centimetre in from its rim) and the closed form's unit normals there."""
+    rng = np.random.default_rng(seed)
+    r, a = np.sqrt(rng.uniform(0.0, 1.0, n)), rng.uniform(0.0, 2.0 * math.pi, n)
+    x, y = (
+        (phantom.SEMI_AXES_M[0] - 0.01) * r * np.cos(a),
+        (phantom.SEMI_AXES_M[1] - 0.01) * r * np.sin(a),
+    )
+    p = np.column_stack([x, y, phantom.height(x, y)]) + np.array(ORIGIN)
+    return p, np.array([_normal(float(u), float(v)) for u, v in zip(x, y, strict=True)])
+
+
+@pytest.mark.parametrize("seed", [0, 5, 11])
+def test_the_body_offset_is_the_nearest_crossing_a_dense_bracket_and_brentq_find(
+    seed: int,
+) -> None:
+    """``Body.along`` on a body with the registration, the shape error and the scan noise
+    (the experiments' defaults) against brute force: g(delta) = u_z - z(u_x, u_y) on the
+    line, from ``Body.height`` itself (no gradient), sampled every 20 um over +-30 mm;
+    brentq on the sign change nearest the mesh (delta = 0) finds the crossing Newton
+    must."""
+    from scipy.optimize import brentq
+
+    from meshimp.hw_sim.realism import Body
+
+    body = Body(BodyModel(), ORIGIN, Realism(seed=seed).rng("body"))
+    p, n = _on_the_phantom(200, seed)
+
+    def g(i: int, delta: np.ndarray | float) -> np.ndarray:
+        line = np.asarray(delta, dtype=np.float64)[..., None] * n[i]
+        u = (p[i] + line - body.origin - body.offset) @ body.R
+        return np.asarray(u[..., 2] - body.height(u[..., 0], u[..., 1]))
+
+    grid = np.linspace(-0.03, 0.03, 3001)
+    truth = np.empty(len(p))
+    for i in range(len(p)):
+        s = np.sign(g(i, grid))
+        k = np.flatnonzero(s[:-1] != s[1:])
+        assert len(k), i  # the line crosses the body within 30 mm
+        j = k[np.argmin(np.abs(grid[k]))]
+        truth[i] = brentq(lambda x, i=i: float(g(i, x)), grid[j], grid[j + 1], xtol=1e-14)
+    delta = body.along(p, n)
+    assert np.abs(delta - truth).max() < 1e-9, np.abs(delta - truth).max()
+    assert np.abs(truth).max() > 0.002  # (millimetres off the mesh: not the trivial case)
+
+
+def test_a_line_that_misses_the_body_is_an_error_naming_its_point() -> None:
+    """Newton's non-convergence is not a delta: a normal tangent to the body (here,
+    horizontal 10 mm above the torso's crest, a line that never meets it), among good
+    ones, raises naming that point's index and coordinates; the good ones alone pass."""
+    from meshimp.hw_sim.realism import Body
+
+    body = Body(BodyModel(), ORIGIN, Realism(seed=2).rng("body"))
+    p, n = _on_the_phantom(5, 2)
+    crest = np.array(ORIGIN) + np.array(
+        [0.0, 0.0, float(phantom.height(np.zeros(1), np.zeros(1))[0]) + 0.01]
+    )
+    p[3], n[3] = crest, (1.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match=r"^point 3 \(0\.55, 0, 0\.09\d*\) m along \(1, 0, 0\): "):
+        body.along(p, n)
+    assert np.all(np.isfinite(body.along(np.delete(p, 3, 0), np.delete(n, 3, 0))))
+
+
+# the roughest scan noise the ranges allow: 10 mm rms at 15 mm, slopes of about 4
+ROUGH = BodyModel(noise=RandomSurface(rms=0.01, wavelength=(0.015, 0.015)))
+
+
+def test_a_body_too_rough_for_one_crossing_is_an_error_and_the_force_model_names_its_s(
+    tmp_path: Path,
+) -> None:
+    """On a body rougher than a point contact's force model (the line crosses it several
+    times near the mesh), Newton does not settle on one: an error, not a delta; the
+    experiment's force model says so in one line naming the s, for the experiment that
+    has it (III-B3) and not for one that does not use it (III-A)."""
+    from meshimp.demo import DemoError, loopback_config
+    from meshimp.experiment import _series, config_path
+    from meshimp.geometry import SurfaceModel
+    from meshimp.hw_sim.realism import Body, NoCrossing
+    from meshimp.schema import load
+
+    p, n = _on_the_phantom(300, 1)
+    with pytest.raises(NoCrossing, match=r"^point \d+ \(.*\) m along \(.*\): no crossing"):
+        Body(ROUGH, ORIGIN, Realism(seed=1).rng("body")).along(p, n)
+    rough = Realism(seed=1, body=ROUGH)
+    s = np.random.default_rng(1).uniform((-0.08, -0.06), (0.08, 0.06), (1000, 2))
+    records = [
+        {"t": 0.01 * i, "rho": [*x, -0.01, 0, 0, 0], "rho_d": [*x, -0.01, 0, 0, 0]}
+        for i, x in enumerate(s)
+    ]
+    truth = {"t": [0.0], "contact_force": [0.0]}
+    for name, fails in (("III-B3", True), ("III-A", False)):
+        (tmp_path / name).mkdir()
+        cfg = load(loopback_config(tmp_path / name, config_path(name)))
+        cfg = cfg.model_copy(
+            update={"emulator": cfg.emulator.model_copy(update={"realism": rough})}
+        )
+        surface = SurfaceModel.from_file(cfg.surface.mesh)
+        if fails:
+            with pytest.raises(
+                DemoError,
+                match=r"^force model: the body at s = \(-?\d+\.\d, -?\d+\.\d\) mm: point \d+ ",
+            ):
+                _series(cfg, surface, records, truth)
+        else:
+            assert _series(cfg, surface, records, truth).delta is None
