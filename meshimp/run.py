@@ -28,8 +28,10 @@ def run_service(
     cfg: ServiceConfig, enable: bool, duration: float | None, telemetry: Sequence[str] = ()
 ) -> dict[str, Any]:
     """Run until SIGINT/SIGTERM or ``duration`` seconds of arm time; returns the status.
-    ``telemetry``: where records go, each a JSON-lines file, a Rerun ``.rrd`` file or a
-    Rerun viewer's address."""
+    ``enable``: enable at the arm's first state, however late it comes (a unit started
+    with the arm; an operator's ``ctl enable`` expires without a state within
+    ``watchdog.enable_timeout``). ``telemetry``: where records go, each a JSON-lines
+    file, a Rerun ``.rrd`` file or a Rerun viewer's address."""
     controller = build_controller(cfg)
     controller.warm_up(np.array(cfg.emulator.q_start))  # compile before any state arrives
     monitors = build_monitors(cfg, controller)
@@ -68,16 +70,17 @@ def run_service(
             writer.keep_off(cfg.realtime.cpus)
         with realtime.cpu_latency(cfg.realtime.cpu_latency_us):
             if enable:
-                loop.enable()
-            state = loop.state
+                loop.enable(wait_for_arm=True)
+            state, reason = loop.state, loop.status.last_fault
             notifier.ready(_status_line(loop))  # INACTIVE, the link open: reading states
             while not stop.is_set() and (duration is None or loop.arm_time < duration):
                 loop.run_cycle()
                 # from this thread, after a completed cycle: a hung loop stops petting
                 notifier.pet()
-                if loop.state is not state:
-                    state = loop.state
-                    notifier.status(_status_line(loop))
+                if loop.state is not state or loop.status.last_fault is not reason:
+                    news = loop.status.last_fault is not reason
+                    state, reason = loop.state, loop.status.last_fault
+                    notifier.status(_status_line(loop, news))
     finally:  # (brake request and link closed, whatever ended the loop)
         notifier.stopping()
         loop.shutdown()
@@ -110,8 +113,10 @@ def gravity_torque(robot: RobotModel) -> Callable[[NDArray[np.float64]], NDArray
     return gravity
 
 
-def _status_line(loop: ServiceLoop) -> str:
-    """systemd's STATUS= (``systemctl status``): the lifecycle state, with the fault."""
-    if loop.state.value == "fault":
-        return f"fault: {loop.status.last_fault}"
+def _status_line(loop: ServiceLoop, news: bool = False) -> str:
+    """systemd's STATUS= (``systemctl status``): the lifecycle state, with the fault's
+    reason, or with a reason that is ``news`` without one (an enable request that
+    expired: ``inactive: enable request expired: ...``)."""
+    if news or loop.state.value == "fault":
+        return f"{loop.state.value}: {loop.status.last_fault}"
     return loop.state.value

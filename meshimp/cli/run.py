@@ -40,7 +40,13 @@ def command(args: argparse.Namespace) -> int:
 def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     run = sub.add_parser("run", help="the service: controller and bridge loop")
     run.add_argument("--config", type=Path, required=True, help="service YAML (config/)")
-    run.add_argument("--enable", action="store_true", help="enable the controller at start")
+    run.add_argument(
+        "--enable",
+        action="store_true",
+        help="enable the controller at the arm's first state, however late it comes (a unit "
+        "started with the arm; `meshimp ctl enable` expires without a state within "
+        "watchdog.enable_timeout)",
+    )
     run.add_argument(
         "--duration", type=args_.positive_float, default=None, help="stop after S s of arm time"
     )
