@@ -437,24 +437,18 @@ def test_an_enable_request_expires_at_a_state_that_comes_after_its_timeout(statu
     assert "enable request expired" in str(loop.status.last_fault)
 
 
-def test_an_enable_request_survives_a_silence_shorter_than_its_timeout() -> None:
-    loop, arm = _loop(FixedTorque(), enable_timeout=1.0)
+@pytest.mark.parametrize(
+    ("timeout", "wait_for_arm"), [(1.0, False), (0.01, True)], ids=["shorter", "wait-for-arm"]
+)
+def test_an_enable_request_survives_a_silence_shorter_than_its_timeout_or_waits(
+    timeout: float, wait_for_arm: bool
+) -> None:
+    """A silence shorter than ``enable_timeout`` leaves the request as it was; with
+    ``wait_for_arm`` (``meshimp run --enable``, a unit started with the arm) it waits
+    for the arm's first state however late it comes. The handshake runs from there."""
+    loop, arm = _loop(FixedTorque(), enable_timeout=timeout)
     arm.status = P.STATUS_BRAKED
-    loop.enable()
-    _silence(loop, 0.06)
-    _cycles(loop, arm, 1)
-    assert _commands(arm.answers()) == [P.CMD_ENABLE]
-    arm.status = P.STATUS_ENABLED
-    _cycles(loop, arm, 1)
-    assert loop.state is Lifecycle.ACTIVE and loop.status.last_fault is None
-
-
-def test_an_enable_that_waits_for_the_arm_does_not_expire() -> None:
-    """``meshimp run --enable`` (a unit started with the arm): the request waits for the
-    arm's first state however late it comes; the handshake runs from there."""
-    loop, arm = _loop(FixedTorque(), enable_timeout=0.01)
-    arm.status = P.STATUS_BRAKED
-    loop.enable(wait_for_arm=True)
+    loop.enable(wait_for_arm)
     _silence(loop, 0.06)
     _cycles(loop, arm, 1)
     assert _commands(arm.answers()) == [P.CMD_ENABLE]
