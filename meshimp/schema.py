@@ -319,8 +319,15 @@ class FrictionCompensationConfig(Section):
     v_smooth: float = Field(
         default=0.01, ge=2e-3, le=1.0, description="rad/s over which the Coulomb part turns"
     )
-    # above 1 the compensation exceeds the model it was identified as: not passive
-    fraction: float = Field(default=1.0, ge=0.0, le=1.0, description="share compensated")
+    # above 1 the compensation exceeds the model it was identified as: not passive. No
+    # default: the margin below 1 is against an identification biased high, which only
+    # whoever identified it can judge, and 1 (the old default) is no margin at all
+    fraction: float = Field(
+        ge=0.0,
+        le=1.0,
+        description="share of the identified values compensated; passive while that share "
+        "of them is at most the true friction",
+    )
 
 
 class ControlConfig(Section):

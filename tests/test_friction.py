@@ -15,6 +15,9 @@ import numpy as np
 import pytest
 import yaml
 
+from meshimp.bridge import protocol as P
+from meshimp.bridge.inproc import InprocTransport
+from meshimp.bridge.service import Lifecycle, ServiceLoop
 from meshimp.build import build_controller
 from meshimp.config import path as config_path
 from meshimp.control.controller import Gains, JointState, MeshImpedanceLaw, Setpoint
@@ -22,6 +25,7 @@ from meshimp.control.modes import CartesianFeedForward
 from meshimp.control.scene import Scene, default_scene
 from meshimp.control.trajectory import Lissajous
 from meshimp.hw_sim.realism import JointModel
+from meshimp.run import bridge_limits, gravity_torque
 from meshimp.schema import load
 from tests.test_config_schema import _file, _refused, _with, minimal  # noqa: F401
 
@@ -129,11 +133,94 @@ def test_bad_compensation_is_one_line_naming_the_field(
     value: Any,
     match: str,  # noqa: F811
 ) -> None:
-    good = {"coulomb": [0.3] * 7, "viscous": [0.3] * 7}
+    good = {"coulomb": [0.3] * 7, "viscous": [0.3] * 7, "fraction": 1.0}
     data = _with(_with(minimal, FC, good), dotted, value)
     error = _refused(_file(tmp_path, data))
     assert all(line.startswith(dotted) for line in error.problems), error.problems
     assert any(re.search(match, line) for line in error.problems), error.problems
+
+
+def test_the_fraction_has_no_default_a_section_without_it_does_not_start(
+    tmp_path: Path,
+    minimal: dict[str, Any],  # noqa: F811
+) -> None:
+    """The fraction is the margin against identified values above the true friction
+    (docs/derivations.md, "Joint friction compensation"): no number is right for every
+    identification, and 1, the old default, is no margin at all (the passivity edge
+    with a perfect identification). A config states it or is refused, in one line."""
+    data = _with(minimal, FC, {"coulomb": [0.3] * 7, "viscous": [0.3] * 7})
+    error = _refused(_file(tmp_path, data))
+    assert len(error.problems) == 1, error.problems
+    assert re.fullmatch(rf"{FC}.fraction: missing \(.*passive.*\)", error.problems[0])
+    load(_file(tmp_path, _with(data, f"{FC}.fraction", 0.8)))
+
+
+def _enable_moving(
+    tmp_path: Path, data: dict[str, Any], dq: np.ndarray, cycles: int
+) -> tuple[ServiceLoop, dict[int, np.ndarray], list[P.TorqueFrame], Any]:
+    """The service loop as ``meshimp run`` builds it (bridge limits, the bridge's own
+    gravity torque as the first command's reference) for config ``data``, enabled on
+    its third state of an arm that moves at ``dq`` from q_start (pushed by hand)
+    whatever the torque; returns the loop, q by seq, the torque frames sent enabled
+    and the bridge's gravity."""
+    # (the loop runs as fast as the test sends, on a shared machine: timing is not tested)
+    cfg = load(_file(tmp_path, _with(data, "watchdog.overrun_budget", 1.0)))
+    ctl = build_controller(cfg)
+    q0 = np.array(cfg.emulator.q_start)
+    ctl.warm_up(q0)
+    robot = ctl.law.robot
+    ours, arm = InprocTransport.pair()
+    gravity = gravity_torque(robot)
+    loop = ServiceLoop(
+        ours, ctl, cfg.control.rate_hz, bridge_limits(cfg.watchdog, robot), hold_torque=gravity
+    )
+    loop.configure()
+    qs, sent = {}, []
+    for i in range(cycles):
+        if i == 2:
+            loop.enable()
+        q = q0 + dq * i / cfg.control.rate_hz
+        state = P.ArmState(i % 256, P.STATUS_ENABLED, q, dq, np.zeros(7), np.zeros(6))
+        frame = P.encode_state(state)
+        qs.setdefault(i % 256, P.decode_state(frame).q)  # (the first 256: as the wire has it)
+        arm.send(P.STATE_ID, frame)
+        loop.run_cycle()
+        while (f := arm.recv(0.0)) is not None:
+            frame = P.decode(*f)
+            if f[0] == P.TORQUE_ID and frame.flags & P.FLAG_ENABLE:  # type: ignore[union-attr]
+                sent.append(frame)
+    return loop, qs, sent, gravity
+
+
+def test_enabling_while_the_arm_moves_brings_the_coulomb_torque_in_at_the_rate_limit(
+    tmp_path: Path,
+    minimal: dict[str, Any],  # noqa: F811
+) -> None:
+    """The arm already moving at enable (50 mrad/s a joint, pushed by hand):
+    the feed-forward's Coulomb part is its whole 20 Nm (the schema's most) from the
+    first ACTIVE cycle. The controller's torque limiter steps the first command from
+    the gravity torque (control/limits.py), so the 20 Nm come in at control.tau_rate_max
+    over about 60 cycles: no FAULT, the bridge's check (against its own gravity torque,
+    then the last command) never trips, every step on the wire is within the rate limit
+    (plus the wire's 0.01 Nm rounding), and once in, the torque is the uncompensated
+    loop's plus exactly the model."""
+    dq = np.full(7, 0.05)
+    fc = {"coulomb": [20.0] * 7, "viscous": [0.3] * 7, "fraction": 1.0}
+    on = _enable_moving(tmp_path, _with(minimal, FC, fc), dq, 600)
+    off = _enable_moving(tmp_path, minimal, dq, 600)
+    for loop, qs, sent, gravity in (on, off):
+        assert loop.state is Lifecycle.ACTIVE and loop.status.faults == 0, loop.status.last_fault
+        assert len(sent) >= 590
+        step = np.asarray(loop.limits.tau_rate_max) / 3000.0
+        tau = np.array([f.tau for f in sent])
+        first = tau[0] - gravity(qs[sent[0].seq])
+        assert np.all(np.abs(first) <= step + 0.005 + 1e-9), first
+        assert np.all(np.abs(np.diff(tau, axis=0)) <= step + 0.01 + 1e-9)
+    added = np.array([f.tau for f in on[2]]) - np.array([f.tau for f in off[2]])
+    assert np.abs(added[0]).max() <= 2 * 0.34  # each loop one step from the same gravity
+    assert np.abs(added[55]).max() < 20.0 and np.abs(added[60:62]).max() > 19.0  # ~60 steps
+    model = 20.0 * math.tanh(0.05 / 0.01) + 0.3 * 0.05
+    np.testing.assert_allclose(added[200:], model, atol=0.011)  # in full, to the rounding
 
 
 def _torque(tmp_path: Path, data: dict[str, Any], state: JointState) -> np.ndarray:
