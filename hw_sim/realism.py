@@ -200,8 +200,8 @@ class Body:
         for a point on the controller's mesh and the mesh's normal there, how far the
         body stands out of the mesh (> 0: the body is above it). Newton on
         g(delta) = u_z - z(u_x, u_y), u the body coordinates of p + delta n, from
-        delta = 0: the crossing nearest the mesh where the body is as smooth as the
-        realism's ranges make it (tests/test_emulator_realism.py, against brentq).
+        delta = 0: on the default body, the crossing nearest the mesh
+        (tests/test_emulator_realism.py, against brentq on a dense bracket).
 
         Raises:
             NoCrossing: a line on which Newton's step has not fallen below
