@@ -38,7 +38,7 @@ def _enabled_loop(scene: Scene, controller: Controller) -> tuple[ServiceLoop, In
         hold_torque=gravity_torque(scene.robot),  # as meshimp run wires it
     )
     loop.configure()
-    loop.enable()
+    loop.enable(wait_for_arm=True)  # the frames are built after it
     return loop, arm
 
 

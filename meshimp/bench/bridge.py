@@ -183,7 +183,7 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
         hold = gravity_torque(scene.robot)
         loop = ServiceLoop(link, controller, 3000.0, limits, hold_torque=hold)
         loop.configure()
-        loop.enable()
+        loop.enable(wait_for_arm=True)  # the arm process starts after it
         arm.start()
         here = os.sched_getaffinity(0)
         arm_cpu = min(here) if len(here) > 1 else None
