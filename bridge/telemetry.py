@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from meshimp.bridge.protocol import N_JOINTS
+from meshimp.geometry.io import create
 
 # a record: t, seq, q, tau, rho, rho_d (6 wide: 5 coordinates, 6 with roll), wrench,
 # then how many task coordinates there are and whether the wrench is valid
@@ -144,7 +145,7 @@ class JsonLines:
     """The JSON-lines sink: a record a line."""
 
     def __init__(self, path: str) -> None:
-        self._fh = open(path, "w")
+        self._fh = create(path)
 
     def write(self, rows: NDArray[np.float64]) -> None:
         for r in rows:

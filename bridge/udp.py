@@ -29,6 +29,7 @@ from collections import deque
 from pathlib import Path
 
 from meshimp.bridge.transport import LATE_FRAMES, Readable, Transport, TransportError
+from meshimp.geometry.io import create
 
 MAGIC = b"MI"
 VERSION = 2  # 2: frames bound to a session (1 had no handshake)
@@ -384,6 +385,5 @@ def connect(links: list[UdpTransport], timeout: float = 5.0) -> None:
 
 def write_key(path: str | Path) -> None:
     """Create a random key file readable by its owner only (for set-up and tests)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "wb") as fh:
+    with create(path, "xb", 0o600) as fh:
         fh.write(os.urandom(32).hex().encode())

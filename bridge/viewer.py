@@ -33,12 +33,13 @@ from __future__ import annotations
 import logging
 import re
 import time
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import IO, TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from meshimp.bridge import telemetry as T
+from meshimp.geometry.io import create
 
 if TYPE_CHECKING:
     from meshimp.control.robot import RobotModel
@@ -162,10 +163,13 @@ class RerunSink:
         rec = rr.RecordingStream("meshimp")
         self.dest, self.live = dest, is_live(dest)
         layout = _layout(scene.task_names)
+        self._file: IO[bytes] | None = None
         if self.live:
             rec.connect_grpc(dest, default_blueprint=layout)
-        else:
-            rec.save(dest, default_blueprint=layout)
+        else:  # Rerun opens a file by name only: given the one ``create`` opened (by the
+            # name of its descriptor), it follows no symlink planted at ``dest``
+            self._file = create(dest, "wb")
+            rec.save(f"/proc/self/fd/{self._file.fileno()}", default_blueprint=layout)
         self._rec = rec
         self._pending: list[NDArray[np.float64]] = []
         self.dropped = 0  # records not sent while a live viewer did not answer
@@ -273,3 +277,5 @@ class RerunSink:
                 self.dest,
             )
         self._rec.disconnect()  # (waits up to 5 s for a viewer that is away)
+        if self._file is not None:
+            self._file.close()

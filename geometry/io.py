@@ -1,8 +1,14 @@
-"""Reading surfaces from files (STL, OBJ, PLY via trimesh) and unit conversion."""
+"""Reading surfaces from files (STL, OBJ, PLY via trimesh) and unit conversion; and
+``create``, the one way every output file is opened (this room is the one every other
+imports)."""
 
 from __future__ import annotations
 
+import errno
+import os
+import stat
 from pathlib import Path
+from typing import IO, Any
 
 import numpy as np
 import trimesh
@@ -16,6 +22,50 @@ UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 # A patient surface spans centimetres to about a metre; anything outside this band is
 # almost surely a units mistake (a torso in mm read as m spans hundreds of "metres").
 EXTENT_RANGE_M = (5e-3, 5.0)
+
+
+# the flags of each writing mode of open(); "+" adds reading
+_MODES = {"w": os.O_TRUNC, "x": os.O_EXCL, "a": os.O_APPEND}
+
+
+def create(path: str | Path, mode: str = "w", perm: int = 0o666) -> IO[Any]:
+    """``path`` opened for writing as ``open(path, mode)`` would ("w", "x" or "a", with
+    "b" and "+"), made if missing, but never through a symlink at its name, never a
+    FIFO or device. The command checked the path before it started (meshimp.cli.args),
+    yet a local user can plant a symlink at the name (in /tmp, to /etc/...) between
+    that check and this open: it fails here, nothing written. ``perm``: a new file's
+    mode bits (less the umask).
+
+    Raises:
+        OSError: the open failed; a symlink or a file not regular there says so.
+    """
+    flags = os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC | _MODES[mode.strip("bt+")]
+    flags |= os.O_RDWR if "+" in mode else os.O_WRONLY
+    try:  # (non-blocking: a FIFO without a reader would hold the open for ever)
+        fd = os.open(path, flags | os.O_NONBLOCK, perm)
+    except OSError:  # (a symlink: ELOOP, EEXIST or EACCES by the kernel; a FIFO: ENXIO)
+        try:
+            there = os.lstat(path).st_mode
+        except OSError:
+            there = None
+        if there is not None:
+            _refuse(path, there)
+        raise
+    try:
+        _refuse(path, os.fstat(fd).st_mode)
+        os.set_blocking(fd, True)
+        return open(fd, mode)
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def _refuse(path: str | Path, mode: int) -> None:
+    """What ``create`` never writes to, as an error."""
+    if stat.S_ISLNK(mode):
+        raise OSError(errno.ELOOP, "a symlink; not written through", str(path))
+    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):  # (a directory: EISDIR says so)
+        raise OSError(errno.EINVAL, "not a regular file (a FIFO, socket or device)", str(path))
 
 
 def checked_path(path: str | Path) -> Path:

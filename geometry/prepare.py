@@ -810,7 +810,7 @@ def prepare_file(
     Raises:
         MeshError: unreadable, or what cannot be repaired (named).
     """
-    from meshimp.geometry.io import UNITS, read_mesh, to_metres
+    from meshimp.geometry.io import UNITS, create, read_mesh, to_metres
     from meshimp.geometry.surface import SurfaceModel
     from meshimp.geometry.validate import as_arrays
 
@@ -847,7 +847,9 @@ def prepare_file(
         )
     try:
         o.parent.mkdir(parents=True, exist_ok=True)
-        trimesh.Trimesh(model.V / UNITS[units], model.F, process=False).export(o)
+        with create(o, "wb") as fh:
+            mesh = trimesh.Trimesh(model.V / UNITS[units], model.F, process=False)
+            mesh.export(fh, file_type=o.suffix[1:].lower())
     except OSError as exc:
         raise PrepareError(f"{o}: cannot write: {exc.strerror}") from exc
     return report

@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from meshimp.bridge.udp import write_key
 from meshimp.config import path as data_path
+from meshimp.geometry.io import create
 from meshimp.loopback import free_port
 
 DEMO_CONFIG = data_path("demo.yaml")
@@ -50,7 +51,7 @@ def loopback_config(tmp: Path, source: Path = DEMO_CONFIG) -> Path:
 def _spawn(*args: str, log: Path) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [sys.executable, "-m", "meshimp", *args],
-        stdout=open(log, "wb"),
+        stdout=create(log, "wb"),
         stderr=subprocess.STDOUT,
     )
 
@@ -159,7 +160,7 @@ def plots(out: Path, telemetry: list[dict[str, Any]], truth: dict[str, Any]) -> 
     fig.colorbar(sc, ax=ax[1], label="z (mm)")
     fig.tight_layout()
     files.append(out / "trajectory.png")
-    fig.savefig(files[-1], dpi=120)
+    save_figure(fig, files[-1])
     plt.close(fig)
     fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
     ax[0].plot(t, rho_d[:, 2], "k--", lw=1, label="d desired")
@@ -171,7 +172,7 @@ def plots(out: Path, telemetry: list[dict[str, Any]], truth: dict[str, Any]) -> 
     ax[1].set(xlabel="t (s)", ylabel="contact force (N)", title="emulator ground truth")
     fig.tight_layout()
     files.append(out / "distance_force.png")
-    fig.savefig(files[-1], dpi=120)
+    save_figure(fig, files[-1])
     plt.close(fig)
     return files
 
@@ -238,5 +239,13 @@ def run(out: Path, duration: float, progress: Callable[[float, float], None]) ->
         telemetry, truth, service, emulator = run_pair(cfg, out, duration, progress)
     summary = summarize(telemetry, truth, SETTLE_S, service, emulator)
     summary["plots"] = [p.name for p in plots(out, telemetry, truth)]
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    with create(out / "summary.json") as fh:
+        json.dump(summary, fh, indent=2)
     return summary
+
+
+def save_figure(fig: Any, path: Path) -> None:
+    """``fig`` as a PNG at ``path``, opened by ``create`` (matplotlib would follow a
+    symlink planted there)."""
+    with create(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=120)

@@ -45,7 +45,15 @@ import yaml
 from numpy.typing import NDArray
 
 from meshimp.config import path as data_path
-from meshimp.demo import SETTLE_S, DemoError, contact_losses, loopback_config, run_pair
+from meshimp.demo import (
+    SETTLE_S,
+    DemoError,
+    contact_losses,
+    loopback_config,
+    run_pair,
+    save_figure,
+)
+from meshimp.geometry.io import create
 
 EXPERIMENTS = ("III-A", "III-B1", "III-B2", "III-B3")
 JOBS = 2  # experiments run at once
@@ -297,7 +305,8 @@ def run_one(
         paper=PAPER[name],
     )
     result["plots"] = [p.name for p in plots(where, name, cfg, surface, series, telemetry, truth)]
-    (where / "result.json").write_text(json.dumps(result, indent=2))
+    with create(where / "result.json") as fh:
+        json.dump(result, fh, indent=2)
     return result, series
 
 
@@ -342,7 +351,8 @@ def run(
         except KeyboardInterrupt:  # the running pairs end with it; none queued may start
             pool.shutdown(wait=False, cancel_futures=True)
             raise
-    (out / "table.md").write_text(table(results))
+    with create(out / "table.md") as fh:
+        fh.write(table(results))
     if all(n in series for n in EXPERIMENTS[1:]):
         fig8(out, {n: series[n] for n in EXPERIMENTS[1:]})
     return results
@@ -455,7 +465,7 @@ def plots(
     fig.suptitle(f"{name}: task coordinates and contact force (cf. the seed's Fig. 7a / 8)")
     fig.tight_layout()
     files.append(out / "coordinates.png")
-    fig.savefig(files[-1], dpi=120)
+    save_figure(fig, files[-1])
     plt.close(fig)
 
     # Gauss map (Fig. 7c): the desired normal n(s_d) and the probe's back axis -z_T,
@@ -484,7 +494,7 @@ def plots(
     )
     ax2.legend(loc="upper right")
     files.append(out / "gauss_map.png")
-    fig.savefig(files[-1], dpi=120)
+    save_figure(fig, files[-1])
     plt.close(fig)
     return files
 
@@ -504,6 +514,6 @@ def fig8(out: Path, series: dict[str, Series]) -> Path:
         ax[1, j].set(xlabel="t (s)", ylabel="contact force (N)")
     fig.tight_layout()
     path = out / "fig8.png"
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path)
     plt.close(fig)
     return path

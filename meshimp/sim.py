@@ -12,6 +12,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from meshimp.bridge.transport import open_link
+from meshimp.geometry.io import create
 from meshimp.hw_sim.emulator import Emulator, EmulatorConfig
 from meshimp.schema import ConfigError, ServiceConfig
 
@@ -58,5 +59,6 @@ def run_emulator(cfg: ServiceConfig, duration: float | None, truth: Path | None)
         gc.unfreeze()
     link.close()
     if truth is not None:
-        truth.write_text(json.dumps(vars(emu.truth)))
+        with create(truth) as fh:
+            json.dump(vars(emu.truth), fh)
     return emu.summary()

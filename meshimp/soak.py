@@ -24,6 +24,7 @@ from typing import Any
 
 import yaml
 
+from meshimp.geometry.io import create
 from meshimp.hw_sim.faults import Injection
 from meshimp.loopback import hands_on_config
 
@@ -71,7 +72,8 @@ def _config(tmp: Path, rate_hz: float, faults: Injection) -> Path:
         },
     }
     p = tmp / "soak.yaml"
-    p.write_text(yaml.safe_dump(cfg))
+    with create(p) as fh:
+        yaml.safe_dump(cfg, fh)
     return p
 
 
@@ -201,7 +203,7 @@ def run(
 def _run(cycles: int, rate_hz: float, faults: Injection, tmp: Path, every: float) -> Result:
     config = _config(tmp, rate_hz, faults)
     arm_out, telemetry = tmp / "arm.json", tmp / "telemetry.jsonl"
-    logs = {name: (tmp / f"{name}.log").open("w") for name in ("arm", "service")}
+    logs = {name: create(tmp / f"{name}.log") for name in ("arm", "service")}
     py = [sys.executable]
     arm = subprocess.Popen(
         [*py, "-m", "meshimp.soak", str(config), str(arm_out)],
@@ -211,7 +213,7 @@ def _run(cycles: int, rate_hz: float, faults: Injection, tmp: Path, every: float
     service_out = tmp / "service.json"
     duration = cycles / rate_hz
     started = time.monotonic()
-    with service_out.open("w") as so:
+    with create(service_out) as so:
         service = subprocess.Popen(
             [*py, "-m", "meshimp", "run", "--config", str(config), "--enable"]
             + ["--duration", repr(duration), "--telemetry", str(telemetry)],
@@ -270,7 +272,8 @@ def _run(cycles: int, rate_hz: float, faults: Injection, tmp: Path, every: float
     inj = emu["injected_while_answered"]
     problems = _accounting(svc, emu, tel, cycles)
     start = _settled(rss["service"], active_at[0] if active_at else 0, every)
-    (tmp / "rss.json").write_text(json.dumps({"every_s": every, "settled": start, **rss}))
+    with create(tmp / "rss.json") as fh:
+        json.dump({"every_s": every, "settled": start, **rss}, fh)
     growth = {name: _growth_kb(s, min(start, max(len(s) - 3, 0))) for name, s in rss.items()}
     for name, kb in growth.items():
         if kb > RSS_GROWTH_MAX_KB:
@@ -401,7 +404,8 @@ def _arm(config: Path, out: Path) -> None:
         enable_edge=emu.enable_edge,
         injected_while_answered=emu.lost_at_answer,
     )
-    out.write_text(json.dumps(summary))
+    with create(out) as fh:
+        json.dump(summary, fh)
 
 
 if __name__ == "__main__":

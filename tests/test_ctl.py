@@ -289,12 +289,12 @@ def test_touch_is_refused_before_the_first_valid_state(
 @pytest.mark.parametrize(
     ("where", "error"),
     [
-        ("dir", "is a directory, not a CSV file"),
+        ("dir", "a directory, not a file"),
         ("missing/t.csv", "no such directory"),
         ("other.csv", "its first line is not the header x,y,z"),
         ("blank_first.csv", "its first line is not the header x,y,z"),  # (register's rule)
-        ("link.csv", "is a symlink"),
-        ("dangling.csv", "is a symlink"),  # (following it would create what it names)
+        ("link.csv", "a symlink"),
+        ("dangling.csv", "a symlink"),  # (following it would create what it names)
         ("fifo", "not a regular file"),  # (opening it would block)
     ],
 )

@@ -93,10 +93,13 @@ def schema(args: argparse.Namespace) -> int:
     if args.out is None:
         sys.stdout.write(text)
         return 0
+    from meshimp.geometry.io import create
+
     problem = args_.unwritable(args.out)
     if problem is None:
         try:
-            args.out.write_text(text)
+            with create(args.out) as fh:
+                fh.write(text)
         except OSError as exc:
             problem = exc.strerror
     if problem is not None:

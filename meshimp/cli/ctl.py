@@ -6,12 +6,12 @@ import argparse
 import json
 import math
 import os
-import stat
 import sys
 from pathlib import Path
 from typing import Any
 
 from meshimp.cli import args as args_
+from meshimp.geometry.io import create
 
 HEADER = "x,y,z"  # what ``meshimp register --points`` reads (geometry.register.read_points)
 
@@ -61,24 +61,12 @@ def command(args: argparse.Namespace) -> int:
 
 
 def _touch_file_refusal(out: Path) -> str | None:
-    """Why ``out`` cannot take a touch (checked before asking the service), or None: it
-    must be a regular file (not a symlink, a FIFO or a device), empty or a touch CSV."""
-    try:
-        st = out.lstat()
-    except FileNotFoundError:
-        st = None
-    except OSError as exc:
-        return f"--out {out}: {exc.strerror}"
-    if st is not None and stat.S_ISLNK(st.st_mode):
-        return f"--out {out}: is a symlink; give the file it points to"
-    if st is not None and stat.S_ISDIR(st.st_mode):
-        return f"--out {out}: is a directory, not a CSV file"
-    if st is not None and not stat.S_ISREG(st.st_mode):
-        return f"--out {out}: not a regular file"
+    """Why ``out`` cannot take a touch (checked before asking the service), or None: a
+    file a command can write (``args.unwritable``), empty or a touch CSV."""
     problem = args_.unwritable(out)
     if problem is not None:
         return f"--out {out}: {problem}"
-    if st is None:  # a new file
+    if not out.exists():  # a new file
         return None
     with out.open("rb") as f:
         head = f.read(len(HEADER) + 64)  # (the header line, not the whole file)
@@ -111,14 +99,8 @@ def _touch(status: object, out: Path) -> int:
         )
         return 1
     row = ",".join(f"{x:.9f}" for x in tip) + "\n"  # (nm: the CSV loses nothing real)
-    try:
-        # no symlink followed, and the file opened is checked again (it may have been
-        # replaced since the refusal check)
-        fd = os.open(out, os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_NOFOLLOW, 0o644)
-        with os.fdopen(fd, "r+b") as f:
-            if not stat.S_ISREG(os.fstat(fd).st_mode):
-                print(f"meshimp ctl: error: --out {out}: not a regular file", file=sys.stderr)
-                return 2
+    try:  # (the file may have been replaced since the refusal check: create checks it)
+        with create(out, "a+b") as f:
             size = f.seek(0, os.SEEK_END)
             if size == 0:
                 row = HEADER + "\n" + row

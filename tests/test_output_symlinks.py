@@ -1,0 +1,243 @@
+"""A hostile local user against root's output files. With ``fs.protected_symlinks = 0``
+(as on this machine) the kernel follows any symlink, so a user who plants
+``/tmp/x -> /etc/something`` before root runs ``meshimp ... --out /tmp/x`` had root
+write ``/etc/something``. Every output option refuses what the kernel's
+protected_symlinks rule refuses (a symlink in a sticky world-writable directory, owned
+by neither the caller nor that directory's owner), an output file is never a symlink,
+and the writers open without following one at the name (a symlink planted after the
+check fails the open instead of being written through)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from tests.test_user_errors import _meshimp, _one_clear_line, _outputs
+
+STRANGER = 65534  # nobody: neither the caller (root here) nor the sticky directory's owner
+KEPT = "root's own, not yours\n"
+
+
+def _sticky(where: Path, owner: int = 0, mode: int = 0o1777) -> Path:
+    """A shared directory like /tmp (mode 1777 unless told)."""
+    where.mkdir()
+    os.chown(where, owner, owner)
+    os.chmod(where, mode)  # (after mkdir: the umask would clear the world's bits)
+    return where
+
+
+def _plant(link: Path, target: Path, owner: int = STRANGER) -> Path:
+    link.symlink_to(target)
+    os.lchown(link, owner, owner)
+    return link
+
+
+@pytest.fixture
+def victim(tmp_path: Path) -> Path:
+    """A file outside the shared directory, the planted symlinks' target."""
+    target = tmp_path / "etc" / "something"
+    target.parent.mkdir()
+    target.write_text(KEPT)
+    return target
+
+
+# every command line that writes a path the user names (test_user_errors' list, and
+# experiment, which shares the check of demo's --out)
+OUTPUTS = [*_outputs("x"), (["experiment", "III-B3", "--out", "x", "--seconds", "3.5"], "--out")]
+
+
+@pytest.mark.parametrize("case", range(len(OUTPUTS)), ids=[f"{a[0]}{o}" for a, o in OUTPUTS])
+def test_a_strangers_symlink_in_a_sticky_directory_is_refused_and_nothing_written(
+    tmp_path: Path, victim: Path, case: int
+) -> None:
+    """A user planted the output's name in /tmp pointing into /etc: one line naming the
+    option and the path, exit 2, the target as it was (and no directory made through
+    it)."""
+    argv, option = OUTPUTS[case]
+    argv = list(argv)
+    i = argv.index(option) + 1
+    directory = argv[0] in ("soak", "demo", "experiment")
+    name = "out" if directory else "out" + Path(argv[i]).suffix
+    target = victim.parent if directory else victim
+    link = _plant(_sticky(tmp_path / "shared") / name, target)
+    argv[i] = str(link)
+    out = _meshimp(*argv)
+    _one_clear_line(out, f"meshimp {argv[0]}", f"{option} {link}", "symlink", str(STRANGER))
+    assert victim.read_text() == KEPT
+    assert sorted(victim.parent.iterdir()) == [victim]
+
+
+def test_a_strangers_symlink_higher_up_the_path_is_refused_too(
+    tmp_path: Path, victim: Path
+) -> None:
+    """The planted symlink is a directory of the path (/tmp/d -> /etc, --out
+    /tmp/d/something): each component is checked, not only the last."""
+    link = _plant(_sticky(tmp_path / "shared") / "d", victim.parent)
+    out = _meshimp("config", "schema", "--out", str(link / victim.name))
+    _one_clear_line(out, "--out", str(link / victim.name), f"symlink {link}")
+    assert victim.read_text() == KEPT
+
+
+def test_a_chain_is_followed_to_the_strangers_link(tmp_path: Path, victim: Path) -> None:
+    """Root's own relative symlink in /tmp leading to the stranger's: the stranger's is
+    named (the walk follows each link's target, as the kernel does)."""
+    shared = _sticky(tmp_path / "shared")
+    theirs = _plant(shared / "theirs", victim.parent)
+    _plant(shared / "mine", Path("theirs"), owner=0)
+    out = _meshimp("config", "schema", "--out", str(shared / "mine" / "new.json"))
+    _one_clear_line(out, "--out", f"symlink {theirs}")
+    assert sorted(victim.parent.iterdir()) == [victim]
+
+
+def _refusal(path: Path, directory: bool = False) -> str | None:
+    from meshimp.cli import args as args_
+
+    return args_.unwritable(path, directory=directory)
+
+
+@pytest.mark.parametrize(
+    ("mode", "dir_owner", "link_owner", "refused"),
+    [
+        (0o1777, 0, STRANGER, True),  # /tmp and a stranger's link: the attack
+        (0o1777, 0, 0, False),  # the caller's own link
+        (0o1777, STRANGER, STRANGER, False),  # the directory's owner's link
+        (0o1775, 0, STRANGER, False),  # sticky, not world-writable: the owner chose
+        (0o0777, 0, STRANGER, False),  # world-writable, not sticky: the kernel follows too
+    ],
+)
+def test_the_rule_is_the_kernels_protected_symlinks(
+    tmp_path: Path, mode: int, dir_owner: int, link_owner: int, refused: bool
+) -> None:
+    """Refused exactly where fs.protected_symlinks = 1 would refuse to follow: in a
+    sticky world-writable directory, owned by neither the follower nor the directory's
+    owner. A directory output through an allowed link is made where it points."""
+    where = tmp_path / "elsewhere"
+    where.mkdir()
+    link = _plant(_sticky(tmp_path / "shared", dir_owner, mode) / "d", where, link_owner)
+    why = _refusal(link / "x.json")
+    assert (why is not None and f"symlink {link}" in why) == refused, why
+    assert (_refusal(link / "made", directory=True) is not None) == refused
+    assert (where / "made").is_dir() != refused
+
+
+def test_an_output_file_that_is_a_symlink_is_refused_even_the_callers_own(
+    tmp_path: Path, victim: Path
+) -> None:
+    """The writers do not follow a symlink at the name, so the check says so first (not
+    a failed open at the end of a long run): a dangling one too, which would create
+    what it names."""
+    for target in (victim, tmp_path / "made_by_the_link"):
+        link = tmp_path / "link.json"
+        link.unlink(missing_ok=True)
+        link.symlink_to(target)
+        out = _meshimp("config", "schema", "--out", str(link))
+        _one_clear_line(out, f"--out {link}", "a symlink")
+    assert victim.read_text() == KEPT and not (tmp_path / "made_by_the_link").exists()
+
+
+def test_normal_outputs_are_still_written(tmp_path: Path) -> None:
+    """Through a directory symlink of one's own, and a file that is there already."""
+    real = tmp_path / "real"
+    real.mkdir()
+    (tmp_path / "mine").symlink_to(real)
+    old = real / "schema.json"
+    old.write_text("yesterday's")
+    for path in (tmp_path / "mine" / "schema.json", tmp_path / "new.json"):
+        out = _meshimp("config", "schema", "--out", str(path))
+        assert out.returncode == 0, out.stderr
+        assert path.read_text().startswith("{")
+
+
+# --- the race: the name becomes a symlink after the check passed ---
+
+
+def test_the_one_writer_does_not_follow_a_symlink_planted_after_the_check(
+    tmp_path: Path, victim: Path
+) -> None:
+    from meshimp.geometry.io import create
+
+    link = _plant(_sticky(tmp_path / "shared") / "x", victim)
+    dangling = _plant(tmp_path / "shared" / "y", victim.parent / "new")
+    for path in (link, dangling):
+        for mode in ("w", "wb", "a+b", "x"):
+            with pytest.raises(OSError, match="symlink"):
+                create(path, mode)
+    assert victim.read_text() == KEPT
+    assert sorted(victim.parent.iterdir()) == [victim]
+
+
+def test_the_one_writer_refuses_a_fifo_planted_after_the_check(tmp_path: Path) -> None:
+    """(opened for writing, a FIFO without a reader blocks for ever)"""
+    from meshimp.geometry.io import create
+
+    os.mkfifo(tmp_path / "fifo")
+    with pytest.raises(OSError, match="not a regular file"):
+        create(tmp_path / "fifo")
+
+
+def test_a_command_whose_check_was_raced_does_not_write_through(
+    tmp_path: Path,
+    victim: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The check passed (the name was free); the symlink appeared before the write: the
+    command's own write fails in one line, the target as it was."""
+    from meshimp.cli import args as args_
+    from meshimp.cli import main
+
+    link = _plant(_sticky(tmp_path / "shared") / "x.json", victim)
+    monkeypatch.setattr(args_, "unwritable", lambda path, directory=False: None)
+    assert main(["config", "schema", "--out", str(link)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--out {link}" in err and "symlink" in err, err
+    assert victim.read_text() == KEPT
+
+
+@pytest.mark.parametrize("suffix", [".jsonl", ".rrd"])
+def test_the_telemetry_sinks_do_not_write_through_a_planted_symlink(
+    tmp_path: Path, victim: Path, suffix: str
+) -> None:
+    from meshimp.bridge.telemetry_writer import open_sink
+    from tests.test_telemetry import _scene
+
+    link = _plant(_sticky(tmp_path / "shared") / f"t{suffix}", victim)
+    with pytest.raises(OSError, match="symlink"):
+        open_sink(str(link), _scene())
+    assert victim.read_text() == KEPT
+
+
+def test_the_plots_and_files_in_an_output_directory_do_not_follow_a_planted_symlink(
+    tmp_path: Path, victim: Path
+) -> None:
+    """The directory is the user's own (say, shared with a stranger who can write in
+    it): a plot's name made a symlink is not written through."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from meshimp.demo import save_figure
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "trajectory.png").symlink_to(victim)
+    fig = plt.figure()
+    try:
+        with pytest.raises(OSError, match="symlink"):
+            save_figure(fig, out / "trajectory.png")
+    finally:
+        plt.close(fig)
+    assert victim.read_text() == KEPT
+
+
+def test_ctl_uses_the_one_check(tmp_path: Path) -> None:
+    """meshimp ctl's --out refusals are unwritable's (no copy of its checks)."""
+    from meshimp.cli import ctl
+
+    (tmp_path / "dir").mkdir()
+    for name in ("dir", "missing/t.csv"):
+        why = ctl._touch_file_refusal(tmp_path / name)
+        assert why == f"--out {tmp_path / name}: {_refusal(tmp_path / name)}"
