@@ -160,11 +160,13 @@ FRAMES_BY_ID = {f.frame_id: f for f in FRAMES}
 _STATE = FRAMES_BY_ID[STATE_ID]
 _Q_SCALE = 2.0**-21  # 24 bits: +-4 rad, 0.48 urad
 _DQ_SCALE = 1e-3
-_TAU_SCALE = 0.01
+# Nm: the torque signals' scale (measured and commanded), the grid of every torque on the
+# wire; the bridge's second line rounds commands to it (bridge/service.py)
+TAU_QUANTUM = 0.01
 _WRENCH_SCALE = np.array([0.02, 0.02, 0.02, 0.0025, 0.0025, 0.0025])
 # q, dq, tau, wrench: the decoded state's raw integers in order
 _STATE_SCALES = np.concatenate(
-    [np.full(7, _Q_SCALE), np.full(7, _DQ_SCALE), np.full(7, _TAU_SCALE), _WRENCH_SCALE]
+    [np.full(7, _Q_SCALE), np.full(7, _DQ_SCALE), np.full(7, TAU_QUANTUM), _WRENCH_SCALE]
 )
 _STATE_HEAD = struct.Struct("<BB")
 _STATE_MID = struct.Struct("<14h")  # dq, tau at bytes 23..50
@@ -233,7 +235,7 @@ def _pack_torque(
     not finite or outside the 16-bit range (NaN fails both comparisons)."""
     out[0], out[1] = seq & 0xFF, flags & 0xFF
     for i in range(N_JOINTS):
-        r = np.rint(tau[i] / _TAU_SCALE)
+        r = np.rint(tau[i] / TAU_QUANTUM)  # (exact on the service's, on the grid already)
         if not (-32768.0 <= r <= 32767.0):
             return False
         v = np.int64(r) & 0xFFFF
@@ -327,7 +329,7 @@ def decode_torque(data: bytes | bytearray | memoryview) -> TorqueFrame:
     seq, flags, *tau = _TORQUE.unpack_from(data, 0)
     if flags & ~FLAG_ENABLE:
         raise ProtocolError(f"frame 0x{TORQUE_ID:03x}: reserved flag bits set: 0x{flags:02x}")
-    return TorqueFrame(seq, flags, np.array(tau, dtype=np.float64) * _TAU_SCALE)
+    return TorqueFrame(seq, flags, np.array(tau, dtype=np.float64) * TAU_QUANTUM)
 
 
 def encode_small(frame_id: int, a: int, b: int, c: int) -> bytes:

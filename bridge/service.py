@@ -39,16 +39,28 @@ log = logging.getLogger("meshimp.bridge")
 
 _F8 = numba.float64[::1]
 Arr = NDArray[np.float64]  # (7,): one value a joint
+# Nm: how far past a limit the second line lets a value be, the float rounding of the
+# limit itself (a controller's limiter clamping to prev + step lands within it), far
+# below a quantum
+_SLACK = 1e-9
 
 
 # compiled at import (explicit signature): as numpy calls the check cost more than the
 # compare it does, the more so with cold caches (docs/benchmarks-log.md, 2026-12-15,
 # "Bridge: first series")
 @numba.njit(numba.int64(_F8, _F8, _F8, _F8, _F8), cache=True)
-def _second_line(tau: Arr, prev: Arr, step: Arr, tau_max: Arr, out: Arr) -> int:  # pragma: no cover
-    """``out`` = ``tau`` clamped to +-``tau_max``, checked against ``prev``: -1 - i if
-    joint i's step exceeds its ``step`` (or is not a number), else how many joints were
-    clamped; on success ``prev`` becomes ``out``."""
+def _second_line(  # pragma: no cover - compiled
+    tau: Arr, prev: Arr, step: Arr, tau_max: Arr, sent: Arr
+) -> int:
+    """The bridge's second line, on what goes on the wire. The request, ``tau`` clamped
+    to +-``tau_max``, may step at most ``step`` from ``prev`` (the last request, or the
+    hold torque); it goes on the wire as the multiple of the torque quantum nearest it
+    within ``step`` of ``sent`` (the last command sent, or the hold torque) and within
+    ``tau_max``, the one rounding of a command (the encoder's is then exact). Returns
+    -1 - i if joint i's request steps too far (or is not a number, or no multiple lies
+    within both limits), else how many joints were clamped; ``prev`` and ``sent`` become
+    this command's (only partly after a failure: the caller FAULTs, and the next
+    command steps from the hold torque)."""
     clamped = 0
     for i in range(tau.shape[0]):
         t = tau[i]
@@ -56,11 +68,13 @@ def _second_line(tau: Arr, prev: Arr, step: Arr, tau_max: Arr, out: Arr) -> int:
             t, clamped = tau_max[i], clamped + 1
         elif t < -tau_max[i]:
             t, clamped = -tau_max[i], clamped + 1
-        if not abs(t - prev[i]) <= step[i]:
+        # the grid's range within both limits, in quanta
+        lo = np.ceil((max(sent[i] - step[i], -tau_max[i]) - _SLACK) / P.TAU_QUANTUM)
+        hi = np.floor((min(sent[i] + step[i], tau_max[i]) + _SLACK) / P.TAU_QUANTUM)
+        if not (abs(t - prev[i]) <= step[i] + _SLACK and lo <= hi):
             return -1 - i
-        out[i] = t
-    for i in range(tau.shape[0]):
-        prev[i] = out[i]
+        prev[i] = t
+        sent[i] = min(max(np.rint(t / P.TAU_QUANTUM), lo), hi) * P.TAU_QUANTUM
     return clamped
 
 
@@ -225,12 +239,13 @@ class _Heartbeat:
 
 @dataclass
 class _Guard:
-    """The bridge's second line on the torque: clamp and rate check."""
+    """The bridge's second line on the torque: clamp, rate check, the wire's rounding."""
 
     tau_max: NDArray[np.float64]  # (7,) Nm
     step: NDArray[np.float64]  # (7,) Nm a cycle
+    # the last request (clamped) and what went on the wire for it
     prev: NDArray[np.float64] = field(default_factory=lambda: np.zeros(P.N_JOINTS))
-    out: NDArray[np.float64] = field(default_factory=lambda: np.zeros(P.N_JOINTS))
+    sent: NDArray[np.float64] = field(default_factory=lambda: np.zeros(P.N_JOINTS))
     has_prev: bool = False
 
 
@@ -288,9 +303,15 @@ class ServiceLoop:
         self._overrun_run = 0
         self._t = 0.0
         self.arm_time = 0.0  # seconds of arm time seen, in any lifecycle state
-        tau_max = self.limits.tau_max or (32767 * 0.01,) * P.N_JOINTS  # the frame's range
-        # the allowed step per cycle, with room for the rounding of the limiter's clamp
-        step = np.asarray(self.limits.tau_rate_max, dtype=np.float64) * self.period + 1e-9
+        tau_max = self.limits.tau_max or (32767 * P.TAU_QUANTUM,) * P.N_JOINTS  # the frame's
+        step = np.asarray(self.limits.tau_rate_max, dtype=np.float64) * self.period
+        if (short := np.flatnonzero(step + _SLACK < P.TAU_QUANTUM)).size:
+            raise ValueError(
+                f"watchdog.tau_rate_max {list(self.limits.tau_rate_max)} is below one torque "
+                f"quantum ({P.TAU_QUANTUM:g} Nm) a cycle at {rate_hz:g} Hz at joint index(es) "
+                f"{short.tolist()}: the torque on the wire could never change; allowed: "
+                f">= {P.TAU_QUANTUM * rate_hz:g} Nm/s"
+            )
         self._guard = _Guard(np.array(tau_max, dtype=np.float64), step)
         self._enable_requested = False
         self._enable_waited = 0  # cycles since the enable command (-1: not sent yet)
@@ -577,14 +598,16 @@ class ServiceLoop:
 
     def _limit(self, arm: P.ArmState, tau: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """The bridge's second line: its absolute clamp, then its rate check against the
-        last command sent or, for the first ACTIVE command, the hold torque (the model's
-        gravity torque, else the measured torque of this state). None: FAULTed."""
+        last command or, for the first ACTIVE command, the hold torque (the model's
+        gravity torque, else the measured torque of this state); the torque to send,
+        within both limits as the wire carries it (``_second_line``). None: FAULTed."""
         g = self._guard
         first = not g.has_prev
         if first:
             g.prev[:] = arm.tau if self.hold_torque is None else self.hold_torque(arm.q)
+            g.sent[:] = g.prev
         tau = np.ascontiguousarray(tau, dtype=np.float64)
-        result = _second_line(tau, g.prev, g.step, g.tau_max, g.out)
+        result = _second_line(tau, g.prev, g.step, g.tau_max, g.sent)
         if result < 0:
             j = -1 - result
             since = "the hold torque" if first else "the last command"
@@ -596,7 +619,7 @@ class ServiceLoop:
         if result:
             self.status.clamped += 1
         g.has_prev = True
-        return g.out
+        return g.sent
 
     def snapshot(self) -> dict[str, Any]:
         """Status and counters, safe to read from another thread; ``tip``: the tool tip

@@ -782,3 +782,75 @@ def test_missed_cycles_are_periods_since_the_last_valid_state(
     assert loop.state is Lifecycle.ACTIVE and loop.status.missed == 2 and loop.status.late == 2
     loop = _virtual([0.0, 1.0, 2.0, 6.1], monkeypatch)
     assert loop.state is Lifecycle.FAULT and "3 consecutive cycles" in str(loop.status.last_fault)
+
+
+# -- the limits hold on the wire: what the arm decodes, not the float before rounding --
+
+
+class RampAtTheLimit(FixedTorque):
+    """From the hold torque, each joint's torque ramps at exactly the bridge's rate
+    (``sign`` its direction) through values off the wire's 0.01 Nm grid, into the
+    clamp on the joints that reach it."""
+
+    def __init__(self, hold: np.ndarray, step: np.ndarray, sign: np.ndarray) -> None:
+        super().__init__()
+        self.hold, self.step, self.sign, self.n = hold, step, sign, 0
+
+    def restart(self) -> None:
+        super().restart()
+        self.n = 0
+
+    def update(self, state: JointState, t: float) -> TorqueCommand:
+        cmd = super().update(state, t)
+        self.n += 1
+        return cmd._replace(tau=self.hold + self.sign * self.n * self.step)
+
+
+def test_the_torques_the_arm_decodes_keep_the_rate_limit_and_the_clamp() -> None:
+    """A controller ramping at exactly watchdog.tau_rate_max from a hold torque off the
+    0.01 Nm grid, against clamps off it: every step between the torques the arm decodes
+    (the first from the hold torque) is within tau_rate_max a period and every torque
+    within tau_max (rounding each command to the nearest quantum gave steps of 0.34 Nm
+    against 0.3333 and 5.01 Nm against a 5.007 clamp), and the loop stays ACTIVE; the
+    torques follow the ramp as closely as the grid lets them."""
+    rate = np.array([1000.0, 1000.0, 999.9, 500.0, 123.4, 1000.0, 30.03])  # Nm/s
+    tau_max = np.array([5.007, 5.007, 40.0, 40.0, 2.3456, 40.0, 40.0])
+    hold = np.array([0.123, -0.0456, 1.0037, 0.5, -2.0049, 0.0, 3.33333])
+    sign = np.array([1.0, -1.0, 1.0, -1.0, 1.0, 1.0, -1.0])
+    step = rate / RATE
+    ctl = RampAtTheLimit(hold, step, sign)
+    ours, theirs = InprocTransport.pair()
+    limits = WatchdogLimits(tau_max=tuple(tau_max), tau_rate_max=tuple(rate))
+    loop = ServiceLoop(ours, ctl, RATE, limits, hold_torque=lambda q: hold)  # type: ignore[arg-type]
+    loop.configure()
+    arm = Arm(theirs)
+    loop.enable()
+    cycles = 60  # joints 1 and 2 reach their clamp after 15
+    _cycles(loop, arm, cycles)
+    got = np.array([f.tau for f in _enabled(arm.answers())])
+    assert loop.state is Lifecycle.ACTIVE, loop.status.last_fault
+    assert got.shape == (cycles, 7)
+    tol = 1e-9  # Nm: far below a quantum, the float rounding of the limits themselves
+    steps = np.abs(np.diff(np.vstack([hold, got]), axis=0))
+    assert (steps <= step + tol).all(), (steps.max(axis=0), step)
+    assert (np.abs(got) <= tau_max + tol).all(), np.abs(got).max(axis=0)
+    # what the ramp asked for, clamped; the first torque lags it by less than a quantum
+    # (the grid's last value within a step of the hold torque), and each cycle adds at
+    # most the shortfall of the grid's largest step within the limit
+    n = np.arange(1, cycles + 1)[:, None]
+    asked = np.clip(hold + sign * n * step, -tau_max, tau_max)
+    q = P.TAU_QUANTUM
+    shortfall = step - np.floor(step / q + 1e-9) * q
+    assert (np.abs(got - asked) <= q + n * shortfall).all()
+    reached = np.abs(got[-1, :2])  # the clamped joints end at the grid's largest value
+    assert reached == pytest.approx(np.floor(tau_max[:2] / q) * q)
+
+
+def test_a_rate_limit_below_one_quantum_a_cycle_is_refused() -> None:
+    """Below 0.01 Nm a cycle no torque on the wire could step within the limit: the
+    second line would hold the first command for ever; 30 Nm/s at 3 kHz is one quantum."""
+    ours, _ = InprocTransport.pair()
+    rate = (1000.0,) * 6 + (29.0,)
+    with pytest.raises(ValueError, match=r"joint index\(es\) \[6\].*allowed: >= 30 Nm/s"):
+        ServiceLoop(ours, FixedTorque(), RATE, WatchdogLimits(tau_rate_max=rate))  # type: ignore[arg-type]
+    ServiceLoop(ours, FixedTorque(), RATE, WatchdogLimits(tau_rate_max=(30.0,) * 7))  # type: ignore[arg-type]
