@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from meshimp.geometry.io import create
+
 log = logging.getLogger("meshimp.geometry")
 
 _LIBRARIES = ("libigl", "numpy", "scipy", "trimesh", "numba")
@@ -72,7 +74,8 @@ def store(directory: Path, digest: str, arrays: dict[str, NDArray[np.generic]]) 
     try:
         directory.mkdir(parents=True, exist_ok=True)
         tmp = directory / f".{digest}.{os.getpid()}.tmp.npz"
-        np.savez(tmp, **arrays)  # type: ignore[arg-type]
+        with create(tmp, "wb") as fh:  # (a shared cache directory: no planted symlink)
+            np.savez(fh, **arrays)  # type: ignore[arg-type]
         os.replace(tmp, directory / f"{digest}.npz")
     except OSError as exc:
         log.warning("cannot write geometry cache in %s: %s", directory, exc)

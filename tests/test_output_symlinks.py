@@ -241,3 +241,19 @@ def test_ctl_uses_the_one_check(tmp_path: Path) -> None:
     for name in ("dir", "missing/t.csv"):
         why = ctl._touch_file_refusal(tmp_path / name)
         assert why == f"--out {tmp_path / name}: {_refusal(tmp_path / name)}"
+
+
+def test_the_geometry_cache_does_not_write_through_a_planted_symlink(
+    tmp_path: Path, victim: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A cache directory shared with others (MESHIMP_CACHE_DIR in /tmp): the entry's
+    temporary name is predictable, and a symlink there is not written through."""
+    import numpy as np
+
+    from meshimp.geometry import cache
+
+    shared = _sticky(tmp_path / "cache")
+    _plant(shared / f".d.{os.getpid()}.tmp.npz", victim)
+    cache.store(shared, "d", {"x": np.zeros(3)})
+    assert victim.read_text() == KEPT
+    assert "cannot write geometry cache" in caplog.text and "symlink" in caplog.text
