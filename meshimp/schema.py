@@ -38,6 +38,7 @@ from pydantic_core import ErrorDetails, PydanticCustomError
 
 from meshimp.bridge import busload
 from meshimp.bridge.collision import CollisionLimits
+from meshimp.bridge.protocol import TAU_QUANTUM
 from meshimp.bridge.reflexes import ReflexLimits
 from meshimp.bridge.service import WatchdogLimits
 from meshimp.bridge.transport import BusConfig, ExistingFile
@@ -611,6 +612,12 @@ class ServiceConfig(Section):
                     f"(wait_factor <= {MAX_WAIT_S * c.rate_hz:g})",
                 )
             )
+        # the bridge's own test (bridge/service.py, ServiceLoop), refused here in a line
+        short = [
+            i
+            for i, wd in enumerate(self.watchdog.tau_rate_max)
+            if wd / c.rate_hz + 1e-9 < TAU_QUANTUM
+        ]
         tighter = [
             i
             for i, (wd, ctl) in enumerate(
@@ -618,7 +625,17 @@ class ServiceConfig(Section):
             )
             if wd < ctl
         ]
-        if tighter:
+        if short:  # (tighter than the controller's too, most likely: this is the cause)
+            problems.append(
+                (
+                    ("watchdog", "tau_rate_max"),
+                    f"{_show(list(self.watchdog.tau_rate_max))} is below one torque quantum "
+                    f"({TAU_QUANTUM:g} Nm) a cycle at {c.rate_hz:g} Hz at joint index(es) "
+                    f"{short}: the torque on the wire could never change; allowed: "
+                    f">= {TAU_QUANTUM * c.rate_hz:g} Nm/s on every joint",
+                )
+            )
+        elif tighter:
             problems.append(
                 (
                     ("watchdog", "tau_rate_max"),

@@ -113,3 +113,42 @@ def test_config_check_says_it_in_one_line_and_exits_2(tmp_path: Path) -> None:
     f.write_text(yaml.safe_dump(_config(watchdog__missed_cycles=255)))
     run = _meshimp("config", "check", str(f))
     _one_clear_line(run, "watchdog.missed_cycles: 255 must be <= 100")
+
+
+# at 3000 Hz one torque quantum (protocol.TAU_QUANTUM, 0.01 Nm) a cycle is 30 Nm/s: a rate
+# limit below it would leave the wire's torque unable to change (the bridge refuses it)
+SUB_QUANTUM = (
+    "watchdog.tau_rate_max: [1000.0, 1000.0, 1000.0, 1000.0, 1000.0, 1000.0, 29.0] is below one "
+)
+SUB_QUANTUM_TAIL = (
+    "torque quantum (0.01 Nm) a cycle at 3000 Hz at joint index(es) [6]: the torque on the "
+    "wire could never change; allowed: >= 30 Nm/s on every joint"
+)
+
+
+@pytest.mark.parametrize(
+    "control",
+    [None, [1000.0] * 6 + [29.0]],  # alone (tighter than the controller too), and with it
+    ids=["below-the-controller", "equal-to-the-controller"],
+)
+def test_a_rate_limit_below_one_quantum_a_cycle_is_refused(control: list[float] | None) -> None:
+    dotted: dict[str, Any] = {"watchdog__tau_rate_max": [1000] * 6 + [29.0]}
+    if control is not None:
+        dotted["control__tau_rate_max"] = control
+    assert _refused(**dotted) == [SUB_QUANTUM + SUB_QUANTUM_TAIL]
+
+
+def test_a_rate_limit_of_one_quantum_a_cycle_is_accepted_and_the_bridge_builds() -> None:
+    from meshimp.bridge.inproc import InprocTransport
+    from meshimp.bridge.service import ServiceLoop
+
+    at_one = [30.0] * 7
+    cfg = validate(_config(watchdog__tau_rate_max=at_one, control__tau_rate_max=at_one))
+    ours, _ = InprocTransport.pair()
+    ServiceLoop(ours, None, cfg.control.rate_hz, cfg.watchdog)  # type: ignore[arg-type]
+
+
+def test_config_check_refuses_a_sub_quantum_rate_in_one_line(tmp_path: Path) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_text(yaml.safe_dump(_config(watchdog__tau_rate_max=[1000] * 6 + [29.0])))
+    _one_clear_line(_meshimp("config", "check", str(f)), SUB_QUANTUM + SUB_QUANTUM_TAIL)
