@@ -202,8 +202,8 @@ def test_enabling_while_the_arm_moves_brings_the_coulomb_torque_in_at_the_rate_l
     the gravity torque (control/limits.py), so the 20 Nm come in at control.tau_rate_max
     over about 60 cycles: no FAULT, the bridge's check (against its own gravity torque,
     then the last command) never trips, every step on the wire is within the rate limit
-    (plus the wire's 0.01 Nm rounding), and once in, the torque is the uncompensated
-    loop's plus exactly the model."""
+    (the bridge rounds to the wire's 0.01 Nm within it), and once in, the torque is the
+    uncompensated loop's plus exactly the model."""
     dq = np.full(7, 0.05)
     fc = {"coulomb": [20.0] * 7, "viscous": [0.3] * 7, "fraction": 1.0}
     on = _enable_moving(tmp_path, _with(minimal, FC, fc), dq, 600)
@@ -214,10 +214,10 @@ def test_enabling_while_the_arm_moves_brings_the_coulomb_torque_in_at_the_rate_l
         step = np.asarray(loop.limits.tau_rate_max) / 3000.0
         tau = np.array([f.tau for f in sent])
         first = tau[0] - gravity(qs[sent[0].seq])
-        assert np.all(np.abs(first) <= step + 0.005 + 1e-9), first
-        assert np.all(np.abs(np.diff(tau, axis=0)) <= step + 0.01 + 1e-9)
+        assert np.all(np.abs(first) <= step + 1e-9), first
+        assert np.all(np.abs(np.diff(tau, axis=0)) <= step + 1e-9)
     added = np.array([f.tau for f in on[2]]) - np.array([f.tau for f in off[2]])
-    assert np.abs(added[0]).max() <= 2 * 0.34  # each loop one step from the same gravity
+    assert np.abs(added[0]).max() <= 2 * 1000.0 / 3000.0 + 1e-9  # one step each from gravity
     assert np.abs(added[55]).max() < 20.0 and np.abs(added[60:62]).max() > 19.0  # ~60 steps
     model = 20.0 * math.tanh(0.05 / 0.01) + 0.3 * 0.05
     np.testing.assert_allclose(added[200:], model, atol=0.011)  # in full, to the rounding
