@@ -24,6 +24,47 @@ UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 EXTENT_RANGE_M = (5e-3, 5.0)
 
 
+MAX_SYMLINKS = 40  # the kernel's limit on a path's symlinks (ELOOP past it)
+
+
+def foreign_symlink(path: Path) -> str | None:
+    """Why following ``path`` is refused, or None: the kernel's protected_symlinks rule
+    (fs.protected_symlinks = 1; not every machine sets it), checked at each component
+    and each link's target in turn as the kernel walks them. A symlink in a sticky
+    world-writable directory (/tmp) owned by neither the caller nor that directory's
+    owner is another user's: root writing through it writes where that user chose.
+    Checked by a command before it starts (meshimp.cli.args) and by ``create`` at each
+    open."""
+    here = Path("/") if path.is_absolute() else Path.cwd()
+    todo = list(reversed(path.parts[1:] if path.is_absolute() else path.parts))
+    links = 0
+    while todo and links <= MAX_SYMLINKS:
+        name = todo.pop()
+        if name == "..":
+            here = here.parent
+            continue
+        try:
+            st = os.lstat(here / name)
+        except OSError:  # missing (made later) or no directory: nothing is followed
+            return None
+        if not stat.S_ISLNK(st.st_mode):
+            here /= name
+            continue
+        d = os.stat(here)  # (``here`` has no symlink left in it)
+        shared = d.st_mode & (stat.S_ISVTX | stat.S_IWOTH) == stat.S_ISVTX | stat.S_IWOTH
+        if shared and st.st_uid not in (os.geteuid(), d.st_uid):
+            return (
+                f"follows the symlink {here / name}, owned by uid {st.st_uid}, in the sticky "
+                f"world-writable {here} (another user's: not followed)"
+            )
+        links += 1
+        target = Path(os.readlink(here / name))
+        if target.is_absolute():
+            here = Path("/")
+        todo.extend(reversed(target.parts[1:] if target.is_absolute() else target.parts))
+    return None
+
+
 # the flags of each writing mode of open(); "+" adds reading
 _MODES = {"w": os.O_TRUNC, "x": os.O_EXCL, "a": os.O_APPEND}
 
@@ -31,26 +72,30 @@ _MODES = {"w": os.O_TRUNC, "x": os.O_EXCL, "a": os.O_APPEND}
 def create(path: str | Path, mode: str = "w", perm: int = 0o666) -> IO[Any]:
     """``path`` opened for writing as ``open(path, mode)`` would ("w", "x" or "a", with
     "b" and "+"), made if missing, but never through a symlink at its name, never a
-    FIFO or device. The command checked the path before it started (meshimp.cli.args),
-    yet a local user can plant a symlink at the name (in /tmp, to /etc/...) between
-    that check and this open: it fails here, nothing written. ``perm``: a new file's
-    mode bits (less the umask).
+    FIFO or device, and in a directory the protected_symlinks rule lets it reach
+    (``_directory``). The command checked the path before it started
+    (meshimp.cli.args), yet a local user can plant a symlink (in /tmp, to /etc/...)
+    between that check and this open: it fails here, nothing written. ``perm``: a new
+    file's mode bits (less the umask).
 
     Raises:
         OSError: the open failed; a symlink or a file not regular there says so.
     """
     flags = os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC | _MODES[mode.strip("bt+")]
     flags |= os.O_RDWR if "+" in mode else os.O_WRONLY
+    where = _directory(Path(path).parent)
     try:  # (non-blocking: a FIFO without a reader would hold the open for ever)
-        fd = os.open(path, flags | os.O_NONBLOCK, perm)
+        fd = os.open(Path(path).name, flags | os.O_NONBLOCK, perm, dir_fd=where)
     except OSError:  # (a symlink: ELOOP, EEXIST or EACCES by the kernel; a FIFO: ENXIO)
         try:
-            there = os.lstat(path).st_mode
+            there = os.lstat(Path(path).name, dir_fd=where).st_mode
         except OSError:
             there = None
         if there is not None:
             _refuse(path, there)
         raise
+    finally:
+        os.close(where)
     try:
         _refuse(path, os.fstat(fd).st_mode)
         os.set_blocking(fd, True)
@@ -58,6 +103,28 @@ def create(path: str | Path, mode: str = "w", perm: int = 0o666) -> IO[Any]:
     except BaseException:
         os.close(fd)
         raise
+
+
+def _directory(path: Path) -> int:
+    """A descriptor of directory ``path``, checked after it was opened: the
+    protected_symlinks rule (``foreign_symlink``) holds for its path, which then led to
+    the directory opened (a directory of the path swapped for another user's symlink
+    before or after the open is refused, not written into).
+
+    Raises:
+        OSError: it cannot be opened, or the rule refuses it.
+    """
+    fd = os.open(path, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
+    try:
+        why = foreign_symlink(path)
+        if why is None and not os.path.samestat(os.fstat(fd), os.stat(path)):
+            why = "changed while it was opened"
+        if why is not None:
+            raise OSError(errno.EACCES, why, str(path))
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
 
 
 def _refuse(path: str | Path, mode: int) -> None:

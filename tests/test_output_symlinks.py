@@ -257,3 +257,18 @@ def test_the_geometry_cache_does_not_write_through_a_planted_symlink(
     cache.store(shared, "d", {"x": np.zeros(3)})
     assert victim.read_text() == KEPT
     assert "cannot write geometry cache" in caplog.text and "symlink" in caplog.text
+
+
+def test_the_one_writer_does_not_follow_a_directory_swapped_for_a_strangers_symlink(
+    tmp_path: Path, victim: Path
+) -> None:
+    """--out /tmp/d/x checked while /tmp/d was a directory; then its owner, another
+    user, renamed it and planted /tmp/d -> /etc: the file is not made in /etc."""
+    from meshimp.geometry.io import create
+
+    link = _plant(_sticky(tmp_path / "shared") / "d", victim.parent)
+    for name in (victim.name, "new"):
+        with pytest.raises(OSError, match=f"symlink {link}"):
+            create(link / name)
+    assert victim.read_text() == KEPT
+    assert sorted(victim.parent.iterdir()) == [victim]

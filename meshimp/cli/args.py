@@ -33,6 +33,7 @@ def unwritable(path: Path, directory: bool = False) -> str | None:
     directory the command writes its files into, made if missing. Its writers open
     files with ``meshimp.geometry.io.create``, which follows no symlink at the name: an
     output file that is a symlink is refused here, not at the end of a run."""
+    from meshimp.geometry.io import foreign_symlink
     from meshimp.schema import kernel_tree
 
     link = foreign_symlink(path)
@@ -68,45 +69,6 @@ def unwritable(path: Path, directory: bool = False) -> str | None:
     if not parent.is_dir():
         return f"no such directory {parent}"
     return None if os.access(parent, os.W_OK | os.X_OK) else f"directory {parent} not writable"
-
-
-MAX_SYMLINKS = 40  # the kernel's limit on a path's symlinks (ELOOP past it)
-
-
-def foreign_symlink(path: Path) -> str | None:
-    """Why following ``path`` is refused, or None: the kernel's protected_symlinks rule
-    (fs.protected_symlinks = 1; not every machine sets it), checked at each component
-    and each link's target in turn as the kernel walks them. A symlink in a sticky
-    world-writable directory (/tmp) owned by neither the caller nor that directory's
-    owner is another user's: root writing through it writes where that user chose."""
-    here = Path("/") if path.is_absolute() else Path.cwd()
-    todo = list(reversed(path.parts[1:] if path.is_absolute() else path.parts))
-    links = 0
-    while todo and links <= MAX_SYMLINKS:
-        name = todo.pop()
-        if name == "..":
-            here = here.parent
-            continue
-        try:
-            st = os.lstat(here / name)
-        except OSError:  # missing (made later) or no directory: nothing is followed
-            return None
-        if not stat.S_ISLNK(st.st_mode):
-            here /= name
-            continue
-        d = os.stat(here)  # (``here`` has no symlink left in it)
-        shared = d.st_mode & (stat.S_ISVTX | stat.S_IWOTH) == stat.S_ISVTX | stat.S_IWOTH
-        if shared and st.st_uid not in (os.geteuid(), d.st_uid):
-            return (
-                f"follows the symlink {here / name}, owned by uid {st.st_uid}, in the sticky "
-                f"world-writable {here} (another user's: not followed)"
-            )
-        links += 1
-        target = Path(os.readlink(here / name))
-        if target.is_absolute():
-            here = Path("/")
-        todo.extend(reversed(target.parts[1:] if target.is_absolute() else target.parts))
-    return None
 
 
 def fraction(text: str) -> float:
