@@ -30,6 +30,7 @@ telemetry and the emulator's ground truth, after the landing (the first ``SETTLE
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import tempfile
@@ -266,26 +267,105 @@ def ideal_config(raw: dict[str, Any]) -> dict[str, Any]:
     return raw
 
 
+class OverrideError(ValueError):
+    """A ``--set`` that cannot apply; the message starts with its key."""
+
+
+def with_overrides(raw: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """A copy of the config mapping ``raw`` with ``overrides`` (dotted key: value, as
+    YAML gives it) set in their order, making the mappings a key lacks; a null on the
+    way is absent, as in the file. A null value is set as null: what the file's null
+    means (no section where its default is none, that model off where it is on).
+
+    Raises:
+        OverrideError: a key through a value that is not a mapping, naming both.
+    """
+    out = copy.deepcopy(raw)
+    for key, value in overrides.items():
+        *parents, last = key.split(".")
+        node = out
+        for i, part in enumerate(parents):
+            if node.get(part) is None:
+                node[part] = {}
+            node = node[part]
+            if not isinstance(node, dict):
+                where = ".".join(parents[: i + 1])
+                raise OverrideError(f"{key}: {where} is {_kind(node)}, not a mapping")
+        node[last] = copy.deepcopy(value)
+    return out
+
+
+_KINDS = ((bool, "a boolean"), (int | float, "a number"), (str, "a string"), (list, "a list"))
+
+
+def _kind(value: object) -> str:
+    return next((k for t, k in _KINDS if isinstance(value, t)), type(value).__name__)
+
+
+def experiment_config(name: str, tmp: Path, ideal: bool, overrides: dict[str, Any]) -> Path:
+    """Experiment ``name``'s config as it runs, written into ``tmp``: the bundled one on
+    loopback (``loopback_config``), then ``ideal_config`` if ``ideal``, then
+    ``with_overrides``.
+
+    Raises:
+        OverrideError: from ``with_overrides``.
+    """
+    config = loopback_config(tmp, config_path(name))
+    if ideal or overrides:
+        raw = yaml.safe_load(config.read_text())
+        raw = with_overrides(ideal_config(raw) if ideal else raw, overrides)
+        config.write_text(yaml.safe_dump(raw))
+    return config
+
+
+def check(name: str, ideal: bool, overrides: dict[str, Any]) -> None:
+    """Refuse experiment ``name``'s config as it would run before any process starts,
+    as ``meshimp config check`` does: the schema, the pieces together, the emulator's
+    section against the rate.
+
+    Raises:
+        ConfigError: one line, ``name: problem; problem...``.
+        OverrideError: from ``with_overrides``.
+    """
+    from meshimp.build import build_controller
+    from meshimp.geometry import MeshError
+    from meshimp.schema import ConfigError, load
+    from meshimp.sim import emulator_config
+
+    with tempfile.TemporaryDirectory() as tmp:
+        config = experiment_config(name, Path(tmp), ideal, overrides)
+        try:
+            cfg = load(config)
+            build_controller(cfg)
+            emulator_config(cfg)
+        except ConfigError as exc:  # (the whole file's: named by the experiment, not tmp)
+            lines = (p.removeprefix(f"{config}: ") for p in exc.problems)
+            raise ConfigError(f"{name}: {'; '.join(lines)}") from None
+        except MeshError as exc:
+            raise ConfigError(f"{name}: {exc}") from None
+
+
 def run_one(
     name: str,
     out: Path,
     seconds: float | None,
     progress: Callable[[float, float], None],
     ideal: bool = False,
+    overrides: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], Series]:
     """Run experiment ``name`` for ``seconds`` of arm time (default: one period of its
-    Lissajous), on the ideal emulator if ``ideal`` (``ideal_config``); logs, telemetry,
-    ground truth, plots and ``result.json`` in ``out/name``. Returns the result and the
+    Lissajous), on the ideal emulator if ``ideal`` (``ideal_config``) and with
+    ``overrides`` (``experiment_config``); logs, telemetry, ground truth, plots and
+    ``result.json`` (with the overrides) in ``out/name``. Returns the result and the
     series it was computed from."""
     from meshimp.geometry import SurfaceModel
     from meshimp.schema import load
 
+    overrides = overrides or {}
     where = out / name
     where.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
-        config = loopback_config(Path(tmp), config_path(name))
-        if ideal:
-            config.write_text(yaml.safe_dump(ideal_config(yaml.safe_load(config.read_text()))))
+        config = experiment_config(name, Path(tmp), ideal, overrides)
         cfg = load(config)
         duration = period(cfg) if seconds is None else seconds
         telemetry, truth, service, emulator = run_pair(
@@ -303,6 +383,7 @@ def run_one(
         faults=int(service["faults"]),
         deadline_misses=int(service["missed"] + emulator.get("missed", 0)),
         paper=PAPER[name],
+        overrides=overrides,
     )
     result["plots"] = [p.name for p in plots(where, name, cfg, surface, series, telemetry, truth)]
     with create(where / "result.json") as fh:
@@ -330,15 +411,26 @@ def run(
     seconds: float | None,
     progress: Callable[[str, float, float], None],
     ideal: bool = False,
+    overrides: dict[str, Any] | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Run the experiments, ``JOBS`` at a time; ``table.md`` (and ``fig8.png`` with all
-    three of III-B) in ``out``. One that produced nothing to score is ``{"error": why,
-    "paper": ...}`` and the others are still scored."""
+    """Run the experiments, ``JOBS`` at a time, each with ``overrides`` (``run_one``);
+    ``table.md`` (and ``fig8.png`` with all three of III-B) in ``out``. One that produced
+    nothing to score is ``{"error": why, "paper": ..., "overrides": ...}`` and the others
+    are still scored.
+
+    Raises:
+        ConfigError, OverrideError: a config refused (``check``), before any runs.
+    """
+    overrides = overrides or {}
+    for name in names:
+        check(name, ideal, overrides)
     # a lockstep pair keeps about one core busy (each process waits for the other):
     # JOBS pairs at a time fill the machine's two
     with ThreadPoolExecutor(JOBS) as pool:
         runs = {
-            name: pool.submit(run_one, name, out, seconds, partial(progress, name), ideal)
+            name: pool.submit(
+                run_one, name, out, seconds, partial(progress, name), ideal, overrides
+            )
             for name in names
         }
         results, series = {}, {}
@@ -347,7 +439,11 @@ def run(
                 try:
                     results[name], series[name] = job.result()
                 except DemoError as exc:
-                    results[name] = {"error": str(exc).partition("\n")[0], "paper": PAPER[name]}
+                    results[name] = {
+                        "error": str(exc).partition("\n")[0],
+                        "paper": PAPER[name],
+                        "overrides": overrides,
+                    }
         except KeyboardInterrupt:  # the running pairs end with it; none queued may start
             pool.shutdown(wait=False, cancel_futures=True)
             raise
@@ -408,6 +504,10 @@ def table(results: dict[str, dict[str, Any]]) -> str:
             f"{r['contact_loss_events']} |",
             f"| {name} | tilt RMS | - | {r['tilt_rms_deg']:.2f} deg |",
         ]
+    sets = next(iter(results.values()), {}).get("overrides")  # (the same for each)
+    if sets:
+        shown = ", ".join(f"`--set {k}={json.dumps(v)}`" for k, v in sets.items())
+        rows.append(f"\nHere: not the bundled configs: {shown}")
     return "\n".join(rows) + "\n"
 
 

@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,7 +18,17 @@ from meshimp.build import trajectory
 from meshimp.cli import main
 from meshimp.control.force import force_at_distance
 from meshimp.demo import CONTACT_N, DemoError, loopback_config
-from meshimp.experiment import EXPERIMENTS, PAPER, Series, config_path, ideal_config, metrics
+from meshimp.experiment import (
+    EXPERIMENTS,
+    PAPER,
+    OverrideError,
+    Series,
+    config_path,
+    experiment_config,
+    ideal_config,
+    metrics,
+    with_overrides,
+)
 from meshimp.schema import LissajousConfig, load
 
 KEYS = {
@@ -228,22 +240,25 @@ def test_an_experiment_with_nothing_to_score_is_reported_and_the_others_kept(
     series = _series(0.01 * np.sin(t))
 
     def run_one(
-        name: str, out: Path, seconds: float | None, progress: object, ideal: bool
+        name: str, out: Path, seconds: float | None, progress: object, ideal: bool, sets: object
     ) -> object:
         if name == "III-B2":
             raise DemoError("nothing to score: the telemetry is empty\nthe log's tail")
         result = metrics(series, 3.0, 0.012, None)
-        return {**result, "faults": 0, "paper": PAPER[name]}, series
+        return {**result, "faults": 0, "paper": PAPER[name], "overrides": sets}, series
 
     monkeypatch.setattr(experiment, "run_one", run_one)
-    results = experiment.run(EXPERIMENTS, tmp_path, None, lambda *a: None)
+    sets = {"control.damping_ratio": 0.8}
+    results = experiment.run(EXPERIMENTS, tmp_path, None, lambda *a: None, overrides=sets)
     assert results["III-B2"] == {
         "error": "nothing to score: the telemetry is empty",
         "paper": PAPER["III-B2"],
+        "overrides": sets,  # a failed one names them too
     }
     assert results["III-A"]["rmse_s2_mm"] == pytest.approx(1.0)
     table = (tmp_path / "table.md").read_text()
     assert "| III-B2 | (failed) | - | nothing to score" in table and "| III-B3 |" in table
+    assert "not the bundled configs: `--set control.damping_ratio=0.8`" in table, table
     assert not (tmp_path / "fig8.png").exists()  # not without all three of III-B
 
 
@@ -262,6 +277,8 @@ def test_an_interrupt_starts_no_queued_experiment(
     started: list[str] = []
 
     def slow(name: str, *_: object) -> tuple[dict[str, object], dict[str, object]]:
+        if not started:  # a Ctrl-C once the first runs (after the configs' checks)
+            threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT)).start()
         started.append(name)
         time.sleep(0.5)
         return {}, {}
@@ -270,7 +287,6 @@ def test_an_interrupt_starts_no_queued_experiment(
     # Python's own Ctrl-C handler, whatever an earlier in-process run left installed
     # (meshimp run and sim set theirs for the loop)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT)).start()  # a Ctrl-C
     with pytest.raises(KeyboardInterrupt):
         experiment.run(experiment.EXPERIMENTS, tmp_path, None, lambda *_: None)
     time.sleep(0.7)  # (a queued one would have started by now)
@@ -286,3 +302,143 @@ def test_the_ideal_emulator_drops_the_realism_and_its_friction_compensation() ->
     ideal = ideal_config(raw)
     assert "realism" not in ideal["emulator"]
     assert "friction_compensation" not in ideal["control"]
+
+
+# -- --set KEY=VALUE ----------------------------------------------------------------------
+
+
+def test_overrides_set_a_dotted_path_making_the_mappings_it_lacks() -> None:
+    raw = {"emulator": {"realism": {}, "k_object": 3000}, "control": {"stiffness": [1, 2]}}
+    out = with_overrides(
+        raw,
+        {
+            "emulator.realism.body.offset": 0,
+            "emulator.k_object": 2500.5,
+            "surface.d_max": 0.01,  # no surface yet: made
+            "control.stiffness": [3, 4],  # a list replaced whole
+        },
+    )
+    assert out == {
+        "emulator": {"realism": {"body": {"offset": 0}}, "k_object": 2500.5},
+        "control": {"stiffness": [3, 4]},
+        "surface": {"d_max": 0.01},
+    }
+    assert raw["emulator"] == {"realism": {}, "k_object": 3000}  # the input is kept
+    # null is a value, as in the file; in order: a later one sees what an earlier one
+    # set, and makes a mapping where a null was
+    assert with_overrides(raw, {"emulator.realism": None}) == {
+        **raw,
+        "emulator": {"realism": None, "k_object": 3000},
+    }
+    later = with_overrides(raw, {"emulator.realism": None, "emulator.realism.body.offset": 0})
+    assert later["emulator"]["realism"] == {"body": {"offset": 0}}
+    assert with_overrides(raw, {}) == raw
+
+
+@pytest.mark.parametrize(
+    ("key", "where", "kind"),
+    [
+        ("control.stiffness.x", "control.stiffness", "a list"),
+        ("emulator.k_object.a.b", "emulator.k_object", "a number"),
+    ],
+)
+def test_an_override_through_a_non_mapping_names_it(key: str, where: str, kind: str) -> None:
+    raw = {"emulator": {"k_object": 3000}, "control": {"stiffness": [1, 2]}}
+    with pytest.raises(OverrideError) as exc:
+        with_overrides(raw, {key: 1})
+    assert str(exc.value) == f"{key}: {where} is {kind}, not a mapping", exc.value
+
+
+def _bundled(name: str, tmp: Path, sets: dict[str, object], ideal: bool = False) -> Any:
+    """Experiment ``name``'s config as it would run, loaded (its files in a new folder)."""
+    return load(experiment_config(name, Path(tempfile.mkdtemp(dir=tmp)), ideal, sets))
+
+
+def test_null_is_what_it_is_in_the_file(tmp_path: Path) -> None:
+    """null is YAML's: for a section without a default (friction_compensation) it is
+    the same as leaving the section out; for a realism model whose default is on (body)
+    it switches that model off, where leaving it out keeps the default."""
+    from meshimp.hw_sim.realism import BodyModel
+
+    a = _bundled("III-A", tmp_path, {"control.friction_compensation": None})
+    written = experiment_config("III-A", tmp_path, False, {})
+    raw = yaml.safe_load(written.read_text())
+    assert raw["control"].pop("friction_compensation") is not None
+    written.write_text(yaml.safe_dump(raw))
+    absent = load(written)
+    assert a.control.friction_compensation is None and a.control == absent.control
+    off = _bundled("III-A", tmp_path, {"emulator.realism.body": None})
+    assert off.emulator.realism.body is None and off.emulator.realism.tissue is not None
+    assert absent.emulator.realism.body == BodyModel()
+    assert _bundled("III-A", tmp_path, {"emulator.realism": None}).emulator.realism is None
+
+
+def test_set_applies_after_ideal(tmp_path: Path) -> None:
+    """--ideal --set emulator.realism={}: the realistic emulator without the friction
+    compensation --ideal drops."""
+    cfg = _bundled("III-A", tmp_path, {"emulator.realism": {}}, ideal=True)
+    assert cfg.emulator.realism is not None and cfg.control.friction_compensation is None
+    cfg = _bundled("III-A", tmp_path, {"emulator.realism.body.offset": 0.0}, ideal=True)
+    assert cfg.emulator.realism.body.offset == 0.0 and cfg.emulator.realism.sensor is not None
+
+
+@pytest.mark.parametrize(
+    ("argv", "said"),
+    [
+        (["--set", "control.damping_ratio"], "--set control.damping_ratio: not KEY=VALUE"),
+        (["--set", "=1"], "--set =1: an empty key"),
+        (["--set", "control..damping_ratio=1"], "--set control..damping_ratio=1: an empty key"),
+        (
+            ["--set", "control.stiffness.x=1"],
+            "--set control.stiffness.x: control.stiffness is a list, not a mapping",
+        ),
+        (
+            ["--set", "control.stiffness=[1, 2"],
+            "--set control.stiffness=[1, 2: VALUE is not YAML: ",
+        ),
+        (
+            ["--set", "control.stiffnes=[1, 2]"],
+            "--set: III-A: control: unknown field(s) ['stiffnes']",
+        ),
+        (["--set", "a=1"], "--set: III-A: unknown field(s) ['a']"),  # (not the tmp file's)
+        (
+            ["--set", "control.damping_ratio=fast"],
+            "--set: III-A: control.damping_ratio: 'fast' is not a finite number",
+        ),
+        # what only the pieces together show (meshimp config check's): the mesh's r_min,
+        # the emulator's watchdog against the rate
+        (["--set", "surface.d_max=0.2"], "--set: III-A: surface: "),
+        (
+            ["--ideal", "--set", "emulator.t_wd=0.0001"],
+            "--set: III-A: emulator.t_wd: 0.0001 s is shorter than one period",
+        ),
+    ],
+)
+def test_a_bad_set_is_one_line_before_anything_runs(
+    argv: list[str], said: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "exp"
+    assert main(["experiment", "III-A", "--out", str(out), *argv]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"meshimp experiment: error: {said}"), lines
+    assert not (out / "III-A").exists()  # no process started (they log there)
+
+
+def test_a_short_run_with_a_set_records_it_and_runs_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """III-B3 for 4 s at d_d = -5 mm instead of -10 mm: the service's set-point and the
+    force model are those of -5 mm, and the result says so (result.json, the JSON, the
+    table)."""
+    out = tmp_path / "exp"
+    key = "control.modes.autonomous.trajectory.d0"
+    argv = ["experiment", "III-B3", "--ideal", "--seconds", "4", "--out", str(out), "--json"]
+    assert main([*argv, "--set", f"{key}=-0.010", "--set", f"{key}=-0.005"]) == 0
+    printed = json.loads(capsys.readouterr().out)["III-B3"]
+    saved = json.loads((out / "III-B3" / "result.json").read_text())
+    assert printed["overrides"] == saved["overrides"] == {key: -0.005}  # the last one
+    assert saved["force_model_nominal_N"] == pytest.approx(force_at_distance(-0.005, 250, 3000))
+    tele = [json.loads(line) for line in open(out / "III-B3" / "telemetry.jsonl")]
+    assert {r["rho_d"][2] for r in tele[-3000:]} == {-0.005}
+    assert f"`--set {key}=-0.005`" in (out / "table.md").read_text()

@@ -7,14 +7,43 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
+
+import yaml
 
 from meshimp.cli import args as args_
 from meshimp.cli.demo import _demo_seconds
-from meshimp.experiment import EXPERIMENTS
+from meshimp.experiment import EXPERIMENTS, OverrideError
+
+
+def overrides(texts: list[str]) -> dict[str, Any]:
+    """The ``--set KEY=VALUE`` options as ``with_overrides`` takes them: VALUE as YAML
+    reads it; a key given again counts where it is given last (a key in order, as the
+    options set it, so that the result's record is what was applied).
+
+    Raises:
+        OverrideError: not KEY=VALUE, an empty key (or part), VALUE not YAML.
+    """
+    out: dict[str, Any] = {}
+    for text in texts:
+        key, eq, value = text.partition("=")
+        if not eq:
+            raise OverrideError(f"{text}: not KEY=VALUE")
+        if "" in key.split("."):
+            raise OverrideError(f"{text}: an empty key" + (" part" if key else ""))
+        out.pop(key, None)
+        try:
+            out[key] = yaml.safe_load(value)
+        except (yaml.YAMLError, RecursionError) as exc:
+            raise OverrideError(
+                f"{text}: VALUE is not YAML: {' '.join(str(exc).split())}"
+            ) from None
+    return out
 
 
 def command(args: argparse.Namespace) -> int:
     from meshimp import experiment
+    from meshimp.schema import ConfigError
 
     problem = args_.unwritable(args.out, directory=True)
     if problem is not None:
@@ -28,7 +57,15 @@ def command(args: argparse.Namespace) -> int:
             shown[name] = wall
             print(f"  {name}: {done:5.1f} s of arm time ({wall:.0f} s wall)", file=sys.stderr)
 
-    results = experiment.run(names, args.out, args.seconds, progress, args.ideal)
+    try:
+        sets = overrides(args.set)
+        results = experiment.run(names, args.out, args.seconds, progress, args.ideal, sets)
+    except OverrideError as exc:
+        print(f"meshimp experiment: error: --set {exc}", file=sys.stderr)
+        return 2
+    except ConfigError as exc:  # (one line: experiment.check)
+        print(f"meshimp experiment: error: {'--set: ' if sets else ''}{exc}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(results))
     else:
@@ -55,7 +92,19 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ex.add_argument(
         "--ideal",
         action="store_true",
-        help="the ideal emulator (the body is the mesh, perfect sensors): no emulator.realism",
+        help="the ideal emulator (the body is the mesh, perfect sensors): no emulator.realism "
+        "(and no control.friction_compensation)",
+    )
+    ex.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set KEY, a dotted path into each experiment's YAML (mappings it lacks made), "
+        "to VALUE read as YAML (null: as null in the file; [1, 2]; {}); repeatable, in order "
+        "(a key given again: the last); after --ideal, so --ideal --set emulator.realism={} "
+        "is the realistic emulator without the friction compensation; paths absolute; "
+        "recorded as 'overrides' in result.json, --json and table.md",
     )
     ex.add_argument(
         "--seconds",
