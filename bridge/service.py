@@ -99,8 +99,9 @@ class WatchdogLimits(BaseModel):
         (CiA 301 consumer style: monitoring starts at the first heartbeat).
     overrun_budget: seconds an update may take (default: a third of the period).
     overrun_consecutive: consecutive overruns -> FAULT.
-    enable_timeout: seconds of arm time, from the first state after ``enable``, for the
-        arm to report its drives enabled (the enable command is repeated at 100 Hz
+    enable_timeout: seconds of arm time, and of wall-clock (at least the state watchdog's
+        missed_cycles * wait_factor periods), from the first state after ``enable``, for
+        the arm to report its drives enabled (the enable command is repeated at 100 Hz
         meanwhile) -> FAULT; and seconds of wall-clock, from ``enable``, for that first
         state: none by then and the request expires (nothing was sent: no FAULT).
     tau_max: (7,) Nm, the bridge's absolute clamp; none: the robot model's limits (the
@@ -297,6 +298,7 @@ class ServiceLoop:
         self._heartbeat = _Heartbeat()
         self._late: list[bytes] = []  # heartbeats queued behind the cycle's state
         self._wait = self.period * self.limits.wait_factor
+        self._handshake_s = max(self.limits.enable_timeout, self.limits.missed_cycles * self._wait)
         # the next state is due a period after a valid one; its window opens then, so a
         # state late by less than a wait is answered, not counted missed
         self._next_missed = self.period + self._wait
@@ -331,8 +333,13 @@ class ServiceLoop:
         Without a state within ``enable_timeout`` s the request expires (an arm that
         powers up later is not enabled with nobody expecting it to move), unless
         ``wait_for_arm``: it waits for the first state however late (``meshimp run
-        --enable``, a unit started with the arm)."""
+        --enable``, a unit started with the arm). A request pending is one request: a
+        repeat keeps its handshake's timeout running, and its later expiry."""
         self._require(Lifecycle.INACTIVE)
+        if self._enable_requested:
+            if self._enable_waited < 0:  # (no state answered it yet)
+                self._enable_by = max(self._enable_by, self._expiry(wait_for_arm))
+            return
         # collect now, outside the cycle: a full collection of this process's heap takes
         # many cycles (docs/benchmarks-log.md, 2026-12-14), which at the transition to
         # ACTIVE would be a burst of missed states
@@ -343,9 +350,10 @@ class ServiceLoop:
         self._enable_requested = True
         self._enable_waited = -1
         # (from after the collection, which may take longer than the timeout)
-        self._enable_by = (
-            math.inf if wait_for_arm else time.monotonic() + self.limits.enable_timeout
-        )
+        self._enable_by = self._expiry(wait_for_arm)
+
+    def _expiry(self, wait_for_arm: bool) -> float:
+        return math.inf if wait_for_arm else time.monotonic() + self.limits.enable_timeout
 
     def disable(self) -> None:
         self._leave_active()  # also undoes the freeze of an enable() that never went ACTIVE
@@ -388,7 +396,7 @@ class ServiceLoop:
                 self._consume_heartbeat(beat)
             self._late.clear()
         if arm is None:
-            if self._enable_waited < 0 and self._enable_requested:  # (a silent arm only)
+            if self._enable_requested:
                 self._expire_enable()
             return
         wrench = arm.wrench if arm.status & P.STATUS_FT_VALID else None
@@ -659,22 +667,25 @@ class ServiceLoop:
     def _await_enabled(self, status: int, gap: int) -> None:
         """ACTIVE once the arm reports enabled drives; until then repeat the command
         (a lost or early enable frame must not leave the arm unpowered while we think
-        we control it), and FAULT after ``enable_timeout`` of arm time; a first state
-        that comes after the request expired (``_expire_enable``) finds it dropped."""
-        first = self._enable_waited < 0  # the first state since enable()
-        if first and self._expire_enable():  # (even if the arm reports enabled drives)
+        we control it), and FAULT after ``enable_timeout`` of arm time or wall-clock
+        (``_expire_enable``; a state that comes after that finds the request dropped)."""
+        if self._expire_enable():  # (even if the arm reports enabled drives)
             return
         if _ready(status):
             self._enable_requested = False
             self._enter_active()
             return
-        if first:
+        if self._enable_waited < 0:  # the first state since enable()
             self._enable_waited = 0
+            # arm time stops when the arm goes silent, and the loop's own clock when it
+            # is stopped (SIGSTOP) with states queued: wall-clock bounds the handshake
+            # too, no tighter than the state watchdog (a lockstep arm slower than real
+            # time may take that long for each state)
+            self._enable_by = time.monotonic() + self._handshake_s
             self._lifecycle(P.CMD_ENABLE)
             return
         self._enable_waited += gap
         if self._enable_waited * self.period > self.limits.enable_timeout:
-            self._enable_requested = False
             self._fault(
                 f"the arm did not enable within {self.limits.enable_timeout:g} s: {_bits(status)}"
             )
@@ -682,11 +693,19 @@ class ServiceLoop:
             self._lifecycle(P.CMD_ENABLE)
 
     def _expire_enable(self) -> bool:
-        """Drop an enable request no state has answered within ``enable_timeout`` s of
-        wall-clock; True if it expired. Not a FAULT: no enable command went out, and
-        there is nothing to brake; the loop stays INACTIVE, the reason in the status."""
+        """Drop an enable request past its wall-clock deadline; True if it expired. One
+        the arm was told (the enable command went out) FAULTs: its drives may be enabled.
+        One no state answered within ``enable_timeout`` s of ``enable`` is no FAULT:
+        nothing went out, there is nothing to brake; the loop stays INACTIVE, the reason
+        in the status."""
         if time.monotonic() <= self._enable_by:
             return False
+        if self._enable_waited >= 0:
+            self._fault(
+                f"the arm did not enable within {self._handshake_s:g} s of wall-clock "
+                "from the enable command"
+            )
+            return True
         self._enable_requested = False
         self._leave_active()  # (undoes enable's freeze, as disable does)
         reason = (
@@ -733,6 +752,7 @@ class ServiceLoop:
         self._tip.fill(math.nan)  # (the controller no longer runs)
         self.status.faults += 1
         self.status.last_fault = reason
+        self._enable_requested = False  # (a reset does not resume it: enable again)
         self._leave_active()
         self._set(Lifecycle.FAULT)
         self._lifecycle(P.CMD_BRAKE)

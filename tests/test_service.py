@@ -854,3 +854,63 @@ def test_a_rate_limit_below_one_quantum_a_cycle_is_refused() -> None:
     with pytest.raises(ValueError, match=r"joint index\(es\) \[6\].*allowed: >= 30 Nm/s"):
         ServiceLoop(ours, FixedTorque(), RATE, WatchdogLimits(tau_rate_max=rate))  # type: ignore[arg-type]
     ServiceLoop(ours, FixedTorque(), RATE, WatchdogLimits(tau_rate_max=(30.0,) * 7))  # type: ignore[arg-type]
+
+
+# -- red team: the enable request's bounds against floods, silences and stalls --------
+
+
+def test_an_enable_flood_does_not_restart_the_arms_enable_timeout() -> None:
+    """``ctl enable`` repeated faster than ``enable_timeout`` to an arm that never
+    enables: the request already told the arm (its enable command went out), so a repeat
+    is the same request and its timeout runs on; the loop FAULTs as for one request."""
+    loop, arm = _loop(FixedTorque(), enable_timeout=0.01)  # 30 cycles of arm time
+    arm.status = P.STATUS_BRAKED | P.STATUS_WATCHDOG
+    for _ in range(10):
+        if loop.state is Lifecycle.INACTIVE:
+            loop.enable()
+        _cycles(loop, arm, 10)
+    assert loop.state is Lifecycle.FAULT
+    assert str(loop.status.last_fault).startswith("the arm did not enable within 0.01 s")
+
+
+def test_an_operators_enable_does_not_cut_short_the_wait_of_run_enable() -> None:
+    """``meshimp run --enable`` waits for the arm however late; an operator's ``ctl
+    enable`` meanwhile (the arm still off) is the same request: it does not replace the
+    standing wait with its own expiry."""
+    loop, arm = _loop(FixedTorque(), enable_timeout=0.01)
+    loop.enable(wait_for_arm=True)
+    loop.enable()
+    _silence(loop, 0.06)
+    arm.status = P.STATUS_BRAKED
+    _cycles(loop, arm, 1)
+    assert _commands(arm.answers()) == [P.CMD_ENABLE], loop.status.last_fault
+    arm.status = P.STATUS_ENABLED
+    _cycles(loop, arm, 1)
+    assert loop.state is Lifecycle.ACTIVE
+
+
+@pytest.mark.parametrize("loop_runs", [True, False], ids=["arm-silent", "loop-stopped"])
+def test_the_enable_handshake_ends_within_its_timeout_of_wall_clock(loop_runs: bool) -> None:
+    """After the enable command went out (with the answer to the arm's first state), the
+    arm went silent (its clock, arm time, stops with it) or the service was stopped
+    (SIGSTOP, states queued meanwhile): past ``enable_timeout`` of wall-clock the loop
+    FAULTs and brakes, and a state reporting the drives enabled then, late or stale,
+    gets no controller torque, nor after a reset without a new enable."""
+    loop, arm = _loop(FixedTorque(), enable_timeout=0.02)
+    arm.status = P.STATUS_BRAKED
+    loop.enable()
+    _cycles(loop, arm, 1)
+    assert _commands(arm.answers()) == [P.CMD_ENABLE]
+    if loop_runs:
+        _silence(loop, 0.08)
+    else:
+        time.sleep(0.08)
+    arm.status = P.STATUS_ENABLED
+    _cycles(loop, arm, 5)
+    answers = arm.answers()
+    assert loop.state is Lifecycle.FAULT and not _enabled(answers)
+    assert "did not enable within 0.02 s" in str(loop.status.last_fault)
+    assert P.CMD_BRAKE in _commands(answers)
+    loop.reset()
+    _cycles(loop, arm, 5)
+    assert loop.state is Lifecycle.INACTIVE and not _enabled(arm.answers())
