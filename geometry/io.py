@@ -50,13 +50,9 @@ def foreign_symlink(path: Path) -> str | None:
         if not stat.S_ISLNK(st.st_mode):
             here /= name
             continue
-        d = os.stat(here)  # (``here`` has no symlink left in it)
-        shared = d.st_mode & (stat.S_ISVTX | stat.S_IWOTH) == stat.S_ISVTX | stat.S_IWOTH
-        if shared and st.st_uid not in (os.geteuid(), d.st_uid):
-            return (
-                f"follows the symlink {here / name}, owned by uid {st.st_uid}, in the sticky "
-                f"world-writable {here} (another user's: not followed)"
-            )
+        theirs = strangers(st, os.stat(here), here)  # (``here`` has no symlink left)
+        if theirs is not None:
+            return f"follows the symlink {here / name}, {theirs}: not followed"
         links += 1
         target = Path(os.readlink(here / name))
         if target.is_absolute():
@@ -65,44 +61,62 @@ def foreign_symlink(path: Path) -> str | None:
     return None
 
 
-# the flags of each writing mode of open(); "+" adds reading
-_MODES = {"w": os.O_TRUNC, "x": os.O_EXCL, "a": os.O_APPEND}
+def strangers(entry: os.stat_result, directory: os.stat_result, where: Path) -> str | None:
+    """Why ``entry``, in ``directory`` (named ``where``), is another user's, or None: in
+    a sticky world-writable directory (/tmp), owned by neither the caller nor that
+    directory's owner. The kernel's protected_symlinks rule does not follow such a
+    symlink, its protected_regular rule does not open such a file to write (its owner
+    would read and alter root's output; a hard link there is to a file of theirs)."""
+    both = stat.S_ISVTX | stat.S_IWOTH
+    if directory.st_mode & both != both or entry.st_uid in (os.geteuid(), directory.st_uid):
+        return None
+    return f"owned by uid {entry.st_uid}, in the sticky world-writable {where} (another user's)"
+
+
+# the flags of each writing mode of open(), "+" adds reading; "w" truncates once the
+# file opened was checked
+_MODES = {"w": 0, "x": os.O_EXCL, "a": os.O_APPEND}
 
 
 def create(path: str | Path, mode: str = "w", perm: int = 0o666) -> IO[Any]:
     """``path`` opened for writing as ``open(path, mode)`` would ("w", "x" or "a", with
     "b" and "+"), made if missing, but never through a symlink at its name, never a
-    FIFO or device, and in a directory the protected_symlinks rule lets it reach
-    (``_directory``). The command checked the path before it started
-    (meshimp.cli.args), yet a local user can plant a symlink (in /tmp, to /etc/...)
-    between that check and this open: it fails here, nothing written. ``perm``: a new
-    file's mode bits (less the umask).
+    FIFO or device, nor another user's file in a sticky directory (``strangers``), and
+    in a directory the protected_symlinks rule lets it reach (``_directory``). The
+    command checked the path before it started (meshimp.cli.args), yet a local user can
+    plant a symlink (in /tmp, to /etc/...) between that check and this open: it fails
+    here, nothing written. ``perm``: a new file's mode bits (less the umask).
 
     Raises:
-        OSError: the open failed; a symlink or a file not regular there says so.
+        OSError: the open failed; a symlink, a file not regular or another user's
+            there says so.
     """
     flags = os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC | _MODES[mode.strip("bt+")]
     flags |= os.O_RDWR if "+" in mode else os.O_WRONLY
+    name = Path(path).name
     where = _directory(Path(path).parent)
-    try:  # (non-blocking: a FIFO without a reader would hold the open for ever)
-        fd = os.open(Path(path).name, flags | os.O_NONBLOCK, perm, dir_fd=where)
-    except OSError:  # (a symlink: ELOOP, EEXIST or EACCES by the kernel; a FIFO: ENXIO)
+    try:
+        try:  # (non-blocking: a FIFO without a reader would hold the open for ever)
+            fd = os.open(name, flags | os.O_NONBLOCK, perm, dir_fd=where)
+        except OSError:  # (a symlink: ELOOP, EEXIST or EACCES by the kernel; FIFO: ENXIO)
+            try:
+                there = os.lstat(name, dir_fd=where)
+            except OSError:
+                there = None
+            if there is not None:
+                _refuse(path, there, os.fstat(where))
+            raise
         try:
-            there = os.lstat(Path(path).name, dir_fd=where).st_mode
-        except OSError:
-            there = None
-        if there is not None:
-            _refuse(path, there)
-        raise
+            _refuse(path, os.fstat(fd), os.fstat(where))
+            if mode.startswith("w"):
+                os.ftruncate(fd, 0)
+            os.set_blocking(fd, True)
+            return open(fd, mode)
+        except BaseException:
+            os.close(fd)
+            raise
     finally:
         os.close(where)
-    try:
-        _refuse(path, os.fstat(fd).st_mode)
-        os.set_blocking(fd, True)
-        return open(fd, mode)
-    except BaseException:
-        os.close(fd)
-        raise
 
 
 def _directory(path: Path) -> int:
@@ -127,12 +141,15 @@ def _directory(path: Path) -> int:
     return fd
 
 
-def _refuse(path: str | Path, mode: int) -> None:
+def _refuse(path: str | Path, entry: os.stat_result, directory: os.stat_result) -> None:
     """What ``create`` never writes to, as an error."""
-    if stat.S_ISLNK(mode):
+    if stat.S_ISLNK(entry.st_mode):
         raise OSError(errno.ELOOP, "a symlink; not written through", str(path))
-    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):  # (a directory: EISDIR says so)
+    if not (stat.S_ISREG(entry.st_mode) or stat.S_ISDIR(entry.st_mode)):  # (EISDIR says so)
         raise OSError(errno.EINVAL, "not a regular file (a FIFO, socket or device)", str(path))
+    theirs = strangers(entry, directory, Path(path).parent)
+    if theirs is not None:
+        raise OSError(errno.EACCES, f"{theirs}: not written", str(path))
 
 
 def checked_path(path: str | Path) -> Path:

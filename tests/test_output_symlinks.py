@@ -272,3 +272,54 @@ def test_the_one_writer_does_not_follow_a_directory_swapped_for_a_strangers_syml
             create(link / name)
     assert victim.read_text() == KEPT
     assert sorted(victim.parent.iterdir()) == [victim]
+
+
+# --- red team: a stranger's regular file at the name (the protected_regular rule) ---
+
+
+def _stranger_file(shared: Path, name: str, link_to: Path | None = None) -> Path:
+    """A stranger's file planted at ``name`` in a sticky world-writable directory: their
+    own new one, or a hard link to ``link_to`` (fs.protected_hardlinks lets them link a
+    file they own)."""
+    planted = shared / name
+    if link_to is None:
+        planted.write_text(KEPT)
+    else:
+        os.link(link_to, planted)
+    os.chown(planted, STRANGER, STRANGER)
+    os.chmod(planted, 0o666)
+    return planted
+
+
+def test_a_strangers_file_at_the_name_in_a_sticky_directory_is_refused_before_the_run(
+    tmp_path: Path, victim: Path
+) -> None:
+    """A stranger pre-made /tmp/x.json (readable and writable by them): root's output
+    written into it stays theirs to read and alter, and where fs.protected_regular = 1
+    (most distributions) root's open fails, at the end of the run. Refused up front, in
+    one line, the file as it was."""
+    os.chown(victim, STRANGER, STRANGER)
+    shared = _sticky(tmp_path / "shared")
+    for planted in (_stranger_file(shared, "x.json"), _stranger_file(shared, "y.json", victim)):
+        out = _meshimp("config", "schema", "--out", str(planted))
+        _one_clear_line(out, f"--out {planted}", str(STRANGER))
+        assert planted.read_text() == KEPT
+
+
+def test_the_one_writer_neither_truncates_nor_writes_a_strangers_file_in_a_sticky_directory(
+    tmp_path: Path, victim: Path
+) -> None:
+    """Planted after the check: a hard link to the stranger's file is not truncated by
+    the open ("w"), nor appended to; the caller's own file there is written as before."""
+    from meshimp.geometry.io import create
+
+    os.chown(victim, STRANGER, STRANGER)
+    shared = _sticky(tmp_path / "shared")
+    planted = _stranger_file(shared, "x.json", victim)
+    for mode in ("w", "wb", "a", "a+b"):
+        with pytest.raises(OSError, match=str(STRANGER)):
+            create(planted, mode)
+    assert victim.read_text() == KEPT
+    with create(shared / "mine.json") as f:
+        f.write("ok")
+    assert (shared / "mine.json").read_text() == "ok"

@@ -33,7 +33,7 @@ def unwritable(path: Path, directory: bool = False) -> str | None:
     directory the command writes its files into, made if missing. Its writers open
     files with ``meshimp.geometry.io.create``, which follows no symlink at the name: an
     output file that is a symlink is refused here, not at the end of a run."""
-    from meshimp.geometry.io import foreign_symlink
+    from meshimp.geometry.io import foreign_symlink, strangers
     from meshimp.schema import kernel_tree
 
     link = foreign_symlink(path)
@@ -54,7 +54,8 @@ def unwritable(path: Path, directory: bool = False) -> str | None:
     try:
         if path.is_symlink():  # (a dangling one too: it would create what it names)
             return "a symlink (an output file is not written through one); name its target"
-        mode = path.stat().st_mode
+        st = path.stat()
+        mode = st.st_mode
     except (FileNotFoundError, NotADirectoryError):
         mode = None
     except OSError as exc:  # (a name too long, a symlink loop)
@@ -63,6 +64,8 @@ def unwritable(path: Path, directory: bool = False) -> str | None:
         return "a directory, not a file"
     if mode is not None and not stat.S_ISREG(mode):  # (a FIFO blocks its open for ever)
         return "not a regular file (a FIFO, socket or device); name a file"
+    if mode is not None and (theirs := strangers(st, os.stat(path.parent), path.parent)):
+        return f"{theirs}: not written"
     if mode is not None:
         return None if os.access(path, os.W_OK) else "not writable"
     parent = path.parent
