@@ -220,7 +220,7 @@ class Body:
                 z, zx, zy = self._slope(u[:, 0], u[:, 1])
                 step = (u[:, 2] - z) / (un[:, 2] - zx * un[:, 0] - zy * un[:, 1])
                 delta -= step
-                if np.abs(step).max() < NEWTON_TOL:
+                if np.abs(step).max(initial=0.0) < NEWTON_TOL:  # (no points: none to find)
                     break
         if len(bad := np.flatnonzero(~(np.abs(step) < NEWTON_TOL))):
             raise NoCrossing(int(bad[0]), points, normals, float(step[bad[0]]), len(bad))
