@@ -23,6 +23,13 @@ applies a command that came after its sample at the next one). Drive-side
 watchdog, as on a real arm: no valid enabled torque for ``t_wd`` of simulated time ->
 brakes engage (joints come to rest and hold) and status reports it; only a Lifecycle
 reset followed by enable releases them (``t_wd`` at least one period: ``EmulatorConfig``).
+Drive-side torque check, as a drive protects itself: an enabled torque frame that steps a
+joint from the torque it applies by more than ``tau_rate_max`` over the periods between
+the states they answer, or exceeds ``tau_max`` (``drive_limits``, the bridge's), faults
+the drive (as a scripted ``drive_fault`` does, code ``TORQUE_FAULT``), the joint and
+the values in the summary. Released from the brakes, a drive holds the arm's gravity
+until the first command, which may step one period's worth from it (the bridge's
+reference for its first command too, ``meshimp.run.gravity_torque``).
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ from pydantic_core import PydanticCustomError
 from scipy.spatial.transform import Rotation
 
 from meshimp.bridge import protocol as P
+from meshimp.bridge.service import WatchdogLimits
 from meshimp.bridge.transport import Transport
 from meshimp.geometry import phantom
 from meshimp.hw_sim.faults import EmulatorSection, Injector
@@ -58,22 +66,32 @@ PREEMPTED_S = 0.001
 BRAKE_TORQUE = 100.0  # Nm
 BRAKE_HOLD_SPEED = 0.05  # rad/s: slower than this on every joint, the brakes hold
 BRAKE_SLIP_MAX = 0.1  # s: they hold after this long at the latest
+# the drive's torque check: CiA 402's error class "torque control"
+TORQUE_FAULT = 0x8300
+# Nm: how far past a limit a torque may be, the float rounding of the limit (the
+# bridge's second line, bridge/service.py, lets its values be as far), far below a quantum
+_SLACK = 1e-9
 
 
 class EmulatorConfig(EmulatorSection):
     """The emulator's config section (every default is the section's) with the fields
-    it shares with the service, given by the caller: the arm's MJCF, the rate and where
-    the phantom lies (``meshimp.sim.emulator_config`` takes them from the service's
-    config).
+    it shares with the service, given by the caller: the arm's MJCF, the rate, where
+    the phantom lies and the drives' torque limits, the bridge's (``meshimp.sim.
+    emulator_config`` takes them from the service's config, the limits from its
+    watchdog section: the emulated drives check that what arrives keeps the bridge's
+    contract).
 
     Raises:
         pydantic.ValidationError: a drive watchdog ``t_wd`` shorter than one period
-            (it would trip after every cycle, whatever the timing).
+            (it would trip after every cycle, whatever the timing); a rate limit below
+            one torque quantum a period (no command could change the torque).
     """
 
     robot: Path
     rate_hz: float = Field(gt=0.0, description="Hz")
     phantom_position: tuple[float, float, float] = Field(strict=False, description="m")
+    # the drives' torque limits: tau_rate_max, and tau_max (none: the MJCF's joint limits)
+    drive_limits: WatchdogLimits = WatchdogLimits()
 
     @model_validator(mode="after")
     def _watchdog_spans_a_period(self) -> EmulatorConfig:
@@ -84,6 +102,22 @@ class EmulatorConfig(EmulatorSection):
                 "t_wd: {t_wd} s is shorter than one period at rate_hz {rate} ({period} s): "
                 "the drive watchdog would trip after every cycle; allowed >= one period",
                 {"t_wd": f"{self.t_wd:g}", "rate": f"{self.rate_hz:g}", "period": f"{period:.3g}"},
+            )
+        rate = self.drive_limits.tau_rate_max
+        short = [i for i, r in enumerate(rate) if r * period + _SLACK < P.TAU_QUANTUM]
+        if short:
+            raise PydanticCustomError(
+                "tau_rate_max",
+                "drive_limits.tau_rate_max: {rate} is below one torque quantum ({quantum} "
+                "Nm) a cycle at rate_hz {hz} at joint index(es) {short}: no command could "
+                "change the torque; allowed >= {least} Nm/s",
+                {
+                    "rate": str(list(rate)),
+                    "quantum": f"{P.TAU_QUANTUM:g}",
+                    "hz": f"{self.rate_hz:g}",
+                    "short": str(short),
+                    "least": f"{P.TAU_QUANTUM * self.rate_hz:g}",
+                },
             )
         return self
 
@@ -177,9 +211,15 @@ class Emulator:
         self._tick = -math.inf  # realtime: wall-clock time of the current cycle's state
         self.resyncs = -1  # realtime: times the schedule was lost (the first start counts)
         self._heartbeats = 0
-        self._tau_max = self.m.jnt_actfrcrange[:, 1].copy()
+        limits = cfg.drive_limits
+        self._tau_max = np.array(limits.tau_max or self.m.jnt_actfrcrange[:, 1], dtype=np.float64)
+        self._tau_step = np.array(limits.tau_rate_max) * self.dt
+        self._holding = False  # released, no command taken yet: self.tau is the gravity
+        self._applied_at = 0  # the state self.tau answered (its count, not mod 256)
+        self._gravity = mujoco.MjData(self.m)  # scratch: the gravity at rest at a pose
         self.estop = False  # the emergency stop is pressed
         self.drive_fault = 0  # the faulted drive's fault code (0: none), latched to a reset
+        self.drive_fault_reason: str | None = None  # the last one's (kept after a reset)
         self._events_done: set[int] = set()
 
     def status(self) -> int:
@@ -206,11 +246,50 @@ class Emulator:
                 estop |= ev.at <= t < (math.inf if ev.until is None else ev.until)
             elif t >= ev.at and i not in self._events_done:  # once: a reset clears it
                 self._events_done.add(i)
-                self.drive_fault = ev.code
-                self.enabled, self.braked = False, True
+                self._fault(ev.code, f"joint {ev.joint}: scripted at {ev.at:g} s")
         if estop and not self.estop:
             self.enabled, self.braked = False, True
         self.estop = estop
+
+    def _fault(self, code: int, reason: str) -> None:
+        """A drive faults: the drives drop out and the brakes engage, latched to a
+        reset."""
+        self.drive_fault, self.drive_fault_reason = code, reason
+        self.enabled, self.braked = False, True
+
+    def _check(self, tau: NDArray[np.float64]) -> bool:
+        """The drives' own check of a torque to apply: within ``tau_max`` and a step
+        from the torque applied of at most ``tau_rate_max`` over the periods between the
+        states they answer (a controller that steps each answer within a period's
+        worth may step further across an answer the drives did not take: late, or to a
+        lost state); else a drive fault. The first from the hold: one period's."""
+        over = np.flatnonzero(~(np.abs(tau) <= self._tau_max + _SLACK))  # NaN: over
+        steps = np.abs(tau - self.tau)
+        cycles = 1 if self._holding else self.seq - 1 - self._applied_at
+        fast = np.flatnonzero(~(steps <= cycles * self._tau_step + _SLACK))
+        if over.size:
+            j = int(over[0])
+            why = f"torque {tau[j]:.6g} Nm beyond its limit {self._tau_max[j]:g} Nm"
+        elif fast.size:
+            j = int(fast[0])
+            since = "the hold torque (gravity)" if self._holding else "the torque applied"
+            why = (
+                f"torque {tau[j]:.6g} Nm steps {steps[j]:.6g} Nm from {since} "
+                f"{self.tau[j]:.6g} Nm, beyond {self._tau_step[j]:.6g} Nm a cycle "
+                f"({self.cfg.drive_limits.tau_rate_max[j]:g} Nm/s) over {cycles}"
+            )
+        else:
+            return True
+        self._fault(TORQUE_FAULT, f"joint {j + 1}: {why}")
+        return False
+
+    def _hold(self) -> None:
+        """Released and no command taken yet: the drives hold the gravity at this pose
+        (at rest: the bridge's reference, ``meshimp.run.gravity_torque``)."""
+        g = self._gravity
+        g.qpos[:] = self.d.qpos
+        mujoco.mj_forward(self.m, g)
+        self.tau = g.qfrc_bias.copy()
 
     def _wrench(self) -> NDArray[np.float64]:
         f = self.d.sensordata[0:3]
@@ -244,6 +323,9 @@ class Emulator:
         if fid == P.LIFECYCLE_ID:
             command = msg[0]
             if command == P.CMD_ENABLE and not (self.watchdog or self.estop or self.drive_fault):
+                if self.braked:
+                    self._holding = True
+                    self._hold()
                 self.enabled, self.braked, self.since_torque = True, False, 0.0
             elif command == P.CMD_RESET:
                 self.watchdog = False
@@ -256,8 +338,13 @@ class Emulator:
             if cmd.seq != (self.seq - 1) % 256 or self._answered:
                 return False  # an answer to an older state, or a copy of the one taken
             self._answered = True
-            if cmd.flags & P.FLAG_ENABLE and self.enabled and not self.braked:
-                self.tau = np.clip(cmd.tau, -self._tau_max, self._tau_max)
+            if (
+                cmd.flags & P.FLAG_ENABLE
+                and self.enabled
+                and not self.braked
+                and self._check(cmd.tau)
+            ):
+                self.tau, self._holding, self._applied_at = cmd.tau, False, self.seq - 1
                 self.since_torque = 0.0
             return True
         return False
@@ -275,6 +362,8 @@ class Emulator:
                 self._tick = time.monotonic()
                 self.resyncs += 1
         self._events()
+        if self._holding and self.enabled and not self.braked:
+            self._hold()  # at the pose of the state the first command answers
         sent = time.monotonic()
         self._answered = False
         self._send_state()
@@ -380,6 +469,7 @@ class Emulator:
             "watchdog": self.watchdog,
             "estop": self.estop,
             "drive_fault": self.drive_fault,
+            "drive_fault_reason": self.drive_fault_reason,
             "link": vars(self.link.counters),
             "injected": vars(self.injector.counts),
             "realism": realism,

@@ -19,7 +19,9 @@ from meshimp.schema import ConfigError, ServiceConfig
 
 def emulator_config(cfg: ServiceConfig) -> EmulatorConfig:
     """The emulator's settings: its config section by name, with the fields it shares
-    with the service (the arm's model, the rate, where the phantom lies).
+    with the service (the arm's model, the rate, where the phantom lies, and as the
+    drives' torque limits the bridge's, the watchdog section's ``tau_rate_max`` and
+    ``tau_max``).
 
     Raises:
         ConfigError: a drive watchdog ``emulator.t_wd`` shorter than one period of
@@ -30,6 +32,7 @@ def emulator_config(cfg: ServiceConfig) -> EmulatorConfig:
             robot=cfg.robot.model,
             rate_hz=cfg.control.rate_hz,
             phantom_position=cfg.surface.position,
+            drive_limits=cfg.watchdog,
             **dict(cfg.emulator),
         )
     except ValidationError as exc:  # the section was valid: what it and the rest imply

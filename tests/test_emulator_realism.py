@@ -240,13 +240,14 @@ def test_the_ft_reading_carries_the_drawn_bias_and_the_noise() -> None:
 
 def _spin(emu: E.Emulator, tau1: float, steps: int) -> float:
     """Joint 1 (the vertical axis) under ``tau1`` beyond the gravity compensation of
-    every joint, from rest; returns how far it turned (rad)."""
+    every joint, from rest, brought in at 900 Nm/s (the drives fault on a step beyond
+    their 1000); returns how far it turned (rad)."""
     q = emu.link  # type: ignore[assignment]
     q.inbox.append((P.LIFECYCLE_ID, P.encode_small(P.LIFECYCLE_ID, P.CMD_ENABLE, 1, 0)))
     q0 = float(emu.d.qpos[0])
-    for _ in range(steps):
+    for i in range(steps):
         tau = emu.d.qfrc_bias.copy()
-        tau[0] += tau1
+        tau[0] += min(tau1, 0.3 * (i + 1))
         frame = P.encode_torque(P.TorqueFrame(emu.seq % 256, P.FLAG_ENABLE, tau))
         q.inbox.append((P.TORQUE_ID, frame))
         emu.step()

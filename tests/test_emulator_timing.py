@@ -34,9 +34,11 @@ class Clock:
 
 class ScriptedController(Transport):
     """Answers each ArmState with an enabled torque after ``latency(seq)`` seconds of
-    the clock (never if None; the torque on joint 1 is the state's count in 0.01 Nm, so
-    the torque the arm applies tells which answer it took); enables the drives at the
-    first state. Records when each state went out on the clock."""
+    the clock (never if None): ``hold``, the gravity the drives hold when released
+    (their check faults a step beyond their rate limit from it), with joint 1's (the
+    vertical axis's, 0) the state's count in 0.01 Nm, so that the torque the arm applies
+    tells which answer it took; enables the drives at the first state. Records when each
+    state went out on the clock."""
 
     def __init__(self, clock: Clock, latency: dict[int, float | None]):
         super().__init__()
@@ -44,6 +46,7 @@ class ScriptedController(Transport):
         self.inbox: list[tuple[float, int, bytes]] = []  # (due, id, payload)
         self.n_state = 0
         self.sent_at: list[float] = []
+        self.hold = np.zeros(P.N_JOINTS)
 
     def _send_raw(self, frame_id: int, payload: bytes) -> None:
         if frame_id != P.STATE_ID:
@@ -55,7 +58,7 @@ class ScriptedController(Transport):
             enable = P.encode_small(P.LIFECYCLE_ID, P.CMD_ENABLE, 1, 0)
             self.inbox.append((self.clock.now, P.LIFECYCLE_ID, enable))
         if latency is not None:
-            tau = np.zeros(P.N_JOINTS)
+            tau = self.hold.copy()
             tau[0] = self.n_state * 0.01
             frame = P.encode_torque(P.TorqueFrame(seq, P.FLAG_ENABLE, tau))
             self.inbox.append((self.clock.now + latency, P.TORQUE_ID, frame))
@@ -83,7 +86,10 @@ def _emulator(clock: Clock, latency: dict[int, float | None]) -> E.Emulator:
     cfg = E.EmulatorConfig(
         robot=robot, rate_hz=RATE, phantom_position=(0.55, 0.0, 0.0), timing="realtime", t_wd=0.003
     )
-    return E.Emulator(cfg, ScriptedController(clock, latency))
+    controller = ScriptedController(clock, latency)
+    emu = E.Emulator(cfg, controller)
+    controller.hold = emu.d.qfrc_bias.copy()  # at q_start, at rest: the gravity
+    return emu
 
 
 def test_states_go_out_on_the_tick_and_timely_answers_are_taken(clock: Clock) -> None:
