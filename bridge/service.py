@@ -99,11 +99,12 @@ class WatchdogLimits(BaseModel):
         (CiA 301 consumer style: monitoring starts at the first heartbeat).
     overrun_budget: seconds an update may take (default: a third of the period).
     overrun_consecutive: consecutive overruns -> FAULT.
-    enable_timeout: seconds of arm time, and of wall-clock (at least the state watchdog's
-        missed_cycles * wait_factor periods), from the first state after ``enable``, for
-        the arm to report its drives enabled (the enable command is repeated at 100 Hz
-        meanwhile) -> FAULT; and seconds of wall-clock, from ``enable``, for that first
-        state: none by then and the request expires (nothing was sent: no FAULT).
+    enable_timeout: seconds of arm time, from the first state after ``enable``, for the
+        arm to report its drives enabled (the enable command is repeated at 100 Hz
+        meanwhile), and of wall-clock (at least the state watchdog's missed_cycles *
+        wait_factor periods) between two states meanwhile -> FAULT; and seconds of
+        wall-clock, from ``enable``, for that first state: none by then and the request
+        expires (nothing was sent: no FAULT).
     tau_max: (7,) Nm, the bridge's absolute clamp; none: the robot model's limits (the
         application fills them in), or the protocol's range without a model.
     tau_rate_max: (7,) Nm/s, a second line behind the controller's own limiter, set on
@@ -667,21 +668,22 @@ class ServiceLoop:
     def _await_enabled(self, status: int, gap: int) -> None:
         """ACTIVE once the arm reports enabled drives; until then repeat the command
         (a lost or early enable frame must not leave the arm unpowered while we think
-        we control it), and FAULT after ``enable_timeout`` of arm time or wall-clock
-        (``_expire_enable``; a state that comes after that finds the request dropped)."""
+        we control it), and FAULT after ``enable_timeout`` of arm time, or a silence
+        longer than that of wall-clock (``_expire_enable``: a state that comes after it
+        finds the request dropped)."""
         if self._expire_enable():  # (even if the arm reports enabled drives)
             return
         if _ready(status):
             self._enable_requested = False
             self._enter_active()
             return
+        # arm time stops when the arm goes silent, and so does the loop's when it is
+        # stopped (SIGSTOP) with states queued: wall-clock bounds the silence between two
+        # states of the handshake, no tighter than the state watchdog (a lockstep arm
+        # slower than real time may take that long for each state)
+        self._enable_by = time.monotonic() + self._handshake_s
         if self._enable_waited < 0:  # the first state since enable()
             self._enable_waited = 0
-            # arm time stops when the arm goes silent, and the loop's own clock when it
-            # is stopped (SIGSTOP) with states queued: wall-clock bounds the handshake
-            # too, no tighter than the state watchdog (a lockstep arm slower than real
-            # time may take that long for each state)
-            self._enable_by = time.monotonic() + self._handshake_s
             self._lifecycle(P.CMD_ENABLE)
             return
         self._enable_waited += gap
@@ -702,8 +704,8 @@ class ServiceLoop:
             return False
         if self._enable_waited >= 0:
             self._fault(
-                f"the arm did not enable within {self._handshake_s:g} s of wall-clock "
-                "from the enable command"
+                f"the arm did not enable: no state for more than {self._handshake_s:g} s of "
+                "wall-clock after the enable command"
             )
             return True
         self._enable_requested = False

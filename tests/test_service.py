@@ -893,9 +893,10 @@ def test_an_operators_enable_does_not_cut_short_the_wait_of_run_enable() -> None
 def test_the_enable_handshake_ends_within_its_timeout_of_wall_clock(loop_runs: bool) -> None:
     """After the enable command went out (with the answer to the arm's first state), the
     arm went silent (its clock, arm time, stops with it) or the service was stopped
-    (SIGSTOP, states queued meanwhile): past ``enable_timeout`` of wall-clock the loop
-    FAULTs and brakes, and a state reporting the drives enabled then, late or stale,
-    gets no controller torque, nor after a reset without a new enable."""
+    (SIGSTOP, states queued meanwhile): after a silence longer than ``enable_timeout``
+    of wall-clock the loop FAULTs and brakes, and a state reporting the drives enabled
+    then, late or stale, gets no controller torque, nor after a reset without a new
+    enable."""
     loop, arm = _loop(FixedTorque(), enable_timeout=0.02)
     arm.status = P.STATUS_BRAKED
     loop.enable()
@@ -909,7 +910,10 @@ def test_the_enable_handshake_ends_within_its_timeout_of_wall_clock(loop_runs: b
     _cycles(loop, arm, 5)
     answers = arm.answers()
     assert loop.state is Lifecycle.FAULT and not _enabled(answers)
-    assert "did not enable within 0.02 s" in str(loop.status.last_fault)
+    assert loop.status.last_fault == (
+        "the arm did not enable: no state for more than 0.02 s of wall-clock after the "
+        "enable command"
+    )
     assert P.CMD_BRAKE in _commands(answers)
     loop.reset()
     _cycles(loop, arm, 5)
