@@ -14,9 +14,15 @@ state (m, robot base frame; ``ServiceLoop.snapshot``), null while there is none;
 ``meshimp ctl touch`` appends it to a CSV for ``meshimp register``. A server thread parses and
 queues requests; the loop thread executes them between cycles (``ServiceLoop.run_cycle``
 hands each to ``ServiceLoop.execute``), so the loop's state is only ever touched by the
-loop. A request the loop has not taken within ``ANSWER_TIMEOUT`` is withdrawn and
-answered as refused: it never runs later behind the operator's back. Status is answered
-from a snapshot, without waiting for the loop.
+loop. A request runs only while its client still waits for the answer, so that it never
+runs later behind the operator's back: one the loop has not taken within
+``ANSWER_TIMEOUT`` is withdrawn and answered as refused, and one whose client has hung up
+(closed its connection: ``send`` does at its timeout) is dropped by the loop as it takes
+it, counted in the status as ``abandoned``. A process stopped and continued (SIGSTOP,
+SIGCONT) or a loop stalled past its clients' timeouts therefore runs none of the requests
+given up meanwhile. The loop checks the connection just before executing: a client that
+closed only its sending half still waits, and its request runs. Status is answered from
+a snapshot, without waiting for the loop.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import json
 import math
 import os
 import queue
+import select
 import selectors
 import socket
 import stat
@@ -43,21 +50,34 @@ MAX_CLIENTS = 32  # connections kept at once; a newer one closes the oldest stil
 
 
 class Request:
-    def __init__(self, message: dict[str, Any]):
+    def __init__(self, message: dict[str, Any], conn: socket.socket):
         self.message = message
         self.answer: dict[str, Any] | None = None
         self.done = threading.Event()
+        self._conn = conn  # its client's
         self._lock = threading.Lock()
-        self._state = "queued"  # -> "taken" by the loop, or "withdrawn" by the server
+        # -> "taken" by the loop, "abandoned" by it (the client gone), or "withdrawn" by
+        # the server
+        self._state = "queued"
         self.on_done: Any = None  # () -> None, called in the loop thread after the answer
 
     def take(self) -> bool:
-        """The loop's claim; False if the server already withdrew the request."""
+        """The loop's claim; False if the server already withdrew the request or its
+        client has hung up (then ``abandoned``, and the server is told)."""
         with self._lock:
-            if self._state == "withdrawn":
-                return False
-            self._state = "taken"
-            return True
+            if self._state == "queued" and _hung_up(self._conn):
+                self._state = "abandoned"
+            elif self._state == "queued":
+                self._state = "taken"
+                return True
+            abandoned = self._state == "abandoned"
+        if abandoned and self.on_done is not None:
+            self.on_done()
+        return False
+
+    @property
+    def abandoned(self) -> bool:
+        return self._state == "abandoned"
 
     def withdraw(self) -> bool:
         """The server's give-up; False if the loop has it already (wait for its answer)."""
@@ -72,6 +92,16 @@ class Request:
         self.done.set()
         if self.on_done is not None:
             self.on_done()
+
+
+def _hung_up(conn: socket.socket) -> bool:
+    """Whether the peer closed its connection, not only its sending half (POLLHUP, where
+    a half close is POLLRDHUP alone); a socket the server closed counts as hung up."""
+    if conn.fileno() < 0:
+        return True
+    poller = select.poll()
+    poller.register(conn, select.POLLIN)
+    return any(events & (select.POLLHUP | select.POLLERR) for _, events in poller.poll(0))
 
 
 def parse(line: bytes) -> dict[str, Any]:
@@ -185,6 +215,7 @@ class ControlServer:
         self._wake_w.setblocking(False)
         self._closing = False
         self._clients: dict[socket.socket, _Client] = {}
+        self.abandoned = 0  # requests the loop dropped, their clients gone (the status's)
         self._thread = threading.Thread(target=self._serve, name="meshimp-ctl", daemon=True)
         self._thread.start()
 
@@ -233,6 +264,9 @@ class ControlServer:
             if client.answered:
                 if now >= client.deadline:
                     self._drop(sel, client)
+            elif req is not None and req.abandoned:
+                self.abandoned += 1
+                self._drop(sel, client)
             elif req is not None and req.done.is_set():
                 assert req.answer is not None
                 self._finish(sel, client, req.answer)
@@ -311,9 +345,10 @@ class ControlServer:
             self._finish(sel, client, _error(str(exc)))
             return
         if msg["cmd"] == "status":
-            self._finish(sel, client, {"ok": True, "status": self.status()})
+            status = {**self.status(), "abandoned": self.abandoned}
+            self._finish(sel, client, {"ok": True, "status": status})
             return
-        req = Request(msg)
+        req = Request(msg, client.conn)
         req.on_done = self._wake
         client.request = req
         client.deadline = time.monotonic() + ANSWER_TIMEOUT

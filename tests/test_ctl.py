@@ -134,6 +134,50 @@ def test_a_request_the_loop_did_not_take_in_time_is_refused_and_never_runs(
         server.close()
 
 
+def test_a_request_whose_client_hung_up_before_the_loop_took_it_never_runs(
+    tmp_path: Path,
+) -> None:
+    """The loop stalls (not cycling) for longer than its client waits, not for longer
+    than ``ANSWER_TIMEOUT``: the client gives up and closes; the loop, back, drops the
+    request instead of enabling behind the operator's back. A client that closed only
+    its sending half still waits, and its request runs."""
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, FixedTorque(), 3000.0)
+    server = ctl.ControlServer(tmp_path / "ctl.sock", loop.snapshot)
+    loop.requests = server.requests
+    loop.configure()
+    arm = Arm(theirs)
+    try:
+        with pytest.raises(TimeoutError):
+            ctl.send(server.path, {"cmd": "enable"}, 0.3)
+        arm.send_state()
+        loop.run_cycle()  # the loop comes back and finds the request of a client gone
+        arm.send_state()  # (the drives report enabled: an enable would make it ACTIVE)
+        loop.run_cycle()
+        assert loop.state is Lifecycle.INACTIVE
+        for _ in range(1000):  # (the server thread counts it once the loop said so)
+            if ctl.send(server.path, {"cmd": "status"})["status"].get("abandoned") == 1:
+                break
+        assert ctl.send(server.path, {"cmd": "status"})["status"]["abandoned"] == 1
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(10.0)
+            s.connect(str(server.path))
+            s.sendall(b'{"cmd": "enable"}\n')
+            s.shutdown(socket.SHUT_WR)
+            for _ in range(1000):  # until the server has queued it
+                if not server.requests.empty():
+                    break
+                threading.Event().wait(0.01)
+            arm.send_state()
+            loop.run_cycle()
+            assert json.loads(s.makefile("rb").readline()) == {"ok": True, "state": "inactive"}
+        arm.send_state()
+        loop.run_cycle()
+        assert loop.state is Lifecycle.ACTIVE
+    finally:
+        server.close()
+
+
 def test_a_service_config_with_the_inproc_transport_is_refused(tmp_path: Path) -> None:
     from meshimp.bridge.transport import BusConfig, TransportError, open_link
 

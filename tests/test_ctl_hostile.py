@@ -5,10 +5,15 @@ service loop): malformed requests, idle and many clients, a fuzz; the operator's
 from __future__ import annotations
 
 import json
+import os
 import random
+import signal
 import socket
 import stat
+import subprocess
+import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -228,3 +233,67 @@ def test_a_live_control_socket_of_another_service_is_not_taken_over(tmp_path: Pa
     stale.close()
     assert stat.S_ISSOCK((tmp_path / "stale.sock").lstat().st_mode)
     ctl.ControlServer(tmp_path / "stale.sock", dict).close()
+
+
+SERVICE = """
+import sys, threading
+from meshimp.bridge import ctl
+from meshimp.bridge.inproc import InprocTransport
+from meshimp.bridge.service import ServiceLoop
+from tests.test_service import Arm, FixedTorque
+ours, theirs = InprocTransport.pair()
+loop = ServiceLoop(ours, FixedTorque(), 3000.0)
+server = ctl.ControlServer(sys.argv[1], loop.snapshot)
+loop.requests = server.requests
+loop.configure()
+arm = Arm(theirs)
+def cycle():
+    while True:
+        arm.send_state()
+        loop.run_cycle()
+        arm.answers()
+threading.Thread(target=cycle, daemon=True).start()
+print("ready", flush=True)
+sys.stdin.read()
+server.close()
+"""
+
+
+def test_a_request_whose_client_gave_up_while_the_service_was_stopped_never_runs(
+    tmp_path: Path,
+) -> None:
+    """The red team's case: a service process stopped (SIGSTOP: its server thread and
+    its loop), an enable sent with a 1 s timeout, the client's TimeoutError, SIGCONT:
+    the enable is dropped (and counted), the service stays inactive."""
+    path = tmp_path / "ctl.sock"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SERVICE, str(path)],
+        cwd=Path(__file__).resolve().parents[1],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdin is not None and proc.stdout is not None
+    try:
+        assert proc.stdout.readline() == "ready\n"
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            with pytest.raises(TimeoutError):
+                ctl.send(path, {"cmd": "enable"}, 1.0)
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        deadline = time.monotonic() + CLIENT_TIMEOUT
+        while (status := ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"]).get(
+            "abandoned"
+        ) != 1:
+            assert status["state"] == "inactive", "the enable ran after its client gave up"
+            assert time.monotonic() < deadline, f"the dropped enable is not counted: {status}"
+        later = status["cycles"] + 300
+        while (status := ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"])[
+            "cycles"
+        ] < later:
+            assert time.monotonic() < deadline + CLIENT_TIMEOUT, status
+        assert status["state"] == "inactive" and status["abandoned"] == 1
+    finally:
+        proc.stdin.close()
+        proc.wait(timeout=CLIENT_TIMEOUT)
