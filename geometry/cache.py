@@ -4,14 +4,27 @@ The key hashes the input arrays, the preprocessing parameters, the versions of e
 library that computes a cached quantity, and the source of the modules that compute
 them, so a changed mesh, option, library or algorithm never reuses a stale entry.
 Entries are written atomically; an unreadable entry is ignored and recomputed.
+
+The key is computable by anyone, so the cache is trusted as ssh's StrictModes trusts a
+key file: only a directory owned by this user (or root) and writable by no one else,
+reached without another user's symlink (``io.foreign_symlink``), is read or written,
+and in it only regular files owned by this user (or root) and writable by no one else,
+opened without following a symlink. Anything else (``MESHIMP_CACHE_DIR=/tmp``, a
+directory another user made or can write, that user's entry or symlink) would let a
+local user plant the geometry the controller uses: the cache is bypassed, the model
+computed afresh, with one warning saying why (a cache is an optimization, not an
+input). A private directory beneath /tmp is trusted; the cache makes its directory
+0755 and its entries 0644 whatever the umask.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import logging
 import os
+import stat
 from collections.abc import Sequence
 from importlib import metadata
 from pathlib import Path
@@ -19,7 +32,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from meshimp.geometry.io import create
+from meshimp.geometry.io import create, foreign_symlink, open_directory
 
 log = logging.getLogger("meshimp.geometry")
 
@@ -56,26 +69,86 @@ def key(content: Sequence[bytes], params: dict[str, object]) -> str:
     return h.hexdigest()
 
 
+_warned: set[Path] = set()  # directories refused, each said once a process
+
+
+def _open(directory: Path, make: bool) -> int | None:
+    """A descriptor of ``directory`` if the cache may use it (made if missing and
+    ``make``), else None: absent, or refused with its warning (once)."""
+    why = foreign_symlink(directory)  # (before mkdir, which follows symlinks)
+    if why is None:
+        try:
+            if make:
+                directory.mkdir(mode=0o755, parents=True, exist_ok=True)
+            fd = open_directory(directory)
+        except FileNotFoundError:
+            return None  # no cache yet
+        except OSError as exc:
+            why = exc.strerror
+        else:
+            why = _untrusted(os.fstat(fd))
+            if why is None:
+                return fd
+            os.close(fd)
+    if directory not in _warned:
+        _warned.add(directory)
+        log.warning("geometry cache %s not used (computed afresh): %s", directory, why)
+    return None
+
+
+def _untrusted(st: os.stat_result) -> str | None:
+    """Why a cache directory or entry is not trusted (StrictModes), or None."""
+    if st.st_uid not in (os.geteuid(), 0):
+        return f"owned by uid {st.st_uid}, not by this user (uid {os.geteuid()}) or root"
+    if st.st_mode & 0o022:
+        return f"writable by others than its owner (mode {stat.S_IMODE(st.st_mode):04o})"
+    return None
+
+
 def load(directory: Path, digest: str) -> dict[str, NDArray[np.generic]] | None:
-    """The cached arrays for ``digest``, or None if absent or unreadable."""
+    """The cached arrays for ``digest``, or None if absent, unreadable or untrusted."""
+    fd = _open(directory, make=False)
+    if fd is None:
+        return None
     path = directory / f"{digest}.npz"
-    if not path.is_file():
-        return None
     try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (OSError, ValueError, KeyError) as exc:
-        log.warning("ignoring unreadable cache entry %s: %s", path, exc)
-        return None
+        try:
+            flags = os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+            entry = os.open(path.name, flags, dir_fd=fd)
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            why = "a symlink; not followed" if exc.errno == errno.ELOOP else exc.strerror
+            log.warning("ignoring cache entry %s: %s", path, why)
+            return None
+        with open(entry, "rb") as fh:
+            st = os.fstat(fh.fileno())
+            why = "not a regular file" if not stat.S_ISREG(st.st_mode) else _untrusted(st)
+            if why is not None:
+                log.warning("ignoring cache entry %s: %s", path, why)
+                return None
+            try:
+                with np.load(fh, allow_pickle=False) as z:
+                    return {k: z[k] for k in z.files}
+            except (OSError, ValueError, KeyError) as exc:
+                log.warning("ignoring unreadable cache entry %s: %s", path, exc)
+                return None
+    finally:
+        os.close(fd)
 
 
 def store(directory: Path, digest: str, arrays: dict[str, NDArray[np.generic]]) -> None:
     """Write an entry atomically; failure to write is logged, never raised."""
+    fd = _open(directory, make=True)
+    if fd is None:
+        return
     try:
-        directory.mkdir(parents=True, exist_ok=True)
-        tmp = directory / f".{digest}.{os.getpid()}.tmp.npz"
-        with create(tmp, "wb") as fh:  # (a shared cache directory: no planted symlink)
+        tmp = f".{digest}.{os.getpid()}.tmp.npz"
+        with create(directory / tmp, "wb", perm=0o644) as fh:
             np.savez(fh, **arrays)  # type: ignore[arg-type]
-        os.replace(tmp, directory / f"{digest}.npz")
+        # (in the directory checked: one swapped for another since is not written)
+        os.replace(tmp, f"{digest}.npz", src_dir_fd=fd, dst_dir_fd=fd)
     except OSError as exc:
         log.warning("cannot write geometry cache in %s: %s", directory, exc)
+    finally:
+        os.close(fd)

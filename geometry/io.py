@@ -82,7 +82,7 @@ def create(path: str | Path, mode: str = "w", perm: int = 0o666) -> IO[Any]:
     """``path`` opened for writing as ``open(path, mode)`` would ("w", "x" or "a", with
     "b" and "+"), made if missing, but never through a symlink at its name, never a
     FIFO or device, nor another user's file in a sticky directory (``strangers``), and
-    in a directory the protected_symlinks rule lets it reach (``_directory``). The
+    in a directory the protected_symlinks rule lets it reach (``open_directory``). The
     command checked the path before it started (meshimp.cli.args), yet a local user can
     plant a symlink (in /tmp, to /etc/...) between that check and this open: it fails
     here, nothing written. ``perm``: a new file's mode bits (less the umask).
@@ -94,7 +94,7 @@ def create(path: str | Path, mode: str = "w", perm: int = 0o666) -> IO[Any]:
     flags = os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC | _MODES[mode.strip("bt+")]
     flags |= os.O_RDWR if "+" in mode else os.O_WRONLY
     name = Path(path).name
-    where = _directory(Path(path).parent)
+    where = open_directory(Path(path).parent)
     try:
         try:  # (non-blocking: a FIFO without a reader would hold the open for ever)
             fd = os.open(name, flags | os.O_NONBLOCK, perm, dir_fd=where)
@@ -119,7 +119,7 @@ def create(path: str | Path, mode: str = "w", perm: int = 0o666) -> IO[Any]:
         os.close(where)
 
 
-def _directory(path: Path) -> int:
+def open_directory(path: Path) -> int:
     """A descriptor of directory ``path``, checked after it was opened: the
     protected_symlinks rule (``foreign_symlink``) holds for its path, which then led to
     the directory opened (a directory of the path swapped for another user's symlink

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import logging
+import os
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 
@@ -83,3 +86,147 @@ def test_unwritable_cache_still_loads(mesh_file: Path, tmp_path: Path) -> None:
     blocker.write_text("x")
     m = _load(mesh_file, blocker / "sub")  # cannot mkdir below a file
     assert m.timings["cached"] == 0.0
+
+
+STRANGER = 65534  # nobody: another local user (the tests run as root)
+FIELDS = ("V", "F", "normals", "shape", "S", "grad_S")
+
+
+def _forged_entry(mesh_file: Path, tmp_path: Path) -> tuple[str, dict[str, np.ndarray]]:
+    """The entry name ``mesh_file``'s model caches under (computable by anyone) and a
+    stranger's arrays for it: the same, the surface moved 1 m."""
+    d = tmp_path / "real"
+    _load(mesh_file, d)
+    (entry,) = d.glob("*.npz")
+    arrays = cache.load(d, entry.stem)
+    assert arrays is not None
+    arrays["V"] = arrays["V"] + 1.0
+    return entry.name, arrays
+
+
+def _write(path: Path, arrays: dict[str, np.ndarray]) -> Path:
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
+    return path
+
+
+def _directory(where: Path, owner: int, mode: int) -> Path:
+    where.mkdir()
+    os.chown(where, owner, owner)
+    os.chmod(where, mode)  # (after mkdir: the umask would clear the world's bits)
+    return where
+
+
+def _world_writable(tmp_path: Path) -> Path:
+    return _directory(tmp_path / "shared", 0, 0o777)
+
+
+def _sticky(tmp_path: Path) -> Path:  # /tmp itself as the cache directory
+    return _directory(tmp_path / "tmp", 0, 0o1777)
+
+
+def _strangers(tmp_path: Path) -> Path:
+    return _directory(tmp_path / "theirs", STRANGER, 0o755)
+
+
+def _through_a_strangers_symlink(tmp_path: Path) -> Path:
+    """A private directory, reached through another user's symlink in /tmp."""
+    target = _directory(tmp_path / "target", 0, 0o700)
+    link = _directory(tmp_path / "tmp", 0, 0o1777) / "cache"
+    link.symlink_to(target)
+    os.lchown(link, STRANGER, STRANGER)
+    return link
+
+
+@pytest.mark.parametrize(
+    "hostile",
+    [_world_writable, _sticky, _strangers, _through_a_strangers_symlink],
+    ids=["world-writable", "sticky-tmp-itself", "a-strangers", "via-a-strangers-symlink"],
+)
+def test_a_cache_directory_others_control_is_not_used_and_says_so_once(
+    mesh_file: Path,
+    tmp_path: Path,
+    caplog: pytest.LogCaptureFixture,
+    hostile: Callable[[Path], Path],
+) -> None:
+    """MESHIMP_CACHE_DIR where another user can write (or chose it): a planted entry,
+    named by the digest anyone computes, is never the geometry the controller uses;
+    nothing is read or stored there (ssh's StrictModes), one warning names why."""
+    name, forged = _forged_entry(mesh_file, tmp_path)
+    d = hostile(tmp_path)
+    _write(d / name, forged)
+    before = sorted(os.listdir(d))
+    fresh = _load(mesh_file, tmp_path / "unused", use_cache=False)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="meshimp.geometry"):
+        first, second = _load(mesh_file, d), _load(mesh_file, d)
+    for m in (first, second):
+        assert m.timings["cached"] == 0.0
+        for field in FIELDS:
+            assert np.array_equal(getattr(m, field), getattr(fresh, field)), field
+    assert sorted(os.listdir(d)) == before  # nothing stored there
+    lines = [r.getMessage() for r in caplog.records if str(d) in r.getMessage()]
+    assert len(lines) == 1 and "not used" in lines[0], caplog.text
+    assert "\n" not in lines[0]
+
+
+def _entry_of_a_stranger(entry: Path, forged: dict[str, np.ndarray]) -> None:
+    os.chown(_write(entry, forged), STRANGER, STRANGER)
+
+
+def _entry_writable_by_others(entry: Path, forged: dict[str, np.ndarray]) -> None:
+    os.chmod(_write(entry, forged), 0o666)
+
+
+def _symlink_entry(entry: Path, forged: dict[str, np.ndarray]) -> None:
+    entry.symlink_to(_write(entry.parent.parent / "forged.npz", forged))
+
+
+@pytest.mark.parametrize(
+    "plant",
+    [_entry_of_a_stranger, _entry_writable_by_others, _symlink_entry],
+    ids=["a-strangers-entry", "writable-by-others", "a-symlink"],
+)
+def test_a_planted_entry_in_a_private_cache_is_not_loaded_and_is_replaced(
+    mesh_file: Path,
+    tmp_path: Path,
+    caplog: pytest.LogCaptureFixture,
+    plant: Callable[[Path, dict[str, np.ndarray]], None],
+) -> None:
+    name, forged = _forged_entry(mesh_file, tmp_path)
+    d = _directory(tmp_path / "mine", 0, 0o700)
+    plant(d / name, forged)
+    fresh = _load(mesh_file, tmp_path / "unused", use_cache=False)
+    with caplog.at_level(logging.WARNING, logger="meshimp.geometry"):
+        first = _load(mesh_file, d)
+    assert first.timings["cached"] == 0.0
+    for field in FIELDS:
+        assert np.array_equal(getattr(first, field), getattr(fresh, field)), field
+    assert f"ignoring cache entry {d / name}" in caplog.text
+    entry = os.lstat(d / name)  # the planted one replaced by ours
+    assert entry.st_uid == os.geteuid() and entry.st_mode & 0o022 == 0
+    assert _load(mesh_file, d).timings["cached"] == 1.0
+
+
+def test_a_private_cache_in_tmp_hits(mesh_file: Path, tmp_path: Path) -> None:
+    """The cache made beneath /tmp (its own directory, made private) is used."""
+    d = _sticky(tmp_path) / "meshimp" / "cache"
+    old = os.umask(0o002)  # (a umask that makes group-writable files)
+    try:
+        assert _load(mesh_file, d).timings["cached"] == 0.0
+    finally:
+        os.umask(old)
+    assert os.stat(d).st_mode & 0o022 == 0
+    assert _load(mesh_file, d).timings["cached"] == 1.0
+
+
+def test_the_cache_directory_is_not_made_through_a_strangers_symlink(
+    mesh_file: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A missing MESHIMP_CACHE_DIR below another user's symlink in /tmp: not made
+    where their link points, nothing stored there."""
+    link = _through_a_strangers_symlink(tmp_path)
+    with caplog.at_level(logging.WARNING, logger="meshimp.geometry"):
+        assert _load(mesh_file, link / "sub" / "cache").timings["cached"] == 0.0
+    assert os.listdir(tmp_path / "target") == []
+    assert f"symlink {link}" in caplog.text

@@ -247,7 +247,8 @@ def test_the_geometry_cache_does_not_write_through_a_planted_symlink(
     tmp_path: Path, victim: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     """A cache directory shared with others (MESHIMP_CACHE_DIR in /tmp): the entry's
-    temporary name is predictable, and a symlink there is not written through."""
+    temporary name is predictable, and a symlink there is not written through (the
+    directory is not used at all: geometry.cache trusts only a private one)."""
     import numpy as np
 
     from meshimp.geometry import cache
@@ -256,7 +257,7 @@ def test_the_geometry_cache_does_not_write_through_a_planted_symlink(
     _plant(shared / f".d.{os.getpid()}.tmp.npz", victim)
     cache.store(shared, "d", {"x": np.zeros(3)})
     assert victim.read_text() == KEPT
-    assert "cannot write geometry cache" in caplog.text and "symlink" in caplog.text
+    assert f"geometry cache {shared} not used" in caplog.text
 
 
 def test_the_one_writer_does_not_follow_a_directory_swapped_for_a_strangers_symlink(
