@@ -28,8 +28,9 @@ joint from the torque it applies by more than ``tau_rate_max`` over the periods 
 the states they answer, or exceeds ``tau_max`` (``drive_limits``, the bridge's), faults
 the drive (as a scripted ``drive_fault`` does, code ``TORQUE_FAULT``), the joint and
 the values in the summary. Released from the brakes, a drive holds the arm's gravity
-until the first command, which may step one period's worth from it (the bridge's
-reference for its first command too, ``meshimp.run.gravity_torque``).
+until the first command, which may step from it one period's worth for each enabled
+state before it (the bridge's reference for its first command too,
+``meshimp.run.gravity_torque``).
 """
 
 from __future__ import annotations
@@ -215,7 +216,8 @@ class Emulator:
         self._tau_max = np.array(limits.tau_max or self.m.jnt_actfrcrange[:, 1], dtype=np.float64)
         self._tau_step = np.array(limits.tau_rate_max) * self.dt
         self._holding = False  # released, no command taken yet: self.tau is the gravity
-        self._applied_at = 0  # the state self.tau answered (its count, not mod 256)
+        # the state self.tau answered (its count, not mod 256); held: the last braked one
+        self._applied_at = 0
         self._gravity = mujoco.MjData(self.m)  # scratch: the gravity at rest at a pose
         self.estop = False  # the emergency stop is pressed
         self.drive_fault = 0  # the faulted drive's fault code (0: none), latched to a reset
@@ -262,10 +264,12 @@ class Emulator:
         from the torque applied of at most ``tau_rate_max`` over the periods between the
         states they answer (a controller that steps each answer within a period's
         worth may step further across an answer the drives did not take: late, or to a
-        lost state); else a drive fault. The first from the hold: one period's."""
+        lost state); else a drive fault. The first from the hold: as though the hold
+        were the answer to the last state sent braked (the controller's first command
+        answers an enabled state, and steps from the gravity at its pose)."""
         over = np.flatnonzero(~(np.abs(tau) <= self._tau_max + _SLACK))  # NaN: over
         steps = np.abs(tau - self.tau)
-        cycles = 1 if self._holding else self.seq - 1 - self._applied_at
+        cycles = max(self.seq - 1 - self._applied_at, 1)
         fast = np.flatnonzero(~(steps <= cycles * self._tau_step + _SLACK))
         if over.size:
             j = int(over[0])
@@ -324,7 +328,7 @@ class Emulator:
             command = msg[0]
             if command == P.CMD_ENABLE and not (self.watchdog or self.estop or self.drive_fault):
                 if self.braked:
-                    self._holding = True
+                    self._holding, self._applied_at = True, self.seq - 1
                     self._hold()
                 self.enabled, self.braked, self.since_torque = True, False, 0.0
             elif command == P.CMD_RESET:

@@ -120,6 +120,23 @@ def test_across_a_state_not_answered_the_step_may_be_a_period_longer() -> None:
             _faulted(emu, "joint 6:", "steps 0.67 Nm", "(1000 Nm/s) over 2")
 
 
+def test_across_the_first_enabled_state_unanswered_the_first_step_is_a_period_longer() -> None:
+    """The first enabled state's answer lost: the answer to the second may be two
+    periods' worth from the gravity held (the controller's first command stepped from
+    it, its second from that), not more."""
+    for jump, ok in ((0.66, True), (0.67, False)):
+        emu, link = _emulator(t_wd=0.01)
+        _enable(emu, link)  # (the state sent in this cycle went out braked)
+        emu.step()  # the first enabled state, unanswered
+        tau = emu.tau.copy()
+        tau[2] += jump
+        _command(emu, link, tau)
+        if ok:
+            assert emu.drive_fault == 0 and emu.enabled, emu.drive_fault_reason
+        else:
+            _faulted(emu, "joint 3:", "from the hold torque (gravity)", "over 2")
+
+
 def test_the_first_command_steps_from_the_gravity_the_drive_holds() -> None:
     """Released, the drives hold the gravity; a first command of zeros steps joint 2 by
     its whole gravity torque (20.6 Nm at q_start): a fault naming the hold torque."""
