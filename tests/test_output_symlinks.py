@@ -324,3 +324,17 @@ def test_the_one_writer_neither_truncates_nor_writes_a_strangers_file_in_a_stick
     with create(shared / "mine.json") as f:
         f.write("ok")
     assert (shared / "mine.json").read_text() == "ok"
+
+
+@pytest.mark.parametrize("case", range(len(OUTPUTS)), ids=[f"{a[0]}{o}" for a, o in OUTPUTS])
+def test_a_path_with_a_newline_is_one_line_of_error(tmp_path: Path, case: int) -> None:
+    """An output path holding a newline (or another control character) below a file,
+    so that it cannot be made: the error is one line, the path shown escaped (its
+    repr), exit 2 (red team: ``config schema --out $'/tmp/x\\n/y.json'``)."""
+    argv, option = OUTPUTS[case]
+    argv = list(argv)
+    i = argv.index(option) + 1
+    (tmp_path / "x\n").write_text(KEPT)  # (not a directory: nothing can be made below)
+    path = tmp_path / "x\n" / ("o\tut" + Path(argv[i]).suffix)
+    argv[i] = str(path)
+    _one_clear_line(_meshimp(*argv), f"meshimp {argv[0]}", f"{option} {str(path)!r}")

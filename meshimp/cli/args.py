@@ -26,6 +26,14 @@ def command(
     return parser
 
 
+def shown(path: str | Path) -> str:
+    """``path`` as an error message prints it: as it is, or its repr if it holds a
+    newline or another character not printable (an error stays one line, and a
+    terminal's control sequence is not sent to it)."""
+    text = str(path)
+    return text if text.isprintable() else repr(text)
+
+
 def unwritable(path: Path, directory: bool = False) -> str | None:
     """Why a command could not write its output ``path``, or None; checked before
     anything starts. A file: an existing one is kept as it is until the command writes
@@ -42,7 +50,7 @@ def unwritable(path: Path, directory: bool = False) -> str | None:
     tree = kernel_tree(path)
     if tree is not None:  # (as root os.access passes there, and writes fail later)
         kind = "directory" if directory else "file"
-        return f"under {tree}, the kernel's; name a {kind} of your own"
+        return f"under {shown(tree)}, the kernel's; name a {kind} of your own"
     if directory:
         try:
             path.mkdir(parents=True, exist_ok=True)
@@ -70,8 +78,10 @@ def unwritable(path: Path, directory: bool = False) -> str | None:
         return None if os.access(path, os.W_OK) else "not writable"
     parent = path.parent
     if not parent.is_dir():
-        return f"no such directory {parent}"
-    return None if os.access(parent, os.W_OK | os.X_OK) else f"directory {parent} not writable"
+        return f"no such directory {shown(parent)}"
+    return (
+        None if os.access(parent, os.W_OK | os.X_OK) else f"directory {shown(parent)} not writable"
+    )
 
 
 def fraction(text: str) -> float:

@@ -104,7 +104,7 @@ def schema(args: argparse.Namespace) -> int:
             problem = exc.strerror
     if problem is not None:
         print(
-            f"meshimp config schema: error: --out {args.out}: cannot write: {problem}",
+            f"meshimp config schema: error: --out {args_.shown(args.out)}: cannot write: {problem}",
             file=sys.stderr,
         )
         return 2

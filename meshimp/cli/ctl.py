@@ -65,14 +65,16 @@ def _touch_file_refusal(out: Path) -> str | None:
     file a command can write (``args.unwritable``), empty or a touch CSV."""
     problem = args_.unwritable(out)
     if problem is not None:
-        return f"--out {out}: {problem}"
+        return f"--out {args_.shown(out)}: {problem}"
     if not out.exists():  # a new file
         return None
     with out.open("rb") as f:
         head = f.read(len(HEADER) + 64)  # (the header line, not the whole file)
     first = head.split(b"\n", 1)[0].strip()
     if head and first.decode(errors="replace").replace(" ", "").lower() != HEADER:
-        return f"--out {out}: its first line is not the header {HEADER}: not a touch CSV"
+        return (
+            f"--out {args_.shown(out)}: its first line is not the header {HEADER}: not a touch CSV"
+        )
     return None
 
 
@@ -110,7 +112,7 @@ def _touch(status: object, out: Path) -> int:
                     row = "\n" + row
             f.write(row.encode())
     except OSError as exc:
-        print(f"meshimp ctl: error: --out {out}: {exc.strerror}", file=sys.stderr)
+        print(f"meshimp ctl: error: --out {args_.shown(out)}: {exc.strerror}", file=sys.stderr)
         return 2
     print(json.dumps({"ok": True, "tip": tip, "out": str(out)}))
     return 0

@@ -26,7 +26,7 @@ def command(args: argparse.Namespace) -> int:
 
     problem = args_.unwritable(args.out, directory=True)
     if problem is not None:
-        print(f"meshimp demo: error: --out {args.out}: {problem}", file=sys.stderr)
+        print(f"meshimp demo: error: --out {args_.shown(args.out)}: {problem}", file=sys.stderr)
         return 2
     print(
         f"meshimp demo: emulator + service over UDP loopback, Lissajous scan, {args.duration:g} s"

@@ -47,7 +47,9 @@ def command(args: argparse.Namespace) -> int:
 
     problem = args_.unwritable(args.out, directory=True)
     if problem is not None:
-        print(f"meshimp experiment: error: --out {args.out}: {problem}", file=sys.stderr)
+        print(
+            f"meshimp experiment: error: --out {args_.shown(args.out)}: {problem}", file=sys.stderr
+        )
         return 2
     names = EXPERIMENTS if "all" in args.name else tuple(dict.fromkeys(args.name))
     shown = {n: -10.0 for n in names}

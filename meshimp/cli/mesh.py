@@ -88,7 +88,10 @@ def mesh_prepare(args: argparse.Namespace) -> int:
     )
     problem = args_.unwritable(args.out)
     if problem is not None:
-        print(f"meshimp mesh prepare: error: --out {args.out}: {problem}", file=sys.stderr)
+        print(
+            f"meshimp mesh prepare: error: --out {args_.shown(args.out)}: {problem}",
+            file=sys.stderr,
+        )
         return 2
     report = prepare_file(args.path, args.out, args.units, options)
     if args.json:

@@ -27,7 +27,7 @@ def command(args: argparse.Namespace) -> int:
     problem = None if args.write_config is None else args_.unwritable(args.write_config)
     if problem is not None:
         print(
-            f"meshimp register: error: --write-config {args.write_config}: {problem}",
+            f"meshimp register: error: --write-config {args_.shown(args.write_config)}: {problem}",
             file=sys.stderr,
         )
         return 2

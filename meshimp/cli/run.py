@@ -19,14 +19,16 @@ def command(args: argparse.Namespace) -> int:
     for dest in args.telemetry:
         if "://" in dest and not is_live(dest):
             print(
-                f"meshimp run: error: --telemetry {dest}: not a Rerun viewer's address "
-                "(rerun+http://HOST:PORT/proxy) nor a file",
+                f"meshimp run: error: --telemetry {args_.shown(dest)}: not a Rerun viewer's "
+                "address (rerun+http://HOST:PORT/proxy) nor a file",
                 file=sys.stderr,
             )
             return 2
         problem = None if is_live(dest) else args_.unwritable(Path(dest))
         if problem is not None:  # checked, not opened: the writer truncates it at the start
-            print(f"meshimp run: error: --telemetry {dest}: {problem}", file=sys.stderr)
+            print(
+                f"meshimp run: error: --telemetry {args_.shown(dest)}: {problem}", file=sys.stderr
+            )
             return 2
     try:
         status = run_service(load(args.config), args.enable, args.duration, args.telemetry)

@@ -34,7 +34,7 @@ def command(args: argparse.Namespace) -> int:
 
     problem = None if args.truth is None else args_.unwritable(args.truth)
     if problem is not None:  # (written at the end of the run)
-        print(f"meshimp sim: error: --truth {args.truth}: {problem}", file=sys.stderr)
+        print(f"meshimp sim: error: --truth {args_.shown(args.truth)}: {problem}", file=sys.stderr)
         return 2
     given = {k: getattr(args, k) for k in _FAULT_FLAGS if getattr(args, k) is not None}
     # the command line over the config's emulator.faults and .events, validated with it

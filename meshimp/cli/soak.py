@@ -15,7 +15,7 @@ def command(args: argparse.Namespace) -> int:
 
     problem = None if args.out is None else args_.unwritable(args.out, directory=True)
     if problem is not None:
-        print(f"meshimp soak: error: --out {args.out}: {problem}", file=sys.stderr)
+        print(f"meshimp soak: error: --out {args_.shown(args.out)}: {problem}", file=sys.stderr)
         return 2
     result = soak.run(args.cycles, out=args.out)
     if args.json:
