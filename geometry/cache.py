@@ -72,9 +72,10 @@ def key(content: Sequence[bytes], params: dict[str, object]) -> str:
 _warned: set[Path] = set()  # directories refused, each said once a process
 
 
-def _open(directory: Path, make: bool) -> int | None:
-    """A descriptor of ``directory`` if the cache may use it (made if missing and
-    ``make``), else None: absent, or refused with its warning (once)."""
+def open_trusted(directory: Path, make: bool, what: str = "geometry cache") -> int | None:
+    """A descriptor of ``directory`` if a cache may use it (made if missing and
+    ``make``), else None: absent, or refused with its warning (once), naming ``what``
+    (the compiled kernels' cache, ``kernel_cache``, is held to the same rule)."""
     why = foreign_symlink(directory)  # (before mkdir, which follows symlinks)
     if why is None:
         try:
@@ -92,7 +93,7 @@ def _open(directory: Path, make: bool) -> int | None:
             os.close(fd)
     if directory not in _warned:
         _warned.add(directory)
-        log.warning("geometry cache %s not used (computed afresh): %s", directory, why)
+        log.warning("%s %s not used (computed afresh): %s", what, directory, why)
     return None
 
 
@@ -107,7 +108,7 @@ def _untrusted(st: os.stat_result) -> str | None:
 
 def load(directory: Path, digest: str) -> dict[str, NDArray[np.generic]] | None:
     """The cached arrays for ``digest``, or None if absent, unreadable or untrusted."""
-    fd = _open(directory, make=False)
+    fd = open_trusted(directory, make=False)
     if fd is None:
         return None
     path = directory / f"{digest}.npz"
@@ -139,7 +140,7 @@ def load(directory: Path, digest: str) -> dict[str, NDArray[np.generic]] | None:
 
 def store(directory: Path, digest: str, arrays: dict[str, NDArray[np.generic]]) -> None:
     """Write an entry atomically; failure to write is logged, never raised."""
-    fd = _open(directory, make=True)
+    fd = open_trusted(directory, make=True)
     if fd is None:
         return
     try:

@@ -21,12 +21,13 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import tempfile
 from pathlib import Path
 
 import numba
 
-from meshimp.geometry.cache import default_dir
+from meshimp.geometry.cache import default_dir, open_trusted
 
 log = logging.getLogger("meshimp.geometry")
 
@@ -48,10 +49,18 @@ def source_digest(root: Path = _ROOT) -> str:
 
 def configure() -> Path | None:
     """Point numba's cache at this version's directory; None (numba's default places,
-    with a warning) if it cannot be written."""
-    directory = default_dir() / "numba" / source_digest()
+    with a warning) if it cannot be written or is not trusted: a kernel there is
+    machine code this process runs, so every level from the cache's root down is held
+    to the geometry cache's rule (``geometry.cache.open_trusted``: ours or root's,
+    writable by no one else, reached without another user's symlink)."""
+    root = default_dir()
+    directory = root / "numba" / source_digest()
+    for level in (root, directory.parent, directory):
+        fd = open_trusted(level, make=True, what="kernel cache")
+        if fd is None:
+            return None
+        os.close(fd)
     try:
-        directory.mkdir(parents=True, exist_ok=True)
         tempfile.TemporaryFile(dir=directory).close()
     except OSError as exc:
         log.warning("kernel cache %s is not writable (%s); numba's default places", directory, exc)

@@ -63,7 +63,7 @@ def test_an_unwritable_cache_leaves_numba_its_default_with_a_warning(tmp_path: P
     run = _import_kernels(blocker / "cache")  # under a regular file: mkdir fails, even as root
     assert run.returncode == 0, run.stderr
     assert run.stdout.split()[0] == "None"
-    assert "kernel cache" in run.stderr and "not writable" in run.stderr
+    assert "kernel cache" in run.stderr and "not used" in run.stderr
 
 
 def test_a_read_only_install_without_a_home_caches_in_the_service_cache_dir(
@@ -105,3 +105,22 @@ def test_a_read_only_install_without_a_home_caches_in_the_service_cache_dir(
     assert service.returncode == 0, service.stderr
     assert service.stdout.strip() == str(tree / "meshimp" / "geometry" / "__init__.py")
     assert any((tmp_path / "var-cache" / "numba").rglob("*.nbi"))
+
+
+def test_a_cache_another_user_can_write_is_not_used_for_kernels(tmp_path: Path) -> None:
+    """A kernel in the cache is machine code this process runs: in a cache directory
+    another user can write (or made: their ``numba`` directory under a private root),
+    a planted entry would run as the service. Such a cache is not used for kernels, as
+    the geometry cache refuses it (``geometry.cache``: ssh's StrictModes)."""
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    theirs = tmp_path / "private"
+    (theirs / "numba").mkdir(parents=True)
+    os.chown(theirs / "numba", 65534, 65534)
+    for cache in (shared, theirs):
+        run = _import_kernels(cache)
+        assert run.returncode == 0, run.stderr
+        assert run.stdout.split()[0] == "None", (cache, run.stdout)
+        assert "kernel cache" in run.stderr and "not used" in run.stderr, run.stderr
+        assert not list(cache.rglob("*.nbi"))  # nothing written there either
