@@ -122,6 +122,7 @@ def test_a_request_the_loop_did_not_take_in_time_is_refused_and_never_runs(
         answer = ctl.send(server.path, {"cmd": "enable"})
         assert answer["ok"] is False and "not done" in answer["error"]
         arm = Arm(theirs)
+        arm.status = P.STATUS_BRAKED  # (an enable that ran would be sent to this arm)
         arm.send_state()
         loop.run_cycle()  # the loop comes back and finds the withdrawn request
         sent = [fid for fid, _ in arm.answers()]
