@@ -101,6 +101,14 @@ def test_a_step_beyond_the_rate_limit_faults_the_drive_and_is_not_applied() -> N
     np.testing.assert_array_equal(emu.tau, applied)  # the drive never applied it
 
 
+def _taken_or_faulted(emu: E.Emulator, ok: bool, *reason: str) -> None:
+    """The drives took the command (``ok``) or faulted with a reason naming ``reason``."""
+    if ok:
+        assert emu.drive_fault == 0 and emu.enabled, emu.drive_fault_reason
+    else:
+        _faulted(emu, *reason)
+
+
 def test_across_a_state_not_answered_the_step_may_be_a_period_longer() -> None:
     """State 2 goes unanswered (lost, or its answer late): the answer to state 3 may be
     two periods' worth (0.66 Nm) from the torque applied, not more (0.67 Nm faults)."""
@@ -114,10 +122,7 @@ def test_across_a_state_not_answered_the_step_may_be_a_period_longer() -> None:
         assert emu.missed == missed + 1 and emu.enabled
         tau[5] += jump
         _command(emu, link, tau)
-        if ok:
-            assert emu.drive_fault == 0 and emu.enabled, emu.drive_fault_reason
-        else:
-            _faulted(emu, "joint 6:", "steps 0.67 Nm", "(1000 Nm/s) over 2")
+        _taken_or_faulted(emu, ok, "joint 6:", "steps 0.67 Nm", "(1000 Nm/s) over 2")
 
 
 def test_across_the_first_enabled_state_unanswered_the_first_step_is_a_period_longer() -> None:
@@ -131,10 +136,7 @@ def test_across_the_first_enabled_state_unanswered_the_first_step_is_a_period_lo
         tau = emu.tau.copy()
         tau[2] += jump
         _command(emu, link, tau)
-        if ok:
-            assert emu.drive_fault == 0 and emu.enabled, emu.drive_fault_reason
-        else:
-            _faulted(emu, "joint 3:", "from the hold torque (gravity)", "over 2")
+        _taken_or_faulted(emu, ok, "joint 3:", "from the hold torque (gravity)", "over 2")
 
 
 def test_the_first_command_steps_from_the_gravity_the_drive_holds() -> None:
