@@ -42,7 +42,22 @@ Arr = NDArray[np.float64]  # (7,): one value a joint
 # Nm: how far past a limit the second line lets a value be, the float rounding of the
 # limit itself (a controller's limiter clamping to prev + step lands within it), far
 # below a quantum
-_SLACK = 1e-9
+LIMIT_SLACK = 1e-9
+
+
+def sub_quantum(tau_rate_max: Sequence[float], rate_hz: float) -> str | None:
+    """Why a torque-rate limit lets no torque on the wire change at ``rate_hz``, or None:
+    below one torque quantum a cycle on some joint. The one test by which the bridge
+    (``ServiceLoop``), the config check and the emulated drives refuse a limit."""
+    quanta = [r / rate_hz + LIMIT_SLACK for r in tau_rate_max]
+    short = [i for i, x in enumerate(quanta) if x < P.TAU_QUANTUM]
+    if not short:
+        return None
+    return (
+        f"{list(tau_rate_max)} is below one torque quantum ({P.TAU_QUANTUM:g} Nm) a cycle at "
+        f"{rate_hz:g} Hz at joint index(es) {short}: the torque on the wire could never "
+        f"change; allowed: >= {P.TAU_QUANTUM * rate_hz:g} Nm/s on every joint"
+    )
 
 
 # compiled at import (explicit signature): as numpy calls the check cost more than the
@@ -69,9 +84,9 @@ def _second_line(  # pragma: no cover - compiled
         elif t < -tau_max[i]:
             t, clamped = -tau_max[i], clamped + 1
         # the grid's range within both limits, in quanta
-        lo = np.ceil((max(sent[i] - step[i], -tau_max[i]) - _SLACK) / P.TAU_QUANTUM)
-        hi = np.floor((min(sent[i] + step[i], tau_max[i]) + _SLACK) / P.TAU_QUANTUM)
-        if not (abs(t - prev[i]) <= step[i] + _SLACK and lo <= hi):
+        lo = np.ceil((max(sent[i] - step[i], -tau_max[i]) - LIMIT_SLACK) / P.TAU_QUANTUM)
+        hi = np.floor((min(sent[i] + step[i], tau_max[i]) + LIMIT_SLACK) / P.TAU_QUANTUM)
+        if not (abs(t - prev[i]) <= step[i] + LIMIT_SLACK and lo <= hi):
             return -1 - i
         prev[i] = t
         sent[i] = min(max(np.rint(t / P.TAU_QUANTUM), lo), hi) * P.TAU_QUANTUM
@@ -308,13 +323,8 @@ class ServiceLoop:
         self.arm_time = 0.0  # seconds of arm time seen, in any lifecycle state
         tau_max = self.limits.tau_max or (32767 * P.TAU_QUANTUM,) * P.N_JOINTS  # the frame's
         step = np.asarray(self.limits.tau_rate_max, dtype=np.float64) * self.period
-        if (short := np.flatnonzero(step + _SLACK < P.TAU_QUANTUM)).size:
-            raise ValueError(
-                f"watchdog.tau_rate_max {list(self.limits.tau_rate_max)} is below one torque "
-                f"quantum ({P.TAU_QUANTUM:g} Nm) a cycle at {rate_hz:g} Hz at joint index(es) "
-                f"{short.tolist()}: the torque on the wire could never change; allowed: "
-                f">= {P.TAU_QUANTUM * rate_hz:g} Nm/s"
-            )
+        if (why := sub_quantum(self.limits.tau_rate_max, rate_hz)) is not None:
+            raise ValueError(f"watchdog.tau_rate_max {why}")
         self._guard = _Guard(np.array(tau_max, dtype=np.float64), step)
         self._enable_requested = False
         self._enable_waited = 0  # cycles since the enable command (-1: not sent yet)

@@ -49,7 +49,7 @@ from pydantic_core import PydanticCustomError
 from scipy.spatial.transform import Rotation
 
 from meshimp.bridge import protocol as P
-from meshimp.bridge.service import WatchdogLimits
+from meshimp.bridge.service import LIMIT_SLACK, WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import Transport
 from meshimp.geometry import phantom
 from meshimp.hw_sim.faults import EmulatorSection, Injector
@@ -69,9 +69,6 @@ BRAKE_HOLD_SPEED = 0.05  # rad/s: slower than this on every joint, the brakes ho
 BRAKE_SLIP_MAX = 0.1  # s: they hold after this long at the latest
 # the drive's torque check: CiA 402's error class "torque control"
 TORQUE_FAULT = 0x8300
-# Nm: how far past a limit a torque may be, the float rounding of the limit (the
-# bridge's second line, bridge/service.py, lets its values be as far), far below a quantum
-_SLACK = 1e-9
 
 
 class EmulatorConfig(EmulatorSection):
@@ -104,21 +101,9 @@ class EmulatorConfig(EmulatorSection):
                 "the drive watchdog would trip after every cycle; allowed >= one period",
                 {"t_wd": f"{self.t_wd:g}", "rate": f"{self.rate_hz:g}", "period": f"{period:.3g}"},
             )
-        rate = self.drive_limits.tau_rate_max
-        short = [i for i, r in enumerate(rate) if r * period + _SLACK < P.TAU_QUANTUM]
-        if short:
+        if (why := sub_quantum(self.drive_limits.tau_rate_max, self.rate_hz)) is not None:
             raise PydanticCustomError(
-                "tau_rate_max",
-                "drive_limits.tau_rate_max: {rate} is below one torque quantum ({quantum} "
-                "Nm) a cycle at rate_hz {hz} at joint index(es) {short}: no command could "
-                "change the torque; allowed >= {least} Nm/s",
-                {
-                    "rate": str(list(rate)),
-                    "quantum": f"{P.TAU_QUANTUM:g}",
-                    "hz": f"{self.rate_hz:g}",
-                    "short": str(short),
-                    "least": f"{P.TAU_QUANTUM * self.rate_hz:g}",
-                },
+                "tau_rate_max", "drive_limits.tau_rate_max: {why}", {"why": why}
             )
         return self
 
@@ -267,10 +252,10 @@ class Emulator:
         lost state); else a drive fault. The first from the hold: as though the hold
         were the answer to the last state sent braked (the controller's first command
         answers an enabled state, and steps from the gravity at its pose)."""
-        over = np.flatnonzero(~(np.abs(tau) <= self._tau_max + _SLACK))  # NaN: over
+        over = np.flatnonzero(~(np.abs(tau) <= self._tau_max + LIMIT_SLACK))  # NaN: over
         steps = np.abs(tau - self.tau)
         cycles = max(self.seq - 1 - self._applied_at, 1)
-        fast = np.flatnonzero(~(steps <= cycles * self._tau_step + _SLACK))
+        fast = np.flatnonzero(~(steps <= cycles * self._tau_step + LIMIT_SLACK))
         if over.size:
             j = int(over[0])
             why = f"torque {tau[j]:.6g} Nm beyond its limit {self._tau_max[j]:g} Nm"

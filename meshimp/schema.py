@@ -38,9 +38,8 @@ from pydantic_core import ErrorDetails, PydanticCustomError
 
 from meshimp.bridge import busload
 from meshimp.bridge.collision import CollisionLimits
-from meshimp.bridge.protocol import TAU_QUANTUM
 from meshimp.bridge.reflexes import ReflexLimits
-from meshimp.bridge.service import WatchdogLimits
+from meshimp.bridge.service import WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import BusConfig, ExistingFile
 from meshimp.bridge.transport import refuse as _refuse
 from meshimp.hw_sim.faults import EmulatorSection
@@ -613,11 +612,7 @@ class ServiceConfig(Section):
                 )
             )
         # the bridge's own test (bridge/service.py, ServiceLoop), refused here in a line
-        short = [
-            i
-            for i, wd in enumerate(self.watchdog.tau_rate_max)
-            if wd / c.rate_hz + 1e-9 < TAU_QUANTUM
-        ]
+        short = sub_quantum(self.watchdog.tau_rate_max, c.rate_hz)
         tighter = [
             i
             for i, (wd, ctl) in enumerate(
@@ -625,16 +620,8 @@ class ServiceConfig(Section):
             )
             if wd < ctl
         ]
-        if short:  # (tighter than the controller's too, most likely: this is the cause)
-            problems.append(
-                (
-                    ("watchdog", "tau_rate_max"),
-                    f"{_show(list(self.watchdog.tau_rate_max))} is below one torque quantum "
-                    f"({TAU_QUANTUM:g} Nm) a cycle at {c.rate_hz:g} Hz at joint index(es) "
-                    f"{short}: the torque on the wire could never change; allowed: "
-                    f">= {TAU_QUANTUM * c.rate_hz:g} Nm/s on every joint",
-                )
-            )
+        if short is not None:  # (tighter than the controller's too, most likely: the cause)
+            problems.append((("watchdog", "tau_rate_max"), short))
         elif tighter:
             problems.append(
                 (

@@ -193,6 +193,6 @@ def test_the_drives_limits_are_the_bridges_and_are_checked() -> None:
     (err,) = exc.value.errors()
     assert err["msg"] == (
         "drive_limits.tau_rate_max: [1000.0, 1000.0, 1000.0, 1000.0, 1000.0, 1000.0, 29.0] "
-        "is below one torque quantum (0.01 Nm) a cycle at rate_hz 3000 at joint index(es) "
-        "[6]: no command could change the torque; allowed >= 30 Nm/s"
+        "is below one torque quantum (0.01 Nm) a cycle at 3000 Hz at joint index(es) [6]: "
+        "the torque on the wire could never change; allowed: >= 30 Nm/s on every joint"
     )
