@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from meshimp.geometry.errors import shown
 from meshimp.geometry.io import create, foreign_symlink, open_directory
 
 log = logging.getLogger("meshimp.geometry")
@@ -93,7 +94,7 @@ def open_trusted(directory: Path, make: bool, what: str = "geometry cache") -> i
             os.close(fd)
     if directory not in _warned:
         _warned.add(directory)
-        log.warning("%s %s not used (computed afresh): %s", what, directory, why)
+        log.warning("%s %s not used (computed afresh): %s", what, shown(directory), why)
     return None
 
 
@@ -120,19 +121,19 @@ def load(directory: Path, digest: str) -> dict[str, NDArray[np.generic]] | None:
             return None
         except OSError as exc:
             why = "a symlink; not followed" if exc.errno == errno.ELOOP else exc.strerror
-            log.warning("ignoring cache entry %s: %s", path, why)
+            log.warning("ignoring cache entry %s: %s", shown(path), why)
             return None
         with open(entry, "rb") as fh:
             st = os.fstat(fh.fileno())
             why = "not a regular file" if not stat.S_ISREG(st.st_mode) else _untrusted(st)
             if why is not None:
-                log.warning("ignoring cache entry %s: %s", path, why)
+                log.warning("ignoring cache entry %s: %s", shown(path), why)
                 return None
             try:
                 with np.load(fh, allow_pickle=False) as z:
                     return {k: z[k] for k in z.files}
             except (OSError, ValueError, KeyError) as exc:
-                log.warning("ignoring unreadable cache entry %s: %s", path, exc)
+                log.warning("ignoring unreadable cache entry %s: %s", shown(path), exc)
                 return None
     finally:
         os.close(fd)
@@ -150,6 +151,6 @@ def store(directory: Path, digest: str, arrays: dict[str, NDArray[np.generic]]) 
         # (in the directory checked: one swapped for another since is not written)
         os.replace(tmp, f"{digest}.npz", src_dir_fd=fd, dst_dir_fd=fd)
     except OSError as exc:
-        log.warning("cannot write geometry cache in %s: %s", directory, exc)
+        log.warning("cannot write geometry cache in %s: %s", shown(directory), exc)
     finally:
         os.close(fd)

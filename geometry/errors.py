@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable
+from os import PathLike
 from typing import SupportsInt
 
 
@@ -48,6 +49,15 @@ class TopologyError(MeshError):
 
 class UnitsError(MeshError):
     """The extent does not look like the declared units."""
+
+
+def shown(path: str | PathLike[str]) -> str:
+    """``path`` as a message prints it: as it is, or its repr if it holds a newline or
+    another character not printable, so that a hostile file name can neither split nor
+    forge a line of an error or of the service's log, nor send a control sequence to a
+    terminal. A repr is printable: what was shown once is shown as it is again."""
+    text = str(path)
+    return text if text.isprintable() else repr(text)
 
 
 def preview(ids: Iterable[SupportsInt], limit: int = 8) -> str:

@@ -14,7 +14,7 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
-from meshimp.geometry.errors import MeshFileError, NonFiniteVertexError, UnitsError, preview
+from meshimp.geometry.errors import MeshFileError, NonFiniteVertexError, UnitsError, preview, shown
 
 FORMATS = (".stl", ".obj", ".ply")
 UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
@@ -52,7 +52,7 @@ def foreign_symlink(path: Path) -> str | None:
             continue
         theirs = strangers(st, os.stat(here), here)  # (``here`` has no symlink left)
         if theirs is not None:
-            return f"follows the symlink {here / name}, {theirs}: not followed"
+            return f"follows the symlink {shown(here / name)}, {theirs}: not followed"
         links += 1
         target = Path(os.readlink(here / name))
         if target.is_absolute():
@@ -70,7 +70,9 @@ def strangers(entry: os.stat_result, directory: os.stat_result, where: Path) -> 
     both = stat.S_ISVTX | stat.S_IWOTH
     if directory.st_mode & both != both or entry.st_uid in (os.geteuid(), directory.st_uid):
         return None
-    return f"owned by uid {entry.st_uid}, in the sticky world-writable {where} (another user's)"
+    return (
+        f"owned by uid {entry.st_uid}, in the sticky world-writable {shown(where)} (another user's)"
+    )
 
 
 # the flags of each writing mode of open(), "+" adds reading; "w" truncates once the
@@ -161,11 +163,11 @@ def checked_path(path: str | Path) -> Path:
     p = Path(path)
     if p.suffix.lower() not in FORMATS:
         raise MeshFileError(
-            f"{p}: unsupported mesh format {p.suffix or '(no suffix)'!r}; "
+            f"{shown(p)}: unsupported mesh format {p.suffix or '(no suffix)'!r}; "
             f"supported: {', '.join(FORMATS)}"
         )
     if not p.is_file():
-        raise MeshFileError(f"{p}: mesh file not found")
+        raise MeshFileError(f"{shown(p)}: mesh file not found")
     return p
 
 
@@ -178,7 +180,7 @@ def read_bytes(path: Path) -> bytes:
     try:
         return path.read_bytes()
     except OSError as exc:
-        raise MeshFileError(f"{path}: cannot read: {exc.strerror}") from exc
+        raise MeshFileError(f"{shown(path)}: cannot read: {exc.strerror}") from exc
 
 
 def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
@@ -195,17 +197,18 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
         NonFiniteVertexError: NaN/Inf coordinates.
     """
     p = checked_path(path)
+    name = shown(p)
     try:
         mesh = trimesh.load(p, process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types for bad files
-        raise MeshFileError(f"{p}: cannot read as {p.suffix[1:].upper()}: {exc}") from exc
+        raise MeshFileError(f"{name}: cannot read as {p.suffix[1:].upper()}: {exc}") from exc
     if not isinstance(mesh, trimesh.Trimesh):
-        raise MeshFileError(f"{p}: holds no triangle mesh (got {type(mesh).__name__})")
+        raise MeshFileError(f"{name}: holds no triangle mesh (got {type(mesh).__name__})")
     if mesh.faces.size and mesh.faces.shape[1] != 3:
-        raise MeshFileError(f"{p}: faces have {mesh.faces.shape[1]} corners, need triangles")
+        raise MeshFileError(f"{name}: faces have {mesh.faces.shape[1]} corners, need triangles")
     bad = np.flatnonzero(~np.isfinite(mesh.vertices).all(axis=1))
     if bad.size:
-        raise NonFiniteVertexError(f"{p}: vertices with NaN/Inf coordinates: {preview(bad)}")
+        raise NonFiniteVertexError(f"{name}: vertices with NaN/Inf coordinates: {preview(bad)}")
     if p.suffix.lower() == ".stl":
         # STL stores each triangle's corners separately: weld them (normals are per face)
         mesh.merge_vertices(merge_tex=True, merge_norm=True)
@@ -215,7 +218,8 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
 
 
 def to_metres(V: NDArray[np.float64], units: str, where: str) -> NDArray[np.float64]:
-    """Scale V from ``units`` to metres and check the extent is plausible.
+    """Scale V from ``units`` to metres and check the extent is plausible; ``where``
+    names the mesh in messages (a path as ``errors.shown`` prints it).
 
     Raises:
         UnitsError: unknown units, or an extent outside ``EXTENT_RANGE_M``.

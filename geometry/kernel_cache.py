@@ -28,6 +28,7 @@ from pathlib import Path
 import numba
 
 from meshimp.geometry.cache import default_dir, open_trusted
+from meshimp.geometry.errors import shown
 
 log = logging.getLogger("meshimp.geometry")
 
@@ -63,7 +64,9 @@ def configure() -> Path | None:
     try:
         tempfile.TemporaryFile(dir=directory).close()
     except OSError as exc:
-        log.warning("kernel cache %s is not writable (%s); numba's default places", directory, exc)
+        log.warning(
+            "kernel cache %s is not writable (%s); numba's default places", shown(directory), exc
+        )
         return None
     numba.config.CACHE_DIR = str(directory)  # type: ignore[attr-defined]
     return directory

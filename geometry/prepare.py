@@ -39,6 +39,7 @@ from meshimp.geometry.errors import (
     TopologyError,
     WindingError,
     preview,
+    shown,
 )
 from meshimp.geometry.surface import stopwatch
 from meshimp.geometry.validate import DEGENERATE_AREA_RATIO
@@ -815,25 +816,28 @@ def prepare_file(
     from meshimp.geometry.validate import as_arrays
 
     p = Path(path)
-    V, F = as_arrays(*read_mesh(p), str(p))
-    V = to_metres(V, units, str(p))
+    name, out_name = shown(p), shown(out)
+    V, F = as_arrays(*read_mesh(p), name)
+    V = to_metres(V, units, name)
     bad = np.flatnonzero(((F < 0) | (F >= len(V))).any(axis=1))
     if bad.size:
         from meshimp.geometry.errors import FaceIndexError
 
         raise FaceIndexError(
-            f"{p}: faces with vertex ids outside [0, {len(V) - 1}]: {preview(bad)}"
+            f"{name}: faces with vertex ids outside [0, {len(V) - 1}]: {preview(bad)}"
         )
     o = Path(out)
     if o.suffix.lower() not in (".stl", ".obj", ".ply"):
-        raise PrepareError(f"{o}: output format {o.suffix or '(none)'!r}; use .stl, .obj or .ply")
-    result = prepare(V, F, str(p), options)
+        raise PrepareError(
+            f"{out_name}: output format {o.suffix or '(none)'!r}; use .stl, .obj or .ply"
+        )
+    result = prepare(V, F, name, options)
     report = {"path": str(p), "out": str(o), "units": units, **result.report}
     report["before"] = surface_stats(*result.reference)
     try:
-        model = SurfaceModel.from_arrays(result.V, result.F, use_cache=False, name=str(o))
+        model = SurfaceModel.from_arrays(result.V, result.F, use_cache=False, name=out_name)
     except MeshError as exc:  # pragma: no cover - prepare returns disks; named if not
-        raise PrepareError(f"{p}: the prepared surface is refused: {exc}") from exc
+        raise PrepareError(f"{name}: the prepared surface is refused: {exc}") from exc
     after = surface_stats(model.V, model.F)
     after.update(
         kappa_max_per_m=model.kappa_max, r_min_mm=model.r_min * 1e3, d_max_mm=model.d_max * 1e3
@@ -842,7 +846,7 @@ def prepare_file(
     report["distortion"] = model.distortion._asdict() if model.distortion else None
     if model.distortion is not None and model.distortion.flipped_faces:
         raise PrepareError(
-            f"{p}: the parametrization of the prepared surface flips "
+            f"{name}: the parametrization of the prepared surface flips "
             f"{model.distortion.flipped_faces} faces; choose a smaller region of interest"
         )
     try:
@@ -851,5 +855,5 @@ def prepare_file(
             mesh = trimesh.Trimesh(model.V / UNITS[units], model.F, process=False)
             mesh.export(fh, file_type=o.suffix[1:].lower())
     except OSError as exc:
-        raise PrepareError(f"{o}: cannot write: {exc.strerror}") from exc
+        raise PrepareError(f"{out_name}: cannot write: {exc.strerror}") from exc
     return report

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from meshimp.geometry.errors import MeshError
+from meshimp.geometry.errors import MeshError, shown
 
 Float = NDArray[np.float64]
 Int = NDArray[np.int64]
@@ -279,25 +279,26 @@ def read_points(path: str | Path) -> Float:
             (named with its line number).
     """
     p = Path(path)
+    name = shown(p)
     try:
         text = p.read_text()
     except OSError as exc:
-        raise RegistrationError(f"{p}: cannot read points: {exc.strerror}") from exc
+        raise RegistrationError(f"{name}: cannot read points: {exc.strerror}") from exc
     rows = list(csv.reader(text.splitlines()))
     if not rows or [h.strip().lower() for h in rows[0]] != ["x", "y", "z"]:
         got = ",".join(rows[0]) if rows else "(empty file)"
-        raise RegistrationError(f"{p}:1: the header must be x,y,z, got {got!r}")
+        raise RegistrationError(f"{name}:1: the header must be x,y,z, got {got!r}")
     pts: list[list[float]] = []
     for line, row in enumerate(rows[1:], start=2):
         if not row or all(not cell.strip() for cell in row):
             continue
         if len(row) != 3:
-            raise RegistrationError(f"{p}:{line}: expected 3 values x,y,z, got {len(row)}")
+            raise RegistrationError(f"{name}:{line}: expected 3 values x,y,z, got {len(row)}")
         try:
             xyz = [float(cell) for cell in row]
         except ValueError:
-            raise RegistrationError(f"{p}:{line}: not numbers: {','.join(row)!r}") from None
+            raise RegistrationError(f"{name}:{line}: not numbers: {','.join(row)!r}") from None
         if not np.isfinite(xyz).all():
-            raise RegistrationError(f"{p}:{line}: not finite: {','.join(row)!r}")
+            raise RegistrationError(f"{name}:{line}: not finite: {','.join(row)!r}")
         pts.append(xyz)
     return np.array(pts, dtype=np.float64).reshape(-1, 3)

@@ -10,6 +10,8 @@ import stat
 from collections.abc import Callable
 from pathlib import Path
 
+from meshimp.geometry.errors import shown  # (the commands' too: args_.shown)
+
 
 def command(
     sub: argparse._SubParsersAction[argparse.ArgumentParser],
@@ -24,14 +26,6 @@ def command(
     parser.add_argument("--json", action="store_true", help=json_help)
     parser.set_defaults(run=run)
     return parser
-
-
-def shown(path: str | Path) -> str:
-    """``path`` as an error message prints it: as it is, or its repr if it holds a
-    newline or another character not printable (an error stays one line, and a
-    terminal's control sequence is not sent to it)."""
-    text = str(path)
-    return text if text.isprintable() else repr(text)
 
 
 def unwritable(path: Path, directory: bool = False) -> str | None:

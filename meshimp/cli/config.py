@@ -84,7 +84,9 @@ def _listening(path: Path) -> bool:
         except ConnectionRefusedError:
             return False
         except OSError as exc:
-            raise ConfigError(f"control_socket: {path}: cannot check: {exc.strerror}") from exc
+            raise ConfigError(
+                f"control_socket: {args_.shown(path)}: cannot check: {exc.strerror}"
+            ) from exc
     return True
 
 

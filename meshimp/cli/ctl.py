@@ -46,10 +46,15 @@ def command(args: argparse.Namespace) -> int:
     try:
         answer = ctl.send(args.socket, msg)
     except OSError as exc:
-        print(f"meshimp ctl: error: no service at {args.socket}: {exc}", file=sys.stderr)
+        print(
+            f"meshimp ctl: error: no service at {args_.shown(args.socket)}: {exc}", file=sys.stderr
+        )
         return 2
     except (ValueError, RecursionError) as exc:  # (closed without an answer, not JSON)
-        print(f"meshimp ctl: error: no valid answer from {args.socket}: {exc}", file=sys.stderr)
+        print(
+            f"meshimp ctl: error: no valid answer from {args_.shown(args.socket)}: {exc}",
+            file=sys.stderr,
+        )
         return 1
     if not isinstance(answer, dict):
         print(f"meshimp ctl: error: the answer is not an object: {answer!r}"[:300], file=sys.stderr)

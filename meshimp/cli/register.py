@@ -31,8 +31,8 @@ def command(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    V, F = as_arrays(*read_mesh(args.mesh), str(args.mesh))
-    V = to_metres(V, args.units, str(args.mesh))
+    V, F = as_arrays(*read_mesh(args.mesh), args_.shown(args.mesh))
+    V = to_metres(V, args.units, args_.shown(args.mesh))
     points = read_points(args.points)
     if args.write_config is not None:
         surface_block(args.write_config)  # refuse a config we could not edit before fitting
@@ -88,17 +88,21 @@ def surface_block(path: Path) -> tuple[list[str], int, int]:
     try:
         text = path.read_text()
     except OSError as exc:
-        raise RegistrationError(f"{path}: cannot read the config: {exc.strerror}") from exc
+        raise RegistrationError(
+            f"{args_.shown(path)}: cannot read the config: {exc.strerror}"
+        ) from exc
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise RegistrationError(f"{path}: not YAML: {exc}") from exc
+        raise RegistrationError(f"{args_.shown(path)}: not YAML: {exc}") from exc
     if not isinstance(data, dict) or not isinstance(data.get("surface"), dict):
-        raise RegistrationError(f"{path}: no 'surface' section to write the pose into")
+        raise RegistrationError(f"{args_.shown(path)}: no 'surface' section to write the pose into")
     lines = text.splitlines(keepends=True)
     start = next((i for i, ln in enumerate(lines) if re.match(r"^surface\s*:\s*(#.*)?$", ln)), None)
     if start is None:
-        raise RegistrationError(f"{path}: 'surface:' must be a block mapping to be edited")
+        raise RegistrationError(
+            f"{args_.shown(path)}: 'surface:' must be a block mapping to be edited"
+        )
     end = start + 1
     while end < len(lines) and (not lines[end].strip() or lines[end][0] in " \t#"):
         end += 1
@@ -140,7 +144,9 @@ def write_pose(path: Path, position: list[float], rpy: list[float]) -> None:
         np.allclose(check["position"], position, atol=1e-6)
         and np.allclose(check["rpy"], rpy, atol=1e-6)
     ):  # pragma: no cover - the edit is checked, not trusted
-        raise RegistrationError(f"{path}: could not edit surface.position/rpy in place")
+        raise RegistrationError(
+            f"{args_.shown(path)}: could not edit surface.position/rpy in place"
+        )
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
         with os.fdopen(fd, "w") as fh:
@@ -148,7 +154,9 @@ def write_pose(path: Path, position: list[float], rpy: list[float]) -> None:
         os.replace(tmp, path)
     except OSError as exc:
         Path(tmp).unlink(missing_ok=True)
-        raise RegistrationError(f"{path}: cannot write the config: {exc.strerror}") from exc
+        raise RegistrationError(
+            f"{args_.shown(path)}: cannot write the config: {exc.strerror}"
+        ) from exc
 
 
 def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
