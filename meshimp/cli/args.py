@@ -10,7 +10,7 @@ import stat
 from collections.abc import Callable
 from pathlib import Path
 
-from meshimp.geometry.errors import shown  # (the commands' too: args_.shown)
+from meshimp.geometry.errors import shown as shown  # (re-exported: the commands call args_.shown)
 
 
 def command(
