@@ -38,67 +38,29 @@ def bad(request: pytest.FixtureRequest) -> str:
     return str(request.param)
 
 
-def _sphere(path: Path) -> Path:
-    """A closed surface, 0.2 m across: refused by prepare without a region of
-    interest, and too small in mm."""
-    trimesh.creation.icosphere(subdivisions=2, radius=0.1).export(path)
-    return path
+# a mesh prepare refuses, as (suffix, its bytes, None for no file, or "sphere": a closed
+# surface 0.2 m across; the options; words of the error)
+MESHES = {
+    "missing": (".stl", None, [], "mesh file not found"),
+    "unsupported": (".txt", b"x", [], "unsupported mesh format"),
+    "unreadable": (".ply", b"garbage\x00\x01", [], "cannot read as PLY"),
+    "units": (".stl", "sphere", ["--units", "mm"], "declare units: m"),  # (0.2 mm across)
+    "closed": (".stl", "sphere", [], "closed surface"),  # (prepare needs a region of interest)
+}
 
 
-# -- reading a mesh: geometry.io and geometry.prepare -------------------------------------
-
-
-def test_mesh_file_not_found(tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]) -> None:
-    mesh = tmp_path / f"{bad}.stl"
-    _refused(
-        capsys, ["mesh", "prepare", str(mesh), "--out", str(tmp_path / "o.stl")], mesh, "not found"
-    )
-
-
-def test_mesh_format_not_supported(
-    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize("case", MESHES)
+def test_a_mesh_refused(
+    tmp_path: Path, bad: str, case: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    mesh = tmp_path / f"{bad}.txt"
-    mesh.write_text("x")
-    _refused(
-        capsys,
-        ["mesh", "prepare", str(mesh), "--out", str(tmp_path / "o.stl")],
-        mesh,
-        "unsupported mesh format",
-    )
-
-
-def test_mesh_file_not_readable_as_its_format(
-    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    mesh = tmp_path / f"{bad}.ply"
-    mesh.write_bytes(b"garbage\x00\x01")
-    _refused(
-        capsys,
-        ["mesh", "prepare", str(mesh), "--out", str(tmp_path / "o.stl")],
-        mesh,
-        "cannot read as PLY",
-    )
-
-
-def test_mesh_in_the_wrong_units(
-    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    mesh = _sphere(tmp_path / f"{bad}.stl")
-    argv = ["mesh", "prepare", str(mesh), "--units", "mm", "--out", str(tmp_path / "o.stl")]
-    _refused(capsys, argv, mesh, "declare units: m")
-
-
-def test_a_mesh_prepare_refuses_is_named_escaped(
-    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    mesh = _sphere(tmp_path / f"{bad}.stl")
-    _refused(
-        capsys,
-        ["mesh", "prepare", str(mesh), "--out", str(tmp_path / "o.stl")],
-        mesh,
-        "closed surface",
-    )
+    suffix, content, options, words = MESHES[case]
+    mesh = tmp_path / f"{bad}{suffix}"
+    if content == "sphere":
+        trimesh.creation.icosphere(subdivisions=2, radius=0.1).export(mesh)
+    elif isinstance(content, bytes):
+        mesh.write_bytes(content)
+    argv = ["mesh", "prepare", str(mesh), *options, "--out", str(tmp_path / "o.stl")]
+    _refused(capsys, argv, mesh, words)
 
 
 def test_prepare_output_format(
