@@ -113,6 +113,18 @@ def test_register_config_without_a_surface_section(
     assert config.read_text() == "robot: {}\n"
 
 
+def test_register_config_that_is_not_yaml(
+    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """PyYAML's own message spans lines (the problem, its mark, the line quoted): one."""
+    points = tmp_path / "p.csv"
+    points.write_text("x,y,z\n")
+    config = tmp_path / f"{bad}.yaml"
+    config.write_text("surface: [\n  a: b\n")
+    argv = ["register", "--points", str(points), *INIT, "--write-config", str(config)]
+    _refused(capsys, argv, config, "not YAML", "line 3, column 1")
+
+
 # -- output paths: geometry.io's symlink and sticky-directory rules ------------------------
 
 

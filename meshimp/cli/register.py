@@ -94,7 +94,8 @@ def surface_block(path: Path) -> tuple[list[str], int, int]:
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise RegistrationError(f"{args_.shown(path)}: not YAML: {exc}") from exc
+        why = " ".join(str(exc).split())  # (PyYAML's spans lines: mark, line quoted)
+        raise RegistrationError(f"{args_.shown(path)}: not YAML: {why}") from exc
     if not isinstance(data, dict) or not isinstance(data.get("surface"), dict):
         raise RegistrationError(f"{args_.shown(path)}: no 'surface' section to write the pose into")
     lines = text.splitlines(keepends=True)
