@@ -6,6 +6,7 @@ the CLI's error or of the service's log, nor send a control sequence to a termin
 from __future__ import annotations
 
 import logging
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -154,6 +155,58 @@ def test_ctl_no_service_at_a_hostile_socket(
 ) -> None:
     sock = tmp_path / f"{bad}.sock"
     _refused(capsys, ["ctl", "--socket", str(sock), "status"], sock, "no service at")
+
+
+# -- what a command prints when it succeeds ------------------------------------------------
+
+
+def _summary_names(capsys: pytest.CaptureFixture[str], argv: list[str], *paths: Path) -> None:
+    """The command succeeds; its summary names each of ``paths`` escaped, in lines of
+    printable characters."""
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert all(line.isprintable() for line in out.splitlines()), out
+    for path in paths:
+        assert repr(str(path)) in out, out
+
+
+def test_mesh_inspect_names_the_mesh_escaped(
+    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    mesh = tmp_path / f"{bad}.obj"
+    shutil.copy(PHANTOM, mesh)
+    _summary_names(capsys, ["mesh", "inspect", str(mesh)], mesh)
+
+
+def test_mesh_prepare_names_its_output_escaped(
+    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / f"{bad}.stl"
+    _summary_names(capsys, ["mesh", "prepare", str(PHANTOM), "--out", str(out)], out)
+    assert out.stat().st_size > 0
+
+
+def test_config_schema_names_its_output_escaped(
+    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / f"{bad}.json"
+    _summary_names(capsys, ["config", "schema", "--out", str(out)], out)
+
+
+def test_register_names_its_files_escaped(
+    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Touches exactly on the phantom where it is (the pose: the identity)."""
+    from meshimp.geometry.io import read_mesh
+
+    V, _ = read_mesh(PHANTOM)
+    touched = V[np.random.default_rng(0).choice(len(V), 30, replace=False)]
+    points = tmp_path / f"{bad}.csv"
+    points.write_text("x,y,z\n" + "".join(f"{x},{y},{z}\n" for x, y, z in touched))
+    config = tmp_path / f"{bad}.yaml"
+    config.write_text("surface:\n  position: [0, 0, 0]\n  rpy: [0, 0, 0]\n")
+    argv = ["register", "--points", str(points), *INIT, "--write-config", str(config)]
+    _summary_names(capsys, argv, points, config)
 
 
 # -- the caches' warnings (the service's log) ----------------------------------------------

@@ -110,7 +110,7 @@ def schema(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    print(f"wrote {args.out}")
+    print(f"wrote {args_.shown(args.out)}")
     return 0
 
 

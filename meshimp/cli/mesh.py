@@ -41,7 +41,7 @@ def mesh_inspect(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info))
         return 0
-    print(f"mesh            {info['path']}")
+    print(f"mesh            {args_.shown(info['path'])}")
     print(f"vertices        {info['vertices']}")
     print(f"faces           {info['faces']}")
     print(f"kappa_max       {model.kappa_max:.2f} 1/m")
@@ -103,7 +103,7 @@ def mesh_prepare(args: argparse.Namespace) -> int:
 
 def _print_prepare(r: dict[str, Any]) -> None:
     rep = r["repair"]
-    print(f"mesh            {r['path']} ({r['units']}) -> {r['out']}")
+    print(f"mesh            {args_.shown(r['path'])} ({r['units']}) -> {args_.shown(r['out'])}")
     print(
         f"repair          merged {rep['merged_vertices']} vertices, dropped "
         f"{rep['degenerate_faces']} degenerate and {rep['duplicate_faces']} duplicate faces, "

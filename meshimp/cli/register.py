@@ -47,7 +47,10 @@ def command(args: argparse.Namespace) -> int:
         print(json.dumps(out))
         return 0
     T = result.T_base_surface
-    print(f"mesh            {args.mesh} ({len(points)} touches from {args.points})")
+    print(
+        f"mesh            {args_.shown(args.mesh)} "
+        f"({len(points)} touches from {args_.shown(args.points)})"
+    )
     print(
         "T_base_surface  " + "\n                ".join(" ".join(f"{v:+.6f}" for v in r) for r in T)
     )
@@ -70,7 +73,10 @@ def command(args: argparse.Namespace) -> int:
     else:
         print("unconstrained   none: the touches pin the pose down")
     if args.write_config is not None:
-        print(f"config          surface.position and surface.rpy written to {args.write_config}")
+        print(
+            "config          surface.position and surface.rpy written to "
+            + args_.shown(args.write_config)
+        )
     return 0
 
 
