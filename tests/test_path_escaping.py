@@ -102,28 +102,26 @@ def test_register_points_without_their_header(
     _refused(capsys, ["register", "--points", str(points), *INIT], points, ":1: the header")
 
 
-def test_register_config_without_a_surface_section(
-    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
+# a config register --write-config refuses, as (its text, words of the error); PyYAML's own
+# message spans lines (the problem, its mark, the line quoted)
+CONFIGS = {
+    "no surface": ("robot: {}\n", ["no 'surface' section"]),
+    "not YAML": ("surface: [\n  a: b\n", ["not YAML", "line 3, column 1"]),
+}
+
+
+@pytest.mark.parametrize("case", CONFIGS)
+def test_register_config_refused(
+    tmp_path: Path, bad: str, case: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    text, words = CONFIGS[case]
     points = tmp_path / "p.csv"
     points.write_text("x,y,z\n")
     config = tmp_path / f"{bad}.yaml"
-    config.write_text("robot: {}\n")
+    config.write_text(text)
     argv = ["register", "--points", str(points), *INIT, "--write-config", str(config)]
-    _refused(capsys, argv, config, "no 'surface' section")
-    assert config.read_text() == "robot: {}\n"
-
-
-def test_register_config_that_is_not_yaml(
-    tmp_path: Path, bad: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    """PyYAML's own message spans lines (the problem, its mark, the line quoted): one."""
-    points = tmp_path / "p.csv"
-    points.write_text("x,y,z\n")
-    config = tmp_path / f"{bad}.yaml"
-    config.write_text("surface: [\n  a: b\n")
-    argv = ["register", "--points", str(points), *INIT, "--write-config", str(config)]
-    _refused(capsys, argv, config, "not YAML", "line 3, column 1")
+    _refused(capsys, argv, config, *words)
+    assert config.read_text() == text
 
 
 # -- output paths: geometry.io's symlink and sticky-directory rules ------------------------
