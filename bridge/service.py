@@ -238,6 +238,7 @@ class _Stream:
     """What the state watchdog knows of the ArmState stream."""
 
     last_seq: int | None = None  # of the last valid state; None: the next one is first
+    since: float = math.inf  # monotonic: the state frame the deadline counts from
     deadline: float = math.inf  # monotonic; passed without a valid state: a miss
     missed: int = 0  # consecutive cycles without a valid state
     waits: int = 0  # of them, waits that ran out (the others undecodable frames)
@@ -455,13 +456,15 @@ class ServiceLoop:
         without one is a miss, as is an undecodable state frame; duplicates and
         out-of-order states count towards their limits."""
         s = self._stream
-        now = time.monotonic()
+        now = start = time.monotonic()
         give_back = now + STOP_SLICE
         while True:
             frame = self.transport.recv(max(min(s.deadline, give_back) - now, 0.0))
             if frame is not None:
                 data = self._drain(frame)
                 if data is not None:
+                    if start < s.deadline:
+                        self._overdue()
                     return self._accept(data)
             now = time.monotonic()
             if now >= s.deadline:  # (never before the arm's first state)
@@ -472,6 +475,26 @@ class ServiceLoop:
                 return None
             if frame is None or now >= give_back:
                 return None
+
+    def _overdue(self) -> None:
+        """A wait begun before the deadline that ends with a state after it overran its
+        timeout: the process was stopped or not run while it waited (SIGSTOP, a host
+        stall, a debugger), states queued meanwhile. The windows that ran out by now are
+        counted as misses before the state is taken, as the timeouts would have been:
+        its seq cannot say how long that was (it wraps at 256, and a lockstep arm sends
+        nothing more while it waits for the answer). Time before the wait, the loop's
+        own and its caller's, is not counted, as it never was: the overrun watchdog and,
+        from an arm in real time, the seq's gap count that."""
+        s = self._stream
+        now = time.monotonic()
+        if now < s.deadline:
+            return
+        n = int((now - s.deadline) // self._wait) + 1
+        self.status.timeouts += n
+        s.waits += n
+        s.deadline += n * self._wait
+        ms = (now - s.since) * 1e3
+        self._miss(n, f"no state for {ms:.0f} ms (the loop stalled while states queued)")
 
     def _drain(self, frame: tuple[int, bytes] | None) -> bytes | None:
         """Everything queued, in order: heartbeats consumed, the newest state frame kept
@@ -506,7 +529,8 @@ class ServiceLoop:
             if s.missed == 0:  # (the first of a run; the FAULT line says how many)
                 log.warning("dropped state frame: %s", exc)
             # it was this cycle's state: the next is due a period from now
-            s.deadline = time.monotonic() + self._next_missed
+            s.since = time.monotonic()
+            s.deadline = s.since + self._next_missed
             self._miss(1, "undecodable state frame")
             return None
         if s.missed >= SEQ_AMBIGUOUS:
@@ -530,7 +554,8 @@ class ServiceLoop:
             )
             return None
         s.last_seq, s.gap = arm.seq, gap
-        s.deadline = time.monotonic() + self._next_missed
+        s.since = time.monotonic()
+        s.deadline = s.since + self._next_missed
         s.duplicates = s.out_of_order = 0
         dt = gap * self.period
         self.arm_time += dt
