@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from meshimp.geometry import bvh, cache, differential, parametrize, validate
+from meshimp.geometry.errors import shown
 from meshimp.geometry.io import checked_path, read_bytes, read_mesh, to_metres
 from meshimp.geometry.query import (
     OUT_BARY,
@@ -123,7 +124,7 @@ class SurfaceModel:
     """A validated, preprocessed triangle mesh in metres.
 
     Attributes:
-        name: where it came from (path or "arrays").
+        name: where it came from (its path as ``errors.shown`` prints it, or "arrays").
         V: (N, 3) vertices; F: (M, 3) faces (after safe repairs, see ``notes``).
         normals: (N, 3) unit vertex normals.
         shape: (N, 6) per-vertex shape operators (xx, xy, xz, yy, yz, zz).
@@ -233,12 +234,14 @@ class SurfaceModel:
         digest = cache.key([read_bytes(p)], params)
         directory = Path(cache_dir) if cache_dir is not None else cache.default_dir()
 
+        name = shown(p)  # (a hostile file name splits no line of a message or the log)
+
         def produce() -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-            V, F = validate.as_arrays(*read_mesh(p), str(p))
-            return to_metres(V, units, str(p)), F
+            V, F = validate.as_arrays(*read_mesh(p), name)
+            return to_metres(V, units, name), F
 
         return cls._load_or_compute(
-            str(p), digest, directory if use_cache else None, produce, params, d_max, t0
+            name, digest, directory if use_cache else None, produce, params, d_max, t0
         )
 
     @classmethod

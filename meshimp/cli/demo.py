@@ -52,7 +52,7 @@ def command(args: argparse.Namespace) -> int:
     except demo.DemoError as exc:
         end_line = "\n" if tty else ""  # (a progress line is open on a terminal)
         head, _, tail = str(exc).partition("\n")  # the reason, then a log's last lines
-        print(f"{end_line}meshimp demo: {head}; logs in {args.out}", file=sys.stderr)
+        print(f"{end_line}meshimp demo: {head}; logs in {args_.shown(args.out)}", file=sys.stderr)
         if tail:
             print(tail, file=sys.stderr)
         return 1
@@ -65,8 +65,8 @@ def command(args: argparse.Namespace) -> int:
         f"{s['contact_loss_events']} contact losses"
     )
     print(f"  cycles {s['cycles']}, deadline misses {s['deadline_misses']}, faults {s['faults']}")
-    print(f"  wrote {args.out / 'summary.json'} and {', '.join(s['plots'])}")
-    print(f"  the scan in Rerun: rerun {args.out / 'telemetry.rrd'}")
+    print(f"  wrote {args_.shown(args.out / 'summary.json')} and {', '.join(s['plots'])}")
+    print(f"  the scan in Rerun: rerun {args_.shown(args.out / 'telemetry.rrd')}")
     return 0 if s["faults"] == 0 else 1
 
 

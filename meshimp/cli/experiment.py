@@ -72,11 +72,15 @@ def command(args: argparse.Namespace) -> int:
         print(json.dumps(results))
     else:
         print((args.out / "table.md").read_text(), end="")
-        print(f"wrote {args.out}/table.md and the plots in {args.out}/<experiment>/")
+        print(
+            f"wrote {args_.shown(args.out / 'table.md')} and the plots in "
+            f"{args_.shown(args.out / '<experiment>')}/"
+        )
     failed = [n for n, r in results.items() if "error" in r or r["faults"]]
     for name in failed:
         r = results[name]
-        why = r.get("error") or f"{r['faults']} faults (see {args.out / name}/service.log)"
+        log = args_.shown(args.out / name / "service.log")
+        why = r.get("error") or f"{r['faults']} faults (see {log})"
         print(f"meshimp experiment: {name}: {why}", file=sys.stderr)
     return 1 if failed else 0
 
