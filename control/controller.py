@@ -42,9 +42,10 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from meshimp.control.law import D_INDEX, FAULTS, LawParams, StepBuffers, control_step
+from meshimp.control.law import D_INDEX, FAULTS, LawParams, RateBuffers, StepBuffers, control_step
 from meshimp.control.robot import DOF, RobotModel
-from meshimp.control.task import SurfaceTask
+from meshimp.control.task import SurfaceTask, TaskBuffers
+from meshimp.geometry.query import OUT_WIDTH
 
 
 class JointState(NamedTuple):
@@ -67,13 +68,15 @@ class TorqueCommand(NamedTuple):
 
 class Setpoint(NamedTuple):
     """Desired task coordinates and their rates (m,); optionally the stiffness (m,) to
-    use this cycle instead of the configured one (modes, ramps) and a feed-forward task
-    force (m,)."""
+    use this cycle instead of the configured one (modes, ramps), a feed-forward task
+    force (m,) and the set-point's acceleration (m,), which only the tracking
+    feed-forward reads (``Gains.tracking_window``)."""
 
     rho: NDArray[np.float64]
     rho_dot: NDArray[np.float64]
     k: NDArray[np.float64] | None = None
     f_ff: NDArray[np.float64] | None = None
+    rho_ddot: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,12 @@ class Gains:
         at most the joints' true friction (docs/derivations.md, "Joint friction
         compensation").
     friction_v_smooth: the speed (rad/s) over which its Coulomb part turns.
+    tracking_window: the tracking feed-forward's difference step h (s) for the task
+        Jacobian's rate (``control.law.tracking_force``), 0 for none: eq. (20) as the
+        seed writes it. While the set-point moves it adds Lambda rho_ddot_d +
+        mu rho_dot_d (Ott's tracking impedance); at rest it adds nothing.
+    tracking_force_max, tracking_torque_max: the bound on the force (N) and the torque
+        (Nm) it puts on the tool (it is scaled down as a whole to meet both).
     """
 
     stiffness: NDArray[np.float64]
@@ -111,6 +120,9 @@ class Gains:
     friction_coulomb: NDArray[np.float64] = field(default_factory=lambda: np.zeros(DOF))
     friction_viscous: NDArray[np.float64] = field(default_factory=lambda: np.zeros(DOF))
     friction_v_smooth: float = 0.01
+    tracking_window: float = 0.0
+    tracking_force_max: float = 0.0
+    tracking_torque_max: float = 0.0
 
     def __post_init__(self) -> None:
         k = np.asarray(self.stiffness, dtype=np.float64)
@@ -136,6 +148,12 @@ class Gains:
             raise ValueError(f"d_margin must be > 0, got {self.d_margin}")
         if not (math.isfinite(self.fade_tank) and self.fade_tank >= 0):
             raise ValueError(f"fade_tank must be >= 0, got {self.fade_tank}")
+        if not (math.isfinite(self.tracking_window) and self.tracking_window >= 0):
+            raise ValueError(f"tracking_window must be >= 0, got {self.tracking_window}")
+        for name in ("tracking_force_max", "tracking_torque_max"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be >= 0, got {v}")
 
 
 class MeshImpedanceLaw:
@@ -176,14 +194,28 @@ class MeshImpedanceLaw:
             f_coulomb=np.asarray(gains.friction_coulomb, dtype=np.float64),
             f_viscous=np.asarray(gains.friction_viscous, dtype=np.float64),
             v_smooth=float(gains.friction_v_smooth),
+            tracking_window=float(gains.tracking_window),
+            tracking_force_max=float(gains.tracking_force_max),
+            tracking_torque_max=float(gains.tracking_torque_max),
         )
-        self._setpoint = np.zeros((4, task.dim))
+        self._setpoint = np.zeros((5, task.dim))
         self._pose = np.zeros((4, 3))
         self.fade_state = np.full(4, np.nan)  # alpha, tank (control.law.StepBuffers.fade)
-        self.buffers = StepBuffers(tuple(task.buffers), self._setpoint, self._pose, self.fade_state)
+        self.tracking = np.zeros(task.dim)  # this cycle's tracking feed-forward (N, Nm)
+        self.rates = RateBuffers(
+            _task_buffers(task.dim),
+            _task_buffers(task.dim),
+            np.zeros((4, 3)),
+            np.zeros((4, 3)),
+            self.tracking,
+        )
+        self.buffers = StepBuffers(
+            tuple(task.buffers), self._setpoint, self._pose, self.fade_state, tuple(self.rates)
+        )
         self._no_force = np.zeros(task.dim)
         # the compiled step's arguments, made once (geometry.bvh.Fields)
         self._robot, self._frame = tuple(robot.terms), tuple(task.frame)
+        self._robot_rates = tuple(robot.rates)
         self._tree, self._tables = tuple(task.surface.tree), tuple(task.tables)
         self._params, self._buffers = tuple(self.params), tuple(self.buffers)
         self.R_tool = self._pose[0:3]  # this cycle's tool orientation, for the mode layer
@@ -202,6 +234,13 @@ class MeshImpedanceLaw:
         dq = np.ascontiguousarray(state.dq, dtype=np.float64)
         task = self.task
         self.robot.refresh_terms(q)  # pinocchio is fine with NaN; checked in the kernel
+        rho_ddot = self._no_force if setpoint.rho_ddot is None else setpoint.rho_ddot
+        h = self.params.tracking_window
+        # at rest the feed-forward is exactly zero: skip its cost (and keep the torque
+        # bit-identical to eq. (20)'s)
+        track = h > 0.0 and (bool(np.any(setpoint.rho_dot)) or bool(np.any(rho_ddot)))
+        if track:
+            self.robot.refresh_rates(q, dq, h)
         tau = np.empty(DOF)  # the caller's: a switch blends two of these
         k = control_step(
             q,
@@ -210,8 +249,11 @@ class MeshImpedanceLaw:
             setpoint.rho_dot,
             self.k if setpoint.k is None else setpoint.k,
             self._no_force if setpoint.f_ff is None else setpoint.f_ff,
+            rho_ddot,
             self._hint,
+            track,
             self._robot,
+            self._robot_rates,
             self._frame,
             self._tree,
             self._tables,
@@ -224,3 +266,8 @@ class MeshImpedanceLaw:
             return TorqueCommand(np.zeros(DOF), FAULTS[k], np.full(task.dim, np.nan), rho_d)
         self._hint = k
         return TorqueCommand(tau, None, task.rho.copy(), rho_d)
+
+
+def _task_buffers(m: int) -> tuple[NDArray[np.float64], ...]:
+    """Fields of a ``control.task.TaskBuffers`` for the rate evaluations."""
+    return tuple(TaskBuffers(np.empty(OUT_WIDTH), np.empty(m), np.empty((m, 6))))

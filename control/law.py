@@ -23,7 +23,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from meshimp.control.robot import RigidBodyTerms, tool_kinematics
+from meshimp.control.robot import RateTerms, RigidBodyTerms, tool_kinematics
 from meshimp.control.task import TaskBuffers, TaskFrame, task_coordinates
 from meshimp.geometry.bvh import Fields
 
@@ -49,6 +49,10 @@ class LawParams(NamedTuple):
     f_coulomb, f_viscous: (n,) the joint friction feed-forward's Coulomb (Nm) and viscous
         (Nm s/rad) torques, zero for none (``friction_feedforward``).
     v_smooth: the speed (rad/s) over which the Coulomb feed-forward turns (tanh).
+    tracking_window: the tracking feed-forward's difference step h (s), 0 for none
+        (``tracking_force``).
+    tracking_force_max, tracking_torque_max: its bound on the force (N) and the torque
+        (Nm) it puts on the tool (``tracking_force``).
     """
 
     zeta: float
@@ -64,24 +68,44 @@ class LawParams(NamedTuple):
     f_coulomb: NDArray[np.float64]
     f_viscous: NDArray[np.float64]
     v_smooth: float
+    tracking_window: float
+    tracking_force_max: float
+    tracking_torque_max: float
+
+
+class RateBuffers(NamedTuple):
+    """What ``control_step`` writes for the tracking feed-forward (``tracking_force``).
+
+    ahead, behind: the fields of ``control.task.TaskBuffers`` at the tool poses
+    ``pose_ahead`` and ``pose_behind`` (4, 3), the arm at q + h dq and q - h dq.
+    force: (m,) this cycle's feed-forward task force (zeros when the set-point rests).
+    """
+
+    ahead: Fields
+    behind: Fields
+    pose_ahead: NDArray[np.float64]
+    pose_behind: NDArray[np.float64]
+    force: NDArray[np.float64]
 
 
 class StepBuffers(NamedTuple):
     """What ``control_step`` writes besides the torque, preallocated by the law.
 
     task: the fields of the task's ``control.task.TaskBuffers`` (surface point, rho, J).
-    setpoint: (4, m) the cycle's set-point rows rho_d, rho_dot_d, k, f_ff (d and its
-        rate clamped: ``clamp_distance``).
+    setpoint: (5, m) the cycle's set-point rows rho_d, rho_dot_d, k, f_ff, rho_ddot_d
+        (d and its rates clamped: ``clamp_distance``).
     pose: (4, 3) the tool pose, rows 0-2 R, row 3 p.
     fade: (4,) the fade's state: alpha and the tank's energy (J) in use, then this
         cycle's new ones, taken by ``control_step`` when its torque is finite; alpha
         NaN: none yet (the next cycle starts with alpha(d) and a full tank).
+    rates: the fields of ``RateBuffers``.
     """
 
     task: Fields
     setpoint: NDArray[np.float64]
     pose: NDArray[np.float64]
     fade: NDArray[np.float64]
+    rates: Fields
 
 
 # faults of control_step, as its negative return values
@@ -323,6 +347,7 @@ def impedance_torque(  # pragma: no cover - compiled
     setpoint: NDArray[np.float64],
     params: Fields,
     fade_state: NDArray[np.float64],
+    tracking: tuple[bool, Float, Float, Float],
     tau: NDArray[np.float64],
 ) -> None:
     """tau = g + J^T F + (I - J^T Jbar^T) tau_null, written into ``tau`` (n,).
@@ -333,6 +358,9 @@ def impedance_torque(  # pragma: no cover - compiled
     (``clamp_distance``); its last row is a feed-forward task force (the seed's mesh_ff
     baseline, III-B2). ``params``: the fields of ``LawParams``; ``fade_state`` as
     ``StepBuffers.fade`` (this cycle's new alpha and tank written to its last two).
+    ``tracking``: (on, C, J_rate, force) for the tracking feed-forward: whether to add
+    it, the Coriolis matrix C (n, n), the task Jacobian's rate along the motion J_rate
+    (m, n) and the (m,) array that receives the feed-forward force (``tracking_force``).
 
     J = J_task J_x; the operational-space factors and the nullspace projection:
     ``task_inertia``, ``task_torque``.
@@ -362,6 +390,12 @@ def impedance_torque(  # pragma: no cover - compiled
     F[D_INDEX] = k[D_INDEX] * (rho_d[D_INDEX] - d_sat)
     rho_dot = matvec(J, dq)
     F += matvec(D, rho_dot_d - rho_dot) + f_ff
+    track, C, J_rate, f_track = tracking
+    if track:
+        tracking_force(inertia, J_task, C, J_rate, rho_dot_d, setpoint[4], gains, f_track)
+        for i in range(m):
+            f_track[i] *= alpha  # faded with the springs beyond d_max
+            F[i] += f_track[i]
     dissipated = 0.0  # rho_dot^T D rho_dot, part of it into the tank
     for i in range(m):
         for j in range(m):
@@ -370,6 +404,50 @@ def impedance_torque(  # pragma: no cover - compiled
     fade_state[3] = min(fade_state[3] + refill, gains.tank_max)
     tau0 = gains.k_null * (gains.q_null - q) - gains.d_null * dq
     task_torque(J, inertia, F, g, tau0, tau)
+
+
+@numba.njit(cache=True)
+def tracking_force(  # pragma: no cover - compiled
+    inertia: Inertia,
+    J_task: Float,
+    C: Float,
+    J_rate: Float,
+    rho_dot_d: Float,
+    rho_ddot_d: Float,
+    gains: LawParams,
+    out: Float,
+) -> None:
+    """The tracking impedance's feed-forward (Ott 2008, ch. 3) into ``out`` (m,):
+    Lambda rho_ddot_d + mu rho_dot_d, mu = Lambda (J M^-1 C - Jdot) Jbar. With it the
+    error e = rho_d - rho obeys Lambda e_ddot + (mu + D) e_dot + K e = -F_ext
+    (docs/derivations.md, "Tracking a moving set-point with eq. (20)"). Zero when
+    rho_dot_d and rho_ddot_d are.
+
+    The bound is on the wrench it puts on the tool, J_task^T F (the task's coordinates
+    are far from orthogonal where the surface curves: an s force of tens of N is mostly
+    the torque that turns the tool, balanced by the orientation rows), scaled as a whole
+    so that its force is at most ``tracking_force_max`` and its torque at most
+    ``tracking_torque_max``: clipping a coordinate alone would leave the others'
+    counterpart as a net push.
+
+    ``inertia``: ``task_inertia``'s factors (M^-1 = W_M^T W_M, X = W_M J^T); J_task
+    (m, 6) the task Jacobian; C (n, n) the Coriolis matrix at (q, dq); J_rate (m, n)
+    Jdot along dq.
+    """
+    W_M, X, _, Lambda = inertia
+    w = matvec(W_M.T, matvec(X, matvec(Lambda, rho_dot_d)))  # Jbar rho_dot_d
+    a = rho_ddot_d + matvec(X.T, matvec(W_M, matvec(C, w))) - matvec(J_rate, w)
+    f = matvec(Lambda, a)
+    wrench = matvec(J_task.T, f)
+    force = math.sqrt(wrench[0] ** 2 + wrench[1] ** 2 + wrench[2] ** 2)
+    torque = math.sqrt(wrench[3] ** 2 + wrench[4] ** 2 + wrench[5] ** 2)
+    scale = 1.0
+    if force > gains.tracking_force_max:
+        scale = gains.tracking_force_max / force
+    if torque * scale > gains.tracking_torque_max:
+        scale = gains.tracking_torque_max / torque
+    for i in range(out.shape[0]):
+        out[i] = scale * f[i]
 
 
 @numba.njit(cache=True)
@@ -410,15 +488,16 @@ def friction_feedforward(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def clamp_distance(setpoint: NDArray[np.float64], limit: float) -> None:  # pragma: no cover
-    """d_d clamped to [-limit, limit] in the set-point rows (4, m), and its rate with
+    """d_d clamped to [-limit, limit] in the set-point rows (5, m), and its rates with
     it: where the commanded d is beyond the limit the clamped set-point stands still,
-    so its rate is 0 (the clamped trajectory's derivative), not the mode's rate, which
+    so its rates are 0 (the clamped trajectory's derivative), not the mode's rate, which
     the damping would otherwise track past d_max (docs/derivations.md, "Beyond d_max").
     A NaN d_d stays NaN (the torque is then a fault)."""
     d_d = setpoint[0, D_INDEX]
     if d_d > limit or d_d < -limit:
         setpoint[0, D_INDEX] = limit if d_d > 0.0 else -limit
         setpoint[1, D_INDEX] = 0.0
+        setpoint[4, D_INDEX] = 0.0
 
 
 @numba.njit(cache=True)
@@ -429,8 +508,11 @@ def control_step(  # pragma: no cover - compiled
     rho_dot_d: NDArray[np.float64],
     k: NDArray[np.float64],
     f_ff: NDArray[np.float64],
+    rho_ddot_d: NDArray[np.float64],
     hint: int,
+    track: bool,
     robot: Fields,
+    rates: Fields,
     frame: Fields,
     tree: Fields,
     tables: Fields,
@@ -438,18 +520,21 @@ def control_step(  # pragma: no cover - compiled
     out: Fields,
     tau: NDArray[np.float64],
 ) -> int:
-    """Tool kinematics, task evaluation, impedance law and the joint friction
-    feed-forward (``friction_feedforward``) in one native call (the control loop's path),
-    after ``RobotModel.refresh_terms`` refreshed the rigid-body
-    terms.
+    """Tool kinematics, task evaluation, impedance law, the tracking feed-forward
+    (``tracking_force``) and the joint friction feed-forward (``friction_feedforward``)
+    in one native call (the control loop's path), after ``RobotModel.refresh_terms``
+    refreshed the rigid-body terms (and ``refresh_rates`` the rates, with ``track``).
 
     Args:
         q, dq: (n,) the joint state.
-        rho_d, rho_dot_d, k, f_ff: (m,) the set-point, stiffness and feed-forward force,
-            copied into ``out``'s set-point rows (the caller's arrays stay untouched).
+        rho_d, rho_dot_d, k, f_ff, rho_ddot_d: (m,) the set-point, stiffness,
+            feed-forward force and the set-point's acceleration, copied into ``out``'s
+            set-point rows (the caller's arrays stay untouched).
         hint: leaf-order face of last cycle's proxy, or -1.
-        robot, frame, tree, tables, params, out: the fields (``geometry.bvh.Fields``) of
-            ``control.robot.RigidBodyTerms``, ``control.task.TaskFrame``, the surface's
+        track: whether to add the tracking feed-forward (``rates`` refreshed).
+        robot, rates, frame, tree, tables, params, out: the fields
+            (``geometry.bvh.Fields``) of ``control.robot.RigidBodyTerms``,
+            ``control.robot.RateTerms``, ``control.task.TaskFrame``, the surface's
             ``Tree`` and the task's ``SurfaceTables``, ``LawParams`` and ``StepBuffers``.
         tau: (n,) receives the torque.
 
@@ -462,13 +547,17 @@ def control_step(  # pragma: no cover - compiled
     gains = LawParams(*params)
     setpoint = buffers.setpoint
     m = setpoint.shape[1]
-    if not (rho_d.shape[0] == rho_dot_d.shape[0] == k.shape[0] == f_ff.shape[0] == m):
+    if not (
+        rho_d.shape[0] == rho_dot_d.shape[0] == k.shape[0] == f_ff.shape[0] == m
+        and rho_ddot_d.shape[0] == m
+    ):
         return -4
     for i in range(m):
         setpoint[0, i] = rho_d[i]
         setpoint[1, i] = rho_dot_d[i]
         setpoint[2, i] = k[i]
         setpoint[3, i] = f_ff[i]
+        setpoint[4, i] = rho_ddot_d[i]
     if not finite_state(q, dq):
         return -1
     pose = buffers.pose
@@ -480,8 +569,16 @@ def control_step(  # pragma: no cover - compiled
     terms = RigidBodyTerms(*robot)
     task = TaskBuffers(*buffers.task)
     fade_state = buffers.fade
+    out_rates = RateBuffers(*buffers.rates)
+    out_rates.force[:] = 0.0
+    J_rate = np.empty((0, q.shape[0]))  # (none without the feed-forward)
+    if track:
+        J_rate = task_rate(dq, rates, frame, tree, tables, face, gains.tracking_window, out_rates)
+        if J_rate.shape[0] == 0:
+            return -2
+    tracking = (track, RateTerms(*rates).C, J_rate, out_rates.force)
     impedance_torque(
-        task.J, J_x, terms.M, terms.g, q, dq, task.rho, setpoint, params, fade_state, tau
+        task.J, J_x, terms.M, terms.g, q, dq, task.rho, setpoint, params, fade_state, tracking, tau
     )
     friction_feedforward(dq, gains.f_coulomb, gains.f_viscous, gains.v_smooth, tau)
     for i in range(tau.shape[0]):
@@ -489,6 +586,35 @@ def control_step(  # pragma: no cover - compiled
             return -3
     fade_state[0], fade_state[1] = fade_state[2], fade_state[3]
     return face
+
+
+@numba.njit(cache=True)
+def task_rate(  # pragma: no cover - compiled
+    dq: Float,
+    rates: Fields,
+    frame: Fields,
+    tree: Fields,
+    tables: Fields,
+    hint: int,
+    h: float,
+    out: RateBuffers,
+) -> Float:
+    """Jdot along dq: (J(q + h dq) - J(q - h dq)) / (2 h), J = J_rho_x J_x (m, n), from
+    ``RateTerms``' placements (``RobotModel.refresh_rates``). Within a face it is Jdot to
+    O(h^2); where the proxy crosses an edge the orientation rows step (the interpolated
+    normal's gradient is constant per face), and the difference spreads Jdot's impulse
+    there over 2 h of motion. Returns a (0, n) array for a non-finite pose."""
+    rt = RateTerms(*rates)
+    ahead = tool_kinematics(rt.ahead, out.pose_ahead)
+    behind = tool_kinematics(rt.behind, out.pose_behind)
+    pa, pb = out.pose_ahead, out.pose_behind
+    fa = task_coordinates(pa[3], pa[0:3], frame, tree, tables, hint, out.ahead)
+    fb = task_coordinates(pb[3], pb[0:3], frame, tree, tables, hint, out.behind)
+    if fa < 0 or fb < 0:
+        return np.empty((0, dq.shape[0]))
+    J_a = matmul(TaskBuffers(*out.ahead).J, ahead)
+    J_b = matmul(TaskBuffers(*out.behind).J, behind)
+    return (J_a - J_b) / (2.0 * h)
 
 
 # below this rotation angle (rad) exp and log take their series: theta^6 terms are below

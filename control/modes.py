@@ -131,18 +131,21 @@ class Autonomous:
         # per-call cost on 5-vectors is many times the arithmetic
         tau = t - self.t0
         smp = self.traj.sample(tau)
-        s, s_dot = smp.s, smp.s_dot
+        s, s_dot, s_ddot = smp.s, smp.s_dot, smp.s_ddot
         roll = self._start[5:]  # held where the mode started ([] without the roll)
+        still = [0.0 for _ in roll]
         rho = [float(s[0]), float(s[1]), smp.d, 0.0, 0.0, *roll]
-        rho_dot = [float(s_dot[0]), float(s_dot[1]), smp.d_dot, 0.0, 0.0, *(0.0 for _ in roll)]
+        rho_dot = [float(s_dot[0]), float(s_dot[1]), smp.d_dot, 0.0, 0.0, *still]
+        rho_ddot = [float(s_ddot[0]), float(s_ddot[1]), smp.d_ddot, 0.0, 0.0, *still]
         if tau < self.approach:
-            x = tau / self.approach
-            a, da = x * x * (3 - 2 * x), 6 * x * (1 - x) / self.approach
-            rho_dot = [
-                a * v + da * (r - r0) for v, r, r0 in zip(rho_dot, rho, self._start, strict=True)
-            ]
+            # rho0 + a (rho - rho0) and its first two derivatives
+            x, T = tau / self.approach, self.approach
+            a, da, dda = x * x * (3 - 2 * x), 6 * x * (1 - x) / T, 6 * (1 - 2 * x) / (T * T)
+            rows = list(zip(rho, rho_dot, rho_ddot, self._start, strict=True))
+            rho_ddot = [a * w + 2 * da * v + dda * (r - r0) for r, v, w, r0 in rows]
+            rho_dot = [a * v + da * (r - r0) for r, v, _, r0 in rows]
             rho = [r0 + a * (r - r0) for r, r0 in zip(rho, self._start, strict=True)]
-        return Setpoint(np.array(rho), np.array(rho_dot), self.k)
+        return Setpoint(np.array(rho), np.array(rho_dot), self.k, None, np.array(rho_ddot))
 
     def command(self, t: float, state: JointState) -> TorqueCommand:
         return self.law.torque(state, self.setpoint(t))

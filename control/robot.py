@@ -92,6 +92,22 @@ def tool_kinematics(  # pragma: no cover - compiled
     return J
 
 
+class RateTerms(NamedTuple):
+    """What the tracking feed-forward needs of the arm's motion at (q, dq) (``control.law
+    .tracking_force``), refreshed by ``RobotModel.refresh_rates``; views into pinocchio
+    data of their own (the law's ``terms`` stay at q). Passed to kernels as the plain
+    tuple of its fields, the two placements as ``RigidBodyTerms``' fields.
+
+    C (7, 7): the Coriolis matrix C(q, dq) (Mdot - 2 C skew-symmetric). ahead, behind:
+    the joint placements and Jacobians at q + h dq and q - h dq (their M and g are not
+    refreshed), whose difference over 2 h is the Jacobian's rate along the motion.
+    """
+
+    C: NDArray[np.float64]
+    ahead: Fields
+    behind: Fields
+
+
 class RobotModel:
     """A 7-DoF arm with a tool frame.
 
@@ -169,6 +185,10 @@ class RobotModel:
         self.terms = RigidBodyTerms(oMj.translation, oMj.rotation, d.J, d.M, d.g, self.tool)
         self._terms = tuple(self.terms)  # the kernels' argument (geometry.bvh.Fields)
         self._pose = np.empty((4, 3))
+        self._rate_data = [model.createData() for _ in range(3)]  # C, ahead, behind
+        c, ahead, behind = self._rate_data
+        joint = frame.parentJoint
+        self.rates = RateTerms(c.C, self._placement(ahead, joint), self._placement(behind, joint))
         self.joint_names = tuple(model.names)[1:]
         self.q_min = np.array(model.lowerPositionLimit)
         self.q_max = np.array(model.upperPositionLimit)
@@ -183,6 +203,21 @@ class RobotModel:
         (docs/derivations.md, "Implementation notes")."""
         pin.crba(self.model, self.data, q, pin.Convention.WORLD)
         pin.computeGeneralizedGravity(self.model, self.data, q)
+
+    def refresh_rates(self, q: NDArray[np.float64], dq: NDArray[np.float64], h: float) -> None:
+        """Refresh ``rates`` at (q, dq) for the difference step h (s): the Coriolis matrix
+        and the joint placements and Jacobians at q +- h dq (the control loop's call when
+        the tracking feed-forward is on and the set-point moves)."""
+        data_c, ahead, behind = self._rate_data
+        pin.computeCoriolisMatrix(self.model, data_c, q, dq)
+        pin.computeJointJacobians(self.model, ahead, q + h * dq)
+        pin.computeJointJacobians(self.model, behind, q - h * dq)
+
+    def _placement(self, data: pin.Data, joint: int) -> Fields:
+        """``RigidBodyTerms``' fields as views into ``data`` (its M and g unused)."""
+        oMj = data.oMi[joint]
+        terms = RigidBodyTerms(oMj.translation, oMj.rotation, data.J, data.M, data.g, self.tool)
+        return tuple(terms)
 
     def dynamics_views(self, q: NDArray[np.float64], dq: NDArray[np.float64]) -> Dynamics:
         """``dynamics`` without copies: p and R are views valid until the next call, and

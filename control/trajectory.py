@@ -1,7 +1,8 @@
 """Set-point trajectories in surface coordinates (s1, s2, d), time-parametrized.
 
 Each trajectory maps t (s, from its own start) to a ``Sample``: desired s (2,), d and
-their rates. Velocity limits are respected by construction (tested).
+their first and second rates (the accelerations feed the tracking feed-forward,
+``control.law.tracking_force``). Velocity limits are respected by construction (tested).
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ class Sample(NamedTuple):
     d: float  # m
     s_dot: NDArray[np.float64]  # (2,) m/s
     d_dot: float  # m/s
+    s_ddot: NDArray[np.float64]  # (2,) m/s^2
+    d_ddot: float  # m/s^2
 
 
 class Trajectory(Protocol):
@@ -57,7 +60,9 @@ class Lissajous:
         (a, b, c), A = self._freq, self.A
         s = np.array([self.c[0] + A * math.sin(a * t), self.c[1] + A * math.sin(b * t)])
         s_dot = np.array([A * a * math.cos(a * t), A * b * math.cos(b * t)])
-        return Sample(s, self.d0 + self.Ad * math.sin(c * t), s_dot, self.Ad * c * math.cos(c * t))
+        s_ddot = np.array([-A * a * a * math.sin(a * t), -A * b * b * math.sin(b * t)])
+        d, d_dot = self.d0 + self.Ad * math.sin(c * t), self.Ad * c * math.cos(c * t)
+        return Sample(s, d, s_dot, d_dot, s_ddot, -self.Ad * c * c * math.sin(c * t))
 
 
 class Polyline:
@@ -90,15 +95,18 @@ class Polyline:
         i = bisect.bisect_right(self._starts, t) - 1
         if i >= len(self._durations) or not self._durations:
             s1, s2, d = self._rows[-1]
-            return Sample(np.array([s1, s2]), d, np.zeros(2), 0.0)
+            return Sample(np.array([s1, s2]), d, np.zeros(2), 0.0, np.zeros(2), 0.0)
         i = max(i, 0)
         T = self._durations[i]
         x = min(max((t - self._starts[i]) / T, 0.0), 1.0) if T > 0 else 1.0
         blend, rate = x * x * (3 - 2 * x), (6 * x * (1 - x) / T if T > 0 else 0.0)
+        accel = 6 * (1 - 2 * x) / (T * T) if T > 0 else 0.0
         (a1, a2, ad), (b1, b2, bd) = self._rows[i], self._rows[i + 1]
         s = np.array([a1 + (b1 - a1) * blend, a2 + (b2 - a2) * blend])
         s_dot = np.array([(b1 - a1) * rate, (b2 - a2) * rate])
-        return Sample(s, ad + (bd - ad) * blend, s_dot, (bd - ad) * rate)
+        s_ddot = np.array([(b1 - a1) * accel, (b2 - a2) * accel])
+        d = ad + (bd - ad) * blend
+        return Sample(s, d, s_dot, (bd - ad) * rate, s_ddot, (bd - ad) * accel)
 
 
 def raster(

@@ -212,6 +212,14 @@ def build_controller(cfg: ServiceConfig) -> Controller:
             friction_viscous=fc.fraction * np.array(fc.viscous),
             friction_v_smooth=fc.v_smooth,
         )
+    tf = c.tracking_feedforward
+    if tf is not None:
+        gains = dataclasses.replace(
+            gains,
+            tracking_window=tf.window,
+            tracking_force_max=tf.force_max,
+            tracking_torque_max=tf.torque_max,
+        )
     try:
         law = MeshImpedanceLaw(robot, task, gains, 1.0 / c.rate_hz)
     except ValueError as exc:  # what only shows with the surface (d_margin against d_max)

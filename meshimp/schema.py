@@ -42,6 +42,7 @@ from meshimp.bridge.reflexes import ReflexLimits
 from meshimp.bridge.service import WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import BusConfig, ExistingFile
 from meshimp.bridge.transport import refuse as _refuse
+from meshimp.geometry.errors import shown
 from meshimp.hw_sim.faults import EmulatorSection
 
 ModeName = Literal["hands_on", "autonomous", "teleop", "mesh_ff", "cartesian_ff"]
@@ -132,7 +133,7 @@ def _bindable(path: Path) -> Path:
 
     def refuse(why: str) -> PydanticCustomError:
         return PydanticCustomError(
-            "control_socket", "{path}: {why}", {"path": str(path), "why": why}
+            "control_socket", "{path}: {why}", {"path": shown(path), "why": why}
         )
 
     size = len(os.fsencode(path))
@@ -150,10 +151,10 @@ def _bindable(path: Path) -> Path:
                 return path
             raise refuse(f"cannot check: {exc.strerror}") from None
         if parent.exists():
-            raise refuse(f"not a directory: {parent}") from None
+            raise refuse(f"not a directory: {shown(parent)}") from None
         if parent.parent == RUNTIME_ROOT:
             return path
-        raise refuse(f"no such directory {parent}") from None
+        raise refuse(f"no such directory {shown(parent)}") from None
     if not stat.S_ISSOCK(st.st_mode):
         kind = "a directory" if stat.S_ISDIR(st.st_mode) else "a file"
         raise refuse(f"{kind} is there, not a socket; left as it is (name another path)")
@@ -330,6 +331,24 @@ class FrictionCompensationConfig(Section):
     )
 
 
+class TrackingFeedforwardConfig(Section):
+    """``control.tracking_feedforward``: Ott's tracking impedance on top of eq. (20),
+    adding Lambda rho_ddot_d + mu rho_dot_d while the set-point moves (nothing at rest;
+    docs/derivations.md, "Tracking a moving set-point with eq. (20)"). Not the seed's
+    law: its experiments run without it."""
+
+    # the Jacobian's rate is a difference over +-window of the arm's motion: at least a
+    # 4 kHz cycle, at most 20 ms (past that it smooths what it should follow)
+    window: float = Field(
+        default=0.005, ge=2.5e-4, le=0.02, description="s, the Jacobian rate's difference step"
+    )
+    # what it may push the tool with: no default, the margin over what a scan needs is
+    # the user's to set (docs/results.md has what III-A needs); at most the 20 N force
+    # reflex's order, and a torque a hand resists
+    force_max: float = Field(ge=0.0, le=20.0, description="N on the tool, at most")
+    torque_max: float = Field(ge=0.0, le=5.0, description="Nm on the tool, at most")
+
+
 class ControlConfig(Section):
     """The impedance controller and its modes."""
 
@@ -376,6 +395,9 @@ class ControlConfig(Section):
     )
     friction_compensation: FrictionCompensationConfig | None = Field(
         default=None, description="the joints' friction feed-forward; default none"
+    )
+    tracking_feedforward: TrackingFeedforwardConfig | None = Field(
+        default=None, description="the tracking impedance's feed-forward; default none (eq. 20)"
     )
     # a switch slower than 10 s is a stall, not a ramp
     ramp_time: float = Field(default=0.5, gt=0.0, le=10.0, description="s, bumpless switching")
@@ -664,10 +686,10 @@ def _read_yaml(p: Path) -> Any:
     with open(os.open(p, os.O_RDONLY | os.O_NONBLOCK), "rb", buffering=0) as fh:
         info = os.fstat(fh.fileno())
         if not stat.S_ISREG(info.st_mode):
-            raise ConfigError(f"{p}: not a regular file")
+            raise ConfigError(f"{shown(p)}: not a regular file")
         if info.st_size > MAX_CONFIG_BYTES:
             raise ConfigError(
-                f"{p}: {info.st_size} bytes, larger than {MAX_CONFIG_BYTES} (a config is a "
+                f"{shown(p)}: {info.st_size} bytes, larger than {MAX_CONFIG_BYTES} (a config is a "
                 "page of YAML)"
             )
         text = fh.read(MAX_CONFIG_BYTES + 1)
@@ -676,7 +698,7 @@ def _read_yaml(p: Path) -> Any:
         root = loader.get_single_node()
         if root is None:
             return None
-        _keys_once(root, "", str(p), set())
+        _keys_once(root, "", shown(p), set())
         return loader.construct_document(root)
     finally:
         loader.dispose()
@@ -724,16 +746,16 @@ def load(path: str | Path, overrides: dict[str, Any] | None = None) -> ServiceCo
     try:
         raw = _read_yaml(p)
     except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from exc
+        raise ConfigError(f"{shown(p)}: cannot read: {exc.strerror}") from exc
     except yaml.YAMLError as exc:  # binary or non-UTF-8 files end here too
-        raise ConfigError(f"{p}: not valid YAML: {' '.join(str(exc).split())}") from exc
+        raise ConfigError(f"{shown(p)}: not valid YAML: {' '.join(str(exc).split())}") from exc
     except RecursionError as exc:
-        raise ConfigError(f"{p}: not valid YAML: nested too deeply") from exc
+        raise ConfigError(f"{shown(p)}: not valid YAML: nested too deeply") from exc
     if raw is None:
         raw = {}
     if overrides:
         raw = _merged(raw, overrides)
-    return validate(raw, base=p.resolve().parent, where=str(p))
+    return validate(raw, base=p.resolve().parent, where=shown(p))
 
 
 def validate(data: Any, base: Path | None = None, where: str = "config") -> ServiceConfig:

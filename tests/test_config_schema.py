@@ -744,6 +744,7 @@ def test_every_number_in_the_schema_has_both_bounds() -> None:
 EXAMPLES: dict[str, Any] = {
     "surface.roll_axis": [0.0, 0.0, 1.0],
     "control.friction_compensation": {"coulomb": [0.3] * 7, "viscous": [0.3] * 7, "fraction": 1.0},
+    "control.tracking_feedforward": {"force_max": 10.0, "torque_max": 1.0},
     "watchdog.tau_max": [100.0] * 7,
     "realtime.cpus": [0],
     "emulator.hand": [{"start": 0.0, "end": 1.0, "force": [0.0, 0.0, 1.0]}],

@@ -122,14 +122,14 @@ def test_non_finite_state_is_a_fault(scene: Scene) -> None:
     assert cmd.fault == "non-finite joint state" and np.all(cmd.tau == 0.0)
 
 
-@pytest.mark.parametrize("field", ["rho", "rho_dot", "k", "f_ff"])
+@pytest.mark.parametrize("field", ["rho", "rho_dot", "k", "f_ff", "rho_ddot"])
 def test_a_set_point_of_the_wrong_length_is_a_fault(scene: Scene, field: str) -> None:
     """The kernel copies the set-point itself: a short one must not be read past its end."""
     gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
     law = MeshImpedanceLaw(scene.robot, scene.task, gains, DT)
     dyn = scene.robot.dynamics(scene.q_start, np.zeros(7))
     values = {"rho": scene.task.evaluate(dyn.p, dyn.R).rho, "rho_dot": np.zeros(5)}
-    values |= {"k": gains.stiffness, "f_ff": np.zeros(5)}
+    values |= {"k": gains.stiffness, "f_ff": np.zeros(5), "rho_ddot": np.zeros(5)}
     state = JointState(scene.q_start, np.zeros(7), np.zeros(7))
     assert law.torque(state, Setpoint(**values)).fault is None
     values[field] = values[field][:4].copy()
@@ -148,11 +148,14 @@ def test_a_singular_task_inertia_gives_nan_not_a_torque(scene: Scene) -> None:
     ev = scene.task.evaluate(dyn.p, dyn.R)
     J_task = ev.J.copy()
     J_task[4] = J_task[3]  # two equal rows
-    setpoint = np.vstack([ev.rho, np.zeros(5), gains.stiffness, np.zeros(5)])
+    setpoint = np.vstack([ev.rho, np.zeros(5), gains.stiffness, np.zeros(5), np.zeros(5)])
     tau = np.zeros(7)
     q, dq = scene.q_start, np.zeros(7)
     fade = np.full(4, np.nan)
-    impedance_torque(J_task, dyn.J, dyn.M, dyn.g, q, dq, ev.rho, setpoint, law._params, fade, tau)
+    untracked = (False, np.zeros((7, 7)), np.zeros((0, 7)), np.zeros(5))
+    impedance_torque(
+        J_task, dyn.J, dyn.M, dyn.g, q, dq, ev.rho, setpoint, law._params, fade, untracked, tau
+    )
     assert np.isnan(tau).any()
 
 

@@ -147,8 +147,11 @@ def test_autonomous_set_point_starts_at_the_state_and_its_rate_is_its_derivative
     h = 1e-6
     for t in np.linspace(2.0 + h, 3.5, 40):
         sp = auto.setpoint(t)
-        fd = (auto.setpoint(t + h).rho - auto.setpoint(t - h).rho) / (2 * h)
-        assert np.allclose(sp.rho_dot, fd, rtol=1e-5, atol=1e-7), t
+        ahead, behind = auto.setpoint(t + h), auto.setpoint(t - h)
+        assert np.allclose(sp.rho_dot, (ahead.rho - behind.rho) / (2 * h), rtol=1e-5, atol=1e-7), t
+        fd = (ahead.rho_dot - behind.rho_dot) / (2 * h)
+        if abs(t - 2.5) > 2 * h:  # (the smoothstep is C1: its acceleration steps at its end)
+            assert np.allclose(sp.rho_ddot, fd, rtol=1e-5, atol=1e-6), t
         if with_roll:
             assert sp.rho[5] == auto.rho0[5]
         if t >= 2.5:  # the approach is over: on the trajectory

@@ -28,6 +28,8 @@ def test_lissajous_is_eq_23_with_consistent_rates() -> None:
         a, b = traj.sample(t + h), traj.sample(t - h)
         assert np.allclose(smp.s_dot, (a.s - b.s) / (2 * h), atol=1e-8)
         assert smp.d_dot == pytest.approx((a.d - b.d) / (2 * h), abs=1e-8)
+        assert np.allclose(smp.s_ddot, (a.s_dot - b.s_dot) / (2 * h), atol=1e-8)
+        assert smp.d_ddot == pytest.approx((a.d_dot - b.d_dot) / (2 * h), abs=1e-8)
 
 
 def test_polyline_respects_the_speed_and_ends_at_rest() -> None:
@@ -43,10 +45,13 @@ def test_polyline_respects_the_speed_and_ends_at_rest() -> None:
     for tt in (0.3, 2.0, 4.1):
         a, b = traj.sample(tt + h), traj.sample(tt - h)
         assert np.allclose(traj.sample(tt).s_dot, (a.s - b.s) / (2 * h), atol=1e-7)
+        assert np.allclose(traj.sample(tt).s_ddot, (a.s_dot - b.s_dot) / (2 * h), atol=1e-6)
+        assert traj.sample(tt).d_ddot == pytest.approx((a.d_dot - b.d_dot) / (2 * h), abs=1e-6)
     one = Polyline(W[:1], speed=0.02)  # a single waypoint is held, at any time
     for tt in (-1.0, 0.0, 5.0):
         smp = one.sample(tt)
         assert np.allclose(smp.s, W[0, :2]) and smp.d == W[0, 2] and not smp.s_dot.any()
+        assert not smp.s_ddot.any() and smp.d_ddot == 0.0
 
 
 def test_raster_covers_the_rectangle() -> None:
