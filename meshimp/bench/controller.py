@@ -23,6 +23,7 @@ the part of its tail that comes from its memory footprint, not from the host's g
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import time
 from collections.abc import Callable
@@ -81,7 +82,9 @@ def _loop(
         mujoco.mj_step(m, d)
 
 
-def run(cycles: int = 6000) -> dict[str, Any]:
+def run(cycles: int = 6000, tracking: bool = False) -> dict[str, Any]:
+    """With ``tracking``, the set-point moves (20 mm/s in s1 and s2, accelerating) and
+    the tracking feed-forward is on: its share of the update is the difference."""
     scene = default_scene()
     m = mujoco.MjModel.from_xml_path(str(ROBOT_PATH))
     m.opt.timestep = DT
@@ -89,10 +92,16 @@ def run(cycles: int = 6000) -> dict[str, Any]:
     d.qpos[:] = scene.q_start
     mujoco.mj_forward(m, d)
     gains = Gains(stiffness=np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), q_null=scene.q_start)
+    rho_dot = np.zeros(5)
+    if tracking:
+        gains = dataclasses.replace(
+            gains, tracking_window=0.005, tracking_force_max=20.0, tracking_torque_max=5.0
+        )
+        rho_dot = np.array([0.02, 0.02, 0.0, 0.0, 0.0])
     law = MeshImpedanceLaw(scene.robot, scene.task, gains, DT)
     limiter = TorqueLimiter.for_law(law)  # the controller's
     rho_d = np.array([0.0, 0.0, 0.005, 0.0, 0.0])
-    setpoint = Setpoint(rho_d, np.zeros(5))
+    setpoint = Setpoint(rho_d, rho_dot, None, None, 0.5 * rho_dot)
     clock = time.perf_counter_ns
     # a first pass: warms the caches and gives the length the reference is matched to
     warm = np.empty((3, 500))
@@ -120,6 +129,7 @@ def run(cycles: int = 6000) -> dict[str, Any]:
     cold_update, cold_geometry, cold_reference = cold / 1e3
     return {
         "cycles": cycles,
+        "tracking": tracking,
         **median_p99(update),
         **median_p99(geometry, "geometry_"),
         "geometry_share": float(np.median(geometry) / np.median(update)),

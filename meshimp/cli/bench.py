@@ -66,12 +66,13 @@ def bench_controller(args: argparse.Namespace) -> int:
     from meshimp.bench import controller
 
     with realtime.locked_memory() as refused, realtime.pinned() as cpu:
-        row = controller.run(cycles=args.cycles)
+        row = controller.run(cycles=args.cycles, tracking=args.tracking)
     row["memory_locked"], row["cpu"] = refused is None, cpu
+    tracked = ", set-point moving, tracking feed-forward on" if args.tracking else ""
     return _show(
         args,
         row,
-        f"controller update over {row['cycles']} cycles: {_us(row)} | geometry (task "
+        f"controller update over {row['cycles']} cycles{tracked}: {_us(row)} | geometry (task "
         f"evaluation) {_us(row, 'geometry_')}, share {row['geometry_share']:.0%} | "
         f"fixed-work reference {_us(row, 'reference_')}{_unlocked(refused)}\n"
         f"  with the L2 cache evicted before each call ({row['evict_bytes'] >> 10} KiB "
@@ -209,7 +210,10 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             "controller",
             "one full controller update on the phantom",
             bench_controller,
-            (("--cycles", args_.positive_int, 6000, "closed-loop cycles to time"),),
+            (
+                ("--cycles", args_.positive_int, 6000, "closed-loop cycles to time"),
+                ("--tracking", bool, False, "a moving set-point with the tracking feed-forward"),
+            ),
         ),
         (
             "socketcan",
@@ -257,7 +261,11 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     for name, what, command, options in table:
         parser = args_.command(bench, name, what, command)
         dests = [
-            parser.add_argument(flag, type=kind, default=default, help=help).dest
+            (
+                parser.add_argument(flag, action="store_true", help=help)
+                if kind is bool  # (a switch)
+                else parser.add_argument(flag, type=kind, default=default, help=help)
+            ).dest
             for flag, kind, default, help in options
         ]
         parser.set_defaults(options=dests)
