@@ -163,8 +163,11 @@ def _enable_moving(
     its third state of an arm that moves at ``dq`` from q_start (pushed by hand)
     whatever the torque; returns the loop, q by seq, the torque frames sent enabled
     and the bridge's gravity."""
-    # (the loop runs as fast as the test sends, on a shared machine: timing is not tested)
-    cfg = load(_file(tmp_path, _with(data, "watchdog.overrun_budget", 1.0)))
+    # (the loop runs as fast as the test sends, on a shared machine: timing is not tested,
+    # neither the update's nor a wait's, which a preempted read would stretch past 3
+    # windows of 1/3 ms)
+    watchdog = {"overrun_budget": 1.0, "wait_factor": 3000}
+    cfg = load(_file(tmp_path, _with(data, "watchdog", watchdog)))
     ctl = build_controller(cfg)
     q0 = np.array(cfg.emulator.q_start)
     ctl.warm_up(q0)
