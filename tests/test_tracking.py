@@ -170,3 +170,20 @@ def test_in_closed_loop_it_takes_the_lag_out_of_a_scan(near: Scene) -> None:
     plain, tracked = _scan_error(near, 0.0, 4.0), _scan_error(near, 0.005, 4.0)
     assert plain > 1e-4  # eq. (20)'s lag is there to take out
     assert tracked < 0.2 * plain, (plain, tracked)
+
+
+def test_a_non_finite_acceleration_is_a_fault_and_a_huge_one_is_bounded(near: Scene) -> None:
+    """A mode's garbage reaches no torque: NaN is the law's fault, an absurd but finite
+    acceleration is scaled down to the bound like any other."""
+    law = MeshImpedanceLaw(near.robot, near.task, _gains(0.005, 2.0, 0.2), DT)
+    rate = np.array([0.02, 0.0, 0.0, 0.0, 0.0])
+    q, dq = _moving_state(near, rate)
+    state = JointState(q, dq, np.zeros(7))
+    rho = _rho(near, q)
+    bad = law.torque(state, Setpoint(rho, rate, None, None, np.array([np.nan, 0, 0, 0, 0])))
+    assert bad.fault == "non-finite torque" and np.all(bad.tau == 0.0)
+    huge = law.torque(state, Setpoint(rho, rate, None, None, np.full(5, 1e12)))
+    assert huge.fault is None
+    wrench = near.task.evaluate(*near.robot.tool_pose(q)).J.T @ law.tracking
+    assert np.linalg.norm(wrench[:3]) <= 2.0 * (1 + 1e-12)
+    assert np.linalg.norm(wrench[3:]) <= 0.2 * (1 + 1e-12)
