@@ -34,6 +34,7 @@ from pydantic import (
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from meshimp.bridge.protocol import FRAMES_BY_ID, ProtocolError
+from meshimp.geometry.errors import shown
 
 # frames a read skips (malformed, another sender's, error frames) once its deadline has
 # passed: those queued in a period or two, so that a drain (timeout 0) reads past them to
@@ -62,12 +63,12 @@ def _existing_file(value: object, info: ValidationInfo) -> Path:
         raise PydanticCustomError(
             "path_unresolvable",
             "cannot resolve {path}: {why}",
-            {"path": str(path), "why": str(exc)},
+            {"path": shown(path), "why": str(exc)},
         ) from None
     if not path.exists():
-        raise PydanticCustomError("file_not_found", "file not found: {path}", {"path": str(path)})
+        raise PydanticCustomError("file_not_found", "file not found: {path}", {"path": shown(path)})
     if not path.is_file():
-        raise PydanticCustomError("not_a_file", "not a regular file: {path}", {"path": str(path)})
+        raise PydanticCustomError("not_a_file", "not a regular file: {path}", {"path": shown(path)})
     return path
 
 

@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from meshimp.bridge.udp import write_key
 from meshimp.config import path as data_path
+from meshimp.geometry.errors import shown
 from meshimp.geometry.io import create
 from meshimp.loopback import free_port
 
@@ -77,7 +78,7 @@ def _died(name: str, command: str, proc: subprocess.Popen[bytes], log: Path) -> 
     code = proc.wait()
     return DemoError(
         f"the {name} (meshimp {command}) {_exit_reason(code)} before the scan ended; "
-        f"the end of {log}:\n{_log_tail(log)}"
+        f"the end of {shown(log)}:\n{_log_tail(log)}"
     )
 
 

@@ -43,7 +43,7 @@ def check(args: argparse.Namespace) -> int:
             emulator_config(cfg)
         if cfg.control_socket is not None and _listening(cfg.control_socket):
             raise ConfigError(
-                f"control_socket: another process is listening on {cfg.control_socket}"
+                f"control_socket: another process is listening on {args_.shown(cfg.control_socket)}"
             )
     except ConfigError as exc:
         for line in exc.problems:
@@ -55,9 +55,9 @@ def check(args: argparse.Namespace) -> int:
         for name in controller.modes
     )
     print(
-        f"{args.file}: OK: {cfg.control.rate_hz:g} Hz over {cfg.bus.transport}; modes "
-        f"{modes}; surface {cfg.surface.mesh.name}: {len(surface.F)} faces, d_max "
-        f"{surface.d_max * 1e3:.3g} mm"
+        f"{args_.shown(args.file)}: OK: {cfg.control.rate_hz:g} Hz over "
+        f"{cfg.bus.transport}; modes {modes}; surface {args_.shown(cfg.surface.mesh.name)}: "
+        f"{len(surface.F)} faces, d_max {surface.d_max * 1e3:.3g} mm"
     )
     return 0
 
