@@ -479,15 +479,18 @@ class ServiceLoop:
     def _overdue(self) -> None:
         """A wait begun before the deadline that ends with a state after it overran its
         timeout: the process was stopped or not run while it waited (SIGSTOP, a host
-        stall, a debugger), states queued meanwhile. The windows that ran out by now are
-        counted as misses before the state is taken, as the timeouts would have been:
-        its seq cannot say how long that was (it wraps at 256, and a lockstep arm sends
-        nothing more while it waits for the answer). Time before the wait, the loop's
-        own and its caller's, is not counted, as it never was: the overrun watchdog and,
-        from an arm in real time, the seq's gap count that."""
+        stall, a debugger), states queued meanwhile. Past SEQ_AMBIGUOUS periods of
+        silence the windows that ran out by now are counted as misses before the state
+        is taken, as the timeouts would have been: the seq cannot say how long that was
+        (it wraps at 256, and a lockstep arm sends nothing more while it waits for the
+        answer). A shorter silence is the seq gap's to count, from an arm in real time,
+        as it always was: a scheduling hiccup of a non-real-time host, a few windows
+        long, is no stall of the arm's stream. Time before the wait, the loop's own and
+        its caller's, is not counted, as it never was: the overrun watchdog and the
+        seq's gap count that."""
         s = self._stream
         now = time.monotonic()
-        if now < s.deadline:
+        if now < s.deadline or now - s.since < SEQ_AMBIGUOUS * self.period:
             return
         n = int((now - s.deadline) // self._wait) + 1
         self.status.timeouts += n

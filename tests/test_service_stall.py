@@ -101,16 +101,27 @@ def test_a_wait_stopped_for_ten_windows_while_active_faults_and_answers_no_queue
     assert reason.endswith("consecutive cycles without a valid state (limit 10)"), reason
 
 
-def test_a_wait_stopped_for_less_than_the_window_is_counted_and_does_not_fault() -> None:
-    """Stopped for a fifth of the FAULT window: the waits that ran out are counted,
-    missed and late (the state then came), and the queued state is answered with
-    controller torque."""
-    loop, arm, _ = _stopped(True, FAULT_AFTER / 5, 1)
+@pytest.mark.parametrize(
+    ("seconds", "counted"),
+    [(FAULT_AFTER / 5, False), ((SEQ_AMBIGUOUS + 10) / RATE, True)],
+    ids=["within-the-seq-horizon", "past-it"],
+)
+def test_a_wait_stopped_for_less_than_the_window_does_not_fault(
+    seconds: float, counted: bool
+) -> None:
+    """Stopped for less than the FAULT window: the queued state is answered with
+    controller torque. Within SEQ_AMBIGUOUS periods the clock counts nothing (a
+    streaming arm's seq gap would: a host's hiccup with the next state waiting is no
+    stall); past them the waits that ran out are counted, missed and late."""
+    loop, arm, _ = _stopped(True, seconds, 1)
     _cycles(loop, arm, 3)
     s = loop.status
     assert loop.state is Lifecycle.ACTIVE, s.last_fault
     assert [a.seq for a in _enabled(arm.answers())] == [0, 1, 2, 3, 4, 5, 6]
-    assert 1 <= s.timeouts < 10 and s.missed == s.late == s.timeouts, s
+    if counted:
+        assert 1 <= s.timeouts < 10 and s.missed == s.late == s.timeouts, s
+    else:
+        assert s.timeouts == s.missed == s.late == 0, s
 
 
 @pytest.mark.parametrize(
@@ -249,11 +260,11 @@ def test_a_service_process_stopped_while_active(stall: float, queued: int, udp_k
     finally:
         link.close()
         proc.wait(timeout=30)
-    if stall < PROC_FAULT_AFTER:
+    if stall < PROC_FAULT_AFTER:  # (and within the seq's horizon: not counted)
         assert status["state"] == "active" and status["faults"] == 0, status
         assert queued_answer is not None and queued_answer.flags & P.FLAG_ENABLE
         assert all(a is not None and a.flags & P.FLAG_ENABLE for a in after), after
-        assert status["timeouts"] >= 1 and status["late"] >= 1, status
+        assert status["timeouts"] == 0, status
         return
     assert status["state"] == "fault", status
     assert not [t for t in arm.torques if t.flags & P.FLAG_ENABLE], arm.torques
