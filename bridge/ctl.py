@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from meshimp.bridge.transport import TransportError
+from meshimp.geometry.errors import shown
 
 COMMANDS = ("status", "enable", "disable", "reset", "mode", "teleop")
 ANSWER_TIMEOUT = 2.0  # s the server waits for the loop to execute a request
@@ -149,8 +150,9 @@ def _claim(path: Path) -> None:
     Raises:
         ControlSocketError: naming the path and what is there.
     """
+    name = shown(path)
     if not path.parent.is_dir():
-        raise ControlSocketError(f"control_socket {path}: no such directory {path.parent}")
+        raise ControlSocketError(f"control_socket {name}: no such directory {shown(path.parent)}")
     try:
         st = path.lstat()
     except FileNotFoundError:
@@ -158,7 +160,7 @@ def _claim(path: Path) -> None:
     if not stat.S_ISSOCK(st.st_mode):
         kind = "a directory" if stat.S_ISDIR(st.st_mode) else "a file"
         raise ControlSocketError(
-            f"control_socket {path}: {kind} is there, not a socket; left as it is "
+            f"control_socket {name}: {kind} is there, not a socket; left as it is "
             "(name another path)"
         )
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as probe:
@@ -168,8 +170,8 @@ def _claim(path: Path) -> None:
             path.unlink()  # nobody listens: a stale socket of a previous run
             return
         except OSError as exc:
-            raise ControlSocketError(f"control_socket {path}: {exc.strerror}") from exc
-    raise ControlSocketError(f"control_socket {path}: in use by a running service")
+            raise ControlSocketError(f"control_socket {name}: {exc.strerror}") from exc
+    raise ControlSocketError(f"control_socket {name}: in use by a running service")
 
 
 class _Client:
@@ -205,7 +207,7 @@ class ControlServer:
             self._sock.bind(str(self.path))
         except OSError as exc:
             self._sock.close()
-            raise ControlSocketError(f"control_socket {self.path}: {exc.strerror}") from exc
+            raise ControlSocketError(f"control_socket {shown(self.path)}: {exc.strerror}") from exc
         finally:
             os.umask(old)
         self._sock.listen(64)

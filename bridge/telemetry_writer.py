@@ -15,6 +15,7 @@ from typing import Any
 
 from meshimp.bridge.telemetry import POLL_S, START_TIMEOUT_S, JsonLines, TelemetryRing
 from meshimp.bridge.viewer import RerunSink, Scene, is_rerun
+from meshimp.geometry.errors import shown
 
 log = logging.getLogger("meshimp.bridge")
 
@@ -26,7 +27,7 @@ def open_sink(dest: str, scene: Scene | None) -> JsonLines | RerunSink:
     if not is_rerun(dest):
         return JsonLines(dest)
     if scene is None:
-        raise ValueError(f"telemetry {dest}: a Rerun recording needs the scene to draw")
+        raise ValueError(f"telemetry {shown(dest)}: a Rerun recording needs the scene to draw")
     return RerunSink(dest, scene)
 
 
@@ -53,7 +54,7 @@ def _write(
                 try:
                     sink = open_sink(dest, scene)
                 except (OSError, ValueError) as exc:  # one line, not a traceback
-                    log.error("telemetry writer: cannot write to %s: %s", dest, exc)
+                    log.error("telemetry writer: cannot write to %s: %s", shown(dest), exc)
                     raise SystemExit(1) from None
                 opened.callback(sink.close)
                 sinks.append(sink)

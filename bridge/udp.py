@@ -29,6 +29,7 @@ from collections import deque
 from pathlib import Path
 
 from meshimp.bridge.transport import LATE_FRAMES, Readable, Transport, TransportError
+from meshimp.geometry.errors import shown
 from meshimp.geometry.io import create
 
 MAGIC = b"MI"
@@ -101,21 +102,24 @@ def read_key(path: str | Path) -> bytes:
         TransportError: missing, too short, or readable by group or others.
     """
     p = Path(path)
+    name = shown(p)
     try:
         st = p.stat()
         key = p.read_bytes().strip()
     except OSError as exc:
-        raise TransportError(f"UDP key file {p}: {exc.strerror}") from exc
+        raise TransportError(f"UDP key file {name}: {exc.strerror}") from exc
     if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise TransportError(
-            f"UDP key file {p} has mode {stat.S_IMODE(st.st_mode):o}; "
-            f"it must be readable by its owner only (chmod 600 {p})"
+            f"UDP key file {name} has mode {stat.S_IMODE(st.st_mode):o}; "
+            f"it must be readable by its owner only (chmod 600 {name})"
         )
     if len(key) < MIN_KEY_BYTES:
-        raise TransportError(f"UDP key file {p}: key has {len(key)} bytes, need >= {MIN_KEY_BYTES}")
+        raise TransportError(
+            f"UDP key file {name}: key has {len(key)} bytes, need >= {MIN_KEY_BYTES}"
+        )
     if len(key) > MAX_KEY_BYTES:
         raise TransportError(
-            f"UDP key file {p}: key has {len(key)} bytes, BLAKE2b takes at most "
+            f"UDP key file {name}: key has {len(key)} bytes, BLAKE2b takes at most "
             f"{MAX_KEY_BYTES} (write_key makes 64)"
         )
     return key

@@ -63,3 +63,34 @@ def test_a_dead_demo_process_names_its_log_escaped(tmp_path: Path, bad: str) -> 
     first, *tail = str(_died("emulated arm", "sim", proc, log)).split("\n")
     _one_escaped_line(first, log, "exited with code 3")
     assert tail == ["    the last words"]
+
+
+def test_the_udp_key_refusal_names_the_key_escaped(tmp_path: Path, bad: str) -> None:
+    from meshimp.bridge.transport import TransportError
+    from meshimp.bridge.udp import read_key
+
+    key = tmp_path / f"{bad}.key"
+    key.write_bytes(b"k" * 64)
+    key.chmod(0o644)
+    with pytest.raises(TransportError) as info:
+        read_key(key)
+    _one_escaped_line(str(info.value), key, "has mode 644")
+
+
+def test_the_control_socket_refusal_names_the_path_escaped(tmp_path: Path, bad: str) -> None:
+    from meshimp.bridge.ctl import ControlServer, ControlSocketError
+
+    taken = tmp_path / f"{bad}.sock"
+    taken.write_text("a file")
+    with pytest.raises(ControlSocketError) as info:
+        ControlServer(taken, dict)
+    _one_escaped_line(str(info.value), taken, "a file is there")
+
+
+def test_a_telemetry_sink_refusal_names_the_destination_escaped(tmp_path: Path, bad: str) -> None:
+    from meshimp.bridge.telemetry_writer import open_sink
+
+    dest = tmp_path / f"{bad}.rrd"
+    with pytest.raises(ValueError) as info:
+        open_sink(str(dest), None)
+    _one_escaped_line(str(info.value), dest, "needs the scene")
