@@ -40,8 +40,9 @@ from meshimp.bridge import busload
 from meshimp.bridge.collision import CollisionLimits
 from meshimp.bridge.reflexes import ReflexLimits
 from meshimp.bridge.service import WatchdogLimits, sub_quantum
-from meshimp.bridge.transport import BusConfig, ExistingFile
+from meshimp.bridge.transport import BusConfig, ExistingFile, TransportError
 from meshimp.bridge.transport import refuse as _refuse
+from meshimp.bridge.udp import read_key
 from meshimp.geometry.errors import shown
 from meshimp.hw_sim.faults import EmulatorSection
 
@@ -602,6 +603,11 @@ class ServiceConfig(Section):
             )
         if bus.transport == "udp" and bus.key_file is None:
             problems.append((("bus", "key_file"), "the udp transport needs a key file (chmod 600)"))
+        elif bus.transport == "udp" and bus.key_file is not None:
+            try:  # as the service will read it: refused here, not first at start
+                read_key(bus.key_file)
+            except TransportError as exc:
+                problems.append((("bus", "key_file"), str(exc)))
         if bus.transport == "python-can" and bus.interface is None:
             problems.append(
                 (

@@ -1122,3 +1122,19 @@ def test_a_drive_watchdog_shorter_than_a_period_is_refused_at_config_check(
     assert "rate_hz 250 (0.004 s)" in line
     real_arm = _with(minimal, "control.rate_hz", 250)
     assert main(["config", "check", str(_file(installed, real_arm, "arm.yaml"))]) == 0
+
+
+@pytest.mark.parametrize(
+    ("mode", "content", "says"),
+    [(0o644, b"k" * 64, "has mode 644"), (0o600, b"short", "key has 5 bytes, need >= ")],
+)
+def test_a_udp_key_the_service_would_refuse_is_refused_by_the_check(
+    tmp_path: Path, minimal: dict[str, Any], mode: int, content: bytes, says: str
+) -> None:
+    """The check reads the key as ``meshimp run`` does: a world-readable or short key is
+    refused here, not first at start."""
+    key = Path(minimal["bus"]["key_file"])
+    key.write_bytes(content)
+    key.chmod(mode)
+    (line,) = _refused(_file(tmp_path, minimal)).problems
+    assert line.startswith("bus.key_file: UDP key file ") and says in line, line
