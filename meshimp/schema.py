@@ -335,7 +335,8 @@ class FrictionCompensationConfig(Section):
 class TrackingFeedforwardConfig(Section):
     """``control.tracking_feedforward``: Ott's tracking impedance on top of eq. (20),
     adding Lambda rho_ddot_d + mu rho_dot_d while the set-point moves (nothing at rest;
-    docs/derivations.md, "Tracking a moving set-point with eq. (20)"). Not the seed's
+    docs/derivations.md, "Tracking a moving set-point with eq. (20)"), in every mode of
+    the mesh law (``cartesian_ff`` runs eq. 24, which has no such term). Not the seed's
     law: its experiments run without it."""
 
     # the Jacobian's rate is a difference over +-window of the arm's motion: at least a
