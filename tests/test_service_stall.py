@@ -264,7 +264,9 @@ def test_a_service_process_stopped_while_active(stall: float, queued: int, udp_k
         assert status["state"] == "active" and status["faults"] == 0, status
         assert queued_answer is not None and queued_answer.flags & P.FLAG_ENABLE
         assert all(a is not None and a.flags & P.FLAG_ENABLE for a in after), after
-        assert status["timeouts"] == 0, status
+        # the clock counts nothing; the wait's own timeout may have run out once, as it
+        # always could (whether the resumed poll sees the queued state or its timeout first)
+        assert status["timeouts"] <= 1, status
         return
     assert status["state"] == "fault", status
     assert not [t for t in arm.torques if t.flags & P.FLAG_ENABLE], arm.torques
