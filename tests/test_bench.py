@@ -29,7 +29,7 @@ def _row(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict[str, Any]:
 
 def test_bench_controller_json(capsys: pytest.CaptureFixture[str]) -> None:
     row = _row(capsys, ["bench", "controller", "--cycles", "300", "--json"])
-    assert row["cycles"] == 300 and row["tracking"] is False
+    assert row["cycles"] == 300 and row["tracking"] is False and row["tracking_active"] is False
     assert {"median_us", "p99_us", "geometry_share", "reference_median_us"} <= set(row)
     assert {"cold_median_us", "geometry_cold_median_us", "reference_cold_median_us"} <= set(row)
     # twice the L2 cache this machine's kernel reports (2 MiB per core here)
@@ -42,7 +42,7 @@ def test_bench_controller_json(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_bench_controller_with_the_tracking_feedforward(capsys: pytest.CaptureFixture[str]) -> None:
     row = _row(capsys, ["bench", "controller", "--cycles", "300", "--tracking", "--json"])
-    assert row["cycles"] == 300 and row["tracking"] is True
+    assert row["cycles"] == 300 and row["tracking"] is True and row["tracking_active"] is True
 
 
 def test_bench_bridge_json(capsys: pytest.CaptureFixture[str]) -> None:

@@ -130,6 +130,8 @@ def run(cycles: int = 6000, tracking: bool = False) -> dict[str, Any]:
     return {
         "cycles": cycles,
         "tracking": tracking,
+        # (that the timed path computed it: the last cycle's feed-forward, not zero)
+        "tracking_active": bool(np.any(law.tracking)),
         **median_p99(update),
         **median_p99(geometry, "geometry_"),
         "geometry_share": float(np.median(geometry) / np.median(update)),
