@@ -29,13 +29,15 @@ with -dV/drho the spring forces:
 Anything non-finite gives a fault result with zero torque, never a torque. Torque and
 torque-rate limits are not the law's: ``control.modes.Controller`` applies them to
 whatever its modes command (``control.limits``). The law keeps two pieces of state, the
-proxy's search hint and the fade's alpha and tank; no I/O, no threads, no clock of its
-own.
+proxy's search hint and the fade's alpha and tank (a switch's old mode evaluates
+without stepping them: ``uncommitted``); no I/O, no threads, no clock of its own.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -158,8 +160,8 @@ class Gains:
 
 class MeshImpedanceLaw:
     """``torque(state, setpoint) -> TorqueCommand`` for one cycle, before limits (the
-    limits are the controller's: ``control.modes.Controller``); keeps only the last
-    proxy face (search hint)."""
+    limits are the controller's: ``control.modes.Controller``); keeps the last proxy
+    face (search hint) and the fade's alpha and tank."""
 
     def __init__(self, robot: RobotModel, task: SurfaceTask, gains: Gains, dt: float) -> None:
         if len(gains.stiffness) != task.dim:
@@ -226,6 +228,18 @@ class MeshImpedanceLaw:
         fade's state (the next cycle starts with alpha(d) and a full tank)."""
         self._hint = -1
         self.fade_state[:] = np.nan
+
+    @contextmanager
+    def uncommitted(self) -> Iterator[None]:
+        """Torques evaluated inside leave the law's state (the search hint, the fade's
+        alpha and tank) as it was: for a switch's old mode, whose evaluation feeds the
+        torque blend while the new mode's steps the law (``control.modes.Controller``)."""
+        hint, alpha, tank = self._hint, float(self.fade_state[0]), float(self.fade_state[1])
+        try:
+            yield
+        finally:
+            self._hint = hint
+            self.fade_state[0], self.fade_state[1] = alpha, tank
 
     def torque(self, state: JointState, setpoint: Setpoint) -> TorqueCommand:
         """The law's torque before limits (the mode layer blends these, the controller

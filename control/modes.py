@@ -16,7 +16,9 @@ normal and a feed-forward force into the surface.
 
 Every mode is anchored at the state when it starts (its set-point starts at the current
 rho, or pose), and a switch blends the old and new laws' torques over ``ramp_time``
-with a C1 smoothstep, so the torque is continuous across the switch whatever the modes.
+with a C1 smoothstep, so the torque is continuous across the switch whatever the modes;
+the law's state (search hint, the fade's alpha and tank) is stepped by the new mode
+alone, the old one evaluated without committing it (``MeshImpedanceLaw.uncommitted``).
 The controller then limits the command it sends (``control.limits.TorqueLimiter``): one
 place for torque and rate limits, whichever mode is active.
 """
@@ -401,17 +403,21 @@ class Controller:
             self._switch = ModeSwitch(t, self.mode, new)
             self.mode = new
         self._pending = None
-        cmd = self.mode.command(t, state)
-        sw = self._switch
+        sw, old, a = self._switch, None, 1.0
         if sw is not None:
             x = (t - sw.t) / self.ramp_time
             if x >= 1.0:
                 self._switch = None
             else:
-                old = sw.old.command(t, state)
                 a = x * x * (3.0 - 2.0 * x)
-                if cmd.fault is None and old.fault is None:
-                    cmd = cmd._replace(tau=(1.0 - a) * old.tau + a * cmd.tau)
+                # the old mode first and uncommitted: the law's fade and hint are stepped
+                # once, by the new mode, and its buffers (the tip the service reports,
+                # rho, the set-point) are the new mode's
+                with self.law.uncommitted():
+                    old = sw.old.command(t, state)
+        cmd = self.mode.command(t, state)
+        if old is not None and cmd.fault is None and old.fault is None:
+            cmd = cmd._replace(tau=(1.0 - a) * old.tau + a * cmd.tau)
         if self.extra_damping > 0.0 and cmd.fault is None:
             cmd = cmd._replace(tau=cmd.tau - self.extra_damping * dq)
         return self.limiter.apply(cmd)

@@ -7,6 +7,8 @@ above the surface, where every mode's target is reachable without contact physic
 
 from __future__ import annotations
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pinocchio as pin
@@ -15,13 +17,14 @@ import scipy.linalg
 from scipy.spatial.transform import Rotation
 
 from meshimp.control.controller import Gains, JointState, MeshImpedanceLaw
-from meshimp.control.law import rotation_exp, rotation_log
+from meshimp.control.law import D_INDEX, rotation_exp, rotation_log
 from meshimp.control.modes import (
     Autonomous,
     CartesianFeedForward,
     Controller,
     HandsOn,
     MeshFeedForward,
+    Mode,
     Teleop,
 )
 from meshimp.control.scene import ROBOT_PATH, Scene, default_scene
@@ -362,3 +365,89 @@ def test_a_non_finite_state_is_a_fault_before_any_mode_runs(
     (q if field == "q" else dq)[2] = value
     cmd = ctl.update(JointState(q, dq, np.zeros(7)), 0.0)
     assert cmd.fault == "non-finite joint state" and np.all(cmd.tau == 0.0)
+
+
+def _band_modes(law: MeshImpedanceLaw, scene: Scene) -> dict[str, Mode]:
+    """One mode of each kind on ``law``, with springs that hold energy where the probe
+    is (the s set-point 2 cm off, the tilt zeroed), so the fade's tank is in play."""
+    rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
+    off = Lissajous(0.01, 0.5, SEED_ABC, (rho0[0] + 0.02, rho0[1]), 0.002, 0.0)
+    k_cartesian = np.array([2500, 2500, 0, 50, 50, 50.0])
+    return {
+        "hands_on": HandsOn(law, K_FREE_S, d=0.005),
+        "autonomous": Autonomous(law, K, off, approach=0.05),
+        "teleop": Teleop(law, K, d=0.004),
+        "mesh_ff": MeshFeedForward(law, K, off, 2.0),
+        "cartesian_ff": CartesianFeedForward(law, k_cartesian, off, 1.0),
+    }
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        ("autonomous", "hands_on"),
+        ("hands_on", "mesh_ff"),
+        ("mesh_ff", "teleop"),
+        ("hands_on", "cartesian_ff"),
+        ("cartesian_ff", "autonomous"),
+    ],
+)
+def test_a_switch_leaves_the_law_as_the_new_mode_alone_would(old: str, new: str) -> None:
+    """The probe in the fade band (d_max < d < d_max + fade_width), moving, the tank dry
+    (alpha 0.2, as when it came back with more energy than the tank held): through a
+    switch's ramp, the law's fade state (alpha, tank), search hint, tool pose, rho,
+    set-point rows and tracking force after each cycle are those of a second law on
+    which only the new mode runs, on the same states from the same law state at the
+    switch, bit for bit. The old mode's evaluation for the blend neither steps the fade
+    a second time (nor adds the damping's refill twice) nor leaves its own buffers."""
+    scene = default_scene(height=0.016, tilt_rad=0.1)
+    gains = Gains(K, q_null=scene.q_start, tracking_window=1e-3, tracking_force_max=5.0)
+    gains = dataclasses.replace(gains, tracking_torque_max=0.5)
+    law, ref_law = (MeshImpedanceLaw(scene.robot, scene.task, gains, DT) for _ in range(2))
+    ref = _band_modes(ref_law, scene)[new]
+    ramp = 0.02  # 60 cycles
+    ctl = Controller(law, _band_modes(law, scene), old, ramp_time=ramp)
+    u = np.random.default_rng(1).normal(size=7)
+    u *= 0.02 / np.linalg.norm(u)
+    w = 2 * np.pi * 3.0
+
+    def state(i: int) -> JointState:
+        t = i * DT
+        return JointState(scene.q_start + np.sin(w * t) * u, w * np.cos(w * t) * u, np.zeros(7))
+
+    switch_at = 30
+    for i in range(switch_at):
+        if i == 10:
+            law.fade_state[:2] = (0.2, 0.0)
+        assert ctl.update(state(i), i * DT).fault is None
+    ctl.switch(new)
+    ref_law.fade_state[:] = law.fade_state
+    ref_law._hint = law._hint
+    ref.start(switch_at * DT, state(switch_at))
+    alphas = []
+    for i in range(switch_at, switch_at + int(ramp / DT) + 5):
+        t = i * DT
+        assert ctl.update(state(i), t).fault is None
+        d = scene.task.rho[D_INDEX]
+        assert law.d_max < d < law.d_max + gains.fade_width, d  # in the band
+        got = (
+            law.fade_state[:2].copy(),
+            law._hint,
+            law.buffers.pose.copy(),
+            scene.task.rho.copy(),
+            law.buffers.setpoint.copy(),
+            law.tracking.copy(),
+        )
+        assert ref.command(t, state(i)).fault is None
+        want = (ref_law.fade_state[:2], ref_law._hint, ref_law.buffers.pose, scene.task.rho)
+        np.testing.assert_array_equal(got[0], want[0], err_msg=f"alpha, tank: cycle {i}")
+        assert got[1] == want[1], f"hint: cycle {i}"
+        np.testing.assert_array_equal(got[2], want[2], err_msg=f"tool pose: cycle {i}")
+        np.testing.assert_array_equal(got[3], want[3], err_msg=f"rho: cycle {i}")
+        if new != "cartesian_ff":  # (eq. 24 writes no set-point rows nor tracking force)
+            np.testing.assert_array_equal(got[4], ref_law.buffers.setpoint, f"set-point: {i}")
+            np.testing.assert_array_equal(got[5], ref_law.tracking, f"tracking: cycle {i}")
+        alphas.append(got[0][0])
+    if "cartesian_ff" not in (old, new):
+        # the dry tank pays a little alpha back every cycle: the case that steps
+        assert alphas[-1] > alphas[0]
