@@ -31,12 +31,14 @@ from meshimp.bridge.protocol import N_JOINTS
 from meshimp.geometry.io import create
 
 # a record: t, seq, q, tau, rho, rho_d (6 wide: 5 coordinates, 6 with roll), wrench,
-# then how many task coordinates there are and whether the wrench is valid
+# then how many task coordinates there are and whether the wrench is valid, then the
+# tracking feed-forward's wrench on the tool and whether the law has one
 Q, TAU = slice(2, 2 + N_JOINTS), slice(9, 9 + N_JOINTS)
 RHO, RHO_D, WRENCH = 16, 22, slice(28, 34)
 MAX_TASK = RHO_D - RHO
 N_TASK, WRENCH_VALID = 34, 35
-WIDTH = 36
+TRACKING, TRACKING_VALID = slice(36, 42), 42
+WIDTH = 43
 POLL_S = 0.002  # the writer's sleep between reads
 START_TIMEOUT_S = 60.0  # the longest the service waits for its writer to start
 log = logging.getLogger("meshimp.bridge")
@@ -93,8 +95,12 @@ class TelemetryRing:
         rho: NDArray[np.float64],
         rho_d: NDArray[np.float64],
         wrench: NDArray[np.float64] | None,
+        tracking: NDArray[np.float64] | None = None,
     ) -> bool:
-        """Store one record; False (nothing stored) when the ring is full."""
+        """Store one record; False (nothing stored) when the ring is full. ``wrench``:
+        the F/T reading (6,), None if not valid; ``tracking``: the tracking
+        feed-forward's wrench on the tool (6,, N and Nm, base frame; zeros while the
+        set-point rests), None for a law without one."""
         n = len(rho)
         if n > MAX_TASK:  # (it would run into rho_d's columns)
             raise ValueError(f"telemetry: {n} task coordinates; a record holds {MAX_TASK}")
@@ -107,7 +113,10 @@ class TelemetryRing:
         row[RHO : RHO + n], row[RHO_D : RHO_D + n] = rho, rho_d
         if wrench is not None:
             row[WRENCH] = wrench
+        if tracking is not None:
+            row[TRACKING] = tracking
         row[N_TASK], row[WRENCH_VALID] = n, wrench is not None
+        row[TRACKING_VALID] = tracking is not None
         self._counters[0] = head + 1
         return True
 
@@ -138,6 +147,7 @@ def record(r: NDArray[np.float64]) -> dict[str, Any]:
         "rho": r[RHO : RHO + n].tolist(),
         "rho_d": r[RHO_D : RHO_D + n].tolist(),
         "wrench": r[WRENCH].tolist() if r[WRENCH_VALID] else None,
+        "tracking_wrench": r[TRACKING].tolist() if r[TRACKING_VALID] else None,
     }
 
 

@@ -8,6 +8,8 @@ What is logged, on the timeline ``time`` (the service's arm time):
 - ``joints/q`` (rad) and ``joints/tau`` (Nm, the commanded torques), one series a joint;
 - ``wrench/force`` (N) and ``wrench/torque`` (Nm) at the flange, for the records where
   the arm reported a valid F/T reading;
+- ``tracking/force`` (N) and ``tracking/torque`` (Nm): the wrench the tracking
+  feed-forward puts on the tool (base frame), for a law that has one;
 - ``world/probe``: the tool tip's pose in the base frame at each record's q (forward
   kinematics of the service's robot model) and ``world/tip``, its position, a point a
   record (the viewer's visible time range draws the probe's path);
@@ -195,8 +197,9 @@ class RerunSink:
             rec.log(f"task/{name}", rr.SeriesLines(names=[name, f"{name} set-point"]), static=True)
         for what in ("q", "tau"):
             rec.log(f"joints/{what}", rr.SeriesLines(names=list(scene.joint_names)), static=True)
-        rec.log("wrench/force", rr.SeriesLines(names=["fx", "fy", "fz"]), static=True)
-        rec.log("wrench/torque", rr.SeriesLines(names=["mx", "my", "mz"]), static=True)
+        for what in ("wrench", "tracking"):
+            rec.log(f"{what}/force", rr.SeriesLines(names=["fx", "fy", "fz"]), static=True)
+            rec.log(f"{what}/torque", rr.SeriesLines(names=["mx", "my", "mz"]), static=True)
 
     def write(self, rows: NDArray[np.float64]) -> None:
         """Buffer ``rows``; send once they span ``BATCH_S``."""
@@ -225,12 +228,16 @@ class RerunSink:
             send(f"task/{name}", now, rr.Scalars.columns(scalars=pair))
         send("joints/q", now, rr.Scalars.columns(scalars=rows[:, T.Q]))
         send("joints/tau", now, rr.Scalars.columns(scalars=rows[:, T.TAU]))
-        valid = rows[:, T.WRENCH_VALID] > 0
-        if valid.any():
-            w = rows[valid][:, T.WRENCH]
-            at = [rr.TimeColumn("time", duration=rows[valid, 0])]
-            send("wrench/force", at, rr.Scalars.columns(scalars=w[:, :3]))
-            send("wrench/torque", at, rr.Scalars.columns(scalars=w[:, 3:]))
+        for what, cols, flag in (
+            ("wrench", T.WRENCH, T.WRENCH_VALID),
+            ("tracking", T.TRACKING, T.TRACKING_VALID),
+        ):
+            valid = rows[:, flag] > 0
+            if valid.any():
+                w = rows[valid][:, cols]
+                at = [rr.TimeColumn("time", duration=rows[valid, 0])]
+                send(f"{what}/force", at, rr.Scalars.columns(scalars=w[:, :3]))
+                send(f"{what}/torque", at, rr.Scalars.columns(scalars=w[:, 3:]))
         q = rows[:, T.Q]
         decimated = [rr.TimeColumn("time", duration=rows[::ARM_EVERY, 0])]
         for j, joint in enumerate(self._joints):  # (the recorded q, beyond the limits too)

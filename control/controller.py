@@ -210,6 +210,7 @@ class MeshImpedanceLaw:
             np.zeros((4, 3)),
             np.zeros((4, 3)),
             self.tracking,
+            np.zeros(6),
         )
         self.buffers = StepBuffers(
             tuple(task.buffers), self._setpoint, self._pose, self.fade_state, tuple(self.rates)

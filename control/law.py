@@ -79,6 +79,8 @@ class RateBuffers(NamedTuple):
     ahead, behind: the fields of ``control.task.TaskBuffers`` at the tool poses
     ``pose_ahead`` and ``pose_behind`` (4, 3), the arm at q + h dq and q - h dq.
     force: (m,) this cycle's feed-forward task force (zeros when the set-point rests).
+    wrench: (6,) the wrench that force puts on the tool, J_task^T force (N, Nm; base
+        frame), bounded and faded as it acts: for telemetry (``bridge.telemetry``).
     """
 
     ahead: Fields
@@ -86,6 +88,7 @@ class RateBuffers(NamedTuple):
     pose_ahead: NDArray[np.float64]
     pose_behind: NDArray[np.float64]
     force: NDArray[np.float64]
+    wrench: NDArray[np.float64]
 
 
 class StepBuffers(NamedTuple):
@@ -347,7 +350,7 @@ def impedance_torque(  # pragma: no cover - compiled
     setpoint: NDArray[np.float64],
     params: Fields,
     fade_state: NDArray[np.float64],
-    tracking: tuple[bool, Float, Float, Float],
+    tracking: tuple[bool, Float, Float, Float, Float],
     tau: NDArray[np.float64],
 ) -> None:
     """tau = g + J^T F + (I - J^T Jbar^T) tau_null, written into ``tau`` (n,).
@@ -358,9 +361,10 @@ def impedance_torque(  # pragma: no cover - compiled
     (``clamp_distance``); its last row is a feed-forward task force (the seed's mesh_ff
     baseline, III-B2). ``params``: the fields of ``LawParams``; ``fade_state`` as
     ``StepBuffers.fade`` (this cycle's new alpha and tank written to its last two).
-    ``tracking``: (on, C, J_rate, force) for the tracking feed-forward: whether to add
-    it, the Coriolis matrix C (n, n), the task Jacobian's rate along the motion J_rate
-    (m, n) and the (m,) array that receives the feed-forward force (``tracking_force``).
+    ``tracking``: (on, C, J_rate, force, wrench) for the tracking feed-forward: whether
+    to add it, the Coriolis matrix C (n, n), the task Jacobian's rate along the motion
+    J_rate (m, n), the (m,) array that receives the feed-forward force
+    (``tracking_force``) and the (6,) one that receives its wrench on the tool.
 
     J = J_task J_x; the operational-space factors and the nullspace projection:
     ``task_inertia``, ``task_torque``.
@@ -390,12 +394,13 @@ def impedance_torque(  # pragma: no cover - compiled
     F[D_INDEX] = k[D_INDEX] * (rho_d[D_INDEX] - d_sat)
     rho_dot = matvec(J, dq)
     F += matvec(D, rho_dot_d - rho_dot) + f_ff
-    track, C, J_rate, f_track = tracking
+    track, C, J_rate, f_track, w_track = tracking
     if track:
         tracking_force(inertia, J_task, C, J_rate, rho_dot_d, setpoint[4], gains, f_track)
         for i in range(m):
             f_track[i] *= alpha  # faded with the springs beyond d_max
             F[i] += f_track[i]
+        w_track[:] = matvec(J_task.T, f_track)
     dissipated = 0.0  # rho_dot^T D rho_dot, part of it into the tank
     for i in range(m):
         for j in range(m):
@@ -571,12 +576,13 @@ def control_step(  # pragma: no cover - compiled
     fade_state = buffers.fade
     out_rates = RateBuffers(*buffers.rates)
     out_rates.force[:] = 0.0
+    out_rates.wrench[:] = 0.0
     J_rate = np.empty((0, q.shape[0]))  # (none without the feed-forward)
     if track:
         J_rate = task_rate(dq, rates, frame, tree, tables, face, gains.tracking_window, out_rates)
         if J_rate.shape[0] == 0:
             return -2
-    tracking = (track, RateTerms(*rates).C, J_rate, out_rates.force)
+    tracking = (track, RateTerms(*rates).C, J_rate, out_rates.force, out_rates.wrench)
     impedance_torque(
         task.J, J_x, terms.M, terms.g, q, dq, task.rho, setpoint, params, fade_state, tracking, tau
     )
@@ -753,6 +759,9 @@ def cartesian_step(  # pragma: no cover - compiled
         return -1
     robot, frame, tree, tables, params, cartesian, out = args
     buffers = StepBuffers(*out)
+    rates = RateBuffers(*buffers.rates)
+    rates.force[:] = 0.0  # (eq. 24 has no tracking feed-forward)
+    rates.wrench[:] = 0.0
     pose = buffers.pose
     J_x = tool_kinematics(robot, pose)
     face = task_coordinates(pose[3], pose[0:3], frame, tree, tables, hint, buffers.task)

@@ -25,7 +25,9 @@ from meshimp.control.task import NAMES_BASE as NAMES
 from tests.recordings import columns
 
 
-def _put(ring: TelemetryRing, i: int, n_task: int = 5, wrench: bool = True) -> bool:
+def _put(
+    ring: TelemetryRing, i: int, n_task: int = 5, wrench: bool = True, tracking: bool = False
+) -> bool:
     return ring.put(
         0.001 * i,
         i % 256,
@@ -34,6 +36,7 @@ def _put(ring: TelemetryRing, i: int, n_task: int = 5, wrench: bool = True) -> b
         np.arange(n_task) + i,
         np.arange(n_task) - i,
         np.full(6, 0.5 * i) if wrench else None,
+        np.arange(6) - 0.25 * i if tracking else None,
     )
 
 
@@ -44,7 +47,7 @@ def test_ring_keeps_order_wraps_and_refuses_when_full() -> None:
         assert not _put(ring, 4)  # full: dropped, nothing overwritten
         assert [record(r)["seq"] for r in ring.take()] == [0, 1, 2, 3]
         for i in range(5, 11):  # across the end of the buffer, emptied as it goes
-            assert _put(ring, i, n_task=6 if i % 2 else 5, wrench=i % 3 != 0)
+            assert _put(ring, i, n_task=6 if i % 2 else 5, wrench=i % 3 != 0, tracking=i > 7)
             (row,) = ring.take()
             rec = record(row)
             assert rec["seq"] == i and rec["t"] == pytest.approx(0.001 * i)
@@ -53,6 +56,7 @@ def test_ring_keeps_order_wraps_and_refuses_when_full() -> None:
             assert rec["rho"] == list(np.arange(n) + float(i))
             assert rec["rho_d"] == list(np.arange(n) - float(i))
             assert rec["wrench"] == ([0.5 * i] * 6 if i % 3 else None)
+            assert rec["tracking_wrench"] == (list(np.arange(6) - 0.25 * i) if i > 7 else None)
         assert len(ring.take()) == 0
         with pytest.raises(ValueError, match="7 task coordinates; a record holds 6"):
             _put(ring, 11, n_task=7)
@@ -169,6 +173,7 @@ def _put_moving(ring: TelemetryRing, i: int) -> bool:
         np.arange(5) + i,
         np.arange(5) - i,
         np.full(6, 0.5 * i) if i % 2 else None,
+        np.full(6, -0.25 * i) if i % 3 == 0 else None,
     )
 
 
@@ -184,6 +189,9 @@ def _check_recording(rrd: Path, n: int) -> None:
     force = columns(rrd, "/wrench/force")  # only where the arm reported a valid reading
     assert [round(x.total_seconds() * 3000) for x in force["time"]] == list(range(1, n, 2))
     assert force["scalars"] == [[0.5 * i] * 3 for i in range(1, n, 2)]
+    pull = columns(rrd, "/tracking/torque")  # only for records of a law with the feed-forward
+    assert [round(x.total_seconds() * 3000) for x in pull["time"]] == list(range(0, n, 3))
+    assert pull["scalars"] == [[-0.25 * i] * 3 for i in range(0, n, 3)]
     # the probe's pose against MuJoCo's kinematics of the same MJCF (independent of
     # pinocchio); Rerun keeps poses in float32 and its 3x3 matrices column-major
     probe = columns(rrd, "/world/probe")

@@ -12,7 +12,7 @@ import pinocchio as pin
 import pytest
 
 from meshimp.control.controller import Gains, JointState, MeshImpedanceLaw, Setpoint
-from meshimp.control.modes import Autonomous, Controller
+from meshimp.control.modes import Autonomous, CartesianFeedForward, Controller
 from meshimp.control.scene import Scene, default_scene
 from meshimp.control.trajectory import Lissajous
 from tests.test_controller import DT, _plant
@@ -123,6 +123,9 @@ def test_the_wrench_on_the_tool_is_bounded_and_keeps_its_direction(
     assert np.linalg.norm(wrench[3:]) <= torque_max * (1 + 1e-12)
     scale = bound.tracking @ free.tracking / (free.tracking @ free.tracking)
     assert 0 < scale < 1 and np.allclose(bound.tracking, scale * free.tracking, rtol=1e-12)
+    # the wrench the law reports (telemetry) is the one it puts on the tool
+    assert np.allclose(bound.rates.wrench, wrench, rtol=1e-12, atol=1e-15)
+    assert np.allclose(free.rates.wrench, full, rtol=1e-12, atol=1e-15)
 
 
 def test_beyond_the_fade_band_it_fades_with_the_springs() -> None:
@@ -131,7 +134,24 @@ def test_beyond_the_fade_band_it_fades_with_the_springs() -> None:
     q, dq = _moving_state(far, np.array([0.02, 0.02, 0.0, 0.0, 0.0]))
     sp = Setpoint(_rho(far, q), np.array([0.02, 0.02, 0.0, 0.0, 0.0]), None, None, np.full(5, 0.1))
     assert law.torque(JointState(q, dq, np.zeros(7)), sp).fault is None
-    assert not np.any(law.tracking)
+    assert not np.any(law.tracking) and not np.any(law.rates.wrench)
+
+
+def test_the_cartesian_baseline_reports_no_feedforward(near: Scene) -> None:
+    """Eq. (24) has no tracking term: a cartesian_ff cycle clears what a mesh cycle before
+    it left in the law's buffers (telemetry reads them whichever mode ran)."""
+    law = MeshImpedanceLaw(near.robot, near.task, _gains(0.005), DT)
+    rate = np.array([0.02, 0.02, 0.0, 0.0, 0.0])
+    q, dq = _moving_state(near, rate)
+    state = JointState(q, dq, np.zeros(7))
+    assert law.torque(state, Setpoint(_rho(near, q), rate)).fault is None
+    assert np.any(law.tracking) and np.any(law.rates.wrench)
+    rho0 = _rho(near, q)
+    traj = Lissajous(0.03, 0.5, (3.0, 4.0, 4.0), tuple(rho0[:2]), d0=0.0, d_amplitude=0.0)
+    mode = CartesianFeedForward(law, np.array([2500, 2500, 0, 50, 50, 50.0]), traj, 2.0)
+    mode.start(0.0, state)
+    assert mode.command(0.1, state).fault is None
+    assert not np.any(law.tracking) and not np.any(law.rates.wrench)
 
 
 def test_bad_tracking_gains_are_refused() -> None:
