@@ -7,14 +7,16 @@ Entries are written atomically; an unreadable entry is ignored and recomputed.
 
 The key is computable by anyone, so the cache is trusted as ssh's StrictModes trusts a
 key file: only a directory owned by this user (or root) and writable by no one else,
-reached without another user's symlink (``io.foreign_symlink``), is read or written,
-and in it only regular files owned by this user (or root) and writable by no one else,
-opened without following a symlink. Anything else (``MESHIMP_CACHE_DIR=/tmp``, a
-directory another user made or can write, that user's entry or symlink) would let a
-local user plant the geometry the controller uses: the cache is bypassed, the model
-computed afresh, with one warning saying why (a cache is an optimization, not an
-input). A private directory beneath /tmp is trusted; the cache makes its directory
-0755 and its entries 0644 whatever the umask.
+below directories no other user can change (``io.exposed``: each one up to /, and each
+symlink's on the way, owned by this user or root and writable by no one else unless
+sticky, with this user's or root's entry there), is read or written, and in it only
+regular files owned by this user (or root) and writable by no one else, opened
+without following a symlink. Anything else (``MESHIMP_CACHE_DIR=/tmp``, a directory
+another user made or can write, or one they can rename away from above, that user's
+entry or symlink) would let a local user plant the geometry the controller uses: the
+cache is bypassed, the model computed afresh, with one warning naming the directory at
+fault (a cache is an optimization, not an input). A private directory beneath /tmp is
+trusted; the cache makes its directories 0755 and its entries 0644 whatever the umask.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from meshimp.geometry.errors import shown
-from meshimp.geometry.io import create, foreign_symlink, open_directory
+from meshimp.geometry.io import exposed, open_directory, replacing, untrusted
 
 log = logging.getLogger("meshimp.geometry")
 
@@ -77,18 +79,18 @@ def open_trusted(directory: Path, make: bool, what: str = "geometry cache") -> i
     """A descriptor of ``directory`` if a cache may use it (made if missing and
     ``make``), else None: absent, or refused with its warning (once), naming ``what``
     (the compiled kernels' cache, ``kernel_cache``, is held to the same rule)."""
-    why = foreign_symlink(directory)  # (before mkdir, which follows symlinks)
+    why = exposed(directory)  # (before mkdir, which follows symlinks)
     if why is None:
         try:
             if make:
-                directory.mkdir(mode=0o755, parents=True, exist_ok=True)
-            fd = open_directory(directory)
+                _make(directory)
+            fd = open_directory(directory)  # (``exposed`` again, with what was made)
         except FileNotFoundError:
             return None  # no cache yet
         except OSError as exc:
             why = exc.strerror
         else:
-            why = _untrusted(os.fstat(fd))
+            why = untrusted(os.fstat(fd))
             if why is None:
                 return fd
             os.close(fd)
@@ -98,13 +100,15 @@ def open_trusted(directory: Path, make: bool, what: str = "geometry cache") -> i
     return None
 
 
-def _untrusted(st: os.stat_result) -> str | None:
-    """Why a cache directory or entry is not trusted (StrictModes), or None."""
-    if st.st_uid not in (os.geteuid(), 0):
-        return f"owned by uid {st.st_uid}, not by this user (uid {os.geteuid()}) or root"
-    if st.st_mode & 0o022:
-        return f"writable by others than its owner (mode {stat.S_IMODE(st.st_mode):04o})"
-    return None
+def _make(directory: Path) -> None:
+    """``directory`` and its missing parents made, each 0755 less the umask (``mkdir
+    -p`` makes the parents by the umask alone: 0775 under umask 002, for the group to
+    write)."""
+    for level in (*reversed(directory.parents), directory):
+        try:
+            level.mkdir(mode=0o755)
+        except FileExistsError:
+            pass
 
 
 def load(directory: Path, digest: str) -> dict[str, NDArray[np.generic]] | None:
@@ -125,7 +129,7 @@ def load(directory: Path, digest: str) -> dict[str, NDArray[np.generic]] | None:
             return None
         with open(entry, "rb") as fh:
             st = os.fstat(fh.fileno())
-            why = "not a regular file" if not stat.S_ISREG(st.st_mode) else _untrusted(st)
+            why = "not a regular file" if not stat.S_ISREG(st.st_mode) else untrusted(st)
             if why is not None:
                 log.warning("ignoring cache entry %s: %s", shown(path), why)
                 return None
@@ -144,13 +148,9 @@ def store(directory: Path, digest: str, arrays: dict[str, NDArray[np.generic]]) 
     fd = open_trusted(directory, make=True)
     if fd is None:
         return
+    os.close(fd)
     try:
-        tmp = f".{digest}.{os.getpid()}.tmp.npz"
-        with create(directory / tmp, "wb", perm=0o644) as fh:
+        with replacing(directory / f"{digest}.npz", "wb") as fh:
             np.savez(fh, **arrays)  # type: ignore[arg-type]
-        # (in the directory checked: one swapped for another since is not written)
-        os.replace(tmp, f"{digest}.npz", src_dir_fd=fd, dst_dir_fd=fd)
     except OSError as exc:
         log.warning("cannot write geometry cache in %s: %s", shown(directory), exc)
-    finally:
-        os.close(fd)

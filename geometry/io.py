@@ -1,12 +1,18 @@
 """Reading surfaces from files (STL, OBJ, PLY via trimesh) and unit conversion; and
-``create``, the one way every output file is opened (this room is the one every other
-imports)."""
+``create``, the one way every output file is opened, ``replacing``, the one way a file
+is replaced whole, and ``exposed``, the rule both and the caches hold a path to (this
+room is the one every other imports)."""
 
 from __future__ import annotations
 
 import errno
+import grp
 import os
+import pwd
+import secrets
 import stat
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import IO, Any
 
@@ -27,16 +33,12 @@ EXTENT_RANGE_M = (5e-3, 5.0)
 MAX_SYMLINKS = 40  # the kernel's limit on a path's symlinks (ELOOP past it)
 
 
-def foreign_symlink(path: Path) -> str | None:
-    """Why following ``path`` is refused, or None: the kernel's protected_symlinks rule
-    (fs.protected_symlinks = 1; not every machine sets it), checked at each component
-    and each link's target in turn as the kernel walks them. A symlink in a sticky
-    world-writable directory (/tmp) owned by neither the caller nor that directory's
-    owner is another user's: root writing through it writes where that user chose.
-    Checked by a command before it starts (meshimp.cli.args) and by ``create`` at each
-    open."""
-    here = Path("/") if path.is_absolute() else Path.cwd()
-    todo = list(reversed(path.parts[1:] if path.is_absolute() else path.parts))
+def _lookups(path: Path) -> Iterator[tuple[Path, os.stat_result, str, os.stat_result | None]]:
+    """Each name the kernel looks up as it resolves ``path``, in turn: the directory
+    (its path holds no symlink), its stat, the name and the name's lstat (None: missing,
+    the last one then); a symlink's target is walked in its place."""
+    here = Path("/")
+    todo = list(reversed((Path.cwd() / path).parts[1:]))
     links = 0
     while todo and links <= MAX_SYMLINKS:
         name = todo.pop()
@@ -44,20 +46,42 @@ def foreign_symlink(path: Path) -> str | None:
             here = here.parent
             continue
         try:
-            st = os.lstat(here / name)
-        except OSError:  # missing (made later) or no directory: nothing is followed
-            return None
-        if not stat.S_ISLNK(st.st_mode):
+            directory = os.stat(here)
+        except OSError:  # (no directory: nothing below is looked up)
+            return
+        try:
+            entry: os.stat_result | None = os.lstat(here / name)
+        except OSError:
+            entry = None
+        yield here, directory, name, entry
+        if entry is None:
+            return
+        if not stat.S_ISLNK(entry.st_mode):
             here /= name
             continue
-        theirs = strangers(st, os.stat(here), here)  # (``here`` has no symlink left)
-        if theirs is not None:
-            return f"follows the symlink {shown(here / name)}, {theirs}: not followed"
         links += 1
-        target = Path(os.readlink(here / name))
+        try:
+            target = Path(os.readlink(here / name))
+        except OSError:  # (replaced since the lstat: its name was checked)
+            return
         if target.is_absolute():
             here = Path("/")
         todo.extend(reversed(target.parts[1:] if target.is_absolute() else target.parts))
+
+
+def foreign_symlink(path: Path) -> str | None:
+    """Why following ``path`` is refused, or None: the kernel's protected_symlinks rule
+    (fs.protected_symlinks = 1; not every machine sets it), checked at each component
+    and each link's target in turn as the kernel walks them. A symlink in a sticky
+    world-writable directory (/tmp) owned by neither the caller nor that directory's
+    owner is another user's: root writing through it writes where that user chose.
+    Checked by a command before it starts (meshimp.cli.args); ``exposed``, which
+    ``create`` checks at each open, refuses such a symlink too."""
+    for here, directory, name, entry in _lookups(path):
+        if entry is not None and stat.S_ISLNK(entry.st_mode):
+            theirs = strangers(entry, directory, here)
+            if theirs is not None:
+                return f"follows the symlink {shown(here / name)}, {theirs}: not followed"
     return None
 
 
@@ -75,6 +99,81 @@ def strangers(entry: os.stat_result, directory: os.stat_result, where: Path) -> 
     )
 
 
+def exposed(path: Path) -> str | None:
+    """Why a user other than this one and root could change what ``path`` leads to, or
+    None: ssh's StrictModes (``untrusted``) at every directory the kernel looks a name
+    up in as it resolves ``path`` (a symlink's target too, from /), and at ``path``
+    itself if a directory. Another user who owns or can write one of them can rename
+    its entry away and put theirs (or their symlink) in its place between a check and
+    the use, which the kernel protects nowhere: a cache root swapped for theirs, a
+    hard link to root's file planted at an output's name. In a sticky one (/tmp) only
+    an entry's owner (or the directory's, this user or root) renames the entry, so
+    others may write it, but the entry the path takes there must be this user's or
+    root's (``planted``)."""
+    for here, directory, name, entry in _lookups(path):
+        why = untrusted(directory, sticky=True)
+        if why is not None:
+            return f"{shown(here)} is {why}"
+        theirs = None if entry is None else planted(entry, directory, here / name)
+        if entry is not None and theirs is not None:
+            kind = "the symlink" if stat.S_ISLNK(entry.st_mode) else "the entry"
+            return f"{kind} {shown(here / name)} is {theirs}"
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    why = untrusted(st, sticky=True) if stat.S_ISDIR(st.st_mode) else None
+    return None if why is None else f"{shown(path)} is {why}"
+
+
+def untrusted(st: os.stat_result, sticky: bool = False) -> str | None:
+    """Why a file or directory is not safe from other users (ssh's StrictModes), or
+    None: owned by neither this user nor root, or writable by others (``writers``).
+    With ``sticky``, a sticky directory others may write passes (what is in it is
+    checked entry by entry: ``planted``)."""
+    if st.st_uid not in (os.geteuid(), 0):
+        return f"owned by uid {st.st_uid}, not by this user (uid {os.geteuid()}) or root"
+    who = writers(st)
+    if who is None or (sticky and st.st_mode & stat.S_ISVTX):
+        return None
+    bits = stat.S_IMODE(st.st_mode)
+    return f"writable by others than its owner: {who} (mode {bits:04o}{', not sticky' * sticky})"
+
+
+def planted(entry: os.stat_result, directory: os.stat_result, where: Path) -> str | None:
+    """Why ``entry`` (named ``where``) in a directory others can write is theirs, or
+    None: owned by neither this user nor root (a sticky directory: ``untrusted``)."""
+    who = writers(directory)
+    if who is None or entry.st_uid in (os.geteuid(), 0):
+        return None
+    return f"owned by uid {entry.st_uid}, in {shown(where.parent)}, which {who} can write"
+
+
+def writers(st: os.stat_result) -> str | None:
+    """Who besides its owner (and root) can write ``st``'s file or directory, or None:
+    every user, or a group with a member other than this user and root. A user private
+    group (this user its only member) is no one else, as Debian's ssh accepts
+    (user-group-modes); a group without members is not (setgid programs hold such
+    groups)."""
+    if st.st_mode & stat.S_IWOTH:
+        return "every user"
+    if st.st_mode & stat.S_IWGRP and not _private_group(st.st_gid):
+        return f"group {st.st_gid}'s members"
+    return None
+
+
+def _private_group(gid: int) -> bool:
+    """Whether group ``gid`` has members (listed in /etc/group, or whose primary group it
+    is), and none but this user and root."""
+    try:
+        names = grp.getgrgid(gid).gr_mem
+        members = {pwd.getpwnam(name).pw_uid for name in names}
+    except KeyError:  # (an unknown group or member: anyone may be given it)
+        return False
+    members |= {p.pw_uid for p in pwd.getpwall() if p.pw_gid == gid}
+    return bool(members) and members <= {os.geteuid(), 0}
+
+
 # the flags of each writing mode of open(), "+" adds reading; "w" truncates once the
 # file opened was checked
 _MODES = {"w": 0, "x": os.O_EXCL, "a": os.O_APPEND}
@@ -83,56 +182,102 @@ _MODES = {"w": 0, "x": os.O_EXCL, "a": os.O_APPEND}
 def create(path: str | Path, mode: str = "w", perm: int = 0o666) -> IO[Any]:
     """``path`` opened for writing as ``open(path, mode)`` would ("w", "x" or "a", with
     "b" and "+"), made if missing, but never through a symlink at its name, never a
-    FIFO or device, nor another user's file in a sticky directory (``strangers``), and
-    in a directory the protected_symlinks rule lets it reach (``open_directory``). The
-    command checked the path before it started (meshimp.cli.args), yet a local user can
-    plant a symlink (in /tmp, to /etc/...) between that check and this open: it fails
-    here, nothing written. ``perm``: a new file's mode bits (less the umask).
+    FIFO or device, nor another user's file in a directory others can write
+    (``planted``), and in a directory no other user can change (``open_directory``).
+    The command checked the path before it started (meshimp.cli.args), yet a local
+    user can plant a symlink (in /tmp, to /etc/...) between that check and this open:
+    it fails here, nothing written. ``perm``: a new file's mode bits (less the umask).
 
     Raises:
-        OSError: the open failed; a symlink, a file not regular or another user's
-            there says so.
+        OSError: the open failed; a symlink, a file not regular, another user's file
+            or a directory another user can change there says so.
     """
-    flags = os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC | _MODES[mode.strip("bt+")]
-    flags |= os.O_RDWR if "+" in mode else os.O_WRONLY
-    name = Path(path).name
     where = open_directory(Path(path).parent)
     try:
-        try:  # (non-blocking: a FIFO without a reader would hold the open for ever)
-            fd = os.open(name, flags | os.O_NONBLOCK, perm, dir_fd=where)
-        except OSError:  # (a symlink: ELOOP, EEXIST or EACCES by the kernel; FIFO: ENXIO)
-            try:
-                there = os.lstat(name, dir_fd=where)
-            except OSError:
-                there = None
-            if there is not None:
-                _refuse(path, there, os.fstat(where))
-            raise
+        return _open_at(where, path, mode, perm)
+    finally:
+        os.close(where)
+
+
+@contextmanager
+def replacing(
+    path: Path, mode: str = "w", perm: int = 0o644, keep: bool = False
+) -> Iterator[IO[Any]]:
+    """A new file to write in the block, which then replaces ``path`` at once (a rename
+    in the directory ``create`` checks: a reader sees the old file or the new one,
+    whole, also after a crash), or is removed if the block raises. ``mode``: "w" or
+    "wb"; ``perm`` as ``create``'s. With ``keep``, ``path`` must be a regular file (not
+    a symlink: it would be replaced by a file, its target left as it was), and the new
+    one gets its mode, owner and group; where this user may not give them (its group
+    one this user is not in), nothing is replaced.
+
+    Raises:
+        OSError: the directory or ``path`` refused (as by ``create``), or the
+            write failed.
+    """
+    where = open_directory(path.parent)
+    try:
+        old = os.lstat(path.name, dir_fd=where) if keep else None
+        if old is not None:
+            _refuse(path, old, os.fstat(where))
+        tmp = f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+        fh = _open_at(where, path.parent / tmp, mode.replace("w", "x"), perm)
         try:
-            _refuse(path, os.fstat(fd), os.fstat(where))
-            if mode.startswith("w"):
-                os.ftruncate(fd, 0)
-            os.set_blocking(fd, True)
-            return open(fd, mode)
+            with fh:
+                if old is not None:
+                    os.fchown(fh.fileno(), old.st_uid, old.st_gid)
+                    # (after the chown, which clears a setuid bit)
+                    os.fchmod(fh.fileno(), stat.S_IMODE(old.st_mode))
+                yield fh
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path.name, src_dir_fd=where, dst_dir_fd=where)
         except BaseException:
-            os.close(fd)
+            with suppress(OSError):
+                os.unlink(tmp, dir_fd=where)
             raise
     finally:
         os.close(where)
 
 
+def _open_at(where: int, path: str | Path, mode: str, perm: int) -> IO[Any]:
+    """``create``'s open of ``path``'s name in directory ``where``."""
+    flags = os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC | _MODES[mode.strip("bt+")]
+    flags |= os.O_RDWR if "+" in mode else os.O_WRONLY
+    name = Path(path).name
+    try:  # (non-blocking: a FIFO without a reader would hold the open for ever)
+        fd = os.open(name, flags | os.O_NONBLOCK, perm, dir_fd=where)
+    except OSError:  # (a symlink: ELOOP, EEXIST or EACCES by the kernel; FIFO: ENXIO)
+        try:
+            there = os.lstat(name, dir_fd=where)
+        except OSError:
+            there = None
+        if there is not None:
+            _refuse(path, there, os.fstat(where))
+        raise
+    try:
+        _refuse(path, os.fstat(fd), os.fstat(where))
+        if mode.startswith("w"):
+            os.ftruncate(fd, 0)
+        os.set_blocking(fd, True)
+        return open(fd, mode)
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 def open_directory(path: Path) -> int:
-    """A descriptor of directory ``path``, checked after it was opened: the
-    protected_symlinks rule (``foreign_symlink``) holds for its path, which then led to
-    the directory opened (a directory of the path swapped for another user's symlink
-    before or after the open is refused, not written into).
+    """A descriptor of directory ``path``, checked after it was opened: no user but
+    this one and root can change what its path leads to (``exposed``), which then led
+    to the directory opened (a directory of the path swapped for another user's
+    symlink before or after the open is refused, not written into).
 
     Raises:
         OSError: it cannot be opened, or the rule refuses it.
     """
     fd = os.open(path, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
     try:
-        why = foreign_symlink(path)
+        why = exposed(path)
         if why is None and not os.path.samestat(os.fstat(fd), os.stat(path)):
             why = "changed while it was opened"
         if why is not None:
@@ -149,9 +294,9 @@ def _refuse(path: str | Path, entry: os.stat_result, directory: os.stat_result) 
         raise OSError(errno.ELOOP, "a symlink; not written through", str(path))
     if not (stat.S_ISREG(entry.st_mode) or stat.S_ISDIR(entry.st_mode)):  # (EISDIR says so)
         raise OSError(errno.EINVAL, "not a regular file (a FIFO, socket or device)", str(path))
-    theirs = strangers(entry, directory, Path(path).parent)
+    theirs = planted(entry, directory, Path(path))
     if theirs is not None:
-        raise OSError(errno.EACCES, f"{theirs}: not written", str(path))
+        raise OSError(errno.EACCES, f"{theirs} (another user's): not written", str(path))
 
 
 def checked_path(path: str | Path) -> Path:

@@ -51,16 +51,15 @@ def source_digest(root: Path = _ROOT) -> str:
 def configure() -> Path | None:
     """Point numba's cache at this version's directory; None (numba's default places,
     with a warning) if it cannot be written or is not trusted: a kernel there is
-    machine code this process runs, so every level from the cache's root down is held
-    to the geometry cache's rule (``geometry.cache.open_trusted``: ours or root's,
-    writable by no one else, reached without another user's symlink)."""
-    root = default_dir()
-    directory = root / "numba" / source_digest()
-    for level in (root, directory.parent, directory):
-        fd = open_trusted(level, make=True, what="kernel cache")
-        if fd is None:
-            return None
-        os.close(fd)
+    machine code this process runs, and numba opens its entries by path at each load,
+    long after this check, so the directory is held to the geometry cache's rule
+    (``geometry.cache.open_trusted``: ours or root's, writable by no one else, and no
+    directory above it, up to /, one another user can change)."""
+    directory = default_dir() / "numba" / source_digest()
+    fd = open_trusted(directory, make=True, what="kernel cache")
+    if fd is None:
+        return None
+    os.close(fd)
     try:
         tempfile.TemporaryFile(dir=directory).close()
     except OSError as exc:

@@ -230,3 +230,105 @@ def test_the_cache_directory_is_not_made_through_a_strangers_symlink(
         assert _load(mesh_file, link / "sub" / "cache").timings["cached"] == 0.0
     assert os.listdir(tmp_path / "target") == []
     assert f"symlink {link}" in caplog.text
+
+
+# --- the directories above the cache (ssh's StrictModes checks every one up to /) ---
+
+OTHERS = 65534  # nogroup: the primary group of nobody, a member other than this user
+
+
+def private_group() -> int | None:
+    """This user's primary group if no one else is in it (read from the user and group
+    databases here, not by the code under test), else None."""
+    import grp
+    import pwd
+
+    me = pwd.getpwuid(os.geteuid())
+    others = [p for p in pwd.getpwall() if p.pw_gid == me.pw_gid and p.pw_uid != me.pw_uid]
+    if others or set(grp.getgrgid(me.pw_gid).gr_mem) - {me.pw_name}:
+        return None
+    return me.pw_gid
+
+
+def _above_world_writable(tmp_path: Path) -> tuple[Path, Path]:
+    shared = _directory(tmp_path / "shared", 0, 0o777)
+    return shared, shared / "meshimp"
+
+
+def _above_a_strangers(tmp_path: Path) -> tuple[Path, Path]:
+    """two levels up: their home, our directory in it"""
+    home = _directory(tmp_path / "home", STRANGER, 0o755)
+    return home, _directory(home / "ours", 0, 0o755) / "meshimp"
+
+
+def _above_a_shared_group(tmp_path: Path) -> tuple[Path, Path]:
+    shared = _directory(tmp_path / "group", 0, 0o775)
+    os.chown(shared, 0, OTHERS)
+    return shared, shared / "meshimp"
+
+
+def _through_our_link_in_a_world_writable(tmp_path: Path) -> tuple[Path, Path]:
+    """our own symlink, in a directory others can write: they can point it elsewhere"""
+    target = _directory(tmp_path / "target", 0, 0o755)
+    shared = _directory(tmp_path / "shared", 0, 0o777)
+    (shared / "link").symlink_to(target)
+    return shared, shared / "link" / "meshimp"
+
+
+def _to_a_target_below_a_world_writable(tmp_path: Path) -> tuple[Path, Path]:
+    """our own symlink in a private directory, to a place beneath a shared one"""
+    shared = _directory(tmp_path / "shared", 0, 0o777)
+    target = _directory(shared / "target", 0, 0o755)
+    private = _directory(tmp_path / "private", 0, 0o755)
+    (private / "link").symlink_to(target)
+    return shared, private / "link" / "meshimp"
+
+
+ABOVE = [
+    _above_world_writable,
+    _above_a_strangers,
+    _above_a_shared_group,
+    _through_our_link_in_a_world_writable,
+    _to_a_target_below_a_world_writable,
+]
+
+
+@pytest.mark.parametrize(
+    "hostile",
+    ABOVE,
+    ids=["world-writable", "a-strangers", "group-writable", "link-in-shared", "link-to-shared"],
+)
+def test_a_cache_below_a_directory_others_can_change_is_not_used(
+    mesh_file: Path,
+    tmp_path: Path,
+    caplog: pytest.LogCaptureFixture,
+    hostile: Callable[[Path], tuple[Path, Path]],
+) -> None:
+    """The cache directory is ours and private, but a directory above it is not: its
+    owner or writers can rename the cache away and put theirs (or a symlink to theirs)
+    in its place. The cache is not used, nothing made or stored, one warning naming the
+    directory that is not safe."""
+    offending, d = hostile(tmp_path)
+    made = d.exists()
+    with caplog.at_level(logging.WARNING, logger="meshimp.geometry"):
+        first, second = _load(mesh_file, d), _load(mesh_file, d)
+    assert first.timings["cached"] == 0.0 and second.timings["cached"] == 0.0
+    assert d.exists() == made  # not made there either
+    lines = [r.getMessage() for r in caplog.records if "not used" in r.getMessage()]
+    assert len(lines) == 1 and f"{offending} " in lines[0] and "\n" not in lines[0], lines
+
+
+def test_a_cache_below_a_sticky_directory_or_a_private_group_is_used(
+    mesh_file: Path, tmp_path: Path
+) -> None:
+    """/tmp above the cache is fine (no one else can rename our entry in it), and so is
+    a group-writable directory whose group has no member but this user (a user private
+    group, as Debian's ssh accepts)."""
+    gid = private_group()
+    if gid is None:
+        pytest.skip(f"uid {os.geteuid()}'s group has other members on this machine")
+    private = _directory(tmp_path / "private-group", os.geteuid(), 0o775)
+    os.chown(private, os.geteuid(), gid)
+    for d in (_sticky(tmp_path) / "meshimp", private / "meshimp"):
+        assert _load(mesh_file, d).timings["cached"] == 0.0
+        assert _load(mesh_file, d).timings["cached"] == 1.0

@@ -124,3 +124,22 @@ def test_a_cache_another_user_can_write_is_not_used_for_kernels(tmp_path: Path) 
         assert run.stdout.split()[0] == "None", (cache, run.stdout)
         assert "kernel cache" in run.stderr and "not used" in run.stderr, run.stderr
         assert not list(cache.rglob("*.nbi"))  # nothing written there either
+
+
+def test_a_cache_below_a_directory_another_user_can_write_is_not_used_for_kernels(
+    tmp_path: Path,
+) -> None:
+    """numba opens its entries by path at each kernel load, long after the check: with a
+    directory above the cache root that others can write (not sticky), they could
+    rename the checked cache away and put theirs there, and its index (a pickle) and
+    machine code would run as the service. Every directory up to / is checked, as the
+    geometry cache's (``geometry.io.exposed``), and the one at fault named."""
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    run = _import_kernels(shared / "meshimp")
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split()[0] == "None", run.stdout
+    warning = [line for line in run.stderr.splitlines() if "kernel cache" in line]
+    assert len(warning) == 1 and "not used" in warning[0] and f"{shared} " in warning[0], warning
+    assert not (shared / "meshimp").exists()  # nothing made there either

@@ -338,3 +338,87 @@ def test_a_path_with_a_newline_is_one_line_of_error(tmp_path: Path, case: int) -
     path = tmp_path / "x\n" / ("o\tut" + Path(argv[i]).suffix)
     argv[i] = str(path)
     _one_clear_line(_meshimp(*argv), f"meshimp {argv[0]}", f"{option} {str(path)!r}")
+
+
+# --- red team: a directory another user can write, not sticky (nothing the kernel protects) ---
+
+OTHERS = 65534  # nogroup: the primary group of nobody, a member other than the caller
+
+
+def _shared(where: Path, owner: int = 0, group: int = 0, mode: int = 0o777) -> Path:
+    where.mkdir()
+    os.chown(where, owner, group)
+    os.chmod(where, mode)
+    return where
+
+
+UNSAFE = [
+    (0, 0, 0o777, "every user"),  # world-writable, not sticky
+    (0, OTHERS, 0o775, f"group {OTHERS}"),  # a group with a member besides the caller
+    (STRANGER, STRANGER, 0o755, f"uid {STRANGER}"),  # another user's own directory
+    (STRANGER, STRANGER, 0o1777, f"uid {STRANGER}"),  # sticky does not bind its owner
+]
+
+
+@pytest.mark.parametrize(("owner", "group", "mode", "who"), UNSAFE)
+def test_the_one_writer_refuses_a_directory_another_user_can_change(
+    tmp_path: Path, victim: Path, owner: int, group: int, mode: int, who: str
+) -> None:
+    """There the other user swaps the entries between the check and the open: a hard
+    link to root's file at the name (made as root here; fs.protected_hardlinks = 0 lets
+    a user do it) would be truncated, a directory swapped for their symlink written in.
+    Refused in one line naming the directory and who can write it; nothing written."""
+    from meshimp.geometry.io import create
+
+    shared = _shared(tmp_path / "shared", owner, group, mode)
+    os.link(victim, shared / "x.json")
+    _plant(shared / "d", victim.parent)
+    for path in (shared / "x.json", shared / "d" / "new", shared / "y.json"):
+        with pytest.raises(OSError) as refused:
+            create(path)
+        why = str(refused.value)
+        assert f"{shared} " in why and who in why and "\n" not in why, why
+    assert victim.read_text() == KEPT
+    assert sorted(victim.parent.iterdir()) == [victim]
+    assert not (shared / "y.json").exists()
+
+
+def test_the_one_writer_refuses_a_directory_below_one_another_user_can_change(
+    tmp_path: Path, victim: Path
+) -> None:
+    """Our private directory, in one others can write: they rename it away and put
+    their symlink in its place (the rule holds for every directory up to /)."""
+    from meshimp.geometry.io import create
+
+    shared = _shared(tmp_path / "shared")
+    mine = _shared(shared / "mine", mode=0o755)
+    with pytest.raises(OSError, match=f"{shared} .*every user"):
+        create(mine / "x.json")
+    assert not (mine / "x.json").exists()
+
+
+def test_a_command_writing_into_a_directory_another_user_can_write_says_so_in_one_line(
+    tmp_path: Path,
+) -> None:
+    shared = _shared(tmp_path / "shared")
+    out = _meshimp("config", "schema", "--out", str(shared / "x.json"))
+    _one_clear_line(out, f"--out {shared / 'x.json'}", f"{shared} ", "every user")
+    assert not (shared / "x.json").exists()
+
+
+def test_the_one_writer_still_writes_in_root_s_sticky_and_own_directories(
+    tmp_path: Path,
+) -> None:
+    """Root's /tmp (sticky), a directory of ours, one of root's read-only to us and a
+    group-writable one whose group has only us (a user private group) are fine."""
+    from meshimp.geometry.io import create
+    from tests.test_cache import private_group
+
+    places = [_sticky(tmp_path / "tmp"), _shared(tmp_path / "mine", os.geteuid(), mode=0o755)]
+    gid = private_group()
+    if gid is not None:
+        places.append(_shared(tmp_path / "upg", os.geteuid(), gid, 0o775))
+    for where in places:
+        with create(where / "x.json") as f:
+            f.write("ok")
+        assert (where / "x.json").read_text() == "ok"

@@ -183,3 +183,57 @@ def test_cli_register_on_the_phantom(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert main(argv) == 0 and "unconstrained" in capsys.readouterr().out
     assert main(["register", "--points", str(tmp_path / "none.csv"), "--init", *["0"] * 6]) == 2
     assert "cannot read points" in capsys.readouterr().err
+
+
+CONFIG = "surface:\n  mesh: phantoms/torso.obj\n  position: [0, 0, 0]\n"
+STRANGER = 65534  # nobody (the tests run as root); also nogroup, a group with a member
+
+
+def test_write_pose_keeps_the_configs_mode_owner_and_group(tmp_path: Path) -> None:
+    """The config is replaced atomically (a new file renamed over it), so the new file
+    gets the old one's mode, owner and group: a 0640 config of the operators' group
+    stays readable by them and by no one else (mkstemp's 0600 root:root did not)."""
+    import os
+
+    cfg = tmp_path / "service.yaml"
+    cfg.write_text(CONFIG)
+    os.chown(cfg, STRANGER, STRANGER)
+    os.chmod(cfg, 0o640)
+    write_pose(cfg, [0.5, 0.0, 0.0], [0.0, 0.0, 0.1])
+    st = os.stat(cfg)
+    assert (st.st_uid, st.st_gid, st.st_mode & 0o7777) == (STRANGER, STRANGER, 0o640)
+    assert yaml.safe_load(cfg.read_text())["surface"]["rpy"] == [0.0, 0.0, 0.1]
+    assert [p.name for p in tmp_path.iterdir()] == ["service.yaml"]  # no temporary left
+
+
+@pytest.mark.parametrize(("owner", "mode"), [(0, 0o777), (STRANGER, 0o755)])
+def test_write_pose_refuses_a_directory_another_user_can_change(
+    tmp_path: Path, owner: int, mode: int, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """There the other user could swap the config for their file, or the temporary for
+    a link, between the check and the rename (``geometry.io.create``'s rule): refused in
+    one line naming the directory, the config as it was."""
+    import os
+
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chown(shared, owner, owner)
+    shared.chmod(mode)
+    cfg = shared / "service.yaml"
+    cfg.write_text(CONFIG)
+    with pytest.raises(RegistrationError, match=f"{cfg}: cannot write the config: .*{shared} "):
+        write_pose(cfg, [0.5, 0.0, 0.0], [0.0, 0.0, 0.1])
+    assert cfg.read_text() == CONFIG
+    assert [p.name for p in shared.iterdir()] == ["service.yaml"]
+
+
+def test_write_pose_does_not_replace_a_symlink_planted_after_the_check(tmp_path: Path) -> None:
+    """The command refuses a symlinked config up front (name its target); one made
+    after that check is not replaced by a file (nor written through)."""
+    target = tmp_path / "real.yaml"
+    target.write_text(CONFIG)
+    link = tmp_path / "service.yaml"
+    link.symlink_to(target)
+    with pytest.raises(RegistrationError, match=f"{link}: cannot write the config: .*symlink"):
+        write_pose(link, [0.5, 0.0, 0.0], [0.0, 0.0, 0.1])
+    assert link.is_symlink() and target.read_text() == CONFIG

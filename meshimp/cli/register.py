@@ -5,10 +5,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -118,11 +116,14 @@ def surface_block(path: Path) -> tuple[list[str], int, int]:
 
 def write_pose(path: Path, position: list[float], rpy: list[float]) -> None:
     """Set surface.position (m) and surface.rpy (rad, xyz Euler) in a service config,
-    keeping every other line (comments included) as it is.
+    keeping every other line (comments included) as it is, and the file's mode, owner
+    and group (``geometry.io.replacing``).
 
     Raises:
         RegistrationError: the file is missing, not YAML, or has no block-style
-            ``surface:`` section.
+            ``surface:`` section; or it cannot be replaced: a symlink (made since the
+            command's check), in a directory another user can change, or its owner
+            and group not this user's to give.
     """
     from meshimp.geometry.register import RegistrationError
 
@@ -154,15 +155,14 @@ def write_pose(path: Path, position: list[float], rpy: list[float]) -> None:
         raise RegistrationError(
             f"{args_.shown(path)}: could not edit surface.position/rpy in place"
         )
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w") as fh:
+    from meshimp.geometry.io import replacing
+
+    try:  # (whole or not at all: a config cut short by a crash could still parse)
+        with replacing(path, keep=True) as fh:
             fh.write(new)
-        os.replace(tmp, path)
     except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
         raise RegistrationError(
-            f"{args_.shown(path)}: cannot write the config: {exc.strerror}"
+            f"{args_.shown(path)}: cannot write the config: {exc.strerror or exc}"
         ) from exc
 
 
