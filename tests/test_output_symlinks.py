@@ -422,3 +422,19 @@ def test_the_one_writer_still_writes_in_root_s_sticky_and_own_directories(
         with create(where / "x.json") as f:
             f.write("ok")
         assert (where / "x.json").read_text() == "ok"
+
+
+def test_the_one_writer_refuses_a_strangers_file_in_a_sticky_group_shared_directory(
+    tmp_path: Path, victim: Path
+) -> None:
+    """Sticky but writable by a group with other members (1775, as fs.protected_regular
+    = 2 covers): a member's file at the name is theirs to read and alter, as in /tmp."""
+    from meshimp.geometry.io import create
+
+    os.chown(victim, STRANGER, STRANGER)
+    shared = _shared(tmp_path / "shared", 0, OTHERS, 0o1775)
+    planted = _stranger_file(shared, "x.json", victim)
+    for mode in ("w", "a"):
+        with pytest.raises(OSError, match=f"uid {STRANGER}, in {shared}, which group {OTHERS}"):
+            create(planted, mode)
+    assert victim.read_text() == KEPT
