@@ -182,8 +182,9 @@ _MODES = {"w": 0, "x": os.O_EXCL, "a": os.O_APPEND}
 def create(path: str | Path, mode: str = "w", perm: int = 0o666) -> IO[Any]:
     """``path`` opened for writing as ``open(path, mode)`` would ("w", "x" or "a", with
     "b" and "+"), made if missing, but never through a symlink at its name, never a
-    FIFO or device, nor another user's file in a directory others can write
-    (``planted``), and in a directory no other user can change (``open_directory``).
+    FIFO or device, nor another user's file or a hard link in a directory others can
+    write (``planted``), and in a directory no other user can change
+    (``open_directory``).
     The command checked the path before it started (meshimp.cli.args), yet a local
     user can plant a symlink (in /tmp, to /etc/...) between that check and this open:
     it fails here, nothing written. ``perm``: a new file's mode bits (less the umask).
@@ -297,6 +298,15 @@ def _refuse(path: str | Path, entry: os.stat_result, directory: os.stat_result) 
     theirs = planted(entry, directory, Path(path))
     if theirs is not None:
         raise OSError(errno.EACCES, f"{theirs} (another user's): not written", str(path))
+    who = writers(directory)
+    if stat.S_ISREG(entry.st_mode) and entry.st_nlink > 1 and who is not None:
+        # (fs.protected_hardlinks = 0 lets a user link any file there, root's own too)
+        raise OSError(
+            errno.EACCES,
+            f"a hard link ({entry.st_nlink} names), in {shown(Path(path).parent)}, which {who} "
+            "can write: not written (it may be another file's)",
+            str(path),
+        )
 
 
 def checked_path(path: str | Path) -> Path:

@@ -438,3 +438,23 @@ def test_the_one_writer_refuses_a_strangers_file_in_a_sticky_group_shared_direct
         with pytest.raises(OSError, match=f"uid {STRANGER}, in {shared}, which group {OTHERS}"):
             create(planted, mode)
     assert victim.read_text() == KEPT
+
+
+def test_the_one_writer_refuses_a_hard_link_to_roots_file_in_a_sticky_directory(
+    tmp_path: Path, victim: Path
+) -> None:
+    """Where fs.protected_hardlinks = 0 a user can link root's own file (owned by root,
+    so no stranger's) into /tmp at the output's name: not truncated nor appended to.
+    A file of ours with one name there is written as before."""
+    from meshimp.geometry.io import create
+
+    shared = _sticky(tmp_path / "shared")
+    os.link(victim, shared / "x.json")
+    for mode in ("w", "a"):
+        with pytest.raises(OSError, match="hard link"):
+            create(shared / "x.json", mode)
+    assert victim.read_text() == KEPT
+    (shared / "mine.json").write_text("old")
+    with create(shared / "mine.json") as f:
+        f.write("ok")
+    assert (shared / "mine.json").read_text() == "ok"
