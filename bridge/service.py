@@ -5,9 +5,11 @@ Lifecycle (ros2_control style): UNCONFIGURED -> INACTIVE (states read, zero torq
 ``reset``) -> FINALIZED. The arm is the clock: each valid ArmState triggers exactly one
 controller update and one TorqueCommand. Watchdogs (each with a limit, a counter and a
 log line): missed state frames (missing, undecodable, or time since the last valid state,
-whatever else arrives), compute overruns, duplicate and out-of-order sequence numbers,
-the arm's heartbeat (missing, or reporting a fault), monitors (``Monitor``), controller
-faults (NaN included), and the bridge's own torque clamp and torque-rate check. On FAULT
+whatever else arrives, wherever the loop spent it), compute overruns (an answer
+SEQ_AMBIGUOUS periods after its state FAULTs at once), duplicate and out-of-order
+sequence numbers, the arm's heartbeat (missing, or reporting a fault), monitors
+(``Monitor``), controller faults (NaN included), and the bridge's own torque clamp and
+torque-rate check. Its clock (``_now``) runs through a host suspend. On FAULT
 the loop sends a Lifecycle brake request and from then on answers states with zero
 torque and the enable flag clear: never a controller torque until ``reset``.
 """
@@ -96,6 +98,16 @@ def _second_line(  # pragma: no cover - compiled
 STOP_SLICE = 0.05  # s: run_cycle returns at least this often, so a stop flag takes effect
 SEQ_AMBIGUOUS = 128  # missed cycles after which an 8-bit seq cannot say how many were lost
 LIBFRANKA_RATE = 1000.0  # Nm/s: libfranka's kMaxTorqueRate, our default and ceiling
+
+
+def _now() -> float:
+    """The loop's clock, s: CLOCK_BOOTTIME, which runs on through a host suspend, where
+    CLOCK_MONOTONIC (time.monotonic's and time.perf_counter's) stops: on it a resumed
+    loop would take the states queued before the suspend as fresh. Every deadline of the
+    loop (the state watchdog's, the enable handshake's) and the update's time (the
+    overrun budget: a suspend within an update makes its answer that late too) read it;
+    on Linux both clocks count the same clock source, so nothing is lost in resolution."""
+    return time.clock_gettime(time.CLOCK_BOOTTIME)
 
 
 class WatchdogLimits(BaseModel):
@@ -238,8 +250,8 @@ class _Stream:
     """What the state watchdog knows of the ArmState stream."""
 
     last_seq: int | None = None  # of the last valid state; None: the next one is first
-    since: float = math.inf  # monotonic: the state frame the deadline counts from
-    deadline: float = math.inf  # monotonic; passed without a valid state: a miss
+    since: float = math.inf  # _now: the state frame the deadline counts from
+    deadline: float = math.inf  # _now; passed without a valid state: a miss
     missed: int = 0  # consecutive cycles without a valid state
     waits: int = 0  # of them, waits that ran out (the others undecodable frames)
     duplicates: int = 0  # consecutive, since the last valid state
@@ -319,6 +331,9 @@ class ServiceLoop:
         # the next state is due a period after a valid one; its window opens then, so a
         # state late by less than a wait is answered, not counted missed
         self._next_missed = self.period + self._wait
+        # silence after which the seq cannot count the states lost, nor a lockstep arm's
+        # seq show that time passed at all: the clock counts it (_overdue, _control)
+        self._ambiguous = SEQ_AMBIGUOUS * self.period
         self._overrun_run = 0
         self._t = 0.0
         self.arm_time = 0.0  # seconds of arm time seen, in any lifecycle state
@@ -329,7 +344,7 @@ class ServiceLoop:
         self._guard = _Guard(np.array(tau_max, dtype=np.float64), step)
         self._enable_requested = False
         self._enable_waited = 0  # cycles since the enable command (-1: not sent yet)
-        self._enable_by = math.inf  # monotonic: the request expires without a state by then
+        self._enable_by = math.inf  # _now: the request expires without a state by then
         self._enable_every = max(round(0.01 * rate_hz), 1)  # resend at <= 100 Hz
         self._lifecycle_counter = 0
 
@@ -365,7 +380,7 @@ class ServiceLoop:
         self._enable_by = self._expiry(wait_for_arm)
 
     def _expiry(self, wait_for_arm: bool) -> float:
-        return math.inf if wait_for_arm else time.monotonic() + self.limits.enable_timeout
+        return math.inf if wait_for_arm else _now() + self.limits.enable_timeout
 
     def disable(self) -> None:
         self._leave_active()  # also undoes the freeze of an enable() that never went ACTIVE
@@ -456,17 +471,16 @@ class ServiceLoop:
         without one is a miss, as is an undecodable state frame; duplicates and
         out-of-order states count towards their limits."""
         s = self._stream
-        now = start = time.monotonic()
+        now = _now()
         give_back = now + STOP_SLICE
         while True:
             frame = self.transport.recv(max(min(s.deadline, give_back) - now, 0.0))
             if frame is not None:
                 data = self._drain(frame)
                 if data is not None:
-                    if start < s.deadline:
-                        self._overdue()
+                    self._overdue()
                     return self._accept(data)
-            now = time.monotonic()
+            now = _now()
             if now >= s.deadline:  # (never before the arm's first state)
                 self.status.timeouts += 1
                 s.waits += 1
@@ -477,20 +491,20 @@ class ServiceLoop:
                 return None
 
     def _overdue(self) -> None:
-        """A wait begun before the deadline that ends with a state after it overran its
-        timeout: the process was stopped or not run while it waited (SIGSTOP, a host
-        stall, a debugger), states queued meanwhile. Past SEQ_AMBIGUOUS periods of
-        silence the windows that ran out by now are counted as misses before the state
-        is taken, as the timeouts would have been: the seq cannot say how long that was
-        (it wraps at 256, and a lockstep arm sends nothing more while it waits for the
-        answer). A shorter silence is the seq gap's to count, from an arm in real time,
-        as it always was: a scheduling hiccup of a non-real-time host, a few windows
-        long, is no stall of the arm's stream. Time before the wait, the loop's own and
-        its caller's, is not counted, as it never was: the overrun watchdog and the
-        seq's gap count that."""
+        """A state taken past its deadline, SEQ_AMBIGUOUS periods or more after the last
+        valid one: the process was stopped or not run meanwhile, wherever (SIGSTOP, a
+        host stall or suspend, a debugger; in its wait, in the controller, in its
+        caller between two cycles), states queued. The windows that ran out by now are
+        counted as misses before the state is taken, as the timeouts would have been:
+        the seq cannot say how long that was (it wraps at 256; a lockstep arm sends
+        nothing more while it waits for the answer; a full receive buffer drops the
+        newest datagrams, so the newest queued state may itself be that old). A shorter
+        silence is the seq gap's to count, from an arm in real time, as it always was:
+        a scheduling hiccup of a non-real-time host, a few windows long, with the arm's
+        next state waiting, is no stall of the arm's stream."""
         s = self._stream
-        now = time.monotonic()
-        if now < s.deadline or now - s.since < SEQ_AMBIGUOUS * self.period:
+        now = _now()
+        if now < s.deadline or now - s.since < self._ambiguous:
             return
         n = int((now - s.deadline) // self._wait) + 1
         self.status.timeouts += n
@@ -532,7 +546,7 @@ class ServiceLoop:
             if s.missed == 0:  # (the first of a run; the FAULT line says how many)
                 log.warning("dropped state frame: %s", exc)
             # it was this cycle's state: the next is due a period from now
-            s.since = time.monotonic()
+            s.since = _now()
             s.deadline = s.since + self._next_missed
             self._miss(1, "undecodable state frame")
             return None
@@ -557,7 +571,7 @@ class ServiceLoop:
             )
             return None
         s.last_seq, s.gap = arm.seq, gap
-        s.since = time.monotonic()
+        s.since = _now()
         s.deadline = s.since + self._next_missed
         s.duplicates = s.out_of_order = 0
         dt = gap * self.period
@@ -610,26 +624,40 @@ class ServiceLoop:
 
     def _control(self, state: JointState) -> TorqueCommand | None:
         """Monitors, then the controller with its overrun and fault watchdogs; None once
-        any of them FAULTed."""
+        any of them FAULTed. A torque computed SEQ_AMBIGUOUS periods or more after its
+        state was taken (the loop stopped in the update or a monitor) is not sent: the
+        loop FAULTs instead, naming the update's time. Below that the next state tells
+        the stall (an arm in real time moved on: its seq gap counts the misses; a
+        lockstep arm waited for this answer, for the state it holds); past it neither
+        can (the seq may have wrapped), and the arm would get torque for a state it may
+        have left that long ago."""
         for monitor in self.monitors:
             reason = self._check(monitor, state)
             if reason is not None:
                 self._fault(f"{monitor.name}: {reason}")
                 return None
-        start = time.perf_counter()
+        start = _now()
         cmd = self.controller.update(state, self._t)
-        elapsed = time.perf_counter() - start
+        now = _now()
+        elapsed = now - start
         if elapsed > self.budget:
             self.status.overruns += 1
             self._overrun_run += 1
-            if self._overrun_run >= self.limits.overrun_consecutive:
-                self._fault(
-                    f"{self._overrun_run} consecutive compute overruns "
-                    f"(last {elapsed * 1e6:.0f} us > {self.budget * 1e6:.0f} us)"
-                )
-                return None
         else:
             self._overrun_run = 0
+        if (age := now - self._stream.since) >= self._ambiguous:
+            self._fault(
+                f"the controller's update took {elapsed * 1e3:.0f} ms, its answer "
+                f"{age * 1e3:.0f} ms after the state ({SEQ_AMBIGUOUS} periods or more): "
+                "the loop stalled; torque for a state that old is not sent"
+            )
+            return None
+        if self._overrun_run >= self.limits.overrun_consecutive:
+            self._fault(
+                f"{self._overrun_run} consecutive compute overruns "
+                f"(last {elapsed * 1e6:.0f} us > {self.budget * 1e6:.0f} us)"
+            )
+            return None
         if cmd.fault is not None:
             self._fault(f"controller: {cmd.fault}")
             return None
@@ -719,7 +747,7 @@ class ServiceLoop:
         # stopped (SIGSTOP) with states queued: wall-clock bounds the silence between two
         # states of the handshake, no tighter than the state watchdog (a lockstep arm
         # slower than real time may take that long for each state)
-        self._enable_by = time.monotonic() + self._handshake_s
+        self._enable_by = _now() + self._handshake_s
         if self._enable_waited < 0:  # the first state since enable()
             self._enable_waited = 0
             self._lifecycle(P.CMD_ENABLE)
@@ -738,7 +766,7 @@ class ServiceLoop:
         One no state answered within ``enable_timeout`` s of ``enable`` is no FAULT:
         nothing went out, there is nothing to brake; the loop stays INACTIVE, the reason
         in the status."""
-        if time.monotonic() <= self._enable_by:
+        if _now() <= self._enable_by:
             return False
         if self._enable_waited >= 0:
             self._fault(

@@ -1,12 +1,15 @@
-"""A service loop stopped while it waits for a state (SIGSTOP, a long host stall, a
-debugger), states queued meanwhile: the state watchdog counts the windows that ran out
-before it takes any of them.
+"""A service loop stopped (SIGSTOP, a long host stall, a debugger, a suspend), states
+queued meanwhile: the state watchdog counts the windows that ran out before it takes any
+of them, wherever the loop was stopped (in its wait for a state, in the controller's
+update, between two cycles), and never sends torque computed for a state that old.
 
-Two tiers: a real service process over a real UDP link, stopped with SIGSTOP while it
-waits and continued with SIGCONT while the arm, this process, keeps sending; and the loop
-over the in-process transport, its wait stalled by a sleep inside the transport's read
-(what SIGSTOP does to it, in one process), which also covers the INACTIVE shadow and the
-8-bit seq wrapping.
+Three tiers: a real service process over a real UDP link, stopped with SIGSTOP while it
+waits and continued with SIGCONT while the arm, this process, keeps sending, or stalled
+in its controller's update; the loop over the in-process transport, its wait stalled by
+a sleep inside the transport's read (what SIGSTOP does to it, in one process) or its
+caller sleeping between two cycles, which also covers the INACTIVE shadow and the 8-bit
+seq wrapping; and a host suspend, which this machine cannot do: its clocks are
+substituted (CLOCK_BOOTTIME jumps, CLOCK_MONOTONIC does not, as in a suspend).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from meshimp.bridge import protocol as P
 from meshimp.bridge.inproc import InprocTransport
 from meshimp.bridge.service import SEQ_AMBIGUOUS, Lifecycle, ServiceLoop, WatchdogLimits
 from meshimp.bridge.udp import UdpTransport
+from meshimp.control.controller import JointState, TorqueCommand
 from meshimp.loopback import free_port
 from tests.test_service import RATE, Arm, FixedTorque, _commands, _cycles, _enabled
 
@@ -149,17 +153,213 @@ def test_a_wait_stopped_while_inactive_counts_misses_and_the_shadow_reads_on(
     assert loop.state is Lifecycle.ACTIVE and len(_enabled(arm.answers())) == 3
 
 
+class StallOnce(FixedTorque):
+    """FixedTorque whose update number ``at`` (1-based) takes ``seconds`` more: the
+    loop stopped inside the controller (a debugger, SIGSTOP, a page-in storm)."""
+
+    def __init__(self, at: int, seconds: float) -> None:
+        super().__init__()
+        self.at, self.seconds = at, seconds
+
+    def update(self, state: JointState, t: float) -> TorqueCommand:
+        if self.calls + 1 == self.at:
+            time.sleep(self.seconds)
+        return super().update(state, t)
+
+
+def _active(rate: float, ctl: FixedTorque, **limits: object) -> tuple[ServiceLoop, Arm]:
+    """An ACTIVE loop after states 0-2 (answered with controller torque)."""
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, ctl, rate, WatchdogLimits(**limits))  # type: ignore[arg-type]
+    loop.configure()
+    loop.enable()
+    arm = Arm(theirs)
+    _cycles(loop, arm, 3)
+    assert loop.state is Lifecycle.ACTIVE and len(_enabled(arm.answers())) == 3
+    return loop, arm
+
+
+def _no_torque_after_the_stall(
+    loop: ServiceLoop, arm: Arm, ctl: FixedTorque, calls: int = 3
+) -> str:
+    """Five more cycles; the stalled loop FAULTed, answered no state after state 2 with
+    controller torque and asked for the brake. Its reason."""
+    _cycles(loop, arm, 5)
+    answers = arm.answers()
+    assert loop.state is Lifecycle.FAULT and not _enabled(answers), loop.status
+    assert ctl.calls == calls  # the controller ran on no state after the stall
+    assert P.CMD_BRAKE in _commands(answers)
+    return str(loop.status.last_fault)
+
+
+@pytest.mark.parametrize(
+    "queued",
+    [1, 257, 513],
+    ids=["one-queued", "seq-wrapped-once-to-the-next", "seq-wrapped-twice-to-the-next"],
+)
+def test_a_loop_stalled_between_two_cycles_with_states_queued_faults(queued: int) -> None:
+    """The caller of run_cycle stalls for 10 times the FAULT window, outside the wait,
+    while ``queued`` states come: one (a lockstep arm; or the oldest of many, a full
+    receive buffer drops the newest datagrams), or 256k+1 from an arm in real time,
+    whose newest's seq reads a gap of 1 (the 8-bit seq wrapped k times). The next cycle
+    counts the windows that ran out before it takes the state: FAULT, naming the
+    silence, and no torque for it."""
+    ctl = FixedTorque()
+    loop, arm = _active(RATE, ctl, **LIMITS)
+    for _ in range(queued):
+        arm.send_state()
+    assert (arm.seq - 1 - 2) % 256 == 1  # (the newest state's seq gap)
+    t0 = time.monotonic()
+    time.sleep(10 * FAULT_AFTER)
+    loop.run_cycle()
+    stalled = time.monotonic() - t0
+    reason = _no_torque_after_the_stall(loop, arm, ctl)
+    assert _silence_ms(reason) >= 1e3 * 10 * FAULT_AFTER - 1, reason
+    assert _silence_ms(reason) <= 1e3 * (stalled + FAULT_AFTER), reason
+    assert reason.endswith("consecutive cycles without a valid state (limit 10)"), reason
+
+
+def test_a_loop_stalled_in_its_controller_s_update_sends_no_torque_for_that_state() -> None:
+    """The update of state 3 takes 10 times the FAULT window (more than SEQ_AMBIGUOUS
+    periods): its torque, computed for a state that old, is not sent; the loop FAULTs
+    instead, naming the update's duration, and answers state 3 and the ones after with
+    zero torque."""
+    ctl = StallOnce(4, 10 * FAULT_AFTER)
+    loop, arm = _active(RATE, ctl, **LIMITS)
+    arm.send_state()
+    loop.run_cycle()
+    reason = str(loop.status.last_fault)
+    assert loop.state is Lifecycle.FAULT, loop.status
+    assert _update_ms(reason) >= 1e3 * 10 * FAULT_AFTER - 1, reason
+    assert _no_torque_after_the_stall(loop, arm, ctl, calls=4) == reason  # (state 3's ran)
+
+
+def _update_ms(reason: str) -> float:
+    """The update's duration a stalled-update FAULT names: "... update took 503 ms, ..."."""
+    assert reason.startswith("the controller's update took "), reason
+    return float(reason.split()[4])
+
+
+SLOW = 300.0  # Hz: 128 periods are 427 ms, far above a sleep's overshoot under load
+
+
+@pytest.mark.parametrize("where", ["between-cycles", "in-the-update"])
+def test_a_hiccup_of_a_few_windows_with_the_next_state_waiting_does_not_fault(
+    where: str,
+) -> None:
+    """A host's hiccup of 20 periods (20 windows of the deployed limits, 3 missed cycles
+    FAULT), below SEQ_AMBIGUOUS periods, between two cycles or in an update, with the
+    arm's next state waiting: no FAULT, every state answered with controller torque,
+    the clock counts no miss (an arm in real time would have its seq gap count; the
+    one update overran its budget once)."""
+    hiccup = 20 / SLOW
+    ctl = StallOnce(4, hiccup if where == "in-the-update" else 0.0)
+    loop, arm = _active(SLOW, ctl)
+    arm.send_state()
+    if where == "between-cycles":
+        time.sleep(hiccup)
+    loop.run_cycle()  # state 3 (its update stalls in-the-update)
+    _cycles(loop, arm, 3)  # (in lockstep: each state sent after the last answer)
+    s = loop.status
+    assert loop.state is Lifecycle.ACTIVE, s.last_fault
+    assert [a.seq for a in _enabled(arm.answers())] == [3, 4, 5, 6]
+    assert s.missed == s.timeouts == 0, s
+    assert where == "between-cycles" or s.overruns >= 1, s
+
+
+# -- a host suspend: the clocks substituted ----------------------------------------------
+
+SUSPEND = 30.0  # s
+
+
+def _suspend(monkeypatch: pytest.MonkeyPatch) -> Callable[[], None]:
+    """A function that suspends the host now: from then on CLOCK_BOOTTIME reads
+    ``SUSPEND`` s later than it would, and CLOCK_MONOTONIC (time.monotonic,
+    time.perf_counter) as it did, as after a real suspend (which this machine cannot
+    do). Everything else runs on the real clocks."""
+    real = time.clock_gettime
+    jump = [0.0]
+
+    def clock_gettime(clock: int) -> float:
+        return real(clock) + (jump[0] if clock == time.CLOCK_BOOTTIME else 0.0)
+
+    monkeypatch.setattr(time, "clock_gettime", clock_gettime)
+    return lambda: jump.__setitem__(0, SUSPEND)
+
+
+@pytest.mark.parametrize("where", ["in-the-wait", "between-cycles"])
+def test_a_host_suspended_while_active_faults_at_the_state_queued_before_it(
+    where: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The host suspends for 30 s, in the loop's wait or between two cycles, with the
+    arm's state queued (sent before the suspend): the resumed loop must see 30 s of
+    silence, not a fresh state (CLOCK_MONOTONIC stops in a suspend): FAULT, naming
+    the silence, and no torque for it."""
+    suspend = _suspend(monkeypatch)
+    ours, theirs = StoppedInWait.pair()
+    ctl = FixedTorque()
+    loop = ServiceLoop(ours, ctl, RATE, WatchdogLimits(**LIMITS))  # type: ignore[arg-type]
+    loop.configure()
+    loop.enable()
+    arm = Arm(theirs)
+    _cycles(loop, arm, 3)
+    arm.answers()
+    if where == "in-the-wait":
+        ours.stop(0.0, lambda: (arm.send_state(), suspend()))
+    else:
+        arm.send_state()
+        suspend()
+    loop.run_cycle()
+    reason = _no_torque_after_the_stall(loop, arm, ctl)
+    assert _silence_ms(reason) >= 1e3 * SUSPEND, reason
+
+
+@pytest.mark.parametrize("sent", [False, True], ids=["request-pending", "handshake-begun"])
+def test_a_host_suspended_during_the_enable_handshake_lets_nothing_enable_after_it(
+    sent: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``enable``, then a 30 s suspend (longer than enable_timeout) before the arm's
+    first state, or after it (the enable command went out, the drives not yet enabled):
+    the resumed loop finds the request expired (no FAULT: nothing was sent) or FAULTs
+    the handshake; no enable command, no controller torque follows."""
+    suspend = _suspend(monkeypatch)
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, FixedTorque(), RATE, WatchdogLimits(**LIMITS))
+    loop.configure()
+    arm = Arm(theirs)
+    arm.status = P.STATUS_BRAKED
+    loop.enable()
+    if sent:
+        _cycles(loop, arm, 1)
+        assert _commands(arm.answers()) == [P.CMD_ENABLE]
+    suspend()
+    arm.status = P.STATUS_ENABLED  # (the drives ready: only the expiry stops them)
+    _cycles(loop, arm, 40)  # past a resend of the enable command
+    answers = arm.answers()
+    assert not _enabled(answers) and P.CMD_ENABLE not in _commands(answers)
+    reason = str(loop.status.last_fault)
+    if sent:
+        assert loop.state is Lifecycle.FAULT, loop.status
+        assert reason.startswith("the arm did not enable: no state for more than"), reason
+    else:
+        assert loop.state is Lifecycle.INACTIVE and loop.status.faults == 0, loop.status
+        assert reason.startswith("enable request expired"), reason
+
+
 # -- a real service process, stopped and continued ---------------------------------------
 
 SERVICE = """
 import json, sys, threading
 from meshimp.bridge.service import ServiceLoop, WatchdogLimits
 from meshimp.bridge.udp import UdpTransport
+from meshimp.control.controller import JointState, TorqueCommand
 from tests.test_service import FixedTorque
-local, peer, key, rate, limits = json.loads(sys.argv[1])
+from tests.test_service_stall import StallOnce
+local, peer, key, rate, limits, stall = json.loads(sys.argv[1])
 link = UdpTransport(tuple(local), tuple(peer), key)
 assert link.connect(60.0), "no UDP session with the arm"
-loop = ServiceLoop(link, FixedTorque(), rate, WatchdogLimits(**limits))
+ctl = FixedTorque() if stall is None else StallOnce(*stall)
+loop = ServiceLoop(link, ctl, rate, WatchdogLimits(**limits))
 loop.configure()
 loop.enable()
 done = threading.Event()
@@ -214,6 +414,30 @@ def _in_its_wait(pid: int) -> None:
         time.sleep(0.0005)
 
 
+def _service(
+    udp_key: Path, stall: tuple[int, float] | None = None
+) -> tuple[subprocess.Popen[str], UdpTransport]:
+    """A service process (``PROC_RATE``, ``PROC_LIMITS``; its controller's update number
+    ``stall[0]`` taking ``stall[1]`` s more) and the arm's end of its UDP session."""
+    pa, pb = free_port(), free_port()
+    args = [("127.0.0.1", pb), ("127.0.0.1", pa), str(udp_key), PROC_RATE, PROC_LIMITS, stall]
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SERVICE, json.dumps(args)],
+        cwd=Path(__file__).resolve().parents[1],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    return proc, UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), udp_key)
+
+
+def _ready(proc: subprocess.Popen[str], link: UdpTransport) -> LockstepArm:
+    assert proc.stdout is not None
+    assert link.connect(60.0), "no UDP session with the service process"
+    assert proc.stdout.readline() == "ready\n"
+    return LockstepArm(link)
+
+
 @pytest.mark.parametrize(
     ("stall", "queued"),
     [(10 * PROC_FAULT_AFTER, 1), (10 * PROC_FAULT_AFTER, 256), (PROC_FAULT_AFTER / 4, 1)],
@@ -223,21 +447,10 @@ def test_a_service_process_stopped_while_active(stall: float, queued: int, udp_k
     """SIGSTOP of the service process ACTIVE in its wait, ``queued`` states sent meanwhile,
     SIGCONT after ``stall``: 10 times the FAULT window FAULTs it, naming the silence, and
     no state sent from the stop on gets controller torque; a quarter of it does not."""
-    pa, pb = free_port(), free_port()
-    args = [("127.0.0.1", pb), ("127.0.0.1", pa), str(udp_key), PROC_RATE, PROC_LIMITS]
-    proc = subprocess.Popen(
-        [sys.executable, "-c", SERVICE, json.dumps(args)],
-        cwd=Path(__file__).resolve().parents[1],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
+    proc, link = _service(udp_key)
     assert proc.stdin is not None and proc.stdout is not None
-    link = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), udp_key)
     try:
-        assert link.connect(60.0), "no UDP session with the service process"
-        assert proc.stdout.readline() == "ready\n"
-        arm = LockstepArm(link)
+        arm = _ready(proc, link)
         before = [arm.step() for _ in range(10)]
         assert all(a is not None and a.flags & P.FLAG_ENABLE for a in before[3:]), before
         _in_its_wait(proc.pid)
@@ -273,3 +486,30 @@ def test_a_service_process_stopped_while_active(stall: float, queued: int, udp_k
     assert _silence_ms(status["last_fault"]) >= 1e3 * stopped - 1, status["last_fault"]
     if queued == 1:  # the state queued was taken and answered with zero torque
         assert queued_answer is not None and queued_answer.seq == first, arm.torques
+
+
+def test_a_service_process_stalled_in_its_controller_s_update(udp_key: Path) -> None:
+    """A lockstep arm over real UDP; the service's update of state 10 takes longer than
+    SEQ_AMBIGUOUS periods and the FAULT window (1.6 s at 100 Hz: 128 periods are 1.28 s).
+    The answer to state 10 carries no controller torque (its torque was computed for a
+    state that old), nor does any after it; the FAULT names the update's duration."""
+    stall = 1.6
+    proc, link = _service(udp_key, (11, stall))  # (the 11th update: state 10's)
+    assert proc.stdin is not None and proc.stdout is not None
+    try:
+        arm = _ready(proc, link)
+        before = [arm.step() for _ in range(10)]
+        assert all(a is not None and a.flags & P.FLAG_ENABLE for a in before[3:]), before
+        arm.torques.clear()
+        stalled = arm.step()
+        after = [arm.step() for _ in range(10)]
+        proc.stdin.close()
+        status = json.loads(proc.stdout.readline())
+    finally:
+        link.close()
+        proc.wait(timeout=30)
+    assert stalled is not None and stalled.seq == 10, arm.torques
+    assert status["state"] == "fault", status
+    assert not [t for t in arm.torques if t.flags & P.FLAG_ENABLE], arm.torques
+    assert all(a is not None for a in after), after  # (zero torque, in lockstep)
+    assert _update_ms(status["last_fault"]) >= 1e3 * stall - 1, status["last_fault"]
