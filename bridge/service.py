@@ -323,6 +323,10 @@ class ServiceLoop:
         law = getattr(controller, "law", None)
         self._tip_source = None if law is None else law.buffers.pose[3]
         self._tip = np.full(3, math.nan)
+        # the tracking feed-forward's wrench on the tool this cycle, for telemetry; None
+        # for a law without one (control.tracking_feedforward)
+        tracks = law is not None and law.params.tracking_window > 0.0
+        self._tracking = law.rates.wrench if tracks else None
         self._stream = _Stream()
         self._heartbeat = _Heartbeat()
         self._late: list[bytes] = []  # heartbeats queued behind the cycle's state
@@ -451,7 +455,9 @@ class ServiceLoop:
             tau is not None
             and cmd is not None
             and self.telemetry is not None
-            and not self.telemetry.put(self._t, arm.seq, arm.q, tau, cmd.rho, cmd.rho_d, wrench)
+            and not self.telemetry.put(
+                self._t, arm.seq, arm.q, tau, cmd.rho, cmd.rho_d, wrench, self._tracking
+            )
         ):
             self.status.telemetry_drops += 1
 
