@@ -25,7 +25,10 @@ telemetry and the emulator's ground truth, after the landing (the first ``SETTLE
   docs/derivations.md, "Contact force set-point"; else None;
 - ``contact_loss_events``: how often the force fell from above ``demo.CONTACT_N``;
 - ``tilt_rms_deg``: the probe axis against the surface normal at its proxy (from eps,
-  |eps| = 2 sin(theta / 2)).
+  |eps| = 2 sin(theta / 2));
+- ``tracking_force_peak_N``, ``tracking_torque_peak_Nm``: the largest force and torque
+  the tracking feed-forward put on the tool over the whole run (telemetry's
+  ``tracking_wrench``), None without it (``control.tracking_feedforward``).
 """
 
 from __future__ import annotations
@@ -175,6 +178,17 @@ def metrics(
         "force_model_nominal_N": nominal,
         "contact_loss_events": contact_losses(f),
         "tilt_rms_deg": float(np.degrees(np.sqrt(np.mean(tilt**2)))),
+    }
+
+
+def tracking_peaks(telemetry: list[dict[str, Any]]) -> dict[str, float | None]:
+    """The module docstring's ``tracking_*_peak`` from the telemetry's records."""
+    w = np.array([r["tracking_wrench"] for r in telemetry if r["tracking_wrench"] is not None])
+    if not len(w):
+        return {"tracking_force_peak_N": None, "tracking_torque_peak_Nm": None}
+    return {
+        "tracking_force_peak_N": float(np.linalg.norm(w[:, :3], axis=1).max()),
+        "tracking_torque_peak_Nm": float(np.linalg.norm(w[:, 3:], axis=1).max()),
     }
 
 
@@ -376,6 +390,7 @@ def run_one(
     _same_body(cfg, emulator)
     series = _series(cfg, surface, telemetry, truth)
     result = metrics(series, SETTLE_S, surface.d_max, force_springs(cfg))
+    result.update(tracking_peaks(telemetry))
     result.update(
         realism=cfg.emulator.realism is not None,
         seconds=duration,
@@ -504,6 +519,11 @@ def table(results: dict[str, dict[str, Any]]) -> str:
             f"{r['contact_loss_events']} |",
             f"| {name} | tilt RMS | - | {r['tilt_rms_deg']:.2f} deg |",
         ]
+        if r["tracking_force_peak_N"] is not None:
+            rows.append(
+                f"| {name} | tracking feed-forward on the tool, peak | (not the seed's) | "
+                f"{r['tracking_force_peak_N']:.2f} N / {r['tracking_torque_peak_Nm']:.2f} Nm |"
+            )
     sets = next(iter(results.values()), {}).get("overrides")  # (the same for each)
     if sets:
         shown = ", ".join(f"`--set {k}={json.dumps(v)}`" for k, v in sets.items())

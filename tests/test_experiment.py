@@ -216,6 +216,7 @@ def test_short_runs_over_the_two_process_protocol(
     assert b3["force_model_N"] == pytest.approx(b3["force_model_nominal_N"], rel=0.01), b3
     assert b3["force_mean_N"] == pytest.approx(b3["force_model_N"], rel=0.25), b3
     assert b3["contact_loss_events"] == 0 and b3["rmse_d_mm"] is None
+    assert b3["tracking_force_peak_N"] is None and b3["tracking_torque_peak_Nm"] is None
     assert max(b3["rmse_s1_mm"], b3["rmse_s2_mm"]) < 3.0, b3
     # the Cartesian baseline presses with its 2 N feed-forward once it has landed
     assert b1["force_model_N"] is None and b1["rmse_d_mm"] is None
@@ -244,7 +245,7 @@ def test_an_experiment_with_nothing_to_score_is_reported_and_the_others_kept(
     ) -> object:
         if name == "III-B2":
             raise DemoError("nothing to score: the telemetry is empty\nthe log's tail")
-        result = metrics(series, 3.0, 0.012, None)
+        result = {**metrics(series, 3.0, 0.012, None), **experiment.tracking_peaks([])}
         return {**result, "faults": 0, "paper": PAPER[name], "overrides": sets}, series
 
     monkeypatch.setattr(experiment, "run_one", run_one)
@@ -428,16 +429,25 @@ def test_a_bad_set_is_one_line_before_anything_runs(
 def test_a_short_run_with_a_set_records_it_and_runs_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """III-B3 for 4 s at d_d = -5 mm instead of -10 mm: the service's set-point and the
-    force model are those of -5 mm, and the result says so (result.json, the JSON, the
-    table)."""
+    """III-B3 for 4 s at d_d = -5 mm instead of -10 mm, with the tracking feed-forward
+    bounded tighter than it pushes: the service's set-point and the force model are
+    those of -5 mm, the feed-forward's peaks are within its bound, and the result says
+    so (result.json, the JSON, the table)."""
     out = tmp_path / "exp"
     key = "control.modes.autonomous.trajectory.d0"
+    track = "control.tracking_feedforward={window: 0.005, force_max: 0.5, torque_max: 0.05}"
     argv = ["experiment", "III-B3", "--ideal", "--seconds", "4", "--out", str(out), "--json"]
-    assert main([*argv, "--set", f"{key}=-0.010", "--set", f"{key}=-0.005"]) == 0
+    sets = ["--set", f"{key}=-0.010", "--set", f"{key}=-0.005", "--set", track]
+    assert main([*argv, *sets]) == 0
     printed = json.loads(capsys.readouterr().out)["III-B3"]
     saved = json.loads((out / "III-B3" / "result.json").read_text())
-    assert printed["overrides"] == saved["overrides"] == {key: -0.005}  # the last one
+    bound = {"window": 0.005, "force_max": 0.5, "torque_max": 0.05}
+    assert printed["overrides"] == saved["overrides"]
+    assert saved["overrides"] == {key: -0.005, "control.tracking_feedforward": bound}
+    # the bound acts (the Lissajous' turns ask for more) and holds
+    assert 0.4 < saved["tracking_force_peak_N"] <= 0.5 * (1 + 1e-9), saved
+    assert 0.0 < saved["tracking_torque_peak_Nm"] <= 0.05 * (1 + 1e-9), saved
+    assert "| III-B3 | tracking feed-forward on the tool, peak |" in (out / "table.md").read_text()
     assert saved["force_model_nominal_N"] == pytest.approx(force_at_distance(-0.005, 250, 3000))
     tele = [json.loads(line) for line in open(out / "III-B3" / "telemetry.jsonl")]
     assert {r["rho_d"][2] for r in tele[-3000:]} == {-0.005}
