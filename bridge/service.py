@@ -336,7 +336,7 @@ class ServiceLoop:
         # state late by less than a wait is answered, not counted missed
         self._next_missed = self.period + self._wait
         # silence after which the seq cannot count the states lost, nor a lockstep arm's
-        # seq show that time passed at all: the clock counts it (_overdue, _control)
+        # seq show that time passed at all: the clock counts it (_overdue)
         self._ambiguous = SEQ_AMBIGUOUS * self.period
         self._overrun_run = 0
         self._t = 0.0
@@ -496,18 +496,20 @@ class ServiceLoop:
             if frame is None or now >= give_back:
                 return None
 
-    def _overdue(self) -> None:
-        """A state taken past its deadline, SEQ_AMBIGUOUS periods or more after the last
-        valid one: the process was stopped or not run meanwhile, wherever (SIGSTOP, a
-        host stall or suspend, a debugger; in its wait, in the controller, in its
-        caller between two cycles), states queued. The windows that ran out by now are
-        counted as misses before the state is taken, as the timeouts would have been:
-        the seq cannot say how long that was (it wraps at 256; a lockstep arm sends
-        nothing more while it waits for the answer; a full receive buffer drops the
-        newest datagrams, so the newest queued state may itself be that old). A shorter
-        silence is the seq gap's to count, from an arm in real time, as it always was:
-        a scheduling hiccup of a non-real-time host, a few windows long, with the arm's
-        next state waiting, is no stall of the arm's stream."""
+    def _overdue(self, update: float | None = None) -> None:
+        """Past the deadline, SEQ_AMBIGUOUS periods or more after the last valid state,
+        at a state taken or at an answer about to go out: the process was stopped or
+        not run meanwhile, wherever (SIGSTOP, a host stall or suspend, a debugger; in
+        its wait, in the controller, in its caller between two cycles), states queued.
+        The windows that ran out by now are counted as misses, as the timeouts would
+        have been, before the state is taken or the answer sent (a FAULT: no torque for
+        either): the seq cannot say how long that was (it wraps at 256; a lockstep arm
+        sends nothing more while it waits for the answer; a full receive buffer drops
+        the newest datagrams, so the newest queued state may itself be that old). A
+        shorter silence is the seq gap's to count, from an arm in real time, as it
+        always was: a scheduling hiccup of a non-real-time host, a few windows long,
+        with the arm's next state waiting, is no stall of the arm's stream. ``update``:
+        at an answer, the s its update took."""
         s = self._stream
         now = _now()
         if now < s.deadline or now - s.since < self._ambiguous:
@@ -517,7 +519,14 @@ class ServiceLoop:
         s.waits += n
         s.deadline += n * self._wait
         ms = (now - s.since) * 1e3
-        self._miss(n, f"no state for {ms:.0f} ms (the loop stalled while states queued)")
+        if update is None:
+            why = f"no state for {ms:.0f} ms (the loop stalled while states queued)"
+        else:
+            why = (
+                f"no answer for {ms:.0f} ms (the loop stalled before it; the controller's "
+                f"update took {update * 1e3:.0f} ms)"
+            )
+        self._miss(n, why)
 
     def _drain(self, frame: tuple[int, bytes] | None) -> bytes | None:
         """Everything queued, in order: heartbeats consumed, the newest state frame kept
@@ -630,13 +639,14 @@ class ServiceLoop:
 
     def _control(self, state: JointState) -> TorqueCommand | None:
         """Monitors, then the controller with its overrun and fault watchdogs; None once
-        any of them FAULTed. A torque computed SEQ_AMBIGUOUS periods or more after its
-        state was taken (the loop stopped in the update or a monitor) is not sent: the
-        loop FAULTs instead, naming the update's time. Below that the next state tells
-        the stall (an arm in real time moved on: its seq gap counts the misses; a
-        lockstep arm waited for this answer, for the state it holds); past it neither
-        can (the seq may have wrapped), and the arm would get torque for a state it may
-        have left that long ago."""
+        any of them FAULTed. An answer due SEQ_AMBIGUOUS periods or more after its state
+        was taken (the loop stopped in the update or a monitor) counts the windows that
+        ran out meanwhile as misses before it goes out (``_overdue``), so a stall the
+        state watchdog FAULTs on sends no torque computed for a state that old: the
+        FAULT names the update's time. Below that the next state tells the stall (an arm
+        in real time moved on: its seq gap counts the misses; a lockstep arm waited for
+        this answer, for the state it holds); past it neither can (the seq may have
+        wrapped)."""
         for monitor in self.monitors:
             reason = self._check(monitor, state)
             if reason is not None:
@@ -651,12 +661,8 @@ class ServiceLoop:
             self._overrun_run += 1
         else:
             self._overrun_run = 0
-        if (age := now - self._stream.since) >= self._ambiguous:
-            self._fault(
-                f"the controller's update took {elapsed * 1e3:.0f} ms, its answer "
-                f"{age * 1e3:.0f} ms after the state ({SEQ_AMBIGUOUS} periods or more): "
-                "the loop stalled; torque for a state that old is not sent"
-            )
+        self._overdue(elapsed)
+        if self.state is Lifecycle.FAULT:
             return None
         if self._overrun_run >= self.limits.overrun_consecutive:
             self._fault(

@@ -22,6 +22,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -75,9 +76,10 @@ def _stopped(active: bool, seconds: float, queued: int) -> tuple[ServiceLoop, Ar
     return loop, arm, ctl
 
 
-def _silence_ms(reason: str) -> float:
-    """The silence a state watchdog FAULT names: "no state for 503 ms ..."."""
-    assert reason.startswith("no state for "), reason
+def _silence_ms(reason: str, what: str = "state") -> float:
+    """The silence a state watchdog FAULT names: "no state for 503 ms ...", or "no
+    answer for 503 ms ..." (the loop stalled before an answer)."""
+    assert reason.startswith(f"no {what} for "), reason
     return float(reason.split()[3])
 
 
@@ -222,22 +224,40 @@ def test_a_loop_stalled_between_two_cycles_with_states_queued_faults(queued: int
 def test_a_loop_stalled_in_its_controller_s_update_sends_no_torque_for_that_state() -> None:
     """The update of state 3 takes 10 times the FAULT window (more than SEQ_AMBIGUOUS
     periods): its torque, computed for a state that old, is not sent; the loop FAULTs
-    instead, naming the update's duration, and answers state 3 and the ones after with
-    zero torque."""
+    instead, naming the silence and the update's duration, and answers state 3 and the
+    ones after with zero torque."""
     ctl = StallOnce(4, 10 * FAULT_AFTER)
     loop, arm = _active(RATE, ctl, **LIMITS)
     arm.send_state()
     loop.run_cycle()
     reason = str(loop.status.last_fault)
     assert loop.state is Lifecycle.FAULT, loop.status
-    assert _update_ms(reason) >= 1e3 * 10 * FAULT_AFTER - 1, reason
+    assert _silence_ms(reason, "answer") >= _update_ms(reason) >= 1e3 * 10 * FAULT_AFTER - 1
+    assert reason.endswith("consecutive cycles without a valid state (limit 10)"), reason
     assert _no_torque_after_the_stall(loop, arm, ctl, calls=4) == reason  # (state 3's ran)
 
 
+def test_a_stall_in_an_update_within_a_tolerant_window_is_counted_and_answered() -> None:
+    """The watchdog of config/demo.yaml and the HIL tests (3 kHz, a window of 300
+    periods, 3 missed cycles FAULT: 300 ms of tolerance for a loaded host): an update
+    of 150 ms, past SEQ_AMBIGUOUS periods (43 ms) and the first window (100 ms) but far
+    from the FAULT, is one miss, and its answer carries the controller's torque, as a
+    state 150 ms late would; the next state, in lockstep, is answered as always."""
+    ctl = StallOnce(4, 0.15)
+    loop, arm = _active(RATE, ctl, wait_factor=300.0, missed_cycles=3)
+    arm.send_state()
+    loop.run_cycle()
+    _cycles(loop, arm, 3)
+    s = loop.status
+    assert loop.state is Lifecycle.ACTIVE, s.last_fault
+    assert [a.seq for a in _enabled(arm.answers())] == [3, 4, 5, 6]
+    assert s.missed == s.timeouts == s.late == 1, s  # (late: state 4 said none was lost)
+
+
 def _update_ms(reason: str) -> float:
-    """The update's duration a stalled-update FAULT names: "... update took 503 ms, ..."."""
-    assert reason.startswith("the controller's update took "), reason
-    return float(reason.split()[4])
+    """The update's duration a FAULT before an answer names: "... update took 503 ms)"."""
+    assert "; the controller's update took " in reason, reason
+    return float(reason.split("; the controller's update took ")[1].split()[0])
 
 
 SLOW = 300.0  # Hz: 128 periods are 427 ms, far above a sleep's overshoot under load
@@ -369,6 +389,7 @@ while not done.is_set():
     loop.run_cycle()
 print(json.dumps(loop.snapshot()), flush=True)
 """
+T = TypeVar("T")
 # 100 Hz, a wait of 2 periods, FAULT at the 10th miss: 210 ms after the last valid state
 # (a loaded machine's scheduling stays well inside it between two lockstep cycles)
 PROC_RATE, PROC_LIMITS = 100.0, {"wait_factor": 2.0, "missed_cycles": 10}
@@ -414,11 +435,15 @@ def _in_its_wait(pid: int) -> None:
         time.sleep(0.0005)
 
 
-def _service(
-    udp_key: Path, stall: tuple[int, float] | None = None
-) -> tuple[subprocess.Popen[str], UdpTransport]:
+def _session(
+    udp_key: Path,
+    during: Callable[[LockstepArm, int], T],
+    stall: tuple[int, float] | None = None,
+) -> tuple[dict[str, Any], LockstepArm, T, list[P.TorqueFrame | None]]:
     """A service process (``PROC_RATE``, ``PROC_LIMITS``; its controller's update number
-    ``stall[0]`` taking ``stall[1]`` s more) and the arm's end of its UDP session."""
+    ``stall[0]`` taking ``stall[1]`` s more) and a lockstep arm over UDP: ten cycles
+    (controller torque from the fourth on), ``during(arm, pid)``, ten more. The
+    process's last status, the arm, what ``during`` returned and the ten answers."""
     pa, pb = free_port(), free_port()
     args = [("127.0.0.1", pb), ("127.0.0.1", pa), str(udp_key), PROC_RATE, PROC_LIMITS, stall]
     proc = subprocess.Popen(
@@ -428,14 +453,22 @@ def _service(
         stdout=subprocess.PIPE,
         text=True,
     )
-    return proc, UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), udp_key)
-
-
-def _ready(proc: subprocess.Popen[str], link: UdpTransport) -> LockstepArm:
-    assert proc.stdout is not None
-    assert link.connect(60.0), "no UDP session with the service process"
-    assert proc.stdout.readline() == "ready\n"
-    return LockstepArm(link)
+    assert proc.stdin is not None and proc.stdout is not None
+    link = UdpTransport(("127.0.0.1", pa), ("127.0.0.1", pb), udp_key)
+    try:
+        assert link.connect(60.0), "no UDP session with the service process"
+        assert proc.stdout.readline() == "ready\n"
+        arm = LockstepArm(link)
+        before = [arm.step() for _ in range(10)]
+        assert all(a is not None and a.flags & P.FLAG_ENABLE for a in before[3:]), before
+        got = during(arm, proc.pid)
+        after = [arm.step() for _ in range(10)]
+        proc.stdin.close()
+        status = json.loads(proc.stdout.readline())
+    finally:
+        link.close()
+        proc.wait(timeout=30)
+    return status, arm, got, after
 
 
 @pytest.mark.parametrize(
@@ -447,14 +480,10 @@ def test_a_service_process_stopped_while_active(stall: float, queued: int, udp_k
     """SIGSTOP of the service process ACTIVE in its wait, ``queued`` states sent meanwhile,
     SIGCONT after ``stall``: 10 times the FAULT window FAULTs it, naming the silence, and
     no state sent from the stop on gets controller torque; a quarter of it does not."""
-    proc, link = _service(udp_key)
-    assert proc.stdin is not None and proc.stdout is not None
-    try:
-        arm = _ready(proc, link)
-        before = [arm.step() for _ in range(10)]
-        assert all(a is not None and a.flags & P.FLAG_ENABLE for a in before[3:]), before
-        _in_its_wait(proc.pid)
-        os.kill(proc.pid, signal.SIGSTOP)
+
+    def stop(arm: LockstepArm, pid: int) -> tuple[float, int, P.TorqueFrame | None]:
+        _in_its_wait(pid)
+        os.kill(pid, signal.SIGSTOP)
         t0, first = time.monotonic(), arm.seq % 256
         try:
             for k in range(queued):
@@ -462,17 +491,13 @@ def test_a_service_process_stopped_while_active(stall: float, queued: int, udp_k
                 time.sleep(max(t0 + (k + 1) * stall / queued - time.monotonic(), 0.0))
         finally:
             stopped = time.monotonic() - t0  # (the service may run before kill returns)
-            os.kill(proc.pid, signal.SIGCONT)
+            os.kill(pid, signal.SIGCONT)
         arm.torques.clear()
         # the answer to the newest queued state, before any other state comes (with 256
         # queued it may be taken as a duplicate of the last one answered: no answer)
-        queued_answer = arm.answer((arm.seq - 1) % 256, 5.0 if queued == 1 else 1.0)
-        after = [arm.step() for _ in range(10)]
-        proc.stdin.close()
-        status = json.loads(proc.stdout.readline())
-    finally:
-        link.close()
-        proc.wait(timeout=30)
+        return stopped, first, arm.answer((arm.seq - 1) % 256, 5.0 if queued == 1 else 1.0)
+
+    status, arm, (stopped, first, queued_answer), after = _session(udp_key, stop)
     if stall < PROC_FAULT_AFTER:  # (and within the seq's horizon: not counted)
         assert status["state"] == "active" and status["faults"] == 0, status
         assert queued_answer is not None and queued_answer.flags & P.FLAG_ENABLE
@@ -494,20 +519,13 @@ def test_a_service_process_stalled_in_its_controller_s_update(udp_key: Path) -> 
     The answer to state 10 carries no controller torque (its torque was computed for a
     state that old), nor does any after it; the FAULT names the update's duration."""
     stall = 1.6
-    proc, link = _service(udp_key, (11, stall))  # (the 11th update: state 10's)
-    assert proc.stdin is not None and proc.stdout is not None
-    try:
-        arm = _ready(proc, link)
-        before = [arm.step() for _ in range(10)]
-        assert all(a is not None and a.flags & P.FLAG_ENABLE for a in before[3:]), before
+
+    def stalled_step(arm: LockstepArm, pid: int) -> P.TorqueFrame | None:
         arm.torques.clear()
-        stalled = arm.step()
-        after = [arm.step() for _ in range(10)]
-        proc.stdin.close()
-        status = json.loads(proc.stdout.readline())
-    finally:
-        link.close()
-        proc.wait(timeout=30)
+        return arm.step()
+
+    # (the 11th update: state 10's)
+    status, arm, stalled, after = _session(udp_key, stalled_step, (11, stall))
     assert stalled is not None and stalled.seq == 10, arm.torques
     assert status["state"] == "fault", status
     assert not [t for t in arm.torques if t.flags & P.FLAG_ENABLE], arm.torques
