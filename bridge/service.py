@@ -475,19 +475,26 @@ class ServiceLoop:
         last valid state, whatever else arrives (heartbeats are consumed on the way):
         the next is due a period after it, and each ``wait_factor`` periods past that
         without one is a miss, as is an undecodable state frame; duplicates and
-        out-of-order states count towards their limits."""
+        out-of-order states count towards their limits. A wait begun past the deadline,
+        less than SEQ_AMBIGUOUS periods after the last valid state (the loop was away:
+        its update, its caller), runs a window before it counts a miss: that time is
+        the seq gap's, as for a state taken (``_overdue``), and a lockstep arm sends
+        its next state only on the late answer."""
         s = self._stream
         now = _now()
         give_back = now + STOP_SLICE
+        due = s.deadline
+        if now >= due and now - s.since < self._ambiguous:
+            due = now + self._wait
         while True:
-            frame = self.transport.recv(max(min(s.deadline, give_back) - now, 0.0))
+            frame = self.transport.recv(max(min(due, give_back) - now, 0.0))
             if frame is not None:
                 data = self._drain(frame)
                 if data is not None:
                     self._overdue()
                     return self._accept(data)
             now = _now()
-            if now >= s.deadline:  # (never before the arm's first state)
+            if now >= due:  # (never before the arm's first state)
                 self.status.timeouts += 1
                 s.waits += 1
                 s.deadline += self._wait

@@ -287,6 +287,46 @@ def test_a_hiccup_of_a_few_windows_with_the_next_state_waiting_does_not_fault(
     assert where == "between-cycles" or s.overruns >= 1, s
 
 
+class Latent(InprocTransport):
+    """The service's end of an in-process link with a lockstep arm's latency: a state
+    queued is read only ``LATENCY`` s after the last answer went out (a UDP round trip,
+    the arm's own cycle), decided at the read, so no sleep's overshoot can change it."""
+
+    LATENCY = 0.001  # s, a third of a window at 300 Hz
+    not_before = 0.0
+
+    def _send_raw(self, frame_id: int, payload: bytes) -> None:
+        super()._send_raw(frame_id, payload)
+        if frame_id == P.TORQUE_ID:
+            self.not_before = time.monotonic() + self.LATENCY
+
+    def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
+        wait = self.not_before - time.monotonic()
+        if wait > timeout:
+            time.sleep(max(timeout, 0.0))
+            return None
+        time.sleep(max(wait, 0.0))
+        return super()._recv_raw(timeout)
+
+
+def test_a_hiccup_in_an_update_lets_a_lockstep_arm_s_next_state_come() -> None:
+    """A lockstep arm sends its next state only on the answer, a millisecond later
+    (``Latent``); an update takes 20 windows (20 periods at 300 Hz, deployed limits: 3
+    missed cycles FAULT), below SEQ_AMBIGUOUS periods. The wait that follows, begun past
+    the deadline, gives the state a window instead of counting at once the windows the
+    loop spent in its update: no miss, no FAULT, controller torque throughout."""
+    ours, theirs = Latent.pair()
+    loop = ServiceLoop(ours, StallOnce(4, 20 / SLOW), SLOW)  # type: ignore[arg-type]
+    loop.configure()
+    loop.enable()
+    arm = Arm(theirs)
+    _cycles(loop, arm, 8)
+    s = loop.status
+    assert loop.state is Lifecycle.ACTIVE, s.last_fault
+    assert [a.seq for a in _enabled(arm.answers())] == list(range(8))
+    assert s.missed == s.timeouts == 0 and s.overruns >= 1, s
+
+
 # -- a host suspend: the clocks substituted ----------------------------------------------
 
 SUSPEND = 30.0  # s
@@ -531,3 +571,23 @@ def test_a_service_process_stalled_in_its_controller_s_update(udp_key: Path) -> 
     assert not [t for t in arm.torques if t.flags & P.FLAG_ENABLE], arm.torques
     assert all(a is not None for a in after), after  # (zero torque, in lockstep)
     assert _update_ms(status["last_fault"]) >= 1e3 * stall - 1, status["last_fault"]
+
+
+def test_a_service_process_s_hiccup_in_its_update_below_the_seq_horizon_does_not_fault(
+    udp_key: Path,
+) -> None:
+    """A lockstep arm over real UDP; the service's update of state 10 takes 20 windows
+    (0.4 s at 100 Hz, twice the FAULT window, a third of SEQ_AMBIGUOUS periods): a
+    non-real-time host's hiccup. The arm sends its next state only on the late answer,
+    so the loop's wait, begun past the deadline, must give it a window rather than
+    count the windows it spent in the update (the seq gap, 1, says none was lost):
+    no FAULT, every state answered with controller torque."""
+
+    def stalled_step(arm: LockstepArm, pid: int) -> P.TorqueFrame | None:
+        return arm.step()
+
+    status, _, stalled, after = _session(udp_key, stalled_step, (11, 0.4))
+    assert status["state"] == "active" and status["faults"] == 0, status
+    assert all(a is not None and a.flags & P.FLAG_ENABLE for a in [stalled, *after]), after
+    # (this process, the arm, may itself be descheduled for a window under load)
+    assert status["missed"] <= 1 and status["overruns"] >= 1, status
