@@ -8,13 +8,15 @@ their first and second rates (the accelerations feed the tracking feed-forward,
 from __future__ import annotations
 
 import bisect
-import csv
 import math
 from pathlib import Path
 from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+
+from meshimp.geometry import table
+from meshimp.geometry.errors import shown
 
 
 class Sample(NamedTuple):
@@ -128,27 +130,34 @@ def raster(
     return Polyline(np.array(pts), speed)
 
 
+# a scan's waypoints: a 30 x 30 cm raster at 1 mm spacing is 90,000 (over an hour at
+# scanning speed); ten times more is a mistake (a log, a point cloud), refused unread
+MAX_WAYPOINTS = 1_000_000
+MAX_WAYPOINT_BYTES = 64 << 20  # a row of three numbers and commas rarely passes 60 bytes
+# m, s1 and s2 on the mesh: a patient's surface is smaller than a metre each way (the
+# schema's Coordinate); beyond, the rows are in mm or the wrong file
+MAX_S = 1.0
+
+
 def waypoints_csv(path: str | Path, speed: float) -> Polyline:
-    """Waypoints from a CSV file with a header ``s1,s2,d`` (metres).
+    """Waypoints from a CSV file with a header ``s1,s2,d`` (metres), as
+    ``geometry.table`` reads tables.
 
     Raises:
-        ValueError: missing file, missing columns, or a bad number (names the line).
+        ValueError: an unreadable file, a bad header, a bad number, s beyond MAX_S
+            (each names the file and the line).
     """
-    p = Path(path)
-    try:
-        with open(p, newline="") as fh:
-            reader = csv.DictReader(fh)
-            missing = {"s1", "s2", "d"} - set(reader.fieldnames or [])
-            if missing:
-                raise ValueError(f"{p}: missing columns {sorted(missing)} (need s1,s2,d)")
-            rows = []
-            for line, row in enumerate(reader, start=2):
-                try:
-                    rows.append([float(row["s1"]), float(row["s2"]), float(row["d"])])
-                except (TypeError, ValueError) as exc:
-                    raise ValueError(f"{p}:{line}: not a number: {row}") from exc
-    except OSError as exc:
-        raise ValueError(f"{p}: cannot read waypoints: {exc.strerror}") from exc
-    if not rows:
-        raise ValueError(f"{p}: no waypoints")
-    return Polyline(np.array(rows), speed)
+    W = []
+    columns = ("s1", "s2", "d")
+    for line, row in table.rows(
+        path, columns, "waypoints", MAX_WAYPOINTS, MAX_WAYPOINT_BYTES, "not a number"
+    ):
+        if max(abs(row[0]), abs(row[1])) > MAX_S:
+            raise ValueError(
+                f"{shown(Path(path))}:{line}: s ({row[0]:g}, {row[1]:g}) m is beyond "
+                f"+-{MAX_S:g} m, larger than a patient's surface (mm for m?)"
+            )
+        W.append(row)
+    if not W:
+        raise ValueError(f"{shown(Path(path))}: no waypoints")
+    return Polyline(np.array(W, dtype=np.float64), speed)

@@ -35,10 +35,10 @@ from scipy.spatial import Delaunay
 from meshimp.geometry import differential
 from meshimp.geometry.errors import (
     ComponentError,
+    DegenerateFaceError,
     MeshError,
     TopologyError,
     WindingError,
-    preview,
     shown,
 )
 from meshimp.geometry.surface import stopwatch
@@ -60,6 +60,12 @@ MIN_DEFAULT_EDGE = 2e-3
 TAUBIN_LAMBDA = 0.5
 TAUBIN_NU = 0.53
 SMOOTH_ITERATIONS = 40  # single steps (20 lambda|mu pairs) at the target edge length
+# 25 times the default: Taubin's filter, repeated, still wears the shape down; more is
+# no denoising (and 10^8 steps run for days)
+MAX_SMOOTH_ITERATIONS = 1000
+# the remeshed surface's faces at most: the controller's query is timed up to a million
+# (meshimp bench geometry); a target edge of a micrometre would ask 10^10
+MAX_FACES = 1_000_000
 # the remeshed surface stays within this distance of the repaired input, m
 REMESH_TOLERANCE = 0.5e-3
 REMESH_RETRIES = 4  # each retry shortens the target edge by REMESH_SHRINK
@@ -135,6 +141,10 @@ def repair(
     V, F = np.ascontiguousarray(Vm), np.ascontiguousarray(J[F])
 
     V, F, info["degenerate_faces"] = _drop_degenerate(V, F)
+    if len(F) == 0:  # (libigl's manifold checks of no face ask for all memory there is)
+        raise DegenerateFaceError(
+            f"{where}: every face is degenerate (a repeated vertex or zero area): no surface"
+        )
 
     key = np.sort(F, axis=1)
     _, first = np.unique(key, axis=0, return_index=True)
@@ -164,10 +174,11 @@ def repair(
         )
         if rivals.size:
             sizes = sorted((comp_area[[keep, *rivals]] * 1e4).round(1).tolist(), reverse=True)
+            shown_sizes = ", ".join(map(str, sizes[:8])) + (", ..." if len(sizes) > 8 else "")
             raise ComponentError(
                 f"{where}: {rivals.size + 1} connected components of comparable size (areas "
-                f"{sizes} cm^2, after splitting non-manifold edges); give --roi-center X Y Z "
-                f"--roi-radius R to choose one"
+                f"[{shown_sizes}] cm^2, after splitting non-manifold edges); give "
+                f"--roi-center X Y Z --roi-radius R to choose one"
             )
     dropped = comp != keep
     info["components_dropped"] = int(n_comp - 1)
@@ -649,14 +660,11 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
             ``ComponentError``, ``WindingError``).
     """
     o = options if options is not None else Options()
+    _check(o, where)
     report: dict[str, Any] = {"input": {"vertices": len(V), "faces": len(F)}}
     timings: dict[str, float] = {}
     lap = stopwatch(timings)
     roi = o.roi_center is not None
-    if roi != (o.roi_radius is not None):
-        raise PrepareError(f"{where}: a region of interest needs both a centre and a radius")
-    if o.roi_radius is not None and not o.roi_radius > 0:
-        raise PrepareError(f"{where}: ROI radius must be > 0, got {o.roi_radius}")
     centre = np.asarray(o.roi_center, dtype=np.float64) if o.roi_center is not None else None
 
     V, F, rep = repair(V, F, where, centre, o.min_component)
@@ -669,8 +677,6 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
         )
     h_in = float(np.median(igl.edge_lengths(V, F)))
     h = o.edge_length if o.edge_length is not None else max(h_in, MIN_DEFAULT_EDGE)
-    if not h > 0:
-        raise PrepareError(f"{where}: edge length must be > 0, got {h}")
 
     point: Float | None = None
     if centre is not None and o.roi_radius is not None:
@@ -694,6 +700,13 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
 
     h_used = h
     for attempt in range(REMESH_RETRIES + 1):
+        faces = float(igl.doublearea(V, F).sum() / 2) / (np.sqrt(3) / 4 * h_used**2)
+        if faces > MAX_FACES:
+            raise PrepareError(
+                f"{where}: remeshing to {h_used * 1e3:.3g} mm edges (--edge, shortened to "
+                f"meet --tolerance) makes about {faces:.3g} faces, more than {MAX_FACES}: "
+                "give a longer --edge or a larger --tolerance"
+            )
         Vr, Fr, action = remesh(V, F, h_used)
         # off the rim, where decimation moves the outline itself; all samples if that
         # leaves too few (a target edge of the order of the surface's size)
@@ -776,6 +789,29 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
     return Prepared(V, F, reference, report)
 
 
+def _check(o: Options, where: str) -> None:
+    """Refuse options out of their range by the flag that gives them (``mesh prepare``)."""
+    if (o.roi_center is None) != (o.roi_radius is None):
+        raise PrepareError(f"{where}: a region of interest needs both a centre and a radius")
+    if o.roi_center is not None and not np.isfinite(o.roi_center).all():
+        raise PrepareError(f"{where}: --roi-center {list(o.roi_center)} is not 3 finite numbers")
+    limits = (
+        ("--roi-radius", o.roi_radius, False, "m"),
+        ("--edge", o.edge_length, False, "m"),
+        ("--tolerance", o.tolerance, False, "m"),
+        ("--max-hole", o.max_hole, True, "m"),
+    )
+    for flag, value, zero, unit in limits:
+        if value is not None and not (0.0 <= value < np.inf and (zero or value > 0)):
+            raise PrepareError(
+                f"{where}: {flag} {value} {unit} is not a finite number {'>=' if zero else '>'} 0"
+            )
+    if not 0 <= o.smooth_iterations <= MAX_SMOOTH_ITERATIONS:
+        raise PrepareError(
+            f"{where}: --smooth {o.smooth_iterations} steps; allowed: 0 to {MAX_SMOOTH_ITERATIONS}"
+        )
+
+
 def surface_stats(V: Float, F: Int) -> dict[str, Any]:
     """Vertices, faces, area and the curvature bound of a mesh (no topology needed)."""
     from meshimp.geometry.surface import D_MAX_RATIO
@@ -819,13 +855,6 @@ def prepare_file(
     name, out_name = shown(p), shown(out)
     V, F = as_arrays(*read_mesh(p), name)
     V = to_metres(V, units, name)
-    bad = np.flatnonzero(((F < 0) | (F >= len(V))).any(axis=1))
-    if bad.size:
-        from meshimp.geometry.errors import FaceIndexError
-
-        raise FaceIndexError(
-            f"{name}: faces with vertex ids outside [0, {len(V) - 1}]: {preview(bad)}"
-        )
     o = Path(out)
     if o.suffix.lower() not in (".stl", ".obj", ".ply"):
         raise PrepareError(

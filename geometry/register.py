@@ -10,7 +10,6 @@ rotations about its centre, a cylinder's slide along and turn about its axis).
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -20,7 +19,8 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from meshimp.geometry.errors import MeshError, shown
+from meshimp.geometry import table
+from meshimp.geometry.errors import MeshError
 
 Float = NDArray[np.float64]
 Int = NDArray[np.int64]
@@ -35,6 +35,13 @@ NOISE_FLOOR = 1e-4
 # a touch whose residual exceeds max(this, 4 x the robust residual scale) is an outlier, m
 OUTLIER_MIN = 2e-3
 MIN_POINTS = 6
+# touches are placed by hand, one by one: a thousand is more than any session takes (a
+# point cloud or a log is the wrong file), and the fit's cost grows with them
+MAX_POINTS = 1000
+MAX_POINTS_BYTES = 1 << 20
+# m: the guess puts the median touch at most this far outside the mesh's bounding box
+# (the fit starts from it and takes small steps: STEP_SCALE)
+MAX_GUESS_OFF = 0.2
 # the other starts of the fit: the guess moved by this along each direction (rotations
 # as the motion at the points' RMS radius), m
 START_STEP = 0.01
@@ -124,12 +131,21 @@ def register(
         )
     if not np.isfinite(P).all() or not np.isfinite(T_init).all():
         raise RegistrationError("points and initial pose must be finite")
+    G0 = np.linalg.inv(T_init)
+    Q0 = P @ G0[:3, :3].T + G0[:3, 3]  # the touches where the guess puts them on the mesh
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):  # (a guess of 1e308 m: inf, refused)
+        off = np.linalg.norm(np.maximum(0.0, np.maximum(lo - Q0, Q0 - hi)), axis=1)
+    if not np.isfinite(Q0).all() or not float(np.median(off)) <= MAX_GUESS_OFF:
+        raise RegistrationError(
+            f"the initial guess (--init) puts the touches {float(np.median(off)):.4g} m "
+            f"(median) outside the surface's bounding box, more than {MAX_GUESS_OFF} m: "
+            "the touches are in m in the base frame, --init in m and degrees"
+        )
     tree = igl.AABB()
     tree.init(V, F)
     FN = igl.per_face_normals(V, F, np.array([0.0, 0.0, 1.0]))
     # G = T^-1 maps base -> surface; perturbations rotate about the points' centroid
-    G0 = np.linalg.inv(T_init)
-    Q0 = P @ G0[:3, :3].T + G0[:3, 3]
     c = Q0.mean(axis=0)
     L = max(float(np.sqrt(np.mean(np.sum((Q0 - c) ** 2, axis=1)))), 1e-3)
 
@@ -272,33 +288,18 @@ def _t3(v: Float) -> tuple[float, float, float]:
 
 
 def read_points(path: str | Path) -> Float:
-    """Touched points from a CSV with the header x,y,z (m, base frame).
+    """Touched points from a CSV with the header x,y,z (m, base frame), as
+    ``geometry.table`` reads tables.
 
     Raises:
-        RegistrationError: missing file, no header, or a line that is not three numbers
-            (named with its line number).
+        RegistrationError: an unreadable file, no header, more than MAX_POINTS rows, or
+            a line that is not three finite numbers (named with its line number).
     """
-    p = Path(path)
-    name = shown(p)
     try:
-        text = p.read_text()
-    except OSError as exc:
-        raise RegistrationError(f"{name}: cannot read points: {exc.strerror}") from exc
-    rows = list(csv.reader(text.splitlines()))
-    if not rows or [h.strip().lower() for h in rows[0]] != ["x", "y", "z"]:
-        got = ",".join(rows[0]) if rows else "(empty file)"
-        raise RegistrationError(f"{name}:1: the header must be x,y,z, got {got!r}")
-    pts: list[list[float]] = []
-    for line, row in enumerate(rows[1:], start=2):
-        if not row or all(not cell.strip() for cell in row):
-            continue
-        if len(row) != 3:
-            raise RegistrationError(f"{name}:{line}: expected 3 values x,y,z, got {len(row)}")
-        try:
-            xyz = [float(cell) for cell in row]
-        except ValueError:
-            raise RegistrationError(f"{name}:{line}: not numbers: {','.join(row)!r}") from None
-        if not np.isfinite(xyz).all():
-            raise RegistrationError(f"{name}:{line}: not finite: {','.join(row)!r}")
-        pts.append(xyz)
+        pts = [
+            xyz
+            for _, xyz in table.rows(path, ("x", "y", "z"), "points", MAX_POINTS, MAX_POINTS_BYTES)
+        ]
+    except ValueError as exc:
+        raise RegistrationError(str(exc)) from None
     return np.array(pts, dtype=np.float64).reshape(-1, 3)

@@ -55,7 +55,19 @@ def as_arrays(V: object, F: object, where: str) -> tuple[NDArray[np.float64], ND
     if not np.issubdtype(Fa.dtype, np.integer):
         if not (np.issubdtype(Fa.dtype, np.floating) and np.all(np.mod(Fa, 1) == 0)):
             raise FaceIndexError(f"{where}: face indices must be integers, got {Fa.dtype}")
-    return Va, Fa.astype(np.int64)
+    Fa = Fa.astype(np.int64)
+    _ids_in_range(Fa, len(Va), where)
+    return Va, Fa
+
+
+def _ids_in_range(F: NDArray[np.int64], n_vertices: int, where: str) -> None:
+    """Refuse a face naming a vertex that is not there: numpy would wrap a negative id
+    and libigl read past the array (a crash)."""
+    outside = np.flatnonzero(((F < 0) | (F >= n_vertices)).any(axis=1))
+    if outside.size:
+        raise FaceIndexError(
+            f"{where}: faces with vertex ids outside [0, {n_vertices - 1}]: {preview(outside)}"
+        )
 
 
 def clean(
@@ -83,11 +95,7 @@ def clean(
     bad = np.flatnonzero(~np.isfinite(V).all(axis=1))
     if bad.size:
         raise NonFiniteVertexError(f"{where}: vertices with NaN/Inf coordinates: {preview(bad)}")
-    out_of_range = np.flatnonzero(((F < 0) | (F >= len(V))).any(axis=1))
-    if out_of_range.size:
-        raise FaceIndexError(
-            f"{where}: faces with vertex ids outside [0, {len(V) - 1}]: {preview(out_of_range)}"
-        )
+    _ids_in_range(F, len(V), where)
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
     double_area = igl.doublearea(V, F)
     tiny = (

@@ -16,6 +16,7 @@ import math
 import os
 import reprlib
 import stat
+import sys
 import types
 from collections import defaultdict
 from pathlib import Path
@@ -43,6 +44,7 @@ from meshimp.bridge.service import WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import BusConfig, ExistingFile, TransportError
 from meshimp.bridge.transport import refuse as _refuse
 from meshimp.bridge.udp import read_key
+from meshimp.geometry import table
 from meshimp.geometry.errors import shown
 from meshimp.hw_sim.faults import EmulatorSection
 
@@ -689,17 +691,10 @@ def _read_yaml(p: Path) -> Any:
     Raises:
         OSError, yaml.YAMLError, ConfigError.
     """
-    # non-blocking: opening a FIFO to read would wait for a writer for ever
-    with open(os.open(p, os.O_RDONLY | os.O_NONBLOCK), "rb", buffering=0) as fh:
-        info = os.fstat(fh.fileno())
-        if not stat.S_ISREG(info.st_mode):
-            raise ConfigError(f"{shown(p)}: not a regular file")
-        if info.st_size > MAX_CONFIG_BYTES:
-            raise ConfigError(
-                f"{shown(p)}: {info.st_size} bytes, larger than {MAX_CONFIG_BYTES} (a config is a "
-                "page of YAML)"
-            )
-        text = fh.read(MAX_CONFIG_BYTES + 1)
+    try:
+        text = table.read_small(p, MAX_CONFIG_BYTES, "a config is a page of YAML")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     loader = yaml.SafeLoader(text)
     try:
         root = loader.get_single_node()
@@ -719,6 +714,8 @@ def _keys_once(node: yaml.Node, path: str, top: str, seen: set[int]) -> None:
     if id(node) in seen:
         return
     seen.add(id(node))
+    if isinstance(node, yaml.ScalarNode) and node.tag in _NUMBER_TAGS:
+        _plain_number(node, top)
     if isinstance(node, yaml.MappingNode):
         lines: dict[str, int] = {}
         for key, value in node.value:
@@ -736,6 +733,24 @@ def _keys_once(node: yaml.Node, path: str, top: str, seen: set[int]) -> None:
     elif isinstance(node, yaml.SequenceNode):
         for i, item in enumerate(node.value):
             _keys_once(item, f"{path}[{i}]", top, seen)
+
+
+_NUMBER_TAGS = ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float")
+
+
+def _plain_number(node: yaml.ScalarNode, top: str) -> None:
+    """Refuse a number YAML 1.1 would read as another (``50:00`` is base 60: 3000) or
+    Python could not read (an integer of more digits than int() converts)."""
+    where = f"{top}:{node.start_mark.line + 1}"
+    text = node.value
+    if ":" in text:
+        raise ConfigError(
+            f"{where}: {text} reads as a base 60 number in YAML 1.1; write the number "
+            "(or quote a text)"
+        )
+    digits = sum(c.isdigit() for c in text)
+    if node.tag.endswith(":int") and digits > sys.get_int_max_str_digits():
+        raise ConfigError(f"{where}: an integer of {digits} digits; no setting has as many")
 
 
 def load(path: str | Path, overrides: dict[str, Any] | None = None) -> ServiceConfig:
