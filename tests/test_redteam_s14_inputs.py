@@ -489,17 +489,11 @@ def test_a_fit_that_does_not_reach_the_surface_is_refused(
     assert code == 2 and "--init" in line and "m" in line, line
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="geometry/register.py: a fit that leaves the touches far off the surface (here "
-    "RMS ~ 30 mm, every touch an inlier) exits 0 and --write-config writes its pose; "
-    "refusing an RMS above ~10 mm breaks tests/test_ctl.py::"
-    "test_touches_feed_meshimp_register, whose touches are arbitrary postures (RMS 153 mm) "
-    "and which expects exit 0: the lead decides (make its tips touch the phantom)",
-)
 def test_touches_off_the_surface_are_not_a_pose(
     bump: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """A fit that left the touches far off the surface (RMS ~ 30 mm, every touch an
+    inlier) exited 0, and --write-config wrote its pose."""
     P = _on_bump(12)
     P[:, 2] += np.random.default_rng(1).uniform(-0.05, 0.05, len(P))
     points = _touches(tmp_path / "p.csv", P)
