@@ -10,6 +10,8 @@ rotations about its centre, a cylinder's slide along and turn about its axis).
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -32,6 +34,16 @@ LOSS_SCALE = 1e-3
 FREE_MOTION = 5e-3
 # floor of the touch noise used for that standard deviation (exact points fit exactly), m
 NOISE_FLOOR = 1e-4
+# an eigenvalue of J^T J below this fraction of the largest is rounding, no constraint at
+# all (identical or collinear touches): its direction's std is infinite
+RANK_TOL = 1e-12
+# mm: the largest RMS residual of the touches (inliers) to the fitted surface that
+# ``check`` accepts by default. A good touch registration on a body leaves about 2 mm:
+# the body differs from its scan (the emulator's model: 1.5 mm shape error, 0.25 mm scan
+# noise; hw_sim/realism.py) and the tip presses the skin in by a few mm, differently at
+# each touch (tests/test_register.py: 1-2 mm with 0-4 mm); 5 mm leaves room for a
+# worse day, and refuses touches in the air or a fit in a wrong local minimum
+MAX_RESIDUAL_MM = 5.0
 # a touch whose residual exceeds max(this, 4 x the robust residual scale) is an outlier, m
 OUTLIER_MIN = 2e-3
 MIN_POINTS = 6
@@ -62,7 +74,8 @@ class FreeDirection(NamedTuple):
     kind: str  # "translation" or "rotation"
     axis: tuple[float, float, float]  # unit direction (translation) or axis (rotation)
     point: tuple[float, float, float] | None  # a point on the rotation axis, m
-    std_mm: float  # the fit's standard deviation along it (rotation: at the points' spread)
+    std_mm: float  # the fit's standard deviation along it (rotation: at the points' spread);
+    # inf: no touch constrains it at all
 
     def describe(self) -> str:
         a = ", ".join(f"{x:.3f}" for x in self.axis)
@@ -71,6 +84,9 @@ class FreeDirection(NamedTuple):
         p = ", ".join(f"{x:.4f}" for x in self.point or (0.0, 0.0, 0.0))
         return f"rotation about [{a}] through [{p}] m"
 
+    def how_free(self) -> str:
+        return "not constrained at all" if math.isinf(self.std_mm) else f"std {self.std_mm:.1f} mm"
+
 
 class Registration(NamedTuple):
     T_base_surface: Float  # (4, 4) maps surface-frame points to the base frame
@@ -78,7 +94,8 @@ class Registration(NamedTuple):
     residuals_mm: Float  # (K,) signed distance of each touch from the fitted surface
     outliers: Int  # ids of the touches treated as outliers
     unconstrained: tuple[FreeDirection, ...]
-    std_mm: float  # largest standard deviation over all directions (rotation: at the spread)
+    std_mm: float  # largest standard deviation over all directions (rotation: at the
+    # spread); inf when a direction is not constrained at all
     iterations: int
 
     def as_dict(self) -> dict[str, Any]:
@@ -90,10 +107,18 @@ class Registration(NamedTuple):
             "rms_mm": self.rms_mm,
             "residuals_mm": self.residuals_mm.tolist(),
             "outliers": self.outliers.tolist(),
-            "unconstrained": [f._asdict() | {"text": f.describe()} for f in self.unconstrained],
-            "std_mm": self.std_mm,
+            "unconstrained": [
+                f._asdict() | {"std_mm": _finite(f.std_mm), "text": f.describe()}
+                for f in self.unconstrained
+            ],
+            "std_mm": _finite(self.std_mm),
             "iterations": self.iterations,
         }
+
+
+def _finite(v: float) -> float | None:
+    """JSON has no infinity: an unbounded std is null."""
+    return v if math.isfinite(v) else None
 
 
 def pose_matrix(position: object, rpy: object) -> Float:
@@ -234,9 +259,45 @@ def register(
     rms = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.size else float("nan")
     sigma = max(NOISE_FLOOR, scale, rms if np.isfinite(rms) else 0.0)
     w, U = np.linalg.eigh(J[inl].T @ J[inl])
-    std = np.asarray(sigma / np.sqrt(np.maximum(w, 1e-300)), dtype=np.float64)
+    some = w > RANK_TOL * max(float(w.max(initial=0.0)), 1e-300)
+    std = np.full(6, np.inf)
+    std[some] = sigma / np.sqrt(w[some])
     free = _free_directions(U[:, std > FREE_MOTION], std[std > FREE_MOTION], c, L, T)
     return Registration(T, rms * 1e3, r * 1e3, outliers, free, float(std.max()) * 1e3, total)
+
+
+def check(
+    reg: Registration,
+    lines: Sequence[int],
+    max_residual_mm: float = MAX_RESIDUAL_MM,
+    allow_unconstrained: bool = False,
+) -> None:
+    """Refuse a registration that is not a pose to scan with: the touches (inliers) off
+    the fitted surface by an RMS above ``max_residual_mm``, or directions the touches do
+    not pin down (unless ``allow_unconstrained``). ``lines``: each touch's line in its
+    file, for the message.
+
+    Raises:
+        RegistrationError: one line naming the RMS, the worst touch and the limit, or
+            the free directions.
+    """
+    r = reg.residuals_mm
+    inl = np.setdiff1d(np.arange(len(r)), reg.outliers)
+    if not reg.rms_mm <= max_residual_mm:  # (nan: refused)
+        w = int(inl[np.argmax(np.abs(r[inl]))]) if inl.size else int(np.argmax(np.abs(r)))
+        raise RegistrationError(
+            f"the touches do not fit the surface: RMS residual {reg.rms_mm:.1f} mm over "
+            f"{inl.size} of {len(r)} touches, the worst touch {w} (line {lines[w]}) "
+            f"{r[w]:+.1f} mm, more than --max-residual {max_residual_mm:g} mm: check --init, "
+            "the mesh (--units) and that each touch was on the skin"
+        )
+    if reg.unconstrained and not allow_unconstrained:
+        free = "; ".join(f"{f.describe()} ({f.how_free()})" for f in reg.unconstrained)
+        raise RegistrationError(
+            f"the touches do not pin the pose down (a std above {FREE_MOTION * 1e3:g} mm): "
+            f"{free}: touch more points, where the surface turns the other ways too, or "
+            "accept it with --allow-unconstrained"
+        )
 
 
 def _robust_scale(r: Float) -> float:
@@ -287,19 +348,18 @@ def _t3(v: Float) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
-def read_points(path: str | Path) -> Float:
+def read_points(path: str | Path) -> tuple[Float, list[int]]:
     """Touched points from a CSV with the header x,y,z (m, base frame), as
-    ``geometry.table`` reads tables.
+    ``geometry.table`` reads tables, and the line of each.
 
     Raises:
         RegistrationError: an unreadable file, no header, more than MAX_POINTS rows, or
             a line that is not three finite numbers (named with its line number).
     """
     try:
-        pts = [
-            xyz
-            for _, xyz in table.rows(path, ("x", "y", "z"), "points", MAX_POINTS, MAX_POINTS_BYTES)
-        ]
+        rows = list(table.rows(path, ("x", "y", "z"), "points", MAX_POINTS, MAX_POINTS_BYTES))
     except ValueError as exc:
         raise RegistrationError(str(exc)) from None
-    return np.array(pts, dtype=np.float64).reshape(-1, 3)
+    return np.array([xyz for _, xyz in rows], dtype=np.float64).reshape(-1, 3), [
+        line for line, _ in rows
+    ]

@@ -303,20 +303,69 @@ def test_touch_appends_the_tip_of_the_current_state_in_the_base_frame(
     assert np.linalg.norm(rows[0] - rows[1]) > 0.05  # (the postures differ)
 
 
+# (x, y) on the phantom, m: on the flanks of its three features and across its front, so
+# that the touches pin every direction of the pose down
+ON_PHANTOM = [
+    (0.075, 0.04),
+    (0.06, 0.025),
+    (-0.075, 0.04),
+    (-0.06, 0.055),
+    (0.0, -0.05),
+    (0.01, -0.06),
+    (0.0, 0.0),
+    (0.1, -0.05),
+    (-0.1, -0.05),
+    (-0.03, 0.08),
+]
+
+
+def _posture_touching(t: Touching, target: NDArray[np.float64]) -> NDArray[np.float64]:
+    """dq from q_start that puts the model's tool tip at ``target`` (base frame):
+    damped least squares on the position."""
+    robot = t.controller.law.robot
+    q0 = np.array(t.emu.cfg.q_start)
+    q = q0.copy()
+    for _ in range(200):
+        e = target - robot.tool_pose(q)[0]
+        if np.linalg.norm(e) < 1e-7:
+            return q - q0
+        J = robot.dynamics(q, np.zeros(7)).J[:3]
+        q = q + J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(3), e)
+    raise AssertionError(f"no posture puts the tip at {target}")
+
+
 def test_touches_feed_meshimp_register(
     touching: Touching, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """What ``ctl touch`` appends is what ``register`` reads: the tip placed on the
+    emulator's phantom at ten points gives the phantom's pose (the config's
+    surface.position, level) from a guess 10 mm and 3 degrees off; the tips of
+    arbitrary postures, in the air or through the body, are refused in one line."""
     from meshimp.cli import main
 
-    out = tmp_path / "points.csv"
+    body = touching.emu.body  # where the emulator's phantom is (the mesh's own surface)
+    xy = np.array(ON_PHANTOM)
+    u = np.column_stack([xy, body.height(xy[:, 0], xy[:, 1])])
+    on = tmp_path / "on.csv"
+    for p in u @ body.R.T + body.origin + body.offset:
+        touching.place(list(_posture_touching(touching, p)))
+        assert _touch(touching, on, capsys)[0] == 0
+    init = ["--init", "0.56", "0.005", "-0.005", "1", "-2", "2"]
+    code = main(["register", "--points", str(on), *init, "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert code == 0 and len(result["residuals_mm"]) == len(ON_PHANTOM), result
+    assert result["unconstrained"] == [] and result["rms_mm"] < 1.0, result
+    T = np.array(result["T_base_surface"])
+    assert np.linalg.norm(T[:3, 3] - body.origin) < 2e-3, T
+    assert np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))) < 0.5, T
+
+    air = tmp_path / "air.csv"
     for dq in POSTURES:
         touching.place(dq)
-        assert _touch(touching, out, capsys)[0] == 0
-    code = main(
-        ["register", "--points", str(out), "--init", "0.55", "0", "0", "0", "0", "0", "--json"]
-    )
-    result = json.loads(capsys.readouterr().out)
-    assert code == 0 and len(result["residuals_mm"]) == len(POSTURES), result
+        assert _touch(touching, air, capsys)[0] == 0
+    code = main(["register", "--points", str(air), *init])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "RMS residual" in err, err
 
 
 def test_touch_is_refused_before_the_first_valid_state(

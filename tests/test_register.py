@@ -5,6 +5,7 @@ form), CSV and config errors."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from meshimp.cli.register import write_pose
 from meshimp.geometry.phantom import DEFAULT_PATH
 from meshimp.geometry.register import RegistrationError, pose_matrix, read_points, register
 from tests.meshes import torso_cm
+from tests.surfaces import grid_mesh
 
 T_TRUE = pose_matrix([0.55, 0.02, 0.1], [0.05, -0.1, 0.3])
 
@@ -133,7 +135,7 @@ def test_read_points_names_the_line(tmp_path: Path) -> None:
         read_points(p)
     p.write_text("x,y,z\n1,2,3\n")
     with pytest.raises(RegistrationError, match="at least 6 touches"):
-        register(np.eye(3), np.array([[0, 1, 2]]), read_points(p), np.eye(4))
+        register(np.eye(3), np.array([[0, 1, 2]]), read_points(p)[0], np.eye(4))
 
 
 def test_write_pose_keeps_the_rest(tmp_path: Path) -> None:
@@ -237,3 +239,149 @@ def test_write_pose_does_not_replace_a_symlink_planted_after_the_check(tmp_path:
     with pytest.raises(RegistrationError, match=f"{link}: cannot write the config: .*symlink"):
         write_pose(link, [0.5, 0.0, 0.0], [0.0, 0.0, 0.1])
     assert link.is_symlink() and target.read_text() == CONFIG
+
+
+def _csv(path: Path, P: np.ndarray, blank_after: int | None = None) -> Path:
+    rows = [",".join(f"{v!r}" for v in p) for p in P.tolist()]
+    if blank_after is not None:
+        rows.insert(blank_after, "")  # (a blank line: the touches' lines are not index + 2)
+    path.write_text("x,y,z\n" + "\n".join(rows) + "\n")
+    return path
+
+
+def _phantom_touches(k: int, rng: np.random.Generator) -> np.ndarray:
+    """k touches on the bundled phantom at T_TRUE, exact."""
+    from meshimp.geometry.io import read_mesh
+
+    V, _ = read_mesh(DEFAULT_PATH)
+    return _touch(V, rng.choice(len(V), k, replace=False), 0.0, rng)
+
+
+INIT_NEAR = [
+    *(T_TRUE[:3, 3] + [0.005, -0.005, 0.0]),
+    *np.degrees(Rotation.from_matrix(T_TRUE[:3, :3]).as_euler("xyz")) + 1.0,
+]
+
+
+def test_touches_off_the_surface_are_refused_and_not_written(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Touches 0-50 mm off the phantom along z (every one an inlier of the robust fit)
+    were a pose with exit 0 that --write-config wrote. Refused in one line: the RMS
+    residual, the worst touch by index and line, the limit; the config unchanged. The
+    operator can widen the limit deliberately."""
+    rng = np.random.default_rng(5)
+    P = _phantom_touches(12, rng)
+    P[:, 2] += rng.uniform(-0.05, 0.05, len(P))
+    csv = _csv(tmp_path / "t.csv", P, blank_after=3)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(CONFIG)
+    argv = ["register", "--points", str(csv), "--init", *map(str, INIT_NEAR)]
+    assert main([*argv, "--write-config", str(cfg)]) == 2
+    cap = capsys.readouterr()
+    err = cap.err.strip()
+    assert len(err.splitlines()) == 1 and cap.out == "", cap
+    m = re.search(
+        r"RMS residual ([\d.]+) mm .* worst touch (\d+) \(line (\d+)\) ([-+][\d.]+) mm"
+        r".* --max-residual 5 mm",
+        err,
+    )
+    assert m is not None, err
+    assert float(m[1]) > 10.0
+    i, line = int(m[2]), int(m[3])
+    assert line == i + 2 + (i >= 3)  # the header, and the blank line after the third touch
+    assert cfg.read_text() == CONFIG
+    # (so far off, the fit's std is also above FREE_MOTION: both widened on purpose)
+    assert main([*argv, "--json", "--max-residual", "100", "--allow-unconstrained"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["rms_mm"] == pytest.approx(float(m[1]), abs=0.05)
+    assert abs(out["residuals_mm"][i]) == pytest.approx(abs(float(m[4])), abs=0.05)
+    for bad in ("0", "-1", "nan", "inf"):
+        with pytest.raises(SystemExit, match="2"):
+            main([*argv, "--max-residual", bad])
+        assert "--max-residual" in capsys.readouterr().err
+
+
+def test_the_default_limit_takes_touches_on_a_real_body() -> None:
+    """The README's justification of --max-residual's 5 mm: 20 touches on the emulator's
+    body model (the phantom with its 1.5 mm shape error and 0.25 mm scan noise, moved by
+    its registration error) pressed 0-4 mm into the skin fit the phantom's mesh at an
+    RMS of 1-2 mm, well inside the limit; the pose is the body's within 10 mm where the
+    touches are (the smooth shape error lets it slide along the surface: some of these
+    seeds' std are above FREE_MOTION, which ``check`` refuses on its own)."""
+    from meshimp.geometry.io import read_mesh
+    from meshimp.geometry.register import MAX_RESIDUAL_MM, check
+    from meshimp.hw_sim.realism import Body, BodyModel
+
+    V, F = read_mesh(DEFAULT_PATH)
+    origin = (0.55, 0.0, 0.0)
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        body = Body(BodyModel(), origin, rng)
+        u = V[rng.choice(len(V), 20, replace=False)].copy()
+        u[:, 2] = body.height(u[:, 0], u[:, 1])
+        pressed = rng.uniform(0.0, 4e-3, len(u))
+        P = (u - pressed[:, None] * [0.0, 0.0, 1.0]) @ body.R.T + body.origin + body.offset
+        r = register(V, F, P, pose_matrix(origin, [0.0, 0.0, 0.0]))
+        assert r.rms_mm < MAX_RESIDUAL_MM / 2, r.rms_mm
+        check(r, list(range(2, 22)), allow_unconstrained=True)  # the residuals accepted
+        truth = pose_matrix(body.origin + body.offset, body.rotvec)
+        truth[:3, :3] = body.R
+        c = u.mean(axis=0)
+        err = (
+            r.T_base_surface[:3, :3] @ c
+            + r.T_base_surface[:3, 3]
+            - (truth[:3, :3] @ c + truth[:3, 3])
+        )
+        assert np.linalg.norm(err) < 10e-3
+
+
+@pytest.mark.parametrize("case", ["identical", "collinear"])
+def test_unconstrained_directions_are_refused_unless_allowed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str
+) -> None:
+    """Six touches at one point, or along a line, leave directions no touch constrains:
+    their std was shown as up to 1e149 mm (a 1e-300 floor), and the pose, arbitrary
+    along them, was written. Now they are reported as not constrained at all (null in
+    JSON), and the registration is refused unless --allow-unconstrained."""
+    t = np.linspace(-0.05, 0.05, 20)
+    V, F = grid_mesh(lambda u, v: np.stack([u, v, 0 * u], axis=-1), t, t)  # a plane z = 0
+    s = np.zeros(6) if case == "identical" else np.linspace(-0.03, 0.03, 6)
+    P = np.column_stack([s, 0 * s, 0 * s]) + [0.55, 0.0, 0.0]
+    csv = _csv(tmp_path / "t.csv", P)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(CONFIG)
+    argv = [
+        "register",
+        "--mesh",
+        str(_plane_obj(tmp_path, V, F)),
+        "--points",
+        str(csv),
+        "--init",
+        "0.55",
+        "0",
+        "0",
+        "0",
+        "0",
+        "0",
+        "--write-config",
+        str(cfg),
+    ]
+    assert main(argv) == 2
+    cap = capsys.readouterr()
+    err = cap.err.strip()
+    assert len(err.splitlines()) == 1 and "--allow-unconstrained" in err, err
+    assert "not constrained at all" in err and "e+" not in err, err
+    assert cfg.read_text() == CONFIG
+    assert main([*argv, "--allow-unconstrained"]) == 0
+    out = capsys.readouterr().out
+    assert "not constrained at all" in out and "e+" not in out, out
+    assert main([*argv, "--allow-unconstrained", "--json"]) == 0
+    js = json.loads(capsys.readouterr().out)  # strict JSON: no Infinity
+    assert js["std_mm"] is None and None in [f["std_mm"] for f in js["unconstrained"]]
+
+
+def _plane_obj(tmp_path: Path, V: np.ndarray, F: np.ndarray) -> Path:
+    p = tmp_path / "plane.obj"
+    trimesh.Trimesh(V, F, process=False).export(p)
+    return p

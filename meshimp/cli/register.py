@@ -15,11 +15,12 @@ import yaml
 
 from meshimp.cli import args as args_
 from meshimp.geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
+from meshimp.geometry.register import MAX_RESIDUAL_MM
 
 
 def command(args: argparse.Namespace) -> int:
     from meshimp.geometry.io import read_mesh, to_metres
-    from meshimp.geometry.register import pose_matrix, read_points, register
+    from meshimp.geometry.register import check, pose_matrix, read_points, register
     from meshimp.geometry.validate import as_arrays
 
     problem = None if args.write_config is None else args_.unwritable(args.write_config)
@@ -31,12 +32,13 @@ def command(args: argparse.Namespace) -> int:
         return 2
     V, F = as_arrays(*read_mesh(args.mesh), args_.shown(args.mesh))
     V = to_metres(V, args.units, args_.shown(args.mesh))
-    points = read_points(args.points)
+    points, lines = read_points(args.points)
     if args.write_config is not None:
         surface_block(args.write_config)  # refuse a config we could not edit before fitting
     x, y, z, roll, pitch, yaw = args.init
     T0 = pose_matrix([x, y, z], np.radians([roll, pitch, yaw]))
     result = register(V, F, points, T0)
+    check(result, lines, args.max_residual, args.allow_unconstrained)  # before writing
     out: dict[str, Any] = {"mesh": str(args.mesh), "points": str(args.points), **result.as_dict()}
     if args.write_config is not None:
         write_pose(args.write_config, out["position"], out["rpy"])
@@ -58,16 +60,16 @@ def command(args: argparse.Namespace) -> int:
         f"rpy             {[round(v, 6) for v in rpy]} rad "
         f"({[round(float(np.degrees(v)), 3) for v in rpy]} deg)"
     )
-    print(
-        f"rms             {result.rms_mm:.3f} mm (inliers), pose std up to {result.std_mm:.2f} mm"
-    )
+    std = "unbounded" if np.isinf(result.std_mm) else f"up to {result.std_mm:.2f} mm"
+    print(f"rms             {result.rms_mm:.3f} mm (inliers), pose std {std}")
     res = ", ".join(f"{r:+.2f}" for r in result.residuals_mm)
     print(f"residuals mm    {res}")
     if result.outliers.size:
-        print(f"outliers        touches {result.outliers.tolist()} (0-based, after the header)")
+        which = ", ".join(f"{i} (line {lines[i]})" for i in result.outliers.tolist())
+        print(f"outliers        touches {which} (0-based, after the header)")
     if result.unconstrained:
         for f in result.unconstrained:
-            print(f"unconstrained   {f.describe()} (std {f.std_mm:.1f} mm)")
+            print(f"unconstrained   {f.describe()} ({f.how_free()})")
     else:
         print("unconstrained   none: the touches pin the pose down")
     if args.write_config is not None:
@@ -187,6 +189,19 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         required=True,
         metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
         help="initial guess of the surface pose: position in m, xyz Euler angles in degrees",
+    )
+    p.add_argument(
+        "--max-residual",
+        type=args_.positive_float,
+        default=MAX_RESIDUAL_MM,
+        metavar="MM",
+        help="refuse the fit when the touches' RMS residual to the surface exceeds this "
+        f"(default {MAX_RESIDUAL_MM:g} mm: see the README)",
+    )
+    p.add_argument(
+        "--allow-unconstrained",
+        action="store_true",
+        help="accept a pose the touches do not pin down along some direction",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument(
