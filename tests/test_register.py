@@ -266,7 +266,7 @@ INIT_NEAR = [
 def test_touches_off_the_surface_are_refused_and_not_written(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Touches 0-50 mm off the phantom along z (every one an inlier of the robust fit)
+    """Touches 0-50 mm off the phantom along z (all but one inliers of the robust fit)
     were a pose with exit 0 that --write-config wrote. Refused in one line: the RMS
     residual, the worst touch by index and line, the limit; the config unchanged. The
     operator can widen the limit deliberately."""
