@@ -82,7 +82,7 @@ def rows(
             f"{name}: not UTF-8 text (byte {data[exc.start]:#04x} at offset {exc.start}); "
             "save it as CSV UTF-8"
         ) from None
-    reader = csv.reader(text.splitlines())
+    reader = csv.reader(text.splitlines(), skipinitialspace=True)
     want = ",".join(columns)
     try:
         header = next(reader, [])

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import reprlib
 import stat
 import sys
@@ -720,6 +721,12 @@ def _keys_once(node: yaml.Node, path: str, top: str, seen: set[int]) -> None:
         lines: dict[str, int] = {}
         for key, value in node.value:
             inner = path
+            if key.tag == "tag:yaml.org,2002:merge":
+                # its keys may also be given by the mapping or another merge, of which
+                # YAML keeps one without a word: the rule above would not see them
+                raise ConfigError(
+                    f"{top}:{key.start_mark.line + 1}: a YAML merge key (<<); write the keys out"
+                )
             if isinstance(key, yaml.ScalarNode):
                 line = key.start_mark.line + 1
                 if key.value in lines:
@@ -736,6 +743,7 @@ def _keys_once(node: yaml.Node, path: str, top: str, seen: set[int]) -> None:
 
 
 _NUMBER_TAGS = ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float")
+_OCTAL = re.compile(r"[-+]?0[0-7_]+")  # YAML 1.1's octal integers: 03000 is 1536
 
 
 def _plain_number(node: yaml.ScalarNode, top: str) -> None:
@@ -751,6 +759,12 @@ def _plain_number(node: yaml.ScalarNode, top: str) -> None:
     digits = sum(c.isdigit() for c in text)
     if node.tag.endswith(":int") and digits > sys.get_int_max_str_digits():
         raise ConfigError(f"{where}: an integer of {digits} digits; no setting has as many")
+    if node.tag.endswith(":int") and _OCTAL.fullmatch(text):
+        octal = int(text.replace("_", ""), 8)
+        raise ConfigError(
+            f"{where}: {text} reads as an octal number in YAML 1.1 ({octal}); write it "
+            "without the leading 0"
+        )
 
 
 def load(path: str | Path, overrides: dict[str, Any] | None = None) -> ServiceConfig:

@@ -1,0 +1,302 @@
+"""Red team on session 14's change (helper-43): the mode switch's uncommitted old mode,
+the tracking wrench in the telemetry, the config's YAML number checks, the bounded CSV
+reader at its edges. Each test is a hostile case; those that found a defect failed
+before its fix."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meshimp.bridge.telemetry import TelemetryRing, record
+from meshimp.bridge.udp import write_key
+from meshimp.control.controller import Gains, JointState, MeshImpedanceLaw
+from meshimp.control.modes import (
+    Autonomous,
+    CartesianFeedForward,
+    Controller,
+    HandsOn,
+    MeshFeedForward,
+    Mode,
+)
+from meshimp.control.scene import Scene, default_scene
+from meshimp.control.trajectory import Lissajous
+from meshimp.experiment import tracking_peaks
+from meshimp.geometry import table
+from meshimp.schema import ConfigError, load
+
+CONFIG = Path(__file__).resolve().parent.parent / "config"
+DT = 1.0 / 3000.0
+K = np.array([2500.0, 2500.0, 1000.0, 50.0, 50.0])
+SEED_ABC = (3.0, 4.0, 4.0)
+
+
+# --- configs: YAML 1.1 numbers and merges ------------------------------------------
+
+
+@pytest.fixture()
+def config_text(tmp_path: Path) -> str:
+    key = tmp_path / "udp.key"
+    write_key(key)
+    text = (CONFIG / "autonomous.yaml").read_text()
+    text = text.replace("robots/miro.xml", str(CONFIG / "robots" / "miro.xml"))
+    text = text.replace("phantoms/torso.obj", str(CONFIG / "phantoms" / "torso.obj"))
+    return text.replace("~/.config/meshimp/udp.key", str(key))
+
+
+def _load(tmp_path: Path, text: str) -> float:
+    p = tmp_path / "c.yaml"
+    p.write_text(text)
+    return float(load(p).control.rate_hz)
+
+
+def test_the_config_fixture_loads_as_written(tmp_path: Path, config_text: str) -> None:
+    assert "  rate_hz: 3000\n" in config_text
+    assert _load(tmp_path, config_text) == 3000.0
+
+
+@pytest.mark.parametrize("written", ["03000", "+03000", "0_3000"])
+def test_a_leading_zero_integer_is_refused_not_read_as_octal(
+    tmp_path: Path, config_text: str, written: str
+) -> None:
+    """YAML 1.1 reads 03000 as octal: 1536 Hz, in range, loaded without a word (a
+    YAML 1.2 reader, or a person, reads 3000)."""
+    text = config_text.replace("rate_hz: 3000", f"rate_hz: {written}")
+    with pytest.raises(ConfigError, match=rf"c\.yaml:\d+: {re.escape(written)} .*octal"):
+        _load(tmp_path, text)
+
+
+@pytest.mark.parametrize("written", ["3_000", "0", "3000", "0xBB8"])
+def test_numbers_that_read_as_written_still_load(
+    tmp_path: Path, config_text: str, written: str
+) -> None:
+    text = config_text.replace("rate_hz: 3000", f"rate_hz: {written}")
+    if written == "0":
+        with pytest.raises(ConfigError, match="rate_hz: 0 must be >= 100"):
+            _load(tmp_path, text)
+    else:
+        assert _load(tmp_path, text) == 3000.0
+
+
+@pytest.mark.parametrize(
+    "merge",
+    [
+        "  <<: {rate_hz: 1000}\n  rate_hz: 3000",  # the explicit key wins over the merge
+        "  <<: [{rate_hz: 1000}, {rate_hz: 3000}]",  # the first merged mapping wins
+    ],
+)
+def test_a_merge_key_cannot_give_a_key_twice(tmp_path: Path, config_text: str, merge: str) -> None:
+    """The duplicate-key rule (YAML would keep one without a word) held for keys
+    written twice, not for a key given again through a YAML merge (<<)."""
+    text = config_text.replace("  rate_hz: 3000", merge, 1)
+    with pytest.raises(ConfigError, match=r"c\.yaml:\d+: .*merge"):
+        _load(tmp_path, text)
+
+
+# --- CSV tables at their edges -------------------------------------------------------
+
+
+def _rows(tmp_path: Path, data: bytes, max_rows: int = 3, max_bytes: int = 1000) -> list:
+    p = tmp_path / "t.csv"
+    p.write_bytes(data)
+    return list(table.rows(p, ("x", "y", "z"), "points", max_rows, max_bytes))
+
+
+def test_csv_limits_hold_at_their_edges(tmp_path: Path) -> None:
+    data = b"x,y,z\n1,2,3\n4,5,6\n7,8,9\n"
+    assert len(_rows(tmp_path, data, max_rows=3, max_bytes=len(data))) == 3
+    with pytest.raises(ValueError, match=r"t\.csv:4: more than 2 points"):
+        _rows(tmp_path, data, max_rows=2)
+    with pytest.raises(ValueError, match=rf"{len(data)} bytes, larger than {len(data) - 1}"):
+        _rows(tmp_path, data, max_bytes=len(data) - 1)
+
+
+@pytest.mark.parametrize("eol", [b"\r\n", b"\r"])
+def test_csv_line_ends_of_other_systems_give_the_same_rows_and_lines(
+    tmp_path: Path, eol: bytes
+) -> None:
+    data = eol.join([b'"x", "y" ,"z"', b"1,2,3", b"", b"4,5,6", b"x,1,2"]) + eol
+    with pytest.raises(ValueError, match=r"t\.csv:5: not numbers: 'x,1,2'"):
+        _rows(tmp_path, data)
+    got = _rows(tmp_path, data.rsplit(b"x,1,2", 1)[0])
+    assert got == [(2, [1.0, 2.0, 3.0]), (4, [4.0, 5.0, 6.0])]
+
+
+@pytest.mark.parametrize(
+    ("cell", "value"), [("-0", -0.0), (".5", 0.5), ("5.", 5.0), ("1E+2", 100.0)]
+)
+def test_csv_number_spellings(tmp_path: Path, cell: str, value: float) -> None:
+    assert _rows(tmp_path, f"x,y,z\n{cell},0,0\n".encode())[0][1][0] == value
+
+
+@pytest.mark.parametrize("cell", ["1_0", "0x10", "1e400", "--1", "1,5"])
+def test_csv_numbers_that_are_not_refused_by_line(tmp_path: Path, cell: str) -> None:
+    with pytest.raises(ValueError, match=r"t\.csv:2: "):
+        _rows(tmp_path, f'x,y,z\n"{cell}",0,0\n'.encode())
+
+
+# --- the mode switch's uncommitted old mode ------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return default_scene(height=0.016, tilt_rad=0.1)
+
+
+def _modes(law: MeshImpedanceLaw, scene: Scene) -> dict[str, Mode]:
+    rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
+    off = Lissajous(0.01, 0.5, SEED_ABC, (rho0[0] + 0.02, rho0[1]), 0.002, 0.0)
+    return {
+        "hands_on": HandsOn(law, np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), d=0.005),
+        "autonomous": Autonomous(law, K, off, approach=0.05),
+        "mesh_ff": MeshFeedForward(law, K, off, 2.0),
+        "cartesian_ff": CartesianFeedForward(
+            law, np.array([2500, 2500, 0, 50, 50, 50.0]), off, 1.0
+        ),
+    }
+
+
+def _setup(scene: Scene, tracking: bool = True) -> tuple[MeshImpedanceLaw, Controller]:
+    gains = Gains(
+        K,
+        q_null=scene.q_start,
+        tracking_window=1e-3 if tracking else 0.0,
+        tracking_force_max=5.0,
+        tracking_torque_max=0.5,
+        tau_rate_max=np.full(7, 1e9),  # (no rate limit: the blend itself is seen)
+    )
+    law = MeshImpedanceLaw(scene.robot, scene.task, gains, DT)
+    return law, Controller(law, _modes(law, scene), "autonomous", ramp_time=0.02)
+
+
+def _state(scene: Scene, i: int) -> JointState:
+    u = np.random.default_rng(1).normal(size=7)
+    u *= 0.02 / np.linalg.norm(u)
+    w = 2 * np.pi * 3.0
+    t = i * DT
+    return JointState(scene.q_start + np.sin(w * t) * u, w * np.cos(w * t) * u, np.zeros(7))
+
+
+class _Boom(Exception):
+    pass
+
+
+def test_an_exception_in_the_old_mode_leaves_the_law_state_as_it_was(scene: Scene) -> None:
+    law, ctl = _setup(scene)
+    for i in range(20):
+        assert ctl.update(_state(scene, i), i * DT).fault is None
+    law.fade_state[:2] = (0.3, 0.0)  # a dry tank: a step would refill it
+    before = (law._hint, law.fade_state[:2].copy())
+    old = ctl.mode
+    ctl.switch("hands_on")
+
+    def boom(t: float, state: JointState) -> None:
+        law.torque(state, old.setpoint(t))  # type: ignore[attr-defined]
+        raise _Boom
+
+    old.command = boom  # type: ignore[method-assign]
+    with pytest.raises(_Boom):
+        ctl.update(_state(scene, 20), 20 * DT)
+    assert law._hint == before[0]
+    np.testing.assert_array_equal(law.fade_state[:2], before[1])
+
+
+def test_a_faulting_old_mode_leaves_the_new_modes_command_and_law_state(scene: Scene) -> None:
+    """The old mode faults (a non-finite set-point) mid-ramp: the command is the new
+    mode's, not a fault, not NaN; the law's state is what the new mode stepped."""
+    law, ctl = _setup(scene)
+    for i in range(20):
+        assert ctl.update(_state(scene, i), i * DT).fault is None
+    old = ctl.mode
+    ctl.switch("hands_on")
+    assert ctl.update(_state(scene, 20), 20 * DT).fault is None
+    old.traj = Lissajous(float("nan"), 0.5, SEED_ABC, (0.0, 0.0), 0.0, 0.0)  # type: ignore[attr-defined]
+    for i in range(21, 30):
+        cmd = ctl.update(_state(scene, i), i * DT)
+        assert cmd.fault is None and np.all(np.isfinite(cmd.tau)), i
+    assert np.all(np.isfinite(law.fade_state[:2]))
+
+
+def _switch_run(scene: Scene, plan: dict[int, str], n: int, tracking: bool = True):  # type: ignore[no-untyped-def]
+    law, ctl = _setup(scene, tracking)
+    taus, wrenches = [], []
+    for i in range(n):
+        if i in plan:
+            ctl.switch(plan[i])
+        cmd = ctl.update(_state(scene, i), i * DT)
+        assert cmd.fault is None, i
+        taus.append(cmd.tau.copy())
+        wrenches.append(law.rates.wrench.copy())
+    return law, np.array(taus), np.array(wrenches)
+
+
+def test_a_switch_storm_keeps_the_law_finite_and_the_tank_bounded(scene: Scene) -> None:
+    """A switch every cycle among four modes (mesh and Cartesian): every command is
+    finite, the fade's alpha in [0, 1], its tank in [0, tank_max]."""
+    names = ["hands_on", "mesh_ff", "cartesian_ff", "autonomous"]
+    plan = {i: names[i % 4] for i in range(10, 200)}
+    law, taus, _ = _switch_run(scene, plan, 220)
+    assert np.all(np.isfinite(taus))
+    alpha, tank = law.fade_state[:2]
+    assert 0.0 <= alpha <= 1.0 and 0.0 <= tank <= law.params.tank_max
+
+
+def test_the_tracking_wrench_is_zero_in_cartesian_ff_and_across_a_switch_to_it(
+    scene: Scene,
+) -> None:
+    """Eq. (24) has no tracking feed-forward: once cartesian_ff is the new mode the
+    law's tracking wrench (what telemetry reports) is zero from the first ramp cycle,
+    though the old mesh mode's evaluation wrote one."""
+    _, _, wrenches = _switch_run(scene, {30: "cartesian_ff"}, 60)
+    assert np.any(wrenches[:30] != 0.0)  # the mesh mode tracks: the test can fail
+    np.testing.assert_array_equal(wrenches[30:], 0.0)
+
+
+def test_the_tracking_wrench_is_zero_with_tracking_off(scene: Scene) -> None:
+    _, _, wrenches = _switch_run(scene, {30: "mesh_ff"}, 60, tracking=False)
+    np.testing.assert_array_equal(wrenches, 0.0)
+
+
+# --- telemetry and the experiment's peaks --------------------------------------------
+
+
+def _put(ring: TelemetryRing, i: int, tracking: np.ndarray | None) -> None:
+    z = np.zeros(5)
+    assert ring.put(0.001 * i, i, np.zeros(7), np.zeros(7), z, z, None, tracking)
+
+
+def test_a_ring_slot_reused_without_tracking_does_not_keep_the_old_wrench() -> None:
+    """A ring's slot written with a tracking wrench, then (wrapped) without: the second
+    record's tracking_wrench is None, not the stale one."""
+    ring = TelemetryRing(2)
+    try:
+        _put(ring, 0, np.arange(6.0) + 1)
+        _put(ring, 1, None)
+        got = [record(r) for r in ring.take()]
+        _put(ring, 2, None)
+        _put(ring, 3, np.full(6, 2.0))
+        got += [record(r) for r in ring.take()]
+    finally:
+        ring.close()
+    assert [r["tracking_wrench"] for r in got] == [
+        [1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+        None,
+        None,
+        [2.0] * 6,
+    ]
+
+
+def test_the_peaks_of_a_run_without_tracking_and_with_mixed_records() -> None:
+    rec = [{"tracking_wrench": None}] * 3
+    assert tracking_peaks(rec) == {"tracking_force_peak_N": None, "tracking_torque_peak_Nm": None}
+    rec = [
+        {"tracking_wrench": None},
+        {"tracking_wrench": [3.0, 4.0, 0.0, 0.0, 0.0, -2.0]},
+        {"tracking_wrench": [0.0, 0.0, -1.0, 1.0, 1.0, 1.0]},
+    ]
+    got = tracking_peaks(rec)
+    assert got["tracking_force_peak_N"] == 5.0
+    assert got["tracking_torque_peak_Nm"] == pytest.approx(2.0)
