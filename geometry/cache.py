@@ -79,7 +79,10 @@ def open_trusted(directory: Path, make: bool, what: str = "geometry cache") -> i
     """A descriptor of ``directory`` if a cache may use it (made if missing and
     ``make``), else None: absent, or refused with its warning (once), naming ``what``
     (the compiled kernels' cache, ``kernel_cache``, is held to the same rule)."""
-    why = exposed(directory)  # (before mkdir, which follows symlinks)
+    try:
+        why = exposed(directory)  # (before mkdir, which follows symlinks)
+    except OSError as exc:  # (a relative directory below a cwd since removed)
+        why = exc.strerror
     if why is None:
         try:
             if make:

@@ -5,7 +5,12 @@ before its fix."""
 
 from __future__ import annotations
 
+import errno
+import os
 import re
+import stat
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +30,7 @@ from meshimp.control.modes import (
 from meshimp.control.scene import Scene, default_scene
 from meshimp.control.trajectory import Lissajous
 from meshimp.experiment import tracking_peaks
-from meshimp.geometry import table
+from meshimp.geometry import cache, table
 from meshimp.schema import ConfigError, load
 
 CONFIG = Path(__file__).resolve().parent.parent / "config"
@@ -300,3 +305,47 @@ def test_the_peaks_of_a_run_without_tracking_and_with_mixed_records() -> None:
     got = tracking_peaks(rec)
     assert got["tracking_force_peak_N"] == 5.0
     assert got["tracking_torque_peak_Nm"] == pytest.approx(2.0)
+
+
+# --- files: the caches and io.replacing ----------------------------------------------
+
+
+def test_a_relative_cache_dir_below_a_removed_cwd_is_skipped_not_a_traceback(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """MESHIMP_CACHE_DIR=cache from a shell whose directory another one removed: the
+    kernel cache is configured at import, so an exception there broke every command."""
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    monkeypatch.chdir(gone)
+    gone.rmdir()
+    assert cache.open_trusted(Path("cache"), make=True) is None
+    assert "geometry cache cache not used" in caplog.text
+
+
+def test_a_full_disk_leaves_the_old_config_whole_and_no_temporary(tmp_path: Path) -> None:
+    """The config's replacement cannot be written (a file size limit, as a full disk):
+    the old config is there, unchanged with its mode, and no temporary is left."""
+    d = tmp_path / "etc"
+    d.mkdir(mode=0o755)
+    cfg = d / "c.yaml"
+    cfg.write_text("old: 1\n")
+    cfg.chmod(0o640)
+    script = (
+        "import resource, signal, sys\n"
+        "from pathlib import Path\n"
+        "from meshimp.geometry import io\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (4096, resource.RLIM_INFINITY))\n"
+        "try:\n"
+        "    with io.replacing(Path(sys.argv[1]), keep=True) as fh:\n"
+        "        fh.write('x' * 100000)\n"
+        "except OSError as exc:\n"
+        "    print('refused', exc.errno)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script, str(cfg)], capture_output=True, text=True, timeout=60
+    )
+    assert out.stdout.strip() == f"refused {errno.EFBIG}", out.stderr
+    assert sorted(os.listdir(d)) == ["c.yaml"]
+    assert cfg.read_text() == "old: 1\n" and stat.S_IMODE(cfg.stat().st_mode) == 0o640
