@@ -11,14 +11,18 @@ import re
 import stat
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from meshimp.bridge.inproc import InprocTransport
+from meshimp.bridge.service import SEQ_AMBIGUOUS, Lifecycle, ServiceLoop, WatchdogLimits
 from meshimp.bridge.telemetry import TelemetryRing, record
 from meshimp.bridge.udp import write_key
-from meshimp.control.controller import Gains, JointState, MeshImpedanceLaw
+from meshimp.control.controller import Gains, JointState, MeshImpedanceLaw, TorqueCommand
 from meshimp.control.modes import (
     Autonomous,
     CartesianFeedForward,
@@ -32,6 +36,7 @@ from meshimp.control.trajectory import Lissajous
 from meshimp.experiment import tracking_peaks
 from meshimp.geometry import cache, table
 from meshimp.schema import ConfigError, load
+from tests.test_service import Arm, FixedTorque, _cycles, _enabled
 
 CONFIG = Path(__file__).resolve().parent.parent / "config"
 DT = 1.0 / 3000.0
@@ -349,3 +354,67 @@ def test_a_full_disk_leaves_the_old_config_whole_and_no_temporary(tmp_path: Path
     assert out.stdout.strip() == f"refused {errno.EFBIG}", out.stderr
     assert sorted(os.listdir(d)) == ["c.yaml"]
     assert cfg.read_text() == "old: 1\n" and stat.S_IMODE(cfg.stat().st_mode) == 0o640
+
+
+# --- the state watchdog at SEQ_AMBIGUOUS, on a substituted clock ---------------------
+
+HZ = 100.0  # a period of 10 ms: a margin of 2 periods around the threshold is 20 ms
+
+
+class _JumpInUpdate(FixedTorque):
+    """FixedTorque whose update number ``at`` jumps the loop's clock ``seconds`` (the
+    loop stopped inside the update, as CLOCK_BOOTTIME sees it)."""
+
+    def __init__(self, at: int, jump: Callable[[], None]) -> None:
+        super().__init__()
+        self.at, self.jump = at, jump
+
+    def update(self, state: JointState, t: float) -> TorqueCommand:
+        if self.calls + 1 == self.at:
+            self.jump()
+        return super().update(state, t)
+
+
+@pytest.mark.parametrize("where", ["between-cycles", "in-the-update"])
+@pytest.mark.parametrize(
+    ("periods", "faults"), [(SEQ_AMBIGUOUS - 2, False), (SEQ_AMBIGUOUS + 2, True)]
+)
+def test_a_stall_just_under_and_over_seq_ambiguous_with_a_tight_window(
+    where: str, periods: int, faults: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A FAULT window of 4 periods (wait_factor 1, 3 misses), far below SEQ_AMBIGUOUS;
+    the loop stalls (its clock jumps) for SEQ_AMBIGUOUS -+ 2 periods, between two cycles
+    with a lockstep arm's state waiting or inside the update of one. Just under, the
+    documented rule (the seq tells such a stall) answers with controller torque; just
+    over, the clock counts: FAULT and no enabled torque for that state."""
+    real = time.clock_gettime
+    jump = [0.0]
+    monkeypatch.setattr(
+        time,
+        "clock_gettime",
+        lambda c: real(c) + (jump[0] if c == time.CLOCK_BOOTTIME else 0.0),
+    )
+
+    def stall() -> None:
+        jump[0] += periods / HZ
+
+    ctl = _JumpInUpdate(4, stall) if where == "in-the-update" else FixedTorque()
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, ctl, HZ, WatchdogLimits(wait_factor=1.0, missed_cycles=3))  # type: ignore[arg-type]
+    loop.configure()
+    loop.enable()
+    arm = Arm(theirs)
+    _cycles(loop, arm, 3)
+    assert loop.state is Lifecycle.ACTIVE
+    arm.answers()
+    arm.send_state()
+    if where == "between-cycles":
+        stall()
+    loop.run_cycle()  # state 3
+    enabled = [a.seq for a in _enabled(arm.answers())]
+    if faults:
+        assert loop.state is Lifecycle.FAULT and enabled == [], loop.status
+        reason = str(loop.status.last_fault)
+        assert reason.endswith("consecutive cycles without a valid state (limit 3)"), reason
+    else:
+        assert loop.state is Lifecycle.ACTIVE and enabled == [3], loop.status
