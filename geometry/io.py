@@ -5,6 +5,7 @@ room is the one every other imports)."""
 
 from __future__ import annotations
 
+import codecs
 import errno
 import grp
 import os
@@ -13,6 +14,7 @@ import secrets
 import stat
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
+from io import BytesIO
 from pathlib import Path
 from typing import IO, Any
 
@@ -310,10 +312,10 @@ def _refuse(path: str | Path, entry: os.stat_result, directory: os.stat_result) 
 
 
 def checked_path(path: str | Path) -> Path:
-    """The path, if it names an existing file of a supported format.
+    """The path, if it names an existing regular file of a supported format.
 
     Raises:
-        MeshFileError: unsupported suffix, or no such file.
+        MeshFileError: unsupported suffix, no such file, or not a regular file.
     """
     p = Path(path)
     if p.suffix.lower() not in FORMATS:
@@ -321,9 +323,20 @@ def checked_path(path: str | Path) -> Path:
             f"{shown(p)}: unsupported mesh format {p.suffix or '(no suffix)'!r}; "
             f"supported: {', '.join(FORMATS)}"
         )
-    if not p.is_file():
-        raise MeshFileError(f"{shown(p)}: mesh file not found")
+    try:
+        mode = os.stat(p).st_mode
+    except FileNotFoundError:
+        raise MeshFileError(f"{shown(p)}: mesh file not found") from None
+    except OSError as exc:  # (a symlink loop, a name too long, a directory not searchable)
+        raise MeshFileError(f"{shown(p)}: cannot read: {exc.strerror}") from exc
+    if not stat.S_ISREG(mode):
+        raise MeshFileError(
+            f"{shown(p)}: {_KINDS.get(stat.S_IFMT(mode), 'a device')}, not a regular file"
+        )
     return p
+
+
+_KINDS = {stat.S_IFDIR: "a directory", stat.S_IFIFO: "a FIFO", stat.S_IFSOCK: "a socket"}
 
 
 def read_bytes(path: Path) -> bytes:
@@ -339,7 +352,10 @@ def read_bytes(path: Path) -> bytes:
 
 
 def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Read vertices and faces, merging the per-face vertices of STL files.
+    """Read vertices and faces, merging the per-face vertices of STL files. trimesh
+    reads the file; what it would misread or report without saying where is checked
+    here first: a binary STL's size against its triangle count, text that is not
+    UTF-8 (trimesh would guess an encoding), an OBJ's lines (``_obj_defect``).
 
     Args:
         path: an .stl, .obj or .ply file.
@@ -353,10 +369,23 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
     """
     p = checked_path(path)
     name = shown(p)
+    data = read_bytes(p)
+    kind = p.suffix.lower()[1:]
+    text = ""
+    if kind == "stl":
+        _check_stl(data, name)
+    elif kind == "obj":
+        data = data.removeprefix(codecs.BOM_UTF8)  # (Windows exporters write one)
+        text = _text(data, name)
+    defect = _obj_defect(text) if text and _suspect(data) else None
+    if defect is not None:
+        raise MeshFileError(f"{name}:{defect}")
     try:
-        mesh = trimesh.load(p, process=False, force="mesh")
+        mesh = trimesh.load(BytesIO(data), file_type=kind, process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types for bad files
-        raise MeshFileError(f"{name}: cannot read as {p.suffix[1:].upper()}: {exc}") from exc
+        defect = _obj_defect(text)  # (where trimesh failed, if a line says)
+        why = f":{defect}" if defect else f": cannot read as {kind.upper()}: {exc}"
+        raise MeshFileError(name + why) from exc
     if not isinstance(mesh, trimesh.Trimesh):
         raise MeshFileError(f"{name}: holds no triangle mesh (got {type(mesh).__name__})")
     if mesh.faces.size and mesh.faces.shape[1] != 3:
@@ -364,12 +393,116 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
     bad = np.flatnonzero(~np.isfinite(mesh.vertices).all(axis=1))
     if bad.size:
         raise NonFiniteVertexError(f"{name}: vertices with NaN/Inf coordinates: {preview(bad)}")
-    if p.suffix.lower() == ".stl":
+    if kind == "stl":
         # STL stores each triangle's corners separately: weld them (normals are per face)
         mesh.merge_vertices(merge_tex=True, merge_norm=True)
     V = np.asarray(mesh.vertices, dtype=np.float64)
     F = np.asarray(mesh.faces, dtype=np.int64)
     return V, F
+
+
+def _check_stl(data: bytes, name: str) -> None:
+    """Refuse an STL that is neither a whole binary one (an 80-byte header, a uint32
+    triangle count N, then 50 bytes a triangle: 84 + 50 N bytes) nor text starting
+    with "solid" (an ASCII one; a binary one's header may start so too)."""
+    count = int.from_bytes(data[80:84], "little") if len(data) >= 84 else None
+    if count is not None and len(data) == 84 + 50 * count:
+        return
+    binary = (
+        f"a {len(data)}-byte file, shorter than a binary STL's 84-byte header"
+        if count is None
+        else f"binary STL declares {count} triangles, the file holds room for "
+        f"{(len(data) - 84) // 50} ({len(data)} bytes, not 84 + 50 x {count})"
+    )
+    if data.lstrip()[:5].lower() == b"solid":
+        _text(data, name, f", as an ASCII STL (it starts with 'solid') is; as a {binary}")
+        return
+    raise MeshFileError(f"{name}: {binary}")
+
+
+def _text(data: bytes, name: str, why: str = "") -> str:
+    """``data`` decoded as UTF-8 (what trimesh tries before a guess it cannot make).
+
+    Raises:
+        MeshFileError: not UTF-8, naming the line and the byte.
+    """
+    try:
+        return data.decode()
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise MeshFileError(
+            f"{name}:{line}: not UTF-8 text (byte {exc.start} is {data[exc.start]:#04x}){why}"
+        ) from None
+
+
+def _suspect(data: bytes) -> bool:
+    """Whether an OBJ holds a line trimesh reads without a word, which ``_obj_defect``
+    then names: a 'v' or 'f' line of fewer than three values (a short face is dropped,
+    a short vertex clips every other), a face's vertex 0 (OBJ counts from 1), or a
+    relative (negative) one before a vertex line (trimesh counts it back from the
+    file's last vertex). Over the bytes at once: a small part of trimesh's time,
+    where the look at each line would double it."""
+    b = np.frombuffer(b"\n" + data + b"\n\n", np.uint8)
+    nl = np.flatnonzero(b == ord("\n"))[:-2]  # (the newline before each line)
+    blank = (b[nl + 2] == ord(" ")) | (b[nl + 2] == ord("\t"))
+    face = blank & (b[nl + 1] == ord("f"))
+    vert = blank & (b[nl + 1] == ord("v"))
+    at, after = b[1:-1], b[2:]
+    word = ((b[:-2] == ord(" ")) | (b[:-2] == ord("\t"))) & (at > ord(" "))  # (at i + 1)
+    values = np.add.reduceat(word, nl, dtype=np.int32)
+    if np.any((face | vert) & (values < 3)):
+        return True
+    digit = ((after >= ord("0")) & (after <= ord("9"))) | (after == ord("."))
+    zero = np.flatnonzero(word & (at == ord("0")) & ~digit)
+    if np.any(face[np.searchsorted(nl, zero, side="right") - 1]):
+        return True
+    negative = np.searchsorted(nl, np.flatnonzero(word & (at == ord("-"))), side="right") - 1
+    back = negative[face[negative]]
+    return bool(back.size and vert.any() and back[0] < np.flatnonzero(vert)[-1])
+
+
+def _obj_defect(text: str) -> str | None:
+    """The first line of an OBJ's text that trimesh would misread or fail on without
+    saying where, as "K: what" (K counts the lines from 1), or None. Only the 'v' and
+    'f' lines are looked at, and only what trimesh does not check: a vertex's three
+    numbers, a face's three or more vertex indices, each in the list (OBJ counts from
+    1; -1 is the last vertex so far)."""
+    lines = text.split("\n")
+    total = sum(1 for line in lines if line.startswith("v") and line.split(None, 1)[0] == "v")
+    seen = 0
+    for k, line in enumerate(lines, 1):
+        words = line.split()
+        if not words or words[0] not in ("v", "f"):
+            continue
+        if len(words) < 4:
+            what = "a vertex needs 3 coordinates" if words[0] == "v" else "a face needs 3 vertices"
+            return f"{k}: {what}, got {len(words) - 1}: {line.strip()!r}"
+        if words[0] == "v":
+            seen += 1
+            for word in words[1:4]:
+                try:
+                    float(word)
+                except ValueError:
+                    return f"{k}: vertex coordinate {word!r} is not a number"
+            continue
+        for word in words[1:]:
+            try:
+                i = int(word.split("/")[0])
+            except ValueError:
+                return f"{k}: face vertex {word!r} is not a vertex index"
+            if i == 0:
+                return f"{k}: face vertex 0: OBJ counts vertices from 1"
+            if i > total:
+                return f"{k}: face vertex {i} is past the {total} vertices"
+            if i < 0 and seen + i < 0:
+                return f"{k}: face vertex {i} counts back past the first vertex ({seen} so far)"
+            if i < 0 and seen < total:
+                # (trimesh counts a relative index back from the file's last vertex)
+                return (
+                    f"{k}: face vertex {i} counts back from this line, and vertices follow "
+                    "it: not read (write the indices counted from 1)"
+                )
+    return None
 
 
 def to_metres(V: NDArray[np.float64], units: str, where: str) -> NDArray[np.float64]:
@@ -384,14 +517,33 @@ def to_metres(V: NDArray[np.float64], units: str, where: str) -> NDArray[np.floa
     Vm = V * UNITS[units]
     extent = float(np.max(np.ptp(Vm, axis=0))) if len(Vm) else 0.0
     lo, hi = EXTENT_RANGE_M
-    if extent > hi:
-        raise UnitsError(
-            f"{where}: extent {extent:.4g} m with units {units!r} is larger than {hi} m; "
-            f"the mesh is probably in millimetres: declare units: mm"
-        )
-    if 0.0 < extent < lo:
-        raise UnitsError(
-            f"{where}: extent {extent:.4g} m with units {units!r} is smaller than {lo} m; "
-            f"the mesh is probably in metres: declare units: m"
-        )
-    return Vm
+    if not (extent > hi or 0.0 < extent < lo):  # (NaN coordinates are validate's)
+        return Vm
+    side = f"larger than {hi} m" if extent > hi else f"smaller than {lo} m"
+    raise UnitsError(
+        f"{where}: extent {extent:.4g} m with units {units!r} is {side}; "
+        + _units_hint(extent / UNITS[units], units)
+    )
+
+
+_NAMES = {"m": "metres", "cm": "centimetres", "mm": "millimetres"}
+
+
+def _units_hint(extent: float, units: str) -> str:
+    """The units a file whose numbers span ``extent`` is likeliest in, declared as
+    ``units``: those that make it nearest, by ratio, a typical surface's extent (the
+    middle of ``EXTENT_RANGE_M``, 16 cm); any other that puts it in the range too."""
+    lo, hi = EXTENT_RANGE_M
+
+    def off(unit: str) -> float:
+        return abs(float(np.log(extent * UNITS[unit] / np.sqrt(lo * hi))))
+
+    best, *others = sorted(UNITS, key=off)
+    if best == units:  # (no other units come nearer)
+        return f"no units of {', '.join(UNITS)} make it {lo} m to {hi} m across: check the file"
+    also = [u for u in others if u != units and lo <= extent * UNITS[u] <= hi]
+    alternatives = "".join(f"; or {u}: {extent * UNITS[u]:.3g} m across" for u in also)
+    return (
+        f"the mesh is probably in {_NAMES[best]}: declare units: {best} "
+        f"({extent * UNITS[best]:.3g} m across{alternatives})"
+    )

@@ -135,7 +135,7 @@ def test_prepare_names_few_of_many_components_in_one_short_line(
     assert code == 2 and "connected components" in line and len(line) < 400, line
 
 
-# ---- meshes: reading (geometry/io.py, helper-39's this session) ----------------------
+# ---- meshes: reading (geometry/io.py) ----------------------------------------------
 
 
 def _stl_with_count(path: Path, count: int, keep: float = 1.0) -> Path:
@@ -147,97 +147,166 @@ def _stl_with_count(path: Path, count: int, keep: float = 1.0) -> Path:
     return path
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="geometry/io.py (helper-39): a binary STL whose triangle count exceeds the file "
-    "is 'No module named charset_normalizer' (trimesh falls back to decoding ASCII), not "
-    "'truncated: N triangles declared, room for M'",
+@pytest.mark.parametrize(
+    "count, keep, words",
+    [
+        (7220, 1.0, "declares 7220 triangles, the file holds room for 722"),
+        (2**31, 1.0, f"declares {2**31} triangles"),
+        (2**32 - 1, 1.0, f"declares {2**32 - 1} triangles"),
+        (722, 0.5, "declares 722 triangles, the file holds room for 361"),
+    ],
 )
-@pytest.mark.parametrize("count, keep", [(7220, 1.0), (2**31, 1.0), (722, 0.5)])
 def test_a_truncated_binary_stl_says_so(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], count: int, keep: float
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], count: int, keep: float, words: str
 ) -> None:
+    """Was 'No module named charset_normalizer' (trimesh falls back to decoding the
+    bytes as an ASCII STL)."""
     src = _stl_with_count(tmp_path / "scan.stl", count, keep)
     code, err = _cli(capsys, "mesh", "inspect", "--no-cache", str(src))
     line = _one_error_line(err)
-    assert code == 2 and "charset" not in line and "triangles" in line, line
+    assert code == 2 and "scan.stl" in line and words in line, line
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="geometry/io.py (helper-39): an OBJ face naming a vertex past the list is "
-    "trimesh's 'index 404 is out of bounds for axis 0 with size 400': no face, no line",
+def test_a_whole_binary_stl_still_loads(tmp_path: Path) -> None:
+    from meshimp.geometry.io import read_mesh
+
+    V, F = read_mesh(_stl_with_count(tmp_path / "scan.stl", 722))
+    assert (len(V), len(F)) == (400, 722)
+
+
+@pytest.mark.parametrize(
+    "name, content, words",
+    [
+        ("noise.stl", bytes(np.random.default_rng(0).integers(0, 256, 5000, np.uint8)), "room"),
+        ("tiny.stl", b"\x00" * 40, "40-byte file"),
+        ("wide.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n".encode("utf-16"), "wide.obj:1"),
+        ("noise.obj", b"v 0 0 0\nv 1 0 0\n" + bytes(range(128, 256)), "noise.obj:3"),
+        ("noise.stl", b"solid x\nfacet \xff\xfe", "noise.stl:2"),
+    ],
 )
+def test_a_mesh_file_that_is_not_a_mesh_says_what_it_is(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str, content: bytes, words: str
+) -> None:
+    """Random bytes, a file shorter than a binary STL's header, an OBJ saved as UTF-16
+    and one with binary garbage, an ASCII STL that is not text: all were 'No module named
+    charset_normalizer'."""
+    src = tmp_path / name
+    src.write_bytes(content)
+    code, err = _cli(capsys, "mesh", "inspect", "--no-cache", str(src))
+    line = _one_error_line(err)
+    assert code == 2 and words in line and "charset" not in line, line
+
+
 def test_an_obj_face_past_the_vertices_names_its_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """Was trimesh's 'index 404 is out of bounds for axis 0 with size 400': no face, no
+    line."""
     V, F = _bump()
     src = _obj(tmp_path / "past.obj", V, np.vstack([F, [[0, 1, len(V) + 4]]]))
     code, err = _cli(capsys, "mesh", "inspect", "--no-cache", str(src))
     line = _one_error_line(err)
-    # the face is the file's last line (vertices, then the faces)
-    assert code == 2 and (f":{len(V) + len(F) + 1}" in line or f"face {len(F)}" in line), line
+    # the face is the file's last line (vertices, then the faces), vertex 405 of 400
+    assert code == 2 and f"past.obj:{len(V) + len(F) + 1}:" in line and "405" in line, line
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="geometry/io.py (helper-39): an OBJ with a UTF-8 byte-order mark (Windows "
-    "exporters) loses its first vertex without a word, then fails on 'index 399 is out "
-    "of bounds': the BOM should be read past (or named)",
-)
-def test_an_obj_with_a_byte_order_mark_loads(
+def test_an_obj_face_before_the_first_vertex_names_its_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    src = _obj(tmp_path / "bom.obj", *_bump(), prefix=b"\xef\xbb\xbf")
-    code, err = _cli(capsys, "mesh", "inspect", "--no-cache", "--json", str(src))
-    assert code == 0, err
+    """A relative (negative) index reaching before the first vertex: was trimesh's
+    'index -500 is out of bounds'."""
+    V, F = _bump()
+    src = _obj(tmp_path / "before.obj", V, F)
+    src.write_text(src.read_text() + "f -1 -2 -500\n")
+    code, err = _cli(capsys, "mesh", "inspect", "--no-cache", str(src))
+    line = _one_error_line(err)
+    assert code == 2 and f"before.obj:{len(V) + len(F) + 1}:" in line and "-500" in line, line
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="geometry/io.py (helper-39): OBJ indices start at 1; 'f 0 1 2' is read as the "
-    "last vertex (a negative relative index) and mesh prepare exits 0 with a face the "
-    "file never had",
-)
+def test_relative_indices_are_read_or_refused_never_misread(tmp_path: Path) -> None:
+    """'f -3 -2 -1' means the last three vertices so far; trimesh counts back from the
+    file's last vertex, which is the same only if no vertex follows the face: then read,
+    else refused by line (was read as other vertices without a word)."""
+    from meshimp.geometry.errors import MeshFileError
+    from meshimp.geometry.io import read_mesh
+
+    src = tmp_path / "rel.obj"
+    src.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf -3 -1 -2\nf 1 2 3\n")
+    V, F = read_mesh(src)
+    np.testing.assert_array_equal(V[F[0]], [[1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    src.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\nv 1 1 0\nf 2 4 3\n")
+    with pytest.raises(MeshFileError, match=r"rel.obj:4: face vertex -3 counts back"):
+        read_mesh(src)
+
+
+def test_an_obj_with_a_byte_order_mark_loads(tmp_path: Path) -> None:
+    """An OBJ with a UTF-8 byte-order mark (Windows exporters) lost its first vertex
+    without a word, then failed on 'index 399 is out of bounds'."""
+    from meshimp.geometry.io import read_mesh
+
+    V, F = _bump()
+    got, faces = read_mesh(_obj(tmp_path / "bom.obj", V, F, prefix=b"\xef\xbb\xbf"))
+    np.testing.assert_array_equal(got[faces], V[F])
+
+
 def test_an_obj_face_index_zero_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """OBJ indices start at 1; 'f 0 1 2' was read as a face the file never had and mesh
+    prepare exited 0."""
     V, F = _bump()
     src = _obj(tmp_path / "zero.obj", V, F)
     src.write_text(src.read_text() + "f 0 1 2\n")
     code, err = _cli(capsys, "mesh", "prepare", str(src), "--out", str(tmp_path / "o.obj"))
     line = _one_error_line(err)
-    assert code == 2 and "zero.obj" in line, line
+    assert code == 2 and f"zero.obj:{len(V) + len(F) + 1}:" in line and "from 1" in line, line
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="geometry/io.py checked_path (helper-39): a directory or FIFO named x.obj is "
-    "'mesh file not found': it is there, it is not a regular file",
+@pytest.mark.parametrize(
+    "bad, words",
+    [("v 1 2", "3 coordinates"), ("v 1 2 x", "'x'"), ("f 1 2", "3 vertices"), ("f 1 2 a", "'a'")],
 )
-def test_a_directory_named_like_a_mesh_is_not_called_missing(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+def test_an_obj_line_short_or_not_numbers_is_named(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], bad: str, words: str
 ) -> None:
-    (tmp_path / "scan.obj").mkdir()
-    code, err = _cli(capsys, "mesh", "inspect", str(tmp_path / "scan.obj"))
-    line = _one_error_line(err)
-    assert code == 2 and "not found" not in line and "regular file" in line, line
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="geometry/io.py to_metres (helper-39): a 10 cm patch written in cm and read as "
-    "m (extent 10 'm') is told 'probably in millimetres: declare units: mm', which then "
-    "loads it as a 1 cm patch; the hint should name the units that give a body's extent",
-)
-def test_a_mesh_in_centimetres_read_as_metres_is_told_centimetres(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+    """'v 1 2' was 'shape (400, 2)' without its line; a face of two corners among
+    triangles was dropped without a word."""
     V, F = _bump()
-    src = _obj(tmp_path / "cm.obj", V * 100, F)
-    code, err = _cli(capsys, "mesh", "inspect", "--no-cache", str(src))
+    text = _obj(tmp_path / "short.obj", V, F).read_text().splitlines()
+    at = 7 if bad.startswith("v") else len(V) + 7
+    text[at - 1] = bad
+    (tmp_path / "short.obj").write_text("\n".join(text) + "\n")
+    code, err = _cli(capsys, "mesh", "inspect", "--no-cache", str(tmp_path / "short.obj"))
     line = _one_error_line(err)
-    assert code == 2 and "units: cm" in line, line
+    assert code == 2 and f"short.obj:{at}:" in line and words in line, line
+
+
+@pytest.mark.parametrize("kind", ["directory", "FIFO"])
+def test_a_directory_named_like_a_mesh_is_not_called_missing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], kind: str
+) -> None:
+    """A directory or FIFO named x.obj was 'mesh file not found'."""
+    src = tmp_path / "scan.obj"
+    src.mkdir() if kind == "directory" else os.mkfifo(src)
+    code, err = _cli(capsys, "mesh", "inspect", str(src))
+    line = _one_error_line(err)
+    assert code == 2 and "not found" not in line and f"a {kind}, not a regular file" in line
+
+
+@pytest.mark.parametrize(
+    "scale, units, hint",
+    [(100.0, "m", "units: cm"), (1000.0, "m", "units: mm"), (1.0, "mm", "units: m")],
+)
+def test_a_mesh_read_in_the_wrong_units_is_told_the_right_ones(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], scale: float, units: str, hint: str
+) -> None:
+    """A 10 cm patch written in cm and read as m (extent 10 'm') was told 'probably in
+    millimetres: declare units: mm', which then loads it as a 1 cm patch."""
+    V, F = _bump()
+    src = _obj(tmp_path / "cm.obj", V * scale, F)
+    code, err = _cli(capsys, "mesh", "inspect", "--no-cache", "--units", units, str(src))
+    line = _one_error_line(err)
+    assert code == 2 and hint in line, line
 
 
 # ---- waypoint CSVs (control/trajectory.py, through meshimp.build) -------------------
