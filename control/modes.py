@@ -16,7 +16,9 @@ normal and a feed-forward force into the surface.
 
 Every mode is anchored at the state when it starts (its set-point starts at the current
 rho, or pose), and a switch blends the old and new laws' torques over ``ramp_time``
-with a C1 smoothstep, so the torque is continuous across the switch whatever the modes;
+with a C1 smoothstep, so the torque is continuous across the switch whatever the modes
+(not across a second switch during the ramp: it starts a new ramp from the mode then
+active, the blend's old mode dropped, and only the torque-rate limit bounds that step);
 the law's state (search hint, the fade's alpha and tank) is stepped by the new mode
 alone, the old one evaluated without committing it (``MeshImpedanceLaw.uncommitted``).
 The controller then limits the command it sends (``control.limits.TorqueLimiter``): one

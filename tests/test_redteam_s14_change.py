@@ -169,14 +169,16 @@ def _modes(law: MeshImpedanceLaw, scene: Scene) -> dict[str, Mode]:
     }
 
 
-def _setup(scene: Scene, tracking: bool = True) -> tuple[MeshImpedanceLaw, Controller]:
+def _setup(
+    scene: Scene, tracking: bool = True, rate: float = 1e9
+) -> tuple[MeshImpedanceLaw, Controller]:
     gains = Gains(
         K,
         q_null=scene.q_start,
         tracking_window=1e-3 if tracking else 0.0,
         tracking_force_max=5.0,
         tracking_torque_max=0.5,
-        tau_rate_max=np.full(7, 1e9),  # (no rate limit: the blend itself is seen)
+        tau_rate_max=np.full(7, rate),  # (1e9: no rate limit, the blend itself is seen)
     )
     law = MeshImpedanceLaw(scene.robot, scene.task, gains, DT)
     return law, Controller(law, _modes(law, scene), "autonomous", ramp_time=0.02)
@@ -230,8 +232,10 @@ def test_a_faulting_old_mode_leaves_the_new_modes_command_and_law_state(scene: S
     assert np.all(np.isfinite(law.fade_state[:2]))
 
 
-def _switch_run(scene: Scene, plan: dict[int, str], n: int, tracking: bool = True):  # type: ignore[no-untyped-def]
-    law, ctl = _setup(scene, tracking)
+def _switch_run(  # type: ignore[no-untyped-def]
+    scene: Scene, plan: dict[int, str], n: int, tracking: bool = True, rate: float = 1e9
+):
+    law, ctl = _setup(scene, tracking, rate)
     taus, wrenches = [], []
     for i in range(n):
         if i in plan:
@@ -252,6 +256,23 @@ def test_a_switch_storm_keeps_the_law_finite_and_the_tank_bounded(scene: Scene) 
     assert np.all(np.isfinite(taus))
     alpha, tank = law.fade_state[:2]
     assert 0.0 <= alpha <= 1.0 and 0.0 <= tank <= law.params.tank_max
+
+
+@pytest.mark.parametrize(
+    "plan",
+    [{30: "hands_on", 40: "autonomous"}, {30: "mesh_ff", 31: "cartesian_ff", 32: "autonomous"}],
+    ids=["back-mid-ramp", "on-and-on"],
+)
+def test_a_switch_during_a_ramp_moves_the_torque_no_faster_than_its_rate_limit(
+    scene: Scene, plan: dict[int, str]
+) -> None:
+    """A switch during a ramp starts a new ramp from the mode then active, dropping the
+    blend's old mode (before the limits the torque steps, 13.6 Nm in one cycle back to
+    autonomous here); the torque-rate limit, applied after the blend, is what bounds
+    the command sent: never more than tau_rate_max dt a cycle."""
+    rate = 2000.0
+    _, taus, _ = _switch_run(scene, plan, 80, rate=rate)
+    assert np.abs(np.diff(taus, axis=0)).max() <= rate * DT * (1 + 1e-9)
 
 
 def test_the_tracking_wrench_is_zero_in_cartesian_ff_and_across_a_switch_to_it(
@@ -418,3 +439,26 @@ def test_a_stall_just_under_and_over_seq_ambiguous_with_a_tight_window(
         assert reason.endswith("consecutive cycles without a valid state (limit 3)"), reason
     else:
         assert loop.state is Lifecycle.ACTIVE and enabled == [3], loop.status
+
+
+def test_a_burst_of_duplicates_queued_during_a_hiccup_is_one_cycle_s_not_a_fault() -> None:
+    """A hiccup of 10 periods (below SEQ_AMBIGUOUS) while the link delivered state 3 forty
+    times (a retransmitting path): the loop answers state 3 once with controller torque,
+    counts 39 duplicates, and runs on; the drained duplicates are not 39 consecutive
+    duplicate cycles (limit 3)."""
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, FixedTorque(), HZ)  # type: ignore[arg-type]
+    loop.configure()
+    loop.enable()
+    arm = Arm(theirs)
+    _cycles(loop, arm, 3)
+    arm.answers()
+    for _ in range(40):
+        arm.send_state(seq=3)
+    arm.seq = 4
+    time.sleep(10 / HZ)
+    loop.run_cycle()
+    _cycles(loop, arm, 3)
+    assert loop.state is Lifecycle.ACTIVE, loop.status.last_fault
+    assert [a.seq for a in _enabled(arm.answers())] == [3, 4, 5, 6]
+    assert loop.status.duplicates == 39, loop.status
