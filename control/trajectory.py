@@ -137,6 +137,10 @@ MAX_WAYPOINT_BYTES = 64 << 20  # a row of three numbers and commas rarely passes
 # m, s1 and s2 on the mesh: a patient's surface is smaller than a metre each way (the
 # schema's Coordinate); beyond, the rows are in mm or the wrong file
 MAX_S = 1.0
+# m, d from the surface: deeper than the reflex's ceiling (its max_penetration) is no
+# scan, 0.5 m above it is out of reach of the surface's closest point (the schema's
+# Distance too); beyond, the rows are in mm or the wrong file
+MAX_DEPTH, MAX_HEIGHT = 0.05, 0.5
 
 
 def waypoints_csv(path: str | Path, speed: float) -> Polyline:
@@ -144,8 +148,8 @@ def waypoints_csv(path: str | Path, speed: float) -> Polyline:
     ``geometry.table`` reads tables.
 
     Raises:
-        ValueError: an unreadable file, a bad header, a bad number, s beyond MAX_S
-            (each names the file and the line).
+        ValueError: an unreadable file, a bad header, a bad number, s beyond MAX_S,
+            d beyond [-MAX_DEPTH, MAX_HEIGHT] (each names the file and the line).
     """
     W = []
     columns = ("s1", "s2", "d")
@@ -156,6 +160,11 @@ def waypoints_csv(path: str | Path, speed: float) -> Polyline:
             raise ValueError(
                 f"{shown(Path(path))}:{line}: s ({row[0]:g}, {row[1]:g}) m is beyond "
                 f"+-{MAX_S:g} m, larger than a patient's surface (mm for m?)"
+            )
+        if not -MAX_DEPTH <= row[2] <= MAX_HEIGHT:
+            raise ValueError(
+                f"{shown(Path(path))}:{line}: d {row[2]:g} m is beyond [-{MAX_DEPTH:g}, "
+                f"{MAX_HEIGHT:g}] m (mm for m?)"
             )
         W.append(row)
     if not W:

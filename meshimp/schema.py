@@ -45,6 +45,7 @@ from meshimp.bridge.service import WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import BusConfig, ExistingFile, TransportError
 from meshimp.bridge.transport import refuse as _refuse
 from meshimp.bridge.udp import read_key
+from meshimp.control.trajectory import MAX_DEPTH, MAX_HEIGHT
 from meshimp.geometry import table
 from meshimp.geometry.errors import shown
 from meshimp.hw_sim.faults import EmulatorSection
@@ -66,7 +67,6 @@ MAX_WAIT_S = 1.0  # a state wait longer than this is no watchdog
 # for radians, a dropped decimal point, 1e300) is refused by name.
 REACH = 3.0  # m: no arm of this class reaches further (MIRO, LWR, iiwa: about 1 m)
 SCAN_SPEED = 0.25  # m/s: ISO 10218-1's reduced speed, the most a probe on a patient moves
-MAX_DEPTH = 0.05  # m below the surface: reflex.max_penetration's ceiling
 MAX_FORCE = 40.0  # N: reflex.max_force's ceiling (the protocol's wrench range)
 
 
@@ -175,9 +175,8 @@ Coordinate = Annotated[float, Field(ge=-1.0, le=1.0)]
 Vec2 = Annotated[tuple[Coordinate, Coordinate], Field(strict=False)]
 # a direction's component (it is normalized where it is used): [-1, 1] names any direction
 Unit = Annotated[float, Field(ge=-1.0, le=1.0)]
-# m, d from the surface: deeper than the reflex's ceiling is no scan, 0.5 m above it is
-# out of reach of the surface's closest point
-Distance = Annotated[float, Field(ge=-MAX_DEPTH, le=0.5)]
+# m, d from the surface (as a waypoint file's, control.trajectory)
+Distance = Annotated[float, Field(ge=-MAX_DEPTH, le=MAX_HEIGHT)]
 Translation = Annotated[float, Field(ge=0.0, le=STIFFNESS_MAX[0])]  # N/m
 Rotation = Annotated[float, Field(ge=0.0, le=STIFFNESS_MAX[3])]  # Nm/rad
 PerJoint = Annotated[tuple[Rotation, ...], Field(min_length=7, max_length=7, strict=False)]

@@ -32,7 +32,7 @@ from meshimp.control.modes import (
     Mode,
 )
 from meshimp.control.scene import Scene, default_scene
-from meshimp.control.trajectory import Lissajous
+from meshimp.control.trajectory import Lissajous, waypoints_csv
 from meshimp.experiment import tracking_peaks
 from meshimp.geometry import cache, table
 from meshimp.schema import ConfigError, load
@@ -462,3 +462,20 @@ def test_a_burst_of_duplicates_queued_during_a_hiccup_is_one_cycle_s_not_a_fault
     assert loop.state is Lifecycle.ACTIVE, loop.status.last_fault
     assert [a.seq for a in _enabled(arm.answers())] == [3, 4, 5, 6]
     assert loop.status.duplicates == 39, loop.status
+
+
+@pytest.mark.parametrize(
+    ("d", "ok"), [("-3", False), ("0.6", False), ("-0.05", True), ("0.5", True)]
+)
+def test_a_waypoint_distance_out_of_the_configs_range_is_refused_by_line(
+    tmp_path: Path, d: str, ok: bool
+) -> None:
+    """d in mm for m (-3: 3 m into the tissue) passed, and the law clamped it to its
+    deepest set-point for the whole scan; a config's d0 of -3 is refused (Distance)."""
+    p = tmp_path / "w.csv"
+    p.write_text(f"s1,s2,d\n0,0,-0.003\n0.01,0,{d}\n")
+    if ok:
+        assert waypoints_csv(p, 0.01).W[1, 2] == float(d)
+    else:
+        with pytest.raises(ValueError, match=rf"w\.csv:3: d {re.escape(d)} m is beyond"):
+            waypoints_csv(p, 0.01)
