@@ -34,7 +34,7 @@ from meshimp.control.modes import (
 from meshimp.control.scene import Scene, default_scene
 from meshimp.control.trajectory import Lissajous, waypoints_csv
 from meshimp.experiment import tracking_peaks
-from meshimp.geometry import cache, table
+from meshimp.geometry import cache, io, table
 from meshimp.schema import ConfigError, load
 from tests.test_service import Arm, FixedTorque, _cycles, _enabled
 
@@ -479,3 +479,23 @@ def test_a_waypoint_distance_out_of_the_configs_range_is_refused_by_line(
     else:
         with pytest.raises(ValueError, match=rf"w\.csv:3: d {re.escape(d)} m is beyond"):
             waypoints_csv(p, 0.01)
+
+
+def test_exposed_resolves_dot_dot_after_a_symlink_as_the_kernel_does(tmp_path: Path) -> None:
+    """``link/../cache`` with link -> a stranger's directory's child: the kernel opens
+    the stranger's directory's cache (.. of the target), not ``link``'s sibling; a
+    lexical .. would check the harmless sibling and pass the stranger's."""
+    if os.geteuid() != 0:
+        pytest.skip("needs root to give a directory to another uid (chown)")
+    base = tmp_path / "base"
+    base.mkdir(mode=0o755)
+    stranger = base / "stranger"
+    (stranger / "sub").mkdir(parents=True)
+    (stranger / "cache").mkdir()
+    for p in (stranger, stranger / "sub", stranger / "cache"):
+        p.chmod(0o755)
+    os.chown(stranger, 12345, 12345)
+    (base / "cache").mkdir(mode=0o755)  # the lexical reading's harmless target
+    (base / "link").symlink_to(stranger / "sub")
+    why = io.exposed(base / "link" / ".." / "cache")
+    assert why is not None and "uid 12345" in why and str(stranger) in why, why
