@@ -44,12 +44,15 @@ _SOURCES = ("bvh.py", "differential.py", "parametrize.py", "validate.py", "cache
 
 
 def default_dir() -> Path:
-    """``$MESHIMP_CACHE_DIR``, else ``$XDG_CACHE_HOME/meshimp``, else ``~/.cache/meshimp``."""
+    """``$MESHIMP_CACHE_DIR``, else ``$XDG_CACHE_HOME/meshimp``, else ``~/.cache/meshimp``
+    (a relative XDG_CACHE_HOME is ignored, as the XDG Base Directory spec says: the
+    cache would move with the working directory)."""
     env = os.environ.get("MESHIMP_CACHE_DIR")
     if env:
         return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "meshimp"
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    base = Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache"
+    return base / "meshimp"
 
 
 def key(content: Sequence[bytes], params: dict[str, object]) -> str:

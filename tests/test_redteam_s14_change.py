@@ -499,3 +499,17 @@ def test_exposed_resolves_dot_dot_after_a_symlink_as_the_kernel_does(tmp_path: P
     (base / "link").symlink_to(stranger / "sub")
     why = io.exposed(base / "link" / ".." / "cache")
     assert why is not None and "uid 12345" in why and str(stranger) in why, why
+
+
+def test_a_relative_xdg_cache_home_is_ignored_as_the_spec_says(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """XDG Base Directory: a relative path in XDG_CACHE_HOME is invalid and ignored.
+    Taken, the caches (the compiled kernels, machine code this process runs) moved with
+    the working directory, into whatever directory a command ran from."""
+    monkeypatch.delenv("MESHIMP_CACHE_DIR", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/cache")
+    assert cache.default_dir() == tmp_path / ".cache" / "meshimp"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache.default_dir() == tmp_path / "xdg" / "meshimp"
