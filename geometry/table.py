@@ -10,6 +10,7 @@ allowed, and at most a given number of rows (read no further than that)."""
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import re
@@ -82,7 +83,9 @@ def rows(
             f"{name}: not UTF-8 text (byte {data[exc.start]:#04x} at offset {exc.start}); "
             "save it as CSV UTF-8"
         ) from None
-    reader = csv.reader(text.splitlines(), skipinitialspace=True)
+    # lines end at \n, \r\n or \r only (str.splitlines also breaks at a form feed,
+    # U+2028 and others, which no editor shows as a line: the line numbers would be off)
+    reader = csv.reader(io.StringIO(text, newline=""), skipinitialspace=True)
     want = ",".join(columns)
     try:
         header = next(reader, [])

@@ -513,3 +513,15 @@ def test_a_relative_xdg_cache_home_is_ignored_as_the_spec_says(
     assert cache.default_dir() == tmp_path / ".cache" / "meshimp"
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert cache.default_dir() == tmp_path / "xdg" / "meshimp"
+
+
+@pytest.mark.parametrize("sep", ["\x0c", "\x0b", "\x1c", "\u2028", "\x85"])
+def test_csv_lines_are_the_editors_lines_whatever_other_breaks_a_row_holds(
+    tmp_path: Path, sep: str
+) -> None:
+    """str.splitlines also breaks at a form feed, a vertical tab, U+2028 and others, which
+    no editor shows as a new line: a row was split in two and every later line number
+    was off by one."""
+    data = f"x,y,z\n1,2,3{sep}\n4,5,oops\n".encode()
+    with pytest.raises(ValueError, match=r"t\.csv:3: not numbers"):
+        _rows(tmp_path, data)
