@@ -711,8 +711,9 @@ def test_the_bridge_clamps_every_command_to_its_own_absolute_limit() -> None:
 
 
 class VirtualLink(Transport):
-    """The service's end of a link on a virtual clock (the service's and the transport's
-    ``time``): each state arrives at the time the test gives it, a wait moves it on."""
+    """The service's end of a link on a virtual clock (the service's ``_now`` and the
+    transport's ``time``): each state arrives at the time the test gives it, a wait
+    moves it on."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -721,8 +722,6 @@ class VirtualLink(Transport):
 
     def monotonic(self) -> float:
         return self.now
-
-    perf_counter = monotonic
 
     def sleep(self, seconds: float) -> None:
         self.now += seconds
@@ -746,7 +745,7 @@ def _virtual(arrivals: list[float], monkeypatch: pytest.MonkeyPatch) -> ServiceL
     from meshimp.bridge import service, transport
 
     link = VirtualLink()
-    monkeypatch.setattr(service, "time", link)
+    monkeypatch.setattr(service, "_now", link.monotonic)
     monkeypatch.setattr(transport, "time", link)  # (Transport.recv's own deadline)
     link.due = [(t / RATE, k % 256) for k, t in enumerate(arrivals)]
     loop = ServiceLoop(link, FixedTorque(), RATE)
