@@ -795,16 +795,18 @@ def _check(o: Options, where: str) -> None:
         raise PrepareError(f"{where}: a region of interest needs both a centre and a radius")
     if o.roi_center is not None and not np.isfinite(o.roi_center).all():
         raise PrepareError(f"{where}: --roi-center {list(o.roi_center)} is not 3 finite numbers")
+    # (the flag, its value, whether 0 is allowed, its unit: mm, but m for the radius)
     limits = (
         ("--roi-radius", o.roi_radius, False, "m"),
-        ("--edge", o.edge_length, False, "m"),
-        ("--tolerance", o.tolerance, False, "m"),
-        ("--max-hole", o.max_hole, True, "m"),
+        ("--edge", o.edge_length, False, "mm"),
+        ("--tolerance", o.tolerance, False, "mm"),
+        ("--max-hole", o.max_hole, True, "mm"),
     )
     for flag, value, zero, unit in limits:
         if value is not None and not (0.0 <= value < np.inf and (zero or value > 0)):
+            given = value * 1e3 if unit == "mm" else value
             raise PrepareError(
-                f"{where}: {flag} {value} {unit} is not a finite number {'>=' if zero else '>'} 0"
+                f"{where}: {flag} {given:g} {unit} is not a finite number {'>=' if zero else '>'} 0"
             )
     if not 0 <= o.smooth_iterations <= MAX_SMOOTH_ITERATIONS:
         raise PrepareError(

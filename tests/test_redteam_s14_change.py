@@ -525,3 +525,25 @@ def test_csv_lines_are_the_editors_lines_whatever_other_breaks_a_row_holds(
     data = f"x,y,z\n1,2,3{sep}\n4,5,oops\n".encode()
     with pytest.raises(ValueError, match=r"t\.csv:3: not numbers"):
         _rows(tmp_path, data)
+
+
+@pytest.mark.parametrize(
+    ("given", "said"),
+    [
+        ({"edge_length": -2e-3}, "--edge -2 mm"),
+        ({"tolerance": 0.0}, "--tolerance 0 mm"),
+        ({"max_hole": -30e-3}, "--max-hole -30 mm"),
+        ({"roi_center": (0.0, 0.0, 0.0), "roi_radius": -0.05}, "--roi-radius -0.05 m"),
+    ],
+)
+def test_mesh_prepare_names_a_bad_length_as_its_flag_takes_it(
+    given: dict[str, object], said: str
+) -> None:
+    """--edge, --tolerance and --max-hole take mm (meshimp mesh prepare): the refusal of
+    --edge -2 said "--edge -0.002 m", a value and a unit the operator never gave."""
+    from meshimp.geometry.prepare import Options, PrepareError, prepare
+
+    V = np.eye(3)
+    F = np.array([[0, 1, 2]])
+    with pytest.raises(PrepareError, match=rf"m\.obj: {re.escape(said)} is not a finite"):
+        prepare(V, F, "m.obj", Options(**given))  # type: ignore[arg-type]
