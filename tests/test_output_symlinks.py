@@ -112,14 +112,20 @@ def test_the_rule_is_the_kernels_protected_symlinks(
 ) -> None:
     """Refused exactly where fs.protected_symlinks = 1 would refuse to follow: in a
     sticky world-writable directory, owned by neither the follower nor the directory's
-    owner. A directory output through an allowed link is made where it points."""
+    owner. A directory output through an allowed link is made where it points, unless
+    another user can change the directory the link is in (io.exposed, which the one
+    writer holds to: a stranger's directory, or one world-writable and not sticky)."""
+    from meshimp.geometry.io import exposed
+
     where = tmp_path / "elsewhere"
     where.mkdir()
     link = _plant(_sticky(tmp_path / "shared", dir_owner, mode) / "d", where, link_owner)
     why = _refusal(link / "x.json")
     assert (why is not None and f"symlink {link}" in why) == refused, why
-    assert (_refusal(link / "made", directory=True) is not None) == refused
-    assert (where / "made").is_dir() != refused
+    unsafe = refused or exposed(link) is not None
+    assert unsafe == (dir_owner == STRANGER or mode & 0o1002 == 0o0002 or refused)
+    assert (_refusal(link / "made", directory=True) is not None) == unsafe
+    assert (where / "made").is_dir() != unsafe
 
 
 def test_an_output_file_that_is_a_symlink_is_refused_even_the_callers_own(

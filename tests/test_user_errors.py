@@ -217,6 +217,29 @@ def _outputs(dev: str) -> list[tuple[list[str], str]]:
     ]
 
 
+# and experiment, which shares the check of demo's --out
+_OUTPUTS = [*_outputs("x"), (["experiment", "III-B3", "--seconds", "3.5", "--out", "x"], "--out")]
+
+
+@pytest.mark.parametrize("case", range(len(_OUTPUTS)))
+def test_every_output_in_a_directory_another_user_can_write_is_refused_before_the_run(
+    tmp_path: Path, case: int
+) -> None:
+    """There another user can swap the entries (world-writable, not sticky), which the
+    one writer (io.create) refuses; the check before the run knew only the kernel's
+    protected_symlinks rule, so demo, soak and experiment ran and failed at their first
+    write (experiment with a traceback). Refused at once in one line naming the
+    directory, nothing made."""
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o777)  # (after mkdir: the umask would clear the world's bits)
+    argv, option = _OUTPUTS[case]
+    at = argv.index(option) + 1
+    argv = [*argv[:at], str(shared / Path(argv[at]).name), *argv[at + 1 :]]
+    _one_clear_line(_meshimp(*argv), option, f"{shared} ", "every user")
+    assert list(shared.iterdir()) == []
+
+
 @pytest.mark.parametrize("case", range(len(_outputs("x"))))
 def test_every_output_path_in_the_kernels_trees_is_one_line_and_nothing_made(case: int) -> None:
     """As root os.access passes in /proc, /sys and /dev: a telemetry file or ground

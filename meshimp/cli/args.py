@@ -33,9 +33,11 @@ def unwritable(path: Path, directory: bool = False) -> str | None:
     anything starts. A file: an existing one is kept as it is until the command writes
     it (a refused config must not cost yesterday's record). With ``directory``: the
     directory the command writes its files into, made if missing. Its writers open
-    files with ``meshimp.geometry.io.create``, which follows no symlink at the name: an
-    output file that is a symlink is refused here, not at the end of a run."""
-    from meshimp.geometry.io import foreign_symlink, strangers
+    files with ``meshimp.geometry.io.create``, which follows no symlink at the name and
+    writes in no directory another user can change (``io.exposed``): an output file
+    that is a symlink, or in such a directory, is refused here, not at the end of a
+    run."""
+    from meshimp.geometry.io import exposed, foreign_symlink, strangers
     from meshimp.schema import kernel_tree
 
     link = foreign_symlink(path)
@@ -45,6 +47,10 @@ def unwritable(path: Path, directory: bool = False) -> str | None:
     if tree is not None:  # (as root os.access passes there, and writes fail later)
         kind = "directory" if directory else "file"
         return f"under {shown(tree)}, the kernel's; name a {kind} of your own"
+    unsafe = ": another user could change what is written; name a directory of yours"
+    why = exposed(path)  # (before mkdir too: nothing is made there)
+    if why is not None:
+        return why + unsafe
     if directory:
         try:
             path.mkdir(parents=True, exist_ok=True)
@@ -52,6 +58,9 @@ def unwritable(path: Path, directory: bool = False) -> str | None:
             return "a file is there, not a directory"
         except OSError as exc:
             return f"cannot be made: {exc.strerror}"
+        why = exposed(path)  # (a umask that lets others write what mkdir made)
+        if why is not None:
+            return why + unsafe
         return None if os.access(path, os.W_OK | os.X_OK) else "not writable"
     try:
         if path.is_symlink():  # (a dangling one too: it would create what it names)
