@@ -22,15 +22,8 @@ from meshimp.bridge.inproc import InprocTransport
 from meshimp.bridge.service import SEQ_AMBIGUOUS, Lifecycle, ServiceLoop, WatchdogLimits
 from meshimp.bridge.telemetry import TelemetryRing, record
 from meshimp.bridge.udp import write_key
+from meshimp.control import modes
 from meshimp.control.controller import Gains, JointState, MeshImpedanceLaw, TorqueCommand
-from meshimp.control.modes import (
-    Autonomous,
-    CartesianFeedForward,
-    Controller,
-    HandsOn,
-    MeshFeedForward,
-    Mode,
-)
 from meshimp.control.scene import Scene, default_scene
 from meshimp.control.trajectory import Lissajous, waypoints_csv
 from meshimp.experiment import tracking_peaks
@@ -156,14 +149,14 @@ def scene() -> Scene:
     return default_scene(height=0.016, tilt_rad=0.1)
 
 
-def _modes(law: MeshImpedanceLaw, scene: Scene) -> dict[str, Mode]:
+def _modes(law: MeshImpedanceLaw, scene: Scene) -> dict[str, modes.Mode]:
     rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
     off = Lissajous(0.01, 0.5, SEED_ABC, (rho0[0] + 0.02, rho0[1]), 0.002, 0.0)
     return {
-        "hands_on": HandsOn(law, np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), d=0.005),
-        "autonomous": Autonomous(law, K, off, approach=0.05),
-        "mesh_ff": MeshFeedForward(law, K, off, 2.0),
-        "cartesian_ff": CartesianFeedForward(
+        "hands_on": modes.HandsOn(law, np.array([0.0, 0.0, 1000.0, 50.0, 50.0]), d=0.005),
+        "autonomous": modes.Autonomous(law, K, off, approach=0.05),
+        "mesh_ff": modes.MeshFeedForward(law, K, off, 2.0),
+        "cartesian_ff": modes.CartesianFeedForward(
             law, np.array([2500, 2500, 0, 50, 50, 50.0]), off, 1.0
         ),
     }
@@ -171,7 +164,7 @@ def _modes(law: MeshImpedanceLaw, scene: Scene) -> dict[str, Mode]:
 
 def _setup(
     scene: Scene, tracking: bool = True, rate: float = 1e9
-) -> tuple[MeshImpedanceLaw, Controller]:
+) -> tuple[MeshImpedanceLaw, modes.Controller]:
     gains = Gains(
         K,
         q_null=scene.q_start,
@@ -181,7 +174,7 @@ def _setup(
         tau_rate_max=np.full(7, rate),  # (1e9: no rate limit, the blend itself is seen)
     )
     law = MeshImpedanceLaw(scene.robot, scene.task, gains, DT)
-    return law, Controller(law, _modes(law, scene), "autonomous", ramp_time=0.02)
+    return law, modes.Controller(law, _modes(law, scene), "autonomous", ramp_time=0.02)
 
 
 def _state(scene: Scene, i: int) -> JointState:
