@@ -409,13 +409,15 @@ def _check_stl(data: bytes, name: str) -> None:
     if count is not None and len(data) == 84 + 50 * count:
         return
     binary = (
-        f"a {len(data)}-byte file, shorter than a binary STL's 84-byte header"
+        f"{len(data)} bytes, shorter than a binary STL's 84-byte header"
         if count is None
         else f"binary STL declares {count} triangles, the file holds room for "
         f"{(len(data) - 84) // 50} ({len(data)} bytes, not 84 + 50 x {count})"
     )
-    if data.lstrip()[:5].lower() == b"solid":
-        _text(data, name, f", as an ASCII STL (it starts with 'solid') is; as a {binary}")
+    if data[:1000].lstrip()[:5].lower() == b"solid":
+        _text(
+            data, name, f", as an ASCII STL (it starts with 'solid') is; nor whole binary: {binary}"
+        )
         return
     raise MeshFileError(f"{name}: {binary}")
 

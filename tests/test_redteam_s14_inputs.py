@@ -178,7 +178,7 @@ def test_a_whole_binary_stl_still_loads(tmp_path: Path) -> None:
     "name, content, words",
     [
         ("noise.stl", bytes(np.random.default_rng(0).integers(0, 256, 5000, np.uint8)), "room"),
-        ("tiny.stl", b"\x00" * 40, "40-byte file"),
+        ("tiny.stl", b"\x00" * 40, "40 bytes, shorter than a binary STL's 84-byte header"),
         ("wide.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n".encode("utf-16"), "wide.obj:1"),
         ("noise.obj", b"v 0 0 0\nv 1 0 0\n" + bytes(range(128, 256)), "noise.obj:3"),
         ("noise.stl", b"solid x\nfacet \xff\xfe", "noise.stl:2"),
