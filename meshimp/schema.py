@@ -714,12 +714,14 @@ def _keys_once(node: yaml.Node, path: str, top: str, seen: set[int]) -> None:
     if id(node) in seen:
         return
     seen.add(id(node))
-    if isinstance(node, yaml.ScalarNode) and node.tag in _NUMBER_TAGS:
-        _plain_number(node, top)
+    if isinstance(node, yaml.ScalarNode):
+        _plain_scalar(node, top)
     if isinstance(node, yaml.MappingNode):
         lines: dict[str, int] = {}
         for key, value in node.value:
             inner = path
+            if isinstance(key, yaml.ScalarNode):
+                _plain_scalar(key, top)
             if key.tag == "tag:yaml.org,2002:merge":
                 # its keys may also be given by the mapping or another merge, of which
                 # YAML keeps one without a word: the rule above would not see them
@@ -745,11 +747,19 @@ _NUMBER_TAGS = ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float")
 _OCTAL = re.compile(r"[-+]?0[0-7_]+")  # YAML 1.1's octal integers: 03000 is 1536
 
 
-def _plain_number(node: yaml.ScalarNode, top: str) -> None:
-    """Refuse a number YAML 1.1 would read as another (``50:00`` is base 60: 3000) or
-    Python could not read (an integer of more digits than int() converts)."""
+def _plain_scalar(node: yaml.ScalarNode, top: str) -> None:
+    """Refuse a word YAML 1.1 reads as a boolean (``no``, ``on``: YAML 1.2 and people
+    read words; only true and false pass), a number it would read as another (``50:00``
+    is base 60: 3000; ``03000`` octal) or Python could not read (an integer of more
+    digits than int() converts)."""
     where = f"{top}:{node.start_mark.line + 1}"
     text = node.value
+    if node.tag == "tag:yaml.org,2002:bool" and text.lower() not in ("true", "false"):
+        raise ConfigError(
+            f"{where}: {text} reads as a boolean in YAML 1.1; write true or false, or quote a text"
+        )
+    if node.tag not in _NUMBER_TAGS:
+        return
     if ":" in text:
         raise ConfigError(
             f"{where}: {text} reads as a base 60 number in YAML 1.1; write the number "

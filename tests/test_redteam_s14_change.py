@@ -540,3 +540,41 @@ def test_mesh_prepare_names_a_bad_length_as_its_flag_takes_it(
     F = np.array([[0, 1, 2]])
     with pytest.raises(PrepareError, match=rf"m\.obj: {re.escape(said)} is not a finite"):
         prepare(V, F, "m.obj", Options(**given))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "word"),
+    [
+        ("initial_mode: autonomous", "initial_mode: no", "no"),  # was "False is not a string"
+        ("    hands_on: {d: -0.003}", "    on: {d: -0.003}", "on"),  # was "unknown mode True"
+        ("    hands_on: {d: -0.003}", "    hands_on: {d: -0.003, x: Off}", "Off"),
+    ],
+)
+def test_a_yaml_1_1_boolean_word_is_named_as_written(
+    tmp_path: Path, config_text: str, old: str, new: str, word: str
+) -> None:
+    """YAML 1.1 reads yes/no/on/off as booleans (YAML 1.2 and people read words): the
+    refusal named False or True, which the operator never wrote."""
+    with pytest.raises(ConfigError, match=rf"c\.yaml:\d+: {word} reads as a boolean"):
+        _load(tmp_path, config_text.replace(old, new, 1))
+
+
+def test_true_and_false_are_booleans_still(tmp_path: Path, config_text: str) -> None:
+    text = config_text.replace("initial_mode: autonomous", "initial_mode: false", 1)
+    with pytest.raises(ConfigError, match="initial_mode: False is not a string"):
+        _load(tmp_path, text)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="meshimp/cli/experiment.py (overrides, not helper-43's): --set VALUE is read by "
+    "yaml.safe_load, past the config's YAML 1.1 rules (meshimp.schema._plain_scalar): "
+    "control.rate_hz=03000 runs at 1536 Hz, control.initial_mode=no is False",
+)
+@pytest.mark.parametrize("text", ["control.rate_hz=03000", "control.initial_mode=no"])
+def test_a_set_value_is_held_to_the_configs_yaml_rules(text: str) -> None:
+    from meshimp.cli.experiment import overrides
+    from meshimp.experiment import OverrideError
+
+    with pytest.raises(OverrideError, match="YAML 1.1"):
+        overrides([text])
