@@ -326,7 +326,7 @@ class ServiceLoop:
         # the tracking feed-forward's wrench on the tool this cycle, for telemetry; None
         # for a law without one (control.tracking_feedforward)
         tracks = law is not None and law.params.tracking_window > 0.0
-        self._tracking = law.rates.wrench if tracks else None
+        self._tracking = law.rates.wrench if law is not None and tracks else None
         self._stream = _Stream()
         self._heartbeat = _Heartbeat()
         self._late: list[bytes] = []  # heartbeats queued behind the cycle's state

@@ -695,12 +695,24 @@ def _read_yaml(p: Path) -> Any:
         text = table.read_small(p, MAX_CONFIG_BYTES, "a config is a page of YAML")
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    return parse_yaml(text, shown(p))
+
+
+def parse_yaml(text: str | bytes, where: str) -> Any:
+    """The YAML document in ``text`` as a config holds it (``where`` names it in a
+    message): no key given twice in one mapping, no merge key, no word or number YAML 1.1
+    reads as another (``_plain_scalar``). The one reading of a config's YAML, the file's
+    and an override's (``meshimp experiment --set``).
+
+    Raises:
+        yaml.YAMLError, ConfigError.
+    """
     loader = yaml.SafeLoader(text)
     try:
         root = loader.get_single_node()
         if root is None:
             return None
-        _keys_once(root, "", shown(p), set())
+        _keys_once(root, "", where, set())
         return loader.construct_document(root)
     finally:
         loader.dispose()

@@ -565,12 +565,6 @@ def test_true_and_false_are_booleans_still(tmp_path: Path, config_text: str) -> 
         _load(tmp_path, text)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="meshimp/cli/experiment.py (overrides, not helper-43's): --set VALUE is read by "
-    "yaml.safe_load, past the config's YAML 1.1 rules (meshimp.schema._plain_scalar): "
-    "control.rate_hz=03000 runs at 1536 Hz, control.initial_mode=no is False",
-)
 @pytest.mark.parametrize("text", ["control.rate_hz=03000", "control.initial_mode=no"])
 def test_a_set_value_is_held_to_the_configs_yaml_rules(text: str) -> None:
     from meshimp.cli.experiment import overrides

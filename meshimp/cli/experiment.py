@@ -22,8 +22,11 @@ def overrides(texts: list[str]) -> dict[str, Any]:
     options set it, so that the result's record is what was applied).
 
     Raises:
-        OverrideError: not KEY=VALUE, an empty key (or part), VALUE not YAML.
+        OverrideError: not KEY=VALUE, an empty key (or part), VALUE not YAML or not
+            as a config holds it (``meshimp.schema.parse_yaml``).
     """
+    from meshimp.schema import ConfigError, parse_yaml
+
     out: dict[str, Any] = {}
     for text in texts:
         key, eq, value = text.partition("=")
@@ -33,11 +36,13 @@ def overrides(texts: list[str]) -> dict[str, Any]:
             raise OverrideError(f"{text}: an empty key" + (" part" if key else ""))
         out.pop(key, None)
         try:
-            out[key] = yaml.safe_load(value)
+            out[key] = parse_yaml(value, "VALUE")
         except (yaml.YAMLError, RecursionError) as exc:
             raise OverrideError(
                 f"{text}: VALUE is not YAML: {' '.join(str(exc).split())}"
             ) from None
+        except ConfigError as exc:
+            raise OverrideError(f"{text}: {exc}") from None
     return out
 
 
