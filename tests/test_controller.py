@@ -152,7 +152,7 @@ def test_a_singular_task_inertia_gives_nan_not_a_torque(scene: Scene) -> None:
     tau = np.zeros(7)
     q, dq = scene.q_start, np.zeros(7)
     fade = np.full(4, np.nan)
-    untracked = (False, np.zeros((7, 7)), np.zeros((0, 7)), np.zeros(5))
+    untracked = (False, np.zeros((7, 7)), np.zeros((0, 7)), np.zeros(5), np.zeros(6))
     impedance_torque(
         J_task, dyn.J, dyn.M, dyn.g, q, dq, ev.rho, setpoint, law._params, fade, untracked, tau
     )
