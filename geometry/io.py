@@ -10,6 +10,7 @@ import errno
 import grp
 import os
 import pwd
+import re
 import secrets
 import stat
 from collections.abc import Iterator
@@ -375,7 +376,7 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
     if kind == "stl":
         _check_stl(data, name)
     elif kind == "obj":
-        data = data.removeprefix(codecs.BOM_UTF8)  # (Windows exporters write one)
+        data = _plain_obj(data.removeprefix(codecs.BOM_UTF8))  # (Windows exporters write a BOM)
         text = _text(data, name)
     defect = _obj_defect(text) if text and _suspect(data) else None
     if defect is not None:
@@ -418,6 +419,9 @@ def _check_stl(data: bytes, name: str) -> None:
         _text(
             data, name, f", as an ASCII STL (it starts with 'solid') is; nor whole binary: {binary}"
         )
+        if b"endsolid" not in data[-1000:].lower():  # (trimesh then reads no facet)
+            last = data.rstrip().count(b"\n") + 1
+            raise MeshFileError(f"{name}:{last}: ASCII STL ends without 'endsolid' (cut short?)")
         return
     raise MeshFileError(f"{name}: {binary}")
 
@@ -435,6 +439,14 @@ def _text(data: bytes, name: str, why: str = "") -> str:
         raise MeshFileError(
             f"{name}:{line}: not UTF-8 text (byte {exc.start} is {data[exc.start]:#04x}){why}"
         ) from None
+
+
+def _plain_obj(data: bytes) -> bytes:
+    """An OBJ's bytes as trimesh reads them right, each line where it was: a tab as a
+    space (trimesh reads no 'v\\t' line) and a comment after a line's values cut (a
+    face's made trimesh fail); both legal OBJ."""
+    data = data.replace(b"\t", b" ")
+    return re.sub(rb" +#[^\r\n]*", b"", data) if b" #" in data else data
 
 
 def _suspect(data: bytes) -> bool:
