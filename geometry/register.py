@@ -22,7 +22,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from meshimp.geometry import table
-from meshimp.geometry.errors import MeshError
+from meshimp.geometry.errors import MeshError, shown
 
 Float = NDArray[np.float64]
 Int = NDArray[np.int64]
@@ -151,9 +151,7 @@ def register(
     if P.ndim != 2 or P.shape[1] != 3:
         raise RegistrationError(f"points must have shape (K, 3), got {P.shape}")
     if len(P) < MIN_POINTS:
-        raise RegistrationError(
-            f"{len(P)} points; a pose needs at least {MIN_POINTS} touches spread over the surface"
-        )
+        raise RegistrationError(_too_few(len(P)))
     if not np.isfinite(P).all() or not np.isfinite(T_init).all():
         raise RegistrationError("points and initial pose must be finite")
     G0 = np.linalg.inv(T_init)
@@ -348,18 +346,25 @@ def _t3(v: Float) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
+def _too_few(k: int) -> str:
+    return f"{k} points; a pose needs at least {MIN_POINTS} touches spread over the surface"
+
+
 def read_points(path: str | Path) -> tuple[Float, list[int]]:
     """Touched points from a CSV with the header x,y,z (m, base frame), as
     ``geometry.table`` reads tables, and the line of each.
 
     Raises:
-        RegistrationError: an unreadable file, no header, more than MAX_POINTS rows, or
-            a line that is not three finite numbers (named with its line number).
+        RegistrationError: an unreadable file, no header, fewer than MIN_POINTS or more
+            than MAX_POINTS rows, or a line that is not three finite numbers (named with
+            its line number).
     """
     try:
         rows = list(table.rows(path, ("x", "y", "z"), "points", MAX_POINTS, MAX_POINTS_BYTES))
     except ValueError as exc:
         raise RegistrationError(str(exc)) from None
+    if len(rows) < MIN_POINTS:
+        raise RegistrationError(f"{shown(Path(path))}: {_too_few(len(rows))}")
     return np.array([xyz for _, xyz in rows], dtype=np.float64).reshape(-1, 3), [
         line for line, _ in rows
     ]

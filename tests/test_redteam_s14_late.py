@@ -79,3 +79,18 @@ def test_relative_indices_interleaved_with_vertices_are_read(tmp_path: Path) -> 
     V2, F2 = read_mesh(p)
     assert len(F2) == len(F)
     np.testing.assert_allclose(V2[F2], V[F])
+
+
+@pytest.mark.parametrize("rows", [0, 3])
+def test_too_few_touches_name_the_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], rows: int
+) -> None:
+    """A touches CSV of fewer than six rows said '3 points; a pose needs at least 6
+    touches', naming no file (the one error of register's that named none)."""
+    from meshimp.cli import main
+
+    p = tmp_path / "few.csv"
+    p.write_text("x,y,z\n" + "".join(f"0.5,{0.01 * i},0.1\n" for i in range(rows)))
+    assert main(["register", "--points", str(p), "--init", "0.55", "0", "0", "0", "0", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "few.csv" in err and "at least 6" in err, err
