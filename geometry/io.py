@@ -443,8 +443,11 @@ def _text(data: bytes, name: str, why: str = "") -> str:
 
 def _plain_obj(data: bytes) -> bytes:
     """An OBJ's bytes as trimesh reads them right, each line where it was: a tab as a
-    space (trimesh reads no 'v\\t' line) and a comment after a line's values cut (a
-    face's made trimesh fail); both legal OBJ."""
+    space (trimesh reads no 'v\\t' line), a comment after a line's values cut (a
+    face's made trimesh fail), and lines ended by CR alone (classic Mac OS) by LF;
+    all legal OBJ."""
+    if b"\n" not in data:
+        data = data.replace(b"\r", b"\n")
     data = data.replace(b"\t", b" ")
     return re.sub(rb" +#[^\r\n]*", b"", data) if b" #" in data else data
 

@@ -94,3 +94,14 @@ def test_too_few_touches_name_the_file(
     assert main(["register", "--points", str(p), "--init", "0.55", "0", "0", "0", "0", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "few.csv" in err and "at least 6" in err, err
+
+
+def test_an_obj_with_cr_line_ends_is_read(tmp_path: Path) -> None:
+    """Lines ended by CR alone (classic Mac OS; a touches CSV's are read so): 'cannot
+    read as OBJ: string or file could not be read to its end', naming no line."""
+    V, F = _bump()
+    p = _obj(tmp_path / "m.obj", "v {!r} {!r} {!r}", "f {} {} {}")
+    p.write_bytes(p.read_bytes().replace(b"\n", b"\r"))
+    V2, F2 = read_mesh(p)
+    np.testing.assert_allclose(V2, V)
+    np.testing.assert_array_equal(F2, F)
