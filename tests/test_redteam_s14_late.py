@@ -105,3 +105,18 @@ def test_an_obj_with_cr_line_ends_is_read(tmp_path: Path) -> None:
     V2, F2 = read_mesh(p)
     np.testing.assert_allclose(V2, V)
     np.testing.assert_array_equal(F2, F)
+
+
+def test_write_config_keeps_a_crlf_configs_line_ends(tmp_path: Path) -> None:
+    """A config saved on Windows (CRLF): --write-config rewrote every line of it with LF,
+    where write_pose keeps every other line as it is."""
+    from meshimp.cli.register import write_pose
+
+    text = "# c\r\nsurface:\r\n  mesh: x.obj\r\n  position: [0, 0, 0]  # m\r\n"
+    text += "  rpy: [0, 0, 0]\r\nb: 1\r\n"
+    p = tmp_path / "c.yaml"
+    p.write_bytes(text.encode())
+    write_pose(p, [0.5, 0.0, 0.1], [0.0, 0.1, 0.0])
+    out = p.read_bytes().decode()
+    assert out.count("\r\n") == 6 and out.count("\n") == 6, repr(out)
+    assert "position: [0.500000, 0.000000, 0.100000]   # m\r\n" in out, repr(out)

@@ -92,7 +92,8 @@ def surface_block(path: Path) -> tuple[list[str], int, int]:
     from meshimp.geometry.register import RegistrationError
 
     try:
-        text = path.read_text()
+        with path.open(newline="") as fh:  # (a CRLF config's line ends kept)
+            text = fh.read()
     except OSError as exc:
         raise RegistrationError(
             f"{args_.shown(path)}: cannot read the config: {exc.strerror}"
@@ -137,17 +138,19 @@ def write_pose(path: Path, position: list[float], rpy: list[float]) -> None:
     indent = "  "
     seen: set[str] = set()
     for i in range(start + 1, end):
-        m = _KEY.match(lines[i].rstrip("\n"))
+        body = lines[i].rstrip("\r\n")
+        m = _KEY.match(body)
         if m is None:
             continue
         indent = m["indent"]
         key = m["key"]
         comment = f"   {m['comment']}" if m["comment"] else ""
-        lines[i] = f"{indent}{key}: {values[key]}{comment}\n"
+        lines[i] = f"{indent}{key}: {values[key]}{comment}{lines[i][len(body) :]}"
         seen.add(key)
+    eol = lines[start][len(lines[start].rstrip("\r\n")) :] or "\n"
     for key in ("position", "rpy"):
         if key not in seen:
-            lines.insert(start + 1, f"{indent}{key}: {values[key]}\n")
+            lines.insert(start + 1, f"{indent}{key}: {values[key]}{eol}")
     new = "".join(lines)
     check = yaml.safe_load(new)["surface"]
     if not (
