@@ -378,6 +378,9 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
     elif kind == "obj":
         data = _plain_obj(data.removeprefix(codecs.BOM_UTF8))  # (Windows exporters write a BOM)
         text = _text(data, name)
+    if text and _suspect(data):
+        text = _absolute(text)
+        data = text.encode()
     defect = _obj_defect(text) if text and _suspect(data) else None
     if defect is not None:
         raise MeshFileError(f"{name}:{defect}")
@@ -478,6 +481,29 @@ def _suspect(data: bytes) -> bool:
     return bool(back.size and vert.any() and back[0] < np.flatnonzero(vert)[-1])
 
 
+def _absolute(text: str) -> str:
+    """An OBJ's text with each face's relative (negative) indices counted from 1, as
+    OBJ means them (back from the line): trimesh counts them back from the file's last
+    vertex, wrong where vertices follow. One past the first is left for
+    ``_obj_defect`` to name."""
+    seen = {"v": 0, "vt": 0, "vn": 0}
+    lines = text.split("\n")
+    for k, line in enumerate(lines):
+        words = line.split()
+        if words and words[0] in seen:
+            seen[words[0]] += 1
+        elif words and words[0] == "f" and "-" in line:
+            out = []
+            for word in words[1:]:
+                parts = word.split("/")
+                for j, (part, kind) in enumerate(zip(parts, ("v", "vt", "vn"), strict=False)):
+                    if part.startswith("-") and part[1:].isdigit() and seen[kind] + int(part) >= 0:
+                        parts[j] = str(seen[kind] + int(part) + 1)
+                out.append("/".join(parts))
+            lines[k] = " ".join(["f", *out])
+    return "\n".join(lines)
+
+
 def _obj_defect(text: str) -> str | None:
     """The first line of an OBJ's text that trimesh would misread or fail on without
     saying where, as "K: what" (K counts the lines from 1), or None. Only the 'v' and
@@ -513,12 +539,6 @@ def _obj_defect(text: str) -> str | None:
                 return f"{k}: face vertex {i} is past the {total} vertices"
             if i < 0 and seen + i < 0:
                 return f"{k}: face vertex {i} counts back past the first vertex ({seen} so far)"
-            if i < 0 and seen < total:
-                # (trimesh counts a relative index back from the file's last vertex)
-                return (
-                    f"{k}: face vertex {i} counts back from this line, and vertices follow "
-                    "it: not read (write the indices counted from 1)"
-                )
     return None
 
 

@@ -225,8 +225,9 @@ def test_an_obj_face_before_the_first_vertex_names_its_line(
 
 def test_relative_indices_are_read_or_refused_never_misread(tmp_path: Path) -> None:
     """'f -3 -2 -1' means the last three vertices so far; trimesh counts back from the
-    file's last vertex, which is the same only if no vertex follows the face: then read,
-    else refused by line (was read as other vertices without a word)."""
+    file's last vertex, which is the same only if no vertex follows the face (was read
+    as other vertices without a word): read as OBJ means it, or, counting back past the
+    first vertex, refused by line."""
     from meshimp.geometry.errors import MeshFileError
     from meshimp.geometry.io import read_mesh
 
@@ -235,7 +236,10 @@ def test_relative_indices_are_read_or_refused_never_misread(tmp_path: Path) -> N
     V, F = read_mesh(src)
     np.testing.assert_array_equal(V[F[0]], [[1, 0, 0], [1, 1, 0], [0, 1, 0]])
     src.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\nv 1 1 0\nf 2 4 3\n")
-    with pytest.raises(MeshFileError, match=r"rel.obj:4: face vertex -3 counts back"):
+    V, F = read_mesh(src)
+    np.testing.assert_array_equal(F, [[0, 1, 2], [1, 3, 2]])
+    src.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf -4 -2 -1\nv 1 1 0\nf 2 4 3\n")
+    with pytest.raises(MeshFileError, match=r"rel.obj:4: face vertex -4 counts back past"):
         read_mesh(src)
 
 

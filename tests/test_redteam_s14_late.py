@@ -63,13 +63,10 @@ def test_an_ascii_stl_without_endsolid_is_named(tmp_path: Path) -> None:
         read_mesh(p)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="geometry/io.py: an OBJ's relative (negative) face indices with vertices after "
-    "the face are refused ('counts back from this line ... not read'), a legal OBJ; the "
-    "fix rewrites them to absolute indices before trimesh, not small",
-)
 def test_relative_indices_interleaved_with_vertices_are_read(tmp_path: Path) -> None:
+    """Legal OBJ: each face's three vertices, then 'f -3 -2 -1'. Refused ('counts back
+    from this line, and vertices follow it: not read'), trimesh counting them from the
+    file's end; now each is counted back from its line."""
     V, F = _bump()
     lines = []
     for t in np.asarray(F).tolist():
