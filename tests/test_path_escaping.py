@@ -152,8 +152,8 @@ def test_register_config_refused(
     tmp_path: Path, bad: str, case: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     text, words = CONFIGS[case]
-    points = tmp_path / "p.csv"
-    points.write_text("x,y,z\n")
+    points = tmp_path / "p.csv"  # (as many as a pose needs: the config is checked next)
+    points.write_text("x,y,z\n" + "0.5,0,0.1\n" * 6)
     config = tmp_path / f"{bad}.yaml"
     config.write_text(text)
     argv = ["register", "--points", str(points), *INIT, "--write-config", str(config)]
