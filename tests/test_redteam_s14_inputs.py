@@ -1,8 +1,7 @@
 """Red team, session 14: inputs a careless operator, a clinic's odd export or a hostile
 local user give the commands (meshes, configs, waypoint and touch CSVs). Each must end in
 one line naming what is wrong and where, exit 2: no traceback, no hang, no memory
-without bound, no silent wrong answer. Each test failed on the code before its fix (or
-is marked xfail naming the defect and the file that owns it)."""
+without bound, no silent wrong answer. Each test failed on the code before its fix."""
 
 from __future__ import annotations
 

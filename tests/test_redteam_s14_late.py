@@ -1,6 +1,6 @@
 """Red team, session 14 (late): the mesh reader's new checks and register's new refusal
 attacked as a scanner's export and a careless operator would. Each test failed on the
-code before its fix, or is a strict xfail naming the defect."""
+code before its fix."""
 
 from __future__ import annotations
 
