@@ -38,6 +38,7 @@ from meshimp.schema import (
     SurfaceConfig,
     WaypointsConfig,
     load,
+    parse_yaml,
     validate,
 )
 
@@ -1138,3 +1139,156 @@ def test_a_udp_key_the_service_would_refuse_is_refused_by_the_check(
     key.chmod(mode)
     (line,) = _refused(_file(tmp_path, minimal)).problems
     assert line.startswith("bus.key_file: UDP key file ") and says in line, line
+
+
+# ---- YAML merge keys (yaml.org/type/merge.html) ---------------------------------------
+
+
+def _yaml(text: str) -> Any:
+    return parse_yaml(text, "m.yaml")
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        # one mapping merged
+        ("a: &a {kk: 1, d: 2}\nb: {<<: *a}\n", {"kk": 1, "d": 2}),
+        # a list of mappings: an earlier one's key wins (one- and many-letter names alike)
+        (
+            "a: &a {kk: 1, d: 1}\nc: &c {kk: 3, d: 3, z: 3}\nb: {<<: [*a, *c]}\n",
+            {"kk": 1, "d": 1, "z": 3},
+        ),
+        ("b:\n  <<: [{rate_hz: 1000}, {rate_hz: 3000}]\n", {"rate_hz": 1000}),
+        # a key written in the mapping wins over a merged one, before or after the <<
+        ("a: &a {kk: 1, d: 1}\nb: {<<: *a, kk: 2, d: 2}\n", {"kk": 2, "d": 2}),
+        ("a: &a {kk: 1, d: 1}\nb: {kk: 2, d: 2, <<: *a}\n", {"kk": 2, "d": 2}),
+        # a merged mapping that merges in turn: its own keys win inside it, as here
+        (
+            "a: &a {kk: 1, d: 1, y: 1}\nm: &m {<<: *a, kk: 2, d: 2}\nb: {<<: *m, y: 3}\n",
+            {"kk": 2, "d": 2, "y": 3},
+        ),
+        ("a: &a {kk: 1}\nm: &m {<<: *a}\nb: {<<: [*m, {kk: 5, e: 5}]}\n", {"kk": 1, "e": 5}),
+    ],
+    ids=["one", "list", "list-named", "override", "override-before", "nested", "nested-list"],
+)
+def test_a_merge_has_the_meaning_yaml_gives_it(text: str, expected: dict[str, Any]) -> None:
+    """Keys written in a mapping override merged ones; of a list of merged mappings, the
+    earlier overrides the later (PyYAML 6.0.4 lets the later win unless the name is
+    one letter, yaml/pyyaml#953, and drops a merged mapping's own one-letter key)."""
+    assert _yaml(text)["b"] == expected
+
+
+def test_a_merged_mapping_keeps_its_order_in_the_mapping() -> None:
+    """(the first mode configured is the initial one: order is read)"""
+    got = _yaml("a: &a {x1: 1, x2: 2}\nb: {y1: 0, <<: *a, y2: 3}\n")["b"]
+    assert list(got) == ["y1", "x1", "x2", "y2"]
+
+
+@pytest.mark.parametrize(
+    ("text", "line"),
+    [
+        ("b:\n  <<: 1\n", 2),
+        ("b:\n  <<: [{kk: 1},\n    2]\n", 3),
+        ("b:\n  <<: [{kk: 1}, [2]]\n", 2),
+        ("a: &a x\nb:\n  <<: *a\n", 1),
+    ],
+)
+def test_a_merge_of_what_is_not_a_mapping_is_refused_by_line(text: str, line: int) -> None:
+    with pytest.raises(ConfigError, match=rf"^m\.yaml:{line}: a merge \(<<\) takes a mapping"):
+        _yaml(text)
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        (
+            "a: &a {kk: 1}\nb:\n  <<: *a\n  kk: 2\n  kk: 3\n",
+            r"^b: kk given twice \(lines 4 and 5\)",
+        ),
+        ("a: &a {kk: 1}\nb:\n  <<: *a\n  <<: {kk: 2}\n", r"^b: << given twice \(lines 3 and 4\)"),
+        ("b:\n  <<: {kk: 1, kk: 2}\n", r"^b: kk given twice \(lines 2 and 2\)"),
+    ],
+)
+def test_a_key_written_twice_beside_a_merge_is_still_refused(text: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        _yaml(text)
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("b:\n  <<: {rate_hz: 03000}\n", r"^m\.yaml:2: 03000 reads as an octal"),
+        ("b:\n  <<: [{kk: 1}, {on: 1}]\n", r"^m\.yaml:2: on reads as a boolean"),
+        ("b:\n  <<:\n    t: 50:00\n", r"^m\.yaml:3: 50:00 reads as a base 60"),
+        ("b:\n  <<: {kk: 1" + "0" * 5000 + "}\n", r"^m\.yaml:2: an integer of 5001 digits"),
+    ],
+)
+def test_yaml_11_readings_are_refused_inside_a_merged_mapping(text: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        _yaml(text)
+
+
+def test_merges_that_expand_without_end_are_refused_quickly() -> None:
+    """Each merge copies its keys: a mapping of many keys merged into many mappings is
+    quadratic in the file's size (a 1 MB file, 10**9 keys to construct and validate)."""
+    keys = ", ".join(f"k{i}: 0" for i in range(3000))
+    text = f"a: &a {{{keys}}}\nb:\n" + "  - <<: *a\n" * 3000
+    with pytest.raises(
+        ConfigError, match=r"^m\.yaml:\d+: merges \(<<\) give more than [\d,]+ keys"
+    ):
+        _yaml(text)
+
+
+MERGED = """\
+# the autonomous config, its shared settings written once
+robot:
+  model: robots/miro.xml
+surface:
+  mesh: phantoms/torso.obj
+  position: [0.55, 0.0, 0.0]
+control:
+  rate_hz: 3000
+  stiffness: [2500, 2500, 1000, 50, 50]
+  initial_mode: autonomous
+  modes:
+    autonomous:
+      trajectory: &scan {type: lissajous, amplitude: 0.045, omega0: 0.12, d0: -0.003}
+    hands_on: &near {d: -0.003}
+    teleop: {<<: *near, v_max: 0.03, deadman: 0.2}
+    mesh_ff: &ff
+      feedforward_n: 2.0
+      trajectory: {<<: *scan, d0: 0.0}
+    cartesian_ff:
+      <<: *ff
+      cartesian_stiffness: [2500, 2500, 0, 50, 50, 50]
+bus:
+  transport: udp
+  local: [127.0.0.1, 47001]
+  peer: [127.0.0.1, 47002]
+  key_file: ~/.config/meshimp/udp.key
+"""
+
+
+def test_a_config_with_merges_is_the_config_written_out(
+    installed: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """(autonomous.yaml, the trajectories and the distance written once)"""
+    merged = installed / "merged.yaml"
+    merged.write_text(MERGED)
+    assert load(merged) == load(installed / "autonomous.yaml")
+    assert main(["config", "check", str(merged)]) == 0
+    assert "OK: 3000 Hz over udp" in capsys.readouterr().out
+
+
+def test_experiment_set_reads_a_merge_as_a_file_does() -> None:
+    from meshimp.cli.experiment import overrides
+    from meshimp.experiment import OverrideError
+
+    got = overrides(
+        ["control={<<: [{rate_hz: 1000, ramp_time: 1}, {rate_hz: 3000}], ramp_time: 2}"]
+    )
+    assert got == {"control": {"rate_hz": 1000, "ramp_time": 2}}
+    with pytest.raises(OverrideError, match=r"VALUE:1: a merge \(<<\) takes a mapping"):
+        overrides(["control={<<: 1}"])
+    with pytest.raises(OverrideError, match=r"given twice"):
+        overrides(["control={<<: {rate_hz: 1}, ramp_time: 1, ramp_time: 2}"])
