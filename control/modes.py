@@ -17,8 +17,8 @@ normal and a feed-forward force into the surface.
 Every mode is anchored at the state when it starts (its set-point starts at the current
 rho, or pose), and a switch blends the old and new laws' torques over ``ramp_time``
 with a C1 smoothstep, so the torque is continuous across the switch whatever the modes
-(not across a second switch during the ramp: it starts a new ramp from the mode then
-active, the blend's old mode dropped, and only the torque-rate limit bounds that step);
+(a switch asked for during a ramp waits for its end: cutting it short would drop the old
+mode's share of the torque at once; of several asked for meanwhile, the last runs);
 the law's state (search hint, the fade's alpha and tank) is stepped by the new mode
 alone, the old one evaluated without committing it (``MeshImpedanceLaw.uncommitted``).
 The controller then limits the command it sends (``control.limits.TorqueLimiter``): one
@@ -382,7 +382,9 @@ class Controller:
         self.mode.set_velocity(t, s_velocity)
 
     def switch(self, name: str) -> None:
-        """Switch to mode ``name`` at the next update (bumpless)."""
+        """Switch to mode ``name`` at the next update (bumpless); during a switch's ramp,
+        when it has ended (a ramp cut short would step the torque by the old mode's
+        share), a later request replacing a waiting one."""
         if name not in self.modes:
             raise ValueError(f"unknown mode {name!r}; configured: {sorted(self.modes)}")
         self._pending = name
@@ -399,24 +401,25 @@ class Controller:
         if not self._started:
             self.mode.start(t, state)
             self._started = True
-        if self._pending is not None and self.modes[self._pending] is not self.mode:
-            new = self.modes[self._pending]
-            new.start(t, state)
-            self._switch = ModeSwitch(t, self.mode, new)
-            self.mode = new
-        self._pending = None
-        sw, old, a = self._switch, None, 1.0
+        sw = self._switch
+        if sw is not None and (t - sw.t) >= self.ramp_time:
+            self._switch = sw = None
+        if self._pending is not None and sw is None:  # (during a ramp it waits for its end)
+            if self.modes[self._pending] is not self.mode:
+                new = self.modes[self._pending]
+                new.start(t, state)
+                self._switch = sw = ModeSwitch(t, self.mode, new)
+                self.mode = new
+            self._pending = None
+        old, a = None, 1.0
         if sw is not None:
             x = (t - sw.t) / self.ramp_time
-            if x >= 1.0:
-                self._switch = None
-            else:
-                a = x * x * (3.0 - 2.0 * x)
-                # the old mode first and uncommitted: the law's fade and hint are stepped
-                # once, by the new mode, and its buffers (the tip the service reports,
-                # rho, the set-point) are the new mode's
-                with self.law.uncommitted():
-                    old = sw.old.command(t, state)
+            a = x * x * (3.0 - 2.0 * x)
+            # the old mode first and uncommitted: the law's fade and hint are stepped
+            # once, by the new mode, and its buffers (the tip the service reports,
+            # rho, the set-point) are the new mode's
+            with self.law.uncommitted():
+                old = sw.old.command(t, state)
         cmd = self.mode.command(t, state)
         if old is not None and cmd.fault is None and old.fault is None:
             cmd = cmd._replace(tau=(1.0 - a) * old.tau + a * cmd.tau)

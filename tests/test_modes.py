@@ -354,6 +354,44 @@ def test_switches_are_bumpless(scene: Scene) -> None:
         ctl.switch("scan")
 
 
+def test_a_switch_during_a_ramp_waits_for_it_and_the_last_request_wins(scene: Scene) -> None:
+    """Switches asked for 0.1 s and 0.15 s into a 0.3 s ramp: the torque is, to the bit,
+    that of the second switch asked for when the ramp has ended (teleop, replaced while
+    it waited, never runs), so no step at the requests (cutting the ramp short dropped
+    its old mode's share at once: 0.42 Nm in a cycle, the rate limiter out of the way)."""
+
+    def run(plan: dict[float, str]) -> tuple[np.ndarray, list[str]]:
+        law = _law(scene, rate=1e9)
+        rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
+        modes = {
+            "hands_on": HandsOn(law, K_FREE_S, d=0.005),
+            "autonomous": Autonomous(
+                law, K, Lissajous(0.01, 0.5, SEED_ABC, tuple(rho0[:2]), 0.002, 0.0)
+            ),
+            "teleop": Teleop(law, K, d=0.004),
+        }
+        ctl = Controller(law, modes, "hands_on", ramp_time=0.3)
+        seen = []
+
+        def switcher(t, m, d):  # type: ignore[no-untyped-def]
+            seen.append(ctl.mode.name)
+            for ts, name in plan.items():
+                if abs(t - ts) < DT / 2:
+                    ctl.switch(name)
+
+        log = _simulate(scene, ctl, 1.3, switcher)
+        return np.array([x for _, _, x in log]), seen
+
+    tau, seen = run({0.6: "autonomous", 0.7: "teleop", 0.75: "hands_on"})
+    after, _ = run({0.6: "autonomous", 0.9 + DT / 4: "hands_on"})  # (at the ramp's end)
+    np.testing.assert_array_equal(tau, after)
+    assert "teleop" not in seen and seen[-1] == "hands_on"
+    step = np.abs(np.diff(tau, axis=0)).max(axis=1)
+    for ts in (0.7, 0.75, 0.9):
+        i = int(round(ts / DT))
+        assert step[i - 30 : i + 150].max() < 0.05, ts
+
+
 @pytest.mark.parametrize(("field", "value"), [("q", np.nan), ("dq", np.inf), ("dq", -np.inf)])
 def test_a_non_finite_state_is_a_fault_before_any_mode_runs(
     scene: Scene, field: str, value: float

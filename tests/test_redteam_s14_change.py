@@ -259,10 +259,10 @@ def test_a_switch_storm_keeps_the_law_finite_and_the_tank_bounded(scene: Scene) 
 def test_a_switch_during_a_ramp_moves_the_torque_no_faster_than_its_rate_limit(
     scene: Scene, plan: dict[int, str]
 ) -> None:
-    """A switch during a ramp starts a new ramp from the mode then active, dropping the
-    blend's old mode (before the limits the torque steps, 13.6 Nm in one cycle back to
-    autonomous here); the torque-rate limit, applied after the blend, is what bounds
-    the command sent: never more than tau_rate_max dt a cycle."""
+    """Switches asked for during a ramp (back to the old mode, or one after another):
+    the command sent never moves more than tau_rate_max dt a cycle (the limit applied
+    after the blend; before session 15 the second switch cut the ramp short, a 13.6 Nm
+    step before the limits back to autonomous here; now it waits for the ramp's end)."""
     rate = 2000.0
     _, taus, _ = _switch_run(scene, plan, 80, rate=rate)
     assert np.abs(np.diff(taus, axis=0)).max() <= rate * DT * (1 + 1e-9)
