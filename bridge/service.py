@@ -718,12 +718,17 @@ class ServiceLoop:
     def snapshot(self) -> dict[str, Any]:
         """Status and counters, safe to read from another thread; ``tip``: the tool tip
         position (m, base frame) of the newest valid state, or None (no valid state, no
-        such state for ``missed_cycles`` cycles, FAULT, or a controller without a law)."""
+        such state for ``missed_cycles`` cycles, FAULT, or a controller without a law);
+        ``mode``, ``mode_pending``: the controller's (None without modes)."""
         snap = asdict(self.status)
         snap["state"] = self.state.value
         snap["counters"] = asdict(self.transport.counters)
         tip = self._tip.tolist()
         snap["tip"] = tip if all(map(math.isfinite, tip)) else None
+        # (a controller with modes: the active one, and one asked for that waits for a
+        # switch's ramp to end)
+        snap["mode"] = getattr(getattr(self.controller, "mode", None), "name", None)
+        snap["mode_pending"] = getattr(self.controller, "pending", None)
         return snap
 
     def execute(self, msg: dict[str, Any]) -> dict[str, Any]:

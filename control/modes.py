@@ -381,6 +381,11 @@ class Controller:
             raise ValueError(f"teleop commands need mode teleop; now {self.mode.name}{pending}")
         self.mode.set_velocity(t, s_velocity)
 
+    @property
+    def pending(self) -> str | None:
+        """The mode a switch was asked for and has not started yet (None: none waits)."""
+        return self._pending
+
     def switch(self, name: str) -> None:
         """Switch to mode ``name`` at the next update (bumpless); during a switch's ramp,
         when it has ended (a ramp cut short would step the torque by the old mode's

@@ -50,6 +50,7 @@ def test_status_and_lifecycle_commands_while_running(running: tuple[Path, Servic
     assert stat.S_IMODE(path.stat().st_mode) == 0o600  # only the service's user commands
     status = ctl.send(path, {"cmd": "status"})
     assert status["ok"] and status["status"]["state"] == "inactive"
+    assert (status["status"]["mode"], status["status"]["mode_pending"]) == (None, None)
     assert ctl.send(path, {"cmd": "enable"}) == {"ok": True, "state": "inactive"}
     # ACTIVE at the next state that reports the drives enabled
     for _ in range(100):
@@ -264,6 +265,17 @@ def _touch(t: Touching, out: Path, capsys: pytest.CaptureFixture[str]) -> tuple[
     code = main(["ctl", "--socket", str(t.server.path), "touch", "--out", str(out)])
     cap = capsys.readouterr()
     return code, cap.out + cap.err
+
+
+def test_status_names_the_controllers_mode(touching: Touching) -> None:
+    """The real controller's mode, by name, and none waiting; a switch asked for (to the
+    mode that runs) is pending until the next cycle takes it."""
+    path = touching.server.path
+    touching.place([0.0] * 7)
+    got = ctl.send(path, {"cmd": "status"})["status"]
+    assert (got["mode"], got["mode_pending"]) == ("hands_on", None)
+    touching.controller.switch("hands_on")
+    assert ctl.send(path, {"cmd": "status"})["status"]["mode_pending"] == "hands_on"
 
 
 POSTURES = [

@@ -374,7 +374,7 @@ def test_a_switch_during_a_ramp_waits_for_it_and_the_last_request_wins(scene: Sc
         seen = []
 
         def switcher(t, m, d):  # type: ignore[no-untyped-def]
-            seen.append(ctl.mode.name)
+            seen.append((t, ctl.mode.name, ctl.pending))
             for ts, name in plan.items():
                 if abs(t - ts) < DT / 2:
                     ctl.switch(name)
@@ -385,7 +385,9 @@ def test_a_switch_during_a_ramp_waits_for_it_and_the_last_request_wins(scene: Sc
     tau, seen = run({0.6: "autonomous", 0.7: "teleop", 0.75: "hands_on"})
     after, _ = run({0.6: "autonomous", 0.9 + DT / 4: "hands_on"})  # (at the ramp's end)
     np.testing.assert_array_equal(tau, after)
-    assert "teleop" not in seen and seen[-1] == "hands_on"
+    assert all(name != "teleop" for _, name, _ in seen) and seen[-1][1] == "hands_on"
+    waiting = [(name, pending) for t, name, pending in seen if 0.76 <= t < 0.9]
+    assert set(waiting) == {("autonomous", "hands_on")}  # (and the status says so)
     step = np.abs(np.diff(tau, axis=0)).max(axis=1)
     for ts in (0.7, 0.75, 0.9):
         i = int(round(ts / DT))
