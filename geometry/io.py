@@ -24,6 +24,7 @@ import trimesh
 from numpy.typing import NDArray
 
 from meshimp.geometry.errors import MeshFileError, NonFiniteVertexError, UnitsError, preview, shown
+from meshimp.geometry.validate import as_arrays
 
 FORMATS = (".stl", ".obj", ".ply")
 UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
@@ -353,7 +354,8 @@ def read_bytes(path: Path) -> bytes:
 
 
 def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Read vertices and faces, merging the per-face vertices of STL files. trimesh
+    """Read vertices and faces, welded: vertices at one position are one (trimesh's
+    merge, ignoring texture coordinates and normals; unreferenced ones dropped). trimesh
     reads the file; what it would misread or report without saying where is checked
     here first: a binary STL's size against its triangle count, text that is not
     UTF-8 (trimesh would guess an encoding), an OBJ's lines (``_obj_defect``).
@@ -397,9 +399,11 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
     bad = np.flatnonzero(~np.isfinite(mesh.vertices).all(axis=1))
     if bad.size:
         raise NonFiniteVertexError(f"{name}: vertices with NaN/Inf coordinates: {preview(bad)}")
-    if kind == "stl":
-        # STL stores each triangle's corners separately: weld them (normals are per face)
-        mesh.merge_vertices(merge_tex=True, merge_norm=True)
+    as_arrays(mesh.vertices, mesh.faces, name)  # (the ids, before the merge remaps them)
+    # weld the corners that share a position: an STL stores each triangle's apart, so
+    # does an OBJ or PLY "triangle soup" (scanners, exporters), and an OBJ's UV seam
+    # splits a vertex by its texture coordinates (the geometry ignores UVs and normals)
+    mesh.merge_vertices(merge_tex=True, merge_norm=True)
     V = np.asarray(mesh.vertices, dtype=np.float64)
     F = np.asarray(mesh.faces, dtype=np.int64)
     return V, F

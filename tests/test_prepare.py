@@ -148,7 +148,7 @@ def test_unwelded_ply_and_obj_with_a_hole(
     phantom: tuple[np.ndarray, np.ndarray], tmp_path: Path
 ) -> None:
     """Exporters that write every face's corners apart (PLY, OBJ), a dropout hole of
-    2 cm: merged, filled, and the filling lies on the surface (the closed form)."""
+    2 cm: welded, filled, and the filling lies on the surface (the closed form)."""
     V, F = _crop(*phantom, np.array([0.02, -0.02, 0.07]), 0.06)  # a piece: faster, same claim
     Fh = punch_hole(
         V, F, np.array([0.02, -0.02, height(np.array([0.02]), np.array([-0.02]))[0]]), 0.01
@@ -158,7 +158,9 @@ def test_unwelded_ply_and_obj_with_a_hole(
         path = tmp_path / f"scan{suffix}"
         trimesh.Trimesh(Vu, Fu, process=False).export(path)
         report = prepare_file(path, tmp_path / f"out{suffix}", "m", Options(smooth_iterations=0))
-        assert report["repair"]["merged_vertices"] > len(V)
+        # welded as read (as an STL is: tests/test_io_soup.py), none left to repair's merge
+        assert len(read_mesh(path)[0]) == len(np.unique(Fh))
+        assert report["repair"]["merged_vertices"] == 0
         assert report["holes"]["filled"] == 1 and not report["holes"]["left"]
         out = SurfaceModel.from_file(tmp_path / f"out{suffix}", use_cache=False)
         near = np.linalg.norm(out.V[:, :2] - [0.02, -0.02], axis=1) < 0.008
