@@ -700,14 +700,15 @@ def _read_yaml(p: Path) -> Any:
 
 def parse_yaml(text: str | bytes, where: str) -> Any:
     """The YAML document in ``text`` as a config holds it (``where`` names it in a
-    message): no key given twice in one mapping, no merge key, no word or number YAML 1.1
-    reads as another (``_plain_scalar``). The one reading of a config's YAML, the file's
-    and an override's (``meshimp experiment --set``).
+    message): no key written twice in one mapping, merge keys (``<<``) as YAML means
+    them (``_Loader``), no word or number YAML 1.1 reads as another (``_plain_scalar``).
+    The one reading of a config's YAML, the file's and an override's (``meshimp
+    experiment --set``).
 
     Raises:
         yaml.YAMLError, ConfigError.
     """
-    loader = yaml.SafeLoader(text)
+    loader = _Loader(text, where)
     try:
         root = loader.get_single_node()
         if root is None:
@@ -718,11 +719,81 @@ def parse_yaml(text: str | bytes, where: str) -> Any:
         loader.dispose()
 
 
+_MERGE = "tag:yaml.org,2002:merge"
+# a config has a few hundred keys; each merge copies its mappings' keys, so many merges
+# of a large mapping are quadratic in the file's size (10**7 keys from a 1 MB file)
+MAX_MERGED_KEYS = 100_000
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader with merge keys as yaml.org/type/merge.html means them: a
+    key written in the mapping overrides a merged one, and of a list of merged mappings
+    an earlier one overrides a later. PyYAML's own (6.0.4) tells keys apart by the
+    identity of their strings: the later mapping wins unless the name is one letter,
+    whose string CPython shares, and then a merged mapping's own key is dropped for the
+    one it merged (yaml/pyyaml#953)."""
+
+    def __init__(self, text: str | bytes, where: str) -> None:
+        super().__init__(text)
+        self.where = where
+        self.flat: set[int] = set()  # the mappings merged already (aliases share them)
+        self.open: set[int] = set()  # those being merged (a merge of its own ancestor)
+        self.merged = 0
+
+    def flatten_mapping(self, node: yaml.MappingNode) -> None:
+        if id(node) not in self.flat:
+            self.open.add(id(node))
+            written = {_name(key) for key, _ in node.value if key.tag != _MERGE}
+            pairs: dict[object, tuple[yaml.Node, yaml.Node]] = {}
+            for key, value in node.value:
+                if key.tag != _MERGE:
+                    pairs[_name(key)] = (key, value)
+                    continue
+                for source in self._sources(key, value):
+                    for pair in source.value:
+                        if _name(pair[0]) not in written and _name(pair[0]) not in pairs:
+                            pairs[_name(pair[0])] = pair
+                            self.merged += 1
+                if self.merged > MAX_MERGED_KEYS:
+                    raise ConfigError(
+                        f"{self.where}:{key.start_mark.line + 1}: merges (<<) give more than "
+                        f"{MAX_MERGED_KEYS:,} keys; a config has a few hundred"
+                    )
+            node.value = list(pairs.values())
+            self.open.discard(id(node))
+            self.flat.add(id(node))
+        super().flatten_mapping(node)  # (what else PyYAML does there: the value key, =)
+
+    def _sources(self, key: yaml.Node, value: yaml.Node) -> list[yaml.MappingNode]:
+        """The mappings ``<<: value`` merges, each merged in turn; a merge of anything
+        else, or of a mapping that holds it, refused with the line of the ``<<``."""
+        at = f"{self.where}:{key.start_mark.line + 1}: a merge (<<)"
+        sources = value.value if isinstance(value, yaml.SequenceNode) else [value]
+        for source in sources:
+            there = source.start_mark.line + 1
+            line = "" if there == key.start_mark.line + 1 else f" (line {there})"
+            if not isinstance(source, yaml.MappingNode):
+                what = "a list"
+                if isinstance(source, yaml.ScalarNode):  # (as written, on one line)
+                    what = " ".join(source.value.split())[:60] or "nothing"
+                raise ConfigError(f"{at} takes a mapping or a list of mappings, not {what}{line}")
+            if id(source) in self.open:
+                raise ConfigError(f"{at} of a mapping it is part of{line}")
+            self.flatten_mapping(source)
+        return sources
+
+
+def _name(key: yaml.Node) -> object:
+    """What tells a mapping's keys apart before they are constructed."""
+    return (key.tag, key.value) if isinstance(key, yaml.ScalarNode) else id(key)
+
+
 def _keys_once(node: yaml.Node, path: str, top: str, seen: set[int]) -> None:
-    """Refuse a mapping key given twice anywhere under ``node`` (``path``: its dotted
-    path, empty at the top, which messages call ``top``). Each node is visited once:
-    aliases share nodes, and a walk of every path through them would be as large as the
-    document they expand to."""
+    """Refuse a mapping key written twice anywhere under ``node`` (``path``: its dotted
+    path, empty at the top, which messages call ``top``); a merged mapping's keys are
+    its own, and a key written beside a merge of the same overrides it (as YAML means
+    it). Each node is visited once: aliases share nodes, and a walk of every path
+    through them would be as large as the document they expand to."""
     if id(node) in seen:
         return
     seen.add(id(node))
@@ -734,13 +805,6 @@ def _keys_once(node: yaml.Node, path: str, top: str, seen: set[int]) -> None:
             inner = path
             if isinstance(key, yaml.ScalarNode):
                 _plain_scalar(key, top)
-            if key.tag == "tag:yaml.org,2002:merge":
-                # its keys may also be given by the mapping or another merge, of which
-                # YAML keeps one without a word: the rule above would not see them
-                raise ConfigError(
-                    f"{top}:{key.start_mark.line + 1}: a YAML merge key (<<); write the keys out"
-                )
-            if isinstance(key, yaml.ScalarNode):
                 line = key.start_mark.line + 1
                 if key.value in lines:
                     raise ConfigError(
@@ -749,7 +813,11 @@ def _keys_once(node: yaml.Node, path: str, top: str, seen: set[int]) -> None:
                     )
                 lines[key.value] = line
                 inner = f"{path}.{key.value}" if path else key.value
-            _keys_once(value, inner, top, seen)
+            if key.tag == _MERGE and isinstance(value, yaml.SequenceNode):
+                for item in value.value:  # (its mappings' keys are this mapping's)
+                    _keys_once(item, path, top, seen)
+            else:
+                _keys_once(value, path if key.tag == _MERGE else inner, top, seen)
     elif isinstance(node, yaml.SequenceNode):
         for i, item in enumerate(node.value):
             _keys_once(item, f"{path}[{i}]", top, seen)

@@ -1185,17 +1185,26 @@ def test_a_merged_mapping_keeps_its_order_in_the_mapping() -> None:
 
 
 @pytest.mark.parametrize(
-    ("text", "line"),
+    ("text", "match"),
     [
-        ("b:\n  <<: 1\n", 2),
-        ("b:\n  <<: [{kk: 1},\n    2]\n", 3),
-        ("b:\n  <<: [{kk: 1}, [2]]\n", 2),
-        ("a: &a x\nb:\n  <<: *a\n", 1),
+        ("b:\n  <<: 1\n", r"m\.yaml:2: .*, not 1$"),
+        ("b:\n  <<:\n", r"m\.yaml:2: .*, not nothing$"),
+        ("b:\n  <<: [{kk: 1},\n    2]\n", r"m\.yaml:2: .*, not 2 \(line 3\)$"),
+        ("b:\n  <<: [{kk: 1}, [2]]\n", r"m\.yaml:2: .*, not a list$"),
+        ("a: &a x\nb:\n  <<: *a\n", r"m\.yaml:3: .*, not x \(line 1\)$"),
     ],
 )
-def test_a_merge_of_what_is_not_a_mapping_is_refused_by_line(text: str, line: int) -> None:
-    with pytest.raises(ConfigError, match=rf"^m\.yaml:{line}: a merge \(<<\) takes a mapping"):
+def test_a_merge_of_what_is_not_a_mapping_is_refused_by_line(text: str, match: str) -> None:
+    """(the line of the <<, and that of what it merges if another: an alias's anchor)"""
+    with pytest.raises(ConfigError, match=r"^m\.yaml:\d+: a merge \(<<\) takes a mapping") as e:
         _yaml(text)
+    assert re.search(match, str(e.value)), e.value
+
+
+def test_a_merge_of_a_mapping_it_is_part_of_is_refused() -> None:
+    """(which has no meaning: its keys would be those it has after the merge)"""
+    with pytest.raises(ConfigError, match=r"^m\.yaml:2: a merge \(<<\) of a mapping it is part"):
+        _yaml("a: &a\n  <<: *a\n  kk: 1\n")
 
 
 @pytest.mark.parametrize(
