@@ -42,7 +42,7 @@ from meshimp.geometry.errors import (
     shown,
 )
 from meshimp.geometry.surface import stopwatch
-from meshimp.geometry.validate import DEGENERATE_AREA_RATIO
+from meshimp.geometry.validate import thin_faces
 
 Float = NDArray[np.float64]
 Int = NDArray[np.int64]
@@ -217,17 +217,19 @@ def _first_copy(V_split: Float, original: Int) -> Float:
 
 
 def _drop_degenerate(V: Float, F: Int) -> tuple[Float, Int, int]:
-    """Drop faces with a repeated vertex; collapse the shortest edge of zero-area ones."""
+    """Drop faces with a repeated vertex; collapse the shortest edge of zero-area ones and
+    of slivers (``validate.thin_faces``: a cap's apex joins the nearer end of its long
+    edge, which restores the faces it split)."""
     dropped = 0
     scale = float(np.median(np.linalg.norm(V[F[:, 1]] - V[F[:, 0]], axis=1)))
     for _ in range(8):
         repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
         dropped += int(repeated.sum())
         F = F[~repeated]
-        tiny = np.flatnonzero(igl.doublearea(V, F) / 2 <= DEGENERATE_AREA_RATIO * scale**2)
+        tiny = np.flatnonzero(np.logical_or(*thin_faces(V, F, scale)))
         if tiny.size == 0:
             break
-        # collapse each zero-area face's shortest edge (the needle's or the cap's)
+        # collapse each such face's shortest edge (the needle's or the cap's)
         tri = F[tiny]
         pairs = np.stack([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]], axis=1)  # (k, 3, 2)
         length = np.linalg.norm(V[pairs[..., 0]] - V[pairs[..., 1]], axis=2)
@@ -816,7 +818,7 @@ def _check(o: Options, where: str) -> None:
 
 def surface_stats(V: Float, F: Int) -> dict[str, Any]:
     """Vertices, faces, area and the curvature bound of a mesh (no topology needed)."""
-    from meshimp.geometry.surface import D_MAX_RATIO
+    from meshimp.geometry.surface import recommended_d_max
 
     shape, _ = differential.shape_operator(V, F)
     curv = differential.robust_curvature(shape, V, F)
@@ -831,7 +833,7 @@ def surface_stats(V: Float, F: Int) -> dict[str, Any]:
         "curvature_outliers": int(curv.outliers.size),
         "curvature_outliers_at": V[curv.outliers[:10]].tolist(),
         "r_min_mm": r_min * 1e3,
-        "d_max_mm": D_MAX_RATIO * r_min * 1e3,
+        "d_max_mm": recommended_d_max(r_min) * 1e3,
     }
 
 

@@ -48,6 +48,15 @@ log = logging.getLogger("meshimp.geometry")
 # (seed Sec. II, Fig. 2a); the margin keeps the closest-point map well conditioned
 # where the controller still acts (1 + d kappa >= 1 - D_MAX_RATIO).
 D_MAX_RATIO = 0.8
+# the recommended d_max at most the largest a config may set (meshimp/schema.py,
+# surface.d_max): a flat patch has r_min = inf, and an infinite d_max took away the
+# distance spring's saturation, k_d (d_max + |d_d|) (docs/derivations.md, "Beyond d_max")
+D_MAX_LIMIT = 0.5
+
+
+def recommended_d_max(r_min: float) -> float:
+    """The default distance bound for a surface whose radii of curvature are >= r_min."""
+    return min(D_MAX_RATIO * r_min, D_MAX_LIMIT)
 
 
 class SurfacePoint:
@@ -190,7 +199,7 @@ class SurfaceModel:
         self.kappa_max = float(np.abs(k).max())
         self.r_min = 1.0 / self.kappa_max if self.kappa_max > 0 else float("inf")
         if d_max is None:
-            self.d_max = D_MAX_RATIO * self.r_min
+            self.d_max = recommended_d_max(self.r_min)
         elif not 0.0 < d_max < self.r_min:
             raise ValueError(
                 f"{name}: d_max={d_max} m must be in (0, r_min={self.r_min:.6g} m); "
@@ -267,7 +276,7 @@ class SurfaceModel:
             units: "m", "cm" or "mm"; converted to metres once, here.
             parametrize: compute the ARAP parametrization s (needs a disk).
             repair_winding: fix inconsistent face orientation (else refuse).
-            d_max: distance bound in metres; default ``D_MAX_RATIO * r_min``.
+            d_max: distance bound in metres; default ``recommended_d_max(r_min)``.
             use_cache: read and write the on-disk cache.
             cache_dir: cache location; default ``geometry.cache.default_dir()``.
             name: label used in messages.

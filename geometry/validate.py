@@ -29,6 +29,13 @@ from meshimp.geometry.errors import (
 
 # a face whose area is below this fraction of (median edge length)^2 is degenerate
 DEGENERATE_AREA_RATIO = 1e-10
+# a face whose altitude (2 area / longest edge) is below this fraction of the median edge
+# is a sliver: its normal is set by the last digits of its coordinates (a 0.3 m scan in a
+# float32 STL is rounded to 0.04 um: 1 degree of a 2 um altitude on 2 mm edges) or, on a
+# curved surface, by which way its three nearly collinear points bend; that normal goes
+# into its vertices' angle-weighted normals (its obtuse corner weighs about pi) and
+# turned d's sign and the curvature's at a rim sliver of a sphere cap (test_redteam_s15)
+SLIVER_RATIO = 1e-3
 MIN_FIT_NEIGHBOURS = 5  # libigl's quadric fit of 5 coefficients: 5 points beside the vertex
 
 
@@ -97,14 +104,18 @@ def clean(
         raise NonFiniteVertexError(f"{where}: vertices with NaN/Inf coordinates: {preview(bad)}")
     _ids_in_range(F, len(V), where)
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
-    double_area = igl.doublearea(V, F)
-    tiny = (
-        0.5 * double_area <= DEGENERATE_AREA_RATIO * float(np.median(igl.edge_lengths(V, F))) ** 2
-    )
+    tiny, thin = thin_faces(V, F, float(np.median(igl.edge_lengths(V, F))))
     degenerate = np.flatnonzero(repeated | tiny)
     if degenerate.size:
         raise DegenerateFaceError(
             f"{where}: degenerate faces (repeated vertex or zero area): {preview(degenerate)}"
+        )
+    slivers = np.flatnonzero(thin)
+    if slivers.size:
+        raise DegenerateFaceError(
+            f"{where}: sliver faces (altitude below {SLIVER_RATIO:g} of the median edge: "
+            f"their normals are not the surface's): {preview(slivers)}; "
+            f"meshimp mesh prepare collapses them"
         )
 
     used = np.zeros(len(V), dtype=bool)
@@ -182,6 +193,19 @@ def clean(
                 f"(d and orientation only)"
             )
     return CleanMesh(np.ascontiguousarray(V), np.ascontiguousarray(F), tuple(notes), loops)
+
+
+def thin_faces(
+    V: NDArray[np.float64], F: NDArray[np.int64], scale: float
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """(zero area, sliver) masks of the faces, ``scale`` the median edge length: area at
+    most DEGENERATE_AREA_RATIO scale^2, altitude (2 area / longest edge) below
+    SLIVER_RATIO scale (and not zero area)."""
+    double_area = igl.doublearea(V, F)
+    longest = np.asarray(igl.edge_lengths(V, F)).max(axis=1)
+    tiny = 0.5 * double_area <= DEGENERATE_AREA_RATIO * scale**2
+    thin = ~tiny & (double_area < SLIVER_RATIO * scale * longest)
+    return tiny, thin
 
 
 def _consistent(directed: NDArray[np.int64], n_vertices: int) -> bool:

@@ -1,0 +1,475 @@
+"""Red team, session 15: the geometry on meshes the other tests do not use.
+
+Analytic surfaces (sphere caps of 0.1-0.3 m, a cylinder patch, the saddle
+z = (x^2 - y^2) / (2a), a flat plane, a torus patch reaching into its saddle region, an
+undulating height field), each meshed regularly (``tests.surfaces.grid_mesh``) and
+irregularly (Delaunay of random points), at 5 mm to 1 mm edges, pushed through
+``SurfaceModel`` and compared with independent truth: brute force over every face
+(trimesh's point-triangle distance, another algorithm than the tree's), the closed
+forms of the normal, the principal curvatures and the signed distance, finite
+differences of s, and Richardson-extrapolated central differences of the controller's
+rho (``tests.test_task``'s helper). Then a scan-like closed body in cm at an arbitrary
+pose with holes, several components, non-manifold edges, duplicate, degenerate and
+sliver faces and part of it flipped, through ``meshimp mesh prepare`` and ``mesh
+inspect``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+import pytest
+import trimesh
+from numpy.typing import NDArray
+from scipy.spatial import Delaunay, cKDTree
+
+from meshimp.control.task import SurfaceTask
+from meshimp.geometry import DegenerateFaceError, SurfaceModel
+from meshimp.geometry.prepare import Options, prepare
+from tests.surfaces import grid_mesh
+from tests.test_task import BLOCKS, _errors, _pose
+
+Float = NDArray[np.float64]
+Int = NDArray[np.int64]
+Patch = Callable[[Float, Float], Float]
+
+
+# -- the surfaces and their truth --------------------------------------------------------
+
+
+class Truth(NamedTuple):
+    """A surface over a parameter disk: its map, and at a surface point its unit
+    normal and principal curvatures (design.md's sign: a sphere with outward normals
+    has +1/R), and, where there is one, the closed-form signed distance of any point."""
+
+    fn: Patch
+    normal_curvature: Callable[[Float, Float], tuple[Float, Float]]  # (u, v) -> (n, k)
+    distance: Callable[[Float], Float] | None
+
+
+def _graph(f: Callable[[Float, Float], tuple[Float, ...]]) -> Truth:
+    """A height field z = f(x, y) with its derivatives (f, fx, fy, fxx, fxy, fyy);
+    normals towards +z. Curvatures: the eigenvalues of -I^-1 II (the minus: design.md's
+    dn = W X, so the bowl z = r^2 / 2R seen from above has -1/R)."""
+
+    def fn(u: Float, v: Float) -> Float:
+        return np.stack([u, v, f(u, v)[0]], axis=-1)
+
+    def normal_curvature(u: Float, v: Float) -> tuple[Float, Float]:
+        _, fx, fy, fxx, fxy, fyy = (np.broadcast_to(a, np.shape(u)) for a in f(u, v))
+        w = np.sqrt(1 + fx**2 + fy**2)
+        n = np.stack([-fx, -fy, np.ones_like(fx)], axis=-1) / w[..., None]
+        first = np.stack([1 + fx**2, fx * fy, fx * fy, 1 + fy**2], -1).reshape(-1, 2, 2)
+        second = np.stack([fxx, fxy, fxy, fyy], -1).reshape(-1, 2, 2) / w.reshape(-1, 1, 1)
+        k = -np.sort(np.linalg.eigvals(np.linalg.solve(first, second)).real, axis=1)[:, ::-1]
+        return n, np.sort(k, axis=1)[:, ::-1].reshape(*np.shape(u), 2)
+
+    return Truth(fn, normal_curvature, None)
+
+
+def sphere(R: float) -> Truth:
+    def fn(u: Float, v: Float) -> Float:
+        p = np.stack([u, v, np.full_like(u, R)], axis=-1)
+        return R * p / np.linalg.norm(p, axis=-1, keepdims=True)
+
+    def normal_curvature(u: Float, v: Float) -> tuple[Float, Float]:
+        return fn(u, v) / R, np.full((*np.shape(u), 2), 1.0 / R)
+
+    return Truth(fn, normal_curvature, lambda X: np.linalg.norm(X, axis=1) - R)
+
+
+def cylinder(R: float) -> Truth:
+    """About the y axis, outward normals, the patch around +z (u is arc length)."""
+
+    def fn(u: Float, v: Float) -> Float:
+        return np.stack([R * np.sin(u / R), v, R * np.cos(u / R)], axis=-1)
+
+    def normal_curvature(u: Float, v: Float) -> tuple[Float, Float]:
+        n = np.stack([np.sin(u / R), 0 * v, np.cos(u / R)], axis=-1)
+        return n, np.stack(np.broadcast_arrays(1.0 / R, 0.0 * u), axis=-1)
+
+    return Truth(fn, normal_curvature, lambda X: np.hypot(X[:, 0], X[:, 2]) - R)
+
+
+def torus(R: float, r: float) -> Truth:
+    """Outward normals; the patch around the outer equator, u and v arc lengths along
+    the big circle there and along the tube: a parameter disk of radius 2 r reaches
+    2 rad along the tube, past its top (pi / 2) into the saddle region, where the patch
+    is no longer a graph over its mean plane (ARAP starts from the harmonic map). The
+    torus's axis is y, the patch around +z (so the roll axis x lies along it)."""
+
+    def angles(u: Float, v: Float) -> tuple[Float, Float]:
+        return u / (R + r), v / r
+
+    def fn(u: Float, v: Float) -> Float:
+        a, b = angles(u, v)
+        rho = R + r * np.cos(b)
+        return np.stack([rho * np.sin(a), r * np.sin(b), rho * np.cos(a)], axis=-1)
+
+    def normal_curvature(u: Float, v: Float) -> tuple[Float, Float]:
+        a, b = angles(u, v)
+        n = np.stack([np.cos(b) * np.sin(a), np.sin(b), np.cos(b) * np.cos(a)], axis=-1)
+        k = np.stack(np.broadcast_arrays(1.0 / r, np.cos(b) / (R + r * np.cos(b))), axis=-1)
+        return n, np.sort(k, axis=-1)[..., ::-1]
+
+    def distance(X: Float) -> Float:
+        return np.asarray(np.hypot(np.hypot(X[:, 2], X[:, 0]) - R, X[:, 1]) - r)
+
+    return Truth(fn, normal_curvature, distance)
+
+
+def saddle(a: float) -> Truth:
+    zero = 0.0
+    return _graph(
+        lambda x, y: (
+            (x**2 - y**2) / (2 * a),
+            x / a,
+            -y / a,
+            1 / a + zero * x,
+            zero * x,
+            -1 / a + zero * x,
+        )
+    )
+
+
+def plane() -> Truth:
+    return _graph(lambda x, y: (0 * x, 0 * x, 0 * x, 0 * x, 0 * x, 0 * x))
+
+
+def waves(A: float, lx: float, ly: float) -> Truth:
+    """z = A sin(x / lx) cos(y / ly): a gently undulating height field."""
+
+    def f(x: Float, y: Float) -> tuple[Float, ...]:
+        s, c = np.sin(x / lx), np.cos(y / ly)
+        sx, cy = np.cos(x / lx), -np.sin(y / ly)
+        return (
+            A * s * c,
+            A * sx * c / lx,
+            A * s * cy / ly,
+            -A * s * c / lx**2,
+            A * sx * cy / (lx * ly),
+            -A * s * c / ly**2,
+        )
+
+    return _graph(f)
+
+
+def disk_points(radius: float, h: float, irregular: bool, seed: int) -> tuple[Float, Int]:
+    """Parameter points over a disk and their triangles: a square grid (alternating
+    diagonals, ``grid_mesh``) cut to the disk, or random points (at least 0.3 h apart)
+    inside a ring of rim points, triangulated by Delaunay."""
+    if not irregular:
+        t = np.arange(-radius, radius + h / 2, h)
+        UV, F = grid_mesh(lambda u, v: np.stack([u, v, 0 * u], axis=-1), t, t)
+        keep = np.linalg.norm(UV[F].mean(axis=1)[:, :2], axis=1) < radius
+        F = F[keep]
+        used = np.unique(F)
+        remap = np.full(len(UV), -1)
+        remap[used] = np.arange(len(used))
+        return UV[used, :2], remap[F]
+    rng = np.random.default_rng(seed)
+    n = int(np.pi * radius**2 / (h * h * np.sqrt(3) / 2))
+    r, t = 0.97 * radius * np.sqrt(rng.random(n)), 2 * np.pi * rng.random(n)
+    rim = np.linspace(0.0, 2 * np.pi, int(2 * np.pi * radius / h), endpoint=False)
+    P = np.vstack(
+        [
+            radius * np.column_stack([np.cos(rim), np.sin(rim)]),
+            np.column_stack([r * np.cos(t), r * np.sin(t)]),
+        ]
+    )
+    keep = np.ones(len(P), dtype=bool)
+    for i, j in sorted(cKDTree(P).query_pairs(0.3 * h)):
+        if keep[i] and keep[j]:
+            keep[max(i, j)] = False  # rim points come first and stay
+    P = P[keep]
+    return P, np.asarray(Delaunay(P).simplices, dtype=np.int64)
+
+
+def mesh(
+    truth: Truth, radius: float, h: float, irregular: bool, seed: int = 0
+) -> tuple[SurfaceModel, Float]:
+    """The model and the parameters (u, v) of its vertices."""
+    UV, F = disk_points(radius, h, irregular, seed)
+    V = truth.fn(UV[:, 0], UV[:, 1])
+    return SurfaceModel.from_arrays(V, F, use_cache=False), UV
+
+
+def brute_force(V: Float, F: Int, X: Float) -> tuple[Float, Float]:
+    """Distance and closest point of each x over every face (trimesh's triangle
+    projection: another algorithm than the tree's)."""
+    T = V[F]
+    dist, point = np.empty(len(X)), np.empty((len(X), 3))
+    for i, x in enumerate(X):
+        c = trimesh.triangles.closest_point(T, np.repeat(x[None], len(T), axis=0))
+        d = np.linalg.norm(c - x, axis=1)
+        k = int(np.argmin(d))
+        dist[i], point[i] = d[k], c[k]
+    return dist, point
+
+
+SURFACES: dict[str, tuple[Truth, float]] = {
+    # name: (truth, parameter-disk radius, m)
+    "sphere R=0.1": (sphere(0.1), 0.04),
+    "sphere R=0.3": (sphere(0.3), 0.06),
+    "cylinder R=0.12": (cylinder(0.12), 0.05),
+    "saddle a=0.1": (saddle(0.1), 0.04),
+    "plane": (plane(), 0.05),
+    "torus 0.25/0.04": (torus(0.25, 0.04), 0.08),
+    "waves 4 mm": (waves(0.004, 0.02, 0.025), 0.05),
+}
+# (surface, edge length h, irregular): the 1 mm meshes over half the disk (their
+# brute force and preprocessing stay within a few seconds)
+CASES = [
+    (name, h, irregular)
+    for name in SURFACES
+    for h, irregular in ((5e-3, False), (5e-3, True), (2.5e-3, True), (1e-3, False))
+]
+_MESHES: dict[tuple[str, float, bool], tuple[SurfaceModel, Float]] = {}
+
+
+def case_mesh(name: str, h: float, irregular: bool) -> tuple[SurfaceModel, Float]:
+    key = (name, h, irregular)
+    if key not in _MESHES:
+        truth, radius = SURFACES[name]
+        _MESHES[key] = mesh(truth, radius if h > 1e-3 else radius / 2, h, irregular)
+    return _MESHES[key]
+
+
+def _longest_edge(m: SurfaceModel) -> float:
+    E = m.V[m.F[:, [1, 2, 0]]] - m.V[m.F]
+    return float(np.linalg.norm(E, axis=2).max())
+
+
+# -- closest point, distance and its sign --------------------------------------------------
+
+
+@pytest.mark.parametrize(("name", "h", "irregular"), CASES)
+def test_closest_point_is_the_brute_force_one(name: str, h: float, irregular: bool) -> None:
+    """Near and 1 m far points, points exactly on vertices, on edge midpoints, on the rim
+    and beyond it: the tree's distance is the brute force's to round-off (1e-12 m; both
+    compute it in float64 from the same triangle) and its point lies on the mesh at that
+    distance (ties between equally near faces may pick either). On a vertex the answer is
+    the vertex itself, distance 0."""
+    m, UV = case_mesh(name, h, irregular)
+    rng = np.random.default_rng(len(m.F))
+    lo, hi = m.V.min(axis=0) - 0.02, m.V.max(axis=0) + 0.02
+    rim = np.unique(m.F[np.linalg.norm(UV[m.F].mean(axis=1), axis=1) > 0.9 * np.abs(UV).max()])
+    f = m.F[rng.integers(0, len(m.F), 6)]
+    centre = m.V.mean(axis=0)
+    outward = m.V[rim[:6]] - centre
+    X = np.vstack(
+        [
+            rng.uniform(lo, hi, (30, 3)),
+            centre
+            + rng.normal(size=(6, 3)) / np.linalg.norm(rng.normal(size=(6, 3)), axis=1)[:, None],
+            m.V[rng.integers(0, len(m.V), 6)],
+            0.5 * (m.V[f[:, 0]] + m.V[f[:, 1]]),
+            m.V[rim[:6]],
+            m.V[rim[:6]] + 0.3 * outward,
+        ]
+    )
+    dist, _ = brute_force(m.V, m.F, X)
+    for x, d in zip(X, dist, strict=True):
+        q = m.query(x)
+        assert abs(abs(q.distance) - d) < 1e-12, (x, q.distance, d)
+        assert abs(np.linalg.norm(x - q.point) - d) < 1e-12
+        tri = m.V[m.F[q.face]]
+        assert np.linalg.norm(q.bary @ tri - q.point) < 1e-12 and q.bary.min() >= -1e-12
+    for v in rng.integers(0, len(m.V), 6):
+        q = m.query(m.V[v])
+        assert q.distance == 0.0 and np.array_equal(q.point, m.V[v])
+
+
+@pytest.mark.parametrize(("name", "h", "irregular"), CASES)
+def test_normals_curvatures_and_signed_distance_match_the_closed_form(
+    name: str, h: float, irregular: bool
+) -> None:
+    """At the vertices of the inner 60% of the disk (the 5-ring fit there has a full
+    neighbourhood):
+
+    - the normal within 0.6 h kappa_max rad (+1e-9): angle-weighted vertex normals are
+      first order in h on irregular triangles (measured up to 0.54 h kappa on the
+      Delaunay sphere cap, 0.53 on the torus), second order on the symmetric grid;
+    - the principal curvatures within 0.6 kappa_max h / 5 mm at worst and 0.3 at the
+      median (+1e-9 1/m): the quadric fit over the 5-ring has an O(h) error on irregular
+      triangles and a bias where the curvature varies within the ring (the waves vary
+      over 20 mm, the ring spans 25 mm at 5 mm edges: worst 0.25, median 0.14);
+    - where the distance has a closed form, d at 0.5 d_max (at most 10 mm) along the
+      true normal on either side within kappa_max L^2 / 4 of it, L the longest edge
+      (a triangle of a surface curved at most kappa deviates from it by at most
+      kappa r_c^2 / 2 <= kappa L^2 / 6 to leading order, r_c its circumradius or L / 2
+      where it is obtuse), and its sign always the true side's."""
+    m, UV = case_mesh(name, h, irregular)
+    truth, radius = SURFACES[name]
+    inner = np.flatnonzero(np.linalg.norm(UV, axis=1) < 0.6 * np.abs(UV).max())
+    n_true, k_true = truth.normal_curvature(UV[inner, 0], UV[inner, 1])
+    kappa = float(np.abs(k_true).max())
+    angle, k_err = [], []
+    for v, nt, kt in zip(inner, n_true, k_true, strict=True):
+        q = m.query(m.V[v])
+        angle.append(np.arccos(min(1.0, float(q.normal @ nt))))
+        k_err.append(np.abs(np.array([q.k1, q.k2]) - kt).max())
+    assert max(angle) <= 0.6 * h * kappa + 1e-9, (max(angle), h * kappa)
+    assert max(k_err) <= 0.6 * kappa * h / 5e-3 + 1e-9, max(k_err)
+    assert float(np.median(k_err)) <= 0.3 * kappa * h / 5e-3 + 1e-9
+    if truth.distance is None:
+        return
+    D = min(0.5 * m.d_max, 0.01)
+    L = _longest_edge(m)
+    for side in (1.0, -1.0):
+        X = m.V[inner] + side * D * n_true
+        d_true = truth.distance(X)
+        d = np.array([m.query(x).distance for x in X])
+        assert np.abs(d - d_true).max() <= kappa * L**2 / 4, (np.abs(d - d_true).max(), L)
+        assert np.all(np.sign(d) == side)
+
+
+# -- the parametrization and the controller's Jacobian --------------------------------------
+
+JACOBIAN_CASES = [
+    ("torus 0.25/0.04", 2.5e-3, True),
+    ("waves 4 mm", 2.5e-3, True),
+    ("saddle a=0.1", 5e-3, True),
+    ("sphere R=0.3", 1e-3, False),
+    ("cylinder R=0.12", 5e-3, False),
+    ("plane", 5e-3, True),
+]
+
+
+@pytest.mark.parametrize(("name", "h", "irregular"), JACOBIAN_CASES)
+def test_task_jacobian_against_richardson_differences(name: str, h: float, irregular: bool) -> None:
+    """The controller's exact Jacobian of rho = (s1, s2, d, eps, roll) at 40 poses over
+    the inner faces (``tests.test_task._errors``: tips within 0.9 d_max, tilted up to
+    1 rad): within 1e-6 as there (the rates are exact; the differences' truncation and
+    round-off are below 1e-8), at most 10% of the poses skipped for a stencil across an
+    edge. On the plane the normal is constant, so eps and roll do not change with the
+    tip's position: those blocks (zero, where a relative error means nothing) are held
+    to 1e-12 absolute instead."""
+    m, UV = case_mesh(name, h, irregular)
+    inner = np.flatnonzero(np.linalg.norm(UV[m.F].mean(axis=1), axis=1) < 0.6 * np.abs(UV).max())
+    flat = m.kappa_max == 0.0
+    blocks = tuple(b for b in BLOCKS if not (flat and b[2] in ("eps v", "roll v")))
+    err, skipped = _errors(m, inner, 40, 7, blocks)
+    assert err.max() < 1e-6, err.max(axis=0)
+    assert skipped <= 0.1 * (len(err) + skipped)
+    if flat:
+        rng = np.random.default_rng(8)
+        task = SurfaceTask(m, roll_axis=np.array([1.0, 0.0, 0.0]))
+        for _ in range(20):
+            J = task.evaluate(*_pose(m, int(rng.choice(inner)), rng)).J
+            assert np.abs(J[3:6, 0:3]).max() < 1e-12
+
+
+def test_grad_s_against_differences_of_s() -> None:
+    """grad_s (the vertex-averaged face gradients, interpolated) against central
+    differences of s at the closest point, along tangent steps of 2 edge lengths, on the
+    irregular torus patch (curved both ways and past the top of the tube): the average
+    of the neighbouring faces' gradients differs from the local slope by O(h kappa)
+    (h kappa = 0.06 here) plus the ARAP map's own variation over the ring (measured:
+    median 0.26%, worst 0.8%); allowed 1% median and 3% worst. ``(grad s1, grad s2,
+    n)`` right-handed everywhere."""
+    m, UV = case_mesh("torus 0.25/0.04", 2.5e-3, True)
+    rng = np.random.default_rng(3)
+    inner = np.flatnonzero(np.linalg.norm(UV, axis=1) < 0.6 * np.abs(UV).max())
+    step = 5e-3
+    errors = []
+    for v in rng.choice(inner, 100, replace=False):
+        q = m.query(m.V[v])
+        assert q.grad_s is not None and q.s is not None
+        assert np.cross(q.grad_s[0], q.grad_s[1]) @ q.normal > 0
+        t = np.cross(q.normal, rng.normal(size=3))
+        t /= np.linalg.norm(t)
+        a, b = m.query(m.V[v] + step * t).s, m.query(m.V[v] - step * t).s
+        assert a is not None and b is not None
+        fd = (a - b) / (2 * step)
+        errors.append(np.linalg.norm(q.grad_s @ t - fd) / np.linalg.norm(fd))
+    assert float(np.median(errors)) < 0.01 and max(errors) < 0.03, (np.median(errors), max(errors))
+
+
+# -- defects found -----------------------------------------------------------------------
+
+
+def test_a_flat_surface_has_a_finite_distance_bound() -> None:
+    """kappa = 0 made r_min and the recommended d_max infinite: the distance spring
+    then never saturates (its force bound k_d (d_max + |d_d|) is gone), tests' poses at
+    0.9 d_max were NaN and ``mesh inspect --json`` printed ``Infinity`` (not JSON). The
+    default is capped at 0.5 m, the largest d_max a config may set (meshimp/schema.py)."""
+    m, _ = case_mesh("plane", 5e-3, True)
+    assert m.r_min == np.inf and m.d_max == 0.5
+    big, _ = mesh(sphere(1.0), 0.05, 5e-3, False)  # 0.8 r_min = 0.8 m: capped too
+    assert 0.5 == big.d_max < 0.8 * big.r_min
+
+
+def _cap_with(extra: Callable[[Float, Int], tuple[Float, Int, int]]) -> tuple[Float, Int, int]:
+    truth, radius = SURFACES["sphere R=0.1"]
+    UV, F = disk_points(radius, 5e-3, False, 0)
+    return extra(truth.fn(UV[:, 0], UV[:, 1]), F)
+
+
+def _directed(F: Int) -> set[tuple[int, int]]:
+    return {(int(f[t]), int(f[(t + 1) % 3])) for f in F for t in range(3)}
+
+
+def _rim_sliver(V: Float, F: Int) -> tuple[Float, Int, int]:
+    """A face hung on a rim edge whose third vertex lies 0.1 um off the edge's middle
+    (its altitude 2e-5 of the edge): its normal, and that vertex's, which only it
+    sets, are the sliver's, not the surface's. Wound as its neighbour."""
+    edges = _directed(F)
+    a, b = next((a, b) for a, b in edges if (b, a) not in edges)  # a rim edge, a -> b
+    apex = 0.5 * (V[a] + V[b]) + [0.0, 0.0, 1e-7]
+    return np.vstack([V, apex]), np.vstack([F, [b, a, len(V)]]), len(F)
+
+
+def _inner_sliver(V: Float, F: Int) -> tuple[Float, Int, int]:
+    """Two faces (a, b, c), (b, a, d) of the interior re-split at a vertex m 0.1 um off
+    the middle of their edge a-b: (a, b, c), the sliver (b, a, m), (m, a, d), (b, m, d).
+    A manifold, consistently wound disk, each edge twice."""
+    centre = int(np.argmin(np.linalg.norm(V[:, :2], axis=1)))
+    i = int(np.flatnonzero((F == centre).any(axis=1))[0])
+    a, b, c = F[i]
+    j = next(k for k, f in enumerate(F) if (b, a) in _directed(f[None]))
+    d = next(int(x) for x in F[j] if x not in (a, b))
+    normal = np.cross(V[b] - V[a], V[c] - V[a])
+    m_pos = 0.5 * (V[a] + V[b]) - 1e-7 * normal / np.linalg.norm(normal)
+    mid = len(V)
+    F2 = np.delete(F, [j], axis=0)
+    F2 = np.vstack([F2, [[b, a, mid], [mid, a, d], [b, mid, d]]])
+    return np.vstack([V, m_pos]), F2, len(F2) - 3
+
+
+@pytest.mark.parametrize("make", [_rim_sliver, _inner_sliver], ids=["rim", "interior"])
+def test_a_sliver_face_is_refused_by_name(
+    make: Callable[[Float, Int], tuple[Float, Int, int]],
+) -> None:
+    """A sliver (area 1e-10 m^2 on 5 mm edges: above the zero-area test's 1e-10 h^2)
+    was accepted and its normal, at 90 degrees to the surface's, went into the vertex
+    normals. 2 mm above the rim sliver (a sphere of R = 0.1 m, outward) ``query`` gave
+    d = -2 mm, a normal 99 degrees off and k2 = -10.1 1/m for +10; below the interior
+    one a normal 44 degrees off and k2 = 5.4 (the sliver's apex normal is 45 degrees
+    off: its obtuse corner weighs half the angle sum). Such a face written to an OBJ
+    (collinear to the file's digits) also moved kappa_max, so d_max, by 25%.
+    The validation now refuses a face thinner than 1e-3 of the median edge (its normal
+    is then set by the last digits of its coordinates: a 0.3 m scan in float32 STL is
+    rounded to 0.04 um, 1 degree of a 2 um altitude), naming the face."""
+    V, F, sliver = _cap_with(make)
+    with pytest.raises(DegenerateFaceError, match=rf"sliver.*\[{sliver}\]"):
+        SurfaceModel.from_arrays(V, F, use_cache=False)
+
+
+@pytest.mark.parametrize("make", [_rim_sliver, _inner_sliver], ids=["rim", "interior"])
+def test_prepare_collapses_a_sliver(make: Callable[[Float, Int], tuple[Float, Int, int]]) -> None:
+    """``mesh prepare``, which the refusal points to, collapses the sliver as it does a
+    zero-area face (before, only zero-area ones: the sliver went through and the
+    prepared surface was refused), and the answer 2 mm above where it was is the
+    sphere's: d = +2 mm within the chord sag (kappa h^2 / 8 = 31 um), the normal within
+    0.6 h kappa as in the closed-form test above."""
+    V, F, sliver = _cap_with(make)
+    where = V[F[sliver]].mean(axis=0)
+    out = prepare(V, F, "sliver", Options(smooth_iterations=0))
+    m = SurfaceModel.from_arrays(out.V, out.F, use_cache=False)
+    n = where / np.linalg.norm(where)
+    q = m.query(where + 2e-3 * n)
+    assert abs(q.distance - 2e-3) < 31e-6 + abs(np.linalg.norm(where) - 0.1)
+    assert np.arccos(min(1.0, float(q.normal @ n))) < 0.6 * 5e-3 * 10.0
