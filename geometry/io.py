@@ -29,6 +29,13 @@ from meshimp.geometry.validate import as_arrays
 FORMATS = (".stl", ".obj", ".ply")
 UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 
+# the most faces of a surface the controller reads (SurfaceModel.from_file), and of
+# what ``mesh prepare`` makes (an edge of a micrometre would ask it for 10^10): the
+# query is timed up to a million (meshimp bench geometry; its generated meshes, 1,001,591
+# faces the largest, are given as arrays, which are not limited), and a few million
+# take minutes and gigabytes to preprocess
+MAX_FACES = 1_000_000
+
 # A patient surface spans centimetres to about a metre; anything outside this band is
 # almost surely a units mistake (a torso in mm read as m spans hundreds of "metres").
 EXTENT_RANGE_M = (5e-3, 5.0)
@@ -353,7 +360,9 @@ def read_bytes(path: Path) -> bytes:
         raise MeshFileError(f"{shown(path)}: cannot read: {exc.strerror}") from exc
 
 
-def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+def read_mesh(
+    path: str | Path, max_faces: int | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Read vertices and faces, welded: vertices at one position are one (trimesh's
     merge, ignoring texture coordinates and normals; unreferenced ones dropped). trimesh
     reads the file; what it would misread or report without saying where is checked
@@ -362,12 +371,16 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
 
     Args:
         path: an .stl, .obj or .ply file.
+        max_faces: refuse more faces (triangles) than this: a binary STL's by its
+            header, before its triangles are read; any other once trimesh parsed it,
+            before the weld. None: any number (``mesh prepare`` reads any scan).
 
     Returns:
         V (N, 3) float64 in the file's units and F (M, 3) int64.
 
     Raises:
-        MeshFileError: missing, unreadable, unsupported, or not a triangle mesh.
+        MeshFileError: missing, unreadable, unsupported, not a triangle mesh, or
+            more than ``max_faces`` faces.
         NonFiniteVertexError: NaN/Inf coordinates.
     """
     p = checked_path(path)
@@ -376,7 +389,7 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
     kind = p.suffix.lower()[1:]
     text = ""
     if kind == "stl":
-        _check_stl(data, name)
+        _fits(_check_stl(data, name), max_faces, p)
     elif kind == "obj":
         data = _plain_obj(data.removeprefix(codecs.BOM_UTF8))  # (Windows exporters write a BOM)
         text = _text(data, name)
@@ -396,6 +409,7 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
         raise MeshFileError(f"{name}: holds no triangle mesh (got {type(mesh).__name__})")
     if mesh.faces.size and mesh.faces.shape[1] != 3:
         raise MeshFileError(f"{name}: faces have {mesh.faces.shape[1]} corners, need triangles")
+    _fits(len(mesh.faces), max_faces, p)
     bad = np.flatnonzero(~np.isfinite(mesh.vertices).all(axis=1))
     if bad.size:
         raise NonFiniteVertexError(f"{name}: vertices with NaN/Inf coordinates: {preview(bad)}")
@@ -409,13 +423,32 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
     return V, F
 
 
-def _check_stl(data: bytes, name: str) -> None:
+def _fits(faces: int | None, limit: int | None, path: Path) -> None:
+    """Refuse ``faces`` (None: not known yet) above ``limit`` (None: any), naming the
+    ``mesh prepare`` that makes the mesh coarser: its faces go as 1 / edge^2, so
+    edges sqrt(faces / limit) times longer make about ``limit``."""
+    if faces is None or limit is None or faces <= limit:
+        return
+    longer = np.ceil(10 * np.sqrt(faces / limit)) / 10
+    name = shown(path)
+    raise MeshFileError(
+        f"{name}: {faces} faces, more than the {limit} the controller takes; make it coarser: "
+        f"meshimp mesh prepare {name} --out OUT{path.suffix.lower()} --edge MM (MM at least "
+        f"{longer:.1f} times its edges now)"
+    )
+
+
+def _check_stl(data: bytes, name: str) -> int | None:
     """Refuse an STL that is neither a whole binary one (an 80-byte header, a uint32
     triangle count N, then 50 bytes a triangle: 84 + 50 N bytes) nor text starting
-    with "solid" (an ASCII one; a binary one's header may start so too)."""
+    with "solid" (an ASCII one; a binary one's header may start so too).
+
+    Returns:
+        A binary STL's triangle count; None for an ASCII one.
+    """
     count = int.from_bytes(data[80:84], "little") if len(data) >= 84 else None
     if count is not None and len(data) == 84 + 50 * count:
-        return
+        return count
     binary = (
         f"{len(data)} bytes, shorter than a binary STL's 84-byte header"
         if count is None
@@ -429,7 +462,7 @@ def _check_stl(data: bytes, name: str) -> None:
         if b"endsolid" not in data[-1000:].lower():  # (trimesh then reads no facet)
             last = data.rstrip().count(b"\n") + 1
             raise MeshFileError(f"{name}:{last}: ASCII STL ends without 'endsolid' (cut short?)")
-        return
+        return None
     raise MeshFileError(f"{name}: {binary}")
 
 

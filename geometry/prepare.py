@@ -41,6 +41,7 @@ from meshimp.geometry.errors import (
     WindingError,
     shown,
 )
+from meshimp.geometry.io import MAX_FACES  # (the remeshed surface's faces at most)
 from meshimp.geometry.surface import stopwatch
 from meshimp.geometry.validate import thin_faces
 
@@ -63,9 +64,6 @@ SMOOTH_ITERATIONS = 40  # single steps (20 lambda|mu pairs) at the target edge l
 # 25 times the default: Taubin's filter, repeated, still wears the shape down; more is
 # no denoising (and 10^8 steps run for days)
 MAX_SMOOTH_ITERATIONS = 1000
-# the remeshed surface's faces at most: the controller's query is timed up to a million
-# (meshimp bench geometry); a target edge of a micrometre would ask 10^10
-MAX_FACES = 1_000_000
 # the remeshed surface stays within this distance of the repaired input, m
 REMESH_TOLERANCE = 0.5e-3
 REMESH_RETRIES = 4  # each retry shortens the target edge by REMESH_SHRINK

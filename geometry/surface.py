@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from meshimp.geometry import bvh, cache, differential, parametrize, validate
 from meshimp.geometry.errors import shown
-from meshimp.geometry.io import checked_path, read_bytes, read_mesh, to_metres
+from meshimp.geometry.io import MAX_FACES, checked_path, read_bytes, read_mesh, to_metres
 from meshimp.geometry.query import (
     OUT_BARY,
     OUT_DIR1,
@@ -246,7 +246,7 @@ class SurfaceModel:
         name = shown(p)  # (a hostile file name splits no line of a message or the log)
 
         def produce() -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-            V, F = validate.as_arrays(*read_mesh(p), name)
+            V, F = validate.as_arrays(*read_mesh(p, MAX_FACES), name)
             return to_metres(V, units, name), F
 
         return cls._load_or_compute(
