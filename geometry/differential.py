@@ -16,6 +16,10 @@ CURVATURE_RADIUS = 5
 # largest |k|; vertices above the cap are outliers (reported, their tensors clipped)
 KAPPA_PERCENTILE = 99.9
 OUTLIER_FACTOR = 1.25
+# reach: the medial ball of a vertex ignores the mesh within this many median edges of it
+# (its own, chord-approximated sheet); the shrinking-ball steps (each converges in a few)
+REACH_EXCLUSION = 4.0
+REACH_ITERATIONS = 30
 
 
 class Curvature(NamedTuple):
@@ -101,12 +105,7 @@ def robust_curvature(
     W = shape[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
     lam, vec = np.linalg.eigh(W)
     k = np.abs(lam).max(axis=1)
-    area = np.zeros(len(V))
-    np.add.at(area, F.ravel(), np.repeat(igl.doublearea(V, F) / 6.0, 3))
-    order = np.argsort(k)
-    cum = np.cumsum(area[order])
-    at = int(np.searchsorted(cum, percentile / 100.0 * cum[-1]))
-    p = float(k[order[min(at, len(k) - 1)]])
+    p = _area_percentile(k, V, F, percentile)
     raw = float(k.max())
     cap = min(raw, factor * p)
     out = np.flatnonzero(k > cap)
@@ -117,6 +116,69 @@ def robust_curvature(
         Wc = np.einsum("kij,kj,klj->kil", vec[out], lc, vec[out])
         clipped[out] = Wc[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
     return Curvature(clipped, cap, raw, p, out.astype(np.int64), k[out])
+
+
+def _area_percentile(
+    values: NDArray[np.float64], V: NDArray[np.float64], F: NDArray[np.int64], percentile: float
+) -> float:
+    """The per-vertex ``values``' percentile, each vertex weighted by its area."""
+    area = np.zeros(len(V))
+    np.add.at(area, F.ravel(), np.repeat(igl.doublearea(V, F) / 6.0, 3))
+    order = np.argsort(values)
+    cum = np.cumsum(area[order])
+    at = int(np.searchsorted(cum, percentile / 100.0 * cum[-1]))
+    return float(values[order[min(at, len(values) - 1)]])
+
+
+class Reach(NamedTuple):
+    """How far the surface's own sheet stays closest along its normals (``reach``).
+
+    radius: the area-weighted (100 - KAPPA_PERCENTILE)th percentile of ``per_vertex``, m
+        (inf where no other sheet comes within the search radius).
+    per_vertex: (N,) each vertex's medial radius, the smaller of its two sides, at most
+        the search radius.
+    """
+
+    radius: float
+    per_vertex: NDArray[np.float64]
+
+
+def reach(
+    V: NDArray[np.float64], F: NDArray[np.int64], normals: NDArray[np.float64], limit: float
+) -> Reach:
+    """The distance along each vertex normal at which another sheet of the surface (a
+    fold, a limb, the next turn of a scroll) becomes closer than the vertex: the radius of
+    the medial ball touching the vertex (shrinking-ball iteration: the ball of radius t
+    centred at v + t n, t shrunk to |v - c|^2 / (2 n . (c - v)) while a point c of the mesh
+    more than REACH_EXCLUSION median edges from v lies inside it). The vertex's own
+    neighbourhood is left out: a mesh's chords lie up to kappa h^2 / 8 inside a curved
+    surface and would shrink the ball towards the vertex; beyond 4 edges the ball at
+    t <= 0.8 / kappa clears them by 16 times that (curvature itself is kappa_max's
+    business). Searched up to ``limit`` (m); robust as kappa_max is: a noise spike
+    poking into a few balls is outvoted by the area.
+    """
+    tree = igl.AABB()
+    tree.init(V, F)
+    h = float(np.median(igl.edge_lengths(V, F)))
+    exclusion = REACH_EXCLUSION * h
+    t = np.full((2, len(V)), float(limit))
+    for side, ts in zip((1.0, -1.0), t, strict=True):
+        active = np.arange(len(V))
+        for _ in range(REACH_ITERATIONS):
+            X = V[active] + side * ts[active, None] * normals[active]
+            d2, _, C = tree.squared_distance(V, F, X)
+            offset = C - V[active]
+            inside = (np.sqrt(d2) < ts[active] * (1.0 - 1e-9)) & (
+                np.linalg.norm(offset, axis=1) > exclusion
+            )
+            active, offset = active[inside], offset[inside]
+            if active.size == 0:
+                break
+            height = side * np.einsum("ij,ij->i", normals[active], offset)  # > 0 inside
+            ts[active] = np.sum(offset**2, axis=1) / (2.0 * height)
+    per_vertex = t.min(axis=0)
+    radius = _area_percentile(per_vertex, V, F, 100.0 - KAPPA_PERCENTILE)
+    return Reach(radius if radius < limit else float("inf"), per_vertex)
 
 
 def outlier_note(curv: Curvature, V: NDArray[np.float64], limit: int = 3) -> str:

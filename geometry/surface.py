@@ -54,9 +54,10 @@ D_MAX_RATIO = 0.8
 D_MAX_LIMIT = 0.5
 
 
-def recommended_d_max(r_min: float) -> float:
-    """The default distance bound for a surface whose radii of curvature are >= r_min."""
-    return min(D_MAX_RATIO * r_min, D_MAX_LIMIT)
+def recommended_d_max(r_min: float, reach: float = float("inf")) -> float:
+    """The default distance bound for a surface whose radii of curvature are >= r_min
+    and whose other sheets are at least ``reach`` away along its normals."""
+    return min(D_MAX_RATIO * min(r_min, reach), D_MAX_LIMIT)
 
 
 class SurfacePoint:
@@ -143,7 +144,10 @@ class SurfaceModel:
             tensors are clipped (robust: a high percentile, ``differential.robust_curvature``).
         curvature_outliers: ids of the clipped vertices; outlier_kappa: their raw |k|.
         r_min: 1 / kappa_max, m.
-        d_max: the distance bound the controller enforces, m (< r_min).
+        reach: how far along the normals the closest point stays on the vertex's own
+            sheet where another sheet (a fold, a limb) comes closer than 0.8 r_min, m;
+            inf elsewhere (``differential.reach``).
+        d_max: the distance bound the controller enforces, m (< r_min and < reach).
         distortion: ARAP distortion summary, or None.
         tree: the closest-point tree (``geometry.bvh.Tree``), faces in its leaf order.
         leaf_order: (M,) the face id of each leaf-order face.
@@ -198,12 +202,18 @@ class SurfaceModel:
         k = np.linalg.eigvalsh(_shape_matrices(self.shape))
         self.kappa_max = float(np.abs(k).max())
         self.r_min = 1.0 / self.kappa_max if self.kappa_max > 0 else float("inf")
+        self.reach = float(arrays["reach"][0])
         if d_max is None:
-            self.d_max = recommended_d_max(self.r_min)
+            self.d_max = recommended_d_max(self.r_min, self.reach)
         elif not 0.0 < d_max < self.r_min:
             raise ValueError(
                 f"{name}: d_max={d_max} m must be in (0, r_min={self.r_min:.6g} m); "
                 f"beyond r_min the parallel surfaces fold (kappa_max={self.kappa_max:.4g} 1/m)"
+            )
+        elif not d_max < self.reach:
+            raise ValueError(
+                f"{name}: d_max={d_max} m must be below reach={self.reach:.6g} m; beyond it "
+                f"the closest point jumps to another sheet of the surface (see the notes)"
             )
         else:
             self.d_max = float(d_max)
@@ -446,6 +456,18 @@ def _preprocess(
         notes.append(f"curvature re-estimated from neighbours at {bad.size} vertices")
     if curv.outliers.size:
         notes.append(differential.outlier_note(curv, V))
+    r_min = 1.0 / curv.kappa_max if curv.kappa_max > 0 else float("inf")
+    sheets = differential.reach(V, F, normals, recommended_d_max(r_min))
+    arrays["reach"] = np.array([sheets.radius])
+    if np.isfinite(sheets.radius):
+        worst = int(np.argmin(sheets.per_vertex))
+        limited = recommended_d_max(r_min, sheets.radius)
+        notes.append(
+            f"another sheet of the surface within {sheets.radius * 1e3:.3g} mm along the "
+            f"normals (closest {sheets.per_vertex[worst] * 1e3:.3g} mm from vertex {worst} at "
+            f"{np.round(V[worst], 4).tolist()}): d_max {limited * 1e3:.3g} mm"
+        )
+    lap("reach")
     if parametrized:
         S = parametrize.arap(V, F, normals)
         grad_f = differential.face_gradients(V, F, S)  # (M, 2, 3)

@@ -473,3 +473,43 @@ def test_prepare_collapses_a_sliver(make: Callable[[Float, Int], tuple[Float, In
     q = m.query(where + 2e-3 * n)
     assert abs(q.distance - 2e-3) < 31e-6 + abs(np.linalg.norm(where) - 0.1)
     assert np.arccos(min(1.0, float(q.normal @ n))) < 0.6 * 5e-3 * 10.0
+
+
+def scroll(R0: float, gap: float, turns: float, width: float, h: float) -> tuple[Float, Int]:
+    """A strip rolled into a spiral about the y axis, r = R0 - gap theta / 2 pi: each turn
+    ``gap`` inside the last, the curvature at most 1 / r at the inner end (a disk: one
+    rim). The sheets face each other as a skin fold's or an arm's and the torso's do."""
+    theta = [0.0]
+    while theta[-1] < 2 * np.pi * turns:  # arc steps of h
+        theta.append(theta[-1] + h / (R0 - gap * theta[-1] / (2 * np.pi)))
+    th = np.array(theta)
+    y = np.linspace(-width / 2, width / 2, int(round(width / h)) + 1)
+
+    def fn(a: Float, b: Float) -> Float:
+        r = R0 - gap * a / (2 * np.pi)
+        return np.stack([r * np.sin(a), b, r * np.cos(a)], axis=-1)
+
+    return grid_mesh(fn, th, y)
+
+
+def test_d_max_stays_below_the_gap_to_another_sheet() -> None:
+    """A scroll of 1.3 turns (R0 = 40 mm, turns 12 mm apart, 2 mm edges): the curvature
+    alone (at most 1 / 23.4 mm) recommended d_max = 18.7 mm, but halfway between two
+    turns, 6 mm from each, the closest point jumps to the other sheet: 7 mm inside the
+    outer turn ``query`` answered the inner turn, d = +5 mm for -7 and s 0.2 m away along
+    the strip, a silent wrong answer well within d_max. d_max must keep every point along
+    a vertex's normal, within d_max on either side, closest to that vertex's own sheet:
+    d there is the offset (to the chord sag kappa h^2 / 8 = 20 um and the normal's O(h
+    kappa) tilt, 1e-4 of the offset). The reach found is the half gap, 6 mm to the
+    shrinking ball's convergence (1%), and the note names it; none of the analytic
+    patches above has one (reach inf)."""
+    V, F = scroll(0.04, 0.012, 1.3, 0.05, 2e-3)
+    m = SurfaceModel.from_arrays(V, F, use_cache=False)
+    assert abs(m.reach - 0.006) < 6e-5 and m.d_max == pytest.approx(0.8 * m.reach)
+    assert any("another sheet" in n for n in m.notes)
+    assert all(case_mesh(*c)[0].reach == np.inf for c in CASES)
+    t = np.linspace(-1.0, 1.0, 9) * m.d_max
+    for v in np.random.default_rng(4).choice(len(m.V), 200, replace=False):
+        for ti in t:
+            q = m.query(m.V[v] + ti * m.normals[v])
+            assert abs(q.distance - ti) < 20e-6 + 1e-3 * abs(ti), (v, ti, q.distance)
