@@ -150,6 +150,11 @@ def repair(
     F = F[np.sort(first)]
     V, F = _compact(V, F)
 
+    # consistent winding before the split: split_nonmanifold also cuts along every seam
+    # of inconsistent winding, and a patch wound the other way came off as a component
+    oriented, _ = igl.bfs_orient(F)
+    turned = (oriented != F).any(axis=1)  # against the input, through what follows
+    F = np.ascontiguousarray(oriented)
     counts = _edge_face_counts(F)
     info["non_manifold_edges"] = int(np.sum(counts > 2))
     info["non_manifold_vertices"] = int(np.sum(~igl.is_vertex_manifold(F)))
@@ -181,7 +186,7 @@ def repair(
     dropped = comp != keep
     info["components_dropped"] = int(n_comp - 1)
     info["faces_in_dropped_components"] = int(dropped.sum())
-    F = F[~dropped]
+    F, turned = F[~dropped], turned[~dropped]
     if split:
         # weld back the split copies where that leaves the kept surface manifold: a fin
         # cut off along an edge leaves a slit in the main sheet otherwise
@@ -196,13 +201,11 @@ def repair(
     FF, _ = igl.bfs_orient(F)
     if not _consistent(FF):
         raise WindingError(f"{where}: the surface is not orientable (Moebius-like); cannot repair")
+    turned ^= (FF != F).any(axis=1)
     closed = len(_rim_edges(FF)) == 0
-    if closed:
-        if _signed_volume(V, FF) < 0:
-            FF = FF[:, ::-1]
-    elif 2 * int(np.sum((FF != F).any(axis=1))) > len(F):
-        FF = FF[:, ::-1]  # keep the orientation most faces had
-    info["reoriented_faces"] = int(np.sum((FF != F).any(axis=1)))
+    if (_signed_volume(V, FF) < 0) if closed else (2 * int(turned.sum()) > len(F)):
+        FF, turned = FF[:, ::-1], ~turned  # outward; open: the orientation most faces had
+    info["reoriented_faces"] = int(turned.sum())
     info["closed"] = closed
     return V, np.ascontiguousarray(FF), info
 

@@ -16,18 +16,25 @@ inspect``.
 
 from __future__ import annotations
 
+import json
+import re
+import subprocess
+import sys
 from collections.abc import Callable
-from typing import NamedTuple
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
 import trimesh
 from numpy.typing import NDArray
 from scipy.spatial import Delaunay, cKDTree
+from scipy.spatial.transform import Rotation
 
 from meshimp.control.task import SurfaceTask
 from meshimp.geometry import DegenerateFaceError, SurfaceModel
-from meshimp.geometry.prepare import Options, prepare
+from meshimp.geometry.prepare import Options, prepare, repair
+from tests.meshes import add_bowtie, add_debris, add_fin, punch_hole
 from tests.surfaces import grid_mesh
 from tests.test_task import BLOCKS, _errors, _pose
 
@@ -513,3 +520,173 @@ def test_d_max_stays_below_the_gap_to_another_sheet() -> None:
         for ti in t:
             q = m.query(m.V[v] + ti * m.normals[v])
             assert abs(q.distance - ti) < 20e-6 + 1e-3 * abs(ti), (v, ti, q.distance)
+
+
+# -- a scan-like body through mesh prepare ------------------------------------------------
+
+BODY_AXES_CM = np.array([14.0, 9.0, 22.0])
+BODY_R = Rotation.from_euler("xyz", [20.0, -35.0, 110.0], degrees=True).as_matrix()
+BODY_T_CM = np.array([30.0, -12.0, 85.0])
+
+
+def body_cm(seed: int, subdivisions: int = 5) -> tuple[Float, Int, int]:
+    """A closed ellipsoid 28 x 18 x 44 cm in cm (icosphere, ~5.5 mm edges at 5), 0.5 mm
+    noise along the normals, at an arbitrary pose (BODY_R, BODY_T_CM), with what a
+    clinic's export brings: a 12 mm dropout on the front (filled) and a 6 cm one on the
+    back, a 10-edge fin (each edge three faces), a speck, a bow-tie vertex, five
+    duplicate faces, a zero-area face, and the front's upper patch (y > 6, z > 8 cm)
+    wound the other way.
+
+    Returns:
+        V, F and the number of faces wound the other way.
+    """
+    rng = np.random.default_rng(seed)
+    s = trimesh.creation.icosphere(subdivisions, 1.0)
+    V = np.asarray(s.vertices) * BODY_AXES_CM
+    F = np.asarray(s.faces, dtype=np.int64)
+    n = V / BODY_AXES_CM**2
+    V = V + rng.normal(0.0, 0.05, (len(V), 1)) * n / np.linalg.norm(n, axis=1, keepdims=True)
+    F = punch_hole(V, F, np.array([0.0, 9.0, 0.0]), 0.6)
+    F = punch_hole(V, F, np.array([0.0, -9.0, 5.0]), 3.0)
+
+    def nearest(p: list[float]) -> int:
+        return int(np.argmin(np.linalg.norm(V - p, axis=1)))
+
+    V, F, _ = add_fin(V, F, nearest([14.0, 0.0, -5.0]), nearest([13.0, 0.0, -12.0]), 0.8)
+    V, F = add_debris(V, F, np.array([0.0, 14.0, 0.0]), 0.5)
+    V, F = add_bowtie(V, F, nearest([-14.0, 0.0, 0.0]), 0.5)
+    a, b = F[100, 0], F[100, 1]
+    V, F = np.vstack([V, 0.5 * (V[a] + V[b])]), np.vstack([F, F[:5], [[b, a, len(V)]]])
+    flip = (V[F, 1] > 6.0).all(axis=1) & (V[F, 2].mean(axis=1) > 8.0)
+    F[flip] = F[flip, ::-1]
+    return V @ BODY_R.T + BODY_T_CM, F, int(flip.sum())
+
+
+def body_distance_mm(X_m: Float) -> Float:
+    """Signed distance (mm, outward +) of points in metres, base frame, from the
+    noise-free ellipsoid: g / |grad g| with g = sum (x_i / a_i)^2 - 1 (first order: 2 um
+    at 1 mm off a surface curved 12 1/m at most)."""
+    x = (X_m * 100.0 - BODY_T_CM) @ BODY_R / BODY_AXES_CM  # body frame over the axes
+    g = np.sum(x**2, axis=1) - 1.0
+    grad = 2.0 * x / BODY_AXES_CM
+    return np.asarray(10.0 * g / np.linalg.norm(grad, axis=1))
+
+
+def test_a_flipped_patch_is_not_cut_off_as_a_component() -> None:
+    """A scan with a non-manifold edge anywhere made ``repair`` split the mesh with
+    libigl's split_nonmanifold, which also cuts along every seam of inconsistent
+    winding: the patch wound the other way (671 faces, 450 cm^2 of the front) came off
+    as a component and was dropped (``faces_in_dropped_components``; 156 faces of the
+    coarser body here) or, without a ROI,
+    the mesh refused as '2 connected components of comparable size'. The winding is
+    made consistent first; the split cuts only the fin and the bow-tie, and the patch is
+    kept, turned."""
+    V, F, flipped = body_cm(0, subdivisions=4)
+    V, F, info = repair(V * 1e-2, F, "body")
+    fin = info["non_manifold_edges"]
+    assert fin > 0 and info["non_manifold_vertices"] >= 1
+    # dropped: the speck (80 faces), the fin's two a path edge and the bow-tie's 2
+    assert info["faces_in_dropped_components"] == 80 + 2 * fin + 2, info
+    assert info["reoriented_faces"] == flipped
+
+
+def _meshimp(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "meshimp", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+@pytest.fixture(scope="module")
+def prepared_body(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    """The body (full resolution) as an OBJ in cm through ``meshimp mesh prepare`` with
+    a 7 cm region of interest on its front, over the filled dropout and under the
+    flipped patch; the output (cm) and the report."""
+    d = tmp_path_factory.mktemp("body")
+    V, F, _ = body_cm(0)
+    trimesh.Trimesh(V, F, process=False).export(d / "body.obj")
+    centre = (BODY_R @ [0.0, 9.0, 2.0] + BODY_T_CM) / 100.0  # m, the file's frame
+    out = d / "roi.obj"
+    r = _meshimp(
+        "mesh", "prepare", str(d / "body.obj"), "--units", "cm", "--out", str(out),
+        "--roi-center", *map(str, centre), "--roi-radius", "0.07", "--json",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    return out, json.loads(r.stdout)
+
+
+def test_mesh_prepare_turns_the_scan_into_the_body(
+    prepared_body: tuple[Path, dict[str, Any]],
+) -> None:
+    """The report counts what was wrong (the fin's 10 edges, the bow-tie, 5 duplicates,
+    the zero-area face, the flipped patch turned, the speck dropped, the 12 mm dropout
+    filled); the output is in cm, where the body is (the pose kept), outward, and its
+    distance from the noise-free ellipsoid 0.24 mm RMS (0.8 max) for 0.5 mm of noise:
+    allowed 0.3 RMS (Taubin's 40 steps halve white noise at the edge length, measured
+    0.31-0.33 on 1 mm on the phantom) and 1.5 max; the area (137.6 cm^2) at least 85% of
+    the 7 cm geodesic disk's, pi 7^2 within 0.4% on this ellipsoid (K r^2 / 12)."""
+    out, rep = prepared_body
+    fix = rep["repair"]
+    assert fix["non_manifold_edges"] == 10 and fix["non_manifold_vertices"] == 1
+    assert fix["duplicate_faces"] == 5 and fix["degenerate_faces"] == 1
+    assert fix["reoriented_faces"] > 0 and fix["faces_in_dropped_components"] == 80 + 20 + 2
+    assert rep["holes"]["filled"] == 1 and 12.0 < rep["holes"]["filled_at"][0]["diameter_mm"] < 30.0
+    m = SurfaceModel.from_file(out, units="cm", use_cache=False)
+    d = body_distance_mm(m.V)
+    assert float(np.sqrt(np.mean(d**2))) < 0.3 and float(np.abs(d).max()) < 1.5
+    x = (m.V * 100.0 - BODY_T_CM) @ BODY_R / BODY_AXES_CM**2  # the body's outward normal
+    outward = (x / np.linalg.norm(x, axis=1, keepdims=True)) @ BODY_R.T
+    assert np.einsum("ij,ij->i", m.normals, outward).min() > 0.95
+    assert rep["after"]["area_cm2"] > 0.85 * np.pi * 7.0**2
+    info = json.loads(
+        _meshimp("mesh", "inspect", str(out), "--units", "cm", "--json").stdout,
+        parse_constant=lambda c: pytest.fail(f"not JSON: {c}"),
+    )
+    assert info["faces"] == len(m.F) and info["d_max_recommended_mm"] == pytest.approx(
+        m.d_max * 1e3
+    )
+
+
+BAD_MESHES: dict[str, tuple[Callable[[Float, Int], tuple[Float, Int]], str]] = {
+    # name: (the defect made on the sphere cap, what the one-line refusal must say)
+    "non-manifold edge": (
+        lambda V, F: (np.vstack([V, V[F[10, 0]] + 0.01]), np.vstack([F, [[*F[10, :2], len(V)]]])),
+        r"1 edges shared by more than two faces, e.g. vertex pairs .*faces involved: \[.*396\]",
+    ),
+    "duplicate face": (
+        lambda V, F: (V, np.vstack([F, F[:1, ::-1]])),
+        r"edges shared by more than two faces.*faces involved: \[0, .*396\]",
+    ),
+    "repeated vertex": (
+        lambda V, F: (V, np.vstack([F, [[5, 5, 6]]])),
+        r"degenerate faces.*\[396\]",
+    ),
+    "two components": (
+        lambda V, F: (np.vstack([V, V + [0.2, 0, 0]]), np.vstack([F, F + len(V)])),
+        r"2 connected components with \[396, 396\] faces",
+    ),
+    "hole": (
+        lambda V, F: (V, F[~(np.linalg.norm(V - V[len(V) // 2], axis=1) < 0.01)[F].any(axis=1)]),
+        r"not a disk \(2 boundary loops",
+    ),
+    "in mm": (lambda V, F: (V * 1000, F), r"extent|units"),
+    "NaN vertex": (
+        lambda V, F: (np.where(np.arange(len(V))[:, None] == 7, np.nan, V), F),
+        r"NaN.*\[7\]",
+    ),
+}
+
+
+@pytest.mark.parametrize("name", BAD_MESHES)
+def test_mesh_inspect_refuses_a_bad_mesh_in_one_line(name: str, tmp_path: Path) -> None:
+    """Each defect on the sphere cap, written as an OBJ: ``meshimp mesh inspect`` exits 2
+    with one line naming the file and the defect with its ids, no traceback."""
+    make, says = BAD_MESHES[name]
+    truth, radius = SURFACES["sphere R=0.1"]
+    UV, F = disk_points(radius, 5e-3, False, 0)
+    V, F = make(truth.fn(UV[:, 0], UV[:, 1]), F)
+    p = tmp_path / "bad.obj"
+    trimesh.Trimesh(V, F, process=False).export(p)
+    r = _meshimp("mesh", "inspect", str(p), "--no-cache")
+    assert r.returncode == 2 and r.stdout == "", (r.stdout, r.stderr)
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith(f"meshimp: error: {p}: ") and re.search(says, r.stderr), r.stderr
