@@ -40,7 +40,6 @@ from meshimp.geometry.io import exposed, open_directory, replacing, untrusted
 log = logging.getLogger("meshimp.geometry")
 
 _LIBRARIES = ("libigl", "numpy", "scipy", "trimesh", "numba")
-_SOURCES = ("bvh.py", "differential.py", "parametrize.py", "validate.py", "cache.py", "surface.py")
 
 
 def default_dir() -> Path:
@@ -69,9 +68,12 @@ def key(content: Sequence[bytes], params: dict[str, object]) -> str:
     h.update(json.dumps(params, sort_keys=True).encode())
     for lib in _LIBRARIES:
         h.update(f"{lib}={metadata.version(lib)};".encode())
-    here = Path(__file__).resolve().parent
-    for name in _SOURCES:
-        h.update((here / name).read_bytes())
+    # every module of the package, not a list of the ones that make an entry: a hit
+    # skips reading the file too, and a list kept by hand missed io.py (its weld and
+    # face limit) once
+    for source in sorted(Path(__file__).resolve().parent.glob("*.py")):
+        h.update(source.name.encode())
+        h.update(source.read_bytes())
     return h.hexdigest()
 
 

@@ -71,6 +71,41 @@ def test_library_version_changes_the_key(monkeypatch: pytest.MonkeyPatch) -> Non
     assert cache.key([b"mesh"], {"a": 1}) != before
 
 
+def test_the_key_covers_every_module_a_cached_surface_is_made_with(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A hit skips reading the file too, so the code that reads it (geometry/io.py: the
+    weld, the face limit) is part of what an entry is: every geometry module
+    SurfaceModel.from_file imports, directly or through another, is in the key."""
+    import ast
+
+    here = Path(cache.__file__).resolve().parent
+
+    def imports(name: str) -> set[str]:
+        found = set()
+        for node in ast.walk(ast.parse((here / name).read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module == "meshimp.geometry":
+                found |= {f"{a.name}.py" for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith(
+                "meshimp.geometry."
+            ):
+                found.add(f"{node.module.rsplit('.', 1)[1]}.py")  # type: ignore[union-attr]
+        return {f for f in found if (here / f).is_file()}
+
+    used, todo = set(), ["surface.py"]
+    while todo:
+        name = todo.pop()
+        if name not in used:
+            used.add(name)
+            todo.extend(imports(name))
+    assert "io.py" in used  # (the walk finds what it must)
+    read = []
+    real = Path.read_bytes
+    monkeypatch.setattr(Path, "read_bytes", lambda p: read.append(p.name) or real(p))
+    cache.key([b"mesh"], {})
+    assert used <= set(read), sorted(used - set(read))
+
+
 def test_corrupt_entry_is_recomputed(mesh_file: Path, tmp_path: Path) -> None:
     d = tmp_path / "c"
     _load(mesh_file, d)
