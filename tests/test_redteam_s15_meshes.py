@@ -20,6 +20,7 @@ import json
 import re
 import subprocess
 import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -36,6 +37,7 @@ from meshimp.geometry import DegenerateFaceError, SurfaceModel
 from meshimp.geometry.prepare import Options, prepare, repair
 from tests.meshes import add_bowtie, add_debris, add_fin, punch_hole
 from tests.surfaces import grid_mesh
+from tests.test_dmax import closed_loop, scores, seed_iii_a
 from tests.test_task import BLOCKS, _errors, _pose
 
 Float = NDArray[np.float64]
@@ -690,3 +692,53 @@ def test_mesh_inspect_refuses_a_bad_mesh_in_one_line(name: str, tmp_path: Path) 
     assert r.returncode == 2 and r.stdout == "", (r.stdout, r.stderr)
     assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
     assert r.stderr.startswith(f"meshimp: error: {p}: ") and re.search(says, r.stderr), r.stderr
+
+
+def test_closed_loop_on_the_prepared_scan(prepared_body: tuple[Path, dict[str, Any]]) -> None:
+    """The prepared scan as a config's surface (cm, placed by position and rpy so that
+    s = 0 lies where the phantom's top is, its normal up): the service loop with the
+    config's controller and the MuJoCo emulator of that body (``tests.test_dmax``),
+    a Lissajous of 20 mm at d0 = -4 mm, 6 s of arm time. No fault, no contact lost;
+    over the last 2 s d within 0.1 mm of -4 mm (measured 11 um: the distance spring
+    against the tissue at rest in d) and s within 3 mm of its set-point (measured
+    1.3 mm: Table I's springs lag the moving set-point, docs/derivations.md)."""
+    out, _ = prepared_body
+    m = SurfaceModel.from_file(out, units="cm", use_cache=False)
+    centre, normal = m.at_s([0.0, 0.0])
+    up, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [normal])
+    cfg = seed_iii_a()
+    cfg["surface"] = {
+        "mesh": str(out),
+        "units": "cm",
+        "position": (np.array([0.55, 0.0, 0.08]) - up.apply(centre)).tolist(),
+        "rpy": up.as_euler("xyz").tolist(),
+    }
+    lissajous = {"type": "lissajous", "amplitude": 0.02, "omega0": 0.12, "d0": -0.004}
+    cfg["control"]["modes"]["autonomous"]["trajectory"] = lissajous
+    run = closed_loop(cfg, 6.0)
+    with warnings.catch_warnings():  # d's RMSE where d_d > 0: never here (nan)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        assert run.faults == 0 and scores(run)["contact_loss_events"] == 0
+    late = run.t > 4.0
+    assert abs(run.rho[late, 2].mean() + 0.004) < 1e-4
+    assert np.abs(run.rho[late, :2] - run.rho_d[late, :2]).max() < 3e-3
+
+
+def test_the_medial_plane_of_a_thin_closed_part() -> None:
+    """A closed lens 80 mm across and 4 mm thick (an ellipsoid 40 x 40 x 2 mm, icosphere
+    of 5 subdivisions, outward), without s: at its centre, on the medial plane, d is
+    -2 mm to the chord sag (the top's curvature 2 / 40^2 mm = 1.25 1/m: sub-um) whichever
+    sheet answers, and the brute force's; 1 um above or below it the nearer sheet
+    answers, d still negative and its normal pointing away from the point. Its rim is
+    curved 10 1/mm: the recommended d_max (0.8 of 0.1 mm, robust) keeps the controller
+    off the medial plane."""
+    s = trimesh.creation.icosphere(5, 1.0)
+    V = np.asarray(s.vertices) * [0.04, 0.04, 0.002]
+    m = SurfaceModel.from_arrays(V, s.faces, parametrize=False, use_cache=False)
+    assert m.d_max < 0.8 * 0.0021
+    dist, _ = brute_force(m.V, m.F, np.zeros((1, 3)))
+    q = m.query([0.0, 0.0, 0.0])
+    assert abs(q.distance + 0.002) < 1e-6 and abs(-q.distance - dist[0]) < 1e-12
+    for z in (1e-6, -1e-6):
+        q = m.query([0.0, 0.0, z])
+        assert q.distance < 0 and np.sign(q.normal[2]) == np.sign(z) and abs(q.normal[2]) > 0.999
