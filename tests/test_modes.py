@@ -323,9 +323,10 @@ def test_every_mode_leaves_the_cycles_tool_pose_in_the_laws_pose_buffer(scene: S
         np.testing.assert_allclose(law.buffers.pose[0:3], R, atol=1e-12)
 
 
-def test_switches_are_bumpless(scene: Scene) -> None:
-    """hands_on -> autonomous -> teleop -> hands_on with the rate limiter out of the way:
-    the largest per-cycle torque change at a switch stays under 0.05 Nm."""
+def _switching(scene: Scene, plan: dict[float, str], seconds: float):  # type: ignore[no-untyped-def]
+    """hands_on, autonomous and teleop (a 0.3 s ramp, the rate limiter out of the way),
+    switched at ``plan``'s times in closed loop: the controller, each cycle's torque and
+    (t, mode, the mode pending) before each cycle."""
     law = _law(scene, rate=1e9)
     rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
     modes = {
@@ -336,17 +337,25 @@ def test_switches_are_bumpless(scene: Scene) -> None:
         "teleop": Teleop(law, K, d=0.004),
     }
     ctl = Controller(law, modes, "hands_on", ramp_time=0.3)
-    plan = {0.6: "autonomous", 1.4: "teleop", 2.0: "hands_on"}
+    seen = []
 
     def switcher(t, m, d):  # type: ignore[no-untyped-def]
+        seen.append((t, ctl.mode.name, ctl.pending))
         for ts, name in plan.items():
             if abs(t - ts) < DT / 2:
                 ctl.switch(name)
 
-    log = _simulate(scene, ctl, 2.6, switcher)
-    tau = np.array([x for _, _, x in log])
+    log = _simulate(scene, ctl, seconds, switcher)
+    return ctl, np.array([x for _, _, x in log]), seen
+
+
+def test_switches_are_bumpless(scene: Scene) -> None:
+    """hands_on -> autonomous -> teleop -> hands_on: the largest per-cycle torque change
+    at a switch stays under 0.05 Nm."""
+    plan = {0.6: "autonomous", 1.4: "teleop", 2.0: "hands_on"}
+    ctl, tau, _ = _switching(scene, plan, 2.6)
     step = np.abs(np.diff(tau, axis=0)).max(axis=1)
-    t = np.array([x for x, _, _ in log])[1:]
+    t = DT * np.arange(1, len(tau))
     for ts in plan:
         window = (t > ts - 0.01) & (t < ts + 0.05)
         assert step[window].max() < 0.05, f"torque step {step[window].max():.3f} Nm at {ts} s"
@@ -359,31 +368,9 @@ def test_a_switch_during_a_ramp_waits_for_it_and_the_last_request_wins(scene: Sc
     that of the second switch asked for when the ramp has ended (teleop, replaced while
     it waited, never runs), so no step at the requests (cutting the ramp short dropped
     its old mode's share at once: 0.42 Nm in a cycle, the rate limiter out of the way)."""
-
-    def run(plan: dict[float, str]) -> tuple[np.ndarray, list[str]]:
-        law = _law(scene, rate=1e9)
-        rho0 = scene.task.evaluate(*scene.robot.dynamics(scene.q_start, np.zeros(7))[:2]).rho
-        modes = {
-            "hands_on": HandsOn(law, K_FREE_S, d=0.005),
-            "autonomous": Autonomous(
-                law, K, Lissajous(0.01, 0.5, SEED_ABC, tuple(rho0[:2]), 0.002, 0.0)
-            ),
-            "teleop": Teleop(law, K, d=0.004),
-        }
-        ctl = Controller(law, modes, "hands_on", ramp_time=0.3)
-        seen = []
-
-        def switcher(t, m, d):  # type: ignore[no-untyped-def]
-            seen.append((t, ctl.mode.name, ctl.pending))
-            for ts, name in plan.items():
-                if abs(t - ts) < DT / 2:
-                    ctl.switch(name)
-
-        log = _simulate(scene, ctl, 1.3, switcher)
-        return np.array([x for _, _, x in log]), seen
-
-    tau, seen = run({0.6: "autonomous", 0.7: "teleop", 0.75: "hands_on"})
-    after, _ = run({0.6: "autonomous", 0.9 + DT / 4: "hands_on"})  # (at the ramp's end)
+    _, tau, seen = _switching(scene, {0.6: "autonomous", 0.7: "teleop", 0.75: "hands_on"}, 1.3)
+    # (asked for at the ramp's end)
+    _, after, _ = _switching(scene, {0.6: "autonomous", 0.9 + DT / 4: "hands_on"}, 1.3)
     np.testing.assert_array_equal(tau, after)
     assert all(name != "teleop" for _, name, _ in seen) and seen[-1][1] == "hands_on"
     waiting = [(name, pending) for t, name, pending in seen if 0.76 <= t < 0.9]
