@@ -333,8 +333,8 @@ class Controller:
     ) -> None:
         if initial not in modes:
             raise ValueError(f"unknown mode {initial!r}; configured: {sorted(modes)}")
-        if ramp_time <= 0:
-            raise ValueError(f"ramp_time must be > 0, got {ramp_time}")
+        if not (math.isfinite(ramp_time) and ramp_time > 0):  # (NaN: a ramp never ending)
+            raise ValueError(f"ramp_time must be finite and > 0, got {ramp_time}")
         self.law, self.modes, self.ramp_time = law, modes, ramp_time
         self.mode: Mode = modes[initial]
         self._started = False
@@ -418,7 +418,9 @@ class Controller:
             self._pending = None
         old, a = None, 1.0
         if sw is not None:
-            x = (t - sw.t) / self.ramp_time
+            # (within [0, 1]: a t before the switch's, an update given an earlier time,
+            # took the smoothstep outside it, a = 107 at x = -3.3, not a blend)
+            x = min(max((t - sw.t) / self.ramp_time, 0.0), 1.0)
             a = x * x * (3.0 - 2.0 * x)
             # the old mode first and uncommitted: the law's fade and hint are stepped
             # once, by the new mode, and its buffers (the tip the service reports,

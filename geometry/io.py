@@ -363,8 +363,8 @@ def read_bytes(path: Path) -> bytes:
 def read_mesh(
     path: str | Path, max_faces: int | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Read vertices and faces, welded: vertices at one position are one (trimesh's
-    merge, ignoring texture coordinates and normals; unreferenced ones dropped). trimesh
+    """Read vertices and faces, welded: vertices at one position are one (``_weld``,
+    ignoring texture coordinates and normals). trimesh
     reads the file; what it would misread or report without saying where is checked
     here first: a binary STL's size against its triangle count, text that is not
     UTF-8 (trimesh would guess an encoding), an OBJ's lines (``_obj_defect``).
@@ -393,6 +393,8 @@ def read_mesh(
     elif kind == "obj":
         data = _plain_obj(data.removeprefix(codecs.BOM_UTF8))  # (Windows exporters write a BOM)
         text = _text(data, name)
+    elif kind == "ply":
+        _check_ascii_ply(data, name)
     if text and _suspect(data):
         text = _absolute(text)
         data = text.encode()
@@ -413,14 +415,29 @@ def read_mesh(
     bad = np.flatnonzero(~np.isfinite(mesh.vertices).all(axis=1))
     if bad.size:
         raise NonFiniteVertexError(f"{name}: vertices with NaN/Inf coordinates: {preview(bad)}")
-    as_arrays(mesh.vertices, mesh.faces, name)  # (the ids, before the merge remaps them)
-    # weld the corners that share a position: an STL stores each triangle's apart, so
-    # does an OBJ or PLY "triangle soup" (scanners, exporters), and an OBJ's UV seam
-    # splits a vertex by its texture coordinates (the geometry ignores UVs and normals)
-    mesh.merge_vertices(merge_tex=True, merge_norm=True)
-    V = np.asarray(mesh.vertices, dtype=np.float64)
-    F = np.asarray(mesh.faces, dtype=np.int64)
-    return V, F
+    V, F = as_arrays(mesh.vertices, mesh.faces, name)  # (the ids, before the weld)
+    return _weld(V, F)
+
+
+def _weld(
+    V: NDArray[np.float64], F: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """The corners that share a position as one vertex: an STL stores each triangle's
+    apart, so does an OBJ or PLY "triangle soup" (scanners, exporters), and an OBJ's UV
+    seam splits a vertex by its texture coordinates (trimesh's parse keeps them apart;
+    the geometry ignores UVs and normals). Exactly one position, -0.0 as 0.0: trimesh's
+    merge rounds to 1e-8 of the file's unit in int64, which welds distinct vertices
+    (beyond 9.2e10 every coordinate is one value); near ones are ``mesh prepare``'s.
+    Vertices no face uses stay, apart, for the validation's note; the first of each
+    position keeps its place."""
+    used = np.zeros(len(V), dtype=bool)
+    used[F.ravel()] = True
+    ids = np.flatnonzero(used)
+    _, first, group = np.unique(V[ids] + 0.0, axis=0, return_index=True, return_inverse=True)
+    to = np.arange(len(V))
+    to[ids] = ids[first[group.ravel()]]
+    kept = to == np.arange(len(V))
+    return V[kept], (np.cumsum(kept) - 1)[to][F]
 
 
 def _fits(faces: int | None, limit: int | None, path: Path) -> None:
@@ -464,6 +481,34 @@ def _check_stl(data: bytes, name: str) -> int | None:
             raise MeshFileError(f"{name}:{last}: ASCII STL ends without 'endsolid' (cut short?)")
         return None
     raise MeshFileError(f"{name}: {binary}")
+
+
+def _check_ascii_ply(data: bytes, name: str) -> None:
+    """Refuse an ASCII PLY cut short: trimesh reads one row a line of what there is and
+    says nothing (209 of 392 faces; a row cut within a number as a wrong face), where
+    it refuses a binary one of the wrong length. Its header's elements declare the rows;
+    the last one ends its line (a cut within it leaves none). Which header trimesh refuses
+    (no 'end_header', a count that is not a number), it names."""
+    head, sep, body = data.partition(b"end_header")
+    words = [line.split() for line in head.decode("ascii", "replace").splitlines()]
+    if not sep or ["format", "ascii"] not in (w[:2] for w in words):
+        return
+    try:
+        rows = sum(int(w[2]) for w in words if w[:1] == ["element"] and len(w) == 3)
+    except ValueError:
+        return
+    end = body.find(b"\n") + 1  # (the rows start on the line after end_header's)
+    lines = body[end:].splitlines() if end else []
+    last = len(words) + 1 + len(lines)  # (end_header's line, then the body's)
+    if len(lines) < rows:
+        raise MeshFileError(
+            f"{name}:{last}: ASCII PLY ends after {len(lines)} of the {rows} rows its header "
+            "declares (cut short?)"
+        )
+    if len(lines) == rows and rows and not body.endswith((b"\n", b"\r")):
+        raise MeshFileError(
+            f"{name}:{last}: ASCII PLY ends within its last row, no line end after it (cut short?)"
+        )
 
 
 def _text(data: bytes, name: str, why: str = "") -> str:
