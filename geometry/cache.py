@@ -70,8 +70,11 @@ def key(content: Sequence[bytes], params: dict[str, object]) -> str:
         h.update(f"{lib}={metadata.version(lib)};".encode())
     # every module of the package, not a list of the ones that make an entry: a hit
     # skips reading the file too, and a list kept by hand missed io.py (its weld and
-    # face limit) once
+    # face limit) once; modules are what an import can load ('.#io.py', an editor's
+    # lock, is a symlink to nowhere)
     for source in sorted(Path(__file__).resolve().parent.glob("*.py")):
+        if not source.stem.isidentifier():
+            continue
         h.update(source.name.encode())
         h.update(source.read_bytes())
     return h.hexdigest()

@@ -28,7 +28,7 @@ from meshimp.bridge.service import ServiceLoop, WatchdogLimits
 from meshimp.control.controller import JointState
 from meshimp.control.modes import Autonomous, Controller, HandsOn
 from meshimp.control.scene import Scene
-from meshimp.geometry import SurfaceModel
+from meshimp.geometry import SurfaceModel, cache
 from meshimp.geometry.errors import MeshFileError, NonFiniteVertexError
 from meshimp.geometry.io import read_mesh
 from tests.meshes import unwelded
@@ -204,3 +204,24 @@ def test_the_status_with_a_switch_waiting_is_json_while_faulted(scene: Scene) ->
         "autonomous",
         "hands_on",
     )
+
+
+# -- the cache key -----------------------------------------------------------------------------
+
+
+def test_an_editors_lock_file_beside_the_modules_leaves_the_key_as_it_is(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Emacs marks a buffer edited as '.#io.py', a symlink to nowhere, in the package's
+    folder (an editable install's is the checkout): the key globbed '*.py', read it and
+    every surface load ended in FileNotFoundError. What no import can load leaves it."""
+    here = Path(cache.__file__).resolve().parent
+    copy = tmp_path / "geometry"
+    copy.mkdir()
+    for source in here.glob("*.py"):
+        if source.stem.isidentifier():
+            (copy / source.name).write_bytes(source.read_bytes())
+    want = cache.key([b"mesh"], {"units": "m"})
+    (copy / ".#io.py").symlink_to("someone@host.1234:1700000000")
+    monkeypatch.setattr(cache, "__file__", str(copy / "cache.py"))
+    assert cache.key([b"mesh"], {"units": "m"}) == want
