@@ -280,6 +280,33 @@ def closest_triangle(  # pragma: no cover - compiled
     if hint >= 0:
         best, bu, bv, bw = _dist2_to_triangle(px, py, pz, t.tri, hint)
         best_k = hint
+    return _descend(px, py, pz, t, best, best_k, bu, bv, bw)
+
+
+@numba.njit(cache=True)
+def closest_within(  # pragma: no cover - compiled
+    px: float, py: float, pz: float, tree: Fields, radius: float
+) -> tuple[int, float, float, float, float]:
+    """As ``closest_triangle`` if the closest triangle is nearer than ``radius``, else
+    index -1. The radius prunes from the first node: a point at the centre of a sphere's
+    cap, which every face is about as far from, visits few nodes for a radius below that
+    distance where ``closest_triangle`` visits them all."""
+    return _descend(px, py, pz, Tree(*tree), radius * radius, -1, 0.0, 0.0, 0.0)
+
+
+@numba.njit(cache=True, inline="always")
+def _descend(  # pragma: no cover - compiled
+    px: float,
+    py: float,
+    pz: float,
+    t: Tree,
+    best: float,
+    best_k: int,
+    bu: float,
+    bv: float,
+    bw: float,
+) -> tuple[int, float, float, float, float]:
+    """The search below the root for a triangle nearer than sqrt(best)."""
     stack_node = np.empty(STACK_DEPTH, dtype=np.int64)
     stack_d2 = np.empty(STACK_DEPTH)
     top = 0

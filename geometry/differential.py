@@ -5,9 +5,12 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import igl
+import numba
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
+
+from meshimp.geometry import bvh
 
 # neighbourhood of the quadric fit by default: this many rings; with a radius (m), the
 # vertices within it (libigl's sphere search): a bias-variance choice (docs/geometry.md)
@@ -16,10 +19,12 @@ CURVATURE_RADIUS = 5
 # largest |k|; vertices above the cap are outliers (reported, their tensors clipped)
 KAPPA_PERCENTILE = 99.9
 OUTLIER_FACTOR = 1.25
-# reach: the medial ball of a vertex ignores the mesh within this many median edges of it
-# (its own, chord-approximated sheet); the shrinking-ball steps (each converges in a few)
+# reach: the ball around v + t n must keep this fraction of t clear of the mesh farther
+# than REACH_EXCLUSION median edges from v (its own sheet); the bisection's steps (the
+# reach to 2^-16 of the search radius)
+REACH_CLEARANCE = 0.9
 REACH_EXCLUSION = 4.0
-REACH_ITERATIONS = 30
+REACH_BISECTIONS = 16
 
 
 class Curvature(NamedTuple):
@@ -135,8 +140,8 @@ class Reach(NamedTuple):
 
     radius: the area-weighted (100 - KAPPA_PERCENTILE)th percentile of ``per_vertex``, m
         (inf where no other sheet comes within the search radius).
-    per_vertex: (N,) each vertex's medial radius, the smaller of its two sides, at most
-        the search radius.
+    per_vertex: (N,) each vertex's reach, the smaller of its two sides, at most the
+        search radius.
     """
 
     radius: float
@@ -144,41 +149,62 @@ class Reach(NamedTuple):
 
 
 def reach(
-    V: NDArray[np.float64], F: NDArray[np.int64], normals: NDArray[np.float64], limit: float
+    V: NDArray[np.float64],
+    F: NDArray[np.int64],
+    normals: NDArray[np.float64],
+    tree: bvh.Tree,
+    limit: float,
 ) -> Reach:
     """The distance along each vertex normal at which another sheet of the surface (a
-    fold, a limb, the next turn of a scroll) becomes closer than the vertex: the radius of
-    the medial ball touching the vertex (shrinking-ball iteration: the ball of radius t
-    centred at v + t n, t shrunk to |v - c|^2 / (2 n . (c - v)) while a point c of the mesh
-    more than REACH_EXCLUSION median edges from v lies inside it). The vertex's own
-    neighbourhood is left out: a mesh's chords lie up to kappa h^2 / 8 inside a curved
-    surface and would shrink the ball towards the vertex; beyond 4 edges the ball at
-    t <= 0.8 / kappa clears them by 16 times that (curvature itself is kappa_max's
-    business). Searched up to ``limit`` (m); robust as kappa_max is: a noise spike
-    poking into a few balls is outvoted by the area.
+    fold, a limb, the next turn of a scroll) comes close: the largest t <= ``limit`` at
+    which the ball of radius REACH_CLEARANCE t around v + t n (either side) holds no
+    point of the mesh, by bisection where the ball at ``limit`` is not empty. For
+    parallel sheets a gap g apart that is g / 1.9, 5% beyond the medial surface at g / 2
+    (d_max = 0.8 of it stays below g / 2). The mesh within REACH_EXCLUSION median edges
+    of v is its own sheet and does not count: its faces tilt from the vertex normal on
+    a rough scan (by more than the clearance's 26 degrees at 1 mm noise on 2 mm edges)
+    and its chords lie up to kappa h^2 / 8 inside a curved surface (curvature itself is
+    kappa_max's business). The clearance lets the tree prune where every face is about
+    t away (the centre of a sphere's cap: all of a 1M-face cap in a few seconds). Robust
+    as kappa_max is: a noise spike poking into a few balls is outvoted by the area. A
+    gap below about REACH_EXCLUSION edges is not seen. ``tree``: the tree of (V, F).
     """
-    tree = igl.AABB()
-    tree.init(V, F)
-    h = float(np.median(igl.edge_lengths(V, F)))
-    exclusion = REACH_EXCLUSION * h
-    t = np.full((2, len(V)), float(limit))
-    for side, ts in zip((1.0, -1.0), t, strict=True):
-        active = np.arange(len(V))
-        for _ in range(REACH_ITERATIONS):
-            X = V[active] + side * ts[active, None] * normals[active]
-            d2, _, C = tree.squared_distance(V, F, X)
-            offset = C - V[active]
-            inside = (np.sqrt(d2) < ts[active] * (1.0 - 1e-9)) & (
-                np.linalg.norm(offset, axis=1) > exclusion
-            )
-            active, offset = active[inside], offset[inside]
-            if active.size == 0:
-                break
-            height = side * np.einsum("ij,ij->i", normals[active], offset)  # > 0 inside
-            ts[active] = np.sum(offset**2, axis=1) / (2.0 * height)
-    per_vertex = t.min(axis=0)
+    exclusion = REACH_EXCLUSION * float(np.median(igl.edge_lengths(V, F)))
+    per_vertex = _reach(V, normals, tuple(tree), float(limit), exclusion)
     radius = _area_percentile(per_vertex, V, F, 100.0 - KAPPA_PERCENTILE)
     return Reach(radius if radius < limit else float("inf"), per_vertex)
+
+
+@numba.njit(cache=True)
+def _reach(  # pragma: no cover - compiled
+    V: NDArray[np.float64],
+    N: NDArray[np.float64],
+    tree: bvh.Fields,
+    limit: float,
+    exclusion: float,
+) -> NDArray[np.float64]:
+    tri = tree[3]  # bvh.Tree.tri: corners first
+    out = np.full(V.shape[0], limit)
+    for i in range(V.shape[0]):
+        for side in (1.0, -1.0):
+            lo, hi, t = 0.0, limit, limit
+            for _ in range(REACH_BISECTIONS + 1):
+                x = V[i] + side * t * N[i]
+                k, _, u, v, w = bvh.closest_within(x[0], x[1], x[2], tree, REACH_CLEARANCE * t)
+                near = k >= 0
+                if near:  # the vertex's own neighbourhood does not count
+                    c = u * tri[k, 0:3] + v * tri[k, 3:6] + w * tri[k, 6:9]
+                    near = np.sum((c - V[i]) ** 2) > exclusion * exclusion
+                if not near:
+                    if t == limit:
+                        break
+                    lo = t
+                else:
+                    hi = t
+                t = 0.5 * (lo + hi)
+            else:
+                out[i] = min(out[i], lo)
+    return out
 
 
 def outlier_note(curv: Curvature, V: NDArray[np.float64], limit: int = 3) -> str:

@@ -456,8 +456,12 @@ def _preprocess(
         notes.append(f"curvature re-estimated from neighbours at {bad.size} vertices")
     if curv.outliers.size:
         notes.append(differential.outlier_note(curv, V))
+    tree, order = bvh.build(V, F)
+    arrays.update(tree._asdict(), order=order)
+    arrays["adjacency"] = np.asarray(igl.triangle_triangle_adjacency(F)[0], dtype=np.int64)
+    lap("tree")
     r_min = 1.0 / curv.kappa_max if curv.kappa_max > 0 else float("inf")
-    sheets = differential.reach(V, F, normals, recommended_d_max(r_min))
+    sheets = differential.reach(V, F, normals, tree, recommended_d_max(r_min))
     arrays["reach"] = np.array([sheets.radius])
     if np.isfinite(sheets.radius):
         worst = int(np.argmin(sheets.per_vertex))
@@ -475,10 +479,6 @@ def _preprocess(
         arrays["grad_S"] = differential.average_to_vertices(V, F, grad_f)
         arrays["distortion"] = np.array(parametrize.distortion(V, F, S), dtype=np.float64)
         lap("parametrize")
-    tree, order = bvh.build(V, F)
-    arrays.update(tree._asdict(), order=order)
-    arrays["adjacency"] = np.asarray(igl.triangle_triangle_adjacency(F)[0], dtype=np.int64)
-    lap("tree")
     return arrays, notes
 
 

@@ -509,12 +509,13 @@ def test_d_max_stays_below_the_gap_to_another_sheet() -> None:
     the strip, a silent wrong answer well within d_max. d_max must keep every point along
     a vertex's normal, within d_max on either side, closest to that vertex's own sheet:
     d there is the offset (to the chord sag kappa h^2 / 8 = 20 um and the normal's O(h
-    kappa) tilt, 1e-4 of the offset). The reach found is the half gap, 6 mm to the
-    shrinking ball's convergence (1%), and the note names it; none of the analytic
-    patches above has one (reach inf)."""
+    kappa) tilt, 1e-4 of the offset). The reach found is the gap / 1.9 of parallel
+    sheets (``differential.reach``: 6.32 mm) to 0.1 mm (the spiral's normals are not
+    quite radial, the gap along them a little smaller), and the note names it; none of
+    the analytic patches above has one (reach inf)."""
     V, F = scroll(0.04, 0.012, 1.3, 0.05, 2e-3)
     m = SurfaceModel.from_arrays(V, F, use_cache=False)
-    assert abs(m.reach - 0.006) < 6e-5 and m.d_max == pytest.approx(0.8 * m.reach)
+    assert abs(m.reach - 0.012 / 1.9) < 1e-4 and m.d_max == pytest.approx(0.8 * m.reach)
     assert any("another sheet" in n for n in m.notes)
     assert all(case_mesh(*c)[0].reach == np.inf for c in CASES)
     t = np.linspace(-1.0, 1.0, 9) * m.d_max
