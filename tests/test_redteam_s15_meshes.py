@@ -743,3 +743,44 @@ def test_the_medial_plane_of_a_thin_closed_part() -> None:
     for z in (1e-6, -1e-6):
         q = m.query([0.0, 0.0, z])
         assert q.distance < 0 and np.sign(q.normal[2]) == np.sign(z) and abs(q.normal[2]) > 0.999
+
+
+def test_sign_of_d_around_a_closed_noisy_body_at_a_pose() -> None:
+    """The closed body (no holes, no defects, 0.5 mm noise) in cm at its pose, without s:
+    at 300 points within 30 cm of its centre, d's sign is the noise-free ellipsoid's
+    side wherever that is more than 2 mm away (4 sigma of the noise), |d| the brute
+    force's at 40 of them, and at the centre d = -9 cm (the shortest half axis) to
+    2 mm."""
+    rng = np.random.default_rng(0)
+    s = trimesh.creation.icosphere(5, 1.0)
+    V = np.asarray(s.vertices) * BODY_AXES_CM
+    n = V / BODY_AXES_CM**2
+    V = V + rng.normal(0.0, 0.05, (len(V), 1)) * n / np.linalg.norm(n, axis=1, keepdims=True)
+    m = SurfaceModel.from_arrays(
+        V @ BODY_R.T + BODY_T_CM, s.faces, units="cm", parametrize=False, use_cache=False
+    )
+    X = (rng.uniform(-30.0, 30.0, (300, 3)) + BODY_T_CM) / 100.0
+    d = np.array([m.query(x).distance for x in X])
+    truth = body_distance_mm(X)
+    clear = np.abs(truth) > 2.0
+    assert clear.sum() > 250 and np.all(np.sign(d[clear]) == np.sign(truth[clear]))
+    dist, _ = brute_force(m.V, m.F, X[:40])
+    assert np.abs(np.abs(d[:40]) - dist).max() < 1e-12
+    assert abs(m.query(BODY_T_CM / 100.0).distance + 0.09) < 2e-3
+
+
+def test_a_flipped_part_is_turned_with_a_note() -> None:
+    """The sphere cap with 50 of its faces wound the other way (neither the majority nor
+    a component): loaded, turned back, said in a note naming how many, and every
+    answer (normal, d, curvature) the cleanly wound cap's."""
+    truth, radius = SURFACES["sphere R=0.1"]
+    UV, F = disk_points(radius, 5e-3, False, 0)
+    V = truth.fn(UV[:, 0], UV[:, 1])
+    flipped = F.copy()
+    flipped[:50] = flipped[:50, ::-1]
+    clean = SurfaceModel.from_arrays(V, F, use_cache=False)
+    m = SurfaceModel.from_arrays(V, flipped, use_cache=False)
+    assert any(n.startswith("re-oriented 50 faces") for n in m.notes), m.notes
+    for x in np.random.default_rng(9).normal(0.0, 0.02, (50, 3)) + [0.0, 0.0, 0.1]:
+        a, b = m.query(x), clean.query(x)
+        assert a.distance == b.distance and np.array_equal(a.normal, b.normal) and a.k1 == b.k1
