@@ -52,6 +52,7 @@ D_MAX_RATIO = 0.8
 # surface.d_max): a flat patch has r_min = inf, and an infinite d_max took away the
 # distance spring's saturation, k_d (d_max + |d_d|) (docs/derivations.md, "Beyond d_max")
 D_MAX_LIMIT = 0.5
+REACH_NOTE = "another sheet of the surface within"
 
 
 def recommended_d_max(r_min: float, reach: float = float("inf")) -> float:
@@ -211,9 +212,10 @@ class SurfaceModel:
                 f"beyond r_min the parallel surfaces fold (kappa_max={self.kappa_max:.4g} 1/m)"
             )
         elif not d_max < self.reach:
+            sheet = next(n for n in self.notes if n.startswith(REACH_NOTE))
             raise ValueError(
-                f"{name}: d_max={d_max} m must be below reach={self.reach:.6g} m; beyond it "
-                f"the closest point jumps to another sheet of the surface (see the notes)"
+                f"{name}: d_max={d_max} m must be below reach={self.reach:.6g} m, beyond which "
+                f"the closest point jumps to the other sheet: {sheet}"
             )
         else:
             self.d_max = float(d_max)
@@ -467,7 +469,7 @@ def _preprocess(
         worst = int(np.argmin(sheets.per_vertex))
         limited = recommended_d_max(r_min, sheets.radius)
         notes.append(
-            f"another sheet of the surface within {sheets.radius * 1e3:.3g} mm along the "
+            f"{REACH_NOTE} {sheets.radius * 1e3:.3g} mm along the "
             f"normals (closest {sheets.per_vertex[worst] * 1e3:.3g} mm from vertex {worst} at "
             f"{np.round(V[worst], 4).tolist()}): d_max {limited * 1e3:.3g} mm"
         )

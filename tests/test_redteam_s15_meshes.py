@@ -517,6 +517,8 @@ def test_d_max_stays_below_the_gap_to_another_sheet() -> None:
     m = SurfaceModel.from_arrays(V, F, use_cache=False)
     assert abs(m.reach - 0.012 / 1.9) < 1e-4 and m.d_max == pytest.approx(0.8 * m.reach)
     assert any("another sheet" in n for n in m.notes)
+    with pytest.raises(ValueError, match=r"d_max=0.01 m must be below reach=0.0062.*vertex \d+ at"):
+        SurfaceModel.from_arrays(V, F, d_max=0.01)
     assert all(case_mesh(*c)[0].reach == np.inf for c in CASES)
     t = np.linspace(-1.0, 1.0, 9) * m.d_max
     for v in np.random.default_rng(4).choice(len(m.V), 200, replace=False):
