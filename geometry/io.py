@@ -433,9 +433,15 @@ def _weld(
     used = np.zeros(len(V), dtype=bool)
     used[F.ravel()] = True
     ids = np.flatnonzero(used)
-    _, first, group = np.unique(V[ids] + 0.0, axis=0, return_index=True, return_inverse=True)
+    bits = (V[ids] + 0.0).view(np.uint64)  # (positions by their bits: NaN is refused)
+    # stable, so a position's first vertex sorts first; np.unique(axis=0) is the same
+    # several times slower, on a scan's millions of corners
+    order = np.lexsort(bits.T)
+    rows = bits[order]
+    starts = np.ones(len(ids), dtype=bool)
+    starts[1:] = (rows[1:] != rows[:-1]).any(axis=1)
     to = np.arange(len(V))
-    to[ids] = ids[first[group.ravel()]]
+    to[ids[order]] = ids[order[starts]][np.cumsum(starts) - 1]
     kept = to == np.arange(len(V))
     return V[kept], (np.cumsum(kept) - 1)[to][F]
 
