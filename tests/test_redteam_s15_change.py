@@ -26,12 +26,18 @@ import trimesh
 from meshimp.bridge.inproc import InprocTransport
 from meshimp.bridge.service import ServiceLoop, WatchdogLimits
 from meshimp.control.controller import JointState
-from meshimp.control.modes import Autonomous, Controller, HandsOn
+from meshimp.control.modes import Autonomous, Controller, HandsOn, Teleop
 from meshimp.control.scene import Scene
 from meshimp.geometry import SurfaceModel, cache
-from meshimp.geometry.errors import MeshFileError, NonFiniteVertexError
+from meshimp.geometry.errors import (
+    DegenerateFaceError,
+    MeshError,
+    MeshFileError,
+    NonFiniteVertexError,
+    NonManifoldError,
+)
 from meshimp.geometry.io import read_mesh
-from tests.meshes import unwelded
+from tests.meshes import add_bowtie, unwelded
 from tests.surfaces import sphere_cap
 from tests.test_modes import K_FREE_S, K, _law, _still, scene  # noqa: F401 (the fixture)
 
@@ -110,6 +116,41 @@ def test_a_nan_of_a_soup_is_named_by_its_id_in_the_file(tmp_path: Path) -> None:
         read_mesh(obj)
 
 
+def _welded_defect(kind: str) -> tuple[Float, np.ndarray]:
+    V, F = CAP
+    centre = 6 * 12 + 6
+    if kind == "duplicate face":
+        return V, np.vstack([F, F[40:41]])
+    if kind == "opposite duplicate":
+        return V, np.vstack([F, F[40:41, ::-1]])
+    if kind == "bow-tie":
+        return add_bowtie(V, F, centre, 0.01)
+    V = V.copy()  # (two corners of a face at one position: a zero-length edge)
+    V[F[40, 1]] = V[F[40, 0]]
+    return V, F
+
+
+@pytest.mark.parametrize(
+    ("kind", "error", "what"),
+    [
+        ("duplicate face", NonManifoldError, "shared by more than two faces"),
+        ("opposite duplicate", NonManifoldError, "shared by more than two faces"),
+        ("bow-tie", NonManifoldError, "non-manifold vertices"),
+        ("zero-length edge", DegenerateFaceError, r"degenerate faces .*\b40\b"),
+    ],
+)
+def test_a_soup_welded_into_a_defect_is_refused_as_the_indexed_mesh_is(
+    tmp_path: Path, kind: str, error: type[MeshError], what: str
+) -> None:
+    """(Holds) what the weld makes of a soup is validated as the mesh it is: a face
+    twice (either winding), a bow-tie, two corners of a face at one position."""
+    V, F = _welded_defect(kind)
+    with pytest.raises(error, match=what):
+        SurfaceModel.from_arrays(V, F, use_cache=False)
+    with pytest.raises(error, match=what):
+        SurfaceModel.from_file(_obj(tmp_path / "soup.obj", *unwelded(V, F)), use_cache=False)
+
+
 # -- an ASCII PLY cut short ----------------------------------------------------------------
 
 
@@ -183,6 +224,30 @@ def test_a_ramp_time_that_is_not_finite_is_refused(scene: Scene, ramp: float) ->
     ctl = _controller(scene)
     with pytest.raises(ValueError, match="ramp_time"):
         Controller(ctl.law, ctl.modes, "hands_on", ramp_time=ramp)
+
+
+def test_teleop_commands_follow_the_switch_that_will_run(scene: Scene) -> None:  # noqa: F811
+    """(Holds) during a ramp into teleop, a request to leave it refuses the operator's
+    commands, naming it; a later request back to teleop (the last wins) takes them
+    again; a hundred requests in one cycle are one, the last."""
+    law = _law(scene, rate=1e9)
+    modes = {"hands_on": HandsOn(law, K_FREE_S, d=0.005), "teleop": Teleop(law, K, d=0.004)}
+    ctl = Controller(law, modes, "hands_on", ramp_time=0.3)
+    state = JointState(scene.q_start.copy(), np.zeros(7), np.zeros(7))
+    ctl.update(state, 0.0)
+    ctl.switch("teleop")
+    ctl.update(state, 0.1)
+    v = np.array([0.01, 0.0])
+    ctl.teleop(0.1, v)
+    ctl.switch("hands_on")
+    with pytest.raises(ValueError, match=r"now teleop \(switching to hands_on\)"):
+        ctl.teleop(0.1, v)
+    for k in range(100):
+        ctl.switch(("hands_on", "teleop")[k % 2])
+    assert ctl.pending == "teleop"
+    ctl.teleop(0.1, v)
+    ctl.update(state, 0.5)
+    assert (ctl.mode.name, ctl.pending) == ("teleop", None)
 
 
 def test_the_status_with_a_switch_waiting_is_json_while_faulted(scene: Scene) -> None:  # noqa: F811
