@@ -179,8 +179,27 @@ def test_an_ascii_ply_cut_short_is_refused_naming_its_last_line(tmp_path: Path, 
     lines = cut.count(b"\n") + (not cut.endswith(b"\n"))
     with pytest.raises(MeshFileError, match=rf"^{ply}:{lines}: ASCII PLY .*cut short"):
         read_mesh(ply)
-    ply.write_bytes(data)  # (whole, it reads)
-    assert len(read_mesh(ply)[1]) == nf
+    for whole in (data, data.replace(b"\n", b"\r\n")):  # (whole, it reads; CRLF too)
+        ply.write_bytes(whole)
+        assert len(read_mesh(ply)[1]) == nf
+
+
+def test_a_cache_entry_is_not_served_for_a_larger_mesh_of_the_same_name(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """(Holds) an entry made for scan.stl, then scan.stl replaced by one over the limit
+    (here the limit lowered between the two): no hit, the limit refuses it."""
+    import meshimp.geometry.surface as surface
+
+    small, big = sphere_cap(0.1, 0.6, 10), sphere_cap(0.1, 0.6, 14)
+    stl = tmp_path / "scan.stl"
+    trimesh.Trimesh(*small, process=False).export(stl)
+    SurfaceModel.from_file(stl, cache_dir=tmp_path / "cache")
+    assert SurfaceModel.from_file(stl, cache_dir=tmp_path / "cache").timings.get("cached")
+    monkeypatch.setattr(surface, "MAX_FACES", len(small[1]))
+    trimesh.Trimesh(*big, process=False).export(stl)
+    with pytest.raises(MeshFileError, match=rf"{len(big[1])} faces, more than the "):
+        SurfaceModel.from_file(stl, cache_dir=tmp_path / "cache")
 
 
 # -- the switch that waits for a ramp ----------------------------------------------------------
