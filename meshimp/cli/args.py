@@ -1,16 +1,35 @@
 """Argument types of the command line (each refuses a bad value with a message naming
-it) and the one way to declare a command."""
+it), the one way to declare a command, and the one way to print JSON."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import stat
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from meshimp.geometry.errors import shown as shown  # (re-exported: the commands call args_.shown)
+
+
+def dumps(obj: Any) -> str:
+    """``obj`` as JSON (RFC 8259): a non-finite float is ``null`` (Python's ``Infinity``
+    and ``NaN`` are refused by strict parsers: jq, JavaScript, serde_json), e.g. r_min of
+    a flat mesh."""
+
+    def finite(x: Any) -> Any:
+        if isinstance(x, float):
+            return x if math.isfinite(x) else None
+        if isinstance(x, dict):
+            return {k: finite(v) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [finite(v) for v in x]
+        return x
+
+    return json.dumps(finite(obj), allow_nan=False)
 
 
 def command(

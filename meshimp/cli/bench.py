@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 from collections.abc import Callable
 from typing import Any
 
@@ -17,7 +16,7 @@ _Option = tuple[str, Callable[[str], Any], Any, str]
 def _show(args: argparse.Namespace, row: dict[str, Any], text: str) -> int:
     """A benchmark's one way out: with ``--json`` its row as one JSON object, else ``text``
     (the same numbers, rounded, for a reader)."""
-    print(json.dumps(row) if args.json else text)
+    print(args_.dumps(row) if args.json else text)
     return 0
 
 
@@ -57,7 +56,7 @@ def bench_geometry(args: argparse.Namespace) -> int:
             flush=True,
         )
     if args.json:
-        print(json.dumps(rows))
+        print(args_.dumps(rows))
     return 0
 
 

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
+
+from meshimp.cli import args as args_
 
 
 def command(args: argparse.Namespace) -> int:
@@ -35,7 +36,7 @@ def command(args: argparse.Namespace) -> int:
     row = busload.report(args.rate, args.bitrate_nominal, args.bitrate_data)
     over = float(row["load"]) > busload.MAX_LOAD  # type: ignore[arg-type]
     if args.json:
-        print(json.dumps(row))
+        print(args_.dumps(row))
     else:
         rates = f"{args.bitrate_nominal / 1e6:g} / {args.bitrate_data / 1e6:g} Mbit/s"
         print(f"CAN FD {rates} at {args.rate:g} Hz")

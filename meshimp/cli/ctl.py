@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -61,7 +60,7 @@ def command(args: argparse.Namespace) -> int:
         return 1
     if args.cmd == "touch" and answer.get("ok"):
         return _touch(answer.get("status"), out)
-    print(json.dumps(answer))
+    print(args_.dumps(answer))
     return 0 if answer.get("ok") else 1
 
 
@@ -119,7 +118,7 @@ def _touch(status: object, out: Path) -> int:
     except OSError as exc:
         print(f"meshimp ctl: error: --out {args_.shown(out)}: {exc.strerror}", file=sys.stderr)
         return 2
-    print(json.dumps({"ok": True, "tip": tip, "out": str(out)}))
+    print(args_.dumps({"ok": True, "tip": tip, "out": str(out)}))
     return 0
 
 

@@ -4,7 +4,6 @@ numbers (meshimp/experiment.py)."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -74,7 +73,7 @@ def command(args: argparse.Namespace) -> int:
         print(f"meshimp experiment: error: {'--set: ' if sets else ''}{exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(results))
+        print(args_.dumps(results))
     else:
         print((args.out / "table.md").read_text(), end="")
         print(

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -39,7 +38,7 @@ def mesh_inspect(args: argparse.Namespace) -> int:
         "notes": list(model.notes),
     }
     if args.json:
-        print(json.dumps(info))
+        print(args_.dumps(info))
         return 0
     print(f"mesh            {args_.shown(info['path'])}")
     print(f"vertices        {info['vertices']}")
@@ -95,7 +94,7 @@ def mesh_prepare(args: argparse.Namespace) -> int:
         return 2
     report = prepare_file(args.path, args.out, args.units, options)
     if args.json:
-        print(json.dumps(report))
+        print(args_.dumps(report))
         return 0
     _print_prepare(report)
     return 0

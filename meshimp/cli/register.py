@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import sys
 from pathlib import Path
@@ -44,7 +43,7 @@ def command(args: argparse.Namespace) -> int:
         write_pose(args.write_config, out["position"], out["rpy"])
         out["config"] = str(args.write_config)
     if args.json:
-        print(json.dumps(out))
+        print(args_.dumps(out))
         return 0
     T = result.T_base_surface
     print(

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -35,7 +34,7 @@ def command(args: argparse.Namespace) -> int:
     except TelemetryError as exc:
         print(f"meshimp run: error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(status))
+    print(args_.dumps(status))
     return 0 if status["faults"] == 0 else 1
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -50,7 +49,7 @@ def command(args: argparse.Namespace) -> int:
     if events:
         emulator["events"] = events
     cfg = load(args.config, overrides={"emulator": emulator} if emulator else None)
-    print(json.dumps(run_emulator(cfg, args.duration, args.truth)))
+    print(args_.dumps(run_emulator(cfg, args.duration, args.truth)))
     return 0
 
 

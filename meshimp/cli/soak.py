@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -19,7 +18,7 @@ def command(args: argparse.Namespace) -> int:
         return 2
     result = soak.run(args.cycles, out=args.out)
     if args.json:
-        print(json.dumps({"ok": result.ok, "problems": result.problems, **result.summary}))
+        print(args_.dumps({"ok": result.ok, "problems": result.problems, **result.summary}))
     else:
         s = result.summary
         if s:
