@@ -493,7 +493,8 @@ def _check_ascii_ply(data: bytes, name: str) -> None:
     """Refuse an ASCII PLY cut short: trimesh reads one row a line of what there is and
     says nothing (209 of 392 faces; a row cut within a number as a wrong face), where
     it refuses a binary one of the wrong length. Its header's elements declare the rows;
-    the last one ends its line (a cut within it leaves none). Which header trimesh refuses
+    the last one ends its line (a cut within it leaves none), and none is blank (trimesh
+    would take it for a row). Which header trimesh refuses
     (no 'end_header', a count that is not a number), it names."""
     head, sep, body = data.partition(b"end_header")
     words = [line.split() for line in head.decode("ascii", "replace").splitlines()]
@@ -515,6 +516,9 @@ def _check_ascii_ply(data: bytes, name: str) -> None:
         raise MeshFileError(
             f"{name}:{last}: ASCII PLY ends within its last row, no line end after it (cut short?)"
         )
+    if b"" in lines[:rows]:  # (trimesh takes it for a row, and fails naming no line)
+        blank = len(words) + 2 + lines.index(b"")
+        raise MeshFileError(f"{name}:{blank}: ASCII PLY has a blank line among its rows")
 
 
 def _text(data: bytes, name: str, why: str = "") -> str:

@@ -184,6 +184,21 @@ def test_an_ascii_ply_cut_short_is_refused_naming_its_last_line(tmp_path: Path, 
         assert len(read_mesh(ply)[1]) == nf
 
 
+@pytest.mark.parametrize("row", [0, 5, -1])
+def test_a_blank_line_among_an_ascii_plys_rows_is_named(tmp_path: Path, row: int) -> None:
+    """Before the first vertex, among them, before the last face: trimesh failed naming
+    no line ('cannot read as PLY: index 0 is out of bounds for axis 0 with size 0')."""
+    data, _, _ = _ascii_ply()
+    head = data.index(b"end_header\n") + len(b"end_header\n")
+    rows = data[head:].splitlines(keepends=True)
+    k = row % len(rows)
+    ply = tmp_path / "blank.ply"
+    ply.write_bytes(data[:head] + b"".join(rows[:k]) + b"\n" + b"".join(rows[k:]))
+    line = data[:head].count(b"\n") + k + 1
+    with pytest.raises(MeshFileError, match=rf"^{ply}:{line}: ASCII PLY has a blank line"):
+        read_mesh(ply)
+
+
 def test_a_cache_entry_is_not_served_for_a_larger_mesh_of_the_same_name(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
