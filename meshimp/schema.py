@@ -40,6 +40,7 @@ from pydantic_core import ErrorDetails, PydanticCustomError
 
 from meshimp.bridge import busload
 from meshimp.bridge.collision import CollisionLimits
+from meshimp.bridge.protocol import TAU_QUANTUM
 from meshimp.bridge.reflexes import ReflexLimits
 from meshimp.bridge.service import WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import BusConfig, ExistingFile, TransportError
@@ -455,7 +456,7 @@ class ControlConfig(Section):
                 {"modes": _show(modes), "allowed": str(list(MODES))},
             )
         unknown = [(n,) for n in modes if n not in MODES]
-        _refuse(*((at, f"unknown mode {at[0]!r}; modes: {list(MODES)}") for at in unknown))
+        _refuse(*((at, f"unknown mode {_show(at[0])}; modes: {list(MODES)}") for at in unknown))
         # ``hands_on:`` with nothing under it (YAML's null): the mode with its defaults
         return {name: {} if settings is None else settings for name, settings in modes.items()}
 
@@ -501,7 +502,7 @@ class ControlConfig(Section):
             problems.append(
                 (
                     ("initial_mode",),
-                    f"{self.initial_mode!r} is not configured; configured: {list(self.modes)}",
+                    f"{_show(self.initial_mode)} is not configured; configured: {list(self.modes)}",
                 )
             )
         _refuse(*problems)
@@ -644,6 +645,10 @@ class ServiceConfig(Section):
             )
         # the bridge's own test (bridge/service.py, ServiceLoop), refused here in a line
         short = sub_quantum(self.watchdog.tau_rate_max, c.rate_hz)
+        # the controller's limit, joint by joint by that test: the bridge sends the nearest
+        # quantum, so below one a cycle the torque on the wire stands still, then steps a
+        # whole quantum in one cycle (30 Nm/s at 3 kHz), whatever the limit says
+        slow = [i for i, r in enumerate(c.tau_rate_max) if sub_quantum([r], c.rate_hz)]
         tighter = [
             i
             for i, (wd, ctl) in enumerate(
@@ -651,8 +656,18 @@ class ServiceConfig(Section):
             )
             if wd < ctl
         ]
-        if short is not None:  # (tighter than the controller's too, most likely: the cause)
+        if short is not None:  # (the controller's too, or tighter than it, most likely)
             problems.append((("watchdog", "tau_rate_max"), short))
+        elif slow:
+            problems.append(
+                (
+                    ("control", "tau_rate_max"),
+                    f"{_show(list(c.tau_rate_max))} is below one torque quantum "
+                    f"({TAU_QUANTUM:g} Nm) a cycle at {c.rate_hz:g} Hz at joint index(es) "
+                    f"{slow}: the wire would step the torque a quantum in one cycle, not "
+                    f"limit its rate; allowed: >= {TAU_QUANTUM * c.rate_hz:g} Nm/s on every joint",
+                )
+            )
         elif tighter:
             problems.append(
                 (
@@ -803,6 +818,12 @@ def _keys_once(node: yaml.Node, path: str, top: str, seen: set[int]) -> None:
         lines: dict[str, int] = {}
         for key, value in node.value:
             inner = path
+            if not isinstance(key, yaml.ScalarNode):  # (PyYAML: "found unhashable key")
+                kind = "a list" if isinstance(key, yaml.SequenceNode) else "a mapping"
+                raise ConfigError(
+                    f"{top}:{key.start_mark.line + 1}: {path or 'the top'}: a key that is "
+                    f"{kind}; keys are field names (strings)"
+                )
             if isinstance(key, yaml.ScalarNode):
                 _plain_scalar(key, top)
                 line = key.start_mark.line + 1
@@ -932,9 +953,15 @@ def problems(exc: ValidationError, where: str = "config") -> list[str]:
         if isinstance(line, tuple):
             path, node, _ = _walk(line)
             allowed = list(_bare(node).model_fields) if _is_model(_bare(node)) else []
-            line = f"{path or where}: unknown field(s) {sorted(unknown[line])}; allowed: {allowed}"
+            names = sorted(unknown[line])
+            more = f" and {len(names) - UNKNOWN_SHOWN} more" if len(names) > UNKNOWN_SHOWN else ""
+            shown = f"[{', '.join(_show(n) for n in names[:UNKNOWN_SHOWN])}{more}]"
+            line = f"{path or where}: unknown field(s) {shown}; allowed: {allowed}"
         out.append(line)
     return out
+
+
+UNKNOWN_SHOWN = 8  # unknown keys a line names (a pasted file has thousands)
 
 
 def _line(err: ErrorDetails, loc: tuple[Any, ...], where: str) -> str:
@@ -975,6 +1002,8 @@ def _line(err: ErrorDetails, loc: tuple[Any, ...], where: str) -> str:
         return f"{path}: {value}; expected a list{_items(bare)}"
     if kind == "invalid_key":
         return f"{path}: key {value}; keys are field names (strings)"
+    if kind == "value_error":  # a library's ValueError in a validator (a path's NUL)
+        return f"{path}: {value}: {ctx['error']}"
     return f"{path}: {err['msg']}"  # our own rules, which say it all
 
 
@@ -1037,7 +1066,7 @@ def _walk(loc: tuple[Any, ...]) -> tuple[str, Any, Any]:
             node = args[0]
         else:
             node = args[1] if origin is dict else None
-            path += f"[{key}]" if isinstance(key, int) else f".{key}"
+            path += f"[{key}]" if isinstance(key, int) else f".{_show(key)[1:-1]}"
         field = field_here
     return path.lstrip("."), node, field
 

@@ -1,0 +1,507 @@
+"""Red team, session 15: a careless operator's service configs, through the real loader
+and ``meshimp config check`` / ``meshimp run``. Each must refuse to start with one line
+naming the field (and the line where it can), exit 2, no traceback. The tests under
+"Found" failed on the code before their fix; the strict xfails name a hole in a file
+the schema does not own; the catalogue after them held already (kept: it is the list
+of slips the schema is meant to catch)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from meshimp.cli import main
+from meshimp.schema import ConfigError, load
+from tests.test_config_schema import NOISE, installed  # noqa: F401 (a fixture)
+
+BOMB = "\n".join(
+    ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
+    + [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, 9)]
+)  # 9**9 leaves if anything expanded them
+
+
+@pytest.fixture()
+def shipped(installed: Path) -> Path:  # noqa: F811
+    """config/ as it ships, with its keys (test_config_schema's ``installed``)."""
+    return installed
+
+
+def _config(shipped: Path, old: str = "", new: str = "", tail: str = "") -> Path:
+    """autonomous.yaml as it ships, with ``old`` replaced by ``new`` once and ``tail``
+    appended."""
+    text = (shipped / "autonomous.yaml").read_text()
+    assert old in text, old
+    p = shipped / "careless.yaml"
+    p.write_text(text.replace(old, new, 1) + tail)
+    return p
+
+
+def _check(capsys: pytest.CaptureFixture[str], p: Path) -> list[str]:
+    """``meshimp config check`` on ``p`` in this process: it must refuse (exit 2) with
+    lines that are each one problem, none pydantic's; a traceback would propagate and
+    fail the test."""
+    assert main(["config", "check", str(p)]) == 2
+    out = capsys.readouterr()
+    lines = out.err.splitlines()
+    assert out.out == "" and lines, out
+    for line in lines:
+        assert line.startswith("meshimp: error: "), line
+        assert not any(n in line for n in NOISE), line
+    return [line.removeprefix("meshimp: error: ") for line in lines]
+
+
+# ---- Found (each failed before its fix in meshimp/schema.py) -------------------------
+
+
+def test_a_controller_torque_rate_below_one_quantum_a_cycle_is_refused(
+    shipped: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """0.001 Nm/s (a slip for 1000) loaded: the wire moves a torque by whole quanta
+    (0.01 Nm), each in one cycle, so the arm would get 30 Nm/s steps, not the limit."""
+    p = _config(
+        shipped,
+        "rate_hz: 3000",
+        "rate_hz: 3000\n  tau_rate_max: [0.001, 1000, 1000, 1000, 1000, 1000, 1000]",
+    )
+    (line,) = _check(capsys, p)
+    assert line.startswith("control.tau_rate_max: [0.001, 1000.0, ")
+    assert "below one torque quantum (0.01 Nm) a cycle at 3000 Hz at joint index(es) [0]" in line
+    assert line.endswith("allowed: >= 30 Nm/s on every joint")
+    # at the edge: one quantum a cycle passes
+    p = _config(
+        shipped, "rate_hz: 3000", "rate_hz: 3000\n  tau_rate_max: [30, 30, 30, 30, 30, 30, 30]"
+    )
+    assert main(["config", "check", str(p)]) == 0
+
+
+def test_many_unknown_keys_are_one_short_line(
+    shipped: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """20,000 unknown keys (a file pasted into the config) were listed whole: a line of
+    190 kB."""
+    keys = "".join(f"  k{i:05}: 1\n" for i in range(20_000))
+    (line,) = _check(capsys, _config(shipped, "rate_hz: 3000\n", f"rate_hz: 3000\n{keys}"))
+    assert line.startswith("control: unknown field(s) ['k00000', 'k00001', ")
+    assert "and 19992 more" in line and len(line) < 1000, line[:2000]
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "field"),
+    [
+        ("initial_mode: autonomous", "initial_mode: " + "a" * 100_000, "control.initial_mode"),
+        (
+            "    hands_on: {d: -0.003}",
+            '    ? "' + "h" * 100_000 + '"\n    : {d: -0.003}',
+            "control.modes",
+        ),
+        ("  rate_hz: 3000", '  rate_hz: 3000\n  ? "' + "x" * 100_000 + '"\n  : 1', "control"),
+    ],
+    ids=["initial-mode", "mode-name", "key"],
+)
+def test_a_long_word_is_cut_short_in_its_message(
+    shipped: Path, capsys: pytest.CaptureFixture[str], old: str, new: str, field: str
+) -> None:
+    """A 100 kB value or key was repeated whole in its line."""
+    (line,) = _check(capsys, _config(shipped, old, new))
+    assert line.startswith(f"{field}") and len(line) < 1000, line[:300]
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "tail", "field"),
+    [
+        ("mesh: phantoms/torso.obj", 'mesh: "phantoms/torso\\0.obj"', "", "surface.mesh"),
+        ("", "", 'control_socket: "/tmp/ctl\\0.sock"\n', "control_socket"),
+    ],
+)
+def test_a_path_with_a_nul_character_says_so_without_pydantic_words(
+    shipped: Path, capsys: pytest.CaptureFixture[str], old: str, new: str, tail: str, field: str
+) -> None:
+    """("surface.mesh: Value error, embedded null byte": pydantic's wording)"""
+    (line,) = _check(capsys, _config(shipped, old, new, tail))
+    assert re.fullmatch(rf"{field}: '.*\\x00.*': embedded null byte", line), line
+    assert "Value error" not in line
+
+
+@pytest.mark.parametrize(
+    ("key", "kind"),
+    [("[1, 2]", "a list"), ("{a: 1}", "a mapping"), ("? [1, 2]\n  ", "a list")],
+)
+def test_a_key_that_is_a_list_or_a_mapping_is_refused_by_line_and_field(
+    shipped: Path, capsys: pytest.CaptureFixture[str], key: str, kind: str
+) -> None:
+    """It was 'not valid YAML: while constructing a mapping in "<byte string>" ...
+    found unhashable key', PyYAML's words, which name no field."""
+    p = _config(shipped, "  rate_hz: 3000", f"  rate_hz: 3000\n  {key}: 1")
+    (line,) = _check(capsys, p)
+    assert line == f"{p}:9: control: a key that is {kind}; keys are field names (strings)"
+
+
+# ---- Holes in files the schema does not own (strict xfails; see the report) -----------
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=OSError,
+    reason="bridge/transport.py _existing_file: path.exists() raises ENAMETOOLONG, "
+    "a traceback; it should say 'surface.mesh: file name too long: ...'",
+)
+def test_a_path_with_a_name_longer_than_the_system_takes_is_one_line(shipped: Path) -> None:
+    p = _config(shipped, "mesh: phantoms/torso.obj", "mesh: " + "p" * 300 + "/torso.obj")
+    with pytest.raises(ConfigError, match=r"^surface\.mesh: .*too long"):
+        load(p)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bridge/transport.py _option shows a value with reprlib's defaults (6 levels "
+    "of 6): an alias bomb under bus.options is 1.5 MB of message",
+)
+def test_an_alias_bomb_in_the_bus_options_is_refused_briefly(shipped: Path) -> None:
+    options = "\n".join("    " + line for line in BOMB.splitlines())
+    p = _config(
+        shipped,
+        "  transport: udp",
+        f"  transport: python-can\n  interface: virtual\n  options:\n{options}",
+    )
+    with pytest.raises(ConfigError) as exc:
+        load(p)
+    assert sum(map(len, exc.value.problems)) < 10_000
+
+
+# ---- The catalogue: what held already -------------------------------------------------
+
+RATE = "rate_hz: 3000"
+GAINS = "stiffness: [2500, 2500, 1000, 50, 50]"
+CARELESS = [
+    # units slips
+    ("rate-3", RATE, "rate_hz: 3", "", r"^control\.rate_hz: 3 must be >= 100$"),
+    ("rate-3e6", RATE, "rate_hz: 3e6", "", r"^control\.rate_hz: '3e6' is a string, not a number"),
+    ("rate-3.0e6", RATE, "rate_hz: 3.0e+6", "", r"^control\.rate_hz: 3000000\.0 must be <= 4000$"),
+    (
+        "d_max-mm",
+        "  position:",
+        "  d_max: 20\n  position:",
+        "",
+        r"^surface\.d_max: 20 must be <= 0\.5$",
+    ),
+    (
+        "position-mm",
+        "position: [0.55,",
+        "position: [550,",
+        "",
+        r"^surface\.position\[0\]: 550 must be",
+    ),
+    (
+        "d-mm",
+        "hands_on: {d: -0.003}",
+        "hands_on: {d: -3}",
+        "",
+        r"^control\.modes\.hands_on\.d: -3 must",
+    ),
+    (
+        "amplitude-mm",
+        "amplitude: 0.045, omega0: 0.12, d0: -0.003",
+        "amplitude: 45, omega0: 0.12, d0: -0.003",
+        "",
+        r"trajectory\.amplitude: 45 must be <= 0\.5$",
+    ),
+    (
+        "bitrate-kbit",
+        "",
+        "",
+        "  bitrate_nominal: 1000\n",
+        r"^bus\.bitrate_nominal: 1000 must be >= 10000$",
+    ),
+    # gains
+    (
+        "gain-negative",
+        GAINS,
+        "stiffness: [-2500, 2500, 1000, 50, 50]",
+        "",
+        r"^control\.stiffness\[0\]: -2500 must be >= 0$",
+    ),
+    (
+        "gain-nan",
+        GAINS,
+        "stiffness: [.nan, 2500, 1000, 50, 50]",
+        "",
+        r"^control\.stiffness\[0\]: nan is not a finite number",
+    ),
+    (
+        "gain-inf",
+        GAINS,
+        "stiffness: [2500, .inf, 1000, 50, 50]",
+        "",
+        r"^control\.stiffness\[1\]: inf is not a finite number",
+    ),
+    (
+        "damping-0",
+        RATE,
+        f"{RATE}\n  damping_ratio: 0",
+        "",
+        r"^control\.damping_ratio: 0 must be > 0$",
+    ),
+    (
+        "damping-5",
+        RATE,
+        f"{RATE}\n  damping_ratio: 5",
+        "",
+        r"^control\.damping_ratio: 5 must be <= 2$",
+    ),
+    (
+        "force-huge",
+        "hands_on: {d: -0.003}",
+        "hands_on: {force_n: 400, k_object: 1000}",
+        "",
+        r"^control\.modes\.hands_on\.force_n: 400 must be <= 40$",
+    ),
+    # limits
+    (
+        "tau_max-frame",
+        "",
+        "",
+        "watchdog:\n  tau_max: [400, 1, 1, 1, 1, 1, 1]\n",
+        r"^watchdog\.tau_max\[0\]: 400 must be <= 327$",
+    ),
+    (
+        "wait_factor-0",
+        "",
+        "",
+        "watchdog:\n  wait_factor: 0\n",
+        r"^watchdog\.wait_factor: 0 must be >= 1$",
+    ),
+    (
+        "bridge-rate-sub-quantum",
+        "",
+        "",
+        "watchdog:\n  tau_rate_max: [1, 1, 1, 1, 1, 1, 1]\n",
+        r"^watchdog\.tau_rate_max: .* below one torque quantum",
+    ),
+    ("ramp-0", RATE, f"{RATE}\n  ramp_time: 0", "", r"^control\.ramp_time: 0 must be > 0$"),
+    # files
+    (
+        "mesh-directory",
+        "mesh: phantoms/torso.obj",
+        "mesh: phantoms",
+        "",
+        r"^surface\.mesh: not a regular file: .*phantoms$",
+    ),
+    (
+        "model-missing",
+        "model: robots/miro.xml",
+        "model: robots/kuka.xml",
+        "",
+        r"^robot\.model: file not found: .*kuka\.xml$",
+    ),
+    (
+        "model-a-mesh",
+        "model: robots/miro.xml",
+        "model: phantoms/torso.obj",
+        "",
+        r"^robot: .*torso\.obj: unsupported robot format '\.obj'",
+    ),
+    (
+        "tool-frame-missing",
+        "model: robots/miro.xml",
+        "model: robots/miro.xml\n  tool_frame: tip",
+        "",
+        r"^robot: .*miro\.xml: no frame 'tip'; frames: ",
+    ),
+    (
+        "key-file-directory",
+        "key_file: ~/.config/meshimp/udp.key",
+        "key_file: ~/.config/meshimp",
+        "",
+        r"^bus\.key_file: not a regular file",
+    ),
+    # unknown keys, at every level
+    (
+        "unknown-top",
+        "",
+        "",
+        "contorl: {rate_hz: 1}\n",
+        r"careless\.yaml: unknown field\(s\) \['contorl'\]; allowed: \['robot'",
+    ),
+    (
+        "unknown-control",
+        RATE,
+        f"{RATE}\n  rate: 1",
+        "",
+        r"^control: unknown field\(s\) \['rate'\]; allowed: \['rate_hz'",
+    ),
+    (
+        "unknown-mode-field",
+        "hands_on: {d: -0.003}",
+        "hands_on: {dd: -0.003}",
+        "",
+        r"^control\.modes\.hands_on: unknown field\(s\) \['dd'\]",
+    ),
+    (
+        "unknown-trajectory-field",
+        "omega0: 0.12",
+        "omega: 0.12",
+        "",
+        r"^control\.modes\.autonomous\.trajectory: unknown field\(s\) \['omega'\]",
+    ),
+    (
+        "unknown-mode",
+        "hands_on: {d: -0.003}",
+        "hands-on: {d: -0.003}",
+        "",
+        r"^control\.modes\.hands-on: unknown mode 'hands-on'; modes: \['hands_on'",
+    ),
+    (
+        "unknown-bus",
+        "  transport: udp",
+        "  transprt: udp",
+        "",
+        r"^bus: unknown field\(s\) \['transprt'\]",
+    ),
+    # keys that are not strings
+    ("key-int", RATE, f"{RATE}\n  1: 2", "", r"^control: key 1; keys are field names \(strings\)$"),
+    (
+        "key-null",
+        RATE,
+        f"{RATE}\n  ~: 2",
+        "",
+        r"^control: key None; keys are field names \(strings\)$",
+    ),
+    (
+        "key-bool",
+        RATE,
+        f"{RATE}\n  true: 2",
+        "",
+        r"^control: key True; keys are field names \(strings\)$",
+    ),
+    # YAML that is no config
+    ("alias-bomb", "", "", BOMB + "\n", r"careless\.yaml: unknown field\(s\) \['a0', 'a1'"),
+    (
+        "alias-bomb-in-a-field",
+        GAINS,
+        "stiffness: [" + ", ".join(line.split(": ", 1)[1] for line in BOMB.splitlines()) + "]",
+        "",
+        r"^control\.stiffness: \[\[.{,500} must be a list of 5 numbers",
+    ),
+    (
+        "recursive-alias",
+        "",
+        "",
+        "emulator:\n  hand: &h [*h]\n",
+        r"^emulator\.hand\[0\]: \[\[\[\.\.\.\]\]\]; expected a mapping$",
+    ),
+    (
+        "two-documents",
+        "",
+        "",
+        "---\nrobot: {}\n",
+        r"careless\.yaml: not valid YAML: expected a single document",
+    ),
+    ("tab-indent", RATE, f"{RATE}\n\tramp_time: 1", "", r"careless\.yaml: not valid YAML: .*'\\t'"),
+    (
+        "a-date",
+        RATE,
+        "rate_hz: 2001-12-14",
+        "",
+        r"^control\.rate_hz: datetime\.date\(2001, 12, 14\) is not a finite",
+    ),
+    ("octal", RATE, "rate_hz: 03000", "", r"careless\.yaml:8: 03000 reads as an octal number"),
+    ("base-60", RATE, "rate_hz: 50:00", "", r"careless\.yaml:8: 50:00 reads as a base 60 number"),
+    (
+        "bool-word",
+        "initial_mode: autonomous",
+        "initial_mode: no",
+        "",
+        r"careless\.yaml:10: no reads as a boolean",
+    ),
+    (
+        "key-twice",
+        RATE,
+        f"{RATE}\n  {RATE}",
+        "",
+        r"^control: rate_hz given twice \(lines 8 and 9\)",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "tail", "match"), [c[1:] for c in CARELESS], ids=[c[0] for c in CARELESS]
+)
+def test_a_careless_config_is_refused_in_one_line_naming_the_field(
+    shipped: Path, capsys: pytest.CaptureFixture[str], old: str, new: str, tail: str, match: str
+) -> None:
+    lines = _check(capsys, _config(shipped, old, new, tail))
+    assert re.search(match, lines[0]), lines[0][:500]
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        (b"", r"^robot: missing$"),
+        (b"# nothing here\n", r"^robot: missing"),
+        (b"~\n", r"^robot: missing"),
+        (b"- robot\n- surface\n", r"careless\.yaml: \['robot', 'surface'\]; expected a mapping$"),
+        (b"robot:\n  model: " + b"{" * 5000, r"careless\.yaml: not valid YAML"),
+        (
+            b"control: " + b"{a: " * 3000 + b"1" + b"}" * 3000,
+            r"careless\.yaml: not valid YAML: nested too deeply$",
+        ),
+    ],
+    ids=["empty", "comment", "null", "list", "unclosed", "deep"],
+)
+def test_a_file_that_is_no_config_is_refused_in_one_line(
+    shipped: Path, capsys: pytest.CaptureFixture[str], text: bytes, match: str
+) -> None:
+    p = shipped / "careless.yaml"
+    p.write_bytes(text)
+    assert re.search(match, _check(capsys, p)[0])
+
+
+def test_a_100_mb_file_is_refused_without_reading_it(
+    shipped: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    p = shipped / "careless.yaml"
+    with open(p, "wb") as fh:
+        fh.truncate(100 << 20)  # sparse: nothing written, nothing to read
+    (line,) = _check(capsys, p)
+    assert line == f"{p}: 104857600 bytes, larger than 1048576 (a config is a page of YAML)"
+
+
+def _process(shipped: Path, *argv: str) -> subprocess.CompletedProcess[str]:
+    """The command line in its own process, as the operator runs it: a traceback shows,
+    and a command that starts (``run`` waits for an arm) times out instead of hanging."""
+    return subprocess.run(
+        [sys.executable, "-m", "meshimp", *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "HOME": str(shipped.parent / "home")},
+    )
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "says"),
+    [
+        (RATE, "rate_hz: 3e6", "control.rate_hz: '3e6' is a string, not a number"),
+        ("  rate_hz: 3000", "  rate_hz: 3000\n  [1]: 2", "careless.yaml:9: control: a key that"),
+        (
+            RATE,
+            f"{RATE}\n  tau_rate_max: [1, 1, 1, 1, 1, 1, 1]",
+            "control.tau_rate_max: [1.0, 1.0, ",
+        ),
+    ],
+)
+@pytest.mark.parametrize("command", ["check", "run"])
+def test_run_and_check_refuse_in_their_own_process_before_anything_starts(
+    shipped: Path, old: str, new: str, says: str, command: str
+) -> None:
+    p = _config(shipped, old, new)
+    argv = ("config", "check", str(p)) if command == "check" else ("run", "--config", str(p))
+    r = _process(shipped, *argv, *(("--duration", "0.1") if command == "run" else ()))
+    assert r.returncode == 2 and r.stdout == "", r
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith(f"meshimp: error: {says}") or says in r.stderr, r.stderr
