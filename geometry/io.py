@@ -367,7 +367,8 @@ def read_mesh(
     ignoring texture coordinates and normals). trimesh
     reads the file; what it would misread or report without saying where is checked
     here first: a binary STL's size against its triangle count, text that is not
-    UTF-8 (trimesh would guess an encoding), an OBJ's lines (``_obj_defect``).
+    UTF-8 (trimesh would guess an encoding), an OBJ's lines (``_obj_defect``), an ASCII
+    PLY's rows against its header (``_check_ascii_ply``).
 
     Args:
         path: an .stl, .obj or .ply file.
