@@ -105,6 +105,12 @@ def _show(value: object) -> str:
     return _repr.repr(value)
 
 
+def _word(key: object) -> str:
+    """A mapping's key in a dotted path: a string cut short and escaped (repr's, without
+    its quotes), so that a line break in it cannot split a message's line."""
+    return _show(key)[1:-1] if isinstance(key, str) else str(key)
+
+
 def _relative_path(value: object, info: ValidationInfo) -> Path:
     if not isinstance(value, str | Path) or not str(value):
         raise PydanticCustomError("path_type", "{value}; expected a path", {"value": _show(value)})
@@ -1066,7 +1072,7 @@ def _walk(loc: tuple[Any, ...]) -> tuple[str, Any, Any]:
             node = args[0]
         else:
             node = args[1] if origin is dict else None
-            path += f"[{key}]" if isinstance(key, int) else f".{_show(key)[1:-1]}"
+            path += f"[{key}]" if isinstance(key, int) else f".{_word(key)}"
         field = field_here
     return path.lstrip("."), node, field
 

@@ -100,13 +100,20 @@ def test_many_unknown_keys_are_one_short_line(
             "control.modes",
         ),
         ("  rate_hz: 3000", '  rate_hz: 3000\n  ? "' + "x" * 100_000 + '"\n  : 1', "control"),
+        ("    hands_on: {d: -0.003}", '    "hands\\non": {d: -0.003}', "control.modes.hands\\non"),
+        (
+            "    hands_on: {d: -0.003}",
+            "    ~: {d: -0.003}",
+            "control.modes.None: unknown mode None",
+        ),
     ],
-    ids=["initial-mode", "mode-name", "key"],
+    ids=["initial-mode", "mode-name", "key", "line-break", "null"],
 )
 def test_a_long_word_is_cut_short_in_its_message(
     shipped: Path, capsys: pytest.CaptureFixture[str], old: str, new: str, field: str
 ) -> None:
-    """A 100 kB value or key was repeated whole in its line."""
+    """A 100 kB value or key was repeated whole in its line; a key with a line break
+    split it."""
     (line,) = _check(capsys, _config(shipped, old, new))
     assert line.startswith(f"{field}") and len(line) < 1000, line[:300]
 
