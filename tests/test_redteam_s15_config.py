@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from meshimp.cli import main
 from meshimp.schema import ConfigError, load
@@ -184,260 +185,26 @@ def test_an_alias_bomb_in_the_bus_options_is_refused_briefly(shipped: Path) -> N
 
 RATE = "rate_hz: 3000"
 GAINS = "stiffness: [2500, 2500, 1000, 50, 50]"
+# the slips as data (old replaced by new once, tail appended, what the first line says)
+SLIPS = yaml.safe_load((Path(__file__).parent / "data" / "careless_configs.yaml").read_text())
 CARELESS = [
-    # units slips
-    ("rate-3", RATE, "rate_hz: 3", "", r"^control\.rate_hz: 3 must be >= 100$"),
-    ("rate-3e6", RATE, "rate_hz: 3e6", "", r"^control\.rate_hz: '3e6' is a string, not a number"),
-    ("rate-3.0e6", RATE, "rate_hz: 3.0e+6", "", r"^control\.rate_hz: 3000000\.0 must be <= 4000$"),
-    (
-        "d_max-mm",
-        "  position:",
-        "  d_max: 20\n  position:",
-        "",
-        r"^surface\.d_max: 20 must be <= 0\.5$",
+    pytest.param(x.get("old", ""), x.get("new", ""), x.get("tail", ""), x["says"], id=x["id"])
+    for x in SLIPS
+] + [
+    pytest.param(
+        "", "", BOMB + "\n", r"careless\.yaml: unknown field\(s\) \['a0', 'a1'", id="bomb"
     ),
-    (
-        "position-mm",
-        "position: [0.55,",
-        "position: [550,",
-        "",
-        r"^surface\.position\[0\]: 550 must be",
-    ),
-    (
-        "d-mm",
-        "hands_on: {d: -0.003}",
-        "hands_on: {d: -3}",
-        "",
-        r"^control\.modes\.hands_on\.d: -3 must",
-    ),
-    (
-        "amplitude-mm",
-        "amplitude: 0.045, omega0: 0.12, d0: -0.003",
-        "amplitude: 45, omega0: 0.12, d0: -0.003",
-        "",
-        r"trajectory\.amplitude: 45 must be <= 0\.5$",
-    ),
-    (
-        "bitrate-kbit",
-        "",
-        "",
-        "  bitrate_nominal: 1000\n",
-        r"^bus\.bitrate_nominal: 1000 must be >= 10000$",
-    ),
-    # gains
-    (
-        "gain-negative",
-        GAINS,
-        "stiffness: [-2500, 2500, 1000, 50, 50]",
-        "",
-        r"^control\.stiffness\[0\]: -2500 must be >= 0$",
-    ),
-    (
-        "gain-nan",
-        GAINS,
-        "stiffness: [.nan, 2500, 1000, 50, 50]",
-        "",
-        r"^control\.stiffness\[0\]: nan is not a finite number",
-    ),
-    (
-        "gain-inf",
-        GAINS,
-        "stiffness: [2500, .inf, 1000, 50, 50]",
-        "",
-        r"^control\.stiffness\[1\]: inf is not a finite number",
-    ),
-    (
-        "damping-0",
-        RATE,
-        f"{RATE}\n  damping_ratio: 0",
-        "",
-        r"^control\.damping_ratio: 0 must be > 0$",
-    ),
-    (
-        "damping-5",
-        RATE,
-        f"{RATE}\n  damping_ratio: 5",
-        "",
-        r"^control\.damping_ratio: 5 must be <= 2$",
-    ),
-    (
-        "force-huge",
-        "hands_on: {d: -0.003}",
-        "hands_on: {force_n: 400, k_object: 1000}",
-        "",
-        r"^control\.modes\.hands_on\.force_n: 400 must be <= 40$",
-    ),
-    # limits
-    (
-        "tau_max-frame",
-        "",
-        "",
-        "watchdog:\n  tau_max: [400, 1, 1, 1, 1, 1, 1]\n",
-        r"^watchdog\.tau_max\[0\]: 400 must be <= 327$",
-    ),
-    (
-        "wait_factor-0",
-        "",
-        "",
-        "watchdog:\n  wait_factor: 0\n",
-        r"^watchdog\.wait_factor: 0 must be >= 1$",
-    ),
-    (
-        "bridge-rate-sub-quantum",
-        "",
-        "",
-        "watchdog:\n  tau_rate_max: [1, 1, 1, 1, 1, 1, 1]\n",
-        r"^watchdog\.tau_rate_max: .* below one torque quantum",
-    ),
-    ("ramp-0", RATE, f"{RATE}\n  ramp_time: 0", "", r"^control\.ramp_time: 0 must be > 0$"),
-    # files
-    (
-        "mesh-directory",
-        "mesh: phantoms/torso.obj",
-        "mesh: phantoms",
-        "",
-        r"^surface\.mesh: not a regular file: .*phantoms$",
-    ),
-    (
-        "model-missing",
-        "model: robots/miro.xml",
-        "model: robots/kuka.xml",
-        "",
-        r"^robot\.model: file not found: .*kuka\.xml$",
-    ),
-    (
-        "model-a-mesh",
-        "model: robots/miro.xml",
-        "model: phantoms/torso.obj",
-        "",
-        r"^robot: .*torso\.obj: unsupported robot format '\.obj'",
-    ),
-    (
-        "tool-frame-missing",
-        "model: robots/miro.xml",
-        "model: robots/miro.xml\n  tool_frame: tip",
-        "",
-        r"^robot: .*miro\.xml: no frame 'tip'; frames: ",
-    ),
-    (
-        "key-file-directory",
-        "key_file: ~/.config/meshimp/udp.key",
-        "key_file: ~/.config/meshimp",
-        "",
-        r"^bus\.key_file: not a regular file",
-    ),
-    # unknown keys, at every level
-    (
-        "unknown-top",
-        "",
-        "",
-        "contorl: {rate_hz: 1}\n",
-        r"careless\.yaml: unknown field\(s\) \['contorl'\]; allowed: \['robot'",
-    ),
-    (
-        "unknown-control",
-        RATE,
-        f"{RATE}\n  rate: 1",
-        "",
-        r"^control: unknown field\(s\) \['rate'\]; allowed: \['rate_hz'",
-    ),
-    (
-        "unknown-mode-field",
-        "hands_on: {d: -0.003}",
-        "hands_on: {dd: -0.003}",
-        "",
-        r"^control\.modes\.hands_on: unknown field\(s\) \['dd'\]",
-    ),
-    (
-        "unknown-trajectory-field",
-        "omega0: 0.12",
-        "omega: 0.12",
-        "",
-        r"^control\.modes\.autonomous\.trajectory: unknown field\(s\) \['omega'\]",
-    ),
-    (
-        "unknown-mode",
-        "hands_on: {d: -0.003}",
-        "hands-on: {d: -0.003}",
-        "",
-        r"^control\.modes\.hands-on: unknown mode 'hands-on'; modes: \['hands_on'",
-    ),
-    (
-        "unknown-bus",
-        "  transport: udp",
-        "  transprt: udp",
-        "",
-        r"^bus: unknown field\(s\) \['transprt'\]",
-    ),
-    # keys that are not strings
-    ("key-int", RATE, f"{RATE}\n  1: 2", "", r"^control: key 1; keys are field names \(strings\)$"),
-    (
-        "key-null",
-        RATE,
-        f"{RATE}\n  ~: 2",
-        "",
-        r"^control: key None; keys are field names \(strings\)$",
-    ),
-    (
-        "key-bool",
-        RATE,
-        f"{RATE}\n  true: 2",
-        "",
-        r"^control: key True; keys are field names \(strings\)$",
-    ),
-    # YAML that is no config
-    ("alias-bomb", "", "", BOMB + "\n", r"careless\.yaml: unknown field\(s\) \['a0', 'a1'"),
-    (
-        "alias-bomb-in-a-field",
+    pytest.param(
         GAINS,
         "stiffness: [" + ", ".join(line.split(": ", 1)[1] for line in BOMB.splitlines()) + "]",
         "",
         r"^control\.stiffness: \[\[.{,500} must be a list of 5 numbers",
-    ),
-    (
-        "recursive-alias",
-        "",
-        "",
-        "emulator:\n  hand: &h [*h]\n",
-        r"^emulator\.hand\[0\]: \[\[\[\.\.\.\]\]\]; expected a mapping$",
-    ),
-    (
-        "two-documents",
-        "",
-        "",
-        "---\nrobot: {}\n",
-        r"careless\.yaml: not valid YAML: expected a single document",
-    ),
-    ("tab-indent", RATE, f"{RATE}\n\tramp_time: 1", "", r"careless\.yaml: not valid YAML: .*'\\t'"),
-    (
-        "a-date",
-        RATE,
-        "rate_hz: 2001-12-14",
-        "",
-        r"^control\.rate_hz: datetime\.date\(2001, 12, 14\) is not a finite",
-    ),
-    ("octal", RATE, "rate_hz: 03000", "", r"careless\.yaml:8: 03000 reads as an octal number"),
-    ("base-60", RATE, "rate_hz: 50:00", "", r"careless\.yaml:8: 50:00 reads as a base 60 number"),
-    (
-        "bool-word",
-        "initial_mode: autonomous",
-        "initial_mode: no",
-        "",
-        r"careless\.yaml:10: no reads as a boolean",
-    ),
-    (
-        "key-twice",
-        RATE,
-        f"{RATE}\n  {RATE}",
-        "",
-        r"^control: rate_hz given twice \(lines 8 and 9\)",
+        id="bomb-in-a-field",
     ),
 ]
 
 
-@pytest.mark.parametrize(
-    ("old", "new", "tail", "match"), [c[1:] for c in CARELESS], ids=[c[0] for c in CARELESS]
-)
+@pytest.mark.parametrize(("old", "new", "tail", "match"), CARELESS)
 def test_a_careless_config_is_refused_in_one_line_naming_the_field(
     shipped: Path, capsys: pytest.CaptureFixture[str], old: str, new: str, tail: str, match: str
 ) -> None:
