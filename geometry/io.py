@@ -349,13 +349,21 @@ _KINDS = {stat.S_IFDIR: "a directory", stat.S_IFIFO: "a FIFO", stat.S_IFSOCK: "a
 
 
 def read_bytes(path: Path) -> bytes:
-    """File content, for cache keys.
+    """File content, for cache keys and the parse; a regular file's only, checked on the
+    file opened (``checked_path`` looked at the name earlier: replaced since by a FIFO,
+    a plain read would wait for a writer for ever).
 
     Raises:
-        MeshFileError: the file cannot be read.
+        MeshFileError: the file cannot be read, or is not a regular file.
     """
     try:
-        return path.read_bytes()
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+        with open(fd, "rb") as fh:
+            mode = os.fstat(fh.fileno()).st_mode
+            if not stat.S_ISREG(mode):
+                kind = _KINDS.get(stat.S_IFMT(mode), "a device")
+                raise MeshFileError(f"{shown(path)}: {kind}, not a regular file")
+            return fh.read()
     except OSError as exc:
         raise MeshFileError(f"{shown(path)}: cannot read: {exc.strerror}") from exc
 
@@ -363,7 +371,19 @@ def read_bytes(path: Path) -> bytes:
 def read_mesh(
     path: str | Path, max_faces: int | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Read vertices and faces, welded: vertices at one position are one (``_weld``,
+    """``parse_mesh`` of the file's bytes (Raises: as it, and MeshFileError: the file
+    cannot be read)."""
+    p = checked_path(path)
+    return parse_mesh(read_bytes(p), p, max_faces)
+
+
+def parse_mesh(
+    data: bytes, path: Path, max_faces: int | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Vertices and faces of a mesh file's bytes, ``data`` as read from ``path`` (its
+    suffix the format, its name in messages; a caller that keys a cache by the bytes
+    parses those, not a second read, which another user could make of another mesh),
+    welded: vertices at one position are one (``_weld``,
     ignoring texture coordinates and normals). trimesh
     reads the file; what it would misread or report without saying where is checked
     here first: a binary STL's size against its triangle count, text that is not
@@ -371,6 +391,7 @@ def read_mesh(
     PLY's rows against its header (``_check_ascii_ply``).
 
     Args:
+        data: the file's content.
         path: an .stl, .obj or .ply file.
         max_faces: refuse more faces (triangles) than this: a binary STL's by its
             header, before its triangles are read; any other once trimesh parsed it,
@@ -380,13 +401,12 @@ def read_mesh(
         V (N, 3) float64 in the file's units and F (M, 3) int64.
 
     Raises:
-        MeshFileError: missing, unreadable, unsupported, not a triangle mesh, or
-            more than ``max_faces`` faces.
+        MeshFileError: unsupported, not a triangle mesh, or more than ``max_faces``
+            faces.
         NonFiniteVertexError: NaN/Inf coordinates.
     """
-    p = checked_path(path)
+    p = path
     name = shown(p)
-    data = read_bytes(p)
     kind = p.suffix.lower()[1:]
     text = ""
     if kind == "stl":

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from meshimp.geometry import bvh, cache, differential, parametrize, validate
 from meshimp.geometry.errors import shown
-from meshimp.geometry.io import MAX_FACES, checked_path, read_bytes, read_mesh, to_metres
+from meshimp.geometry.io import MAX_FACES, checked_path, parse_mesh, read_bytes, to_metres
 from meshimp.geometry.query import (
     OUT_BARY,
     OUT_DIR1,
@@ -252,13 +252,14 @@ class SurfaceModel:
             "format": p.suffix.lower(),
             "curvature_radius": curvature_radius,
         }
-        digest = cache.key([read_bytes(p)], params)
+        data = read_bytes(p)  # (once: the key's bytes are the ones parsed)
+        digest = cache.key([data], params)
         directory = Path(cache_dir) if cache_dir is not None else cache.default_dir()
 
         name = shown(p)  # (a hostile file name splits no line of a message or the log)
 
         def produce() -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-            V, F = validate.as_arrays(*read_mesh(p, MAX_FACES), name)
+            V, F = validate.as_arrays(*parse_mesh(data, p, MAX_FACES), name)
             return to_metres(V, units, name), F
 
         return cls._load_or_compute(

@@ -106,6 +106,79 @@ def test_the_key_covers_every_module_a_cached_surface_is_made_with(
     assert used <= set(read), sorted(used - set(read))
 
 
+def test_a_file_replaced_while_it_is_loaded_does_not_poison_its_entry(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The file is replaced by another mesh while from_file loads it (after the key's
+    read): A's bytes, A again afterwards, must never be served B's surface (the key and
+    the surface come from one read of the file)."""
+    from meshimp.geometry import io
+
+    a, b = tmp_path / "a.obj", tmp_path / "b.obj"
+    for path, (V, F) in ((a, sphere_cap(0.1, 0.6, 12)), (b, sphere_cap(0.3, 0.3, 12))):
+        with open(path, "w") as fh:
+            np.savetxt(fh, V, fmt="v %.17g %.17g %.17g")
+            np.savetxt(fh, F + 1, fmt="f %d %d %d")
+    scan, original = tmp_path / "scan.obj", a.read_bytes()
+    scan.write_bytes(original)
+    real = io.read_bytes
+
+    def swapping(path: Path) -> bytes:  # the other user's swap, right after a read
+        data = real(path)
+        path.write_bytes(b.read_bytes())
+        return data
+
+    monkeypatch.setattr(io, "read_bytes", swapping)
+    import meshimp.geometry.surface as surface
+
+    monkeypatch.setattr(surface, "read_bytes", swapping)
+    first = _load(scan, tmp_path / "c")
+    monkeypatch.undo()
+    scan.write_bytes(original)
+    again = _load(scan, tmp_path / "c")
+    truth = SurfaceModel.from_file(a, use_cache=False)
+    assert first.r_min == pytest.approx(truth.r_min) and again.r_min == pytest.approx(truth.r_min)
+    np.testing.assert_array_equal(again.V, truth.V)
+
+
+def test_a_mesh_name_replaced_by_a_fifo_after_its_check_is_refused_not_waited_on(
+    mesh_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """checked_path saw a regular file; by the read the name is a FIFO no one writes:
+    one clear error, not a load that waits for ever."""
+    import threading
+
+    from meshimp.geometry import io
+    from meshimp.geometry.errors import MeshError
+
+    real = io.checked_path
+
+    def then_a_fifo(path: str | Path) -> Path:
+        p = real(path)
+        os.unlink(p)
+        os.mkfifo(p)
+        return p
+
+    monkeypatch.setattr(io, "checked_path", then_a_fifo)
+    import meshimp.geometry.surface as surface
+
+    monkeypatch.setattr(surface, "checked_path", then_a_fifo)
+    said: list[str] = []
+
+    def load() -> None:
+        try:
+            SurfaceModel.from_file(mesh_file, use_cache=False)
+        except MeshError as exc:
+            said.append(str(exc))
+
+    thread = threading.Thread(target=load, daemon=True)
+    thread.start()
+    thread.join(30)
+    if thread.is_alive():  # (unblock it: a writer's open ends the reader's wait)
+        os.close(os.open(mesh_file, os.O_WRONLY | os.O_NONBLOCK))
+    assert not thread.is_alive() and said and "a FIFO, not a regular file" in said[0], said
+
+
 def test_corrupt_entry_is_recomputed(mesh_file: Path, tmp_path: Path) -> None:
     d = tmp_path / "c"
     _load(mesh_file, d)
