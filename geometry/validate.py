@@ -14,6 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from meshimp.geometry.errors import (
     ComponentError,
@@ -104,7 +105,8 @@ def clean(
         raise NonFiniteVertexError(f"{where}: vertices with NaN/Inf coordinates: {preview(bad)}")
     _ids_in_range(F, len(V), where)
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
-    tiny, thin = thin_faces(V, F, float(np.median(igl.edge_lengths(V, F))))
+    h = float(np.median(igl.edge_lengths(V, F)))
+    tiny, thin = thin_faces(V, F, h)
     degenerate = np.flatnonzero(repeated | tiny)
     if degenerate.size:
         raise DegenerateFaceError(
@@ -120,6 +122,7 @@ def clean(
 
     used = np.zeros(len(V), dtype=bool)
     used[F.ravel()] = True
+    _unjoined_twins(V, F, used, SLIVER_RATIO * h, where)
     if not used.all():
         unused = np.flatnonzero(~used)
         notes.append(f"dropped {unused.size} unreferenced vertices {preview(unused)}")
@@ -193,6 +196,31 @@ def clean(
                 f"(d and orientation only)"
             )
     return CleanMesh(np.ascontiguousarray(V), np.ascontiguousarray(F), tuple(notes), loops)
+
+
+def _unjoined_twins(
+    V: NDArray[np.float64], F: NDArray[np.int64], used: NDArray[np.bool_], r: float, where: str
+) -> None:
+    """Refuse two used vertices within ``r`` of each other that no edge joins: a seam cut
+    open (a tube's two copies of one line, an exporter's UV seam) or a surface folded
+    onto itself. Topology calls a slit a disk, but s jumps by the width of the mesh
+    across it, and the closest point flips between its sides. (Joined vertices that
+    close make a sliver or zero-area face, refused before.)"""
+    ids = np.flatnonzero(used)
+    pairs = cKDTree(V[ids]).query_pairs(r, output_type="ndarray")
+    if not len(pairs):
+        return
+    pairs = ids[pairs]
+    edges = {tuple(e) for e in np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).tolist()}
+    apart = [p for p in np.sort(pairs, axis=1).tolist() if tuple(p) not in edges]
+    if apart:
+        i, j = apart[0]
+        raise TopologyError(
+            f"{where}: vertices {i} and {j} are {np.linalg.norm(V[i] - V[j]):.3g} m apart and "
+            f"not joined by an edge ({len(apart)} such pairs, below {SLIVER_RATIO:g} of the "
+            f"median edge): a seam cut open or a surface folded onto itself (s would jump "
+            f"across it); weld them (meshimp mesh prepare merges close vertices)"
+        )
 
 
 def thin_faces(

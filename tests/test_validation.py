@@ -12,7 +12,7 @@ import trimesh
 
 import meshimp.geometry as g
 from meshimp.geometry import SurfaceModel
-from tests.surfaces import cylinder_patch, sphere_cap
+from tests.surfaces import cylinder_patch, grid_mesh, sphere_cap
 
 
 @pytest.fixture(scope="module")
@@ -100,6 +100,27 @@ def test_non_manifold_vertex() -> None:
     F = np.array([[0, 1, 2], [0, 3, 4]])
     with pytest.raises(g.NonManifoldError, match=r"non-manifold vertices.*\[0\]"):
         SurfaceModel.from_arrays(V, F, parametrize=False)
+
+
+@pytest.mark.parametrize("gap", [0.0, 1e-12, 1e-7])
+@pytest.mark.parametrize("parametrize", [True, False])
+def test_a_seam_of_vertices_at_one_place_not_joined_is_refused(
+    gap: float, parametrize: bool
+) -> None:
+    """A tube cut open along a seam whose two copies are ``gap`` apart (an exporter's
+    UV seam, a scan stitched badly): a 'disk' to the topology check, but s jumps by the
+    circumference across it (0.63 m in 0.2 mm) and the normals of its two sides are
+    averaged apart. Refused naming two of the vertices (d alone too: the closest point
+    flips between the two copies)."""
+    u = np.linspace(0.0, 2 * np.pi, 41)
+    V, F = grid_mesh(
+        lambda a, b: np.stack([0.1 * np.cos(a), 0.1 * np.sin(a), b], -1),
+        u,
+        np.linspace(-0.05, 0.05, 11),
+    )
+    V[-11:] = V[:11] + [0.0, gap, 0.0]
+    with pytest.raises(g.MeshError, match=r"vertices \d+ and \d+ .*apart.*not joined"):
+        SurfaceModel.from_arrays(V, F, parametrize=parametrize, use_cache=False)
 
 
 def test_inconsistent_winding_is_repaired_or_refused(cap: tuple[np.ndarray, np.ndarray]) -> None:
