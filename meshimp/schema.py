@@ -741,8 +741,9 @@ def parse_yaml(text: str | bytes, where: str) -> Any:
 
 
 _MERGE = "tag:yaml.org,2002:merge"
-# a config has a few hundred keys; each merge copies its mappings' keys, so many merges
-# of a large mapping are quadratic in the file's size (10**7 keys from a 1 MB file)
+# a config has a few hundred keys; each merge reads its mappings' keys, so many merges of
+# a large mapping (into many mappings, or many times into one) are quadratic in the
+# file's size (10**7 keys from a 1 MB file): the keys merges read are counted
 MAX_MERGED_KEYS = 100_000
 
 
@@ -759,7 +760,7 @@ class _Loader(yaml.SafeLoader):
         self.where = where
         self.flat: set[int] = set()  # the mappings merged already (aliases share them)
         self.open: set[int] = set()  # those being merged (a merge of its own ancestor)
-        self.merged = 0
+        self.merged = 0  # the keys merges have read
 
     def flatten_mapping(self, node: yaml.MappingNode) -> None:
         if id(node) not in self.flat:
@@ -771,19 +772,19 @@ class _Loader(yaml.SafeLoader):
                     pairs[_name(key)] = (key, value)
                     continue
                 for source in self._sources(key, value):
+                    self.merged += len(source.value)
+                    if self.merged > MAX_MERGED_KEYS:
+                        raise ConfigError(
+                            f"{self.where}:{key.start_mark.line + 1}: merges (<<) give more "
+                            f"than {MAX_MERGED_KEYS:,} keys; a config has a few hundred"
+                        )
                     for pair in source.value:
                         if _name(pair[0]) not in written and _name(pair[0]) not in pairs:
                             pairs[_name(pair[0])] = pair
-                            self.merged += 1
-                if self.merged > MAX_MERGED_KEYS:
-                    raise ConfigError(
-                        f"{self.where}:{key.start_mark.line + 1}: merges (<<) give more than "
-                        f"{MAX_MERGED_KEYS:,} keys; a config has a few hundred"
-                    )
             node.value = list(pairs.values())
+            super().flatten_mapping(node)  # (what else PyYAML does there: the value key, =)
             self.open.discard(id(node))
             self.flat.add(id(node))
-        super().flatten_mapping(node)  # (what else PyYAML does there: the value key, =)
 
     def _sources(self, key: yaml.Node, value: yaml.Node) -> list[yaml.MappingNode]:
         """The mappings ``<<: value`` merges, each merged in turn; a merge of anything

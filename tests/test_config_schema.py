@@ -1237,11 +1237,18 @@ def test_yaml_11_readings_are_refused_inside_a_merged_mapping(text: str, match: 
         _yaml(text)
 
 
-def test_merges_that_expand_without_end_are_refused_quickly() -> None:
+@pytest.mark.parametrize(
+    "merges",
+    ["b:\n" + "  - <<: *a\n" * 3000, f"b: {{<<: [{', '.join(['*a'] * 1000)}]}}\n"],
+    ids=["into-many-mappings", "many-times-into-one"],
+)
+def test_merges_that_expand_without_end_are_refused_quickly(merges: str) -> None:
     """Each merge copies its keys: a mapping of many keys merged into many mappings is
-    quadratic in the file's size (a 1 MB file, 10**9 keys to construct and validate)."""
+    quadratic in the file's size (a 1 MB file, 10**9 keys to construct and validate);
+    merged many times into one it copies nothing new, and the work is as large (a list
+    of 10**5 aliases of 3000 keys took 82 s)."""
     keys = ", ".join(f"k{i}: 0" for i in range(3000))
-    text = f"a: &a {{{keys}}}\nb:\n" + "  - <<: *a\n" * 3000
+    text = f"a: &a {{{keys}}}\n{merges}"
     with pytest.raises(
         ConfigError, match=r"^m\.yaml:\d+: merges \(<<\) give more than [\d,]+ keys"
     ):
