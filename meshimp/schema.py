@@ -747,7 +747,7 @@ _MERGE = "tag:yaml.org,2002:merge"
 MAX_MERGED_KEYS = 100_000
 
 
-class _Loader(yaml.SafeLoader):
+class _Loader(yaml.SafeLoader):  # type: ignore[misc]  # (PyYAML has no types here)
     """PyYAML's safe loader with merge keys as yaml.org/type/merge.html means them: a
     key written in the mapping overrides a merged one, and of a list of merged mappings
     an earlier one overrides a later. PyYAML's own (6.0.4) tells keys apart by the

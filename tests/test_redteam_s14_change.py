@@ -85,18 +85,19 @@ def test_numbers_that_read_as_written_still_load(
 
 
 @pytest.mark.parametrize(
-    "merge",
+    ("merge", "rate"),
     [
-        "  <<: {rate_hz: 1000}\n  rate_hz: 3000",  # the explicit key wins over the merge
-        "  <<: [{rate_hz: 1000}, {rate_hz: 3000}]",  # the first merged mapping wins
+        ("  <<: {rate_hz: 1000}\n  rate_hz: 3000", 3000.0),  # the key written wins
+        ("  <<: [{rate_hz: 1000}, {rate_hz: 3000}]", 1000.0),  # the first merged one wins
     ],
 )
-def test_a_merge_key_cannot_give_a_key_twice(tmp_path: Path, config_text: str, merge: str) -> None:
-    """The duplicate-key rule (YAML would keep one without a word) held for keys
-    written twice, not for a key given again through a YAML merge (<<)."""
-    text = config_text.replace("  rate_hz: 3000", merge, 1)
-    with pytest.raises(ConfigError, match=r"c\.yaml:\d+: .*merge"):
-        _load(tmp_path, text)
+def test_a_merge_key_has_the_meaning_yaml_gives_it(
+    tmp_path: Path, config_text: str, merge: str, rate: float
+) -> None:
+    """A key given again through a YAML merge (<<) is not a key written twice: since
+    session 15 merges are read as yaml.org/type/merge.html means them (refused flat
+    before, when this red team found one value kept silently)."""
+    assert _load(tmp_path, config_text.replace("  rate_hz: 3000", merge, 1)) == rate
 
 
 # --- CSV tables at their edges -------------------------------------------------------
