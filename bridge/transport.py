@@ -15,6 +15,7 @@ import math
 import reprlib
 import select
 import socket
+import stat
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -49,11 +50,21 @@ BACKENDS = {
 }
 
 
+_repr = reprlib.Repr()
+_repr.maxlist = _repr.maxtuple = 8  # a joint vector whole
+_repr.maxstring = _repr.maxother = 60
+_repr.maxlevel = 2  # nested lists (YAML aliases can nest deeply) as [...]
+
+
+def show(value: object) -> str:
+    """A config's value as the file has it, cut short if long (a message stays one line,
+    an alias bomb a few bytes)."""
+    return _repr.repr(value)
+
+
 def _existing_file(value: object, info: ValidationInfo) -> Path:
     if not isinstance(value, str | Path) or not str(value):
-        raise PydanticCustomError(
-            "path_type", "{value}; expected a path", {"value": reprlib.repr(value)}
-        )
+        raise PydanticCustomError("path_type", "{value}; expected a path", {"value": show(value)})
     path = Path(value).expanduser()
     if not path.is_absolute():
         path = Path((info.context or {}).get("base", ".")) / path
@@ -65,9 +76,17 @@ def _existing_file(value: object, info: ValidationInfo) -> Path:
             "cannot resolve {path}: {why}",
             {"path": shown(path), "why": str(exc)},
         ) from None
-    if not path.exists():
-        raise PydanticCustomError("file_not_found", "file not found: {path}", {"path": shown(path)})
-    if not path.is_file():
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        raise PydanticCustomError(
+            "file_not_found", "file not found: {path}", {"path": shown(path)}
+        ) from None
+    except OSError as exc:  # (a name longer than the system takes, a directory not searchable)
+        raise PydanticCustomError(
+            "file_unreadable", "{path}: {why}", {"path": shown(path), "why": exc.strerror or exc}
+        ) from None
+    if not stat.S_ISREG(mode):
         raise PydanticCustomError("not_a_file", "not a regular file: {path}", {"path": shown(path)})
     return path
 
@@ -123,7 +142,7 @@ def _option_problem(key: str, value: Any) -> str | None:
     """What is wrong with one python-can option, as far as python-can's own handling of
     it is known (``can.util._create_bus_config``); None: passed through to the
     interface."""
-    shown = reprlib.repr(value)
+    shown = show(value)
     if key in PYTHON_CAN_SET_BY:
         return f"{shown}; set by {PYTHON_CAN_SET_BY[key]}, not here"
     scalars = (bool, int, float, str, type(None))
@@ -199,7 +218,7 @@ class BusConfig(BaseModel):
             raise PydanticCustomError(
                 "transport",
                 "{name}; allowed: {allowed}",
-                {"name": reprlib.repr(name), "allowed": str(list(BACKENDS))},
+                {"name": show(name), "allowed": str(list(BACKENDS))},
             )
         return name
 
@@ -210,7 +229,7 @@ class BusConfig(BaseModel):
             raise PydanticCustomError(
                 "address",
                 "{value} must be [host, port] with 0 <= port <= 65535",
-                {"value": reprlib.repr(value)},
+                {"value": show(value)},
             )
         return value  # the port: ``Port``
 

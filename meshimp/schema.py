@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import reprlib
 import stat
 import sys
 import types
@@ -45,6 +44,7 @@ from meshimp.bridge.reflexes import ReflexLimits
 from meshimp.bridge.service import WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import BusConfig, ExistingFile, TransportError
 from meshimp.bridge.transport import refuse as _refuse
+from meshimp.bridge.transport import show as _show
 from meshimp.bridge.udp import read_key
 from meshimp.control.trajectory import MAX_DEPTH, MAX_HEIGHT
 from meshimp.geometry import table
@@ -92,17 +92,6 @@ class Section(BaseModel):
     booleans, integers fractions, and none is NaN or infinite."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", strict=True, allow_inf_nan=False)
-
-
-_repr = reprlib.Repr()
-_repr.maxlist = _repr.maxtuple = 8  # a joint vector whole
-_repr.maxstring = _repr.maxother = 60
-_repr.maxlevel = 2  # nested lists (YAML aliases can nest deeply) as [...]
-
-
-def _show(value: object) -> str:
-    """A value as the file has it, cut short if long (a message stays one line)."""
-    return _repr.repr(value)
 
 
 def _word(key: object) -> str:

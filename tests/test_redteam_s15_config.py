@@ -1,8 +1,9 @@
 """Red team, session 15: a careless operator's service configs, through the real loader
 and ``meshimp config check`` / ``meshimp run``. Each must refuse to start with one line
 naming the field (and the line where it can), exit 2, no traceback. The tests under
-"Found" failed on the code before their fix; the strict xfails name a hole in a file
-the schema does not own; the catalogue after them held already (kept: it is the list
+"Found" failed on the code before their fix, and so did the two holes found in
+bridge/transport.py (strict xfails until the lead fixed them there); the catalogue after
+them held already (kept: it is the list
 of slips the schema is meant to catch)."""
 
 from __future__ import annotations
@@ -149,26 +150,15 @@ def test_a_key_that_is_a_list_or_a_mapping_is_refused_by_line_and_field(
     assert line == f"{p}:9: control: a key that is {kind}; keys are field names (strings)"
 
 
-# ---- Holes in files the schema does not own (strict xfails; see the report) -----------
+# ---- Holes found in bridge/transport.py --------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=OSError,
-    reason="bridge/transport.py _existing_file: path.exists() raises ENAMETOOLONG, "
-    "a traceback; it should say 'surface.mesh: file name too long: ...'",
-)
 def test_a_path_with_a_name_longer_than_the_system_takes_is_one_line(shipped: Path) -> None:
     p = _config(shipped, "mesh: phantoms/torso.obj", "mesh: " + "p" * 300 + "/torso.obj")
     with pytest.raises(ConfigError, match=r"^surface\.mesh: .*too long"):
         load(p)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bridge/transport.py _option shows a value with reprlib's defaults (6 levels "
-    "of 6): an alias bomb under bus.options is 1.5 MB of message",
-)
 def test_an_alias_bomb_in_the_bus_options_is_refused_briefly(shipped: Path) -> None:
     options = "\n".join("    " + line for line in BOMB.splitlines())
     p = _config(
