@@ -167,10 +167,22 @@ def reach(
     kappa_max's business). The clearance lets the tree prune where every face is about
     t away (the centre of a sphere's cap: all of a 1M-face cap in a few seconds). Robust
     as kappa_max is: a noise spike poking into a few balls is outvoted by the area. A
-    gap below about REACH_EXCLUSION edges is not seen. ``tree``: the tree of (V, F).
+    gap below about REACH_EXCLUSION edges is not seen. The balls go along the normals
+    averaged over REACH_EXCLUSION rings, the sheet's direction at the exclusion's scale:
+    a scan's noise tilts a vertex's own normal past the clearance's 26 degrees (0.5 mm
+    on 2 mm edges: 0.2% of the phantom's vertices), and its ball met the vertex's own
+    sheet just beyond the exclusion (test_redteam_s15_geometry). ``tree``: the tree of
+    (V, F).
     """
     exclusion = REACH_EXCLUSION * float(np.median(igl.edge_lengths(V, F)))
-    per_vertex = _reach(V, normals, tuple(tree), float(limit), exclusion)
+    ring = igl.adjacency_matrix(F) + sp.identity(len(V), format="csr")
+    sheet = np.asarray(normals)
+    for _ in range(int(REACH_EXCLUSION)):
+        sheet = ring @ sheet
+    length = np.linalg.norm(sheet, axis=1, keepdims=True)
+    # (the two sides of a knife edge can cancel: its own normal then)
+    sheet = np.where(length > 1e-9, sheet / np.maximum(length, 1e-300), normals)
+    per_vertex = _reach(V, np.ascontiguousarray(sheet), tuple(tree), float(limit), exclusion)
     radius = _area_percentile(per_vertex, V, F, 100.0 - KAPPA_PERCENTILE)
     return Reach(radius if radius < limit else float("inf"), per_vertex)
 
