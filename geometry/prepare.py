@@ -222,7 +222,7 @@ def _drop_degenerate(V: Float, F: Int) -> tuple[Float, Int, int]:
     of slivers (``validate.thin_faces``: a cap's apex joins the nearer end of its long
     edge, which restores the faces it split)."""
     dropped = 0
-    scale = float(np.median(np.linalg.norm(V[F[:, 1]] - V[F[:, 0]], axis=1)))
+    scale = float(np.median(igl.edge_lengths(V, F)))  # validate.clean's: every edge
     for _ in range(8):
         repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
         dropped += int(repeated.sum())

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from meshimp import config
-from meshimp.geometry import SurfaceModel
+from meshimp.geometry import DegenerateFaceError, SurfaceModel
 from meshimp.geometry.io import read_mesh
+from meshimp.geometry.prepare import Options, prepare
 
 PHANTOM = config.path("phantoms/torso.obj")
 
@@ -37,3 +38,34 @@ def test_a_noisy_scan_of_the_phantom_has_no_other_sheet(
         assert m.reach == np.inf, (seed, m.reach, m.notes)
         assert not any("another sheet" in n for n in m.notes)
         assert m.d_max == pytest.approx(0.8 * m.r_min)
+
+
+def _anisotropic_cap() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A sphere cap (R = 0.1 m) on a grid of 1 x 3 mm cells, as a structured-light
+    scanner's rows and columns give it, each face written from its 1 mm edge; its rows
+    and columns as an index array."""
+    x, y = np.arange(-0.03, 0.0301, 1e-3), np.arange(-0.03, 0.0301, 3e-3)
+    X, Y = (a.ravel() for a in np.meshgrid(x, y, indexing="ij"))
+    V = np.column_stack([X, Y, np.sqrt(0.1**2 - X**2 - Y**2)])
+    idx = np.arange(len(V)).reshape(len(x), len(y))
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    F = np.concatenate([np.stack([a, b, d], -1), np.stack([c, d, b], -1)]).reshape(-1, 3)
+    return V, F, idx
+
+
+def test_mesh_prepare_collapses_the_slivers_the_validation_refuses() -> None:
+    """The validation calls a face a sliver below 1e-3 of the median of all edges;
+    prepare's collapse measured the median of each face's first edge only: on a grid of
+    1 x 3 mm cells written from the 1 mm edge that is 1 mm where the validation's is
+    3 mm, and a rim sliver of 2 um altitude passed the repair untouched. With the
+    smoothing off (``mesh prepare --smooth 0``) the prepared mesh was refused: 'sliver
+    faces ...; meshimp mesh prepare collapses them'. Fails before."""
+    V, F, idx = _anisotropic_cap()
+    a, b = idx[10, 0], idx[11, 0]  # a rim edge along x, a -> b in its face
+    V = np.vstack([V, 0.5 * (V[a] + V[b]) + [0.0, -2e-6, 0.0]])
+    F = np.vstack([F, [b, a, len(V) - 1]])
+    with pytest.raises(DegenerateFaceError, match=rf"sliver faces.*\[{len(F) - 1}\]"):
+        SurfaceModel.from_arrays(V, F, use_cache=False)
+    p = prepare(V, F, "scan", Options(smooth_iterations=0))
+    m = SurfaceModel.from_arrays(p.V, p.F, use_cache=False)
+    assert m.d_max == pytest.approx(0.8 * m.r_min) and m.r_min > 0.09
