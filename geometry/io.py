@@ -35,6 +35,11 @@ UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 # faces the largest, are given as arrays, which are not limited), and a few million
 # take minutes and gigabytes to preprocess
 MAX_FACES = 1_000_000
+# the most bytes a face takes in a mesh file: an ASCII STL's facet with its normal and
+# coordinates at 17 digits is about 310 with CRLF (trimesh's 304; binary STL 50, OBJ and
+# PLY under 120); the read of a mesh of at most n faces stops at n times this (a sparse
+# file of 20 GB, made at once, was read whole into memory before any check)
+MAX_BYTES_PER_FACE = 512
 
 # A patient surface spans centimetres to about a metre; anything outside this band is
 # almost surely a units mistake (a torso in mm read as m spans hundreds of "metres").
@@ -348,22 +353,34 @@ def checked_path(path: str | Path) -> Path:
 _KINDS = {stat.S_IFDIR: "a directory", stat.S_IFIFO: "a FIFO", stat.S_IFSOCK: "a socket"}
 
 
-def read_bytes(path: Path) -> bytes:
+def read_bytes(path: Path, max_bytes: int | None = None) -> bytes:
     """File content, for cache keys and the parse; a regular file's only, checked on the
     file opened (``checked_path`` looked at the name earlier: replaced since by a FIFO,
-    a plain read would wait for a writer for ever).
+    a plain read would wait for a writer for ever); at most ``max_bytes``, by its size
+    and by the read (a file growing meanwhile, a /proc file whose size says 0).
 
     Raises:
-        MeshFileError: the file cannot be read, or is not a regular file.
+        MeshFileError: the file cannot be read, is not a regular file, or is longer
+            than ``max_bytes``.
     """
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
         with open(fd, "rb") as fh:
-            mode = os.fstat(fh.fileno()).st_mode
-            if not stat.S_ISREG(mode):
-                kind = _KINDS.get(stat.S_IFMT(mode), "a device")
+            st = os.fstat(fh.fileno())
+            if not stat.S_ISREG(st.st_mode):
+                kind = _KINDS.get(stat.S_IFMT(st.st_mode), "a device")
                 raise MeshFileError(f"{shown(path)}: {kind}, not a regular file")
-            return fh.read()
+            if max_bytes is None:
+                return fh.read()
+            data = b"" if st.st_size > max_bytes else fh.read(max_bytes + 1)
+            if st.st_size > max_bytes or len(data) > max_bytes:
+                faces = max_bytes // MAX_BYTES_PER_FACE
+                size = max(st.st_size, len(data))
+                raise MeshFileError(
+                    f"{shown(path)}: {size / 1e6:.0f} MB, more than a mesh of {faces} faces "
+                    f"takes ({MAX_BYTES_PER_FACE} bytes a face)"
+                )
+            return data
     except OSError as exc:
         raise MeshFileError(f"{shown(path)}: cannot read: {exc.strerror}") from exc
 
@@ -374,7 +391,8 @@ def read_mesh(
     """``parse_mesh`` of the file's bytes (Raises: as it, and MeshFileError: the file
     cannot be read)."""
     p = checked_path(path)
-    return parse_mesh(read_bytes(p), p, max_faces)
+    limit = None if max_faces is None else max_faces * MAX_BYTES_PER_FACE
+    return parse_mesh(read_bytes(p, limit), p, max_faces)
 
 
 def parse_mesh(

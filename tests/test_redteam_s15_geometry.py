@@ -5,12 +5,14 @@ cubes and a hostile local user give them. Each case names what it found or that 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from meshimp import config
-from meshimp.geometry import DegenerateFaceError, SurfaceModel
-from meshimp.geometry.io import read_mesh
+from meshimp.geometry import DegenerateFaceError, MeshError, SurfaceModel
+from meshimp.geometry.io import read_bytes, read_mesh
 from meshimp.geometry.prepare import Options, prepare
 
 PHANTOM = config.path("phantoms/torso.obj")
@@ -69,3 +71,25 @@ def test_mesh_prepare_collapses_the_slivers_the_validation_refuses() -> None:
     p = prepare(V, F, "scan", Options(smooth_iterations=0))
     m = SurfaceModel.from_arrays(p.V, p.F, use_cache=False)
     assert m.d_max == pytest.approx(0.8 * m.r_min) and m.r_min > 0.09
+
+
+def test_a_file_larger_than_a_million_faces_take_is_refused_unread(tmp_path: Path) -> None:
+    """A local user's sparse file named scan.stl (``truncate -s 2G``: no disk, made at
+    once) was read whole before any check: mesh inspect held 2.4 GB and took 28 s to
+    say 'binary STL declares 0 triangles'; 20 GB would end the service (or the lead's
+    soak) out of memory. The read now stops at what a mesh of MAX_FACES takes in any
+    format (io.MAX_BYTES_PER_FACE), by the opened file's size and the read itself (a
+    file growing while read, a /proc file whose size says 0). Fails before (512 MB
+    here, read and refused by the STL's count, naming no size)."""
+    from meshimp.geometry.io import MAX_BYTES_PER_FACE, MAX_FACES
+
+    big = tmp_path / "scan.stl"
+    with open(big, "wb") as fh:
+        fh.truncate(MAX_FACES * MAX_BYTES_PER_FACE + 1)
+    with pytest.raises(
+        MeshError, match=r"scan.stl: 512 MB, more than a mesh of 1000000 faces takes"
+    ):
+        SurfaceModel.from_file(big, use_cache=False)
+    assert len(read_bytes(big)) == big.stat().st_size  # mesh prepare's read: any size
+    with pytest.raises(MeshError, match=r"scan.stl: .*more than"):
+        read_bytes(big, max_bytes=1000)
