@@ -353,11 +353,12 @@ def checked_path(path: str | Path) -> Path:
 _KINDS = {stat.S_IFDIR: "a directory", stat.S_IFIFO: "a FIFO", stat.S_IFSOCK: "a socket"}
 
 
-def read_bytes(path: Path, max_bytes: int | None = None) -> bytes:
+def read_bytes(path: Path, max_bytes: int | None = MAX_FACES * MAX_BYTES_PER_FACE) -> bytes:
     """File content, for cache keys and the parse; a regular file's only, checked on the
     file opened (``checked_path`` looked at the name earlier: replaced since by a FIFO,
-    a plain read would wait for a writer for ever); at most ``max_bytes``, by its size
-    and by the read (a file growing meanwhile, a /proc file whose size says 0).
+    a plain read would wait for a writer for ever); at most ``max_bytes`` (None: any
+    size), by its size and by the read (a file growing meanwhile, a /proc file whose
+    size says 0); by default what a mesh of MAX_FACES takes.
 
     Raises:
         MeshFileError: the file cannot be read, is not a regular file, or is longer

@@ -18,14 +18,7 @@ from numpy.typing import NDArray
 
 from meshimp.geometry import bvh, cache, differential, parametrize, validate
 from meshimp.geometry.errors import shown
-from meshimp.geometry.io import (
-    MAX_BYTES_PER_FACE,
-    MAX_FACES,
-    checked_path,
-    parse_mesh,
-    read_bytes,
-    to_metres,
-)
+from meshimp.geometry.io import MAX_FACES, checked_path, parse_mesh, read_bytes, to_metres
 from meshimp.geometry.query import (
     OUT_BARY,
     OUT_DIR1,
@@ -259,7 +252,7 @@ class SurfaceModel:
             "format": p.suffix.lower(),
             "curvature_radius": curvature_radius,
         }
-        data = read_bytes(p, MAX_FACES * MAX_BYTES_PER_FACE)  # (once: the key's bytes are parsed)
+        data = read_bytes(p)  # (once: the key's bytes are the ones parsed; MAX_FACES' bytes)
         digest = cache.key([data], params)
         directory = Path(cache_dir) if cache_dir is not None else cache.default_dir()
 
