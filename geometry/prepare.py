@@ -744,6 +744,9 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
 
     Vs = smooth(V, F, o.smooth_iterations)
     moved = np.linalg.norm(Vs - V, axis=1)
+    # the smoothing thins faces too (a strip's corners pulled along the rim): collapse
+    # them as the repair does, or the validation refuses the result as slivers
+    V, F, _ = _drop_degenerate(Vs, F)
     report["denoise"] = {
         "method": "taubin",
         "iterations": o.smooth_iterations,
@@ -751,8 +754,8 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
         "nu": TAUBIN_NU,
         "moved_rms_mm": float(np.sqrt(np.mean(moved**2))) * 1e3,
         "moved_max_mm": float(moved.max()) * 1e3,
+        "sliver_faces_removed": len(Fr) - len(F),
     }
-    V = Vs
     lap("denoise")
 
     if point is not None and o.roi_radius is not None:

@@ -5,6 +5,8 @@ cubes and a hostile local user give them. Each case names what it found or that 
 
 from __future__ import annotations
 
+import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -93,3 +95,197 @@ def test_a_file_larger_than_a_million_faces_take_is_refused_unread(tmp_path: Pat
     assert len(read_bytes(big, None)) == big.stat().st_size  # mesh prepare's read: any size
     with pytest.raises(MeshError, match=r"scan.stl: .*more than"):
         read_bytes(big, max_bytes=1000)
+
+
+# ---- what held -------------------------------------------------------------------------
+
+
+def test_the_phantom_and_the_emulators_body_keep_their_d_max(
+    phantom: tuple[np.ndarray, np.ndarray],
+) -> None:
+    """The bundled phantom keeps d_max = 12.25 mm (the curvature's, no other sheet: the
+    experiments' d_margin is set against it), read in m or, scaled, in mm; the
+    emulator's realistic body (the phantom's vertices on realism.Body's surface: 1.5 mm
+    shape error, 0.25 mm scan noise) has no other sheet either. Holds."""
+    from meshimp.hw_sim.realism import Body, BodyModel
+
+    m = SurfaceModel.from_file(PHANTOM, use_cache=False)
+    assert m.d_max == pytest.approx(12.2465e-3, abs=1e-6) and m.reach == np.inf
+    V, F = phantom
+    mm = SurfaceModel.from_arrays(V * 1e3, F, units="mm", use_cache=False)
+    assert mm.d_max == pytest.approx(m.d_max, rel=1e-9)
+    for seed in range(2):
+        body = Body(BodyModel(), (0.55, 0.0, 0.0), np.random.default_rng(seed))
+        W = V.copy()
+        W[:, 2] = body.height(W[:, 0], W[:, 1])
+        b = SurfaceModel.from_arrays(W, F, use_cache=False)
+        assert b.reach == np.inf and 9e-3 < b.d_max < 12.5e-3, (seed, b.d_max, b.notes)
+
+
+def _graded_cap(R: float) -> tuple[np.ndarray, np.ndarray]:
+    """A sphere cap of radius 0.15 m (R = 0.2 m) whose edges grow from 0.5 mm at its
+    centre to 30 mm at its rim (60x), rings of Delaunay points as an adaptive remesher
+    grades them: the median edge (5 mm) is none of the local ones."""
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(0)
+    pts, r, h = [[0.0, 0.0]], 5e-4, 5e-4
+    while r < 0.15:
+        a = np.linspace(0, 2 * np.pi, max(6, int(2 * np.pi * r / h)), endpoint=False)
+        a = a + rng.uniform()
+        pts += np.column_stack([r * np.cos(a), r * np.sin(a)]).tolist()
+        h = min(5e-4 * (1 + r / 0.15 * 60), 0.03)
+        r += h
+    P = np.array(pts)
+    return np.column_stack([P, np.sqrt(R**2 - (P**2).sum(1))]), Delaunay(P).simplices
+
+
+@pytest.mark.parametrize("side", ["outside", "inside"])
+def test_an_adaptive_mesh_is_neither_slivers_nor_seams_nor_another_sheet(side: str) -> None:
+    """The global median edge is wrong everywhere on a graded mesh; the sliver, seam and
+    reach checks scaled by it still pass a 60x grading, the sphere seen from outside
+    and from inside (reach inf; d_max the curvature's 0.8 R to the fit's few percent).
+    Holds."""
+    V, F = _graded_cap(0.2)
+    m = SurfaceModel.from_arrays(V, F if side == "outside" else F[:, ::-1], use_cache=False)
+    assert m.reach == np.inf and m.d_max == pytest.approx(0.8 * 0.2, rel=0.1)
+
+
+def _marching_cubes_cap(R: float) -> tuple[np.ndarray, np.ndarray]:
+    """libigl's marching cubes of |x| = R on a 4 mm grid that has points on the sphere
+    (R a multiple of the spacing, plus a little), the cap above z = 20 mm."""
+    import igl
+
+    g = np.linspace(-0.12, 0.12, 61)
+    GV = np.ascontiguousarray(
+        np.stack([a.ravel(order="F") for a in np.meshgrid(g, g, g, indexing="ij")], 1)
+    )
+    V, F = igl.marching_cubes(np.linalg.norm(GV, axis=1) - R, GV, 61, 61, 61)[:2]
+    F = F[V[F].mean(axis=1)[:, 2] > 0.02]
+    used = np.unique(F)
+    remap = np.full(len(V), -1)
+    remap[used] = np.arange(len(used))
+    return V[used], remap[F]
+
+
+@pytest.mark.parametrize("offset", [1e-9, 1e-6])
+def test_marching_cubes_slivers_are_named_and_mesh_prepare_mends_them(offset: float) -> None:
+    """Marching cubes puts vertices at grid points the surface passes close to: zero-area
+    faces (1e-9 m off) and slivers (1 um off) where it passes near. Both are refused by
+    id, never as a seam, and mesh prepare's result is a surface of the sphere's d_max
+    (0.8 R to the fit's 10%). Holds."""
+    V, F = _marching_cubes_cap(0.1 + offset)
+    with pytest.raises(DegenerateFaceError, match=r"(degenerate|sliver) faces.*\(\d+ in all\)"):
+        SurfaceModel.from_arrays(V, F, use_cache=False)
+    p = prepare(V, F, "mc")
+    m = SurfaceModel.from_arrays(p.V, p.F, use_cache=False)
+    assert m.reach == np.inf and m.d_max == pytest.approx(0.08, rel=0.1)
+
+
+def _one_line(exc: pytest.ExceptionInfo[MeshError], name: str) -> str:
+    text = str(exc.value)
+    assert "\n" not in text and name in text, text
+    return text
+
+
+def test_what_a_local_user_puts_under_a_mesh_name_is_refused_in_one_line(
+    tmp_path: Path,
+) -> None:
+    """scan.obj as a symlink to a FIFO (refused on the opened file, no wait for a
+    writer), to /dev/zero, to a directory; scan.stl as a symlink to /proc/self/status
+    (a regular file whose size says 0: read, refused as no STL); an empty file; a file
+    gone between the name's check and the read. Each a MeshError in one line naming the
+    file. Holds."""
+    from meshimp.geometry.io import checked_path
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    (tmp_path / "dir").mkdir()
+    for target, name, said in [
+        (fifo, "scan.obj", "a FIFO, not a regular file"),
+        (Path("/dev/zero"), "zero.obj", "a device, not a regular file"),
+        (tmp_path / "dir", "dir.obj", "a directory, not a regular file"),
+        (Path("/proc/self/status"), "proc.stl", ""),
+    ]:
+        (tmp_path / name).symlink_to(target)
+        with pytest.raises(MeshError) as exc:
+            SurfaceModel.from_file(tmp_path / name, use_cache=False)
+        assert said in _one_line(exc, name)
+    (tmp_path / "empty.ply").write_bytes(b"")
+    with pytest.raises(MeshError) as exc:
+        SurfaceModel.from_file(tmp_path / "empty.ply", use_cache=False)
+    _one_line(exc, "empty.ply")
+    gone = tmp_path / "gone.stl"
+    gone.write_bytes(b"solid x\nendsolid x\n")
+    p = checked_path(gone)
+    gone.unlink()
+    with pytest.raises(MeshError, match="gone.stl: cannot read: No such file") as exc:
+        read_bytes(p)
+    _one_line(exc, "gone.stl")
+
+
+def test_every_json_output_parses_strictly(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """mesh inspect / prepare --json of a flat patch (r_min inf) and register --json of
+    ten touches at one point (nothing pinned down, allowed) parse with a strict parser
+    (no NaN, Infinity). Holds."""
+    import trimesh
+
+    from meshimp.cli import main
+
+    x = np.linspace(0.0, 0.1, 21)
+    X, Y = (a.ravel() for a in np.meshgrid(x, x))
+    V = np.column_stack([X, Y, np.zeros_like(X)])
+    from scipy.spatial import Delaunay
+
+    trimesh.Trimesh(V, Delaunay(V[:, :2]).simplices, process=False).export(tmp_path / "flat.stl")
+    (tmp_path / "touch.csv").write_text("x,y,z\n" + "0.55,0.0,0.1\n" * 10)
+
+    def refuse(constant: str) -> None:
+        raise AssertionError(f"not strict JSON: {constant}")
+
+    f = str(tmp_path / "flat.stl")
+    for argv in [
+        ["mesh", "inspect", f, "--json"],
+        ["mesh", "prepare", f, "--out", str(tmp_path / "out.stl"), "--json"],
+        [
+            "register",
+            "--mesh",
+            f,
+            "--points",
+            str(tmp_path / "touch.csv"),
+            "--init",
+            "0.5",
+            "0",
+            "0.1",
+            "0",
+            "0",
+            "0",
+            "--allow-unconstrained",
+            "--json",
+        ],
+    ]:
+        assert main(argv) == 0, capsys.readouterr().err
+        out = json.loads(capsys.readouterr().out, parse_constant=refuse)
+        assert out
+
+
+def test_mesh_prepare_does_not_refuse_the_slivers_its_smoothing_makes() -> None:
+    """A CAD export of a half cylinder (R = 50 mm, 0.3 m long, 64 strips of two long
+    triangles: what the strip mesh needs is --edge, its median edge is the strip's
+    length) prepared at 3 mm edges: the subdivision is sound, but the Taubin smoothing
+    pulls the strips' corners along the rim and left 482 slivers; mesh prepare refused
+    its own result with 'sliver faces ...; meshimp mesh prepare collapses them'. The
+    slivers the smoothing makes are collapsed as the repair's are. Fails before."""
+    n, th = 64, np.linspace(0.0, np.pi, 65)
+    ring = np.column_stack([0.05 * np.cos(th), np.zeros_like(th), 0.05 * np.sin(th)])
+    V = np.concatenate([ring, ring + [0.0, 0.3, 0.0]])
+    i = np.arange(n)
+    F = np.concatenate(
+        [np.column_stack([i, i + 1, n + 1 + i]), np.column_stack([i + 1, n + 2 + i, n + 1 + i])]
+    )
+    p = prepare(V, F, "cad.stl", Options(edge_length=3e-3))
+    m = SurfaceModel.from_arrays(p.V, p.F, parametrize=False, use_cache=False)
+    assert p.report["denoise"]["sliver_faces_removed"] > 0
+    assert m.d_max > 5e-3 and p.report["distance_to_input_mm"]["max"] < 0.5
