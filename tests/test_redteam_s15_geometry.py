@@ -289,3 +289,21 @@ def test_mesh_prepare_does_not_refuse_the_slivers_its_smoothing_makes() -> None:
     m = SurfaceModel.from_arrays(p.V, p.F, parametrize=False, use_cache=False)
     assert p.report["denoise"]["sliver_faces_removed"] > 0
     assert m.d_max > 5e-3 and p.report["distance_to_input_mm"]["max"] < 0.5
+
+
+def test_noise_does_not_hide_another_sheet() -> None:
+    """The averaged normals that keep a noisy scan's own sheet out of its balls still see
+    the scroll's next turn through 0.5 mm of noise (turns 12 mm apart, 2 mm edges): its
+    reach stays at or below the noise-free gap / 1.9 and d_max below the medial 6 mm;
+    the noisy phantom's sliver check and reach pass it at 1 mm (d_max then the
+    curvature's). Holds."""
+    from tests.test_redteam_s15_meshes import scroll
+
+    V, F = scroll(0.04, 0.012, 1.3, 0.05, 2e-3)
+    W = V + np.random.default_rng(1).normal(0.0, 0.5e-3, V.shape)
+    m = SurfaceModel.from_arrays(W, F, parametrize=False, use_cache=False)
+    assert 0.004 < m.reach <= 0.012 / 1.9 + 1e-4 and m.d_max < 0.006
+    Vp, Fp = read_mesh(PHANTOM)
+    Wp = Vp + np.random.default_rng(3).normal(0.0, 1e-3, Vp.shape)
+    p = SurfaceModel.from_arrays(Wp, Fp, parametrize=False, use_cache=False)
+    assert p.reach == np.inf and p.d_max == pytest.approx(0.8 * p.r_min)
