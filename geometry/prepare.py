@@ -30,7 +30,7 @@ import scipy.sparse as sp
 import trimesh
 from numpy.typing import NDArray
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import Delaunay
+from scipy.spatial import Delaunay, cKDTree
 
 from meshimp.geometry import differential
 from meshimp.geometry.errors import (
@@ -43,7 +43,7 @@ from meshimp.geometry.errors import (
 )
 from meshimp.geometry.io import MAX_FACES  # (the remeshed surface's faces at most)
 from meshimp.geometry.surface import stopwatch
-from meshimp.geometry.validate import thin_faces
+from meshimp.geometry.validate import SLIVER_RATIO, thin_faces
 
 Float = NDArray[np.float64]
 Int = NDArray[np.int64]
@@ -134,9 +134,19 @@ def repair(
     """
     info: dict[str, Any] = {}
     diag = float(np.linalg.norm(np.ptp(V, axis=0)))
-    Vm, _, J = igl.remove_duplicate_vertices(np.ascontiguousarray(V), MERGE_TOLERANCE * diag)
-    info["merged_vertices"] = int(len(V) - len(Vm))
-    V, F = np.ascontiguousarray(Vm), np.ascontiguousarray(J[F])
+    # and at least the validation's seam: two vertices it refuses as a seam cut open
+    # (validate._unjoined_twins) are one vertex here, as its message says
+    # (by distance: libigl's merge rounds to a grid of the tolerance, and a pair closer
+    # than it across a cell's side stayed two, a slit in the weld)
+    seam = SLIVER_RATIO * float(np.median(igl.edge_lengths(V, F))) if len(F) else 0.0
+    pairs = cKDTree(V).query_pairs(max(MERGE_TOLERANCE * diag, seam), output_type="ndarray")
+    n = len(V)
+    close = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    n_kept, label = connected_components(close, directed=False)
+    first = np.full(n_kept, n)
+    np.minimum.at(first, label, np.arange(n))
+    info["merged_vertices"] = int(n - n_kept)
+    V, F = np.ascontiguousarray(V[first]), np.ascontiguousarray(label[F].astype(np.int64))
 
     V, F, info["degenerate_faces"] = _drop_degenerate(V, F)
     if len(F) == 0:  # (libigl's manifold checks of no face ask for all memory there is)
@@ -641,8 +651,6 @@ def _interior(V: Float, F: Int, margin: float) -> NDArray[np.bool_]:
     if len(bnd) == 0:
         return np.ones(len(S), dtype=bool)
     rim = np.unique(bnd.ravel())
-    from scipy.spatial import cKDTree
-
     dist, _ = cKDTree(V[rim]).query(S)
     return np.asarray(dist > margin)
 

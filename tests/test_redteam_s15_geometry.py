@@ -307,3 +307,27 @@ def test_noise_does_not_hide_another_sheet() -> None:
     Wp = Vp + np.random.default_rng(3).normal(0.0, 1e-3, Vp.shape)
     p = SurfaceModel.from_arrays(Wp, Fp, parametrize=False, use_cache=False)
     assert p.reach == np.inf and p.d_max == pytest.approx(0.8 * p.r_min)
+
+
+def test_mesh_prepare_welds_the_seam_the_validation_refuses() -> None:
+    """A seam cut open for half the cap's length, its two copies 1 um apart (patches a
+    scanner stitched, a registration's micrometre): the validation refuses it below
+    1e-3 of the median edge (3 um) and says 'weld them (meshimp mesh prepare merges
+    close vertices)', but the repair merged within 1e-6 of the diagonal only (0.085 um
+    here): the prepared mesh was refused with the same advice. Fails before."""
+    from meshimp.geometry import TopologyError
+
+    V, F, idx = _anisotropic_cap()
+    cut = idx[:30, 10]  # rows 0-29 of column 10: a slit from the rim
+    col = np.zeros(len(V), dtype=np.int64)
+    col[idx] = np.arange(idx.shape[1])[None, :]
+    copy = np.arange(len(V))
+    copy[cut] = len(V) + np.arange(len(cut))
+    side = (col[F] >= 10).all(axis=1) & np.isin(F, idx[:31]).all(axis=1)
+    F = np.where(side[:, None], copy[F], F)
+    V = np.vstack([V, V[cut] + [1e-6, 0.0, 0.0]])
+    with pytest.raises(TopologyError, match="not joined by an edge.*mesh prepare merges"):
+        SurfaceModel.from_arrays(V, F, parametrize=False, use_cache=False)
+    p = prepare(V, F, "scan")
+    SurfaceModel.from_arrays(p.V, p.F, parametrize=False, use_cache=False)
+    assert p.report["repair"]["merged_vertices"] >= len(cut) - 1
