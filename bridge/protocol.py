@@ -75,6 +75,7 @@ STATUS_ESTOP = 1 << 2  # emergency stop pressed
 STATUS_DRIVE_FAULT = 1 << 3
 STATUS_WATCHDOG = 1 << 4  # drive-side watchdog tripped (no valid torque for T_wd)
 STATUS_FT_VALID = 1 << 5  # the wrench fields carry a measurement
+STATUS_RESERVED = 0xC0  # bits 6, 7: no meaning; the service acts on no frame with one set
 
 # flags in the torque frame
 FLAG_ENABLE = 1 << 0  # apply these torques (else the drives hold zero torque)

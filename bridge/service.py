@@ -237,6 +237,7 @@ class Status:
     bad_frames: int = 0
     heartbeats: int = 0  # fresh heartbeats consumed
     bad_heartbeats: int = 0  # undecodable heartbeat frames
+    foreign_frames: int = 0  # frames of the controller's own ids from the arm's side
     clamped: int = 0  # commands the bridge's absolute clamp cut
     telemetry_drops: int = 0
     faults: int = 0
@@ -556,6 +557,8 @@ class ServiceLoop:
                     self._consume_heartbeat(payload)
                 else:
                     self._late.append(payload)
+            else:  # a TorqueCommand or Lifecycle frame: the controller's, not the arm's
+                self.status.foreign_frames += 1
             frame = self.transport.recv(0.0)
         return data
 
@@ -563,6 +566,7 @@ class ServiceLoop:
         s = self._stream
         try:
             arm = P.decode_state(data)
+            _no_reserved_bits(P.STATE_ID, arm.status)
         except P.ProtocolError as exc:
             self.status.bad_frames += 1
             if s.missed == 0:  # (the first of a run; the FAULT line says how many)
@@ -616,14 +620,14 @@ class ServiceLoop:
         a fault code FAULTs at once."""
         try:
             status, code, counter = P.decode_small(P.HEARTBEAT_ID, data)
+            _no_reserved_bits(P.HEARTBEAT_ID, status)
         except P.ProtocolError:
             self.status.bad_heartbeats += 1
             return
         hb = self._heartbeat
-        if counter == hb.counter:
-            return  # a copy is no sign of life
-        hb.counter, hb.age = counter, 0.0
-        self.status.heartbeats += 1
+        if counter != hb.counter:  # (a copy is no sign of life; what it reports still
+            hb.counter, hb.age = counter, 0.0  # counts: a drive's counter may be stuck)
+            self.status.heartbeats += 1
         if self.state is Lifecycle.ACTIVE:
             if code:
                 self._fault(f"heartbeat: drive fault code 0x{code:04x}, {_bits(status)}")
@@ -889,6 +893,14 @@ _BIT_NAMES = {
     P.STATUS_DRIVE_FAULT: "drive fault",
     P.STATUS_WATCHDOG: "drive watchdog",
 }
+
+
+def _no_reserved_bits(frame_id: int, status: int) -> None:
+    """Refuse a status byte with a bit the protocol gives no meaning (6, 7): a drive
+    that sets one reports something this service cannot read. (The codec decodes any
+    status, so that tools read what a drive sends.)"""
+    if status & P.STATUS_RESERVED:
+        raise P.ProtocolError(f"frame 0x{frame_id:03x}: reserved status bits set: 0x{status:02x}")
 
 
 def _ready(status: int) -> bool:

@@ -1,0 +1,112 @@
+"""Red team s16: the running bridge attacked as a faulty drive (states and heartbeats
+that pass the CRC with wrong or contradictory fields, a babbling arm, frames of the
+wrong id) and as a hostile local user (the control socket, a second service, floods of
+forged and garbage datagrams). Real processes and sockets: a service process over UDP
+with this process as the arm crafting its frames (``tests.test_service_stall._session``),
+or ``meshimp run`` with ``meshimp sim``; in-process only where a case must be exact (an
+arm that babbles faster than any loop reads)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meshimp.bridge import protocol as P
+from tests.test_service_stall import LockstepArm, _session
+
+ZERO = np.zeros(7)
+
+
+def _send(arm: LockstepArm, status: int = P.STATUS_ENABLED, data: bytes | None = None) -> int:
+    """One state from the arm, ``data`` as it is or an ArmState with ``status``; its seq."""
+    seq = arm.seq % 256
+    if data is None:
+        data = P.encode_state(P.ArmState(seq, status, ZERO, ZERO, ZERO, np.zeros(6)))
+    arm.link.send(P.STATE_ID, data)
+    arm.seq += 1
+    return seq
+
+
+def _heartbeat(
+    arm: LockstepArm, counter: int, status: int = P.STATUS_ENABLED, code: int = 0
+) -> None:
+    arm.link.send(P.HEARTBEAT_ID, P.encode_small(P.HEARTBEAT_ID, status, code, counter))
+
+
+def _enabled(torques: list[P.TorqueFrame | None]) -> list[P.TorqueFrame]:
+    return [t for t in torques if t is not None and t.flags & P.FLAG_ENABLE]
+
+
+# -- a faulty drive -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("counter", [1, 2], ids=["same-counter", "fresh-counter"])
+def test_a_heartbeat_reporting_a_drive_fault_faults_whatever_its_counter(
+    counter: int, udp_key: Path
+) -> None:
+    """ACTIVE, the arm's heartbeat 1 reports nothing wrong; the next one reports a drive
+    fault (code 0x2310) with the counter moved or not (a drive whose counter is stuck:
+    the counter says whether it lives, not whether its report counts), and the one
+    after it clears the fault again. The service FAULTs at the report, naming the code,
+    and stays FAULTed: no controller torque from then on."""
+
+    def report(arm: LockstepArm, pid: int) -> list[P.TorqueFrame | None]:
+        _heartbeat(arm, 1)
+        out = [arm.step()]
+        _heartbeat(arm, counter, P.STATUS_ENABLED | P.STATUS_DRIVE_FAULT, 0x2310)
+        out.append(arm.step())
+        _heartbeat(arm, counter + 1)  # cleared
+        return out + [arm.step()]
+
+    status, _, answers, after = _session(udp_key, report)
+    assert status["state"] == "fault", status
+    assert status["last_fault"].startswith("heartbeat: drive fault code 0x2310"), status
+    assert len(_enabled(answers)) == 1 and not _enabled(after), (answers, after)
+
+
+@pytest.mark.parametrize("bit", [1 << 6, 1 << 7])
+def test_a_state_with_a_reserved_status_bit_gets_no_torque_and_is_counted(
+    bit: int, udp_key: Path
+) -> None:
+    """Status bits 6 and 7 mean nothing in this protocol (docs/protocol.md: a frame with
+    reserved bits set is dropped and counted): a drive that sets one reports a state the
+    service cannot read, however its CRC holds. Three such states ACTIVE, then a good
+    one (below the state watchdog's 10): none of the three answered, each a bad frame
+    (or stale behind the next, when they queue), the good one controlled. A heartbeat
+    with the bit is a bad heartbeat."""
+
+    def reserved(arm: LockstepArm, pid: int) -> tuple[list[int], P.TorqueFrame | None]:
+        _heartbeat(arm, 1, P.STATUS_ENABLED | bit)
+        arm.torques.clear()
+        bad = []
+        for _ in range(3):  # (apart, so that the service reads each one, not the newest)
+            bad.append(_send(arm, P.STATUS_ENABLED | bit))
+            time.sleep(0.02)
+        return bad, arm.step()
+
+    status, arm, (bad, good), after = _session(udp_key, reserved)
+    assert not {t.seq for t in arm.torques} & set(bad), arm.torques
+    assert status["bad_frames"] >= 1 and status["bad_frames"] + status["stale"] == 3, status
+    assert status["bad_heartbeats"] == 1 and status["heartbeats"] == 0, status
+    assert good is not None and good.flags & P.FLAG_ENABLE, arm.torques
+    assert status["state"] == "active" and len(_enabled(after)) == 10, status
+
+
+def test_frames_of_the_controller_s_ids_from_the_arm_are_counted_not_acted_on(
+    udp_key: Path,
+) -> None:
+    """The arm sends a TorqueCommand and a Lifecycle frame (a gateway looping the
+    controller's frames back, a drive's firmware echoing them): not the arm's to send,
+    counted (``foreign_frames``), and the states around them are answered as before."""
+
+    def foreign(arm: LockstepArm, pid: int) -> list[P.TorqueFrame | None]:
+        arm.link.send(P.TORQUE_ID, P.encode_torque(P.TorqueFrame(arm.seq % 256, 1, ZERO)))
+        arm.link.send(P.LIFECYCLE_ID, P.encode_small(P.LIFECYCLE_ID, P.CMD_RESET, 1, 0))
+        return [arm.step()]
+
+    status, _, answers, after = _session(udp_key, foreign)
+    assert status["foreign_frames"] == 2, status
+    assert status["state"] == "active" and len(_enabled(answers + after)) == 11, status
