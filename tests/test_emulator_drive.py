@@ -184,10 +184,12 @@ def test_the_drives_limits_are_the_bridges_and_are_checked() -> None:
     }
     emu_cfg = emulator_config(validate(base))
     assert emu_cfg.drive_limits == WatchdogLimits()
-    watchdog = {"tau_rate_max": [2000.0] * 7, "tau_rate_reason": "bench", "tau_max": [50.0] * 7}
+    # a bench clamp of 50 Nm, at most the model's limits (above them the build refuses it)
+    bench = [50.0] * 4 + [30.0, 30.0, 20.0]
+    watchdog = {"tau_rate_max": [2000.0] * 7, "tau_rate_reason": "bench", "tau_max": bench}
     emu_cfg = emulator_config(validate({**base, "watchdog": watchdog}))
     assert emu_cfg.drive_limits.tau_rate_max == (2000.0,) * 7
-    assert emu_cfg.drive_limits.tau_max == (50.0,) * 7
+    assert emu_cfg.drive_limits.tau_max == tuple(bench)
     with pytest.raises(ValidationError) as exc:
         _emulator(drive_limits=WatchdogLimits(tau_rate_max=(1000.0,) * 6 + (29.0,)))
     (err,) = exc.value.errors()
