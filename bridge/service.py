@@ -490,7 +490,7 @@ class ServiceLoop:
         while True:
             frame = self.transport.recv(max(min(due, give_back) - now, 0.0))
             if frame is not None:
-                data = self._drain(frame)
+                data = self._drain(frame, due)
                 if data is not None:
                     self._overdue()
                     return self._accept(data)
@@ -536,9 +536,16 @@ class ServiceLoop:
             )
         self._miss(n, why)
 
-    def _drain(self, frame: tuple[int, bytes] | None) -> bytes | None:
+    def _drain(self, frame: tuple[int, bytes] | None, due: float) -> bytes | None:
         """Everything queued, in order: heartbeats consumed, the newest state frame kept
-        (older ones queued behind it are stale: the answer would come too late)."""
+        (older ones queued behind it are stale: the answer would come too late). An arm
+        babbling frames faster than the loop reads them (a drive's firmware, a gateway
+        in a loop) keeps the queue full for ever, so the drain ends (_now) at ``due``
+        while it has no state (the wait for one ran out: a miss, whatever else came)
+        and ``STOP_SLICE`` after it began with one (the cycle returns to its stop flag
+        and its requests with the newest state read by then; a backlog of a full
+        receive buffer takes milliseconds)."""
+        give_back = _now() + STOP_SLICE
         data = None
         while frame is not None:
             fid, payload = frame
@@ -559,7 +566,8 @@ class ServiceLoop:
                     self._late.append(payload)
             else:  # a TorqueCommand or Lifecycle frame: the controller's, not the arm's
                 self.status.foreign_frames += 1
-            frame = self.transport.recv(0.0)
+            stop = due if data is None else give_back
+            frame = None if _now() >= stop else self.transport.recv(0.0)
         return data
 
     def _accept(self, data: bytes) -> P.ArmState | None:

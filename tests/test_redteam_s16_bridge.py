@@ -15,6 +15,10 @@ import numpy as np
 import pytest
 
 from meshimp.bridge import protocol as P
+from meshimp.bridge.inproc import InprocTransport
+from meshimp.bridge.service import Lifecycle, ServiceLoop, WatchdogLimits
+from tests.test_service import RATE, Arm, FixedTorque, _cycles
+from tests.test_service import _enabled as _enabled_answers
 from tests.test_service_stall import LockstepArm, _session
 
 ZERO = np.zeros(7)
@@ -110,3 +114,53 @@ def test_frames_of_the_controller_s_ids_from_the_arm_are_counted_not_acted_on(
     status, _, answers, after = _session(udp_key, foreign)
     assert status["foreign_frames"] == 2, status
     assert status["state"] == "active" and len(_enabled(answers + after)) == 11, status
+
+
+class Babbler(InprocTransport):
+    """An arm whose firmware babbles: once ``left`` is set, every read returns a new
+    frame at once (a fresh heartbeat, or a state of the next seq), faster than any
+    loop reads, until ``left`` runs out (so that a loop that reads it all ends too)."""
+
+    def __init__(self, end: InprocTransport, states: bool) -> None:
+        super().__init__(end._inbox, end._outbox)
+        self.states, self.left, self.n = states, 0, 0
+
+    def _recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
+        if self.left <= 0:
+            return super()._recv_raw(timeout)
+        self.left -= 1
+        self.n += 1
+        if self.states:
+            st = P.ArmState((3 + self.n) % 256, P.STATUS_ENABLED, ZERO, ZERO, ZERO, np.zeros(6))
+            return P.STATE_ID, P.encode_state(st)
+        return P.HEARTBEAT_ID, P.encode_small(P.HEARTBEAT_ID, P.STATUS_ENABLED, 0, self.n % 256)
+
+
+@pytest.mark.parametrize("states", [False, True], ids=["heartbeats", "states"])
+def test_a_babbling_arm_cannot_hold_a_cycle_and_faults_the_service(states: bool) -> None:
+    """ACTIVE, the arm babbles heartbeats (no state among them) or states of ever newer
+    seq, back to back: each cycle returns (``meshimp run`` checks its stop flag and the
+    control socket's requests between cycles) long before the babble ends, and the
+    service FAULTs: heartbeats are no state (the state watchdog's misses), and of a run
+    of states the newest read says how many were lost (or the clock, past the seq's
+    horizon). Before, one cycle read the
+    whole babble: a loop that heard no SIGTERM and counted no miss for as long as it
+    lasted."""
+    ours, theirs = InprocTransport.pair()
+    link = Babbler(ours, states)
+    loop = ServiceLoop(link, FixedTorque(), RATE, WatchdogLimits())
+    loop.configure()
+    arm = Arm(theirs)
+    loop.enable()
+    _cycles(loop, arm, 3)
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+    arm.answers()
+    link.left = 2_000_000  # (seconds of reading in Python)
+    for _ in range(3):
+        loop.run_cycle()
+    assert link.left > 0, "the babble was read to its end in one cycle"
+    assert loop.state is Lifecycle.FAULT, loop.status
+    # (a run of states: the seq's gap or, past SEQ_AMBIGUOUS periods, the clock counts)
+    whys = ("state frames missing", "states queued") if states else ("no state frame",)
+    assert any(why in str(loop.status.last_fault) for why in whys), loop.status
+    assert not _enabled_answers(arm.answers())
