@@ -403,10 +403,14 @@ class ServiceLoop:
         self._set(Lifecycle.INACTIVE)
 
     def shutdown(self) -> None:
+        """The brake request, then FINALIZED and the link closed; a loop never
+        configured sends nothing (it never read the arm: a service refused at its start,
+        its control socket another's, must not brake that one's arm on a shared bus)."""
         if self.state is Lifecycle.ACTIVE:
             self._leave_active()
         if self.state is not Lifecycle.FINALIZED:
-            self._lifecycle(P.CMD_BRAKE)
+            if self.state is not Lifecycle.UNCONFIGURED:
+                self._lifecycle(P.CMD_BRAKE)
             self._set(Lifecycle.FINALIZED)
             self.transport.close()
 

@@ -8,6 +8,9 @@ arm that babbles faster than any loop reads)."""
 
 from __future__ import annotations
 
+import importlib.util
+import signal
+import socket
 import time
 from pathlib import Path
 
@@ -15,8 +18,14 @@ import numpy as np
 import pytest
 
 from meshimp.bridge import protocol as P
+from meshimp.bridge.ctl import ControlSocketError
 from meshimp.bridge.inproc import InprocTransport
+from meshimp.bridge.pythoncan import PythonCanTransport
 from meshimp.bridge.service import Lifecycle, ServiceLoop, WatchdogLimits
+from meshimp.run import run_service
+from meshimp.schema import load
+from tests.test_hil import config  # noqa: F401 - the fixture
+from tests.test_pythoncan import GROUP, _multicast_port
 from tests.test_service import RATE, Arm, FixedTorque, _cycles
 from tests.test_service import _enabled as _enabled_answers
 from tests.test_service_stall import LockstepArm, _session
@@ -164,3 +173,43 @@ def test_a_babbling_arm_cannot_hold_a_cycle_and_faults_the_service(states: bool)
     whys = ("state frames missing", "states queued") if states else ("no state frame",)
     assert any(why in str(loop.status.last_fault) for why in whys), loop.status
     assert not _enabled_answers(arm.answers())
+
+
+# -- a hostile or careless local user ----------------------------------------------------
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("msgpack") is None,
+    reason="python-can's udp_multicast needs msgpack (python-can[multicast]); not installed",
+)
+def test_a_second_service_refused_its_control_socket_sends_nothing_on_the_bus(
+    config: Path,  # noqa: F811 - the fixture
+    tmp_path: Path,
+) -> None:
+    """Two ``meshimp run`` of one config started together (a unit and a hand, a script
+    run twice) on a shared bus: both pass the config check before either binds the
+    control socket, the second finds it live once its controller is built, and is
+    refused. It must say nothing on the bus: a brake request from it would stop the
+    first service's arm mid-scan (over CAN any process can send; python-can's
+    udp_multicast here, a listener on the group as the arm)."""
+    sock = tmp_path / "ctl.sock"
+    port = _multicast_port()
+    bus = {"transport": "python-can", "interface": "udp_multicast", "channel": GROUP}
+    cfg = load(config, {"bus": {**bus, "options": {"port": port}}, "control_socket": str(sock)})
+    arm = PythonCanTransport(
+        "udp_multicast", GROUP, receive_from="CONTROLLER", options={"port": port}
+    )
+    first = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)  # the first service's, live
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        first.bind(str(sock))
+        first.listen(1)
+        with pytest.raises(ControlSocketError, match="in use by a running service"):
+            run_service(cfg, True, 0.05)
+        heard = arm.recv(0.5)
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+        first.close()
+        arm.close()
+    assert heard is None, heard
