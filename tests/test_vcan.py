@@ -194,7 +194,11 @@ def write_config(directory: Path) -> Path:
         },
         "bus": {"transport": "socketcan", "channel": CHANNEL},
         "watchdog": {"missed_cycles": 3, "wait_factor": 50, "overrun_budget": 0.2},
-        "emulator": {"timing": "lockstep", "wait_s": 0.5, "t_wd": 0.05},
+        # the arm waits for an answer longer than the service's own window (3 misses of
+        # 50 periods: 1.5 s) before it moves on: with 0.5 s, a stall of the whole guest
+        # (TCG on a loaded host) between the two let the arm's next state overtake the
+        # answer on the bus, a late answer the service's watchdog had no part in
+        "emulator": {"timing": "lockstep", "wait_s": 10.0, "t_wd": 0.05},
         "control_socket": "ctl.sock",
     }
     path = directory / "vcan.yaml"

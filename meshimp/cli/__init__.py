@@ -4,6 +4,7 @@ line, never a traceback."""
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import sys
 
@@ -37,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # a crash in a compiled extension (numba, pinocchio, MuJoCo) leaves the Python stack
+    # of every thread on stderr (the journal, under systemd), not just a signal number
+    faulthandler.enable()
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
