@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import errno
 import importlib
+import ipaddress
 import math
-import reprlib
+import re
 import select
 import socket
 import stat
@@ -35,6 +36,7 @@ from pydantic import (
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from meshimp.bridge.protocol import FRAMES_BY_ID, ProtocolError
+from meshimp.control.messages import show
 from meshimp.geometry.errors import shown
 
 # frames a read skips (malformed, another sender's, error frames) once its deadline has
@@ -48,18 +50,6 @@ BACKENDS = {
     "socketcan": ("meshimp.bridge.socketcan", "SocketCanTransport"),
     "python-can": ("meshimp.bridge.pythoncan", "PythonCanTransport"),
 }
-
-
-_repr = reprlib.Repr()
-_repr.maxlist = _repr.maxtuple = 8  # a joint vector whole
-_repr.maxstring = _repr.maxother = 60
-_repr.maxlevel = 2  # nested lists (YAML aliases can nest deeply) as [...]
-
-
-def show(value: object) -> str:
-    """A config's value as the file has it, cut short if long (a message stays one line,
-    an alias bomb a few bytes)."""
-    return _repr.repr(value)
 
 
 def _existing_file(value: object, info: ValidationInfo) -> Path:
@@ -224,14 +214,45 @@ class BusConfig(BaseModel):
 
     @field_validator("local", "peer", mode="before")
     @classmethod
-    def _address(cls, value: object) -> object:
+    def _address(cls, value: object, info: ValidationInfo) -> object:
         if not (isinstance(value, list | tuple) and len(value) == 2 and isinstance(value[0], str)):
             raise PydanticCustomError(
                 "address",
                 "{value} must be [host, port] with 0 <= port <= 65535",
                 {"value": show(value)},
             )
+        why = _not_a_host(value[0], local=info.field_name == "local")
+        if why is not None:
+            raise PydanticCustomError(
+                "address", "{value}: {why}", {"value": show(list(value)), "why": why}
+            )
         return value  # the port: ``Port``
+
+    @model_validator(mode="after")
+    def _two_ends(self) -> BusConfig:
+        """UDP: the two ends are two sockets, each the other's peer (the emulator swaps
+        them), so each names its port and they differ."""
+        if self.transport != "udp":
+            return self
+        problems: list[tuple[tuple[str | int, ...], str]] = [
+            (
+                (field,),
+                f"{show(list(address))}: port 0 lets the system pick one, which the other "
+                "end cannot know; name the port",
+            )
+            for field, address in (("local", self.local), ("peer", self.peer))
+            if address[1] == 0
+        ]
+        if not problems and self.local == self.peer:
+            problems.append(
+                (
+                    ("peer",),
+                    f"{show(list(self.peer))} is bus.local too: the service would send to "
+                    "itself, and the arm could not bind it",
+                )
+            )
+        refuse(*problems)
+        return self
 
     @model_validator(mode="after")
     def _python_can_takes_it(self) -> BusConfig:
@@ -271,6 +292,76 @@ class BusConfig(BaseModel):
 
 class TransportError(OSError):
     """The transport cannot be opened or used (bad address, no such interface, key)."""
+
+
+# a host name's label (RFC 1123): letters, digits and inner hyphens, at most 63
+_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
+HOST_NAME_MAX = 253  # characters of a host name (RFC 1035, without the final dot)
+
+
+def _not_a_host(host: str, local: bool) -> str | None:
+    """What keeps ``host`` from being a UDP end's host (``local``: the one the service
+    binds, else the one it sends to): the transport speaks IPv4 (``bridge.udp``), so an
+    IPv4 address, or a host name by its form (resolved when the link opens: a name's
+    address is the machine's business, ``udp_addresses``); None if it is one."""
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        pass
+    else:
+        if ip.version == 6:
+            return "an IPv6 address; the udp transport speaks IPv4 (an address or a host name)"
+        if ip.is_multicast or ip == ipaddress.IPv4Address("255.255.255.255"):
+            return "a multicast or broadcast address; the udp transport talks to one host"
+        if ip.is_unspecified and not local:
+            return "no host's address (0.0.0.0 binds every interface: bus.local only)"
+        return None
+    if not host:
+        return "no host; name one (0.0.0.0 in bus.local: every interface)"
+    labels = host.removesuffix(".").split(".")
+    if labels[-1].isdigit() or host.replace(".", "").isdigit():
+        return "not an IPv4 address (four numbers 0-255, dotted)"
+    if len(host) > HOST_NAME_MAX + 1 or not all(_LABEL.fullmatch(x) for x in labels):
+        return (
+            "not an IPv4 address nor a host name (labels of letters, digits and inner "
+            "hyphens, joined by dots)"
+        )
+    return None
+
+
+def udp_addresses(bus: BusConfig, side: str) -> tuple[tuple[str, int], tuple[str, int]]:
+    """The UDP ends ``side`` ("controller" or "arm", which swaps them) binds and sends
+    to, their hosts resolved to IPv4 addresses, the one bound checked to be this
+    machine's. Resolved here, when the link opens and in ``meshimp config check``, not
+    when a file is read: a name's address is the network's now, and a name server that
+    does not answer would hold every read of the file.
+
+    Raises:
+        TransportError: a host that does not resolve or is not this machine's, naming
+            its field (``bus.local``, ``bus.peer``) and value.
+    """
+    fields = ("local", "peer") if side == "controller" else ("peer", "local")
+    ends = []
+    for field in fields:
+        host, port = getattr(bus, field)
+        where = f"bus.{field}: {show([host, port])}"
+        try:
+            ip = str(socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0])
+        except socket.gaierror as exc:
+            raise TransportError(f"{where}: cannot resolve ({exc.strerror})") from None
+        if field == fields[0]:  # the end bound: one of this machine's addresses
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+                try:
+                    probe.bind((ip, 0))  # (any port: whether its own is free shows at start)
+                except OSError as exc:
+                    what = (
+                        "not an address of this machine"
+                        if exc.errno == errno.EADDRNOTAVAIL
+                        else f"cannot bind {ip}"
+                    )
+                    raise TransportError(f"{where}: {what} ({exc.strerror})") from None
+        ends.append((ip, port))
+    return ends[0], ends[1]
 
 
 @dataclass
@@ -423,7 +514,7 @@ def open_link(bus: BusConfig, side: str, busy_poll: bool = False) -> Transport:
     if side not in ("controller", "arm"):
         raise ValueError(f"side must be 'controller' or 'arm', not {side!r}")
     if bus.transport == "udp":
-        local, peer = (bus.local, bus.peer) if side == "controller" else (bus.peer, bus.local)
+        local, peer = udp_addresses(bus, side)
         return open_transport(
             "udp", local=local, peer=peer, key_file=bus.key_file, busy_poll=busy_poll
         )

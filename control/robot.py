@@ -18,9 +18,14 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from meshimp.control.messages import show
 from meshimp.geometry.bvh import Fields
+from meshimp.geometry.errors import shown
 
 DOF = 7
+# rad/s: no arm of this class moves a joint faster (iiwa, Panda: at most 3.1; UR wrists
+# 6.3); degrees per second written for radians (90 to 400) lie above
+MAX_JOINT_SPEED = 10.0
 
 
 class RobotModelError(ValueError):
@@ -119,7 +124,8 @@ class RobotModel:
             so that exactly 7 remain.
 
     Raises:
-        RobotModelError: unreadable file, wrong DoF count, unknown frame.
+        RobotModelError: unreadable file, wrong DoF count, unknown frame; a value given
+            is quoted cut short (``control.messages.show``), a path as ``shown``.
     """
 
     def __init__(
@@ -129,27 +135,23 @@ class RobotModel:
         locked_joints: Mapping[str, float] | None = None,
     ) -> None:
         p = Path(path)
+        where = shown(p)
         if not p.is_file():
-            raise RobotModelError(f"{p}: robot description not found")
+            raise RobotModelError(f"{where}: robot description not found")
+        root = _root_element(p)
         try:
-            if p.suffix.lower() == ".urdf":
-                full = pin.buildModelFromUrdf(str(p))
-            elif p.suffix.lower() == ".xml":
-                full = pin.buildModelFromMJCF(str(p))
-            else:
-                raise RobotModelError(
-                    f"{p}: unsupported robot format {p.suffix!r}; use .xml (MJCF) or .urdf"
-                )
-        except RobotModelError:
-            raise
+            build = pin.buildModelFromMJCF if root.tag == "mujoco" else pin.buildModelFromUrdf
+            full = build(str(p))
         except Exception as exc:  # pinocchio raises ValueError/RuntimeError on bad files
-            raise RobotModelError(f"{p}: cannot parse: {exc}") from exc
+            # its message on one line, without the C++ source's place before it
+            why = " ".join(str(exc).split("message:")[-1].split())
+            raise RobotModelError(f"{where}: cannot parse: {why}") from exc
         model = full
         if locked_joints:
             unknown = sorted(set(locked_joints) - set(full.names))
             if unknown:
                 raise RobotModelError(
-                    f"{p}: no joints named {unknown}; joints: {list(full.names)[1:]}"
+                    f"{where}: no joints named {show(unknown)}; joints: {list(full.names)[1:]}"
                 )
             q_ref = pin.neutral(full)
             ids = []
@@ -158,14 +160,15 @@ class RobotModel:
                 q_ref[full.joints[jid].idx_q] = value
                 ids.append(jid)
             model = pin.buildReducedModel(full, ids, q_ref)
-        if model.nq != DOF or model.nv != DOF:
+        if model.nq != DOF or model.nv != DOF or model.njoints != DOF + 1:
             raise RobotModelError(
-                f"{p}: {model.nv} DoF ({list(model.names)[1:]}); meshimp needs {DOF} revolute "
-                f"joints (lock the others with locked_joints)"
+                f"{where}: {model.nv} DoF ({list(model.names)[1:]}); meshimp needs {DOF} "
+                "revolute joints (a model of the arm alone, a gripper's joints fixed or "
+                "locked)"
             )
         if not model.existFrame(tool_frame):
             frames = [f.name for f in model.frames]
-            raise RobotModelError(f"{p}: no frame {tool_frame!r}; frames: {frames}")
+            raise RobotModelError(f"{where}: no frame {show(tool_frame)}; frames: {frames}")
         self.path, self.tool_frame = p, tool_frame
         self.model = model
         self.data = model.createData()
@@ -173,7 +176,7 @@ class RobotModel:
         frame = model.frames[self.tool_id]
         if list(model.supports[frame.parentJoint]) != list(range(DOF + 1)):
             raise RobotModelError(
-                f"{p}: tool frame {tool_frame!r} is not moved by all {DOF} joints "
+                f"{where}: tool frame {show(tool_frame)} is not moved by all {DOF} joints "
                 f"(its parent joint is {model.names[frame.parentJoint]!r})"
             )
         # the tool in its parent joint's frame (rows 0-2 rotation, row 3 origin)
@@ -192,8 +195,8 @@ class RobotModel:
         self.joint_names = tuple(model.names)[1:]
         self.q_min = np.array(model.lowerPositionLimit)
         self.q_max = np.array(model.upperPositionLimit)
-        self.tau_max = np.array(model.effortLimit)
-        self.dq_max = _velocity_limits(p, model)
+        self.tau_max = _effort_limits(p, model)
+        self.dq_max = _velocity_limits(p, root, model)
         self._J = np.zeros((6, DOF))
 
     def refresh_terms(self, q: NDArray[np.float64]) -> None:
@@ -243,22 +246,78 @@ class RobotModel:
         return Dynamics(p, R, J, M, h, g)
 
 
-def _velocity_limits(path: Path, model: pin.Model) -> NDArray[np.float64]:
-    """URDF limits from pinocchio; MJCF ones from the custom numeric ``velocity_limit``."""
+# a robot file's suffix -> the format and its XML root element
+FORMATS = {".xml": ("MJCF", "mujoco"), ".urdf": ("URDF", "robot")}
+
+
+def _root_element(path: Path) -> ET.Element:
+    """The file's XML root, which must be its suffix's format's (``FORMATS``): read
+    before pinocchio, whose URDF parser prints its complaints about any other file to
+    the terminal, apart from its exception."""
+    where = shown(path)
+    suffix = path.suffix.lower()
+    if suffix not in FORMATS:
+        raise RobotModelError(
+            f"{where}: unsupported robot format {show(path.suffix)}; use .xml (MJCF) or .urdf"
+        )
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, UnicodeDecodeError) as exc:
+        raise RobotModelError(f"{where}: cannot parse: not XML ({exc})") from None
+    if root.tag != FORMATS[suffix][1]:
+        tag = show(root.tag)[1:-1]
+        other = next((s for s, (_, element) in FORMATS.items() if element == root.tag), None)
+        if other is not None:
+            raise RobotModelError(
+                f"{where}: {FORMATS[other][0]} (root element <{tag}>) with the {suffix} of "
+                f"{FORMATS[suffix][0]}; name it {other}"
+            )
+        raise RobotModelError(
+            f"{where}: root element <{tag}>: neither MJCF (<mujoco>, .xml) nor URDF "
+            "(<robot>, .urdf)"
+        )
+    return root
+
+
+def _velocity_limits(path: Path, root: ET.Element, model: pin.Model) -> NDArray[np.float64]:
+    """URDF limits from pinocchio; MJCF ones from the custom numeric ``velocity_limit``
+    (``root``: the file's XML root)."""
+    where = shown(path)
     v = np.array(model.velocityLimit, dtype=np.float64)
-    if path.suffix.lower() == ".xml":
-        node = ET.parse(path).getroot().find("./custom/numeric[@name='velocity_limit']")
+    if root.tag == "mujoco":
+        node = root.find("./custom/numeric[@name='velocity_limit']")
         if node is None:
             raise RobotModelError(
-                f'{path}: MJCF needs <custom><numeric name="velocity_limit" data="..."/> '
+                f'{where}: MJCF needs <custom><numeric name="velocity_limit" data="..."/> '
                 f"with {DOF} joint velocity limits (rad/s)"
             )
-        v = np.array([float(x) for x in node.get("data", "").split()])
-    if v.shape != (DOF,) or not np.all((v > 0) & np.isfinite(v)):
+        text = node.get("data", "")
+        try:
+            v = np.array([float(x) for x in text.split()])
+        except ValueError:
+            raise RobotModelError(
+                f"{where}: velocity_limit data {show(text)} is not {DOF} numbers (rad/s)"
+            ) from None
+    if v.shape != (DOF,) or not np.all((v > 0) & (v <= MAX_JOINT_SPEED)):
         raise RobotModelError(
-            f"{path}: joint velocity limits must be {DOF} positive numbers, got {v}"
+            f"{where}: joint velocity limits must be {DOF} positive numbers of at most "
+            f"{MAX_JOINT_SPEED:g} rad/s (degrees per second are more), got {show(v.tolist())}"
         )
     return v
+
+
+def _effort_limits(path: Path, model: pin.Model) -> NDArray[np.float64]:
+    """The joints' torque limits, which the controller clamps at (``control.limits``):
+    a joint without one (pinocchio: inf from MJCF, 0 from URDF) would be unclamped or
+    held at nothing."""
+    tau = np.array(model.effortLimit, dtype=np.float64)
+    bad = [name for name, t in zip(model.names[1:], tau, strict=True) if not 0 < t < np.inf]
+    if bad:
+        raise RobotModelError(
+            f"{shown(path)}: joints {show(bad)} have no torque limit (MJCF actuatorfrcrange, "
+            f"URDF <limit effort>), got {show(tau.tolist())} Nm; the controller clamps at them"
+        )
+    return tau
 
 
 def inverse_kinematics(

@@ -10,10 +10,11 @@ from scipy.spatial.transform import Rotation
 
 from meshimp.bridge.collision import CollisionMonitor
 from meshimp.bridge.reflexes import ForceReflex
-from meshimp.bridge.service import Monitor
+from meshimp.bridge.service import Monitor, WatchdogLimits
 from meshimp.control.controller import Gains, MeshImpedanceLaw
 from meshimp.control.force import ForceDistance, ObjectStiffnessEstimator, distance_for_force
 from meshimp.control.law import D_INDEX
+from meshimp.control.messages import show
 from meshimp.control.modes import (
     Autonomous,
     CartesianFeedForward,
@@ -109,6 +110,26 @@ def _outside_the_clamp(
     ]
 
 
+def _above_the_model(watchdog: WatchdogLimits, robot: RobotModel) -> list[str]:
+    """A line for each joint whose ``watchdog.tau_max`` (the bridge's clamp, the second
+    line) is above the model's effort limit: the controller's limiter clamps at the
+    model's limits first, so such a clamp never acts, and behind a faulty limiter it
+    would pass a torque the joint cannot take. At the model's limits it is the default
+    (``meshimp.run.bridge_limits``); below, a tighter bench clamp."""
+    if watchdog.tau_max is None:
+        return []
+    return [
+        f"watchdog.tau_max[{i}]: {show(tau)} Nm is above the effort limit of joint {i + 1} "
+        f"({show(name)}) in robot.model, {limit:g} Nm: the controller's limiter stops at "
+        "the model's limits, so this clamp would never act, and would pass torques the "
+        f"joint cannot take; allowed: <= {limit:g} Nm (none: the model's limits)"
+        for i, (tau, limit, name) in enumerate(
+            zip(watchdog.tau_max, robot.tau_max, robot.joint_names, strict=True)
+        )
+        if tau > limit
+    ]
+
+
 def _force(mode: ModeConfig, k_d: float, cfg: ServiceConfig) -> ForceDistance | None:
     if not mode.estimate_k_object:
         return None
@@ -182,6 +203,7 @@ def build_controller(cfg: ServiceConfig) -> Controller:
         robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
     except RobotModelError as exc:
         raise ConfigError(f"robot: {exc}") from exc
+    problems = _above_the_model(cfg.watchdog, robot)
     s = cfg.surface
     try:
         surface = SurfaceModel.from_file(
@@ -227,11 +249,10 @@ def build_controller(cfg: ServiceConfig) -> Controller:
     k = np.array(c.stiffness)
     k_d = float(k[D_INDEX])
     modes: dict[str, Mode] = {}
-    outside: list[str] = []
     for name, m in c.modes.items():
         where = f"control.modes.{name}"
         traj = trajectory(_followed(m), where) if name in TRAJECTORY_MODES else None
-        outside += _outside_the_clamp(where, _held_distances(name, m, k_d, traj), law)
+        problems += _outside_the_clamp(where, _held_distances(name, m, k_d, traj), law)
         if name == "hands_on":
             free = k.copy()
             free[:2] = 0.0
@@ -246,6 +267,6 @@ def build_controller(cfg: ServiceConfig) -> Controller:
             modes[name] = CartesianFeedForward(
                 law, np.array(m.cartesian_stiffness), _built(traj), m.feedforward_n
             )
-    if outside:
-        raise ConfigError(outside)
+    if problems:
+        raise ConfigError(problems)
     return Controller(law, modes, c.initial_mode, c.ramp_time)

@@ -44,8 +44,8 @@ from meshimp.bridge.reflexes import ReflexLimits
 from meshimp.bridge.service import WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import BusConfig, ExistingFile, TransportError
 from meshimp.bridge.transport import refuse as _refuse
-from meshimp.bridge.transport import show as _show
 from meshimp.bridge.udp import read_key
+from meshimp.control.messages import show as _show
 from meshimp.control.trajectory import MAX_DEPTH, MAX_HEIGHT
 from meshimp.geometry import table
 from meshimp.geometry.errors import shown

@@ -30,8 +30,10 @@ def check(args: argparse.Namespace) -> int:
     """Validate the file, then build what only shows when the pieces meet (robot,
     surface, controller and its modes; the emulator's section with the rate, as
     ``meshimp sim`` does, if the file has one: a real arm's file need not) and look at
-    what the machine has now (a live service on the control socket). Every problem the
-    schema finds is one line."""
+    what the machine has now (a live service on the control socket; the UDP hosts
+    resolved, the local one this machine's). Every problem the schema finds is one
+    line."""
+    from meshimp.bridge.transport import TransportError, udp_addresses
     from meshimp.build import build_controller
     from meshimp.schema import ConfigError, load
     from meshimp.sim import emulator_config
@@ -41,6 +43,11 @@ def check(args: argparse.Namespace) -> int:
         controller = build_controller(cfg)
         if "emulator" in cfg.model_fields_set:
             emulator_config(cfg)
+        if cfg.bus.transport == "udp":
+            try:  # as the service will open the link (a name's address: the network's now)
+                udp_addresses(cfg.bus, "controller")
+            except TransportError as exc:
+                raise ConfigError(str(exc)) from None
         if cfg.control_socket is not None and _listening(cfg.control_socket):
             raise ConfigError(
                 f"control_socket: another process is listening on {args_.shown(cfg.control_socket)}"
