@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from meshimp.cli import main
+from meshimp.loopback import free_port
 from meshimp.schema import ConfigError, load
 from tests.test_config_schema import installed  # noqa: F401 (a fixture)
 from tests.test_redteam_s15_config import _check, _config, _process, shipped  # noqa: F401
@@ -275,6 +276,26 @@ def test_a_seven_joint_urdf_is_a_robot_the_check_takes(
     p = _config(shipped, "model: robots/miro.xml", "model: robots/arm.urdf")
     assert main(["config", "check", str(p)]) == 0
     assert capfd.readouterr().err == ""
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="hw_sim/emulator.py (not this helper's) takes the model's probe_tip geom, motors "
+    "and F/T sensor by name unchecked: IndexError (the config check passes the file)",
+)
+def test_the_emulator_refuses_a_urdf_in_one_line(
+    shipped: Path,  # noqa: F811
+    capfd: pytest.CaptureFixture[str],
+) -> None:
+    """A URDF is a robot for the controller; the emulator runs MuJoCo on the MJCF's
+    motors, probe and F/T sensor. ``meshimp sim`` on one must say so, not crash."""
+    (shipped / "robots" / "arm.urdf").write_text(_urdf(7))
+    local, peer = free_port(), free_port()
+    p = _config(shipped, BUS, f"  local: [127.0.0.1, {local}]\n  peer: [127.0.0.1, {peer}]")
+    p.write_text(p.read_text().replace("model: robots/miro.xml", "model: robots/arm.urdf"))
+    assert main(["sim", "--config", str(p), "--duration", "0.01"]) == 2
+    out = capfd.readouterr()
+    assert out.err.count("\n") == 1 and out.err.startswith("meshimp: error: robot"), out.err
 
 
 # ---- The catalogue: what held already --------------------------------------------------
