@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 LEAF_SIZE = 4
 STACK_DEPTH = 64  # > the depth of any tree built here (median splits: log2(M) + 1)
+_NO_MARK = np.empty(0, dtype=np.int64)  # closest_triangle's marks: none
 
 
 class Tree(NamedTuple):
@@ -280,18 +281,67 @@ def closest_triangle(  # pragma: no cover - compiled
     if hint >= 0:
         best, bu, bv, bw = _dist2_to_triangle(px, py, pz, t.tri, hint)
         best_k = hint
-    return _descend(px, py, pz, t, best, best_k, bu, bv, bw)
+    return _descend(px, py, pz, t, best, best_k, bu, bv, bw, _NO_MARK, -1, 0)
 
 
 @numba.njit(cache=True)
 def closest_within(  # pragma: no cover - compiled
-    px: float, py: float, pz: float, tree: Fields, radius: float
+    px: float,
+    py: float,
+    pz: float,
+    tree: Fields,
+    radius: float,
+    mark: NDArray[np.int64],
+    stamp: int,
+    parent: NDArray[np.int64],
+    start: int,
 ) -> tuple[int, float, float, float, float]:
-    """As ``closest_triangle`` if the closest triangle is nearer than ``radius``, else
-    index -1. The radius prunes from the first node: a point at the centre of a sphere's
-    cap, which every face is about as far from, visits few nodes for a radius below that
-    distance where ``closest_triangle`` visits them all."""
-    return _descend(px, py, pz, Tree(*tree), radius * radius, -1, 0.0, 0.0, 0.0)
+    """As ``closest_triangle`` among the triangles nearer than ``radius`` whose
+    ``mark`` (M,), by leaf-order index, is not ``stamp``; index -1 if there is none.
+
+    The search starts at node ``start`` (``parent`` from ``parents``) and climbs, each
+    time searching the sibling, until a node's box holds the whole ball: a small ball
+    near the surface starts at a leaf beside it (``differential.reach``: at a vertex's
+    own triangle) and visits a few nodes, where the descent from the root visits every
+    node on the way to the surface. The radius prunes from the first node: a point at
+    the centre of a sphere's cap, which every face is about as far from, visits few
+    nodes for a radius below that distance where ``closest_triangle`` visits them all.
+    The marks leave a set out without hiding what lies behind it (a vertex's own sheet).
+    """
+    t = Tree(*tree)
+    found = _descend(px, py, pz, t, radius * radius, -1, 0.0, 0.0, 0.0, mark, stamp, start)
+    node = start
+    while node != 0 and not (
+        t.box[node, 0] <= px - radius
+        and t.box[node, 1] <= py - radius
+        and t.box[node, 2] <= pz - radius
+        and px + radius <= t.box[node, 3]
+        and py + radius <= t.box[node, 4]
+        and pz + radius <= t.box[node, 5]
+    ):
+        up = parent[node]
+        sibling = t.link[up, 0] + t.link[up, 1] - node  # an inner node's two children
+        k, best, u, v, w = found
+        found = _descend(px, py, pz, t, best, k, u, v, w, mark, stamp, sibling)
+        node = up
+    return found
+
+
+@numba.njit(cache=True)
+def parents(  # pragma: no cover - compiled
+    tree: Fields,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Each node's parent (the root's -1) and each leaf-order triangle's leaf node."""
+    link = tree[2]  # Tree.link
+    parent = np.full(link.shape[0], -1, dtype=np.int64)
+    leaf = np.empty(tree[3].shape[0], dtype=np.int64)
+    for node in range(link.shape[0]):
+        if link[node, 1] < 0:
+            leaf[link[node, 0] : link[node, 0] - link[node, 1]] = node
+        else:
+            parent[link[node, 0]] = node
+            parent[link[node, 1]] = node
+    return parent, leaf
 
 
 @numba.njit(cache=True, inline="always")
@@ -305,13 +355,18 @@ def _descend(  # pragma: no cover - compiled
     bu: float,
     bv: float,
     bw: float,
+    mark: NDArray[np.int64],
+    stamp: int,
+    root: int,
 ) -> tuple[int, float, float, float, float]:
-    """The search below the root for a triangle nearer than sqrt(best)."""
+    """The search below node ``root`` for a triangle nearer than sqrt(best), leaving out
+    those with ``mark[k] == stamp`` (none for a negative stamp: ``closest_triangle``
+    passes a constant -1, so the check compiles away on the controller's path)."""
     stack_node = np.empty(STACK_DEPTH, dtype=np.int64)
     stack_d2 = np.empty(STACK_DEPTH)
     top = 0
-    stack_node[0] = 0
-    stack_d2[0] = _dist2_to_node(px, py, pz, t.box, t.obb, 0)
+    stack_node[0] = root
+    stack_d2[0] = _dist2_to_node(px, py, pz, t.box, t.obb, root)
     while top >= 0:
         node = stack_node[top]
         nd2 = stack_d2[top]
@@ -321,6 +376,8 @@ def _descend(  # pragma: no cover - compiled
         if t.link[node, 1] < 0:
             first = t.link[node, 0]
             for k in range(first, first - t.link[node, 1]):
+                if stamp >= 0 and mark[k] == stamp:
+                    continue
                 # the distance to the plane bounds the distance to the triangle
                 h = t.tri[k, 9] * px + t.tri[k, 10] * py + t.tri[k, 11] * pz - t.tri[k, 12]
                 if h * h >= best:

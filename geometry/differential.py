@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import igl
 import numba
@@ -19,9 +19,9 @@ CURVATURE_RADIUS = 5
 # largest |k|; vertices above the cap are outliers (reported, their tensors clipped)
 KAPPA_PERCENTILE = 99.9
 OUTLIER_FACTOR = 1.25
-# reach: the ball around v + t n must keep this fraction of t clear of the mesh farther
-# than REACH_EXCLUSION median edges from v (its own sheet); the bisection's steps (the
-# reach to 2^-16 of the search radius)
+# reach: the ball around v + t n must keep this fraction of t clear of every sheet but
+# v's own, the mesh connected to v within REACH_EXCLUSION median edges of it; the
+# bisection's steps (the reach to 2^-16 of the search radius)
 REACH_CLEARANCE = 0.9
 REACH_EXCLUSION = 4.0
 REACH_BISECTIONS = 16
@@ -156,35 +156,178 @@ def reach(
     limit: float,
 ) -> Reach:
     """The distance along each vertex normal at which another sheet of the surface (a
-    fold, a limb, the next turn of a scroll) comes close: the largest t <= ``limit`` at
-    which the ball of radius REACH_CLEARANCE t around v + t n (either side) holds no
-    point of the mesh, by bisection where the ball at ``limit`` is not empty. For
-    parallel sheets a gap g apart that is g / 1.9, 5% beyond the medial surface at g / 2
-    (d_max = 0.8 of it stays below g / 2). The mesh within REACH_EXCLUSION median edges
-    of v is its own sheet and does not count: its faces tilt from the vertex normal on
-    a rough scan (by more than the clearance's 26 degrees at 1 mm noise on 2 mm edges)
-    and its chords lie up to kappa h^2 / 8 inside a curved surface (curvature itself is
-    kappa_max's business). The clearance lets the tree prune where every face is about
-    t away (the centre of a sphere's cap: all of a 1M-face cap in a few seconds). Robust
-    as kappa_max is: a noise spike poking into a few balls is outvoted by the area. A
-    gap below about REACH_EXCLUSION edges is not seen. The balls go along the normals
-    averaged over REACH_EXCLUSION rings, the sheet's direction at the exclusion's scale:
-    a scan's noise tilts a vertex's own normal past the clearance's 26 degrees (0.5 mm
-    on 2 mm edges: 0.2% of the phantom's vertices), and its ball met the vertex's own
-    sheet just beyond the exclusion (test_redteam_s15_geometry). ``tree``: the tree of
-    (V, F).
+    fold, a limb, the next turn of a scroll, the overlapping flaps of a tube cut open)
+    comes close: the largest t <= ``limit`` at which the ball of radius REACH_CLEARANCE t
+    around v + t n (either side) holds no point of another sheet. For parallel sheets a
+    gap g apart that is g / 1.9, 5% beyond the medial surface at g / 2 (d_max = 0.8 of
+    it stays below g / 2). The balls are not nested: such a sheet meets them from
+    t = g / 1.9 to 10 g. Where the ball at ``limit`` meets another sheet, the balls are
+    tried upwards from 2^-16 of ``limit`` to the first that meets one, then bisected
+    below it. A gap below ``limit`` / 10 is not seen: the ball at ``limit`` has passed
+    beyond it (one ball a decade further down would cost another tree search per vertex
+    and side: docs/geometry.md).
+
+    The vertex's own sheet, which does not count, is the mesh connected to v within
+    REACH_EXCLUSION median edges of it: the faces touching a vertex that a path along
+    edges from v reaches without leaving that ball. Its faces tilt from the vertex
+    normal on a rough scan (by more than the clearance's 26 degrees at 1 mm noise on
+    2 mm edges) and its chords lie up to kappa h^2 / 8 inside a curved surface
+    (curvature itself is kappa_max's business). A face as near whose path to v leaves
+    the ball (across a slit, a fold pressed together) is another sheet, however close;
+    the tree leaves the own faces out of the search (marks, ``bvh.closest_within``), so
+    one of them nearer to the ball's centre hides nothing behind it. The sheet is walked
+    the first time a ball meets anything (the vertex's own triangles are marked before
+    any). The clearance lets the tree prune where every face is about t away (the
+    centre of a sphere's cap: all of a 1M-face cap in a few seconds). Robust as
+    kappa_max is: a noise spike poking
+    into a few balls is outvoted by the area. The balls go along the normals averaged
+    over REACH_EXCLUSION rings, the sheet's direction at the exclusion's scale: a
+    scan's noise tilts a vertex's own normal past the clearance's 26 degrees (0.5 mm on
+    2 mm edges: 0.2% of the phantom's vertices), and its ball met the vertex's own sheet
+    just beyond the exclusion (test_redteam_s15_geometry). ``tree``: the tree of (V, F);
+    no two vertices at one position (the validation refuses them).
     """
-    exclusion = REACH_EXCLUSION * float(np.median(igl.edge_lengths(V, F)))
-    ring = igl.adjacency_matrix(F) + sp.identity(len(V), format="csr")
-    sheet = np.asarray(normals)
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    tri = np.ascontiguousarray(tree.tri)
+    corners = _leaf_corners(V.view(np.int64), tri.view(np.int64))
+    tri_start, tris = _incidence(corners, len(V))
+    adj_start, adj = _neighbours(corners, tri_start, tris)
+    exclusion = REACH_EXCLUSION * float(np.median(_edge_lengths(tri)))
+    sheet = np.asarray(normals, dtype=np.float64)
     for _ in range(int(REACH_EXCLUSION)):
-        sheet = ring @ sheet
+        sheet = _ring_sum(sheet, adj_start, adj)
     length = np.linalg.norm(sheet, axis=1, keepdims=True)
     # (the two sides of a knife edge can cancel: its own normal then)
     sheet = np.where(length > 1e-9, sheet / np.maximum(length, 1e-300), normals)
-    per_vertex = _reach(V, np.ascontiguousarray(sheet), tuple(tree), float(limit), exclusion)
+    per_vertex = _reach(
+        V,
+        np.ascontiguousarray(sheet),
+        tuple(tree),
+        float(limit),
+        exclusion,
+        adj_start,
+        adj,
+        tri_start,
+        tris,
+    )
     radius = _area_percentile(per_vertex, V, F, 100.0 - KAPPA_PERCENTILE)
     return Reach(radius if radius < limit else float("inf"), per_vertex)
+
+
+@numba.njit(cache=True)
+def _slot(bits: NDArray[np.int64], at: int, mask: int) -> np.int64:  # pragma: no cover
+    """A hash table slot for the point whose coordinates' bits are ``bits[at:at + 3]``."""
+    h = np.uint64(bits[at]) * np.uint64(0x9E3779B97F4A7C15)
+    h ^= np.uint64(bits[at + 1]) * np.uint64(0xC2B2AE3D27D4EB4F)
+    h ^= np.uint64(bits[at + 2]) * np.uint64(0x165667B19E3779F9)
+    return np.int64((h ^ (h >> np.uint64(29))) & np.uint64(mask))
+
+
+@numba.njit(cache=True)
+def _leaf_corners(  # pragma: no cover - compiled
+    V_bits: NDArray[np.int64], tri_bits: NDArray[np.int64]
+) -> NDArray[np.int64]:
+    """(M, 3) the vertex ids of each leaf-order triangle's corners, found by their exact
+    coordinates (the tree copies them from V) in a hash table: ``reach`` gets the tree
+    without its leaf order."""
+    n = V_bits.shape[0]
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    mask = size - 1
+    flat = V_bits.ravel()
+    table = np.full(size, -1, dtype=np.int64)
+    for j in range(n):
+        s = _slot(flat, 3 * j, mask)
+        while table[s] >= 0:
+            s = (s + 1) & mask
+        table[s] = j
+    out = np.empty((tri_bits.shape[0], 3), dtype=np.int64)
+    for k in range(tri_bits.shape[0]):
+        row = tri_bits[k]
+        for c in range(3):
+            s = _slot(row, 3 * c, mask)
+            j = table[s]
+            while j >= 0 and not (
+                flat[3 * j] == row[3 * c]
+                and flat[3 * j + 1] == row[3 * c + 1]
+                and flat[3 * j + 2] == row[3 * c + 2]
+            ):
+                s = (s + 1) & mask
+                j = table[s]
+            out[k, c] = j
+    return out
+
+
+@numba.njit(cache=True)
+def _incidence(  # pragma: no cover - compiled
+    corners: NDArray[np.int64], n: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Each vertex's triangles: ``tris[start[j]:start[j + 1]]`` (leaf order)."""
+    start = np.zeros(n + 1, dtype=np.int64)
+    for j in corners.ravel():
+        start[j + 1] += 1
+    start = np.cumsum(start)
+    fill = start[:-1].copy()
+    tris = np.empty(corners.size, dtype=np.int64)
+    for k in range(corners.shape[0]):
+        for c in range(3):
+            j = corners[k, c]
+            tris[fill[j]] = k
+            fill[j] += 1
+    return start, tris
+
+
+@numba.njit(cache=True)
+def _neighbours(  # pragma: no cover - compiled
+    corners: NDArray[np.int64], tri_start: NDArray[np.int64], tris: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Each vertex's neighbours along edges: ``adj[start[j]:start[j + 1]]``, as libigl's
+    ``adjacency_matrix``, from the incidence in one pass (a third of its time)."""
+    n = tri_start.shape[0] - 1
+    seen = np.full(n, -1, dtype=np.int64)
+    start = np.zeros(n + 1, dtype=np.int64)
+    adj = np.empty(2 * tris.shape[0], dtype=np.int64)  # at most two per incidence
+    top = 0
+    for j in range(n):
+        seen[j] = j
+        for a in range(tri_start[j], tri_start[j + 1]):
+            for c in range(3):
+                u = corners[tris[a], c]
+                if seen[u] != j:
+                    seen[u] = j
+                    adj[top] = u
+                    top += 1
+        start[j + 1] = top
+    return start, adj[:top].copy()
+
+
+@numba.njit(cache=True)
+def _ring_sum(  # pragma: no cover - compiled
+    X: NDArray[np.float64], start: NDArray[np.int64], adj: NDArray[np.int64]
+) -> NDArray[np.float64]:
+    """Each row plus its neighbours' rows: (A + I) X for the 0/1 adjacency A."""
+    out = X.copy()
+    for j in range(X.shape[0]):
+        for a in range(start[j], start[j + 1]):
+            out[j] += X[adj[a]]
+    return out
+
+
+@numba.njit(cache=True)
+def _edge_lengths(tri: NDArray[np.float64]) -> NDArray[np.float64]:  # pragma: no cover
+    """(3M,) the triangles' edge lengths, each face's three (libigl's ``edge_lengths``)."""
+    out = np.empty(3 * tri.shape[0])
+    for k in range(tri.shape[0]):
+        for c in range(3):
+            a, b = 3 * c, 3 * ((c + 1) % 3)
+            dx, dy, dz = (
+                tri[k, b] - tri[k, a],
+                tri[k, b + 1] - tri[k, a + 1],
+                tri[k, b + 2] - tri[k, a + 2],
+            )
+            out[3 * k + c] = np.sqrt(dx * dx + dy * dy + dz * dz)
+    return out
 
 
 @numba.njit(cache=True)
@@ -194,29 +337,92 @@ def _reach(  # pragma: no cover - compiled
     tree: bvh.Fields,
     limit: float,
     exclusion: float,
+    adj_start: NDArray[np.int64],
+    adj: NDArray[np.int64],
+    tri_start: NDArray[np.int64],
+    tris: NDArray[np.int64],
 ) -> NDArray[np.float64]:
-    tri = tree[3]  # bvh.Tree.tri: corners first
-    out = np.full(V.shape[0], limit)
-    for i in range(V.shape[0]):
+    n = V.shape[0]
+    out = np.full(n, limit)
+    mark = np.full(tree[3].shape[0], -1, dtype=np.int64)  # mark[k] == i: on vertex i's sheet
+    seen = np.full(n, -1, dtype=np.int64)  # seen[j] == i: j on vertex i's sheet
+    queue = np.empty(n, dtype=np.int64)
+    parent, leaf = bvh.parents(tree)
+    lowest = limit * 0.5**REACH_BISECTIONS
+    for i in range(n):
+        for a in range(tri_start[i], tri_start[i + 1]):
+            mark[tris[a]] = i  # its own faces, before the walk finds the rest of its sheet
+        # a ball within the exclusion is searched for from beside the vertex (bvh)
+        near = leaf[tris[tri_start[i]]] if tri_start[i + 1] > tri_start[i] else 0
+        sheet = (i, V, exclusion, adj_start, adj, tri_start, tris, seen, queue, mark, parent, near)
         for side in (1.0, -1.0):
-            lo, hi, t = 0.0, limit, limit
-            for _ in range(REACH_BISECTIONS + 1):
-                x = V[i] + side * t * N[i]
-                k, _, u, v, w = bvh.closest_within(x[0], x[1], x[2], tree, REACH_CLEARANCE * t)
-                near = k >= 0
-                if near:  # the vertex's own neighbourhood does not count
-                    c = u * tri[k, 0:3] + v * tri[k, 3:6] + w * tri[k, 6:9]
-                    near = np.sum((c - V[i]) ** 2) > exclusion * exclusion
-                if not near:
-                    if t == limit:
-                        break
-                    lo = t
+            if not _meets(V[i] + side * limit * N[i], REACH_CLEARANCE * limit, tree, sheet):
+                continue
+            # the balls are not nested (another sheet g away meets them from g / 1.9 to
+            # 10 g): the first met upwards from the finest, then the bisection below it
+            t = lowest
+            while t <= limit and not _meets(
+                V[i] + side * t * N[i], REACH_CLEARANCE * t, tree, sheet
+            ):
+                t *= 2.0
+            if t > limit:
+                continue
+            lo, hi = (0.0 if t == lowest else 0.5 * t), t
+            for _ in range(REACH_BISECTIONS):
+                mid = 0.5 * (lo + hi)
+                if _meets(V[i] + side * mid * N[i], REACH_CLEARANCE * mid, tree, sheet):
+                    hi = mid
                 else:
-                    hi = t
-                t = 0.5 * (lo + hi)
-            else:
-                out[i] = min(out[i], lo)
+                    lo = mid
+            out[i] = min(out[i], lo)
     return out
+
+
+@numba.njit(cache=True)
+def _meets(  # pragma: no cover - compiled
+    x: NDArray[np.float64], radius: float, tree: bvh.Fields, sheet: tuple[Any, ...]
+) -> bool:
+    """Whether a sheet other than vertex ``sheet[0]``'s comes within ``radius`` of x; the
+    vertex's whole sheet is marked the first time anything does (``_own_sheet``)."""
+    i, seen = sheet[0], sheet[7]
+    parent = sheet[10]
+    start = sheet[11] if radius < 0.5 * sheet[2] else 0
+    k = bvh.closest_within(x[0], x[1], x[2], tree, radius, sheet[9], i, parent, start)[0]
+    if k >= 0 and seen[i] != i:
+        _own_sheet(*sheet[:10])
+        k = bvh.closest_within(x[0], x[1], x[2], tree, radius, sheet[9], i, parent, start)[0]
+    return k >= 0
+
+
+@numba.njit(cache=True)
+def _own_sheet(  # pragma: no cover - compiled
+    i: int,
+    V: NDArray[np.float64],
+    exclusion: float,
+    adj_start: NDArray[np.int64],
+    adj: NDArray[np.int64],
+    tri_start: NDArray[np.int64],
+    tris: NDArray[np.int64],
+    seen: NDArray[np.int64],
+    queue: NDArray[np.int64],
+    mark: NDArray[np.int64],
+) -> None:
+    """Stamp ``i`` on the vertices that edges from vertex i reach within ``exclusion`` of
+    it (``seen``) and on the triangles touching them (``mark``): a breadth-first walk."""
+    seen[i] = i
+    queue[0] = i
+    head, tail = 0, 1
+    while head < tail:
+        j = queue[head]
+        head += 1
+        for a in range(tri_start[j], tri_start[j + 1]):
+            mark[tris[a]] = i
+        for a in range(adj_start[j], adj_start[j + 1]):
+            u = adj[a]
+            if seen[u] != i and np.sum((V[u] - V[i]) ** 2) <= exclusion * exclusion:
+                seen[u] = i
+                queue[tail] = u
+                tail += 1
 
 
 def outlier_note(curv: Curvature, V: NDArray[np.float64], limit: int = 3) -> str:
