@@ -39,8 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     # a crash in a compiled extension (numba, pinocchio, MuJoCo) leaves the Python stack
-    # of every thread on stderr (the journal, under systemd), not just a signal number
-    faulthandler.enable()
+    # of every thread on stderr (the journal, under systemd), not just a signal number;
+    # on the process's own stderr (a caller's sys.stderr may have no descriptor), unless
+    # already on (python -X faulthandler, pytest)
+    if not faulthandler.is_enabled():
+        faulthandler.enable(sys.__stderr__)
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
