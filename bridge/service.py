@@ -96,6 +96,8 @@ def _second_line(  # pragma: no cover - compiled
 
 
 STOP_SLICE = 0.05  # s: run_cycle returns at least this often, so a stop flag takes effect
+# s of arm time or of wall-clock between two Lifecycle frames (docs/protocol.md: <= 100 Hz)
+LIFECYCLE_INTERVAL = 0.01
 SEQ_AMBIGUOUS = 128  # missed cycles after which an 8-bit seq cannot say how many were lost
 LIBFRANKA_RATE = 1000.0  # Nm/s: libfranka's kMaxTorqueRate, our default and ceiling
 
@@ -352,6 +354,9 @@ class ServiceLoop:
         self._enable_by = math.inf  # _now: the request expires without a state by then
         self._enable_every = max(round(0.01 * rate_hz), 1)  # resend at <= 100 Hz
         self._lifecycle_counter = 0
+        # the last Lifecycle frame's time (_now) and arm time, and a command held back
+        self._lifecycle_sent = self._lifecycle_arm = -math.inf
+        self._lifecycle_waiting: int | None = None
 
     # -- lifecycle commands (outside the loop; typed errors are fine here) ------------
 
@@ -424,6 +429,8 @@ class ServiceLoop:
             raise RuntimeError(f"run_cycle in state {self.state.value}")
         if self.requests is not None and not self.requests.empty():
             self._serve_requests()
+        if self._lifecycle_waiting is not None:
+            self._lifecycle(self._lifecycle_waiting)
         arm = self._take_state()
         if arm is not None:
             self._lifecycle_step(arm)
@@ -878,6 +885,24 @@ class ServiceLoop:
         self._guard.has_prev = False
 
     def _lifecycle(self, command: int) -> None:
+        """Send a Lifecycle command, at most one every LIFECYCLE_INTERVAL of arm time
+        (the bus's: the budget counts one every 10 ms of states) or, the arm silent, of
+        wall-clock: one asked for sooner waits for its slot (tried at each cycle's
+        start), the newest replacing a waiting one, so that a flood of control requests
+        (a disable storm: 350 Hz here before) cannot flood the bus with its
+        highest-priority frame. A brake request goes out at once: a FAULT answers zero
+        torque from its cycle on, and the arm must not sag meanwhile."""
+        now = _now()
+        slack = 1e-9  # (the float sum of 10 ms of periods)
+        if (
+            command != P.CMD_BRAKE
+            and self.arm_time - self._lifecycle_arm < LIFECYCLE_INTERVAL - slack
+            and now - self._lifecycle_sent < LIFECYCLE_INTERVAL
+        ):
+            self._lifecycle_waiting = command
+            return
+        self._lifecycle_waiting = None
+        self._lifecycle_sent, self._lifecycle_arm = now, self.arm_time
         self._lifecycle_counter = (self._lifecycle_counter + 1) % 256
         self.transport.send(
             P.LIFECYCLE_ID, P.encode_small(P.LIFECYCLE_ID, command, self._lifecycle_counter, 0)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import importlib.util
 import signal
 import socket
+import stat
+import threading
 import time
 from pathlib import Path
 
@@ -18,10 +20,11 @@ import numpy as np
 import pytest
 
 from meshimp.bridge import protocol as P
-from meshimp.bridge.ctl import ControlSocketError
+from meshimp.bridge.ctl import ControlServer, ControlSocketError
+from meshimp.bridge.ctl import send as ctl_send
 from meshimp.bridge.inproc import InprocTransport
 from meshimp.bridge.pythoncan import PythonCanTransport
-from meshimp.bridge.service import Lifecycle, ServiceLoop, WatchdogLimits
+from meshimp.bridge.service import LIFECYCLE_INTERVAL, Lifecycle, ServiceLoop, WatchdogLimits
 from meshimp.run import run_service
 from meshimp.schema import load
 from tests.test_hil import config  # noqa: F401 - the fixture
@@ -213,3 +216,98 @@ def test_a_second_service_refused_its_control_socket_sends_nothing_on_the_bus(
         first.close()
         arm.close()
     assert heard is None, heard
+
+
+def test_a_storm_of_control_requests_sends_at_most_a_lifecycle_frame_per_10_ms(
+    tmp_path: Path,
+) -> None:
+    """Sixteen clients ask ``disable`` at once while the loop is between two cycles; the
+    loop serves them all before its next state. The Lifecycle frame has the bus's
+    highest priority and its budget is 100 Hz (docs/protocol.md): one disable goes out,
+    the rest wait for the next slot (10 ms of arm time or of wall-clock), not sixteen
+    frames at once (a storm sent 350 Hz of them before). Every client is answered."""
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, FixedTorque(), RATE, WatchdogLimits())
+    server = ControlServer(tmp_path / "ctl.sock", loop.snapshot)
+    loop.requests = server.requests
+    loop.configure()
+    arm = Arm(theirs)
+    answers: list[dict[str, object]] = []
+    clients = [
+        threading.Thread(target=lambda: answers.append(ctl_send(server.path, {"cmd": "disable"})))
+        for _ in range(16)
+    ]
+    try:
+        _cycles(loop, arm, 3)
+        arm.answers()
+        for c in clients:
+            c.start()
+        end = time.monotonic() + 30.0
+        while server.requests.qsize() < 16:  # all of them queued for the loop
+            assert time.monotonic() < end, "the requests never reached the loop"
+            time.sleep(0.001)
+        t0 = time.monotonic()
+        _cycles(loop, arm, 1)
+        took = time.monotonic() - t0
+        for c in clients:
+            c.join(30.0)
+        frames = [a for fid, a in arm.answers() if fid == P.LIFECYCLE_ID]
+        _cycles(loop, arm, 31)  # 10 ms of arm time: the waiting one goes out
+        later = [a for fid, a in arm.answers() if fid == P.LIFECYCLE_ID]
+    finally:
+        server.close()
+    assert answers == [{"ok": True, "state": "inactive"}] * 16, answers
+    assert 1 <= len(frames) <= 1 + took // LIFECYCLE_INTERVAL, (frames, took)
+    assert [f[0] for f in frames + later] == [P.CMD_DISABLE] * len(frames + later)
+    assert len(later) == 1, later
+
+
+@pytest.mark.parametrize("target", ["stale-socket", "file", "dangling"])
+def test_a_symlink_planted_at_the_control_socket_is_refused_and_left(
+    target: str, tmp_path: Path
+) -> None:
+    """A symlink at the control socket's path (to another service's stale socket, to a
+    file, to nothing): refused at start, never followed, and the link and what it
+    points to are left as they are (a stale socket is removed only at the path itself)."""
+    where = tmp_path / "elsewhere"
+    if target == "stale-socket":
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.bind(str(where))  # closed without listening: stale
+    elif target == "file":
+        where.write_text("keep me\n")
+    link = tmp_path / "ctl.sock"
+    link.symlink_to(where)
+    with pytest.raises(ControlSocketError, match="not a socket; left as it is"):
+        ControlServer(link, dict)
+    assert link.is_symlink() and link.readlink() == where
+    if target == "stale-socket":
+        assert stat.S_ISSOCK(where.lstat().st_mode)
+    elif target == "file":
+        assert where.read_text() == "keep me\n"
+
+
+@pytest.mark.parametrize(
+    ("shift", "why"), [(0, "duplicate states"), (-5, "out-of-order states")], ids=["repeat", "back"]
+)
+def test_a_drive_repeating_or_going_back_in_seq_faults_and_nothing_is_answered_twice(
+    shift: int, why: str, udp_key: Path
+) -> None:
+    """ACTIVE, the drive sends three states of the seq it just sent (a frozen cycle
+    counter) or of one five back: no torque for any of them, the FAULT at the third
+    (``duplicate_cycles``, ``out_of_order_cycles``: 3), no controller torque after."""
+
+    def replay(arm: LockstepArm, pid: int) -> list[P.TorqueFrame | None]:
+        seq = arm.send()
+        first = arm.answer(seq, 5.0)
+        arm.torques.clear()
+        old = (seq + shift) % 256
+        data = P.encode_state(P.ArmState(old, P.STATUS_ENABLED, ZERO, ZERO, ZERO, np.zeros(6)))
+        for _ in range(3):  # (apart: each one read, not the newest of a queue)
+            arm.link.send(P.STATE_ID, data)
+            time.sleep(0.02)
+        return [first, arm.step()]
+
+    status, arm, (first, nxt), after = _session(udp_key, replay)
+    assert first is not None and first.flags & P.FLAG_ENABLE
+    assert status["state"] == "fault" and why in status["last_fault"], status
+    assert not _enabled([nxt, *after]) and not _enabled(list(arm.torques)), arm.torques
