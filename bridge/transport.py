@@ -13,6 +13,7 @@ import errno
 import importlib
 import ipaddress
 import math
+import os
 import re
 import select
 import socket
@@ -44,6 +45,7 @@ from meshimp.geometry.errors import shown
 # the newest state, and a flood of them cannot hold a wait past its deadline
 LATE_FRAMES = 32
 FD_SETSIZE = 1024  # Linux's: select() takes descriptors below it
+IFNAMSIZ = 16  # Linux's: an interface's name and its closing NUL
 BACKENDS = {
     "inproc": ("meshimp.bridge.inproc", "InprocTransport"),
     "udp": ("meshimp.bridge.udp", "UdpTransport"),
@@ -252,6 +254,25 @@ class BusConfig(BaseModel):
                 )
             )
         refuse(*problems)
+        return self
+
+    @model_validator(mode="after")
+    def _channel_is_an_interface_name(self) -> BusConfig:
+        """socketcan: a name the kernel gives an interface (``dev_valid_name``); one it
+        cannot was found missing only at start, its ``ip link add`` hint failing too."""
+        name = self.channel
+        if self.transport == "socketcan" and (
+            not 0 < len(os.fsencode(name)) < IFNAMSIZ
+            or name in (".", "..")
+            or any(c in "/:" or c.isspace() for c in name)
+        ):
+            refuse(
+                (
+                    ("channel",),
+                    f"{show(name)} is no network interface's name (1 to {IFNAMSIZ - 1} "
+                    "bytes, no spaces, '/' or ':'; can0, vcan0)",
+                )
+            )
         return self
 
     @model_validator(mode="after")

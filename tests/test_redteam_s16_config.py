@@ -120,6 +120,26 @@ def test_a_bus_host_that_is_no_host_is_refused_naming_the_field(
     assert line.startswith(says) and len(line) < 400, line[:500]
 
 
+@pytest.mark.parametrize(
+    "channel", ["not a channel", "c" * 100_000, "can/0", "", "can0:1"], ids=str.__len__
+)
+def test_a_socketcan_channel_no_interface_can_be_named_is_refused_at_load(
+    shipped: Path,  # noqa: F811
+    capsys: pytest.CaptureFixture[str],
+    channel: str,
+) -> None:
+    """Before, the check passed it and the run said "socketcan: no interface '...' (ip
+    link add dev ... type vcan ...)", quoting all of it twice and a command that fails
+    too: the kernel names an interface in 1 to 15 bytes, no spaces, '/' or ':'."""
+    p = _config(shipped, BUS, f'  channel: "{channel}"')
+    p.write_text(p.read_text().replace("transport: udp", "transport: socketcan"))
+    (line,) = _check(capsys, p)
+    assert line.startswith("bus.channel: '") and len(line) < 300, line[:500]
+    assert line.endswith(
+        "is no network interface's name (1 to 15 bytes, no spaces, '/' or ':'; can0, vcan0)"
+    )
+
+
 def test_run_names_the_field_of_a_host_that_does_not_resolve(
     shipped: Path,  # noqa: F811
 ) -> None:
