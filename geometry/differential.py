@@ -389,26 +389,18 @@ def _meets(  # pragma: no cover - compiled
     start = sheet[11] if radius < 0.5 * sheet[2] else 0
     k = bvh.closest_within(x[0], x[1], x[2], tree, radius, sheet[9], i, parent, start)[0]
     if k >= 0 and seen[i] != i:
-        _own_sheet(*sheet[:10])
+        _own_sheet(sheet)
         k = bvh.closest_within(x[0], x[1], x[2], tree, radius, sheet[9], i, parent, start)[0]
     return k >= 0
 
 
 @numba.njit(cache=True)
-def _own_sheet(  # pragma: no cover - compiled
-    i: int,
-    V: NDArray[np.float64],
-    exclusion: float,
-    adj_start: NDArray[np.int64],
-    adj: NDArray[np.int64],
-    tri_start: NDArray[np.int64],
-    tris: NDArray[np.int64],
-    seen: NDArray[np.int64],
-    queue: NDArray[np.int64],
-    mark: NDArray[np.int64],
-) -> None:
+def _own_sheet(sheet: tuple[Any, ...]) -> None:  # pragma: no cover - compiled
     """Stamp ``i`` on the vertices that edges from vertex i reach within ``exclusion`` of
-    it (``seen``) and on the triangles touching them (``mark``): a breadth-first walk."""
+    it (``seen``) and on the triangles touching them (``mark``): a breadth-first walk.
+    ``sheet``: (i, V, exclusion, adj_start, adj, tri_start, tris, seen, queue, mark, ...)
+    as ``_reach`` makes it."""
+    i, V, exclusion, adj_start, adj, tri_start, tris, seen, queue, mark = sheet[:10]
     seen[i] = i
     queue[0] = i
     head, tail = 0, 1
