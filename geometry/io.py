@@ -40,6 +40,12 @@ MAX_FACES = 1_000_000
 # PLY under 120); the read of a mesh of at most n faces stops at n times this (a sparse
 # file of 20 GB, made at once, was read whole into memory before any check)
 MAX_BYTES_PER_FACE = 512
+# the most faces of a raw scan that ``mesh prepare`` and ``register`` read (one rule, so
+# a pose registered on the raw scan holds for the prepared one): more than the
+# controller's MAX_FACES, which prepare makes of it; a torso's 0.3 m^2 scanned at 0.3 mm
+# edges is 7.7 million faces. Its file is refused unread above MAX_BYTES_PER_FACE times
+# this (5.12 GB), a parse of 10^7 faces takes some 10 GB already
+MAX_SCAN_FACES = 10_000_000
 
 # A patient surface spans centimetres to about a metre; anything outside this band is
 # almost surely a units mistake (a torso in mm read as m spans hundreds of "metres").
@@ -373,13 +379,17 @@ def read_bytes(path: Path, max_bytes: int | None = MAX_FACES * MAX_BYTES_PER_FAC
                 raise MeshFileError(f"{shown(path)}: {kind}, not a regular file")
             if max_bytes is None:
                 return fh.read()
-            data = b"" if st.st_size > max_bytes else fh.read(max_bytes + 1)
+            # (a read of n bytes takes n of memory at once: the size first, more only if
+            # there is more, a file growing meanwhile or a /proc file whose size says 0)
+            data = b"" if st.st_size > max_bytes else fh.read(st.st_size + 1)
+            if len(data) > st.st_size:
+                data += fh.read(max_bytes + 1 - len(data))
             if st.st_size > max_bytes or len(data) > max_bytes:
                 faces = max_bytes // MAX_BYTES_PER_FACE
                 size = max(st.st_size, len(data))
                 raise MeshFileError(
                     f"{shown(path)}: {size / 1e6:.0f} MB, more than a mesh of {faces} faces "
-                    f"takes ({MAX_BYTES_PER_FACE} bytes a face)"
+                    f"takes ({MAX_BYTES_PER_FACE} bytes a face: {max_bytes / 1e6:.0f} MB)"
                 )
             return data
     except OSError as exc:
@@ -387,13 +397,13 @@ def read_bytes(path: Path, max_bytes: int | None = MAX_FACES * MAX_BYTES_PER_FAC
 
 
 def read_mesh(
-    path: str | Path, max_faces: int | None = None
+    path: str | Path, max_faces: int = MAX_SCAN_FACES
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """``parse_mesh`` of the file's bytes (Raises: as it, and MeshFileError: the file
-    cannot be read)."""
+    """``parse_mesh`` of the file's bytes, at most ``max_faces`` faces and their bytes
+    (by default a raw scan's: ``mesh prepare``'s and ``register``'s read). Raises: as
+    ``parse_mesh``, and MeshFileError: the file cannot be read or is larger."""
     p = checked_path(path)
-    limit = None if max_faces is None else max_faces * MAX_BYTES_PER_FACE
-    return parse_mesh(read_bytes(p, limit), p, max_faces)
+    return parse_mesh(read_bytes(p, max_faces * MAX_BYTES_PER_FACE), p, max_faces)
 
 
 def parse_mesh(
@@ -414,7 +424,7 @@ def parse_mesh(
         path: an .stl, .obj or .ply file.
         max_faces: refuse more faces (triangles) than this: a binary STL's by its
             header, before its triangles are read; any other once trimesh parsed it,
-            before the weld. None: any number (``mesh prepare`` reads any scan).
+            before the weld. None: any number.
 
     Returns:
         V (N, 3) float64 in the file's units and F (M, 3) int64.
@@ -427,6 +437,8 @@ def parse_mesh(
     p = path
     name = shown(p)
     kind = p.suffix.lower()[1:]
+    if not data:  # (trimesh's words for it differ by format: 'Not a ply file!')
+        raise MeshFileError(f"{name}: empty file (0 bytes)")
     text = ""
     if kind == "stl":
         _fits(_check_stl(data, name), max_faces, p)
@@ -489,11 +501,17 @@ def _weld(
 def _fits(faces: int | None, limit: int | None, path: Path) -> None:
     """Refuse ``faces`` (None: not known yet) above ``limit`` (None: any), naming the
     ``mesh prepare`` that makes the mesh coarser: its faces go as 1 / edge^2, so
-    edges sqrt(faces / limit) times longer make about ``limit``."""
+    edges sqrt(faces / limit) times longer make about ``limit``; above a raw scan's
+    limit (prepare's own read), the scanner's software."""
     if faces is None or limit is None or faces <= limit:
         return
-    longer = np.ceil(10 * np.sqrt(faces / limit)) / 10
     name = shown(path)
+    if limit >= MAX_SCAN_FACES:  # (mesh prepare's own read: nothing here makes it coarser)
+        raise MeshFileError(
+            f"{name}: {faces} faces, more than the {limit} of a raw scan mesh prepare and "
+            "register read; decimate it in the scanner's software first"
+        )
+    longer = np.ceil(10 * np.sqrt(faces / limit)) / 10
     raise MeshFileError(
         f"{name}: {faces} faces, more than the {limit} the controller takes; make it coarser: "
         f"meshimp mesh prepare {name} --out OUT{path.suffix.lower()} --edge MM (MM at least "
@@ -682,7 +700,10 @@ def to_metres(V: NDArray[np.float64], units: str, where: str) -> NDArray[np.floa
         UnitsError: unknown units, or an extent outside ``EXTENT_RANGE_M``.
     """
     if units not in UNITS:
-        raise UnitsError(f"{where}: unknown units {units!r}; allowed: {', '.join(UNITS)}")
+        raise UnitsError(
+            f"{where}: unknown units {units!r}; allowed: {', '.join(UNITS)} (a mesh in inches: "
+            f"{_INCHES})"
+        )
     Vm = V * UNITS[units]
     extent = float(np.max(np.ptp(Vm, axis=0))) if len(Vm) else 0.0
     lo, hi = EXTENT_RANGE_M
@@ -696,6 +717,10 @@ def to_metres(V: NDArray[np.float64], units: str, where: str) -> NDArray[np.floa
 
 
 _NAMES = {"m": "metres", "cm": "centimetres", "mm": "millimetres"}
+INCH = 0.0254  # m
+# inches are no unit a config's surface takes: the file is converted (an inch file given
+# as cm is 2.54 times too small, a plausible size, so its extent cannot tell)
+_INCHES = "scale it by 25.4 and declare units: mm"
 
 
 def _units_hint(extent: float, units: str) -> str:
@@ -712,6 +737,8 @@ def _units_hint(extent: float, units: str) -> str:
         return f"no units of {', '.join(UNITS)} make it {lo} m to {hi} m across: check the file"
     also = [u for u in others if u != units and lo <= extent * UNITS[u] <= hi]
     alternatives = "".join(f"; or {u}: {extent * UNITS[u]:.3g} m across" for u in also)
+    if lo <= extent * INCH <= hi:
+        alternatives += f"; or inches: {extent * INCH:.3g} m across, {_INCHES}"
     return (
         f"the mesh is probably in {_NAMES[best]}: declare units: {best} "
         f"({extent * UNITS[best]:.3g} m across{alternatives})"

@@ -11,7 +11,7 @@ Steps, each reported (counts, what changed) and each with a default:
    cut along edges into one disk;
 3. fill the small holes inside the region (Delaunay in the hole's plane, faired by a
    biharmonic solve);
-4. remesh to a target edge length (libigl decimation, trimesh subdivision), checked
+4. remesh to a target edge length (longest-edge bisection, libigl decimation), checked
    against the repaired input within a tolerance;
 5. denoise: Taubin's non-shrinking low-pass (trimesh), the rim smoothed along itself.
 
@@ -55,8 +55,20 @@ MERGE_TOLERANCE = 1e-6
 MIN_COMPONENT_FRACTION = 0.05
 # holes up to this diameter (perimeter / pi) are filled, m
 MAX_HOLE_DIAMETER = 0.03
-# default target edge length: the input's median edge, at least this, m
+LARGER = "larger than --max-hole"  # why a large hole is left (the others: the fill's)
+# default target edge length: the input's (``edge_scale``), at least this, m
 MIN_DEFAULT_EDGE = 2e-3
+# a remesh to edge h splits edges longer than SPLIT_RATIO h (longest-edge bisection: a
+# right isosceles face of legs h has its hypotenuse so long) where the mesh's median
+# edge is coarser than h by REMESH_BAND, and decimates where its faces outnumber
+# equilateral ones of edge h by DECIMATE_RATIO: the count of edge h / sqrt(2), as the
+# split leaves a coarse equilateral mesh (up to 6 faces of each, 1.8 times the count
+# of edge h on the phantom, 2.15 -> 1.2 mm)
+SPLIT_RATIO = float(np.sqrt(2.0))
+REMESH_BAND = 1.25
+DECIMATE_RATIO = 2.0
+# the most faces the split may make on its way (needles split along, then decimated)
+MAX_SPLIT_FACES = 4 * MAX_FACES
 # Taubin (1995) lambda|mu low-pass: pass band k_PB = 1/lambda - 1/nu = 0.11
 TAUBIN_LAMBDA = 0.5
 TAUBIN_NU = 0.53
@@ -66,7 +78,12 @@ SMOOTH_ITERATIONS = 40  # single steps (20 lambda|mu pairs) at the target edge l
 MAX_SMOOTH_ITERATIONS = 1000
 # the remeshed surface stays within this distance of the repaired input, m
 REMESH_TOLERANCE = 0.5e-3
-REMESH_RETRIES = 4  # each retry shortens the target edge by REMESH_SHRINK
+# each retry shortens a given --edge by REMESH_SHRINK (it stays near what was asked, or
+# is refused); the default edge (ours to choose: a CAD strip mesh's is its faces' mean
+# area, 29 mm for 64 strips of a half cylinder of 50 mm, where 6.5 mm meets 0.5 mm) as
+# a chord's sag goes, by the square root of the tolerance over the distance found (with
+# a 10% margin), at least REMESH_SHRINK and at most by half
+REMESH_RETRIES = 4
 REMESH_SHRINK = 0.8
 # the ROI radius shrinks by this factor until the cut is a disk, at most ROI_RETRIES
 ROI_SHRINK = 0.97
@@ -87,7 +104,8 @@ class Options(NamedTuple):
 
     roi_center: (3,) point near the surface, in the mesh's frame; None: whole mesh.
     roi_radius: geodesic radius of the region of interest.
-    edge_length: target edge length; None: the input's median, >= MIN_DEFAULT_EDGE.
+    edge_length: target edge length; None: the input's (``edge_scale``), at least
+        MIN_DEFAULT_EDGE.
     smooth_iterations: Taubin steps (0: no smoothing).
     max_hole: largest hole diameter (perimeter / pi) that is filled.
     tolerance: largest distance of the remeshed surface from the repaired input.
@@ -138,7 +156,7 @@ def repair(
     # (validate._unjoined_twins) are one vertex here, as its message says
     # (by distance: libigl's merge rounds to a grid of the tolerance, and a pair closer
     # than it across a cell's side stayed two, a slit in the weld)
-    seam = SLIVER_RATIO * float(np.median(igl.edge_lengths(V, F))) if len(F) else 0.0
+    seam = SLIVER_RATIO * edge_scale(V, F) if len(F) else 0.0
     pairs = cKDTree(V).query_pairs(max(MERGE_TOLERANCE * diag, seam), output_type="ndarray")
     n = len(V)
     close = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
@@ -148,7 +166,7 @@ def repair(
     info["merged_vertices"] = int(n - n_kept)
     V, F = np.ascontiguousarray(V[first]), np.ascontiguousarray(label[F].astype(np.int64))
 
-    V, F, info["degenerate_faces"] = _drop_degenerate(V, F)
+    V, F, info["degenerate_faces"] = _drop_degenerate(V, F, edge_scale(V, F))
     if len(F) == 0:  # (libigl's manifold checks of no face ask for all memory there is)
         raise DegenerateFaceError(
             f"{where}: every face is degenerate (a repeated vertex or zero area): no surface"
@@ -227,12 +245,21 @@ def _first_copy(V_split: Float, original: Int) -> Float:
     return out
 
 
-def _drop_degenerate(V: Float, F: Int) -> tuple[Float, Int, int]:
+def edge_scale(V: Float, F: Int) -> float:
+    """A mesh's edge length: the median edge (``validate.clean``'s scale), or the edge of
+    equilateral faces of its mean area where that is shorter: a CAD export's strips are
+    needles whose median edge is the strips' length (0.3 m for 0.15 mm wide strips, each
+    face a sliver at that scale), where a scan's faces give 0.84-1.03 of the median."""
+    median = float(np.median(igl.edge_lengths(V, F)))
+    mean_area = float(igl.doublearea(V, F).sum()) / 2 / max(len(F), 1)
+    return min(median, float(np.sqrt(mean_area / (np.sqrt(3) / 4))))
+
+
+def _drop_degenerate(V: Float, F: Int, scale: float) -> tuple[Float, Int, int]:
     """Drop faces with a repeated vertex; collapse the shortest edge of zero-area ones and
-    of slivers (``validate.thin_faces``: a cap's apex joins the nearer end of its long
-    edge, which restores the faces it split)."""
+    of slivers at ``scale`` (``validate.thin_faces``: a cap's apex joins the nearer end
+    of its long edge, which restores the faces it split)."""
     dropped = 0
-    scale = float(np.median(igl.edge_lengths(V, F)))  # validate.clean's: every edge
     for _ in range(8):
         repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
         dropped += int(repeated.sum())
@@ -294,7 +321,8 @@ def fill_holes(V: Float, F: Int, max_diameter: float) -> tuple[Float, Int, dict[
     (a minimal-curvature patch, continuous in the tangent plane with its 2-ring).
 
     Returns:
-        V, F and a report: the holes filled and those left (centre, diameter).
+        V, F and a report: the holes filled and those left (centre, diameter, why:
+        larger than ``max_diameter``, or why it cannot be triangulated).
     """
     loops = [np.asarray(lp, dtype=np.int64) for lp in igl.boundary_loop_all(F)]
     info: dict[str, Any] = {"filled": [], "left": []}
@@ -306,13 +334,16 @@ def fill_holes(V: Float, F: Int, max_diameter: float) -> tuple[Float, Int, dict[
     for k, lp in enumerate(loops):
         if k == rim:
             continue
-        entry = {"centre": V[lp].mean(axis=0).tolist(), "diameter_mm": perim[k] / np.pi * 1e3}
+        entry: dict[str, Any] = {
+            "centre": V[lp].mean(axis=0).tolist(),
+            "diameter_mm": perim[k] / np.pi * 1e3,
+        }
         if perim[k] / np.pi > max_diameter:
-            info["left"].append(entry)
+            info["left"].append({**entry, "why": LARGER})
             continue
         patch = _triangulate_hole(V, F, lp, h)
-        if patch is None:
-            info["left"].append(entry)
+        if isinstance(patch, str):
+            info["left"].append({**entry, "why": patch})
             continue
         P_new, F_new = patch
         n0 = len(V)
@@ -324,10 +355,13 @@ def fill_holes(V: Float, F: Int, max_diameter: float) -> tuple[Float, Int, dict[
     return V, np.ascontiguousarray(F), info
 
 
-def _triangulate_hole(V: Float, F: Int, loop: Int, h: float) -> tuple[Float, Int] | None:
-    """New vertices (K, 3) and faces for one hole, or None if its outline is not simple
-    in its plane."""
+def _triangulate_hole(V: Float, F: Int, loop: Int, h: float) -> tuple[Float, Int] | str:
+    """New vertices (K, 3) and faces for one hole, or why it cannot be filled (its
+    outline passes a point twice or is not simple in its plane)."""
     P = V[loop]
+    twice = len(P) - len(np.unique(P, axis=0))
+    if twice:  # (a dropout pinched at a vertex the repair split: two copies there)
+        return f"its outline passes {twice} point(s) twice (a dropout pinched at a vertex)"
     c = P.mean(axis=0)
     _, _, vt = np.linalg.svd(P - c)
     e1, e2 = vt[0], vt[1]
@@ -343,10 +377,11 @@ def _triangulate_hole(V: Float, F: Int, loop: Int, h: float) -> tuple[Float, Int
     if len(inner):
         inner = inner[_inside(inner, Q) & (_distance_to_polygon(inner, Q) > 0.5 * h)]
     pts = np.vstack([Q, inner])
+    not_simple = "its outline is not simple seen along its mean normal (a hole over a fold)"
     try:
         tri = Delaunay(pts).simplices.astype(np.int64)
     except Exception:  # qhull refuses degenerate (collinear) outlines
-        return None
+        return not_simple
     tri = tri[_inside(pts[tri].mean(axis=1), Q)]
     # the outline must come out as edges and the count must be that of a disk
     want = {
@@ -356,7 +391,9 @@ def _triangulate_hole(V: Float, F: Int, loop: Int, h: float) -> tuple[Float, Int
         (min(a, b), max(a, b)) for t in tri for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
     }
     if not want <= have or len(tri) != n + 2 * len(inner) - 2:
-        return None
+        # (Delaunay's triangles need not keep a simple outline's edges where it is
+        # concave: the fill is unconstrained)
+        return not_simple if _crosses_itself(Q) else "its outline is too concave to fill"
     ids = np.concatenate([loop, len(V) + np.arange(len(inner))])
     F_new = ids[tri]
     # orientation: a loop edge a->b used by an old face is b->a in the new one
@@ -367,6 +404,23 @@ def _triangulate_hole(V: Float, F: Int, loop: Int, h: float) -> tuple[Float, Int
         F_new = F_new[:, ::-1]
     P_new = c + inner[:, :1] * e1 + inner[:, 1:] * e2
     return P_new, np.ascontiguousarray(F_new)
+
+
+def _crosses_itself(poly: Float) -> bool:
+    """Whether two edges of the closed polygon (n, 2) that share no corner cross."""
+    a, b = poly, np.roll(poly, -1, axis=0)
+    n = len(poly)
+
+    def side(p: Float, q: Float, r: Float) -> Float:  # sign of (q - p) x (r - p)
+        d1, d2 = q - p, r - p
+        return np.sign(d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0])
+
+    i, j = np.triu_indices(n, 2)
+    i, j = i[(j - i) < n - 1], j[(j - i) < n - 1]  # (the last edge meets the first)
+    cross = (side(a[i], b[i], a[j]) * side(a[i], b[i], b[j]) < 0) & (
+        side(a[j], b[j], a[i]) * side(a[j], b[j], b[i]) < 0
+    )
+    return bool(cross.any())
 
 
 def _inside(X: Float, poly: Float) -> NDArray[np.bool_]:
@@ -586,24 +640,103 @@ def _disk_defect(F: Int, n_vertices: int, TT: Int | None = None) -> str:
 # -- remesh and denoise ----------------------------------------------------------------
 
 
-def remesh(V: Float, F: Int, h: float) -> tuple[Float, Int, str]:
-    """Bring the median edge length to about ``h``: libigl's shortest-edge decimation
-    (midpoint collapses, topology kept) when the mesh is finer, trimesh's midpoint
-    subdivision when it is coarser by more than 25%.
+def remesh(V: Float, F: Int, h: float, where: str) -> tuple[Float, Int, str]:
+    """Bring the edges to about ``h``: where the median edge is coarser by more than
+    REMESH_BAND, split every edge longer than SPLIT_RATIO h at its midpoint
+    (``split_long_edges``); then, where the faces outnumber equilateral ones of edge h
+    by more than DECIMATE_RATIO (a finer mesh, or needles split along), libigl's
+    shortest-edge decimation to that count (midpoint collapses, topology kept). Needles
+    (a CAD export's strips: faces 2 area / (h median edge) would be fewer) are
+    decimated to that count first, which widens them to about h: a needle's split
+    along also halves its width at each diagonal it bisects, 8 times h's count of faces
+    for strips h wide, 20 times for strips of h / 20.
 
     Returns:
-        V, F and what was done ("decimated", "subdivided" or "kept").
+        V, F and what was done ("subdivided", "decimated", both or "kept").
+
+    Raises:
+        PrepareError: the split would make more than MAX_SPLIT_FACES faces.
     """
-    med = float(np.median(igl.edge_lengths(V, F)))
-    if med < h / 1.25:
-        area = float(igl.doublearea(V, F).sum() / 2)
-        target = max(4, int(area / (np.sqrt(3) / 4 * h * h)))
-        Vd, Fd, _, _ = igl.decimate(np.asfortranarray(V), np.asfortranarray(F, np.int32), target)
-        return np.ascontiguousarray(Vd), np.ascontiguousarray(Fd, dtype=np.int64), "decimated"
-    if med > 1.25 * h:
-        Vs, Fs = trimesh.remesh.subdivide_to_size(V, F, max_edge=1.25 * h)  # type: ignore[no-untyped-call]
-        return _compact(np.asarray(Vs, float), np.asarray(Fs, np.int64)) + ("subdivided",)
-    return V, F, "kept"
+    n_in, split = len(F), False
+    area = float(igl.doublearea(V, F).sum() / 2)
+    median = float(np.median(igl.edge_lengths(V, F)))
+    if median > REMESH_BAND * h:
+        V, F = _decimate(V, F, int(2 * area / (h * median)))
+        n = len(F)
+        V, F = split_long_edges(V, F, SPLIT_RATIO * h, where)
+        split, decimated = len(F) > n, n < n_in
+    else:
+        decimated = False
+    target = max(4, int(area / (np.sqrt(3) / 4 * h * h)))
+    if len(F) > DECIMATE_RATIO * target:
+        V, F = _decimate(V, F, target)
+        decimated = True
+    done = [what for what, did in (("subdivided", split), ("decimated", decimated)) if did]
+    return V, F, " and ".join(done) or "kept"
+
+
+def _decimate(V: Float, F: Int, faces: int) -> tuple[Float, Int]:
+    """libigl's shortest-edge decimation to ``faces`` (at least 4), if fewer."""
+    if len(F) <= max(4, faces):
+        return V, F
+    Vd, Fd, _, _ = igl.decimate(np.asfortranarray(V), np.asfortranarray(F, np.int32), max(4, faces))
+    return np.ascontiguousarray(Vd), np.ascontiguousarray(Fd, dtype=np.int64)
+
+
+def split_long_edges(V: Float, F: Int, max_edge: float, where: str) -> tuple[Float, Int]:
+    """Longest-edge bisection (Rivara) until no edge is longer than ``max_edge``: each
+    round splits the longest edge of each face above it at its midpoint, and the longest
+    edge of every face that then has a split edge (so each face is cut from its longest
+    edge: into 2, 3 or 4, never a hanging vertex). A needle's long edges are halved, its
+    short one kept, where trimesh's 1-to-4 subdivision halves both and keeps needles;
+    the angles stay at least half the input's (Rivara's bound).
+
+    Raises:
+        PrepareError: more than MAX_SPLIT_FACES faces.
+    """
+    while True:
+        directed = F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        pairs, eid = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True)
+        eid = eid.reshape(-1, 3)  # face f's edge k joins its corners k and k + 1
+        length = np.linalg.norm(V[pairs[:, 0]] - V[pairs[:, 1]], axis=1)
+        rows = np.arange(len(F))
+        longest = np.argmax(length[eid], axis=1)
+        split = np.zeros(len(pairs), dtype=bool)
+        split[eid[rows, longest][length[eid[rows, longest]] > max_edge]] = True
+        if not split.any():
+            return V, F
+        while True:  # a face with a split edge has its longest split too
+            more = split[eid].any(axis=1) & ~split[eid[rows, longest]]
+            if not more.any():
+                break
+            split[eid[more, longest[more]]] = True
+        mid = np.full(len(pairs), -1, dtype=np.int64)
+        mid[split] = len(V) + np.arange(int(split.sum()))
+        V = np.vstack([V, 0.5 * (V[pairs[split, 0]] + V[pairs[split, 1]])])
+        turn = (longest[:, None] + np.arange(3)) % 3  # corners a, b, c: a-b the longest
+        a, b, c = (F[rows, turn[:, k]] for k in range(3))
+        m, n, p = (mid[eid[rows, turn[:, k]]] for k in range(3))  # on a-b, b-c, c-a
+        cut = m >= 0
+        keep = F[~cut]
+        a, b, c, m, n, p = (x[cut] for x in (a, b, c, m, n, p))
+        # (a, m, c) and (m, b, c), each cut again where its other edge is split
+        right = np.where(
+            (n >= 0)[:, None],
+            np.column_stack([m, b, n, m, n, c]),
+            np.column_stack([m, b, c, m, b, c]),
+        ).reshape(-1, 2, 3)
+        left = np.where(
+            (p >= 0)[:, None],
+            np.column_stack([a, m, p, p, m, c]),
+            np.column_stack([a, m, c, a, m, c]),
+        ).reshape(-1, 2, 3)
+        halves = np.concatenate([left[:, 0], right[:, 0], left[p >= 0, 1], right[n >= 0, 1]])
+        F = np.ascontiguousarray(np.vstack([keep, halves]))
+        if len(F) > MAX_SPLIT_FACES:
+            raise PrepareError(
+                f"{where}: splitting its edges to {max_edge / SPLIT_RATIO * 1e3:.3g} mm makes "
+                f"more than {MAX_SPLIT_FACES} faces on the way: give a longer --edge"
+            )
 
 
 def smooth(V: Float, F: Int, iterations: int) -> Float:
@@ -686,7 +819,7 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
             f"{where}: closed surface (no boundary); the controller's parametrization needs a "
             f"disk: give a region of interest (--roi-center X Y Z --roi-radius R)"
         )
-    h_in = float(np.median(igl.edge_lengths(V, F)))
+    h_in = edge_scale(V, F)
     h = o.edge_length if o.edge_length is not None else max(h_in, MIN_DEFAULT_EDGE)
 
     point: Float | None = None
@@ -718,7 +851,7 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
                 f"meet --tolerance) makes about {faces:.3g} faces, more than {MAX_FACES}: "
                 "give a longer --edge or a larger --tolerance"
             )
-        Vr, Fr, action = remesh(V, F, h_used)
+        Vr, Fr, action = remesh(V, F, h_used, where)
         # off the rim, where decimation moves the outline itself; all samples if that
         # leaves too few (a target edge of the order of the surface's size)
         inner = _interior(Vr, Fr, 2 * max(h_in, min(h_used, 2 * h_in)))
@@ -729,14 +862,15 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
         if dev_max <= o.tolerance or action == "kept":
             break
         if attempt < REMESH_RETRIES:
-            h_used *= REMESH_SHRINK
+            h_used *= REMESH_SHRINK if o.edge_length is not None else _shrink(dev_max, o.tolerance)
     else:  # pragma: no cover - the last attempt always breaks out or keeps
         pass
     if dev_max > o.tolerance:
         raise PrepareError(
             f"{where}: remeshing to {h_used * 1e3:.2f} mm edges moves the surface up to "
             f"{dev_max * 1e3:.3f} mm, more than the tolerance {o.tolerance * 1e3:.3f} mm; "
-            f"give a shorter --edge or a larger --tolerance"
+            f"give a shorter --edge (about {h_used * _shrink(dev_max, o.tolerance) * 1e3:.2g} "
+            "mm) or a larger --tolerance"
         )
     report["remesh"] = {
         "action": action,
@@ -754,7 +888,8 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
     moved = np.linalg.norm(Vs - V, axis=1)
     # the smoothing thins faces too (a strip's corners pulled along the rim): collapse
     # them as the repair does, or the validation refuses the result as slivers
-    V, F, _ = _drop_degenerate(Vs, F)
+    # (at the validation's scale, the median edge)
+    V, F, _ = _drop_degenerate(Vs, F, float(np.median(igl.edge_lengths(Vs, F))))
     report["denoise"] = {
         "method": "taubin",
         "iterations": o.smooth_iterations,
@@ -769,7 +904,10 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
     if point is not None and o.roi_radius is not None:
         d = geodesic_from(V, F, point)
         full = disk_area(V, F, d, o.roi_radius)
-        V, F, cut = cut_disk(V, F, d, o.roi_radius, where)
+        try:
+            V, F, cut = cut_disk(V, F, d, o.roi_radius, where)
+        except PrepareError as exc:  # (a hole left within it: named, and why)
+            raise PrepareError(f"{exc}{_left(holes, o)}" if holes["left"] else str(exc)) from exc
         area = float(igl.doublearea(V, F).sum() / 2)
         report["roi"].update(
             cut,
@@ -782,15 +920,7 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
     else:
         why = _disk_defect(F, len(V))
         if why:
-            left = "; ".join(
-                f"hole {e['diameter_mm']:.0f} mm across at {np.round(e['centre'], 4).tolist()}"
-                for e in holes["left"]
-            )
-            raise PrepareError(
-                f"{where}: the surface is not a disk ({why})"
-                + (f": {left} (larger than --max-hole {o.max_hole * 1e3:.0f} mm)" if left else "")
-                + "; give a region of interest that avoids it, or a larger --max-hole"
-            )
+            raise PrepareError(f"{where}: the surface is not a disk ({why}){_left(holes, o)}")
     if holes["left"] and point is not None and o.roi_radius is not None:
         report["roi"]["holes_left_nearby"] = len(holes["left"])
 
@@ -801,6 +931,31 @@ def prepare(V: Float, F: Int, where: str, options: Options | None = None) -> Pre
     }
     report["timings_s"] = timings
     return Prepared(V, F, reference, report)
+
+
+def _shrink(deviation: float, tolerance: float) -> float:
+    """The factor of the next remesh's target edge (see REMESH_RETRIES)."""
+    return float(np.clip(0.9 * np.sqrt(tolerance / deviation), 0.5, REMESH_SHRINK))
+
+
+def _left(holes: dict[str, Any], o: Options) -> str:
+    """The holes left, each with why, and what to do about them, for a refusal."""
+    left = holes["left"]
+    named = "; ".join(
+        f"hole {e['diameter_mm']:.0f} mm across at {np.round(e['centre'], 4).tolist()} "
+        + (
+            f"({LARGER} {o.max_hole * 1e3:.0f} mm)"
+            if e["why"] == LARGER
+            else f"cannot be filled: {e['why']}"
+        )
+        for e in left
+    )
+    todo = ["give a region of interest that avoids it"]
+    if any(e["why"] == LARGER for e in left) or not left:
+        todo.append("a larger --max-hole")
+    if any(e["why"] != LARGER for e in left):
+        todo.append("fill it in the scanner's software")
+    return (f": {named}" if named else "") + "; " + ", or ".join(todo)
 
 
 def _check(o: Options, where: str) -> None:

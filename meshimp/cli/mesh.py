@@ -112,8 +112,8 @@ def _print_prepare(r: dict[str, Any]) -> None:
         f"{rep['reoriented_faces']} faces; {'closed' if rep['closed'] else 'open'}"
     )
     holes = r["holes"]
-    left = ", ".join(f"{h['diameter_mm']:.0f} mm" for h in holes["left"]) or "none"
-    print(f"holes           filled {holes['filled']}, left (too large) {left}")
+    left = ", ".join(f"{h['diameter_mm']:.0f} mm ({h['why']})" for h in holes["left"]) or "none"
+    print(f"holes           filled {holes['filled']}, left {left}")
     m = r["remesh"]
     print(
         f"remesh          {m['action']}: edge {m['edge_in_mm']:.2f} -> {m['edge_out_mm']:.2f} mm "
@@ -205,7 +205,11 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     prep.add_argument("--roi-radius", type=float, metavar="R", help="geodesic radius, m")
     for flag, what in (
-        ("--edge", "target edge length, mm (default: the input's median, at least 2)"),
+        (
+            "--edge",
+            "target edge length, mm (default: the input's median edge, or for needle faces "
+            "the edge of equilateral ones of their mean area; at least 2)",
+        ),
         ("--max-hole", "fill holes up to this diameter, mm (default 30)"),
         (
             "--tolerance",

@@ -29,6 +29,8 @@ def command(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    # (a raw scan's limits, mesh prepare's: a pose registered on the raw scan holds for
+    # the surface prepared from it)
     V, F = as_arrays(*read_mesh(args.mesh), args_.shown(args.mesh))
     V = to_metres(V, args.units, args_.shown(args.mesh))
     points, lines = read_points(args.points)
