@@ -41,8 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     # a crash in a compiled extension (numba, pinocchio, MuJoCo) leaves the Python stack
     # of every thread on stderr (the journal, under systemd), not just a signal number;
     # on the process's own stderr (a caller's sys.stderr may have no descriptor), unless
-    # already on (python -X faulthandler, pytest)
-    if not faulthandler.is_enabled():
+    # already on (python -X faulthandler, pytest), or none (started with fd 2 closed:
+    # ``2>&-``, where enable raised and the command failed with nothing said)
+    if not faulthandler.is_enabled() and sys.__stderr__ is not None:
         faulthandler.enable(sys.__stderr__)
     args = build_parser().parse_args(argv)
     logging.basicConfig(
