@@ -220,3 +220,53 @@ def test_every_shipped_config_passes_the_check_with_the_tau_max_rule(
         timeout=300,
     )
     assert run.returncode == 0 and ": OK: " in run.stdout, run.stdout + run.stderr
+
+
+def _hands_on(tmp_path: Path, bus: dict[str, object]) -> Path:
+    """config/hands_on.yaml with its paths in this tree and ``bus`` merged into its bus."""
+    data = yaml.safe_load((CONFIG / "hands_on.yaml").read_text())
+    data["robot"]["model"] = str(CONFIG / "robots" / "miro.xml")
+    data["surface"]["mesh"] = str(CONFIG / "phantoms" / "torso.obj")
+    key = tmp_path / "udp.key"
+    write_key(key)
+    data["bus"] = {**data["bus"], "key_file": str(key), **bus}
+    cfg = tmp_path / "hands_on.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    return cfg
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bridge/transport.py udp_addresses: the schema's rules on bus.peer (no "
+    "broadcast, multicast or 0.0.0.0) and local != peer are checked on the strings "
+    "only; a name that resolves to such an address (glibc takes inet_aton's forms, "
+    "0xffffffff, as a name; a hosts file maps names to 0.0.0.0) or to the local end "
+    "passes config check",
+)
+@pytest.mark.parametrize(
+    ("local", "peer", "says"),
+    [
+        (["localhost", 47001], ["127.0.0.1", 47001], "bus.peer"),
+        (["127.0.0.1", 47001], ["0x7f000001", 47001], "bus.peer"),
+        (["127.0.0.1", 47001], ["0xffffffff", 47002], "bus.peer"),
+        (["127.0.0.1", 47001], ["0xe0000001", 47002], "bus.peer"),
+        (["127.0.0.1", 47001], ["0x0", 47002], "bus.peer"),
+    ],
+    ids=["localhost-is-the-peer", "hex-is-the-local-end", "broadcast", "multicast", "unspecified"],
+)
+def test_a_peer_name_resolving_to_a_refused_address_is_refused(
+    local: list[object], peer: list[object], says: str, tmp_path: Path
+) -> None:
+    """``meshimp config check`` resolves the bus hosts: what the file may not say as an
+    address (the peer the local end itself, a broadcast, multicast or unspecified
+    peer) it may not say as a name that resolves to one either; refused, naming
+    ``bus.peer``, exit 2 (a service talking to itself waits for ever for an arm)."""
+    cfg = _hands_on(tmp_path, {"local": local, "peer": peer})
+    run = subprocess.run(
+        [sys.executable, "-m", "meshimp", "config", "check", str(cfg)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 2 and says in run.stderr, run.stdout + run.stderr
