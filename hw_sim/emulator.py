@@ -120,10 +120,53 @@ class GroundTruth:
     wall: list[float] = field(default_factory=list)  # s, monotonic clock at the state's send
 
 
+class EmulatorModelError(ValueError):
+    """The robot model is not an arm the emulator can run (``robot.model``)."""
+
+
+def _model_defects(spec: mujoco.MjSpec) -> list[str]:
+    """What the emulator takes from the MJCF by name and by count, where it is missing:
+    a URDF (MuJoCo reads one) or another arm's MJCF passes the controller's checks
+    (pinocchio needs only the joints and the tool frame)."""
+    said = []
+    hinges = [j for j in spec.joints if j.type == mujoco.mjtJoint.mjJNT_HINGE]
+    if len(spec.joints) != P.N_JOINTS or len(hinges) != P.N_JOINTS:
+        said.append(f"{P.N_JOINTS} hinge joints (it has {len(hinges)} of {len(spec.joints)})")
+    motors = [a for a in spec.actuators if a.target in {j.name for j in spec.joints}]
+    if len(spec.actuators) != P.N_JOINTS or len(motors) != P.N_JOINTS:
+        said.append(f"a motor on each joint ({len(motors)} of {len(spec.actuators)} actuators)")
+    kinds = {s.name: s.type for s in spec.sensors}
+    force, torque = mujoco.mjtSensor.mjSENS_FORCE, mujoco.mjtSensor.mjSENS_TORQUE
+    if [s.type for s in spec.sensors[:2]] != [force, torque]:
+        said.append(f"a force then a torque sensor first (the F/T; it has {list(kinds) or 'none'})")
+    for kind, name in (("site", "tool_tip"), ("body", "probe"), ("geom", "probe_tip")):
+        if getattr(spec, kind)(name) is None:
+            said.append(f"a {kind} {name!r}")
+    tip = spec.geom("probe_tip")
+    if tip is not None and tip.type != mujoco.mjtGeom.mjGEOM_SPHERE:
+        said.append("'probe_tip' a sphere (the contact is the tip sphere's)")
+    return said
+
+
 def build_model(cfg: EmulatorConfig, body: Body) -> mujoco.MjModel:
     """The arm MJCF with the body's height field added (for viewing), its joint friction
-    the realism model's if there is one."""
-    spec = mujoco.MjSpec.from_file(str(cfg.robot))
+    the realism model's if there is one.
+
+    Raises:
+        EmulatorModelError: MuJoCo cannot read the model, or it lacks what the emulator
+            runs (``_model_defects``).
+    """
+    try:
+        spec = mujoco.MjSpec.from_file(str(cfg.robot))
+    except ValueError as exc:  # MuJoCo's parse error, one line
+        raise EmulatorModelError(
+            f"{cfg.robot}: MuJoCo cannot read it: {' '.join(str(exc).split())}"
+        ) from None
+    if said := _model_defects(spec):
+        raise EmulatorModelError(
+            f"{cfg.robot}: the emulator runs an MJCF arm like "
+            f"config/robots/miro.xml and needs {'; '.join(said)}"
+        )
     a, b = phantom.SEMI_AXES_M
     nx, ny = HFIELD_SAMPLES
     X, Y = np.meshgrid(np.linspace(-a, a, nx), np.linspace(-b, b, ny))

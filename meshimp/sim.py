@@ -13,7 +13,7 @@ from pydantic import ValidationError
 
 from meshimp.bridge.transport import open_link
 from meshimp.geometry.io import create
-from meshimp.hw_sim.emulator import Emulator, EmulatorConfig
+from meshimp.hw_sim.emulator import Emulator, EmulatorConfig, EmulatorModelError
 from meshimp.schema import ConfigError, ServiceConfig
 
 
@@ -43,7 +43,11 @@ def run_emulator(cfg: ServiceConfig, duration: float | None, truth: Path | None)
     """Run the arm side (local and peer swapped) until a signal or ``duration``."""
     emu_cfg = emulator_config(cfg)
     link = open_link(cfg.bus, "arm")
-    emu = Emulator(emu_cfg, link)
+    try:
+        emu = Emulator(emu_cfg, link)
+    except EmulatorModelError as exc:
+        link.close()
+        raise ConfigError(f"robot.model: {exc}") from None
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -298,24 +298,38 @@ def test_a_seven_joint_urdf_is_a_robot_the_check_takes(
     assert capfd.readouterr().err == ""
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="hw_sim/emulator.py (not this helper's) takes the model's probe_tip geom, motors "
-    "and F/T sensor by name unchecked: IndexError (the config check passes the file)",
-)
-def test_the_emulator_refuses_a_urdf_in_one_line(
+EMULATED = [  # (the model file, its text given the shipped directory, what the line names)
+    ("arm.urdf", lambda d: _urdf(7), "a motor on each joint (0 of 0"),
+    ("torn.xml", lambda d: _miro(d, "</mujoco>", ""), "MuJoCo cannot read it"),
+    (
+        "boxtip.xml",
+        lambda d: _miro(d, 'name="probe_tip" type="sphere"', 'name="probe_tip" type="box"'),
+        "'probe_tip' a sphere",
+    ),
+    ("noft.xml", lambda d: _miro(d, '<force name="ft_force" site="flange"/>', ""), "torque sensor"),
+    ("nomotor.xml", lambda d: _miro(d, '<motor name="tau7" joint="joint7"/>', ""), "a motor"),
+]
+
+
+@pytest.mark.parametrize(("name", "text", "said"), EMULATED, ids=[e[0] for e in EMULATED])
+def test_the_emulator_refuses_a_model_it_cannot_run_in_one_line(
     shipped: Path,  # noqa: F811
     capfd: pytest.CaptureFixture[str],
+    name: str,
+    text: Callable[[Path], str],
+    said: str,
 ) -> None:
     """A URDF is a robot for the controller; the emulator runs MuJoCo on the MJCF's
-    motors, probe and F/T sensor. ``meshimp sim`` on one must say so, not crash."""
-    (shipped / "robots" / "arm.urdf").write_text(_urdf(7))
+    motors, probe tip sphere and F/T sensor. ``meshimp sim`` on a model without them
+    must say what is missing, not crash (an IndexError before)."""
+    (shipped / "robots" / name).write_text(text(shipped))
     local, peer = free_port(), free_port()
     p = _config(shipped, BUS, f"  local: [127.0.0.1, {local}]\n  peer: [127.0.0.1, {peer}]")
-    p.write_text(p.read_text().replace("model: robots/miro.xml", "model: robots/arm.urdf"))
+    p.write_text(p.read_text().replace("model: robots/miro.xml", f"model: robots/{name}"))
     assert main(["sim", "--config", str(p), "--duration", "0.01"]) == 2
     out = capfd.readouterr()
     assert out.err.count("\n") == 1 and out.err.startswith("meshimp: error: robot"), out.err
+    assert said in out.err, out.err
 
 
 # ---- The catalogue: what held already --------------------------------------------------
