@@ -357,6 +357,8 @@ class ServiceLoop:
         # the last Lifecycle frame's time (_now) and arm time, and a command held back
         self._lifecycle_sent = self._lifecycle_arm = -math.inf
         self._lifecycle_waiting: int | None = None
+        # why the last state frame since enable() was refused (none taken since)
+        self._refused: str | None = None
 
     # -- lifecycle commands (outside the loop; typed errors are fine here) ------------
 
@@ -386,6 +388,7 @@ class ServiceLoop:
         # watchdog runs from their enable, so not before the loop reads states in step
         self._enable_requested = True
         self._enable_waited = -1
+        self._refused = None
         # (from after the collection, which may take longer than the timeout)
         self._enable_by = self._expiry(wait_for_arm)
 
@@ -552,10 +555,11 @@ class ServiceLoop:
         (older ones queued behind it are stale: the answer would come too late). An arm
         babbling frames faster than the loop reads them (a drive's firmware, a gateway
         in a loop) keeps the queue full for ever, so the drain ends (_now) at ``due``
-        while it has no state (the wait for one ran out: a miss, whatever else came)
-        and ``STOP_SLICE`` after it began with one (the cycle returns to its stop flag
-        and its requests with the newest state read by then; a backlog of a full
-        receive buffer takes milliseconds)."""
+        while it has no state (the wait for one ran out: a miss, whatever else came),
+        and ``STOP_SLICE`` after it began in any case (the cycle returns to its stop
+        flag and its requests with the newest state read by then; a backlog of a full
+        receive buffer takes milliseconds; before the arm's first state ``due`` is
+        never)."""
         give_back = _now() + STOP_SLICE
         data = None
         while frame is not None:
@@ -577,7 +581,7 @@ class ServiceLoop:
                     self._late.append(payload)
             else:  # a TorqueCommand or Lifecycle frame: the controller's, not the arm's
                 self.status.foreign_frames += 1
-            stop = due if data is None else give_back
+            stop = min(due, give_back) if data is None else give_back
             frame = None if _now() >= stop else self.transport.recv(0.0)
         return data
 
@@ -588,6 +592,7 @@ class ServiceLoop:
             _no_reserved_bits(P.STATE_ID, arm.status)
         except P.ProtocolError as exc:
             self.status.bad_frames += 1
+            self._refused = str(exc)
             if s.missed == 0:  # (the first of a run; the FAULT line says how many)
                 log.warning("dropped state frame: %s", exc)
             # it was this cycle's state: the next is due a period from now
@@ -616,6 +621,7 @@ class ServiceLoop:
             )
             return None
         s.last_seq, s.gap = arm.seq, gap
+        self._refused = None
         s.since = _now()
         s.deadline = s.since + self._next_missed
         s.duplicates = s.out_of_order = 0
@@ -636,17 +642,21 @@ class ServiceLoop:
     def _consume_heartbeat(self, data: bytes) -> None:
         """CiA 301/402 heartbeat consumer: a fresh heartbeat (its counter moved) resets
         the age; while ACTIVE, one reporting e-stop, a drive fault, the drive watchdog or
-        a fault code FAULTs at once."""
+        a fault code FAULTs at once. One with a reserved status bit is a bad heartbeat,
+        no sign of life; its report of a fault still counts (refusing a frame must not
+        make the service less safe than reading it)."""
         try:
             status, code, counter = P.decode_small(P.HEARTBEAT_ID, data)
-            _no_reserved_bits(P.HEARTBEAT_ID, status)
         except P.ProtocolError:
             self.status.bad_heartbeats += 1
             return
-        hb = self._heartbeat
-        if counter != hb.counter:  # (a copy is no sign of life; what it reports still
-            hb.counter, hb.age = counter, 0.0  # counts: a drive's counter may be stuck)
-            self.status.heartbeats += 1
+        if status & P.STATUS_RESERVED:
+            self.status.bad_heartbeats += 1
+        else:
+            hb = self._heartbeat
+            if counter != hb.counter:  # (a copy is no sign of life; what it reports still
+                hb.counter, hb.age = counter, 0.0  # counts: a drive's counter may be stuck)
+                self.status.heartbeats += 1
         if self.state is Lifecycle.ACTIVE:
             if code:
                 self._fault(f"heartbeat: drive fault code 0x{code:04x}, {_bits(status)}")
@@ -823,10 +833,14 @@ class ServiceLoop:
             return True
         self._enable_requested = False
         self._leave_active()  # (undoes enable's freeze, as disable does)
+        came = (
+            "no state from the arm"
+            if self._refused is None  # (a firmware's states, all refused: say why)
+            else f"every state from the arm refused ({self._refused})"
+        )
         reason = (
-            f"enable request expired: no state from the arm within "
-            f"{self.limits.enable_timeout:g} s of it (watchdog.enable_timeout); "
-            "nothing was sent, the service stays inactive"
+            f"enable request expired: {came} within {self.limits.enable_timeout:g} s of it "
+            "(watchdog.enable_timeout); nothing was sent, the service stays inactive"
         )
         log.warning("%s", reason)
         self.status.last_fault = reason

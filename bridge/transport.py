@@ -358,8 +358,10 @@ def udp_addresses(bus: BusConfig, side: str) -> tuple[tuple[str, int], tuple[str
     does not answer would hold every read of the file.
 
     Raises:
-        TransportError: a host that does not resolve or is not this machine's, naming
-            its field (``bus.local``, ``bus.peer``) and value.
+        TransportError: a host that does not resolve, is not this machine's, or resolves
+            to what the file may not say as an address (``_not_a_host``: glibc takes
+            inet_aton's forms, 0xffffffff, as names; a hosts file maps names to 0.0.0.0;
+            the local end itself), naming its field (``bus.local``, ``bus.peer``) and value.
     """
     fields = ("local", "peer") if side == "controller" else ("peer", "local")
     ends = []
@@ -370,6 +372,8 @@ def udp_addresses(bus: BusConfig, side: str) -> tuple[tuple[str, int], tuple[str
             ip = str(socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0])
         except socket.gaierror as exc:
             raise TransportError(f"{where}: cannot resolve ({exc.strerror})") from None
+        if (why := _not_a_host(ip, field == "local")) is not None:
+            raise TransportError(f"{where}: resolves to {ip}, {why}")
         if field == fields[0]:  # the end bound: one of this machine's addresses
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
                 try:
@@ -382,6 +386,11 @@ def udp_addresses(bus: BusConfig, side: str) -> tuple[tuple[str, int], tuple[str
                     )
                     raise TransportError(f"{where}: {what} ({exc.strerror})") from None
         ends.append((ip, port))
+    if ends[0] == ends[1]:
+        raise TransportError(
+            f"bus.peer: {show(list(bus.peer))}: resolves to bus.local's {ends[0][0]}:"
+            f"{ends[0][1]}: the service would send to itself, and the arm could not bind it"
+        )
     return ends[0], ends[1]
 
 

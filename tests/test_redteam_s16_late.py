@@ -31,12 +31,6 @@ RESERVED = 1 << 6
 # -- a faulty drive -----------------------------------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bridge/service.py _drain: before the arm's first valid state (and after a "
-    "reset) the state's due time is inf, and `stop = due if data is None else give_back` "
-    "never ends a drain of heartbeats or foreign frames: one cycle reads the whole babble",
-)
 @pytest.mark.parametrize("enable", [False, True], ids=["inactive", "enable-requested"])
 def test_a_babble_before_the_first_state_cannot_hold_a_cycle(enable: bool) -> None:
     """The arm babbles heartbeats back to back before it has sent any state (a drive's
@@ -76,12 +70,6 @@ def test_a_firmware_setting_a_reserved_bit_on_every_state_faults_in_bounded_time
     assert status["bad_frames"] >= 3 and not _enabled(after), status
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bridge/service.py _consume_heartbeat: a heartbeat with a reserved status bit "
-    "is dropped as a bad heartbeat before its drive fault code is read; ACTIVE, a fault "
-    "report in such a frame (cleared by the next heartbeat) never FAULTs the service",
-)
 def test_a_drive_fault_in_a_heartbeat_with_a_reserved_bit_still_faults(udp_key: Path) -> None:
     """ACTIVE, heartbeat 1 is clean; heartbeat 2 reports drive fault code 0x2310 with
     the drive-fault bit, and a reserved bit set (a firmware that also sets bit 6);
@@ -101,12 +89,6 @@ def test_a_drive_fault_in_a_heartbeat_with_a_reserved_bit_still_faults(udp_key: 
     assert not _enabled(after), after
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bridge/service.py _expire_enable: states that came but were refused (a "
-    "reserved status bit) expire the enable request as 'no state from the arm within "
-    "... s': the operator looks for a cable, not a firmware; the refusal is only logged once",
-)
 def test_an_enable_refused_for_reserved_bits_says_so() -> None:
     """INACTIVE, enable requested; the drive sets bit 6 on every state it sends: none is
     taken, the request expires after ``enable_timeout``, and the reason in the status
@@ -235,14 +217,6 @@ def _hands_on(tmp_path: Path, bus: dict[str, object]) -> Path:
     return cfg
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bridge/transport.py udp_addresses: the schema's rules on bus.peer (no "
-    "broadcast, multicast or 0.0.0.0) and local != peer are checked on the strings "
-    "only; a name that resolves to such an address (glibc takes inet_aton's forms, "
-    "0xffffffff, as a name; a hosts file maps names to 0.0.0.0) or to the local end "
-    "passes config check",
-)
 @pytest.mark.parametrize(
     ("local", "peer", "says"),
     [
