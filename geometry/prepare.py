@@ -58,15 +58,11 @@ MAX_HOLE_DIAMETER = 0.03
 LARGER = "larger than --max-hole"  # why a large hole is left (the others: the fill's)
 # default target edge length: the input's (``edge_scale``), at least this, m
 MIN_DEFAULT_EDGE = 2e-3
-# a remesh to edge h splits edges longer than SPLIT_RATIO h (longest-edge bisection: a
-# right isosceles face of legs h has its hypotenuse so long) where the mesh's median
-# edge is coarser than h by REMESH_BAND, and decimates where its faces outnumber
-# equilateral ones of edge h by DECIMATE_RATIO: the count of edge h / sqrt(2), as the
-# split leaves a coarse equilateral mesh (up to 6 faces of each, 1.8 times the count
-# of edge h on the phantom, 2.15 -> 1.2 mm)
-SPLIT_RATIO = float(np.sqrt(2.0))
+# a remesh to edge h keeps a mesh whose median edge is within this factor of h
 REMESH_BAND = 1.25
-DECIMATE_RATIO = 2.0
+# needles are split along at edges longer than this times h (longest-edge bisection: a
+# right isosceles face of legs h has its hypotenuse so long)
+SPLIT_RATIO = float(np.sqrt(2.0))
 # the most faces the split may make on its way (needles split along, then decimated)
 MAX_SPLIT_FACES = 4 * MAX_FACES
 # Taubin (1995) lambda|mu low-pass: pass band k_PB = 1/lambda - 1/nu = 0.11
@@ -246,13 +242,15 @@ def _first_copy(V_split: Float, original: Int) -> Float:
 
 
 def edge_scale(V: Float, F: Int) -> float:
-    """A mesh's edge length: the median edge (``validate.clean``'s scale), or the edge of
-    equilateral faces of its mean area where that is shorter: a CAD export's strips are
-    needles whose median edge is the strips' length (0.3 m for 0.15 mm wide strips, each
-    face a sliver at that scale), where a scan's faces give 0.84-1.03 of the median."""
+    """A mesh's edge length: the median edge (``validate.clean``'s scale), or for needles
+    the edge of equilateral faces of its mean area, where that is shorter by more than
+    REMESH_BAND: a CAD export's strips are needles whose median edge is the strips'
+    length (0.3 m for 0.15 mm wide strips, each face a sliver at that scale), where a
+    scan's faces give 0.84-1.03 of the median."""
     median = float(np.median(igl.edge_lengths(V, F)))
     mean_area = float(igl.doublearea(V, F).sum()) / 2 / max(len(F), 1)
-    return min(median, float(np.sqrt(mean_area / (np.sqrt(3) / 4))))
+    equilateral = float(np.sqrt(mean_area / (np.sqrt(3) / 4)))
+    return equilateral if equilateral < median / REMESH_BAND else median
 
 
 def _drop_degenerate(V: Float, F: Int, scale: float) -> tuple[Float, Int, int]:
@@ -641,15 +639,15 @@ def _disk_defect(F: Int, n_vertices: int, TT: Int | None = None) -> str:
 
 
 def remesh(V: Float, F: Int, h: float, where: str) -> tuple[Float, Int, str]:
-    """Bring the edges to about ``h``: where the median edge is coarser by more than
-    REMESH_BAND, split every edge longer than SPLIT_RATIO h at its midpoint
-    (``split_long_edges``); then, where the faces outnumber equilateral ones of edge h
-    by more than DECIMATE_RATIO (a finer mesh, or needles split along), libigl's
-    shortest-edge decimation to that count (midpoint collapses, topology kept). Needles
-    (a CAD export's strips: faces 2 area / (h median edge) would be fewer) are
-    decimated to that count first, which widens them to about h: a needle's split
-    along also halves its width at each diagonal it bisects, 8 times h's count of faces
-    for strips h wide, 20 times for strips of h / 20.
+    """Bring the median edge to about ``h``: libigl's shortest-edge decimation (midpoint
+    collapses, topology kept) to the count of equilateral faces of edge h where the
+    mesh is finer by more than REMESH_BAND, trimesh's midpoint subdivision where it is
+    coarser. Needles (``edge_scale`` below the median edge: a CAD export's strips), which
+    that subdivision keeps as needles, are decimated to 2 area / (h median) faces first,
+    which widens them to about h, their edges above SPLIT_RATIO h split at their
+    midpoints (``split_long_edges``: a needle's split along also halves its width at
+    each diagonal it bisects, 8 times h's count of faces for strips h wide) and the
+    result decimated to h's count.
 
     Returns:
         V, F and what was done ("subdivided", "decimated", both or "kept").
@@ -657,22 +655,19 @@ def remesh(V: Float, F: Int, h: float, where: str) -> tuple[Float, Int, str]:
     Raises:
         PrepareError: the split would make more than MAX_SPLIT_FACES faces.
     """
-    n_in, split = len(F), False
     area = float(igl.doublearea(V, F).sum() / 2)
     median = float(np.median(igl.edge_lengths(V, F)))
-    if median > REMESH_BAND * h:
-        V, F = _decimate(V, F, int(2 * area / (h * median)))
-        n = len(F)
-        V, F = split_long_edges(V, F, SPLIT_RATIO * h, where)
-        split, decimated = len(F) > n, n < n_in
-    else:
-        decimated = False
     target = max(4, int(area / (np.sqrt(3) / 4 * h * h)))
-    if len(F) > DECIMATE_RATIO * target:
-        V, F = _decimate(V, F, target)
-        decimated = True
-    done = [what for what, did in (("subdivided", split), ("decimated", decimated)) if did]
-    return V, F, " and ".join(done) or "kept"
+    if median > REMESH_BAND * h and edge_scale(V, F) < median:  # needles
+        V, F = _decimate(V, F, int(2 * area / (h * median)))
+        V, F = split_long_edges(V, F, SPLIT_RATIO * h, where)
+        return _decimate(V, F, target) + ("subdivided and decimated",)
+    if median < h / REMESH_BAND:
+        return _decimate(V, F, target) + ("decimated",)
+    if median > REMESH_BAND * h:
+        Vs, Fs = trimesh.remesh.subdivide_to_size(V, F, max_edge=REMESH_BAND * h)  # type: ignore[no-untyped-call]
+        return _compact(np.asarray(Vs, float), np.asarray(Fs, np.int64)) + ("subdivided",)
+    return V, F, "kept"
 
 
 def _decimate(V: Float, F: Int, faces: int) -> tuple[Float, Int]:
