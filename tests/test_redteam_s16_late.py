@@ -177,14 +177,10 @@ SHIPPED = sorted(
 )
 
 
-@pytest.mark.parametrize("shipped", SHIPPED, ids=lambda p: str(p.relative_to(ROOT)))
-def test_every_shipped_config_passes_the_check_with_the_tau_max_rule(
-    shipped: Path, tmp_path: Path
-) -> None:
-    """The build now refuses a watchdog.tau_max above the model's joint limits, and the
-    bus hosts are checked: every config the project ships (config/, the experiments,
-    the deploy unit's) still passes ``meshimp config check``, with only the paths an
-    install gives (model, mesh, key file) pointed at this tree."""
+def _check(shipped: Path, tmp_path: Path, bus: dict[str, object] | None = None) -> str:
+    """``meshimp config check`` of ``shipped`` with only the paths an install gives
+    (model, mesh, key file) pointed at this tree and ``bus`` merged into its bus: its
+    exit code and what it said."""
     data = yaml.safe_load(shipped.read_text())
     data["robot"]["model"] = str(CONFIG / "robots" / "miro.xml")
     data["surface"]["mesh"] = str(CONFIG / "phantoms" / "torso.obj")
@@ -192,6 +188,7 @@ def test_every_shipped_config_passes_the_check_with_the_tau_max_rule(
         key = tmp_path / "udp.key"
         write_key(key)
         data["bus"]["key_file"] = str(key)
+    data["bus"].update(bus or {})
     cfg = tmp_path / shipped.name
     cfg.write_text(yaml.safe_dump(data))
     run = subprocess.run(
@@ -201,46 +198,39 @@ def test_every_shipped_config_passes_the_check_with_the_tau_max_rule(
         text=True,
         timeout=300,
     )
-    assert run.returncode == 0 and ": OK: " in run.stdout, run.stdout + run.stderr
+    return f"{run.returncode}: {run.stdout}{run.stderr}"
 
 
-def _hands_on(tmp_path: Path, bus: dict[str, object]) -> Path:
-    """config/hands_on.yaml with its paths in this tree and ``bus`` merged into its bus."""
-    data = yaml.safe_load((CONFIG / "hands_on.yaml").read_text())
-    data["robot"]["model"] = str(CONFIG / "robots" / "miro.xml")
-    data["surface"]["mesh"] = str(CONFIG / "phantoms" / "torso.obj")
-    key = tmp_path / "udp.key"
-    write_key(key)
-    data["bus"] = {**data["bus"], "key_file": str(key), **bus}
-    cfg = tmp_path / "hands_on.yaml"
-    cfg.write_text(yaml.safe_dump(data))
-    return cfg
+@pytest.mark.parametrize("shipped", SHIPPED, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_shipped_config_passes_the_check_with_the_tau_max_rule(
+    shipped: Path, tmp_path: Path
+) -> None:
+    """The build now refuses a watchdog.tau_max above the model's joint limits, and the
+    bus hosts are checked: every config the project ships (config/, the experiments,
+    the deploy unit's) still passes ``meshimp config check``."""
+    said = _check(shipped, tmp_path)
+    assert said.startswith("0: ") and ": OK: " in said, said
 
 
 @pytest.mark.parametrize(
-    ("local", "peer", "says"),
+    ("local", "peer"),
     [
-        (["localhost", 47001], ["127.0.0.1", 47001], "bus.peer"),
-        (["127.0.0.1", 47001], ["0x7f000001", 47001], "bus.peer"),
-        (["127.0.0.1", 47001], ["0xffffffff", 47002], "bus.peer"),
-        (["127.0.0.1", 47001], ["0xe0000001", 47002], "bus.peer"),
-        (["127.0.0.1", 47001], ["0x0", 47002], "bus.peer"),
+        (["localhost", 47001], ["127.0.0.1", 47001]),
+        (["127.0.0.1", 47001], ["0x7f000001", 47001]),
+        (["127.0.0.1", 47001], ["0xffffffff", 47002]),
+        (["127.0.0.1", 47001], ["0xe0000001", 47002]),
+        (["127.0.0.1", 47001], ["0x0", 47002]),
     ],
     ids=["localhost-is-the-peer", "hex-is-the-local-end", "broadcast", "multicast", "unspecified"],
 )
 def test_a_peer_name_resolving_to_a_refused_address_is_refused(
-    local: list[object], peer: list[object], says: str, tmp_path: Path
+    local: list[object], peer: list[object], tmp_path: Path
 ) -> None:
     """``meshimp config check`` resolves the bus hosts: what the file may not say as an
     address (the peer the local end itself, a broadcast, multicast or unspecified
-    peer) it may not say as a name that resolves to one either; refused, naming
+    peer) it may not say as a name that resolves to one either (glibc takes inet_aton's
+    forms as names; a hosts file maps names to 0.0.0.0); refused in one line naming
     ``bus.peer``, exit 2 (a service talking to itself waits for ever for an arm)."""
-    cfg = _hands_on(tmp_path, {"local": local, "peer": peer})
-    run = subprocess.run(
-        [sys.executable, "-m", "meshimp", "config", "check", str(cfg)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert run.returncode == 2 and says in run.stderr, run.stdout + run.stderr
+    said = _check(CONFIG / "hands_on.yaml", tmp_path, {"local": local, "peer": peer})
+    assert said.startswith("2: meshimp: error: bus.peer: "), said
+    assert said.count("\n") == 1 and "resolves to" in said, said
