@@ -356,6 +356,7 @@ def checked_path(path: str | Path) -> Path:
     return p
 
 
+READ_PIECE = 1 << 24  # bytes: what a read past the file's size takes at once
 _KINDS = {stat.S_IFDIR: "a directory", stat.S_IFIFO: "a FIFO", stat.S_IFSOCK: "a socket"}
 
 
@@ -380,10 +381,16 @@ def read_bytes(path: Path, max_bytes: int | None = MAX_FACES * MAX_BYTES_PER_FAC
             if max_bytes is None:
                 return fh.read()
             # (a read of n bytes takes n of memory at once: the size first, more only if
-            # there is more, a file growing meanwhile or a /proc file whose size says 0)
+            # there is more, a file growing meanwhile or a /proc file whose size says 0,
+            # and that in pieces)
             data = b"" if st.st_size > max_bytes else fh.read(st.st_size + 1)
             if len(data) > st.st_size:
-                data += fh.read(max_bytes + 1 - len(data))
+                parts = [data]
+                n = len(data)
+                while n <= max_bytes and (part := fh.read(min(READ_PIECE, max_bytes + 1 - n))):
+                    parts.append(part)
+                    n += len(part)
+                data = b"".join(parts)
             if st.st_size > max_bytes or len(data) > max_bytes:
                 faces = max_bytes // MAX_BYTES_PER_FACE
                 size = max(st.st_size, len(data))

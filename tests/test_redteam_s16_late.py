@@ -20,6 +20,7 @@ from meshimp.bridge.inproc import InprocTransport
 from meshimp.bridge.service import Lifecycle, ServiceLoop, WatchdogLimits
 from meshimp.bridge.udp import write_key
 from tests.test_redteam_s16_bridge import Babbler, _enabled, _heartbeat, _send
+from tests.test_redteam_s16_prepare import MEMORY_LIMIT, _meshimp, _refused, _touches
 from tests.test_service import RATE, Arm, FixedTorque, _cycles
 from tests.test_service_stall import LockstepArm, _session
 
@@ -234,3 +235,25 @@ def test_a_peer_name_resolving_to_a_refused_address_is_refused(
     said = _check(CONFIG / "hands_on.yaml", tmp_path, {"local": local, "peer": peer})
     assert said.startswith("2: meshimp: error: bus.peer: "), said
     assert said.count("\n") == 1 and "resolves to" in said, said
+
+
+# -- mesh prepare and register: the raw scan's read limit ----------------------------------
+
+
+@pytest.mark.parametrize("command", ["prepare", "register"])
+def test_a_scan_longer_than_its_size_says_is_read_in_bounded_memory(
+    command: str, tmp_path: Path
+) -> None:
+    """A scan whose file holds more than its size said when it was opened (a scanner's
+    export or a copy still writing it; here a /proc file behind the name, whose size
+    says 0): the read goes on past the size in pieces, not in one read of the whole
+    limit (5.12 GB at once: MemoryError, a traceback, in a 3 GB address space), and the
+    bytes that are no mesh are refused in one line."""
+    scan = tmp_path / "scan.stl"
+    scan.symlink_to("/proc/self/cmdline")
+    if command == "prepare":
+        args = ["mesh", "prepare", str(scan), "--out", str(tmp_path / "out.obj")]
+    else:
+        args = ["register", "--mesh", str(scan), "--points", str(_touches(tmp_path))]
+        args += ["--init", "0.5", "0", "0", "0", "0", "0"]
+    _refused(_meshimp(*args, memory=MEMORY_LIMIT), scan)
