@@ -374,24 +374,34 @@ def udp_addresses(bus: BusConfig, side: str) -> tuple[tuple[str, int], tuple[str
             raise TransportError(f"{where}: cannot resolve ({exc.strerror})") from None
         if (why := _not_a_host(ip, field == "local")) is not None:
             raise TransportError(f"{where}: resolves to {ip}, {why}")
-        if field == fields[0]:  # the end bound: one of this machine's addresses
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-                try:
-                    probe.bind((ip, 0))  # (any port: whether its own is free shows at start)
-                except OSError as exc:
-                    what = (
-                        "not an address of this machine"
-                        if exc.errno == errno.EADDRNOTAVAIL
-                        else f"cannot bind {ip}"
-                    )
-                    raise TransportError(f"{where}: {what} ({exc.strerror})") from None
+        if field == fields[0] and (exc := _unbound(ip)) is not None:  # the end bound
+            what = (
+                "not an address of this machine"
+                if exc.errno == errno.EADDRNOTAVAIL
+                else f"cannot bind {ip}"
+            )
+            raise TransportError(f"{where}: {what} ({exc.strerror})") from None
         ends.append((ip, port))
-    if ends[0] == ends[1]:
+    (local, port), (peer, peer_port) = ends if side == "controller" else ends[::-1]
+    # (0.0.0.0 binds every address of this machine, the peer's among them if it is here)
+    if port == peer_port and (peer == local or local == "0.0.0.0" and _unbound(peer) is None):
         raise TransportError(
-            f"bus.peer: {show(list(bus.peer))}: resolves to bus.local's {ends[0][0]}:"
-            f"{ends[0][1]}: the service would send to itself, and the arm could not bind it"
+            f"bus.peer: {show(list(bus.peer))}: resolves to {peer}:{port}, which bus.local "
+            f"{show(list(bus.local))} binds: the service would send to itself, and the arm "
+            "could not bind it"
         )
     return ends[0], ends[1]
+
+
+def _unbound(ip: str) -> OSError | None:
+    """Why a UDP socket cannot bind ``ip`` (any port: whether the end's own is free
+    shows at start), or None."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.bind((ip, 0))
+        except OSError as exc:
+            return exc
+    return None
 
 
 @dataclass

@@ -221,8 +221,16 @@ def test_every_shipped_config_passes_the_check_with_the_tau_max_rule(
         (["127.0.0.1", 47001], ["0xffffffff", 47002]),
         (["127.0.0.1", 47001], ["0xe0000001", 47002]),
         (["127.0.0.1", 47001], ["0x0", 47002]),
+        (["0.0.0.0", 47001], ["localhost", 47001]),
     ],
-    ids=["localhost-is-the-peer", "hex-is-the-local-end", "broadcast", "multicast", "unspecified"],
+    ids=[
+        "localhost-is-the-peer",
+        "hex-is-the-local-end",
+        "broadcast",
+        "multicast",
+        "unspecified",
+        "every-interface-holds-the-peer",
+    ],
 )
 def test_a_peer_name_resolving_to_a_refused_address_is_refused(
     local: list[object], peer: list[object], tmp_path: Path
