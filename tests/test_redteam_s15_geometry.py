@@ -92,7 +92,7 @@ def test_a_file_larger_than_a_million_faces_take_is_refused_unread(tmp_path: Pat
         MeshError, match=r"scan.stl: 512 MB, more than a mesh of 1000000 faces takes"
     ):
         SurfaceModel.from_file(big, use_cache=False)
-    assert len(read_bytes(big, None)) == big.stat().st_size  # mesh prepare's read: any size
+    assert len(read_bytes(big, None)) == big.stat().st_size  # (no limit given: all of it)
     with pytest.raises(MeshError, match=r"scan.stl: .*more than"):
         read_bytes(big, max_bytes=1000)
 
@@ -277,7 +277,10 @@ def test_mesh_prepare_does_not_refuse_the_slivers_its_smoothing_makes() -> None:
     length) prepared at 3 mm edges: the subdivision is sound, but the Taubin smoothing
     pulls the strips' corners along the rim and left 482 slivers; mesh prepare refused
     its own result with 'sliver faces ...; meshimp mesh prepare collapses them'. The
-    slivers the smoothing makes are collapsed as the repair's are. Fails before."""
+    slivers the smoothing makes are collapsed as the repair's are. Fails before. (Since
+    session 16 the remesh splits the strips' needles along before the smoothing, which
+    then makes no slivers here: the prepared mesh must still load and lie on the
+    cylinder.)"""
     n, th = 64, np.linspace(0.0, np.pi, 65)
     ring = np.column_stack([0.05 * np.cos(th), np.zeros_like(th), 0.05 * np.sin(th)])
     V = np.concatenate([ring, ring + [0.0, 0.3, 0.0]])
@@ -287,7 +290,6 @@ def test_mesh_prepare_does_not_refuse_the_slivers_its_smoothing_makes() -> None:
     )
     p = prepare(V, F, "cad.stl", Options(edge_length=3e-3))
     m = SurfaceModel.from_arrays(p.V, p.F, parametrize=False, use_cache=False)
-    assert p.report["denoise"]["sliver_faces_removed"] > 0
     assert m.d_max > 5e-3 and p.report["distance_to_input_mm"]["max"] < 0.5
 
 
