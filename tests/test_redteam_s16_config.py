@@ -267,37 +267,9 @@ ROBOTS = [
 ]
 
 
-@pytest.mark.parametrize(("name", "text", "says"), ROBOTS)
-def test_a_robot_model_that_cannot_be_used_is_one_line(
-    shipped: Path,  # noqa: F811
-    capfd: pytest.CaptureFixture[str],
-    name: str,
-    text: Callable[[Path], str],
-    says: str,
-) -> None:
-    """Before, a URDF's parser printed its own lines about an MJCF named .urdf to the
-    terminal (captured here at the descriptor: ``capfd``), an MJCF without torque limits
-    was taken with none (the controller clamped nothing, the bridge at 327 Nm), degrees
-    per second were taken for rad/s, and a word among the velocity limits was a
-    traceback."""
-    (shipped / "robots" / name).write_text(text(shipped))
-    p = _config(shipped, "model: robots/miro.xml", f"model: robots/{name}")
-    assert main(["config", "check", str(p)]) == 2
-    out = capfd.readouterr()
-    assert out.out == "" and out.err.count("\n") == 1, out.err
-    assert out.err.startswith("meshimp: error: robot: ") and says in out.err, out.err
-
-
-def test_a_seven_joint_urdf_is_a_robot_the_check_takes(
-    shipped: Path,  # noqa: F811
-    capfd: pytest.CaptureFixture[str],
-) -> None:
-    (shipped / "robots" / "arm.urdf").write_text(_urdf(7))
-    p = _config(shipped, "model: robots/miro.xml", "model: robots/arm.urdf")
-    assert main(["config", "check", str(p)]) == 0
-    assert capfd.readouterr().err == ""
-
-
+# what config check passes (pinocchio needs only the joints and the tool frame) and the
+# emulator cannot run: MuJoCo on the MJCF's motors, probe tip sphere and F/T sensor (an
+# IndexError before)
 EMULATED = [  # (the model file, its text given the shipped directory, what the line names)
     ("arm.urdf", lambda d: _urdf(7), "a motor on each joint (0 of 0"),
     ("torn.xml", lambda d: _miro(d, "</mujoco>", ""), "MuJoCo cannot read it"),
@@ -311,25 +283,50 @@ EMULATED = [  # (the model file, its text given the shipped directory, what the 
 ]
 
 
-@pytest.mark.parametrize(("name", "text", "said"), EMULATED, ids=[e[0] for e in EMULATED])
-def test_the_emulator_refuses_a_model_it_cannot_run_in_one_line(
+@pytest.mark.parametrize(
+    ("command", "name", "text", "says"),
+    [pytest.param("config", *p.values, id=p.id) for p in ROBOTS]
+    + [pytest.param("sim", *e, id=f"sim-{e[0]}") for e in EMULATED],
+)
+def test_a_robot_model_that_cannot_be_used_is_one_line(
     shipped: Path,  # noqa: F811
     capfd: pytest.CaptureFixture[str],
+    command: str,
     name: str,
     text: Callable[[Path], str],
-    said: str,
+    says: str,
 ) -> None:
-    """A URDF is a robot for the controller; the emulator runs MuJoCo on the MJCF's
-    motors, probe tip sphere and F/T sensor. ``meshimp sim`` on a model without them
-    must say what is missing, not crash (an IndexError before)."""
+    """Before, a URDF's parser printed its own lines about an MJCF named .urdf to the
+    terminal (captured here at the descriptor: ``capfd``), an MJCF without torque limits
+    was taken with none (the controller clamped nothing, the bridge at 327 Nm), degrees
+    per second were taken for rad/s, a word among the velocity limits was a traceback,
+    and ``meshimp sim`` crashed on a model without what the emulator runs."""
     (shipped / "robots" / name).write_text(text(shipped))
-    local, peer = free_port(), free_port()
-    p = _config(shipped, BUS, f"  local: [127.0.0.1, {local}]\n  peer: [127.0.0.1, {peer}]")
-    p.write_text(p.read_text().replace("model: robots/miro.xml", f"model: robots/{name}"))
-    assert main(["sim", "--config", str(p), "--duration", "0.01"]) == 2
+    p = _config(shipped, "model: robots/miro.xml", f"model: robots/{name}")
+    if command == "config":
+        assert main(["config", "check", str(p)]) == 2
+    else:
+        local, peer = free_port(), free_port()
+        p.write_text(
+            p.read_text().replace(
+                BUS, f"  local: [127.0.0.1, {local}]\n  peer: [127.0.0.1, {peer}]"
+            )
+        )
+        assert main(["sim", "--config", str(p), "--duration", "0.01"]) == 2
     out = capfd.readouterr()
-    assert out.err.count("\n") == 1 and out.err.startswith("meshimp: error: robot"), out.err
-    assert said in out.err, out.err
+    assert out.out == "" and out.err.count("\n") == 1, out.err
+    field = "robot" if command == "config" else "robot.model"
+    assert out.err.startswith(f"meshimp: error: {field}: ") and says in out.err, out.err
+
+
+def test_a_seven_joint_urdf_is_a_robot_the_check_takes(
+    shipped: Path,  # noqa: F811
+    capfd: pytest.CaptureFixture[str],
+) -> None:
+    (shipped / "robots" / "arm.urdf").write_text(_urdf(7))
+    p = _config(shipped, "model: robots/miro.xml", "model: robots/arm.urdf")
+    assert main(["config", "check", str(p)]) == 0
+    assert capfd.readouterr().err == ""
 
 
 # ---- The catalogue: what held already --------------------------------------------------
