@@ -374,13 +374,13 @@ def udp_addresses(bus: BusConfig, side: str) -> tuple[tuple[str, int], tuple[str
             raise TransportError(f"{where}: cannot resolve ({exc.strerror})") from None
         if (why := _not_a_host(ip, field == "local")) is not None:
             raise TransportError(f"{where}: resolves to {ip}, {why}")
-        if field == fields[0] and (exc := _unbound(ip)) is not None:  # the end bound
+        if field == fields[0] and (refused := _unbound(ip)) is not None:  # the end bound
             what = (
                 "not an address of this machine"
-                if exc.errno == errno.EADDRNOTAVAIL
+                if refused.errno == errno.EADDRNOTAVAIL
                 else f"cannot bind {ip}"
             )
-            raise TransportError(f"{where}: {what} ({exc.strerror})") from None
+            raise TransportError(f"{where}: {what} ({refused.strerror})") from None
         ends.append((ip, port))
     (local, port), (peer, peer_port) = ends if side == "controller" else ends[::-1]
     # (0.0.0.0 binds every address of this machine, the peer's among them if it is here)
