@@ -360,11 +360,11 @@ READ_PIECE = 1 << 24  # bytes: what a read past the file's size takes at once
 _KINDS = {stat.S_IFDIR: "a directory", stat.S_IFIFO: "a FIFO", stat.S_IFSOCK: "a socket"}
 
 
-def read_bytes(path: Path, max_bytes: int | None = MAX_FACES * MAX_BYTES_PER_FACE) -> bytes:
+def read_bytes(path: Path, max_bytes: int = MAX_FACES * MAX_BYTES_PER_FACE) -> bytes:
     """File content, for cache keys and the parse; a regular file's only, checked on the
     file opened (``checked_path`` looked at the name earlier: replaced since by a FIFO,
-    a plain read would wait for a writer for ever); at most ``max_bytes`` (None: any
-    size), by its size and by the read (a file growing meanwhile, a /proc file whose
+    a plain read would wait for a writer for ever); at most ``max_bytes``, by its size
+    and by the read (a file growing meanwhile, a /proc file whose
     size says 0); by default what a mesh of MAX_FACES takes.
 
     Raises:
@@ -378,8 +378,6 @@ def read_bytes(path: Path, max_bytes: int | None = MAX_FACES * MAX_BYTES_PER_FAC
             if not stat.S_ISREG(st.st_mode):
                 kind = _KINDS.get(stat.S_IFMT(st.st_mode), "a device")
                 raise MeshFileError(f"{shown(path)}: {kind}, not a regular file")
-            if max_bytes is None:
-                return fh.read()
             # (a read of n bytes takes n of memory at once: the size first, more only if
             # there is more, a file growing meanwhile or a /proc file whose size says 0,
             # and that in pieces)

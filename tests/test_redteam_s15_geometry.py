@@ -92,7 +92,7 @@ def test_a_file_larger_than_a_million_faces_take_is_refused_unread(tmp_path: Pat
         MeshError, match=r"scan.stl: 512 MB, more than a mesh of 1000000 faces takes"
     ):
         SurfaceModel.from_file(big, use_cache=False)
-    assert len(read_bytes(big, None)) == big.stat().st_size  # (no limit given: all of it)
+    assert len(read_bytes(big, big.stat().st_size)) == big.stat().st_size  # (at the limit)
     with pytest.raises(MeshError, match=r"scan.stl: .*more than"):
         read_bytes(big, max_bytes=1000)
 
