@@ -52,6 +52,7 @@ from meshimp.bridge import protocol as P
 from meshimp.bridge.service import LIMIT_SLACK, WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import Transport
 from meshimp.geometry import phantom
+from meshimp.geometry.errors import shown
 from meshimp.hw_sim.faults import EmulatorSection, Injector
 from meshimp.hw_sim.realism import Body, Realism, Sensor, Tissue
 
@@ -160,11 +161,11 @@ def build_model(cfg: EmulatorConfig, body: Body) -> mujoco.MjModel:
         spec = mujoco.MjSpec.from_file(str(cfg.robot))
     except ValueError as exc:  # MuJoCo's parse error, one line
         raise EmulatorModelError(
-            f"{cfg.robot}: MuJoCo cannot read it: {' '.join(str(exc).split())}"
+            f"{shown(cfg.robot)}: MuJoCo cannot read it: {' '.join(str(exc).split())}"
         ) from None
     if said := _model_defects(spec):
         raise EmulatorModelError(
-            f"{cfg.robot}: the emulator runs an MJCF arm like "
+            f"{shown(cfg.robot)}: the emulator runs an MJCF arm like "
             f"config/robots/miro.xml and needs {'; '.join(said)}"
         )
     a, b = phantom.SEMI_AXES_M

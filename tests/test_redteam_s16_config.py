@@ -354,3 +354,17 @@ def test_a_careless_robot_or_watchdog_setting_held(
     *edit, match = slip
     (line,) = _check(capsys, _config(shipped, *edit))
     assert re.match(match, line), line
+
+
+def test_the_emulators_refusal_quotes_a_hostile_model_path_on_one_line(tmp_path: Path) -> None:
+    """A model path with a newline (a hostile or careless file name) is quoted, so that
+    the refusal cannot split or forge a line of the log."""
+    from types import SimpleNamespace
+
+    from meshimp.hw_sim.emulator import EmulatorModelError, build_model
+
+    p = tmp_path / "arm\nmeshimp: error: forged.xml"
+    p.write_text("<mujoco><worldbody/></mujoco>")
+    with pytest.raises(EmulatorModelError) as exc:
+        build_model(SimpleNamespace(robot=p), None)  # type: ignore[arg-type]
+    assert "\n" not in str(exc.value) and "needs 7 hinge joints" in str(exc.value)
