@@ -305,6 +305,12 @@ def _arm_time(sock: Path) -> float:
     return float(ctl.send(sock, {"cmd": "status"})["status"]["cycles"]) / 3000.0
 
 
+def _tip(sock: Path) -> list[float]:
+    tip = ctl.send(sock, {"cmd": "status"})["status"]["tip"]
+    assert tip is not None, "no tip: the service has no valid state"
+    return list(tip)
+
+
 def _wait_arm_time(sock: Path, t: float, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
     while _arm_time(sock) < t:
@@ -334,11 +340,15 @@ def test_teleop_through_the_control_socket_moves_along_s_and_holds_on_deadman(
         switched = _meshimp("ctl", "--socket", str(sock), "mode", "teleop").communicate()[0]
         assert json.loads(switched)["ok"]
         _wait_arm_time(sock, 2.8)  # past the 0.5 s torque blend
-        start = _arm_time(sock)
-        while _arm_time(sock) < start + 1.5:
+        start, tip0 = _arm_time(sock), np.array(_tip(sock))
+        # commands until the tip has slid 15 mm, not for a fixed time: this process is
+        # paced by the wall clock and the deadman counts arm time, so a stall here longer
+        # than the deadman holds s_d (as it should) and a fixed time slid less under load
+        while np.linalg.norm(np.array(_tip(sock)) - tip0) < 0.015:
+            assert _arm_time(sock) < start + 10.0, "the tip did not slide 15 mm in 10 s"
             assert ctl.send(sock, {"cmd": "teleop", "v": [0.01, 0.0]})["ok"]
             time.sleep(0.02)  # well inside the 0.5 s deadman, in arm time too
-        _wait_arm_time(sock, start + 2.8)  # released: the deadman holds s_d
+        _wait_arm_time(sock, _arm_time(sock) + 1.3)  # released: the deadman holds s_d
     finally:
         run.send_signal(signal.SIGTERM)
         out, err = run.communicate(timeout=60)
@@ -351,9 +361,11 @@ def test_teleop_through_the_control_socket_moves_along_s_and_holds_on_deadman(
     after = t[1:] > start - 0.1  # (in hands-on s_d follows s; teleop started at ~start)
     moving = np.flatnonzero((np.abs(np.diff(rho_d[:, 0])) > 1e-9) & after)
     t0, t1 = t[moving[0]], t[moving[-1]]
-    travel = rho_d[moving[-1], 0] - rho_d[moving[0], 0]
-    assert travel / (t1 - t0) == pytest.approx(0.01, rel=0.05)  # s_d at the commanded speed
-    assert travel > 0.012
+    # s_d at the commanded speed while it moves (a record to the next: the rate, not the
+    # mean over [t0, t1], which counts the deadman's holds when this process stalled)
+    rate = np.diff(rho_d[:, 0])[moving] / np.diff(t)[moving]
+    assert np.median(rate) == pytest.approx(0.01, rel=0.05)
+    assert rho_d[moving[-1], 0] - rho_d[moving[0], 0] > 0.012
     held = t > t1 + 0.3
     assert np.ptp(rho_d[held, 0]) < 1e-9  # deadman: s_d holds once commands stop
     assert abs(rho[-1, 0] - rho_d[-1, 0]) < 0.002  # the probe followed along s
