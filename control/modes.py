@@ -189,8 +189,14 @@ class Teleop:
         v = np.asarray(s_velocity, dtype=np.float64)
         if v.shape != (2,) or not np.all(np.isfinite(v)):
             raise ValueError(f"teleop command must be 2 finite numbers, got {s_velocity!r}")
-        speed = float(np.linalg.norm(v))
-        self.v = v if speed <= self.v_max else v * (self.v_max / speed)
+        # (the norm of the command scaled to its largest component: the plain norm of a
+        # huge one overflows to inf, and v_max / inf made it zero velocity, not v_max)
+        scale = float(np.max(np.abs(v)))
+        if scale == 0.0 or scale * float(np.linalg.norm(v / scale)) <= self.v_max:
+            self.v = v
+        else:
+            u = v / scale
+            self.v = u * (self.v_max / float(np.linalg.norm(u)))
         self.t_cmd = t
 
     def command(self, t: float, state: JointState) -> TorqueCommand:

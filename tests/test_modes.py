@@ -183,6 +183,17 @@ def test_teleop_integrates_commands_and_the_deadman_stops(scene: Scene) -> None:
         tele.set_velocity(3.0, np.array([np.nan, 0.0]))
 
 
+@pytest.mark.parametrize("big", [1e200, 1.7e308])
+def test_teleop_clamps_a_speed_whose_norm_overflows(scene: Scene, big: float) -> None:
+    """A huge command is clamped to v_max along its direction, not lost: its norm is inf
+    in floating point, and v * v_max / inf was zero velocity."""
+    tele = Teleop(_law(scene), K, d=0.005, v_max=0.05)
+    tele.set_velocity(0.0, np.array([big, -big]))
+    assert np.allclose(tele.v, [0.05 / np.sqrt(2), -0.05 / np.sqrt(2)], rtol=1e-12)
+    tele.set_velocity(0.0, np.array([0.0, -big]))
+    assert np.array_equal(tele.v, [0.0, -0.05])
+
+
 def test_mesh_ff_pushes_along_minus_d(scene: Scene) -> None:
     """k_d = 0 and 2 N feed-forward: in free space the probe moves towards the surface."""
     law = _law(scene)
