@@ -577,7 +577,9 @@ def _check_ascii_ply(data: bytes, name: str) -> None:
         )
     if len(lines) == rows and rows and not body.endswith((b"\n", b"\r")):
         raise MeshFileError(
-            f"{name}:{last}: ASCII PLY ends within its last row, no line end after it (cut short?)"
+            f"{name}:{last}: ASCII PLY ends within its last row, no line end after it (cut "
+            "short? a cut within a number cannot be told from a whole row: if the file is "
+            "complete, end its last row with a line end)"
         )
     if b"" in lines[:rows]:  # (trimesh takes it for a row, and fails naming no line)
         blank = len(words) + 2 + lines.index(b"")

@@ -177,8 +177,11 @@ def test_an_ascii_ply_cut_short_is_refused_naming_its_last_line(tmp_path: Path, 
     ply = tmp_path / "cut.ply"
     ply.write_bytes(cut)
     lines = cut.count(b"\n") + (not cut.endswith(b"\n"))
-    with pytest.raises(MeshFileError, match=rf"^{ply}:{lines}: ASCII PLY .*cut short"):
+    with pytest.raises(MeshFileError, match=rf"^{ply}:{lines}: ASCII PLY .*cut short") as exc:
         read_mesh(ply)
+    # (a cut within the last row reads as a whole row: the user is told what a complete
+    # file needs)
+    assert (where not in keep) == ("end its last row with a line end" in str(exc.value))
     for whole in (data, data.replace(b"\n", b"\r\n")):  # (whole, it reads; CRLF too)
         ply.write_bytes(whole)
         assert len(read_mesh(ply)[1]) == nf
