@@ -617,8 +617,8 @@ def _suspect(data: bytes) -> bool:
     then names: a 'v' or 'f' line of fewer than three values (a short face is dropped,
     a short vertex clips every other), a face's vertex 0 (OBJ counts from 1), or a
     relative (negative) one before a vertex line (trimesh counts it back from the
-    file's last vertex). Over the bytes at once: a small part of trimesh's time,
-    where the look at each line would double it."""
+    file's last vertex). Over the bytes at once, in numpy: cheaper than even the
+    simplest Python look at each line (docs/benchmarks-log.md, 2026-12-17 s17)."""
     b = np.frombuffer(b"\n" + data + b"\n\n", np.uint8)
     nl = np.flatnonzero(b == ord("\n"))[:-2]  # (the newline before each line)
     blank = (b[nl + 2] == ord(" ")) | (b[nl + 2] == ord("\t"))
