@@ -143,6 +143,16 @@ class ControlSocketError(TransportError):
     such directory); the service does not start."""
 
 
+def not_a_socket(path: Path, st: os.stat_result) -> str:
+    """Why ``path`` (``st``: its lstat) cannot be the control socket, what is there named
+    (a symlink is never followed: not to a socket, not to be removed)."""
+    if stat.S_ISLNK(st.st_mode):
+        kind = f"a symbolic link to {shown(os.readlink(path))}"
+    else:
+        kind = "a directory" if stat.S_ISDIR(st.st_mode) else "a file"
+    return f"{kind} is there, not a socket; left as it is (name another path)"
+
+
 def _claim(path: Path) -> None:
     """Make ``path`` free for our socket: remove a stale socket of a previous run, and
     refuse anything else (a file, a directory, a live service's socket).
@@ -158,11 +168,7 @@ def _claim(path: Path) -> None:
     except FileNotFoundError:
         return
     if not stat.S_ISSOCK(st.st_mode):
-        kind = "a directory" if stat.S_ISDIR(st.st_mode) else "a file"
-        raise ControlSocketError(
-            f"control_socket {name}: {kind} is there, not a socket; left as it is "
-            "(name another path)"
-        )
+        raise ControlSocketError(f"control_socket {name}: {not_a_socket(path, st)}")
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as probe:
         try:
             probe.connect(str(path))

@@ -39,6 +39,7 @@ from pydantic_core import ErrorDetails, PydanticCustomError
 
 from meshimp.bridge import busload
 from meshimp.bridge.collision import CollisionLimits
+from meshimp.bridge.ctl import not_a_socket
 from meshimp.bridge.protocol import TAU_QUANTUM
 from meshimp.bridge.reflexes import ReflexLimits
 from meshimp.bridge.service import WatchdogLimits, sub_quantum
@@ -156,8 +157,7 @@ def _bindable(path: Path) -> Path:
             return path
         raise refuse(f"no such directory {shown(parent)}") from None
     if not stat.S_ISSOCK(st.st_mode):
-        kind = "a directory" if stat.S_ISDIR(st.st_mode) else "a file"
-        raise refuse(f"{kind} is there, not a socket; left as it is (name another path)")
+        raise refuse(not_a_socket(path, st))
     return path
 
 

@@ -880,6 +880,16 @@ def test_the_written_out_defaults_are_a_valid_config(
 # ---- the control socket's path --------------------------------------------------------
 
 
+def _symlink(d: Path) -> Path:
+    (d / "ln").symlink_to(d / "f")
+    return d / "ln"
+
+
+def _dangling(d: Path) -> Path:
+    (d / "ln").symlink_to(d / "gone")
+    return d / "ln"
+
+
 def _long_path(tmp_path: Path, size: int) -> Path:
     """A path of ``size`` bytes in ``tmp_path`` (whose directory exists)."""
     return tmp_path / ("s" * (size - len(os.fsencode(tmp_path)) - 1))
@@ -893,8 +903,18 @@ def _long_path(tmp_path: Path, size: int) -> Path:
         (lambda d: d / "f", r"a file is there, not a socket; left as it is"),
         (lambda d: d, r"a directory is there, not a socket; left as it is"),
         (lambda d: _long_path(d, 108), r"108 bytes; a Unix socket's path holds at most 107"),
+        (_symlink, r"a symbolic link to .*/f is there, not a socket; left as it is"),
+        (_dangling, r"a symbolic link to .*/gone is there, not a socket; left as it is"),
     ],
-    ids=["missing-directory", "parent-a-file", "a-file", "a-directory", "too-long"],
+    ids=[
+        "missing-directory",
+        "parent-a-file",
+        "a-file",
+        "a-directory",
+        "too-long",
+        "a-symlink",
+        "a-dangling-symlink",
+    ],
 )
 def test_a_control_socket_that_cannot_be_bound_is_refused_at_config_check(
     installed: Path,

@@ -277,7 +277,7 @@ def test_a_symlink_planted_at_the_control_socket_is_refused_and_left(
         where.write_text("keep me\n")
     link = tmp_path / "ctl.sock"
     link.symlink_to(where)
-    with pytest.raises(ControlSocketError, match="not a socket; left as it is"):
+    with pytest.raises(ControlSocketError, match="a symbolic link to .* not a socket; left as"):
         ControlServer(link, dict)
     assert link.is_symlink() and link.readlink() == where
     if target == "stale-socket":
