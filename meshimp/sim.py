@@ -39,9 +39,37 @@ def emulator_config(cfg: ServiceConfig) -> EmulatorConfig:
         raise ConfigError("; ".join(f"emulator.{e['msg']}" for e in exc.errors())) from None
 
 
+def _limits_within_the_model(cfg: ServiceConfig) -> None:
+    """The drives' ``tau_max`` is the bridge's (``emulator_config``): refused above the
+    model's effort limits as ``meshimp run`` refuses it (``meshimp.build``'s check),
+    where the drives would take what the joint cannot and MuJoCo would clip it unsaid.
+
+    Raises:
+        ConfigError: a joint's ``watchdog.tau_max`` above its limit (a line each), or a
+            robot model the controller's robot cannot read.
+    """
+    if cfg.watchdog.tau_max is None:
+        return  # the model's own limits: nothing to compare (and no pinocchio to load)
+    from meshimp.build import _above_the_model
+    from meshimp.control.robot import RobotModel, RobotModelError
+
+    try:
+        robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
+    except RobotModelError as exc:
+        raise ConfigError(f"robot: {exc}") from None
+    if problems := _above_the_model(cfg.watchdog, robot):
+        raise ConfigError(problems)
+
+
 def run_emulator(cfg: ServiceConfig, duration: float | None, truth: Path | None) -> dict[str, Any]:
-    """Run the arm side (local and peer swapped) until a signal or ``duration``."""
+    """Run the arm side (local and peer swapped) until a signal or ``duration``.
+
+    Raises:
+        ConfigError: what ``emulator_config`` refuses, a robot model the emulator cannot
+            run, a ``watchdog.tau_max`` above the model's limits.
+    """
     emu_cfg = emulator_config(cfg)
+    _limits_within_the_model(cfg)
     link = open_link(cfg.bus, "arm")
     try:
         emu = Emulator(emu_cfg, link)

@@ -578,6 +578,21 @@ def test_sim_fault_flags_override_the_config_and_bad_ones_are_refused(config: Pa
     assert "Traceback" not in err
 
 
+def test_sim_refuses_a_watchdog_clamp_above_the_model_as_run_does(config: Path) -> None:
+    """The emulated drives fault beyond watchdog.tau_max (the bridge's clamp is their
+    limit): above the model's effort limit they would take a torque the joint cannot,
+    and MuJoCo would clip it unsaid. Refused as ``meshimp run`` refuses it, in its line."""
+    _with(config, watchdog={"tau_max": [80.0, 80.0, 60.0, 60.0, 30.0, 30.0, 20.5]})
+    said = []
+    for command in ("run", "sim"):
+        proc = _meshimp(command, "--config", str(config), "--duration", "0.1")
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 2 and out == "" and "Traceback" not in err, (command, err)
+        said.append(err)
+    assert said[1] == said[0]
+    assert said[0].startswith("meshimp: error: watchdog.tau_max[6]: 20.5 Nm is above the ")
+
+
 def test_a_40_n_hand_push_into_the_patient_trips_the_force_reflex_and_the_brakes_hold(
     config: Path, tmp_path: Path
 ) -> None:
