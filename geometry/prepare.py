@@ -318,48 +318,164 @@ def fill_holes(V: Float, F: Int, max_diameter: float) -> tuple[Float, Int, dict[
     the surrounding edge length, interior vertices placed by a biharmonic solve
     (a minimal-curvature patch, continuous in the tangent plane with its 2-ring).
 
+    An outline that passes a point twice (two dropouts touching at a vertex, a
+    figure-eight, a hole touching the rim at one vertex: the repair split the vertex
+    into one copy per fan) is split there into simple loops, each filled or left as a
+    plain hole would be, the copies joined where a fill joins their fans; the rim is
+    the longest of all the loops.
+
     Returns:
-        V, F and a report: the holes filled and those left (centre, diameter, why:
-        larger than ``max_diameter``, or why it cannot be triangulated).
+        V, F and a report: the holes filled (centre, diameter; a pinched outline's also
+        where it was pinched and how many loops were filled) and those left (centre,
+        diameter, why: larger than ``max_diameter``, or why it cannot be triangulated).
     """
-    loops = [np.asarray(lp, dtype=np.int64) for lp in igl.boundary_loop_all(F)]
     info: dict[str, Any] = {"filled": [], "left": []}
+    if len(F) and not np.asarray(igl.is_vertex_manifold(F)).all():
+        # (a crop can pinch a vertex; libigl traces loops through one fan per vertex)
+        SF, SVI = igl.split_nonmanifold(F)
+        V, F = _compact(V[SVI], np.asarray(SF, dtype=np.int64))
+    loops = [np.asarray(lp, dtype=np.int64) for lp in igl.boundary_loop_all(F)]
     if not loops:
         return V, F, info
-    perim = [float(np.linalg.norm(V[lp] - V[np.roll(lp, -1)], axis=1).sum()) for lp in loops]
-    rim = int(np.argmax(perim))
+    # the copies of a split vertex coincide: a point's key is its position
+    _, key = np.unique(V, axis=0, return_inverse=True)
+    key = key.ravel()
+    outlines = [_simple_loops(lp, key) for lp in loops]
+    perim = [[_perimeter(V, sub) for sub in subs] for subs in outlines]
+    rim = max(
+        ((k, j) for k, ps in enumerate(perim) for j in range(len(ps))),
+        key=lambda kj: perim[kj[0]][kj[1]],
+    )
     h = float(np.median(np.linalg.norm(V[F[:, 1]] - V[F[:, 0]], axis=1)))
-    for k, lp in enumerate(loops):
-        if k == rim:
+    pinched = False
+    for k, (lp, subs) in enumerate(zip(loops, outlines, strict=True)):
+        if len(subs) == 1:
+            if k == rim[0]:
+                continue
+            V, F, why = _fill_loop(V, F, lp, h, perim[k][0], max_diameter)
+            entry = _hole_entry(V, lp, perim[k][0])
+            if why:
+                info["left"].append({**entry, "why": why})
+            else:
+                info["filled"].append(entry)
             continue
-        entry: dict[str, Any] = {
-            "centre": V[lp].mean(axis=0).tolist(),
-            "diameter_mm": perim[k] / np.pi * 1e3,
-        }
-        if perim[k] / np.pi > max_diameter:
-            info["left"].append({**entry, "why": LARGER})
+        # pinched: join the copies of each point the outline passes twice, then fill
+        # each loop on its own (a loop of two points is a slit: joining closes it)
+        junction = _junctions(lp, key)
+        F_before, n_before = F, len(V)
+        F = junction[F]
+        filled: list[Int] = []
+        left: list[dict[str, Any]] = []
+        for j, sub in enumerate(subs):
+            sub = junction[sub]
+            if (k, j) == rim or len(sub) < 3:
+                continue
+            V, F, why = _fill_loop(V, F, sub, h, perim[k][j], max_diameter)
+            if why:
+                left.append({**_hole_entry(V, sub, perim[k][j]), "why": why})
+            else:
+                filled.append(sub)
+        if not _edge_manifold_at(F, np.unique(junction[lp][junction[lp] != lp])):
+            # (the copies' fans share an edge: joined, it would have three faces)
+            V, F = V[:n_before], F_before
+            twice = len(lp) - len(np.unique(key[lp]))
+            info["left"].append(
+                {
+                    **_hole_entry(V, lp, sum(perim[k])),
+                    "why": f"its outline passes {twice} point(s) twice (a dropout "
+                    "pinched at a vertex) and its loops cannot be joined there",
+                }
+            )
             continue
-        patch = _triangulate_hole(V, F, lp, h)
-        if isinstance(patch, str):
-            info["left"].append({**entry, "why": patch})
-            continue
-        P_new, F_new = patch
-        n0 = len(V)
-        V = np.vstack([V, P_new])
-        F = np.vstack([F, F_new])
-        if len(P_new):
-            V = _fair(V, F, np.arange(n0, len(V)))
-        info["filled"].append(entry)
+        pinched = True
+        info["left"] += left
+        if filled:
+            ids = np.concatenate(filled)
+            points = np.unique(V[lp][np.bincount(key[lp])[key[lp]] > 1], axis=0)
+            info["filled"].append(
+                {
+                    **_hole_entry(V, ids, sum(_perimeter(V, s) for s in filled)),
+                    "pinched_at": points.tolist(),
+                    "loops": len(filled),
+                }
+            )
+    if pinched:
+        # the copies whose fans no fill joined stay apart: one per fan left
+        F = np.ascontiguousarray(F)
+        if not np.asarray(igl.is_vertex_manifold(F)).all():
+            SF, SVI = igl.split_nonmanifold(F)
+            V, F = V[SVI], np.asarray(SF, dtype=np.int64)
+        V, F = _compact(V, F)
     return V, np.ascontiguousarray(F), info
 
 
+def _perimeter(V: Float, loop: Int) -> float:
+    return float(np.linalg.norm(V[loop] - V[np.roll(loop, -1)], axis=1).sum())
+
+
+def _hole_entry(V: Float, loop: Int, perimeter: float) -> dict[str, Any]:
+    return {"centre": V[loop].mean(axis=0).tolist(), "diameter_mm": perimeter / np.pi * 1e3}
+
+
+def _fill_loop(
+    V: Float, F: Int, loop: Int, h: float, perimeter: float, max_diameter: float
+) -> tuple[Float, Int, str]:
+    """V, F with the simple ``loop`` filled and faired, or unchanged and why not."""
+    if perimeter / np.pi > max_diameter:
+        return V, F, LARGER
+    patch = _triangulate_hole(V, F, loop, h)
+    if isinstance(patch, str):
+        return V, F, patch
+    P_new, F_new = patch
+    n0 = len(V)
+    V = np.vstack([V, P_new])
+    F = np.vstack([F, F_new])
+    if len(P_new):
+        V = _fair(V, F, np.arange(n0, len(V)))
+    return V, F, ""
+
+
+def _simple_loops(loop: Int, key: Int) -> list[Int]:
+    """A closed walk cut into simple loops where it passes a point (``key``) again: each
+    time the walk comes back to a point, the stretch since its last visit is a loop
+    (its vertex ids as the walk has them; the first is the point's earlier copy)."""
+    stack: list[int] = []
+    at: dict[int, int] = {}
+    out: list[Int] = []
+    for v in loop.tolist():
+        i = at.get(int(key[v]))
+        if i is None:
+            at[int(key[v])] = len(stack)
+            stack.append(v)
+            continue
+        out.append(np.asarray(stack[i:], dtype=np.int64))
+        for w in stack[i + 1 :]:
+            del at[int(key[w])]
+        del stack[i + 1 :]
+    out.append(np.asarray(stack, dtype=np.int64))
+    return out
+
+
+def _junctions(loop: Int, key: Int) -> Int:
+    """Vertex ids with each copy of a point ``loop`` passes more than once replaced by
+    its first copy in ``loop``; other ids unchanged."""
+    out = np.arange(len(key), dtype=np.int64)
+    first: dict[int, int] = {}
+    for v in loop.tolist():
+        out[v] = first.setdefault(int(key[v]), v)
+    return out
+
+
+def _edge_manifold_at(F: Int, vertices: Int) -> bool:
+    """No edge at ``vertices`` has more than two faces."""
+    at = np.isin(F, vertices).any(axis=1)
+    return bool(len(vertices) == 0 or np.all(_edge_face_counts(F[at]) <= 2))
+
+
 def _triangulate_hole(V: Float, F: Int, loop: Int, h: float) -> tuple[Float, Int] | str:
-    """New vertices (K, 3) and faces for one hole, or why it cannot be filled (its
-    outline passes a point twice or is not simple in its plane)."""
+    """New vertices (K, 3) and faces for one simple loop (``_simple_loops``), or why it
+    cannot be filled (not simple in its plane)."""
     P = V[loop]
-    twice = len(P) - len(np.unique(P, axis=0))
-    if twice:  # (a dropout pinched at a vertex the repair split: two copies there)
-        return f"its outline passes {twice} point(s) twice (a dropout pinched at a vertex)"
     c = P.mean(axis=0)
     _, _, vt = np.linalg.svd(P - c)
     e1, e2 = vt[0], vt[1]
