@@ -22,7 +22,7 @@ import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NoReturn
 
 from pydantic import (
     BaseModel,
@@ -547,6 +547,61 @@ def open_transport(name: str, **options: Any) -> Transport:
     return transport
 
 
+def _udp_ends(bus: BusConfig, side: str) -> tuple[tuple[str, int], tuple[str, int]]:
+    """``udp_addresses``, and the end ``side`` binds checked free, naming its field: the
+    socket's own refusal names the addresses only."""
+    local, peer = udp_addresses(bus, side)
+    field = "local" if side == "controller" else "peer"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.bind(local)
+        except OSError as exc:
+            what = (
+                "is in use by another process"
+                if exc.errno == errno.EADDRINUSE
+                else "cannot be bound"
+            )
+            raise TransportError(
+                f"bus.{field}: {show(list(getattr(bus, field)))}: {local[0]}:{local[1]} "
+                f"{what} ({exc.strerror or exc})"
+            ) from None
+    return local, peer
+
+
+def check_link(bus: BusConfig, side: str) -> None:
+    """What ``open_link`` would refuse that shows without opening the link: hosts that
+    do not resolve or are not here, a UDP port another process holds, a CAN interface
+    that is not there. For a service to say before its build (an open link would queue
+    the arm's states, unread, until the loop starts).
+
+    Raises:
+        TransportError: naming the field (``bus.local``, ``bus.channel``, ...).
+    """
+    if side not in ("controller", "arm"):
+        raise ValueError(f"side must be 'controller' or 'arm', not {side!r}")
+    if bus.transport == "udp":
+        _udp_ends(bus, side)
+    elif bus.transport == "socketcan" or (
+        bus.transport == "python-can" and bus.interface == "socketcan"
+    ):
+        try:
+            socket.if_nametoindex(bus.channel)
+        except OSError:
+            raise TransportError(
+                f"bus.channel: {show(bus.channel)}: no such network interface here (ip link "
+                f"add dev {bus.channel} type vcan; a real adapter: deploy/README.md)"
+            ) from None
+    elif bus.transport == "inproc":
+        _no_inproc_link(bus)
+
+
+def _no_inproc_link(bus: BusConfig) -> NoReturn:
+    raise TransportError(
+        f"bus.transport {bus.transport!r} joins two ends inside one process (tests: "
+        "InprocTransport.pair()); a service and an emulator need udp or socketcan"
+    )
+
+
 def open_link(bus: BusConfig, side: str, busy_poll: bool = False) -> Transport:
     """The configured transport as seen from ``side``: "controller" (the service) or
     "arm" (the emulator, which swaps the UDP addresses and reads the other frames);
@@ -554,7 +609,7 @@ def open_link(bus: BusConfig, side: str, busy_poll: bool = False) -> Transport:
     if side not in ("controller", "arm"):
         raise ValueError(f"side must be 'controller' or 'arm', not {side!r}")
     if bus.transport == "udp":
-        local, peer = udp_addresses(bus, side)
+        local, peer = _udp_ends(bus, side)
         return open_transport(
             "udp", local=local, peer=peer, key_file=bus.key_file, busy_poll=busy_poll
         )
@@ -575,8 +630,5 @@ def open_link(bus: BusConfig, side: str, busy_poll: bool = False) -> Transport:
             busy_poll=busy_poll,
         )
     if bus.transport == "inproc":
-        raise TransportError(
-            f"bus.transport {bus.transport!r} joins two ends inside one process (tests: "
-            "InprocTransport.pair()); a service and an emulator need udp or socketcan"
-        )
+        _no_inproc_link(bus)
     raise TransportError(f"bus.transport {bus.transport!r}: no link to the arm through it yet")

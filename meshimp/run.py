@@ -12,10 +12,11 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from meshimp import realtime
+from meshimp.bridge.buslock import hold_bus
 from meshimp.bridge.ctl import ControlServer
 from meshimp.bridge.service import ServiceLoop, WatchdogLimits
 from meshimp.bridge.telemetry_writer import TelemetryWriter
-from meshimp.bridge.transport import open_link
+from meshimp.bridge.transport import check_link, open_link
 from meshimp.bridge.viewer import scene_of
 from meshimp.build import build_controller, build_monitors
 from meshimp.control.controller import JointState
@@ -31,7 +32,25 @@ def run_service(
     ``enable``: enable at the arm's first state, however late it comes (a unit started
     with the arm; an operator's ``ctl enable`` expires without a state within
     ``watchdog.enable_timeout``). ``telemetry``: where records go, each a JSON-lines
-    file, a Rerun ``.rrd`` file or a Rerun viewer's address."""
+    file, a Rerun ``.rrd`` file or a Rerun viewer's address.
+
+    Raises:
+        BusLockError: another controller holds the bus (its pid named), before anything
+            is built, opened or sent.
+        TransportError: the bus cannot be reached (a host, a busy port, an interface),
+            said before the build, naming the field.
+    """
+    # One controller per bus, held until everything that sends is closed; and what is
+    # wrong with the bus said now, not after the build. The link itself opens after the
+    # build: opened now, it would queue the arm's states unread until the loop starts.
+    with hold_bus(cfg.bus, "controller"):
+        check_link(cfg.bus, "controller")
+        return _serve(cfg, enable, duration, telemetry)
+
+
+def _serve(
+    cfg: ServiceConfig, enable: bool, duration: float | None, telemetry: Sequence[str]
+) -> dict[str, Any]:
     controller = build_controller(cfg)
     controller.warm_up(np.array(cfg.emulator.q_start))  # compile before any state arrives
     monitors = build_monitors(cfg, controller)
