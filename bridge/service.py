@@ -7,7 +7,9 @@ controller update and one TorqueCommand. Watchdogs (each with a limit, a counter
 log line): missed state frames (missing, undecodable, or time since the last valid state,
 whatever else arrives, wherever the loop spent it), compute overruns (an answer
 SEQ_AMBIGUOUS periods after its state FAULTs at once), duplicate and out-of-order
-sequence numbers, the arm's heartbeat (missing, or reporting a fault), monitors
+sequence numbers, implausible states (``StateLimits``: q outside the robot model's
+ranges, jumping faster than the joints move, absurd dq or measured torque: refused like
+an undecodable frame), the arm's heartbeat (missing, or reporting a fault), monitors
 (``Monitor``), controller faults (NaN included), and the bridge's own torque clamp and
 torque-rate check. Its clock (``_now``) runs through a host suspend. On FAULT
 the loop sends a Lifecycle brake request and from then on answers states with zero
@@ -24,7 +26,7 @@ import queue
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Annotated, Any, Protocol
+from typing import Annotated, Any, NamedTuple, Protocol
 
 import numba
 import numpy as np
@@ -93,6 +95,114 @@ def _second_line(  # pragma: no cover - compiled
         prev[i] = t
         sent[i] = min(max(np.rint(t / P.TAU_QUANTUM), lo), hi) * P.TAU_QUANTUM
     return clamped
+
+
+# The state plausibility check (``StateLimits``), its one place for tolerances. A state
+# beyond them is no state of the arm the model describes (an encoder glitch, a bit flip
+# the CRC misses, joints in the wrong order, another arm's state), or the arm is out of
+# control: either way no torque is computed from it (docs/protocol.md, "State
+# plausibility").
+# rad past the model's range: homing offsets and the gap from software limits to the
+# stops (a degree or two), and the emulator's soft limits (MuJoCo), which let a joint
+# pressed at full torque 0.026 rad past and one coasting in at twice its velocity limit
+# 0.043 rad
+Q_MARGIN = 0.05
+# the arm at twice its rated joint speed is a fault or a lie: drives limit it, and the
+# bridge's torque-rate limit cannot accelerate it that far between two checks
+DQ_FACTOR = 2.0
+# q may step from the last accepted state by DQ_FACTOR x the velocity limit x the time
+# between them (the seq gap's periods, or the wall-clock, whichever is longer: an arm
+# in real time moves with the clock, a lockstep one with its seq), plus STEP_SLACK rad:
+# position noise (an elastic joint's link-side encoder rings by milliradians; the
+# tests' arms add 1 mrad of white noise, whose steps reach 7 mrad in 10^4 states; the
+# wire's quantum is 0.48 urad), far below a glitch (tenths of a radian and more)
+STEP_SLACK = 0.01
+# |measured torque| above twice the effort limit: beyond what the drives can apply,
+# an impact that would break the arm or a sensor fault (the wire carries +-327 Nm)
+TAU_FACTOR = 2.0
+_KINDS = ("q", "step", "dq", "tau")  # _implausible's codes, in the order it checks
+
+
+class StateLimits(NamedTuple):
+    """What a state of the arm can be: the robot model's joint ranges, velocity and effort
+    limits, each (7,); ``names`` the joints' (for messages). ``ServiceLoop`` refuses a
+    state beyond them by the margins above."""
+
+    q_min: NDArray[np.float64]  # (7,) rad
+    q_max: NDArray[np.float64]  # (7,) rad
+    dq_max: NDArray[np.float64]  # (7,) rad/s
+    tau_max: NDArray[np.float64]  # (7,) Nm
+    names: tuple[str, ...]
+
+    @classmethod
+    def of(cls, robot: Any) -> StateLimits:
+        """The limits of ``robot`` (a ``control.robot.RobotModel``: ``q_min``, ``q_max``,
+        ``dq_max``, ``tau_max``, ``joint_names``)."""
+        return cls(
+            *(np.array(a, dtype=np.float64) for a in (robot.q_min, robot.q_max)),
+            np.array(robot.dq_max, dtype=np.float64),
+            np.array(robot.tau_max, dtype=np.float64),
+            tuple(robot.joint_names),
+        )
+
+
+# the rows of ``_bounds``' array, each (7,)
+_Q_LO, _Q_HI, _STEP_RATE, _DQ_LIM, _TAU_LIM, _Q_REF = range(6)
+
+
+def _bounds(lim: StateLimits) -> NDArray[np.float64]:
+    """The check's bounds from ``lim``, (6, 7): rows q's range with the margin (_Q_LO,
+    _Q_HI, rad), the step rate (rad/s), the |dq| and |tau| bounds, and the reference q
+    (_Q_REF, the last accepted state's; zero until one). One array: each array argument
+    costs the compiled call's dispatch a few hundred ns.
+
+    Raises:
+        ValueError: a field that is not 7 finite values, a range empty, a velocity or
+            effort limit not positive.
+    """
+    fields = dict(zip(("q_min", "q_max", "dq_max", "tau_max"), lim[:4], strict=True))
+    for name, a in fields.items():
+        if np.shape(a) != (P.N_JOINTS,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"state_limits.{name} must be {P.N_JOINTS} finite values, got {a}")
+    if len(lim.names) != P.N_JOINTS:
+        raise ValueError(f"state_limits.names must be {P.N_JOINTS} names, got {lim.names}")
+    if not np.all(lim.q_min < lim.q_max):
+        raise ValueError(f"state_limits: an empty range: q_min {lim.q_min} q_max {lim.q_max}")
+    if not (np.all(lim.dq_max > 0) and np.all(lim.tau_max > 0)):
+        raise ValueError(f"state_limits: dq_max {lim.dq_max}, tau_max {lim.tau_max} must be > 0")
+    out = np.zeros((6, P.N_JOINTS))
+    out[_Q_LO], out[_Q_HI] = lim.q_min - Q_MARGIN, lim.q_max + Q_MARGIN
+    out[_STEP_RATE] = out[_DQ_LIM] = DQ_FACTOR * lim.dq_max
+    out[_TAU_LIM] = TAU_FACTOR * lim.tau_max
+    return out
+
+
+@numba.njit(numba.int64(_F8, _F8, _F8, numba.float64[:, ::1], numba.float64), cache=True)
+def _implausible(  # pragma: no cover - compiled
+    q: Arr, dq: Arr, tau: Arr, bounds: NDArray[np.float64], dt: float
+) -> int:
+    """-1 if the state is plausible, and its q becomes the reference (``bounds``' row
+    _Q_REF); else ``kind * 7 + i`` (``_KINDS``): joint i's q outside its range (kind 0),
+    more than ``step_rate * dt + STEP_SLACK`` from the reference (1; not checked for
+    ``dt`` < 0: none), |dq| (2) or |tau| (3) beyond its bound. Written so that a NaN
+    fails every test (the wire's fixed point carries none)."""
+    n = q.shape[0]
+    for i in range(n):
+        if not (bounds[_Q_LO, i] <= q[i] <= bounds[_Q_HI, i]):
+            return i
+    if dt >= 0.0:
+        for i in range(n):
+            if not (abs(q[i] - bounds[_Q_REF, i]) <= bounds[_STEP_RATE, i] * dt + STEP_SLACK):
+                return n + i
+    for i in range(n):
+        if not (abs(dq[i]) <= bounds[_DQ_LIM, i]):
+            return 2 * n + i
+    for i in range(n):
+        if not (abs(tau[i]) <= bounds[_TAU_LIM, i]):
+            return 3 * n + i
+    for i in range(n):
+        bounds[_Q_REF, i] = q[i]
+    return -1
 
 
 STOP_SLICE = 0.05  # s: run_cycle returns at least this often, so a stop flag takes effect
@@ -236,7 +346,8 @@ class Status:
     duplicates: int = 0
     out_of_order: int = 0
     stale: int = 0
-    bad_frames: int = 0
+    bad_frames: int = 0  # state frames refused: undecodable, reserved bits, implausible
+    implausible: int = 0  # of them, states beyond the robot model's limits (StateLimits)
     heartbeats: int = 0  # fresh heartbeats consumed
     bad_heartbeats: int = 0  # undecodable heartbeat frames
     foreign_frames: int = 0  # frames of the controller's own ids from the arm's side
@@ -260,6 +371,9 @@ class _Stream:
     duplicates: int = 0  # consecutive, since the last valid state
     out_of_order: int = 0
     gap: int = 1  # cycles the last valid state advanced
+    # _now of the last valid state, whose q the next one's step is checked against (the
+    # loop's q_ref); None: no reference (the next state is a first one)
+    ref_at: float | None = None
 
 
 @dataclass
@@ -295,6 +409,17 @@ class ServiceLoop:
         monitors: consulted in order every ACTIVE cycle, before the controller.
         hold_torque: ``q -> (7,)`` torque the first ACTIVE command is rate-checked
             against (the model's gravity torque); none: the state's measured torque.
+        state_limits: what a state of the arm can be; a state beyond them (by
+            ``Q_MARGIN``, ``DQ_FACTOR``, ``TAU_FACTOR``, and a step of q from the last
+            accepted state beyond ``DQ_FACTOR`` x the velocity limit x the time between
+            them) is refused like an undecodable frame: no answer, ``bad_frames`` and
+            ``implausible``, a missed cycle (FAULT at ``missed_cycles`` in a row while
+            ACTIVE). None: the limits of the controller's robot model
+            (``controller.law.robot``, as ``meshimp run`` builds it); a controller
+            without one (a test's fake, a bench) gets no plausibility checks.
+
+    Raises:
+        ValueError: a rate, a torque-rate limit or state limits that cannot be used.
     """
 
     def __init__(
@@ -306,6 +431,7 @@ class ServiceLoop:
         telemetry: TelemetryRing | None = None,
         monitors: Sequence[Monitor] = (),
         hold_torque: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None = None,
+        state_limits: StateLimits | None = None,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
@@ -330,6 +456,11 @@ class ServiceLoop:
         # for a law without one (control.tracking_feedforward)
         tracks = law is not None and law.params.tracking_window > 0.0
         self._tracking = law.rates.wrench if law is not None and tracks else None
+        if state_limits is None and getattr(law, "robot", None) is not None:
+            state_limits = StateLimits.of(law.robot)  # type: ignore[union-attr]
+        self.state_limits = state_limits
+        # the checks' bounds and the last accepted state's q (_Stream.ref_at), (6, 7)
+        self._bounds = None if state_limits is None else _bounds(state_limits)
         self._stream = _Stream()
         self._heartbeat = _Heartbeat()
         self._late: list[bytes] = []  # heartbeats queued behind the cycle's state
@@ -620,9 +751,23 @@ class ServiceLoop:
                 f"seq {arm.seq} after {s.last_seq}",
             )
             return None
+        now = _now()
+        if self._bounds is not None and (why := self._implausible(arm, gap, now)) is not None:
+            # refused as a frame that does not decode is, its seq not trusted either (a
+            # state this wrong may be wrong there too): one missed cycle, and neither its
+            # seq nor its q become the reference the next state is checked against
+            self.status.bad_frames += 1
+            self.status.implausible += 1
+            self._refused = why
+            if s.missed == 0:
+                log.warning("refused state: %s", why)
+            s.since = now
+            s.deadline = s.since + self._next_missed
+            self._miss(1, why)
+            return None
         s.last_seq, s.gap = arm.seq, gap
         self._refused = None
-        s.since = _now()
+        s.since = now
         s.deadline = s.since + self._next_missed
         s.duplicates = s.out_of_order = 0
         dt = gap * self.period
@@ -638,6 +783,64 @@ class ServiceLoop:
         s.missed = s.waits = 0
         self.status.cycles += 1
         return arm
+
+    def _implausible(self, arm: P.ArmState, gap: int, now: float) -> str | None:
+        """Why ``arm`` cannot be a state of the arm (``StateLimits``), or None (and its
+        q the reference from now on). Its q is checked against the model's ranges
+        always, and, while ACTIVE or an enable is pending, its step from the last
+        accepted state unless there is none: the first state since the start or a
+        reset, or after ``missed_cycles`` cycles without a valid one (a long gap,
+        SEQ_AMBIGUOUS, a run of refused states: the arm may have moved meanwhile, and
+        while ACTIVE that run FAULTed already), which is taken as it is. The time
+        between the two is the seq gap's periods or the wall-clock since, whichever is
+        longer."""
+        s = self._stream
+        bounds = self._bounds
+        assert bounds is not None
+        # (the step only where this state's answer may carry controller torque: outside
+        # ACTIVE and the enable handshake nothing is sent from it, and a state refused
+        # there would leave the tip, ``ctl touch``'s, on an older one)
+        if (
+            s.ref_at is None
+            or s.missed >= self.limits.missed_cycles
+            or not (self.state is Lifecycle.ACTIVE or self._enable_requested)
+        ):
+            dt = -1.0
+        else:
+            dt = max(gap * self.period, now - s.ref_at)
+        code = _implausible(arm.q, arm.dq, arm.tau, bounds, dt)
+        if code < 0:
+            s.ref_at = now
+            return None
+        return self._why(code, arm, dt)
+
+    def _why(self, code: int, arm: P.ArmState, dt: float) -> str:
+        """``_implausible``'s code as the refusal's reason: joint, value, limit."""
+        kind, i = divmod(code, P.N_JOINTS)
+        lim, bounds = self.state_limits, self._bounds
+        assert lim is not None and bounds is not None
+        v, q = lim.dq_max[i], arm.q[i]
+        if _KINDS[kind] == "q":
+            what = (
+                f"q {q:.3f} rad outside the robot model's range [{lim.q_min[i]:g}, "
+                f"{lim.q_max[i]:g}] rad by more than {Q_MARGIN:g} rad"
+            )
+        elif _KINDS[kind] == "step":
+            ref = bounds[_Q_REF, i]
+            what = (
+                f"q {q:.3f} rad, {abs(q - ref):.3f} rad from {ref:.3f} rad in the last "
+                f"accepted state {dt * 1e3:.3g} ms before: beyond "
+                f"{bounds[_STEP_RATE, i] * dt + STEP_SLACK:.4f} rad ({DQ_FACTOR:g} x its "
+                f"velocity limit {v:g} rad/s, + {STEP_SLACK:g} rad)"
+            )
+        elif _KINDS[kind] == "dq":
+            what = f"dq {arm.dq[i]:.3f} rad/s beyond {DQ_FACTOR:g} x its velocity limit {v:g} rad/s"
+        else:
+            what = (
+                f"tau {arm.tau[i]:.3f} Nm measured, beyond {TAU_FACTOR:g} x its effort limit "
+                f"{lim.tau_max[i]:g} Nm"
+            )
+        return f"implausible state (seq {arm.seq}): joint {i + 1} ({lim.names[i]}) {what}"
 
     def _consume_heartbeat(self, data: bytes) -> None:
         """CiA 301/402 heartbeat consumer: a fresh heartbeat (its counter moved) resets
