@@ -101,7 +101,10 @@ def lock_path(bus: BusConfig, side: str) -> Path | None:
 
 
 def _file_name(side: str, key: str) -> str:
-    name = "".join(c if _SAFE.fullmatch(c) else f"%{ord(c):02X}" for c in key)
+    # (each byte escaped alone: one name, one bus)
+    name = "".join(
+        c if _SAFE.fullmatch(c) else "".join(f"%{b:02X}" for b in c.encode()) for c in key
+    )
     if len(name) > _NAME_MAX:  # (an slcan channel's long path)
         name = name[: _NAME_MAX - 17] + "~" + hashlib.sha256(key.encode()).hexdigest()[:16]
     return f"meshimp-{side}-{name}.lock"
@@ -109,8 +112,8 @@ def _file_name(side: str, key: str) -> str:
 
 class BusLock:
     """A held bus lock (``path`` None: a bus of no lock). ``release`` (or the end of a
-    ``with``) removes the file, if this user's, and drops the lock; the process's end
-    drops it too."""
+    ``with``) removes its file where this user may (another user's in a sticky
+    directory stays) and drops the lock; the process's end drops it too."""
 
     def __init__(self, path: Path | None, fd: int = -1, dir_fd: int = -1) -> None:
         self.path = path
@@ -128,7 +131,7 @@ class BusLock:
             if (now.st_dev, now.st_ino) == (mine.st_dev, mine.st_ino):
                 os.unlink(self.path.name, dir_fd=self._dir_fd)
         except OSError:
-            pass  # another user's file in a sticky directory: left, unlocked
+            pass  # (another user's file in a sticky directory: left, unlocked)
         os.close(self._fd)
         os.close(self._dir_fd)
         self._fd = self._dir_fd = -1

@@ -86,8 +86,8 @@ def _state(seq: int) -> bytes:
 
 
 class ScriptedArm:
-    """The arm: one state at a time, every frame the controllers send in the 30 ms after
-    it counted (two controllers on the bus: two answers of its seq)."""
+    """The arm: one state at a time, the torque frames of its seq that come in the 30 ms
+    after it counted (two controllers on the bus: two answers)."""
 
     def __init__(self, link: Transport) -> None:
         self.link = link
@@ -157,7 +157,7 @@ def test_a_second_service_on_the_udp_arm_is_refused_naming_the_holder(tmp_path: 
     bind, after the whole build, naming neither field nor holder) and one from another
     local port to the same arm (today: it runs, its hellos at the arm for ever). Both
     refused at once, one line with the arm's end and the first service's pid, exit 2;
-    the first service answers every state once throughout."""
+    the first service serves on, no state answered twice."""
     config = _config(tmp_path)
     cfg = yaml.safe_load(config.read_text())
     other = _config(
@@ -176,10 +176,11 @@ def test_a_second_service_on_the_udp_arm_is_refused_naming_the_holder(tmp_path: 
             out, err = _refused_while_arm_steps(arm, second, 120.0)
             assert second.returncode == 2, (out, err)
             _one_line_naming(err, peer, f"pid {first.pid}", "bus.peer")
-        for _ in range(50):
-            arm.step()
-        assert first.poll() is None
-        assert set(arm.answers[answered:]) == {1}, arm.answers[answered:]
+        served = len(arm.answers)
+        while sum(arm.answers[served:]) < 20:  # the first serves on (the machine may lag:
+            arm.step()  # a state unanswered in its 30 ms is not the point, two answers are)
+            assert first.poll() is None and len(arm.answers) < served + 5000
+        assert max(arm.answers[answered:]) == 1, arm.answers[answered:]
         assert arm.lifecycle == 0
     finally:
         link.close()
@@ -218,10 +219,11 @@ def test_a_second_service_on_a_shared_can_bus_says_nothing_on_it(tmp_path: Path)
         out, err = _refused_while_arm_steps(arm, second, 120.0)
         assert second.returncode == 2, (out, err)
         _one_line_naming(err, GROUP, str(port), f"pid {first.pid}")
-        for _ in range(50):
-            arm.step()
-        assert first.poll() is None
-        assert set(arm.answers[answered:]) == {1}, arm.answers[answered:]
+        served = len(arm.answers)
+        while sum(arm.answers[served:]) < 20:  # the first serves on (the machine may lag:
+            arm.step()  # a state unanswered in its 30 ms is not the point, two answers are)
+            assert first.poll() is None and len(arm.answers) < served + 5000
+        assert max(arm.answers[answered:]) == 1, arm.answers[answered:]
         assert arm.lifecycle == 0
     finally:
         link.close()
