@@ -7,6 +7,7 @@ import os
 import socket
 import stat
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -17,15 +18,23 @@ from numpy.typing import NDArray
 from meshimp.bridge import ctl
 from meshimp.bridge import protocol as P
 from meshimp.bridge.inproc import InprocTransport
-from meshimp.bridge.service import Lifecycle, ServiceLoop
+from meshimp.bridge.service import Lifecycle, ServiceLoop, WatchdogLimits
 from tests.test_service import Arm, FixedTorque
+
+# s a test client waits for an answer: this process, stopped 2 s in every 2.3, timed out
+# at 5 s (ctl.send's default) waiting for its own server thread
+CLIENT_TIMEOUT = 60.0
 
 
 @pytest.fixture()
 def running(tmp_path: Path) -> Iterator[tuple[Path, ServiceLoop]]:
-    """A service loop cycling in a thread against an arm streaming states."""
+    """A service loop cycling in a thread against an arm streaming states. Its state
+    watchdog's windows as long as they go (100 misses of 3.3 s, an update's budget 1 s):
+    the arm is a call in the loop's thread, so a gap in the states is this process not
+    run, which FAULTed the loop (as it should) and the lifecycle under test with it."""
     ours, theirs = InprocTransport.pair()
-    loop = ServiceLoop(ours, FixedTorque(), 3000.0)
+    patient = WatchdogLimits(missed_cycles=100, wait_factor=10_000.0, overrun_budget=1.0)
+    loop = ServiceLoop(ours, FixedTorque(), 3000.0, patient)
     server = ctl.ControlServer(tmp_path / "ctl.sock", loop.snapshot)
     loop.requests = server.requests
     loop.configure()
@@ -48,22 +57,23 @@ def running(tmp_path: Path) -> Iterator[tuple[Path, ServiceLoop]]:
 def test_status_and_lifecycle_commands_while_running(running: tuple[Path, ServiceLoop]) -> None:
     path, loop = running
     assert stat.S_IMODE(path.stat().st_mode) == 0o600  # only the service's user commands
-    status = ctl.send(path, {"cmd": "status"})
+    status = ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)
     assert status["ok"] and status["status"]["state"] == "inactive"
     assert (status["status"]["mode"], status["status"]["mode_pending"]) == (None, None)
-    assert ctl.send(path, {"cmd": "enable"}) == {"ok": True, "state": "inactive"}
-    # ACTIVE at the next state that reports the drives enabled
-    for _ in range(100):
-        if ctl.send(path, {"cmd": "status"})["status"]["state"] == "active":
-            break
+    assert ctl.send(path, {"cmd": "enable"}, CLIENT_TIMEOUT) == {"ok": True, "state": "inactive"}
+    # ACTIVE at the next state that reports the drives enabled (the loop's thread, which
+    # a loaded machine may not run for a while: a deadline, not a count of status polls)
+    deadline = time.monotonic() + 60.0
+    while ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"]["state"] != "active":
+        assert time.monotonic() < deadline, "not active in 60 s"
     assert loop.state is Lifecycle.ACTIVE
-    later = ctl.send(path, {"cmd": "status"})["status"]
+    later = ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"]
     assert later["cycles"] > status["status"]["cycles"] and later["counters"]["sent"] > 0
-    assert ctl.send(path, {"cmd": "reset"}) == {
+    assert ctl.send(path, {"cmd": "reset"}, CLIENT_TIMEOUT) == {
         "ok": False,
         "error": "service is active, needs fault",
     }
-    assert ctl.send(path, {"cmd": "disable"}) == {"ok": True, "state": "inactive"}
+    assert ctl.send(path, {"cmd": "disable"}, CLIENT_TIMEOUT) == {"ok": True, "state": "inactive"}
 
 
 @pytest.mark.parametrize(
@@ -120,7 +130,7 @@ def test_a_request_the_loop_did_not_take_in_time_is_refused_and_never_runs(
     loop.requests = server.requests
     loop.configure()
     try:  # the loop is not cycling (stalled, say): the enable is withdrawn
-        answer = ctl.send(server.path, {"cmd": "enable"})
+        answer = ctl.send(server.path, {"cmd": "enable"}, CLIENT_TIMEOUT)
         assert answer["ok"] is False and "not done" in answer["error"]
         arm = Arm(theirs)
         arm.status = P.STATUS_BRAKED  # (an enable that ran would be sent to this arm)
@@ -137,12 +147,16 @@ def test_a_request_the_loop_did_not_take_in_time_is_refused_and_never_runs(
 
 
 def test_a_request_whose_client_hung_up_before_the_loop_took_it_never_runs(
-    tmp_path: Path,
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The loop stalls (not cycling) for longer than its client waits, not for longer
     than ``ANSWER_TIMEOUT``: the client gives up and closes; the loop, back, drops the
     request instead of enabling behind the operator's back. A client that closed only
     its sending half still waits, and its request runs."""
+    # the server's wait far beyond the client's: this process stopped for longer than
+    # the default (2 s) once the request was queued, the server's wait ran out first on
+    # resuming and it answered 'not done' before the client gave up
+    monkeypatch.setattr(ctl, "ANSWER_TIMEOUT", 3600.0)
     ours, theirs = InprocTransport.pair()
     loop = ServiceLoop(ours, FixedTorque(), 3000.0)
     server = ctl.ControlServer(tmp_path / "ctl.sock", loop.snapshot)
@@ -152,15 +166,24 @@ def test_a_request_whose_client_hung_up_before_the_loop_took_it_never_runs(
     try:
         with pytest.raises(TimeoutError):
             ctl.send(server.path, {"cmd": "enable"}, 0.3)
+        # the server thread has queued it (a stalled process's client may time out
+        # before that thread ran, and a loop that comes back first finds nothing)
+        deadline = time.monotonic() + CLIENT_TIMEOUT
+        while server.requests.empty():
+            assert time.monotonic() < deadline, "the server never queued the enable"
+            threading.Event().wait(0.01)
         arm.send_state()
         loop.run_cycle()  # the loop comes back and finds the request of a client gone
         arm.send_state()  # (the drives report enabled: an enable would make it ACTIVE)
         loop.run_cycle()
         assert loop.state is Lifecycle.INACTIVE
         for _ in range(1000):  # (the server thread counts it once the loop said so)
-            if ctl.send(server.path, {"cmd": "status"})["status"].get("abandoned") == 1:
+            if (
+                ctl.send(server.path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"].get("abandoned")
+                == 1
+            ):
                 break
-        assert ctl.send(server.path, {"cmd": "status"})["status"]["abandoned"] == 1
+        assert ctl.send(server.path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"]["abandoned"] == 1
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
             s.settimeout(10.0)
             s.connect(str(server.path))
@@ -272,10 +295,10 @@ def test_status_names_the_controllers_mode(touching: Touching) -> None:
     mode that runs) is pending until the next cycle takes it."""
     path = touching.server.path
     touching.place([0.0] * 7)
-    got = ctl.send(path, {"cmd": "status"})["status"]
+    got = ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"]
     assert (got["mode"], got["mode_pending"]) == ("hands_on", None)
     touching.controller.switch("hands_on")
-    assert ctl.send(path, {"cmd": "status"})["status"]["mode_pending"] == "hands_on"
+    assert ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"]["mode_pending"] == "hands_on"
 
 
 POSTURES = [
