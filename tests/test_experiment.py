@@ -267,31 +267,66 @@ def test_an_interrupt_starts_no_queued_experiment(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     """Ctrl-C while the first two run: the other two never start (the pool's exit waited
-    for every queued one, each a full run)."""
+    for every queued one, each a full run). The Ctrl-C comes once both run and ``run``
+    waits for their results, not at a time: a loaded machine may start the second one
+    late."""
     import os
     import signal
+    import sys
     import threading
     import time
+    from concurrent.futures import ThreadPoolExecutor
 
     from meshimp import experiment
 
     started: list[str] = []
+    main = threading.main_thread()
+
+    def waiting_for_a_result() -> bool:
+        frame = sys._current_frames().get(main.ident or 0)
+        while frame is not None:
+            code = frame.f_code
+            if code.co_name == "result" and "concurrent" in code.co_filename:
+                return True
+            frame = frame.f_back
+        return False
+
+    def interrupt() -> None:
+        deadline = time.monotonic() + 60.0
+        while not waiting_for_a_result():
+            assert time.monotonic() < deadline, "run never waited for a result"
+            time.sleep(0.001)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    both = threading.Barrier(experiment.JOBS, action=interrupt)
+    cancelled = threading.Event()
+
+    class Pool(ThreadPoolExecutor):
+        def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+            if cancel_futures:
+                super().shutdown(wait=False, cancel_futures=True)
+                cancelled.set()
+            super().shutdown(wait=wait)
 
     def slow(name: str, *_: object) -> tuple[dict[str, object], dict[str, object]]:
-        if not started:  # a Ctrl-C once the first runs (after the configs' checks)
-            threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT)).start()
         started.append(name)
-        time.sleep(0.5)
+        both.wait(timeout=60.0)
+        # running until the interrupt was handled (the queued ones cancelled, if run
+        # does): one that ended first would let its thread take the next
+        cancelled.wait(timeout=10.0)
         return {}, {}
 
     monkeypatch.setattr(experiment, "run_one", slow)
+    monkeypatch.setattr(experiment, "ThreadPoolExecutor", Pool)
     # Python's own Ctrl-C handler, whatever an earlier in-process run left installed
     # (meshimp run and sim set theirs for the loop)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    with pytest.raises(KeyboardInterrupt):
-        experiment.run(experiment.EXPERIMENTS, tmp_path, None, lambda *_: None)
-    time.sleep(0.7)  # (a queued one would have started by now)
-    signal.signal(signal.SIGINT, previous)
+    try:
+        # (run returns once the running ones did: its pool's exit joins its threads)
+        with pytest.raises(KeyboardInterrupt):
+            experiment.run(experiment.EXPERIMENTS, tmp_path, None, lambda *_: None)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert sorted(started) == sorted(experiment.EXPERIMENTS[: experiment.JOBS])
 
 
