@@ -81,6 +81,14 @@ REMESH_TOLERANCE = 0.5e-3
 # a 10% margin), at least REMESH_SHRINK and at most by half
 REMESH_RETRIES = 4
 REMESH_SHRINK = 0.8
+# a decimated surface's rim vertices go back onto the input's rim (the collapses of
+# edges at the rim moved it inward by up to half an edge); where the rim turns by more
+# than this over an edge's length either side, a corner, the nearest one goes onto the
+# corner, and the smoothing holds it there
+RIM_CORNER = np.radians(45.0)
+# a rim vertex stays where the decimation put it if its move back would turn a face by
+# more than 60 degrees or make an angle below this (and below what the face had)
+RIM_MIN_ANGLE = np.radians(5.0)
 # the ROI radius shrinks by this factor until the cut is a disk, at most ROI_RETRIES
 ROI_SHRINK = 0.97
 ROI_RETRIES = 16
@@ -775,11 +783,13 @@ def remesh(V: Float, F: Int, h: float, where: str) -> tuple[Float, Int, str]:
     median = float(np.median(igl.edge_lengths(V, F)))
     target = max(4, int(area / (np.sqrt(3) / 4 * h * h)))
     if median > REMESH_BAND * h and edge_scale(V, F) < median:  # needles
-        V, F = _decimate(V, F, int(2 * area / (h * median)))
-        V, F = split_long_edges(V, F, SPLIT_RATIO * h, where)
-        return _decimate(V, F, target) + ("subdivided and decimated",)
+        Vd, Fd = _decimate(V, F, int(2 * area / (h * median)))
+        Vd, Fd = split_long_edges(Vd, Fd, SPLIT_RATIO * h, where)
+        Vd, Fd = _decimate(Vd, Fd, target)
+        return keep_rim(V, F, Vd, Fd, h), Fd, "subdivided and decimated"
     if median < h / REMESH_BAND:
-        return _decimate(V, F, target) + ("decimated",)
+        Vd, Fd = _decimate(V, F, target)
+        return keep_rim(V, F, Vd, Fd, h), Fd, "decimated"
     if median > REMESH_BAND * h:
         Vs, Fs = trimesh.remesh.subdivide_to_size(V, F, max_edge=REMESH_BAND * h)  # type: ignore[no-untyped-call]
         return _compact(np.asarray(Vs, float), np.asarray(Fs, np.int64)) + ("subdivided",)
@@ -792,6 +802,87 @@ def _decimate(V: Float, F: Int, faces: int) -> tuple[Float, Int]:
         return V, F
     Vd, Fd, _, _ = igl.decimate(np.asfortranarray(V), np.asfortranarray(F, np.int32), max(4, faces))
     return np.ascontiguousarray(Vd), np.ascontiguousarray(Fd, dtype=np.int64)
+
+
+def keep_rim(V0: Float, F0: Int, V: Float, F: Int, h: float) -> Float:
+    """The decimated (V, F)'s rim vertices moved back onto the rim of (V0, F0): libigl's
+    decimation collapses an edge to its midpoint, and an edge from the rim inward moves
+    the rim in by up to half an edge (the phantom at 4 mm: 2 mm, 0.9% of its area). Each
+    goes to the nearest point of the input's rim, within ``h``; at a corner of the input's
+    rim (``rim_corners``) the nearest rim vertex goes onto the corner. A vertex whose move
+    would turn a face by more than 60 degrees or make a face angle below RIM_MIN_ANGLE
+    (and below the face's own) stays where it was.
+
+    Returns:
+        V with its rim vertices moved.
+    """
+    e0, e = _rim_edges(F0), _rim_edges(F)
+    if len(e0) == 0 or len(e) == 0:
+        return V
+    rim = np.unique(e.ravel())
+    rim0 = np.unique(e0.ravel())
+    # the nearest point on the input's rim: on a segment at one of the nearest rim vertices
+    seg = np.full((len(V0), 2), -1, dtype=np.int64)
+    seg[e0[:, 0], 0] = np.arange(len(e0))
+    seg[e0[:, 1], 1] = np.arange(len(e0))
+    _, near = cKDTree(V0[rim0]).query(V[rim], k=min(8, len(rim0)))
+    cand = seg[rim0[near.reshape(len(rim), -1)]].reshape(len(rim), -1)
+    cand = np.where(cand >= 0, cand, np.max(cand, axis=1, keepdims=True))
+    a, d = V0[e0[cand, 0]], V0[e0[cand, 1]] - V0[e0[cand, 0]]
+    X = V[rim][:, None]
+    dd = np.maximum(np.einsum("kmj,kmj->km", d, d), np.finfo(float).tiny)
+    t = np.clip(np.einsum("kmj,kmj->km", X - a, d) / dd, 0, 1)
+    foot = a + t[..., None] * d
+    dist = np.linalg.norm(X - foot, axis=2)
+    best = np.argmin(dist, axis=1)
+    target = foot[np.arange(len(rim)), best]
+    corners = rim_corners(V0, F0, h)
+    if corners.size:
+        gap, j = cKDTree(V[rim]).query(V0[corners])
+        for i in np.argsort(-gap):  # (two corners at one vertex: the nearer wins)
+            target[j[i]] = V0[corners[i]]
+    move = np.linalg.norm(target - V[rim], axis=1) <= h
+    out = V.copy()
+    n0 = igl.per_face_normals(V, F, np.array([0.0, 0.0, 1.0]))
+    a0 = np.asarray(igl.internal_angles(V, F)).min(axis=1)
+    for _ in range(8):
+        out[rim] = np.where(move[:, None], target, V[rim])
+        turned = np.einsum("ij,ij->i", n0, igl.per_face_normals(out, F, n0[0])) < 0.5
+        a1 = np.asarray(igl.internal_angles(out, F)).min(axis=1)
+        bad = turned | ((a1 < RIM_MIN_ANGLE) & (a1 < a0))
+        stay = np.isin(rim, F[bad]) & move
+        if not stay.any():
+            break
+        move &= ~stay
+    out[rim] = np.where(move[:, None], target, V[rim])
+    return out
+
+
+def rim_corners(V: Float, F: Int, h: float) -> Int:
+    """Rim vertices where the rim turns by more than RIM_CORNER between its chords to the
+    rim points an arc length ``h`` before and after, the most turning within ``h``."""
+    out = []
+    for lp in igl.boundary_loop_all(F):
+        lp = np.asarray(lp, dtype=np.int64)
+        P = V[lp]
+        step = np.linalg.norm(np.roll(P, -1, axis=0) - P, axis=1)
+        total = float(step.sum())
+        if total <= 4 * h:
+            continue
+        s = np.concatenate([[0.0], np.cumsum(step)[:-1]])
+        S, Q = np.concatenate([s - total, s, s + total]), np.vstack([P, P, P])
+        u = P - np.column_stack([np.interp(s - h, S, Q[:, k]) for k in range(3)])
+        w = np.column_stack([np.interp(s + h, S, Q[:, k]) for k in range(3)]) - P
+        cos = np.einsum("ij,ij->i", u, w) / (
+            np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1) + 1e-300
+        )
+        turn = np.arccos(np.clip(cos, -1.0, 1.0))
+        turn3 = np.concatenate([turn, turn, turn])
+        for i in np.flatnonzero(turn > RIM_CORNER):
+            lo, hi = np.searchsorted(S, [s[i] - h, s[i] + h], side="left")
+            if turn[i] >= turn3[lo : hi + 1].max():
+                out.append(int(lp[i]))
+    return np.asarray(out, dtype=np.int64)
 
 
 def split_long_edges(V: Float, F: Int, max_edge: float, where: str) -> tuple[Float, Int]:
@@ -852,7 +943,8 @@ def split_long_edges(V: Float, F: Int, max_edge: float, where: str) -> tuple[Flo
 
 def smooth(V: Float, F: Int, iterations: int) -> Float:
     """Taubin lambda|mu smoothing (trimesh) with uniform weights; rim vertices average
-    their two rim neighbours only, so an open surface does not shrink from its rim."""
+    their two rim neighbours only, so an open surface does not shrink from its rim, and
+    its corners (``rim_corners`` at the median edge) stay."""
     if iterations <= 0:
         return V
     n = len(V)
@@ -866,7 +958,14 @@ def smooth(V: Float, F: Int, iterations: int) -> Float:
     i = np.concatenate([e[:, 0], e[:, 1]])
     j = np.concatenate([e[:, 1], e[:, 0]])
     keep = ~on_rim[i] | on_rim[j]  # a rim vertex listens to rim neighbours only
-    i, j = i[keep], j[keep]
+    # and a corner of the rim to itself: averaged along the rim it cuts the corner off
+    # (a square's by 0.6 of an edge in 40 steps)
+    held = np.zeros(n, dtype=bool)
+    if len(bnd):
+        held[rim_corners(V, F, float(np.median(igl.edge_lengths(V, F))))] = True
+    keep &= ~held[i]
+    i = np.concatenate([i[keep], np.flatnonzero(held)])
+    j = np.concatenate([j[keep], np.flatnonzero(held)])
     A = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
     deg = np.asarray(A.sum(axis=1)).ravel()
     L = sp.diags(1.0 / np.maximum(deg, 1)) @ A

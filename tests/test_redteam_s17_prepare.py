@@ -265,3 +265,66 @@ def test_cli_reports_a_pinched_dropout_as_filled(
     assert entry["loops"] == 2
     Vo, Fo = read_mesh(dst)
     _check_disk(Vo, Fo)
+
+
+# -- 2. a decimated scan keeps its rim ---------------------------------------------------
+
+
+def _rim(V: Float, F: Int) -> tuple[Float, Float]:
+    e = np.asarray(igl.boundary_facets(F)[0]).reshape(-1, 2)
+    return V[e[:, 0]], V[e[:, 1]]
+
+
+def _rim_gap(V0: Float, F0: Int, V: Float, F: Int, step: float) -> float:
+    """The largest distance of a point of (V0, F0)'s rim (sampled every ``step``) from
+    (V, F)'s rim: how far the rim moved in."""
+    a0, b0 = _rim(V0, F0)
+    n = np.maximum(1, np.ceil(np.linalg.norm(b0 - a0, axis=1) / step).astype(int))
+    t = np.concatenate([np.arange(k) / k for k in n])[:, None]
+    X = np.repeat(a0, n, axis=0) + t * np.repeat(b0 - a0, n, axis=0)
+    a, d = _rim(V, F)
+    d = d - a
+    worst = 0.0
+    for s in range(0, len(X), 1000):
+        x = X[s : s + 1000, None]
+        u = np.clip(np.einsum("knj,nj->kn", x - a, d) / np.einsum("ij,ij->i", d, d), 0, 1)
+        worst = max(worst, float(np.linalg.norm(x - a - u[..., None] * d, axis=2).min(1).max()))
+    return worst
+
+
+def test_the_decimated_phantom_keeps_its_rim() -> None:
+    """The bundled phantom (2.1 mm edges) prepared at --edge 4 mm with the defaults: the
+    decimation collapsed edges from the rim inward, and the rim moved in by 1.3 mm (0.32
+    of an edge; 2.0 mm unsmoothed), 0.85% of the area lost. Now its rim stays within a
+    tenth of an edge of the input's, the area within 0.1%, the shape within the
+    tolerance. Fails before."""
+    V, F = read_mesh(DEFAULT_PATH)
+    for smooth in (0, 40):
+        out = prepare(V, F, "phantom", Options(edge_length=4 * MM, smooth_iterations=smooth))
+        m = out.report["remesh"]
+        assert m["action"] == "decimated" and m["max_mm"] <= m["tolerance_mm"]
+        gap = _rim_gap(V, F, out.V, out.F, 0.2 * MM)
+        assert gap < 0.1 * 4 * MM, (smooth, gap)
+        assert abs(_area(out.V, out.F) / _area(V, F) - 1) < 1e-3
+        SurfaceModel.from_arrays(out.V, out.F, use_cache=False)
+
+
+@pytest.mark.parametrize("edge", [3 * MM, 5 * MM])
+def test_a_noisy_plane_keeps_its_footprint_and_corners(edge: float) -> None:
+    """A 6 cm square of 1 mm edges with 0.1 mm depth noise, prepared at 3 and 5 mm: its
+    footprint (seen along the depth) lost 5-9%, the rim moved in by 0.9-1.0 of an edge
+    (corners cut, by the decimation and by the smoothing along the rim). Now the rim
+    stays within a tenth of an edge of the input's and the corners are vertices of the
+    result. Fails before."""
+    V, F = _plane(61)
+    V = V + np.random.default_rng(0).normal(0.0, 0.1 * MM, V.shape) * [0.0, 0.0, 1.0]
+    out = prepare(V, F, "plane", Options(edge_length=edge))
+    m = out.report["remesh"]
+    assert m["action"] == "decimated" and m["max_mm"] <= m["tolerance_mm"]
+    flat = np.array([1.0, 1.0, 0.0])
+    gap = _rim_gap(V * flat, F, out.V * flat, out.F, 0.2 * MM)
+    assert gap < 0.1 * edge, gap
+    assert _area(out.V * flat, out.F) / _area(V * flat, F) > 1 - 1e-3
+    for corner in ([0.0, 0.0], [0.06, 0.0], [0.0, 0.06], [0.06, 0.06]):
+        assert np.linalg.norm(out.V[:, :2] - corner, axis=1).min() < 1e-9
+    _check_disk(out.V, out.F)
