@@ -834,14 +834,27 @@ def keep_rim(V0: Float, F0: Int, V: Float, F: Int, h: float) -> Float:
     t = np.clip(np.einsum("kmj,kmj->km", X - a, d) / dd, 0, 1)
     foot = a + t[..., None] * d
     dist = np.linalg.norm(X - foot, axis=2)
+    # each loop of the rim onto the input's loop most of its vertices are nearest to (a
+    # hole left near the outer rim keeps to its own outline)
+    loop0 = _rim_loop_ids(e0, len(V0))
+    _, loop = np.unique(_rim_loop_ids(e, len(V))[rim], return_inverse=True)
+    seg_loop = loop0[e0[cand, 0]]
+    nearest = seg_loop[np.arange(len(rim)), np.argmin(dist, axis=1)]
+    ids, nearest = np.unique(nearest, return_inverse=True)  # (dense votes: loops only)
+    votes = np.zeros((int(loop.max()) + 1, len(ids)))
+    np.add.at(votes, (loop, nearest), 1.0)
+    mine = ids[np.argmax(votes, axis=1)][loop]
+    dist = np.where(seg_loop == mine[:, None], dist, np.inf)
     best = np.argmin(dist, axis=1)
     target = foot[np.arange(len(rim)), best]
     corners = rim_corners(V0, F0, h)
     if corners.size:
         gap, j = cKDTree(V[rim]).query(V0[corners])
         for i in np.argsort(-gap):  # (two corners at one vertex: the nearer wins)
-            target[j[i]] = V0[corners[i]]
-    move = np.linalg.norm(target - V[rim], axis=1) <= h
+            if mine[j[i]] == loop0[corners[i]]:
+                target[j[i]] = V0[corners[i]]
+    move = np.isfinite(dist[np.arange(len(rim)), best])
+    move &= np.linalg.norm(target - V[rim], axis=1) <= h
     out = V.copy()
     n0 = igl.per_face_normals(V, F, np.array([0.0, 0.0, 1.0]))
     a0 = np.asarray(igl.internal_angles(V, F)).min(axis=1)
@@ -856,6 +869,12 @@ def keep_rim(V0: Float, F0: Int, V: Float, F: Int, h: float) -> Float:
         move &= ~stay
     out[rim] = np.where(move[:, None], target, V[rim])
     return out
+
+
+def _rim_loop_ids(e: Int, n: int) -> Int:
+    """Each vertex's loop of the rim edges ``e`` (a label; vertices off the rim: their own)."""
+    g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    return np.asarray(connected_components(g, directed=False)[1], dtype=np.int64)
 
 
 def rim_corners(V: Float, F: Int, h: float) -> Int:

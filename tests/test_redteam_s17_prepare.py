@@ -23,7 +23,14 @@ from meshimp.cli import main
 from meshimp.geometry import SurfaceModel
 from meshimp.geometry.io import read_mesh
 from meshimp.geometry.phantom import DEFAULT_PATH, height
-from meshimp.geometry.prepare import Options, PrepareError, fill_holes, prepare
+from meshimp.geometry.prepare import (
+    Options,
+    PrepareError,
+    _decimate,
+    fill_holes,
+    keep_rim,
+    prepare,
+)
 from tests.surfaces import grid_mesh
 
 Float = NDArray[np.float64]
@@ -328,3 +335,33 @@ def test_a_noisy_plane_keeps_its_footprint_and_corners(edge: float) -> None:
     for corner in ([0.0, 0.0], [0.06, 0.0], [0.0, 0.06], [0.06, 0.06]):
         assert np.linalg.norm(out.V[:, :2] - corner, axis=1).min() < 1e-9
     _check_disk(out.V, out.F)
+
+
+def _to_loop(X: Float, V: Float, loop: Int) -> Float:
+    """Distance of the points X from the closed polyline V[loop]."""
+    a = V[loop]
+    d = V[np.roll(loop, -1)] - a
+    u = np.clip(np.einsum("knj,nj->kn", X[:, None] - a, d) / np.einsum("ij,ij->i", d, d), 0, 1)
+    return np.asarray(np.linalg.norm(X[:, None] - a - u[..., None] * d, axis=2).min(axis=1))
+
+
+def test_a_hole_left_near_the_rim_keeps_to_its_own_outline() -> None:
+    """A 3 x 3 cm dropout (larger than --max-hole: left) 1.5 mm from the rim of a
+    plane, decimated to 4 mm: each rim vertex goes back onto its own loop of the input's
+    rim (the one its loop was nearest to), none across the strip onto the other (a
+    vertex moved across folds the strip). Fails with the rim's vertices sent to the
+    nearest point of any loop."""
+    V, F = _plane(61)
+    c = V[F].mean(axis=1)
+    Fh = F[~((np.abs(c[:, 0] - 0.0165) < 0.015) & (np.abs(c[:, 1] - 0.03) < 0.015))]
+    loops = [np.asarray(lp) for lp in igl.boundary_loop_all(Fh)]
+    assert len(loops) == 2
+    Vd, Fd = _decimate(V, Fh, int(_area(V, Fh) / (np.sqrt(3) / 4 * (4 * MM) ** 2)))
+    Vk = keep_rim(V, Fh, Vd, Fd, 4 * MM)
+    for lp in igl.boundary_loop_all(Fd):
+        lp = np.asarray(lp)
+        own = min(loops, key=lambda L: float(np.median(_to_loop(Vd[lp], V, L))))
+        gap = _to_loop(Vk[lp], V, own).max()
+        assert gap < 0.1 * MM, gap
+    n = igl.per_face_normals(Vk, Fd, np.array([0.0, 0.0, 1.0]))
+    assert (np.abs(n[:, 2]) > 0.99).all() and len(np.unique(np.sign(n[:, 2]))) == 1
