@@ -369,7 +369,7 @@ def fill_holes(V: Float, F: Int, max_diameter: float) -> tuple[Float, Int, dict[
             continue
         # pinched: join the copies of each point the outline passes twice, then fill
         # each loop on its own (a loop of two points is a slit: joining closes it)
-        junction = _junctions(lp, key)
+        junction = _junctions(lp, key, len(V))
         F_before, n_before = F, len(V)
         F = junction[F]
         filled: list[Int] = []
@@ -464,10 +464,11 @@ def _simple_loops(loop: Int, key: Int) -> list[Int]:
     return out
 
 
-def _junctions(loop: Int, key: Int) -> Int:
-    """Vertex ids with each copy of a point ``loop`` passes more than once replaced by
-    its first copy in ``loop``; other ids unchanged."""
-    out = np.arange(len(key), dtype=np.int64)
+def _junctions(loop: Int, key: Int, n: int) -> Int:
+    """The ids 0..n-1 with each copy of a point ``loop`` passes more than once replaced
+    by its first copy in ``loop``; other ids unchanged (``key``: the point of each id
+    the loops were traced with; later ones are the fills')."""
+    out = np.arange(n, dtype=np.int64)
     first: dict[int, int] = {}
     for v in loop.tolist():
         out[v] = first.setdefault(int(key[v]), v)

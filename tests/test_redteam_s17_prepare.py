@@ -78,7 +78,8 @@ def _figure_eight(V: Float, F: Int, v: int, r1: float, r2: float) -> Int:
         d = V[F[f]].mean(axis=0) - V[v]
         gone |= _lobe(V, F, V[v] + r * d / np.linalg.norm(d), r)
     Fh = F[~gone]
-    assert _pinched_at(Fh, len(V)).tolist() == [v], "the fixture is not a figure-eight at v"
+    assert v in _pinched_at(Fh, len(V)).tolist(), "the fixture is not a figure-eight at v"
+    assert len(_pinched_at(Fh, len(V))) == len(_pinched_at(F, len(V))) + 1
     return Fh
 
 
@@ -203,6 +204,23 @@ def test_loops_left_open_keep_their_vertex_apart() -> None:
     Vf, Ff, info = fill_holes(V, Fh, 30 * MM)
     assert len(info["filled"]) == 1 and info["filled"][0]["loops"] == 4, info
     _check_disk(Vf, Ff)
+
+
+def test_plain_and_pinched_dropouts_in_one_scan_are_all_filled() -> None:
+    """Two plain holes and three figure-eights on one 10 cm plane: all filled in one
+    pass (the fills before a pinched outline add vertices its join must keep), five
+    holes reported, one disk, the intact plane's area. Fails before."""
+    V, F = _plane(41, 0.1)
+    for xy in ((0.02, 0.02), (0.08, 0.08)):
+        F = F[~_lobe(V, F, np.array([*xy, 0.0]), 5 * MM)]
+    for xy in ((0.05, 0.05), (0.025, 0.075), (0.075, 0.025)):
+        F = _figure_eight(V, F, _vertex(V, xy), 5 * MM, 4 * MM)
+    out = prepare(V, F, "plane", Options(smooth_iterations=0))
+    rep = out.report["holes"]
+    assert rep["filled"] == 5 and rep["left"] == [], rep
+    assert sum("pinched_at" in e for e in rep["filled_at"]) == 3
+    _check_disk(out.V, out.F)
+    assert _area(out.V, out.F) == pytest.approx(0.1 * 0.1, rel=1e-9)
 
 
 def test_a_hole_touching_the_rim_at_one_vertex_is_filled() -> None:
