@@ -76,10 +76,12 @@ def _start_service(config: Path, *args: str) -> subprocess.Popen[str]:
     """``meshimp run --enable``, returned once it listens (lifecycle -> inactive)."""
     run = _meshimp("-v", "run", "--config", str(config), "--enable", *args)
     assert run.stderr is not None
+    said = []
     for line in run.stderr:
+        said.append(line)
         if "-> inactive" in line:
             return run
-    raise AssertionError(f"the service did not start: {run.communicate()}")
+    raise AssertionError(f"the service did not start: {''.join(said)[-2000:]}{run.communicate()}")
 
 
 def _with(config: Path, **sections: dict[str, object]) -> Path:
@@ -195,22 +197,49 @@ def test_a_busy_polling_service_never_sleeps_and_holds_the_force(
 LISSAJOUS = {"type": "lissajous", "amplitude": 0.02, "omega0": 0.12, "d0": -0.004}
 
 
+def _until(proc: subprocess.Popen[str], text: str) -> str:
+    """A process's stderr up to and with the first line holding ``text``."""
+    assert proc.stderr is not None
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        if text in line:
+            return "".join(seen)
+    raise AssertionError(f"no {text!r} from the process: {''.join(seen)[-2000:]}")
+
+
+def _states_to(peer: tuple[str, int], n: int) -> None:
+    """Returns once ``n`` datagrams came to the address (a dead service's): the arm
+    stepped that many cycles since (its states, and a heartbeat every 30)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(peer)
+        s.settimeout(60.0)
+        for _ in range(n):
+            s.recv(4096)
+
+
 def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Path) -> None:
+    sock = tmp_path / "ctl.sock"
     cfg = yaml.safe_load(config.read_text())
     cfg["control"].update(
         stiffness=[2500, 2500, 1000, 50, 50],
         initial_mode="autonomous",
         modes={"autonomous": {"trajectory": LISSAJOUS}},
     )
+    cfg["control_socket"] = str(sock)
     config.write_text(yaml.safe_dump(cfg))
     truth = tmp_path / "truth.json"
     sim = _meshimp("sim", "--config", str(config), "--truth", str(truth))
-    run = _meshimp("run", "--config", str(config), "--enable")
-    time.sleep(10.0)  # start-up, approach, seconds of the scan in contact
+    run = _start_service(config)
+    # the approach and a second of the scan in contact, in arm time (a loaded machine
+    # took longer than the 10 s of wall time once given to start up and get there)
+    _wait_arm_time(sock, 3.0, timeout=600.0)
     assert run.poll() is None, run.stderr.read() if run.stderr else ""
     os.kill(run.pid, signal.SIGKILL)
     run.wait(timeout=30)
-    time.sleep(2.0)  # lockstep: each unanswered cycle waits 50 ms
+    # the arm steps on unanswered (50 ms a cycle in lockstep) and brakes after t_wd, 9
+    # cycles: 30 of its datagrams to the dead service's address, not 2 s of wall time
+    _states_to(tuple(cfg["bus"]["local"]), 30)
     sim.send_signal(signal.SIGTERM)
     sim.communicate(timeout=120)
     tr = _truth(truth)
@@ -227,15 +256,22 @@ def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Pa
 
 def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(config: Path) -> None:
     sim = _meshimp("sim", "--config", str(config))
-    run = _meshimp("run", "--config", str(config), "--enable")
-    time.sleep(8.0)
+    run = _meshimp("-v", "run", "--config", str(config), "--enable")
+    # active, then killed; the FAULT awaited: not 8 s and 2 s of wall time, which a
+    # loaded machine may spend starting up or not running the service at all
+    said = _until(run, "-> active")
     os.kill(sim.pid, signal.SIGKILL)
     sim.wait(timeout=30)
-    time.sleep(2.0)
+    said += _until(run, "FAULT:")
     run.send_signal(signal.SIGTERM)
     out, err = run.communicate(timeout=60)
+    err = said + err
     status = json.loads(out)
-    assert status["faults"] == 1 and "3 consecutive cycles" in status["last_fault"], err
+    assert status["faults"] == 1, err
+    # (3 cycles, or more when the service itself was not scheduled for a while)
+    assert re.search(
+        r"\d+ consecutive cycles without a valid state \(limit 3\)", status["last_fault"]
+    )
     c = status["counters"]
     # one torque frame per state received, plus lifecycle frames: enable, brake on
     # FAULT, brake on shutdown; nothing after the states stopped
@@ -243,6 +279,11 @@ def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(config: 
 
 
 LOSSY = {"drop_rate": 0.05, "gap_every": 4500, "gap_cycles": 6, "seed": 3}  # 2 ms gap at 1.5 s
+# the arm waits 0.1 s for the answer to a state (one it dropped too), the service 1 s for
+# a state: the gap's six waits, 0.6 s, within one of the service's; a service not run
+# for 0.1 s tripped the drive watchdog at the arm's 10 ms (ten unanswered cycles), and
+# an arm not run for 0.3 s the service's at its 100 ms, neither under test here
+LOSSY_WAITS = {"emulator": {"wait_s": 0.1}, "watchdog": {"wait_factor": 3000}}
 
 
 def test_loss_and_2ms_gaps_fault_cleanly_with_the_default_3_cycle_limit(
@@ -250,7 +291,8 @@ def test_loss_and_2ms_gaps_fault_cleanly_with_the_default_3_cycle_limit(
 ) -> None:
     """A 2 ms gap is 6 cycles at 3 kHz, twice the default limit: the service FAULTs at
     the gap (brake request, zero torque), and the probe stays put with no force spike."""
-    _with(config, emulator={"wait_s": 0.01, "faults": LOSSY})
+    _with(config, **LOSSY_WAITS)
+    _with(config, emulator={"faults": LOSSY})
     truth = tmp_path / "truth.json"
     run = _start_service(config, "--duration", "2.5")
     sim = _meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth))
@@ -274,7 +316,8 @@ def test_loss_gaps_duplicates_and_corruption_within_a_10_cycle_limit_hold_the_fo
     force stays within +-50% of the set-point, and every injected fault is counted."""
     faults = {**LOSSY, "duplicate_rate": 0.01, "corrupt_rate": 0.01}
     faults.update(delay_rate=0.01, delay_s=0.002)  # lockstep: late, but waited for
-    _with(config, emulator={"wait_s": 0.01, "faults": faults}, watchdog={"missed_cycles": 10})
+    _with(config, **LOSSY_WAITS)
+    _with(config, emulator={"faults": faults}, watchdog={"missed_cycles": 10})
     truth = tmp_path / "truth.json"
     run = _start_service(config, "--duration", "2.5")
     sim = _meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth))
@@ -302,11 +345,13 @@ def test_loss_gaps_duplicates_and_corruption_within_a_10_cycle_limit_hold_the_fo
 
 
 def _arm_time(sock: Path) -> float:
-    return float(ctl.send(sock, {"cmd": "status"})["status"]["cycles"]) / 3000.0
+    # (a generous wait for the answer: the service's server thread stops with the
+    # service when the machine does not run it)
+    return float(ctl.send(sock, {"cmd": "status"}, 60.0)["status"]["cycles"]) / 3000.0
 
 
 def _tip(sock: Path) -> list[float]:
-    tip = ctl.send(sock, {"cmd": "status"})["status"]["tip"]
+    tip = ctl.send(sock, {"cmd": "status"}, 60.0)["status"]["tip"]
     assert tip is not None, "no tip: the service has no valid state"
     return list(tip)
 
@@ -471,13 +516,17 @@ def test_replayed_forged_foreign_and_truncated_datagrams_are_dropped_and_counted
     config: Path, tmp_path: Path
 ) -> None:
     port = yaml.safe_load(config.read_text())["bus"]["local"][1]  # the service's
+    sock = tmp_path / "ctl.sock"
+    config.write_text(config.read_text() + f"control_socket: {sock}\n")
     wire = Loopback(port)
     truth = tmp_path / "truth.json"
-    run = _start_service(config, "--duration", "3.0")
-    sim = _meshimp("sim", "--config", str(config), "--duration", "3.1", "--truth", str(truth))
+    # both run until stopped, past 3 s of arm time and the last datagram below: with a
+    # --duration the service could end before this process (stopped a while) sent them
+    run = _start_service(config)
+    sim = _meshimp("sim", "--config", str(config), "--truth", str(truth))
     try:
         real = wire.capture(200)[-20:]  # the emulator's own datagrams, authentic
-        time.sleep(1.0)  # they are old now: well behind the replay window
+        wire.capture(2 * 64)  # they are old now: behind the 64-wide replay window
         for ip in real:  # replay: the right source, a valid MAC, a used counter
             # (re-packed: loopback leaves the UDP checksum to an offload that never runs)
             wire.inject(wire.with_payload(ip, wire.payload(ip)))
@@ -490,9 +539,12 @@ def test_replayed_forged_foreign_and_truncated_datagrams_are_dropped_and_counted
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
             for ip in real[:5]:  # an authentic datagram from a foreign address
                 stranger.sendto(wire.payload(ip), ("127.0.0.1", port))
+        _wait_arm_time(sock, 3.0, timeout=600.0)
     finally:
         wire.close()
+        run.send_signal(signal.SIGTERM)
         out, err = run.communicate(timeout=300)
+        sim.send_signal(signal.SIGTERM)
         sim.communicate(timeout=300)
     status = json.loads(out)
     assert status["faults"] == 0, err
