@@ -11,6 +11,7 @@ import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -197,14 +198,20 @@ def test_a_busy_polling_service_never_sleeps_and_holds_the_force(
 LISSAJOUS = {"type": "lissajous", "amplitude": 0.02, "omega0": 0.12, "d0": -0.004}
 
 
-def _until(proc: subprocess.Popen[str], text: str) -> str:
-    """A process's stderr up to and with the first line holding ``text``."""
+def _until(proc: subprocess.Popen[str], text: str, timeout: float = 600.0) -> str:
+    """A process's stderr up to and with the first line holding ``text``; none within
+    ``timeout`` (a lower bound: the process is killed then) or before it ends fails."""
     assert proc.stderr is not None
     seen = []
-    for line in proc.stderr:
-        seen.append(line)
-        if text in line:
-            return "".join(seen)
+    killer = threading.Timer(timeout, proc.kill)
+    killer.start()
+    try:
+        for line in proc.stderr:
+            seen.append(line)
+            if text in line:
+                return "".join(seen)
+    finally:
+        killer.cancel()
     raise AssertionError(f"no {text!r} from the process: {''.join(seen)[-2000:]}")
 
 
