@@ -135,9 +135,9 @@ def test_ready_status_and_pets_come_from_the_running_loop(
     enable handshake, WATCHDOG=1 again and again from the loop but at most every quarter
     of WATCHDOG_USEC (a pet a cycle would be 6000 a second here), STOPPING=1 on SIGTERM.
     That a pet follows the first completed cycle a quarter after the last is the
-    notifier's (``test_a_pet_follows_the_first_cycle_due``): a gap between two here is
-    also every while the service or the arm was not scheduled, a loaded machine's, not
-    the code's."""
+    notifier's (``test_a_pet_follows_the_first_cycle_due``): a gap between two pets
+    here also spans whatever time the machine did not run the service, which is not the
+    code's to bound."""
     address = f"@meshimp-test-{os.getpid()}" if abstract else str(tmp_path / "notify")
     manager = Manager(address)
     sim = _meshimp("sim", "--config", str(config), "--duration", "60")
