@@ -10,10 +10,11 @@ Steps, each reported (counts, what changed) and each with a default:
    that contains it) of radius R around the surface point nearest the given centre,
    cut along edges into one disk;
 3. fill the small holes inside the region (Delaunay in the hole's plane, faired by a
-   biharmonic solve);
-4. remesh to a target edge length (longest-edge bisection, libigl decimation), checked
-   against the repaired input within a tolerance;
-5. denoise: Taubin's non-shrinking low-pass (trimesh), the rim smoothed along itself.
+   biharmonic solve), a pinched one loop by loop;
+4. remesh to a target edge length (longest-edge bisection, libigl decimation, the rim
+   put back onto the input's), checked against the repaired input within a tolerance;
+5. denoise: Taubin's non-shrinking low-pass (trimesh), the rim smoothed along itself,
+   its corners held.
 
 Everything here works on arrays in metres; I/O and the before/after statistics are in
 ``prepare_file``.
