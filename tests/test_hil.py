@@ -287,9 +287,10 @@ def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(config: 
 
 LOSSY = {"drop_rate": 0.05, "gap_every": 4500, "gap_cycles": 6, "seed": 3}  # 2 ms gap at 1.5 s
 # the arm waits 0.1 s for the answer to a state (one it dropped too), the service 1 s for
-# a state: the gap's six waits, 0.6 s, within one of the service's; a service not run
-# for 0.1 s tripped the drive watchdog at the arm's 10 ms (ten unanswered cycles), and
-# an arm not run for 0.3 s the service's at its 100 ms, neither under test here
+# a state: the gap's six waits, 0.6 s, within one of the service's. A service not run
+# for missed_cycles of the arm's waits finds as many states queued and FAULTs (the
+# stale ones are misses): 30 ms at the arm's 10 ms before, 0.3 s now; an arm not run
+# for three of the service's waits FAULTs it too. Neither is under test here
 LOSSY_WAITS = {"emulator": {"wait_s": 0.1}, "watchdog": {"wait_factor": 3000}}
 
 
