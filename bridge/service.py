@@ -139,7 +139,8 @@ class StateLimits(NamedTuple):
         """The limits of ``robot`` (a ``control.robot.RobotModel``: ``q_min``, ``q_max``,
         ``dq_max``, ``tau_max``, ``joint_names``)."""
         return cls(
-            *(np.array(a, dtype=np.float64) for a in (robot.q_min, robot.q_max)),
+            np.array(robot.q_min, dtype=np.float64),
+            np.array(robot.q_max, dtype=np.float64),
             np.array(robot.dq_max, dtype=np.float64),
             np.array(robot.tau_max, dtype=np.float64),
             tuple(robot.joint_names),
@@ -186,7 +187,7 @@ def _implausible(  # pragma: no cover - compiled
     more than ``step_rate * dt + STEP_SLACK`` from the reference (1; not checked for
     ``dt`` < 0: none), |dq| (2) or |tau| (3) beyond its bound. Written so that a NaN
     fails every test (the wire's fixed point carries none)."""
-    n = q.shape[0]
+    n: int = q.shape[0]
     for i in range(n):
         if not (bounds[_Q_LO, i] <= q[i] <= bounds[_Q_HI, i]):
             return i

@@ -46,6 +46,10 @@ ROBOT = RobotModel(ROOT / "config/robots/miro.xml")
 LIMITS = StateLimits.of(ROBOT)
 Q0 = np.array((0.0, 0.5, 0.0, 1.7, 0.0, 0.9, 0.0))  # the emulator's start pose
 ZERO = np.zeros(7)
+# a window of a second (the longest allowed) for the tests that run hundreds of cycles:
+# a test process descheduled for SEQ_AMBIGUOUS periods (43 ms at 3 kHz) on a loaded
+# machine would otherwise FAULT them on the clock, which is not under test here
+SLOW = RATE
 
 
 def _with(base: np.ndarray, joint: int, value: float) -> np.ndarray:
@@ -137,12 +141,12 @@ def test_q_out_of_range_on_one_joint_is_refused_and_faults_at_the_run_limit(
 def test_a_value_within_the_margin_past_the_range_is_accepted() -> None:
     """A joint pressed into its stop (the emulator's soft limit gives 0.03 rad at full
     torque; an encoder's offset after homing): inside the margin, controlled."""
-    loop, arm, _ = _active()
+    loop, arm, _ = _active(wait_factor=SLOW)
     edge = _with(Q0, 2, 2.09 + 0.9 * Q_MARGIN)
-    # (moved there in steps the joint can make at its velocity limit)
+    # (moved there in steps the check lets pass: its slack and the velocity limit's)
     q = Q0.copy()
     while q[1] < edge[1]:
-        q[1] = min(q[1] + 2.0 / RATE, edge[1])
+        q[1] = min(q[1] + 0.01, edge[1])
         assert _step(loop, arm, q), loop.status
     assert loop.state is Lifecycle.ACTIVE and loop.status.implausible == 0, loop.status
 
@@ -274,7 +278,7 @@ def test_motion_at_the_velocity_limit_and_across_lost_states_is_accepted() -> No
     """No false refusal: every joint moving at its velocity limit (dq reported, q
     stepping accordingly), at its measured torque limit, across a gap of 20 lost states,
     for 300 cycles: all controlled."""
-    loop, arm, ctl = _active(missed_cycles=30)
+    loop, arm, ctl = _active(missed_cycles=30, wait_factor=SLOW)
     q = Q0.copy()
     sign = np.where(Q0 > 0, -1.0, 1.0)  # (away from the nearer stop)
     for i in range(300):
@@ -318,6 +322,24 @@ def test_the_limits_are_the_robot_model_s() -> None:
     assert np.array_equal(LIMITS.dq_max, ROBOT.dq_max)
     assert np.array_equal(LIMITS.tau_max, ROBOT.tau_max)
     assert LIMITS.names == ROBOT.joint_names
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "why"),
+    [
+        ("q_min", np.zeros(6), "state_limits.q_min must be 7 finite values"),
+        ("q_max", np.full(7, np.nan), "state_limits.q_max must be 7 finite values"),
+        ("q_max", LIMITS.q_min, "an empty range"),
+        ("dq_max", np.zeros(7), "must be > 0"),
+        ("names", ("j",), "state_limits.names must be 7 names"),
+    ],
+)
+def test_unusable_state_limits_are_refused_at_construction(
+    field: str, value: object, why: str
+) -> None:
+    ours, _ = InprocTransport.pair()
+    with pytest.raises(ValueError, match=why):
+        ServiceLoop(ours, FixedTorque(), RATE, state_limits=LIMITS._replace(**{field: value}))  # type: ignore[arg-type]
 
 
 # -- meshimp run as its own process, this process the arm ---------------------------------
