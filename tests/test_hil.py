@@ -3,6 +3,7 @@ loopback (lockstep), each started with its own `meshimp` command."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -13,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -215,6 +217,19 @@ def _until(proc: subprocess.Popen[str], text: str, timeout: float = 600.0) -> st
     raise AssertionError(f"no {text!r} from the process: {''.join(seen)[-2000:]}")
 
 
+@contextlib.contextmanager
+def _reaped(*procs: subprocess.Popen[str]) -> Iterator[None]:
+    """However the block ends, what still runs is killed (a failed wait left a pair
+    running for good) and every process reaped."""
+    try:
+        yield
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=60)
+
+
 def _states_to(peer: tuple[str, int], n: int) -> None:
     """Returns once ``n`` datagrams came to the address (a dead service's): the arm
     stepped that many cycles since (its states, and a heartbeat every 30)."""
@@ -238,17 +253,19 @@ def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Pa
     truth = tmp_path / "truth.json"
     sim = _meshimp("sim", "--config", str(config), "--truth", str(truth))
     run = _start_service(config)
-    # the approach and a second of the scan in contact, in arm time (a loaded machine
-    # took longer than the 10 s of wall time once given to start up and get there)
-    _wait_arm_time(sock, 3.0, timeout=600.0)
-    assert run.poll() is None, run.stderr.read() if run.stderr else ""
-    os.kill(run.pid, signal.SIGKILL)
-    run.wait(timeout=30)
-    # the arm steps on unanswered (50 ms a cycle in lockstep) and brakes after t_wd, 9
-    # cycles: 30 of its datagrams to the dead service's address, not 2 s of wall time
-    _states_to(tuple(cfg["bus"]["local"]), 30)
-    sim.send_signal(signal.SIGTERM)
-    sim.communicate(timeout=120)
+    with _reaped(sim, run):
+        # the approach and a second of the scan in contact, in arm time (a loaded
+        # machine took longer than the 10 s of wall time once given to get there)
+        _wait_arm_time(sock, 3.0, timeout=600.0)
+        assert run.poll() is None, run.stderr.read() if run.stderr else ""
+        os.kill(run.pid, signal.SIGKILL)
+        run.wait(timeout=30)
+        # the arm steps on unanswered (50 ms a cycle in lockstep) and brakes after t_wd,
+        # 9 cycles: 30 of its datagrams to the dead service's address, not 2 s of wall
+        # time
+        _states_to(tuple(cfg["bus"]["local"]), 30)
+        sim.send_signal(signal.SIGTERM)
+        sim.communicate(timeout=120)
     tr = _truth(truth)
     answered = tr["answered"].astype(bool)
     last = int(np.flatnonzero(answered)[-1])  # the last cycle the service answered
@@ -264,14 +281,15 @@ def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Pa
 def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(config: Path) -> None:
     sim = _meshimp("sim", "--config", str(config))
     run = _meshimp("-v", "run", "--config", str(config), "--enable")
-    # active, then killed; the FAULT awaited: not 8 s and 2 s of wall time, which a
-    # loaded machine may spend starting up or not running the service at all
-    said = _until(run, "-> active")
-    os.kill(sim.pid, signal.SIGKILL)
-    sim.wait(timeout=30)
-    said += _until(run, "FAULT:")
-    run.send_signal(signal.SIGTERM)
-    out, err = run.communicate(timeout=60)
+    with _reaped(sim, run):
+        # active, then killed; the FAULT awaited: not 8 s and 2 s of wall time, which a
+        # loaded machine may spend starting up or not running the service at all
+        said = _until(run, "-> active")
+        os.kill(sim.pid, signal.SIGKILL)
+        sim.wait(timeout=30)
+        said += _until(run, "FAULT:")
+        run.send_signal(signal.SIGTERM)
+        out, err = run.communicate(timeout=60)
     err = said + err
     status = json.loads(out)
     assert status["faults"] == 1, err
