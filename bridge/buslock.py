@@ -6,8 +6,9 @@ tell them apart, and python-can's filter by sender hides each from the other. So
 ``meshimp run`` takes ``hold_bus(bus, "controller")`` before it builds, opens or sends
 anything, and keeps it while the process lives: flock(2) on a file named after the bus,
 which the kernel drops when the process ends, however it ends (a file left by a killed
-process is no lock; its next holder takes it over). The holder writes its pid into the
-file, so that the one refused can name it.
+process is no lock; its next holder takes it over). The one refused names the holder
+by its pid as the kernel has it (/proc/locks), else as the holder wrote it into the file
+(a file of another user's it cannot write keeps the last one's pid: a clue, not proof).
 
 The bus's identity (``bus_key``): a CAN interface by name (socketcan, or python-can's
 socketcan interface on it), another python-can interface by interface and channel
@@ -15,25 +16,28 @@ socketcan interface on it), another python-can interface by interface and channe
 controllers of one arm conflict from any local port; a local port itself is the
 kernel's to guard (``bind``). python-can's ``virtual`` bus is its process's own: no lock.
 
-Where (``lock_dir``): ``$MESHIMP_LOCK_DIR``, else ``/run/lock``, else the temporary
-directory. A bus is the machine's, not a user's: two users' services on can0 must see
-each other's lock, so not a per-user directory (``$XDG_RUNTIME_DIR``,
-``/tmp/meshimp-<uid>``), nor the unit's ``RuntimeDirectory`` (the service user's only,
-removed when the unit stops), nor ``/tmp`` under systemd's ``PrivateTmp``. ``/run/lock``
-is the FHS's place for locks on devices the machine's users share (a serial port's
-``LCK..ttyS0``): a tmpfs, empty at boot, sticky and writable by all, so each user
-creates and removes only their own files there. A file in it may be another user's, or
-planted: the lock file is opened without following a link, must be a regular file with
-one link (nothing written through a link, nor an open held on a FIFO), and the
-directory, and every one above it, must be root's or this user's, and sticky if
-others may write it (``geometry.io.open_directory``, as for every file meshimp writes).
+Where (``lock_dir``): ``$MESHIMP_LOCK_DIR`` (absolute; empty is unset), else
+``/run/lock``, else the temporary directory. A bus is the machine's, not a user's: two
+users' services on can0 must see each other's lock, so not a per-user directory
+(``$XDG_RUNTIME_DIR``, ``/tmp/meshimp-<uid>``), nor the unit's ``RuntimeDirectory`` (the
+service user's only, removed when the unit stops), nor ``/tmp`` under systemd's
+``PrivateTmp``. ``/run/lock`` is the FHS's place for locks on devices the machine's
+users share (a serial port's ``LCK..ttyS0``): a tmpfs, empty at boot, sticky and
+writable by all, so each user creates and removes only their own files there. A file in
+it may be another user's, or planted: the lock file is opened without following a link,
+must be a regular file with one link (nothing written through a link, nor an open held
+on a FIFO), and the directory, and every one above it, must be root's or this user's,
+and sticky if others may write it (``geometry.io.open_directory``, as for every file
+meshimp writes).
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import hashlib
+import ipaddress
 import os
 import re
 import stat
@@ -50,6 +54,7 @@ ENV = "MESHIMP_LOCK_DIR"
 DEFAULT_DIR = Path("/run/lock")
 UDP_MULTICAST_PORT = 43113  # python-can's default for udp_multicast (its ``port``)
 PID_BYTES = 32  # more than any pid's digits: what is read of a holder's file
+PID_MAX = 2**22  # the kernel's largest pid_max: a larger number in the file is no pid
 _SAFE = re.compile(r"[A-Za-z0-9._-]")
 _NAME_MAX = 200  # of a lock file's name (NAME_MAX is 255): longer ones end in a hash
 _TRIES = 8  # opens of a lock file its holder removed meanwhile, before giving up
@@ -71,13 +76,18 @@ def bus_key(bus: BusConfig, side: str) -> tuple[str, str] | None:
     if bus.transport == "udp":
         ip, port = udp_addresses(bus, side)[1 if side == "controller" else 0]
         return f"udp-{ip}-{port}", f"bus.peer {show(list(bus.peer))} (UDP {ip}:{port}, the arm)"
+    # (python-can's channel is free text: shown, never raw, in a message)
+    channel = bus.channel
     if bus.transport == "socketcan" or (
         bus.transport == "python-can" and bus.interface == "socketcan"
     ):
-        return f"can-{bus.channel}", f"bus.channel {show(bus.channel)} (CAN {bus.channel})"
+        return f"can-{channel}", f"bus.channel {show(channel)} (CAN {shown(channel)})"
     if bus.transport == "python-can" and bus.interface not in (None, "virtual"):
-        where = f"python-can {bus.interface} {bus.channel}"
-        name = f"{bus.interface}-{bus.channel}"
+        if bus.interface == "udp_multicast":  # a group is an address, however written
+            with contextlib.suppress(ValueError):
+                channel = str(ipaddress.ip_address(channel))
+        where = f"python-can {bus.interface} {shown(channel)}"
+        name = f"{bus.interface}-{channel}"
         if bus.interface == "udp_multicast":
             port = bus.options.get("port", UDP_MULTICAST_PORT)
             where, name = f"{where} port {port}", f"{name}-{port}"
@@ -86,8 +96,20 @@ def bus_key(bus: BusConfig, side: str) -> tuple[str, str] | None:
 
 
 def lock_dir() -> tuple[Path, str]:
-    """The directory of bus locks, and what chose it (for messages)."""
-    if (named := os.environ.get(ENV)) is not None:
+    """The directory of bus locks, and what chose it (for messages). An empty
+    ``$MESHIMP_LOCK_DIR`` is unset (``Environment=MESHIMP_LOCK_DIR=``, as XDG's
+    variables); a relative one is refused: each service would resolve it in its own
+    working directory, two locks for one bus.
+
+    Raises:
+        BusLockError: a relative ``$MESHIMP_LOCK_DIR``.
+    """
+    if named := os.environ.get(ENV):
+        if not os.path.isabs(named):
+            raise BusLockError(
+                f"{ENV} {shown(named)}: not an absolute path (two services in two working "
+                f"directories would not see each other's lock){_HINT}"
+            )
         return Path(named), ENV
     if DEFAULT_DIR.is_dir():
         return DEFAULT_DIR, "the default"
@@ -275,10 +297,16 @@ def _take(fd: int, path: Path, dir_fd: int, bus: str, side: str) -> bool:
 
 
 def _holder(fd: int) -> str:
-    """'pid N' of the process that wrote its pid into the file, if it lives."""
+    """'pid N' of the process holding the flock on ``fd``'s file, as the kernel says
+    (/proc/locks); else of the one that wrote its pid into the file, if it lives. The
+    file alone may lie: a holder that could not write it (another user's file) left
+    the last one's pid there, which may be another process's by now."""
+    pid = _kernel_holder(os.fstat(fd))
+    if pid is not None:
+        return f"pid {pid}"
     try:
         pid = int(os.pread(fd, PID_BYTES, 0).decode("ascii").strip())
-        if pid <= 0:
+        if not 0 < pid <= PID_MAX:
             raise ValueError(pid)
         os.kill(pid, 0)
     except PermissionError:  # another user's process: alive
@@ -286,6 +314,22 @@ def _holder(fd: int) -> str:
     except (OSError, ValueError, UnicodeDecodeError):  # gone (a stale pid), or none yet
         return "pid unknown"
     return f"pid {pid}"
+
+
+def _kernel_holder(st: os.stat_result) -> int | None:
+    """The pid /proc/locks gives the flock on the file ``st`` (None: not listed, or
+    its holder outside this pid namespace)."""
+    inode = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    try:
+        with open("/proc/locks", encoding="ascii", errors="replace") as locks:
+            for line in locks:
+                fields = line.split()  # n: FLOCK ADVISORY WRITE pid maj:min:inode ...
+                if len(fields) >= 6 and fields[1] == "FLOCK" and fields[5] == inode:
+                    pid = int(fields[4])
+                    return pid if pid > 0 else None
+    except (OSError, ValueError):
+        pass
+    return None
 
 
 def _write_pid(fd: int) -> None:

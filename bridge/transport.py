@@ -584,15 +584,63 @@ def check_link(bus: BusConfig, side: str) -> None:
     elif bus.transport == "socketcan" or (
         bus.transport == "python-can" and bus.interface == "socketcan"
     ):
-        try:
-            socket.if_nametoindex(bus.channel)
-        except OSError:
-            raise TransportError(
-                f"bus.channel: {show(bus.channel)}: no such network interface here (ip link "
-                f"add dev {bus.channel} type vcan; a real adapter: deploy/README.md)"
-            ) from None
+        _check_can(bus)
     elif bus.transport == "inproc":
         _no_inproc_link(bus)
+
+
+ARPHRD_CAN = 280  # <linux/if_arp.h>: a CAN interface's link type (can0, vcan0)
+IFF_UP = 0x1  # <linux/if.h>
+CANFD_MTU = 72  # a CAN FD interface's (bridge.socketcan needs it)
+_SIOCGIFFLAGS, _SIOCGIFMTU, _SIOCGIFHWADDR = 0x8913, 0x8921, 0x8927
+
+
+def _interface(name: str) -> tuple[int, int, int]:
+    """Interface ``name``'s link type (ARPHRD_*), flags (IFF_*) and MTU, as this network
+    namespace's kernel has them (not /sys, which may be another namespace's).
+
+    Raises:
+        OSError: no such interface.
+    """
+    import fcntl
+    import struct
+
+    request = struct.pack("16s24x", os.fsencode(name))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        kind = struct.unpack_from("H", fcntl.ioctl(probe, _SIOCGIFHWADDR, request), 16)[0]
+        flags = struct.unpack_from("H", fcntl.ioctl(probe, _SIOCGIFFLAGS, request), 16)[0]
+        mtu = struct.unpack_from("i", fcntl.ioctl(probe, _SIOCGIFMTU, request), 16)[0]
+    return kind, flags, mtu
+
+
+def _check_can(bus: BusConfig) -> None:
+    """A CAN interface by ``bus.channel``, up, and CAN FD for the socketcan transport:
+    what open_link finds after the build otherwise (a down one: bound, then silence,
+    the arm's states never coming; eth0 or lo: refused by its MTU or the bind)."""
+    name, where = shown(bus.channel), f"bus.channel: {show(bus.channel)}"
+    try:
+        socket.if_nametoindex(bus.channel)
+        kind, flags, mtu = _interface(bus.channel)
+    except (OSError, ValueError):
+        raise TransportError(
+            f"{where}: no such network interface here (ip link add dev {name} type vcan; "
+            "a real adapter: deploy/README.md)"
+        ) from None
+    if kind != ARPHRD_CAN:
+        raise TransportError(
+            f"{where}: not a CAN interface (link type {kind}; CAN's is {ARPHRD_CAN}): name "
+            "the adapter's (ip -details link show type can; vcan0 without one)"
+        )
+    if not flags & IFF_UP:
+        raise TransportError(
+            f"{where}: the interface is down (ip link set {name} up, or its unit: "
+            "meshimp-can.service, deploy/README.md)"
+        )
+    if bus.transport == "socketcan" and mtu != CANFD_MTU:
+        raise TransportError(
+            f"{where}: MTU {mtu}, not CAN FD ({CANFD_MTU}): ip link set {name} type can "
+            f"bitrate 1000000 dbitrate 5000000 fd on (vcan: ip link set {name} mtu {CANFD_MTU})"
+        )
 
 
 def _no_inproc_link(bus: BusConfig) -> NoReturn:

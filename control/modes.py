@@ -186,7 +186,8 @@ class Teleop:
 
     def set_velocity(self, t: float, s_velocity: NDArray[np.float64]) -> None:
         """A command from the operator's device at time t (m/s in s)."""
-        v = np.asarray(s_velocity, dtype=np.float64)
+        # (a copy: a caller's buffer written later must not become the command in force)
+        v = np.array(s_velocity, dtype=np.float64)
         if v.shape != (2,) or not np.all(np.isfinite(v)):
             raise ValueError(f"teleop command must be 2 finite numbers, got {s_velocity!r}")
         # (the norm of the command scaled to its largest component: the plain norm of a
