@@ -70,12 +70,14 @@ def test_the_limit_is_the_one_prepare_makes_at_most() -> None:
 
 
 def test_inspect_config_check_and_run_refuse_a_binary_stl_over_the_limit_by_its_header(
-    tmp_path: Path,
+    tmp_path: Path, udp_key: Path
 ) -> None:
     big = _binary_stl(tmp_path / "scan.stl", OVER)
     _names_the_fix(_meshimp("mesh", "inspect", str(big)), big, OVER)
     data = seed_iii_a()
     data["surface"]["mesh"] = str(big)
+    data["bus"] = {"transport": "udp", "key_file": str(udp_key)}  # (run checks its
+    # link before the build: inproc is none)
     config = tmp_path / "big.yaml"
     config.write_text(yaml.safe_dump(data))
     _names_the_fix(_meshimp("config", "check", str(config)), big, OVER)

@@ -157,7 +157,7 @@ def test_a_udp_key_longer_than_blake2b_takes_is_a_clear_error(tmp_path: Path) ->
 
 
 def test_a_distance_set_point_the_margin_would_clamp_is_one_line_from_check_and_run(
-    tmp_path: Path,
+    tmp_path: Path, udp_key: Path
 ) -> None:
     """III-B3 (d_d = -10 mm) with control.d_margin 12 mm on the phantom's d_max of
     12.25 mm: the clamp would command -0.25 mm. Only the mesh knows d_max: ``config
@@ -169,6 +169,8 @@ def test_a_distance_set_point_the_margin_would_clamp_is_one_line_from_check_and_
 
     data = seed_iii_a(d0=-0.010, d_amplitude=0.0)
     data["control"]["d_margin"] = 0.012
+    data["bus"] = {"transport": "udp", "key_file": str(udp_key)}  # (run checks its
+    # link before the build: inproc is none)
     config = tmp_path / "b3.yaml"
     config.write_text(yaml.safe_dump(data))
     words = ("control.modes.autonomous.trajectory.d0", "-0.01 m", "[-0.000246512, 0.000246512] m")
