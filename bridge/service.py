@@ -107,14 +107,14 @@ def _second_line(  # pragma: no cover - compiled
 # pressed at full torque 0.026 rad past and one coasting in at twice its velocity limit
 # 0.043 rad
 Q_MARGIN = 0.05
-# the arm at twice its rated joint speed is a fault or a lie: drives limit it, and the
-# bridge's torque-rate limit cannot accelerate it that far between two checks
+# the arm at twice its rated joint speed is out of control or the value is false: its
+# drives limit the speed, the controller's motion stays well below it
 DQ_FACTOR = 2.0
 # q may step from the last accepted state by DQ_FACTOR x the velocity limit x the time
 # between them (the seq gap's periods, or the wall-clock, whichever is longer: an arm
 # in real time moves with the clock, a lockstep one with its seq), plus STEP_SLACK rad:
 # position noise (an elastic joint's link-side encoder rings by milliradians; the
-# tests' arms add 1 mrad of white noise, whose steps reach 7 mrad in 10^4 states; the
+# tests' arms add 1 mrad of white noise, whose steps reach 7 mrad in a few thousand; the
 # wire's quantum is 0.48 urad), far below a glitch (tenths of a radian and more)
 STEP_SLACK = 0.01
 # |measured torque| above twice the effort limit: beyond what the drives can apply,
@@ -372,8 +372,8 @@ class _Stream:
     duplicates: int = 0  # consecutive, since the last valid state
     out_of_order: int = 0
     gap: int = 1  # cycles the last valid state advanced
-    # _now of the last valid state, whose q the next one's step is checked against (the
-    # loop's q_ref); None: no reference (the next state is a first one)
+    # _now of the last valid state, whose q (the loop's _bounds[_Q_REF]) the next one's
+    # step is checked against; None: no reference (the next state is a first one)
     ref_at: float | None = None
 
 
