@@ -17,18 +17,18 @@ controllers of one arm conflict from any local port; a local port itself is the
 kernel's to guard (``bind``). python-can's ``virtual`` bus is its process's own: no lock.
 
 Where (``lock_dir``): ``$MESHIMP_LOCK_DIR`` (absolute; empty is unset), else
-``/run/lock``, else the temporary directory. A bus is the machine's, not a user's: two
-users' services on can0 must see each other's lock, so not a per-user directory
-(``$XDG_RUNTIME_DIR``, ``/tmp/meshimp-<uid>``), nor the unit's ``RuntimeDirectory`` (the
-service user's only, removed when the unit stops), nor ``/tmp`` under systemd's
-``PrivateTmp``. ``/run/lock`` is the FHS's place for locks on devices the machine's
-users share (a serial port's ``LCK..ttyS0``): a tmpfs, empty at boot, sticky and
-writable by all, so each user creates and removes only their own files there. A file in
-it may be another user's, or planted: the lock file is opened without following a link,
-must be a regular file with one link (nothing written through a link, nor an open held
-on a FIFO), and the directory, and every one above it, must be root's or this user's,
-and sticky if others may write it (``geometry.io.open_directory``, as for every file
-meshimp writes).
+``/run/lock``, else ``/tmp`` (not ``$TMPDIR``, which may be a user's own). A bus is the
+machine's, not a user's: two users' services on can0 must see each other's lock, so not
+a per-user directory (``$XDG_RUNTIME_DIR``, ``/tmp/meshimp-<uid>``), nor the unit's
+``RuntimeDirectory`` (the service user's only, removed when the unit stops), nor
+``/tmp`` under systemd's ``PrivateTmp``. ``/run/lock`` is the FHS's place for locks on
+devices the machine's users share (a serial port's ``LCK..ttyS0``): a tmpfs, empty at
+boot, sticky and writable by all, so each user creates and removes only their own files
+there. A file in it may be another user's, or planted: the lock file is opened without
+following a link, must be a regular file with one link (nothing written through a link,
+nor an open held on a FIFO), and the directory, and every one above it, must be root's
+or this user's, and sticky if others may write it (``geometry.io.open_directory``, as
+for every file meshimp writes).
 """
 
 from __future__ import annotations
@@ -41,7 +41,6 @@ import ipaddress
 import os
 import re
 import stat
-import tempfile
 from pathlib import Path
 from types import TracebackType
 
@@ -52,6 +51,7 @@ from meshimp.geometry.io import open_directory
 
 ENV = "MESHIMP_LOCK_DIR"
 DEFAULT_DIR = Path("/run/lock")
+FALLBACK_DIR = Path("/tmp")
 UDP_MULTICAST_PORT = 43113  # python-can's default for udp_multicast (its ``port``)
 PID_BYTES = 32  # more than any pid's digits: what is read of a holder's file
 PID_MAX = 2**22  # the kernel's largest pid_max: a larger number in the file is no pid
@@ -113,7 +113,8 @@ def lock_dir() -> tuple[Path, str]:
         return Path(named), ENV
     if DEFAULT_DIR.is_dir():
         return DEFAULT_DIR, "the default"
-    return Path(tempfile.gettempdir()), f"the default, {DEFAULT_DIR} being absent"
+    # (not tempfile's: that is $TMPDIR, which may be each user's own)
+    return FALLBACK_DIR, f"the default, {DEFAULT_DIR} being absent"
 
 
 def lock_path(bus: BusConfig, side: str) -> Path | None:

@@ -147,10 +147,21 @@ def not_a_socket(path: Path, st: os.stat_result) -> str:
     """Why ``path`` (``st``: its lstat) cannot be the control socket, what is there named
     (a symlink is never followed: not to a socket, not to be removed)."""
     if stat.S_ISLNK(st.st_mode):
-        kind = f"a symbolic link to {shown(os.readlink(path))}"
+        try:
+            kind = f"a symbolic link to {shown(os.readlink(path))}"
+        except OSError:  # (removed or replaced since the lstat: its owner's to do)
+            kind = "a symbolic link"
     else:
-        kind = "a directory" if stat.S_ISDIR(st.st_mode) else "a file"
+        kind = next((name for test, name in _KINDS if test(st.st_mode)), "a file")
     return f"{kind} is there, not a socket; left as it is (name another path)"
+
+
+_KINDS = (
+    (stat.S_ISDIR, "a directory"),
+    (stat.S_ISFIFO, "a FIFO"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+)
 
 
 def _claim(path: Path) -> None:

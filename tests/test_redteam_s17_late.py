@@ -220,7 +220,7 @@ def test_an_empty_lock_dir_is_the_default_and_a_relative_one_is_refused(
     as did a relative path: two services started from two directories each held can0.
     Empty is unset (as XDG's variables); relative is refused in one line."""
     monkeypatch.setenv(buslock.ENV, "")
-    assert buslock.lock_dir()[0] in (buslock.DEFAULT_DIR, Path(tempfile.gettempdir()))
+    assert buslock.lock_dir()[0] in (buslock.DEFAULT_DIR, buslock.FALLBACK_DIR)
     for where in ("a", "b"):
         (tmp_path / where / "locks").mkdir(parents=True)
     monkeypatch.setenv(buslock.ENV, "locks")
@@ -609,3 +609,41 @@ def test_teleop_keeps_its_own_copy_of_a_command() -> None:
     mode.set_velocity(1.0, buffer)
     buffer[:] = [np.inf, 10.0]
     assert np.array_equal(mode.v, [0.01, 0.0]), mode.v
+
+
+def test_without_run_lock_the_lock_is_in_tmp_not_a_users_tmpdir(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """No /run/lock (a minimal container): the fallback was tempfile.gettempdir(), which
+    is $TMPDIR, a user's own (pam_tmpdir, a shell profile): two users' services on can0
+    each held it in their own directory."""
+    monkeypatch.delenv(buslock.ENV, raising=False)
+    monkeypatch.setattr(buslock, "DEFAULT_DIR", tmp_path / "no-run-lock")
+    mine = tmp_path / "my-tmp"
+    mine.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(mine))
+    assert buslock.lock_dir()[0] == Path("/tmp")
+
+
+# -- the control socket's wording ----------------------------------------------------
+
+
+def test_what_is_at_the_control_socket_is_named_by_its_kind(tmp_path: Path) -> None:
+    """A FIFO or a device was 'a file'; a symlink removed between the lstat and the
+    readlink (its owner's to remove) raised FileNotFoundError out of the check."""
+    from meshimp.bridge.ctl import not_a_socket
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    assert not_a_socket(fifo, fifo.lstat()).startswith("a FIFO is there")
+    assert not_a_socket(Path("/dev/null"), os.lstat("/dev/null")).startswith(
+        "a character device is there"
+    )
+    link = tmp_path / "link"
+    link.symlink_to("/run/x\n\x1b[2J")
+    st = link.lstat()
+    said = not_a_socket(link, st)
+    assert said.isprintable() and said.startswith("a symbolic link to '/run/x\\n"), said
+    link.unlink()
+    said = not_a_socket(link, st)
+    assert said.startswith("a symbolic link") and "not a socket" in said, said
