@@ -110,7 +110,7 @@ def _outside_the_clamp(
     ]
 
 
-def _above_the_model(watchdog: WatchdogLimits, robot: RobotModel) -> list[str]:
+def above_the_model(watchdog: WatchdogLimits, robot: RobotModel) -> list[str]:
     """A line for each joint whose ``watchdog.tau_max`` (the bridge's clamp, the second
     line) is above the model's effort limit: the controller's limiter clamps at the
     model's limits first, so such a clamp never acts, and behind a faulty limiter it
@@ -203,7 +203,7 @@ def build_controller(cfg: ServiceConfig) -> Controller:
         robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
     except RobotModelError as exc:
         raise ConfigError(f"robot: {exc}") from exc
-    problems = _above_the_model(cfg.watchdog, robot)
+    problems = above_the_model(cfg.watchdog, robot)
     s = cfg.surface
     try:
         surface = SurfaceModel.from_file(

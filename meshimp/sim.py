@@ -11,6 +11,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from meshimp.bridge.buslock import hold_bus
 from meshimp.bridge.transport import open_link
 from meshimp.geometry.io import create
 from meshimp.hw_sim.emulator import Emulator, EmulatorConfig, EmulatorModelError
@@ -50,14 +51,14 @@ def _limits_within_the_model(cfg: ServiceConfig) -> None:
     """
     if cfg.watchdog.tau_max is None:
         return  # the model's own limits: nothing to compare (and no pinocchio to load)
-    from meshimp.build import _above_the_model
+    from meshimp.build import above_the_model
     from meshimp.control.robot import RobotModel, RobotModelError
 
     try:
         robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
     except RobotModelError as exc:
         raise ConfigError(f"robot: {exc}") from None
-    if problems := _above_the_model(cfg.watchdog, robot):
+    if problems := above_the_model(cfg.watchdog, robot):
         raise ConfigError(problems)
 
 
@@ -67,9 +68,17 @@ def run_emulator(cfg: ServiceConfig, duration: float | None, truth: Path | None)
     Raises:
         ConfigError: what ``emulator_config`` refuses, a robot model the emulator cannot
             run, a ``watchdog.tau_max`` above the model's limits.
+        BusLockError: another emulator holds the bus's arm lock (``hold_bus``).
     """
     emu_cfg = emulator_config(cfg)
     _limits_within_the_model(cfg)
+    with hold_bus(cfg.bus, "arm"):  # (two arms on one bus: two states a seq)
+        return _emulate(cfg, emu_cfg, duration, truth)
+
+
+def _emulate(
+    cfg: ServiceConfig, emu_cfg: EmulatorConfig, duration: float | None, truth: Path | None
+) -> dict[str, Any]:
     link = open_link(cfg.bus, "arm")
     try:
         emu = Emulator(emu_cfg, link)

@@ -535,3 +535,30 @@ def test_bus_identities(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None
     assert lock_path(BusConfig(transport="python-can", interface="virtual"), "controller") is None
     for path in (can0, a, m1, tty):
         assert path is not None and stat.S_ISDIR(os.stat(path.parent).st_mode)
+
+
+def test_a_second_emulator_on_a_bus_is_refused_before_it_sends(tmp_path: Path) -> None:
+    """Two arms on one bus are as wrong as two controllers (two states a seq, each with
+    its own q): ``meshimp sim`` holds the bus's arm lock, so a second one, here while
+    this process holds it, is refused in one line naming the holder, exit 2, and sends
+    nothing (today: it ran, its hellos and states at the service's end)."""
+    from meshimp.bridge import buslock
+
+    locks = tmp_path / "locks"
+    locks.mkdir(mode=0o755)
+    config = _config(tmp_path)
+    cfg = load(config)
+    service_end = open_link(cfg.bus, "controller")
+    try:
+        os.environ[buslock.ENV] = str(locks)
+        try:
+            with buslock.hold_bus(cfg.bus, "arm"):
+                sim = _meshimp("sim", "--config", str(config), "--duration", "1")
+                out, err = sim.communicate(timeout=300)
+        finally:
+            del os.environ[buslock.ENV]
+        assert sim.returncode == 2, (out, err)
+        _one_line_naming(err, f"pid {os.getpid()}", "bus.peer", "another arm")
+        assert service_end.recv(0.2) is None  # nothing sent by the refused emulator
+    finally:
+        service_end.close()
