@@ -10,11 +10,12 @@ process is no lock; its next holder takes it over). The one refused names the ho
 by its pid as the kernel has it (/proc/locks), else as the holder wrote it into the file
 (a file of another user's it cannot write keeps the last one's pid: a clue, not proof).
 
-The bus's identity (``bus_key``): a CAN interface by name (socketcan, or python-can's
-socketcan interface on it), another python-can interface by interface and channel
-(udp_multicast with its port), UDP by the arm's end (``bus.peer``, resolved): two
-controllers of one arm conflict from any local port; a local port itself is the
-kernel's to guard (``bind``). python-can's ``virtual`` bus is its process's own: no lock.
+The bus's identity (``bus_key``): a CAN interface by its name (an altname's interface by
+its own; socketcan, or python-can's socketcan interface on it), another python-can
+interface by interface and channel (udp_multicast with its port), UDP by the arm's end
+(``bus.peer``, resolved): two controllers of one arm conflict from any local port; a
+local port itself is the kernel's to guard (``bind``). python-can's ``virtual`` bus is
+its process's own: no lock.
 
 Where (``lock_dir``): ``$MESHIMP_LOCK_DIR`` (absolute; empty is unset), else
 ``/run/lock``, else ``/tmp`` (not ``$TMPDIR``, which may be a user's own). A bus is the
@@ -40,6 +41,7 @@ import hashlib
 import ipaddress
 import os
 import re
+import socket
 import stat
 from pathlib import Path
 from types import TracebackType
@@ -81,7 +83,9 @@ def bus_key(bus: BusConfig, side: str) -> tuple[str, str] | None:
     if bus.transport == "socketcan" or (
         bus.transport == "python-can" and bus.interface == "socketcan"
     ):
-        return f"can-{channel}", f"bus.channel {show(channel)} (CAN {shown(channel)})"
+        with contextlib.suppress(OSError, ValueError):  # an altname: its interface's name
+            channel = socket.if_indextoname(socket.if_nametoindex(channel))
+        return f"can-{channel}", f"bus.channel {show(bus.channel)} (CAN {shown(channel)})"
     if bus.transport == "python-can" and bus.interface not in (None, "virtual"):
         if bus.interface == "udp_multicast":  # a group is an address, however written
             with contextlib.suppress(ValueError):

@@ -647,3 +647,40 @@ def test_what_is_at_the_control_socket_is_named_by_its_kind(tmp_path: Path) -> N
     link.unlink()
     said = not_a_socket(link, st)
     assert said.startswith("a symbolic link") and "not a socket" in said, said
+
+
+@pytest.fixture()
+def altname() -> Iterator[tuple[str, str]]:
+    """An interface's alternative name (``ip link property add ... altname``): ifb0, idle
+    here (down, no address), given one for the test and taken back."""
+    name, alt = "ifb0", f"s17alt{os.getpid() % 10000}"
+    if os.geteuid() != 0 or not Path(f"/sys/class/net/{name}").exists():
+        pytest.skip(f"needs root and an idle interface {name} to give an altname")
+    made = subprocess.run(
+        ["ip", "link", "property", "add", "dev", name, "altname", alt],
+        capture_output=True,
+        text=True,
+    )
+    if made.returncode != 0:
+        pytest.skip(f"ip link property add altname: {made.stderr.strip()}")
+    try:
+        yield name, alt
+    finally:
+        subprocess.run(["ip", "link", "property", "del", "dev", name, "altname", alt])
+
+
+def test_a_can_interface_by_its_altname_is_the_same_bus(
+    locks: Path, altname: tuple[str, str]
+) -> None:
+    """The kernel opens an interface by any of its names (udev gives adapters altnames
+    by path or serial): can0 and its altname were two locks, two controllers on one bus."""
+    name, alt = altname
+    for transport in ("socketcan", "python-can"):
+        extra = {"interface": "socketcan"} if transport == "python-can" else {}
+        by_alt = BusConfig(transport=transport, channel=alt, **extra)
+        assert buslock.lock_path(by_alt, "controller") == buslock.lock_path(
+            BusConfig(transport="socketcan", channel=name), "controller"
+        )
+        with buslock.hold_bus(BusConfig(transport="socketcan", channel=name), "controller"):
+            with pytest.raises(buslock.BusLockError, match=rf"{alt}.*another controller"):
+                buslock.hold_bus(by_alt, "controller")
