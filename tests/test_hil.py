@@ -23,46 +23,17 @@ import yaml
 
 from meshimp import demo, realtime
 from meshimp.bridge import ctl
-from meshimp.bridge.udp import write_key
 from meshimp.hw_sim.faults import Injection, Injector
 from tests.recordings import columns
+from tests.services import hil_config
 
 ROOT = Path(__file__).resolve().parent.parent
 FORCE = 3.0
 
 
-def _port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture()
 def config(tmp_path: Path) -> Path:
-    key = tmp_path / "udp.key"
-    write_key(key)
-    cfg = {
-        "robot": {"model": str(ROOT / "config/robots/miro.xml")},
-        "surface": {"mesh": str(ROOT / "config/phantoms/torso.obj"), "position": [0.55, 0.0, 0.0]},
-        "control": {
-            "rate_hz": 3000,
-            "stiffness": [0, 0, 1000, 50, 50],
-            "initial_mode": "hands_on",
-            "modes": {"hands_on": {"force_n": FORCE, "k_object": 3000}},
-        },
-        "bus": {
-            "transport": "udp",
-            "local": ["127.0.0.1", _port()],
-            "peer": ["127.0.0.1", _port()],
-            "key_file": str(key),
-        },
-        # lockstep runs slower than real time: wait up to 100 ms per cycle before a miss
-        "watchdog": {"missed_cycles": 3, "wait_factor": 300, "overrun_budget": 0.01},
-        "emulator": {"timing": "lockstep", "wait_s": 0.05, "t_wd": 0.003, "k_object": 3000},
-    }
-    p = tmp_path / "hil.yaml"
-    p.write_text(yaml.safe_dump(cfg))
-    return p
+    return hil_config(tmp_path, force=FORCE)
 
 
 def _meshimp(*args: str) -> subprocess.Popen[str]:

@@ -29,44 +29,15 @@ from meshimp.bridge import protocol as P
 from meshimp.bridge.transport import BusConfig, Transport, TransportError, open_link
 from meshimp.bridge.udp import write_key
 from meshimp.schema import load
+from tests.services import free_port, hil_config
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUP = "239.74.163.2"  # python-can's IPv4 default group (TTL 1: the local segment only)
 NOBODY = 65534
 
 
-def _port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _config(tmp_path: Path, bus: dict[str, Any] | None = None, name: str = "svc.yaml") -> Path:
-    key = tmp_path / "udp.key"
-    if not key.exists():
-        write_key(key)
-    cfg = {
-        "robot": {"model": str(ROOT / "config/robots/miro.xml")},
-        "surface": {"mesh": str(ROOT / "config/phantoms/torso.obj"), "position": [0.55, 0.0, 0.0]},
-        "control": {
-            "rate_hz": 3000,
-            "stiffness": [0, 0, 1000, 50, 50],
-            "initial_mode": "hands_on",
-            "modes": {"hands_on": {"force_n": 3.0, "k_object": 3000}},
-        },
-        "bus": bus
-        or {
-            "transport": "udp",
-            "local": ["127.0.0.1", _port()],
-            "peer": ["127.0.0.1", _port()],
-            "key_file": str(key),
-        },
-        "watchdog": {"missed_cycles": 3, "wait_factor": 300, "overrun_budget": 0.01},
-        "emulator": {"timing": "lockstep", "wait_s": 0.05, "t_wd": 0.003, "k_object": 3000},
-    }
-    path = tmp_path / name
-    path.write_text(yaml.safe_dump(cfg))
-    return path
+    return hil_config(tmp_path, bus, name)
 
 
 def _meshimp(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
@@ -133,6 +104,18 @@ def _refused_while_arm_steps(
     return second.communicate()
 
 
+def _serves_on(arm: ScriptedArm, first: subprocess.Popen[str], answered: int) -> None:
+    """The first service answers 20 more states, and no state since ``answered`` got two
+    answers (the machine may lag: a state unanswered in its 30 ms is not the point, two
+    answers are), no Lifecycle frame (none was enabled)."""
+    served = len(arm.answers)
+    while sum(arm.answers[served:]) < 20:
+        arm.step()
+        assert first.poll() is None and len(arm.answers) < served + 5000
+    assert max(arm.answers[answered:]) == 1, arm.answers[answered:]
+    assert arm.lifecycle == 0
+
+
 def _stop(*procs: subprocess.Popen[str]) -> None:
     for proc in procs:
         if proc.poll() is None:
@@ -161,7 +144,7 @@ def test_a_second_service_on_the_udp_arm_is_refused_naming_the_holder(tmp_path: 
     config = _config(tmp_path)
     cfg = yaml.safe_load(config.read_text())
     other = _config(
-        tmp_path, {**cfg["bus"], "local": ["127.0.0.1", _port()]}, name="other-local.yaml"
+        tmp_path, {**cfg["bus"], "local": ["127.0.0.1", free_port()]}, name="other-local.yaml"
     )
     peer = "127.0.0.1:{}".format(cfg["bus"]["peer"][1])
     first = _meshimp("run", "--config", str(config))
@@ -176,12 +159,7 @@ def test_a_second_service_on_the_udp_arm_is_refused_naming_the_holder(tmp_path: 
             out, err = _refused_while_arm_steps(arm, second, 120.0)
             assert second.returncode == 2, (out, err)
             _one_line_naming(err, peer, f"pid {first.pid}", "bus.peer")
-        served = len(arm.answers)
-        while sum(arm.answers[served:]) < 20:  # the first serves on (the machine may lag:
-            arm.step()  # a state unanswered in its 30 ms is not the point, two answers are)
-            assert first.poll() is None and len(arm.answers) < served + 5000
-        assert max(arm.answers[answered:]) == 1, arm.answers[answered:]
-        assert arm.lifecycle == 0
+        _serves_on(arm, first, answered)
     finally:
         link.close()
         _stop(first)
@@ -199,7 +177,7 @@ def test_a_second_service_on_a_shared_can_bus_says_nothing_on_it(tmp_path: Path)
     in one line naming the bus and the first's pid; no seq is answered twice."""
     from meshimp.bridge.pythoncan import PythonCanTransport
 
-    port = _port()
+    port = free_port()
     bus = {
         "transport": "python-can",
         "interface": "udp_multicast",
@@ -219,12 +197,7 @@ def test_a_second_service_on_a_shared_can_bus_says_nothing_on_it(tmp_path: Path)
         out, err = _refused_while_arm_steps(arm, second, 120.0)
         assert second.returncode == 2, (out, err)
         _one_line_naming(err, GROUP, str(port), f"pid {first.pid}")
-        served = len(arm.answers)
-        while sum(arm.answers[served:]) < 20:  # the first serves on (the machine may lag:
-            arm.step()  # a state unanswered in its 30 ms is not the point, two answers are)
-            assert first.poll() is None and len(arm.answers) < served + 5000
-        assert max(arm.answers[answered:]) == 1, arm.answers[answered:]
-        assert arm.lifecycle == 0
+        _serves_on(arm, first, answered)
     finally:
         link.close()
         _stop(first)
