@@ -110,9 +110,10 @@ Q_MARGIN = 0.05
 # the arm at twice its rated joint speed is out of control or the value is false: its
 # drives limit the speed, the controller's motion stays well below it
 DQ_FACTOR = 2.0
-# q may step from the last accepted state by DQ_FACTOR x the velocity limit x the time
-# between them (the seq gap's periods, or the wall-clock, whichever is longer: an arm
-# in real time moves with the clock, a lockstep one with its seq), plus STEP_SLACK rad:
+# q may step from the last accepted state by DQ_FACTOR x the velocity limit x the arm
+# time between them, the seq gap's periods (the arm's clock, in real time or in
+# lockstep; the service's wall-clock also counts its own stalls, in which a lockstep arm
+# waited unmoved: a 40 ms stall let a 0.18 rad glitch pass), plus STEP_SLACK rad:
 # position noise (an elastic joint's link-side encoder rings by milliradians; the
 # tests' arms add 1 mrad of white noise, whose steps reach 7 mrad in a few thousand; the
 # wire's quantum is 0.48 urad), far below a glitch (tenths of a radian and more)
@@ -375,6 +376,9 @@ class _Stream:
     # _now of the last valid state, whose q (the loop's _bounds[_Q_REF]) the next one's
     # step is checked against; None: no reference (the next state is a first one)
     ref_at: float | None = None
+    # refused states' budget: + 2 a refused state, - 1 an accepted one (at most 2 x
+    # missed_cycles, where it FAULTs while ACTIVE): more than one in three refused
+    suspect: int = 0
 
 
 @dataclass
@@ -412,11 +416,12 @@ class ServiceLoop:
             against (the model's gravity torque); none: the state's measured torque.
         state_limits: what a state of the arm can be; a state beyond them (by
             ``Q_MARGIN``, ``DQ_FACTOR``, ``TAU_FACTOR``, and a step of q from the last
-            accepted state beyond ``DQ_FACTOR`` x the velocity limit x the time between
-            them) is refused like an undecodable frame: no answer, ``bad_frames`` and
-            ``implausible``, a missed cycle (FAULT at ``missed_cycles`` in a row while
-            ACTIVE). None: the limits of the controller's robot model
-            (``controller.law.robot``, as ``meshimp run`` builds it); a controller
+            accepted state beyond ``DQ_FACTOR`` x the velocity limit x the seq gap's
+            periods) is refused like an undecodable frame: no answer, ``bad_frames`` and
+            ``implausible``, a missed cycle (FAULT while ACTIVE at ``missed_cycles``
+            in a row, or with more than one state in three refused). None: the
+            limits of the controller's robot model (``controller.law.robot``, as
+            ``meshimp run`` builds it); a controller
             without one (a test's fake, a bench) gets no plausibility checks.
 
     Raises:
@@ -765,7 +770,17 @@ class ServiceLoop:
             s.since = now
             s.deadline = s.since + self._next_missed
             self._miss(1, why)
+            # a drive that lies on every other state never makes a run of them, yet its
+            # good states are its too: a CRC-valid state that is no state of the arm is
+            # the sender's fault, not the link's (an undecodable frame is the link's:
+            # nothing of it was read)
+            budget = 2 * self.limits.missed_cycles
+            s.suspect = min(s.suspect + 2, budget)
+            if s.suspect >= budget and self.state is Lifecycle.ACTIVE:
+                self._fault(f"{why}: more than one state in three from the arm refused")
             return None
+        if s.suspect:
+            s.suspect -= 1
         s.last_seq, s.gap = arm.seq, gap
         self._refused = None
         s.since = now
@@ -793,8 +808,7 @@ class ServiceLoop:
         reset, or after ``missed_cycles`` cycles without a valid one (a long gap,
         SEQ_AMBIGUOUS, a run of refused states: the arm may have moved meanwhile, and
         while ACTIVE that run FAULTed already), which is taken as it is. The time
-        between the two is the seq gap's periods or the wall-clock since, whichever is
-        longer."""
+        between the two is the seq gap's periods (``STEP_SLACK``'s comment)."""
         s = self._stream
         bounds = self._bounds
         assert bounds is not None
@@ -808,7 +822,7 @@ class ServiceLoop:
         ):
             dt = -1.0
         else:
-            dt = max(gap * self.period, now - s.ref_at)
+            dt = gap * self.period
         code = _implausible(arm.q, arm.dq, arm.tau, bounds, dt)
         if code < 0:
             s.ref_at = now

@@ -1,0 +1,145 @@
+"""Red team s17, state plausibility as a faulty drive would break it (bridge/service.py,
+``StateLimits``; docs/protocol.md, "State plausibility"): a glitch on every other state,
+a drift just under the step bound, states at the margins, the seq's wrap, a stalled
+service, a joint-order swap, a teleport with a consistent dq. In-process loop with a
+scripted arm, as tests/test_redteam_s17_state.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from meshimp.bridge import service as svc
+from meshimp.bridge.service import DQ_FACTOR, Q_MARGIN, STEP_SLACK, Lifecycle
+from tests.test_redteam_s17_state import LIMITS, Q0, SLOW, _active, _step, _with
+from tests.test_service import RATE
+
+PERIOD = 1.0 / RATE
+
+
+def _bound(joint: int, periods: int = 1) -> float:
+    """The step bound of ``joint`` (1-based) over ``periods`` periods."""
+    return DQ_FACTOR * LIMITS.dq_max[joint - 1] * periods * PERIOD + STEP_SLACK
+
+
+def test_a_glitch_on_every_other_state_faults() -> None:
+    """A drive whose every other state is a glitch (CRC-valid, 1 rad off): no run of
+    refused states ever reaches ``missed_cycles``, so before, the loop ran ACTIVE for
+    ever on half the states, torque from a source that lies half the time. A CRC-valid
+    state that is no state of the arm is the drive's fault, not the link's: refused
+    states outnumbering one in three FAULT, naming the refusal."""
+    loop, arm, ctl = _active()
+    glitch = _with(Q0, 4, 0.7)
+    for _ in range(50):
+        _step(loop, arm)
+        _step(loop, arm, glitch)
+        if loop.state is Lifecycle.FAULT:
+            break
+    assert loop.state is Lifecycle.FAULT, loop.status
+    reason = str(loop.status.last_fault)
+    assert "implausible" in reason and "joint 4 " in reason, reason
+
+
+def test_a_glitch_every_third_state_rides_through() -> None:
+    """The counterpart: one refused state in three (a noisy encoder's rare glitch) is
+    within the budget, control goes on."""
+    loop, arm, _ = _active(wait_factor=SLOW)
+    glitch = _with(Q0, 4, 0.7)
+    for _ in range(60):
+        assert _step(loop, arm) and _step(loop, arm)
+        assert _step(loop, arm, glitch) == []
+    assert loop.state is Lifecycle.ACTIVE and loop.status.implausible == 60, loop.status
+
+
+def test_a_drift_just_under_the_step_bound_is_stopped_by_the_range() -> None:
+    """q of joint 2 walks up by 0.95 of the one-period step bound each state: every step
+    is legal, the range check refuses it past q_max + Q_MARGIN and never later."""
+    loop, arm, _ = _active(wait_factor=SLOW)
+    step, q, last_ok = 0.95 * _bound(2), Q0.copy(), None
+    while loop.state is Lifecycle.ACTIVE and q[1] < 3.0:
+        q[1] += step
+        if _step(loop, arm, q):
+            last_ok = q[1]
+    assert last_ok is not None and last_ok <= LIMITS.q_max[1] + Q_MARGIN, last_ok
+    assert last_ok > LIMITS.q_max[1] + Q_MARGIN - step, last_ok
+    assert loop.state is Lifecycle.FAULT and "outside the robot model" in str(
+        loop.status.last_fault
+    ), loop.status
+
+
+@pytest.mark.parametrize(("past", "ok"), [(-1e-5, True), (2e-5, False)])
+def test_q_at_the_margin(past: float, ok: bool) -> None:
+    """At q_max + Q_MARGIN (within the wire's quantum, 0.48 urad) accepted, past it
+    refused: no off-by-one in the range's comparison."""
+    loop, arm, _ = _active(wait_factor=SLOW)
+    q = Q0.copy()
+    target = LIMITS.q_max[1] + Q_MARGIN + past
+    while q[1] < target:
+        q[1] = min(q[1] + 0.9 * _bound(2), target)
+        answered = _step(loop, arm, q)
+    assert bool(answered) is ok, loop.status
+
+
+def test_the_step_over_the_seq_wrap_counts_the_gap_across_it() -> None:
+    """Seq 254 accepted, then 1 (255 and 0 lost: a gap of 3 periods): a move of 2.5
+    periods at the step rate (+ 0.9 of the slack) is beyond one period's bound and
+    within three's; then seq 3 (two periods) by 1.5 two-period bounds is refused."""
+    loop, arm, _ = _active(wait_factor=SLOW, missed_cycles=5)
+    while arm.seq < 255:  # (up to seq 254, every state controlled)
+        assert _step(loop, arm), loop.status
+    arm.seq = 257  # (seq 1)
+    q = _with(Q0, 4, Q0[3] + 2.5 * (_bound(4) - STEP_SLACK) + 0.9 * STEP_SLACK)
+    assert q[3] - Q0[3] > _bound(4)
+    assert _step(loop, arm, q), loop.status
+    arm.seq = 259 + 256  # (seq 3 after 1: two periods)
+    q2 = _with(q, 4, q[3] + 1.5 * _bound(4, 2))
+    assert _step(loop, arm, q2) == [] and loop.status.implausible == 1, loop.status
+
+
+def test_a_stalled_service_does_not_widen_the_step_bound(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The service stalls (descheduled, a GC pause) for just under SEQ_AMBIGUOUS periods
+    while a lockstep arm waits: its next state is one period on (seq gap 1), and the arm
+    moved one period's worth. Before, the step was checked over the wall-clock time (the
+    longer of the two), so a glitch of 0.15 rad after a 40 ms stall was taken (bound
+    0.186 rad) and controlled. The seq is the arm's clock: only its gap counts."""
+    loop, arm, _ = _active(wait_factor=SLOW)
+    assert _step(loop, arm)
+    real, stall = svc._now, 0.9 * svc.SEQ_AMBIGUOUS * PERIOD
+    monkeypatch.setattr(svc, "_now", lambda: real() + stall)
+    jumped = _with(Q0, 4, Q0[3] + 0.15)
+    assert _step(loop, arm, jumped) == [], loop.status
+    assert loop.status.implausible == 1 and "joint 4 " in str(loop._refused), loop.status
+
+
+def test_a_first_state_after_reset_far_from_the_last_is_taken() -> None:
+    """After a FAULT and reset the arm may be anywhere in range: the first state is a
+    first one (no reference), controlled after enable."""
+    loop, arm, _ = _active()
+    for _ in range(3):
+        _step(loop, arm, _with(Q0, 1, 3.5))
+    assert loop.state is Lifecycle.FAULT
+    loop.reset()
+    loop.enable()
+    far = _with(Q0, 1, -2.5)
+    for _ in range(3):
+        _step(loop, arm, far)
+    assert loop.state is Lifecycle.ACTIVE and _step(loop, arm, far), loop.status
+
+
+def test_a_joint_swap_is_refused_by_the_step_when_the_values_differ() -> None:
+    """Joints 2 and 4 swapped in the frame (both in range: 1.7 is within joint 2's
+    +-2.09): the range cannot see it; the step does (1.2 rad each). Equal values are
+    indistinguishable, which is harmless: the state is the same."""
+    loop, arm, _ = _active()
+    swapped = Q0.copy()
+    swapped[[1, 3]] = Q0[[3, 1]]
+    assert _step(loop, arm, swapped) == [] and loop.status.implausible == 1, loop.status
+
+
+def test_a_teleport_with_a_consistent_dq_is_refused() -> None:
+    """q jumps 0.5 rad while dq claims the velocity limit (consistent with a motion, not
+    with this one): the step is checked on q, whatever dq says."""
+    loop, arm, _ = _active()
+    dq = _with(np.zeros(7), 4, LIMITS.dq_max[3])
+    assert _step(loop, arm, _with(Q0, 4, Q0[3] + 0.5), dq=dq) == [], loop.status
+    assert loop.status.implausible == 1, loop.status
