@@ -3,7 +3,10 @@ on loopback) start from: tests/test_hil.py, tests/test_redteam_s17_bus.py."""
 
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -52,3 +55,16 @@ def hil_config(
     path = tmp_path / name
     path.write_text(yaml.safe_dump(cfg))
     return path
+
+
+def meshimp(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
+    """``python -m meshimp *args`` from the checkout, its output piped (text), with
+    ``env`` added to this process's environment."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "meshimp", *args],
+        cwd=ROOT,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=None if env is None else {**os.environ, **env},
+    )

@@ -11,7 +11,6 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -25,7 +24,7 @@ from meshimp import demo, realtime
 from meshimp.bridge import ctl
 from meshimp.hw_sim.faults import Injection, Injector
 from tests.recordings import columns
-from tests.services import hil_config
+from tests.services import hil_config, meshimp
 
 ROOT = Path(__file__).resolve().parent.parent
 FORCE = 3.0
@@ -36,19 +35,9 @@ def config(tmp_path: Path) -> Path:
     return hil_config(tmp_path, force=FORCE)
 
 
-def _meshimp(*args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "meshimp", *args],
-        cwd=ROOT,
-        text=True,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-
-
 def _start_service(config: Path, *args: str) -> subprocess.Popen[str]:
     """``meshimp run --enable``, returned once it listens (lifecycle -> inactive)."""
-    run = _meshimp("-v", "run", "--config", str(config), "--enable", *args)
+    run = meshimp("-v", "run", "--config", str(config), "--enable", *args)
     assert run.stderr is not None
     said = []
     for line in run.stderr:
@@ -74,8 +63,8 @@ def test_hands_on_holds_the_force_and_a_hand_slides_the_probe(config: Path, tmp_
     push = {"start": 2.0, "end": 2.5, "force": [0.0, 10.0, 0.0]}  # a hand, 10 N sideways
     _with(config, emulator={"hand": [push]})
     truth = tmp_path / "truth.json"
-    sim = _meshimp("sim", "--config", str(config), "--duration", "3.5", "--truth", str(truth))
-    run = _meshimp("run", "--config", str(config), "--enable", "--duration", "3.4")
+    sim = meshimp("sim", "--config", str(config), "--duration", "3.5", "--truth", str(truth))
+    run = meshimp("run", "--config", str(config), "--enable", "--duration", "3.4")
     out, err = run.communicate(timeout=300)
     status = json.loads(out)
     assert status["faults"] == 0, err
@@ -102,7 +91,7 @@ def test_a_rerun_recording_draws_the_probe_where_the_emulator_has_it(
     measured q through its own robot model) against the emulator's MuJoCo truth of the
     tip, at the same arm times."""
     truth, rrd = tmp_path / "truth.json", tmp_path / "telemetry.rrd"
-    sim = _meshimp("sim", "--config", str(config), "--duration", "2.1", "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--duration", "2.1", "--truth", str(truth))
     run = _start_service(config, "--duration", "2.0", "--telemetry", str(rrd))
     out, err = run.communicate(timeout=300)
     status = json.loads(out)
@@ -142,7 +131,7 @@ def test_a_busy_polling_service_never_sleeps_and_holds_the_force(
     _with(config, realtime={"busy_poll": True, "cpus": [cpu], "cpu_latency_us": 3})
     before = realtime.cpu_latency_in_force()  # None: not readable by this user
     truth = tmp_path / "truth.json"
-    sim = _meshimp("sim", "--config", str(config), "--duration", "2.1", "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--duration", "2.1", "--truth", str(truth))
     run = _start_service(config, "--duration", "2.0")
     assert run.stderr is not None
     for line in run.stderr:
@@ -222,7 +211,7 @@ def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Pa
     cfg["control_socket"] = str(sock)
     config.write_text(yaml.safe_dump(cfg))
     truth = tmp_path / "truth.json"
-    sim = _meshimp("sim", "--config", str(config), "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
     run = _start_service(config)
     with _reaped(sim, run):
         # the approach and a second of the scan in contact, in arm time (a loaded
@@ -250,8 +239,8 @@ def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Pa
 
 
 def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(config: Path) -> None:
-    sim = _meshimp("sim", "--config", str(config))
-    run = _meshimp("-v", "run", "--config", str(config), "--enable")
+    sim = meshimp("sim", "--config", str(config))
+    run = meshimp("-v", "run", "--config", str(config), "--enable")
     with _reaped(sim, run):
         # active, then killed; the FAULT awaited: not 8 s and 2 s of wall time, which a
         # loaded machine may spend starting up or not running the service at all
@@ -292,7 +281,7 @@ def test_loss_and_2ms_gaps_fault_cleanly_with_the_default_3_cycle_limit(
     _with(config, emulator={"faults": LOSSY})
     truth = tmp_path / "truth.json"
     run = _start_service(config, "--duration", "2.5")
-    sim = _meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth))
     out, err = run.communicate(timeout=300)
     sim.communicate(timeout=300)
     status = json.loads(out)
@@ -317,7 +306,7 @@ def test_loss_gaps_duplicates_and_corruption_within_a_10_cycle_limit_hold_the_fo
     _with(config, emulator={"faults": faults}, watchdog={"missed_cycles": 10})
     truth = tmp_path / "truth.json"
     run = _start_service(config, "--duration", "2.5")
-    sim = _meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth))
     out, err = run.communicate(timeout=300)
     sim_out, _ = sim.communicate(timeout=300)
     status, injected = json.loads(out), json.loads(sim_out)["injected"]
@@ -374,12 +363,12 @@ def test_teleop_through_the_control_socket_moves_along_s_and_holds_on_deadman(
     cfg["control_socket"] = str(sock)
     config.write_text(yaml.safe_dump(cfg))
     run = _start_service(config, "--telemetry", str(tele))
-    sim = _meshimp("sim", "--config", str(config))
+    sim = meshimp("sim", "--config", str(config))
     try:
         _wait_arm_time(sock, 2.0)  # in contact, hands-on
         refused = ctl.send(sock, {"cmd": "teleop", "v": [0.01, 0.0]})
         assert refused == {"ok": False, "error": "teleop commands need mode teleop; now hands_on"}
-        switched = _meshimp("ctl", "--socket", str(sock), "mode", "teleop").communicate()[0]
+        switched = meshimp("ctl", "--socket", str(sock), "mode", "teleop").communicate()[0]
         assert json.loads(switched)["ok"]
         _wait_arm_time(sock, 2.8)  # past the 0.5 s torque blend
         start, tip0 = _arm_time(sock), np.array(_tip(sock))
@@ -442,7 +431,7 @@ def test_contact_loss_impact_with_feedforward_baselines_and_none_with_impedance(
     config.write_text(yaml.safe_dump(cfg))
     truth = tmp_path / "truth.json"
     run = _start_service(config, "--duration", "6.5")
-    sim = _meshimp("sim", "--config", str(config), "--duration", "6.6", "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--duration", "6.6", "--truth", str(truth))
     out, err = run.communicate(timeout=600)
     sim.communicate(timeout=600)
     assert json.loads(out)["faults"] == 0, err
@@ -520,7 +509,7 @@ def test_replayed_forged_foreign_and_truncated_datagrams_are_dropped_and_counted
     # both run until stopped, past 3 s of arm time and the last datagram below: with a
     # --duration the service could end before this process (stopped a while) sent them
     run = _start_service(config)
-    sim = _meshimp("sim", "--config", str(config), "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
     try:
         real = wire.capture(200)[-20:]  # the emulator's own datagrams, authentic
         wire.capture(2 * 64)  # they are old now: behind the 64-wide replay window
@@ -577,7 +566,7 @@ def test_realtime_timing_runs_the_scan_over_udp(config: Path, tmp_path: Path) ->
     config.write_text(yaml.safe_dump(cfg))
     truth = tmp_path / "truth.json"
     run = _start_service(config, "--duration", "3.9")  # stops before the arm does
-    sim = _meshimp("sim", "--config", str(config), "--duration", "4.0", "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--duration", "4.0", "--truth", str(truth))
     out, err = run.communicate(timeout=300)
     sim_out, _ = sim.communicate(timeout=300)
     status, emu = json.loads(out), json.loads(sim_out)
@@ -604,8 +593,8 @@ def test_hands_on_with_a_wrong_k_object_prior_estimates_it_and_reaches_the_force
     }
     config.write_text(yaml.safe_dump(cfg))
     truth = tmp_path / "truth.json"
-    sim = _meshimp("sim", "--config", str(config), "--duration", "3.0", "--truth", str(truth))
-    run = _meshimp("run", "--config", str(config), "--enable", "--duration", "2.9")
+    sim = meshimp("sim", "--config", str(config), "--duration", "3.0", "--truth", str(truth))
+    run = meshimp("run", "--config", str(config), "--enable", "--duration", "2.9")
     out, err = run.communicate(timeout=300)
     sim.communicate(timeout=300)
     assert json.loads(out)["faults"] == 0, err
@@ -617,11 +606,11 @@ def test_hands_on_with_a_wrong_k_object_prior_estimates_it_and_reaches_the_force
 
 
 def test_sim_fault_flags_override_the_config_and_bad_ones_are_refused(config: Path) -> None:
-    out, _ = _meshimp(
+    out, _ = meshimp(
         "sim", "--config", str(config), "--duration", "0.02", "--drop-rate", "1", "--seed", "1"
     ).communicate(timeout=120)
     assert json.loads(out)["injected"]["dropped"] == 60  # every state of 0.02 s at 3 kHz
-    bad = _meshimp("sim", "--config", str(config), "--corrupt-rate", "2")
+    bad = meshimp("sim", "--config", str(config), "--corrupt-rate", "2")
     _, err = bad.communicate(timeout=60)
     assert bad.returncode == 2 and "--corrupt-rate: 2 is not in [0, 1]" in err
     assert "Traceback" not in err
@@ -634,7 +623,7 @@ def test_sim_refuses_a_watchdog_clamp_above_the_model_as_run_does(config: Path) 
     _with(config, watchdog={"tau_max": [80.0, 80.0, 60.0, 60.0, 30.0, 30.0, 20.5]})
     said = []
     for command in ("run", "sim"):
-        proc = _meshimp(command, "--config", str(config), "--duration", "0.1")
+        proc = meshimp(command, "--config", str(config), "--duration", "0.1")
         out, err = proc.communicate(timeout=120)
         assert proc.returncode == 2 and out == "" and "Traceback" not in err, (command, err)
         said.append(err)
@@ -655,8 +644,8 @@ def test_a_40_n_hand_push_into_the_patient_trips_the_force_reflex_and_the_brakes
     # missed states that are not under test here
     _with(config, emulator={"hand": [push], "wait_s": 0.2}, watchdog={"wait_factor": 1500})
     truth = tmp_path / "truth.json"
-    sim = _meshimp("sim", "--config", str(config), "--duration", "3.5", "--truth", str(truth))
-    run = _meshimp("-v", "run", "--config", str(config), "--enable", "--duration", "3.4")
+    sim = meshimp("sim", "--config", str(config), "--duration", "3.5", "--truth", str(truth))
+    run = meshimp("-v", "run", "--config", str(config), "--enable", "--duration", "3.4")
     out, err = run.communicate(timeout=300)
     sim.communicate(timeout=300)
     status = json.loads(out)
@@ -697,10 +686,8 @@ def test_the_arm_s_e_stop_and_drive_fault_fault_the_service_naming_them(
         _with(config, emulator={"events": [event]})
         named, bit = "drive fault", 0x08
     truth = tmp_path / "truth.json"
-    sim = _meshimp(
-        "sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth), *args
-    )
-    run = _meshimp("-v", "run", "--config", str(config), "--enable", "--duration", "2.5")
+    sim = meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth), *args)
+    run = meshimp("-v", "run", "--config", str(config), "--enable", "--duration", "2.5")
     out, err = run.communicate(timeout=300)
     sim_out, _ = sim.communicate(timeout=300)
     status, emu = json.loads(out), json.loads(sim_out)

@@ -29,7 +29,7 @@ from meshimp.bridge import protocol as P
 from meshimp.bridge.transport import BusConfig, Transport, TransportError, open_link
 from meshimp.bridge.udp import write_key
 from meshimp.schema import load
-from tests.services import free_port, hil_config
+from tests.services import free_port, hil_config, meshimp
 
 ROOT = Path(__file__).resolve().parent.parent
 GROUP = "239.74.163.2"  # python-can's IPv4 default group (TTL 1: the local segment only)
@@ -38,17 +38,6 @@ NOBODY = 65534
 
 def _config(tmp_path: Path, bus: dict[str, Any] | None = None, name: str = "svc.yaml") -> Path:
     return hil_config(tmp_path, bus, name)
-
-
-def _meshimp(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "meshimp", *args],
-        cwd=ROOT,
-        text=True,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        env=None if env is None else {**os.environ, **env},
-    )
 
 
 def _state(seq: int) -> bytes:
@@ -147,7 +136,7 @@ def test_a_second_service_on_the_udp_arm_is_refused_naming_the_holder(tmp_path: 
         tmp_path, {**cfg["bus"], "local": ["127.0.0.1", free_port()]}, name="other-local.yaml"
     )
     peer = "127.0.0.1:{}".format(cfg["bus"]["peer"][1])
-    first = _meshimp("run", "--config", str(config))
+    first = meshimp("run", "--config", str(config))
     link = open_link(load(config).bus, "arm")
     try:
         arm = ScriptedArm(link)
@@ -155,7 +144,7 @@ def test_a_second_service_on_the_udp_arm_is_refused_naming_the_holder(tmp_path: 
         arm.until_answered(120.0, first)
         answered = len(arm.answers)
         for second_config in (config, other):
-            second = _meshimp("run", "--config", str(second_config))
+            second = meshimp("run", "--config", str(second_config))
             out, err = _refused_while_arm_steps(arm, second, 120.0)
             assert second.returncode == 2, (out, err)
             _one_line_naming(err, peer, f"pid {first.pid}", "bus.peer")
@@ -185,7 +174,7 @@ def test_a_second_service_on_a_shared_can_bus_says_nothing_on_it(tmp_path: Path)
         "options": {"port": port},
     }
     config = _config(tmp_path, bus)
-    first = _meshimp("run", "--config", str(config))
+    first = meshimp("run", "--config", str(config))
     link = PythonCanTransport(
         "udp_multicast", GROUP, receive_from="CONTROLLER", options={"port": port}
     )
@@ -193,7 +182,7 @@ def test_a_second_service_on_a_shared_can_bus_says_nothing_on_it(tmp_path: Path)
         arm = ScriptedArm(link)
         arm.until_answered(120.0, first)
         answered = len(arm.answers)
-        second = _meshimp("run", "--config", str(config))
+        second = meshimp("run", "--config", str(config))
         out, err = _refused_while_arm_steps(arm, second, 120.0)
         assert second.returncode == 2, (out, err)
         _one_line_naming(err, GROUP, str(port), f"pid {first.pid}")
@@ -526,7 +515,7 @@ def test_a_second_emulator_on_a_bus_is_refused_before_it_sends(tmp_path: Path) -
         os.environ[buslock.ENV] = str(locks)
         try:
             with buslock.hold_bus(cfg.bus, "arm"):
-                sim = _meshimp("sim", "--config", str(config), "--duration", "1")
+                sim = meshimp("sim", "--config", str(config), "--duration", "1")
                 out, err = sim.communicate(timeout=300)
         finally:
             del os.environ[buslock.ENV]
