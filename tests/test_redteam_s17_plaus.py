@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from meshimp.bridge import protocol as P
 from meshimp.bridge import service as svc
 from meshimp.bridge.service import DQ_FACTOR, Q_MARGIN, STEP_SLACK, Lifecycle
 from tests.test_redteam_s17_state import LIMITS, Q0, SLOW, _active, _step, _with
@@ -143,3 +144,41 @@ def test_a_teleport_with_a_consistent_dq_is_refused() -> None:
     dq = _with(np.zeros(7), 4, LIMITS.dq_max[3])
     assert _step(loop, arm, _with(Q0, 4, Q0[3] + 0.5), dq=dq) == [], loop.status
     assert loop.status.implausible == 1, loop.status
+
+
+@pytest.mark.parametrize("field", range(3), ids=["q", "dq", "tau"])
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_nan_and_inf_in_any_field_are_refused(field: int, value: float) -> None:
+    """The wire's fixed point carries no NaN or inf (decode_state gives integers times a
+    quantum), so the check is the last line for another decoder: each joint of q, dq and
+    tau in turn, with and without the step, refused and not taken as the reference."""
+    bounds = svc._bounds(LIMITS)
+    bounds[svc._Q_REF] = Q0
+    for j in range(7):
+        for dt in (-1.0, PERIOD):
+            arrays = [Q0.copy(), np.zeros(7), np.zeros(7)]
+            arrays[field][j] = value
+            assert svc._implausible(*arrays, bounds, dt) >= 0, (field, j, dt)
+            assert np.array_equal(bounds[svc._Q_REF], Q0)
+
+
+def test_a_seq_gap_of_200_with_a_legal_move_faults_on_the_silence(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A real-time arm's next state 200 periods on (past SEQ_AMBIGUOUS: the 8-bit seq
+    cannot tell 200 from 456), q moved as far as 200 periods allow: the silence is
+    counted by the clock, ACTIVE FAULTs on it before the state is taken: its answer is
+    the FAULT's (zero torque, no enable flag)."""
+    loop, arm, _ = _active()
+    real = svc._now
+    monkeypatch.setattr(svc, "_now", lambda: real() + 200 * PERIOD)
+    arm.seq += 199
+    moved = _with(Q0, 4, Q0[3] + 0.9 * 200 * (_bound(4) - STEP_SLACK))
+    arm.send(moved)
+    loop.run_cycle()
+    torques = [a for fid, a in arm.answers() if fid == P.TORQUE_ID]
+    assert loop.state is Lifecycle.FAULT and "no state for" in str(loop.status.last_fault)
+    assert torques and all(
+        a.flags == 0 and not np.any(a.tau)  # type: ignore[attr-defined]
+        for a in torques
+    ), torques
