@@ -182,3 +182,93 @@ def test_a_seq_gap_of_200_with_a_legal_move_faults_on_the_silence(
         a.flags == 0 and not np.any(a.tau)  # type: ignore[attr-defined]
         for a in torques
     ), torques
+
+
+# -- meshimp mesh prepare: pinched fills and the rim (geometry/prepare.py) ---------------
+
+MM = 1e-3
+
+
+def _cells(V: np.ndarray, F: np.ndarray, cells: list[tuple[int, int]], e: float) -> np.ndarray:
+    """Faces of F whose centroid lies in grid cell (i, j) of edge ``e``, for each cell."""
+    c = V[F].mean(axis=1)[:, :2] // e
+    return np.isin(c[:, 0] * 1000 + c[:, 1], [i * 1000 + j for i, j in cells])
+
+
+def test_a_hole_pinched_at_two_vertices_is_filled() -> None:
+    """Three grid cells on a diagonal dropped (each touching the next at one corner): one
+    outline passing two points twice, cut into three loops, filled to the intact area."""
+    from meshimp.geometry.prepare import Options, prepare
+    from tests.test_redteam_s17_prepare import _area, _check_disk, _pinched_at, _plane
+
+    V, F = _plane()
+    e = 0.06 / 24
+    Fh = F[~_cells(V, F, [(10, 10), (11, 11), (12, 12)], e)]
+    assert len(_pinched_at(Fh, len(V))) == 2
+    out = prepare(V, Fh, "plane", Options(smooth_iterations=0))
+    assert out.report["holes"]["left"] == [], out.report["holes"]
+    _check_disk(out.V, out.F)
+    assert _area(out.V, out.F) == pytest.approx(_area(V, F), rel=1e-9)
+
+
+@pytest.mark.parametrize("faces", [1, 2, 4])
+def test_a_tiny_mesh_is_prepared_or_refused_in_one_line(faces: int) -> None:
+    """A scan of one, two or four faces (a crop that caught a corner): either a surface
+    or a PrepareError, never another exception."""
+    from meshimp.geometry.prepare import Options, PrepareError, prepare
+
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.5, 0.5, 0.0]]) * 5 * MM
+    F = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])[:faces]
+    try:
+        out = prepare(V, F, "tiny", Options())
+    except PrepareError as exc:
+        assert "\n" not in str(exc) and "tiny" in str(exc), exc
+    else:
+        assert len(out.F) >= 1 and np.all(np.isfinite(out.V))
+
+
+def test_a_needle_corner_on_the_rim_is_kept() -> None:
+    """A thin triangle off the plane's edge (its tip angle about 2.4 degrees, 60 mm
+    long): the rim's corner at the tip is held through remesh, decimation and
+    smoothing (a vertex within a tenth of an edge of it), and the surface a disk."""
+    from meshimp.geometry.prepare import Options, PrepareError, prepare
+    from tests.test_redteam_s17_prepare import _check_disk, _plane
+
+    V, F = _plane()
+    a = int(np.argmin(np.linalg.norm(V[:, :2] - [0.03, 0.0], axis=1)))
+    b = int(np.argmin(np.linalg.norm(V[:, :2] - [0.0325, 0.0], axis=1)))
+    tip = np.array([0.03125, -0.06, 0.0])
+    V2 = np.vstack([V, tip])
+    tri = np.array([[b, a, len(V)]])
+    # (wound as the plane's faces at that edge)
+    f = F[(F == a).any(axis=1) & (F == b).any(axis=1)][0]
+    ia = list(f).index(a)
+    if f[(ia + 1) % 3] == b:
+        tri = tri[:, ::-1]
+    F2 = np.vstack([F, tri])
+    try:
+        out = prepare(V2, F2, "needle", Options())
+    except PrepareError as exc:
+        assert "\n" not in str(exc), exc
+        return
+    _check_disk(out.V, out.F)
+    assert np.linalg.norm(out.V - tip, axis=1).min() < 0.25 * MM
+
+
+@pytest.mark.parametrize("radius", [8 * MM, 10 * MM, 15 * MM])
+def test_a_rim_pinched_hole_under_a_roi_centred_at_the_pinch_is_filled(radius: float) -> None:
+    """A 10 mm dropout touching the scan's rim at one vertex, the ROI centred on that
+    very vertex (so the ROI's own boundary runs through the fill and along the rim):
+    filled once, the ROI one disk, its area within a face or two of the intact plane's
+    same ROI (2.5 mm edges: the disk is cut by faces)."""
+    from meshimp.geometry.prepare import Options, prepare
+    from tests.test_redteam_s17_prepare import _area, _check_disk, _lobe, _plane, _vertex
+
+    V, F = _plane()
+    v = _vertex(V, (0.0325, 0.0))
+    Fh = F[~_lobe(V, F, V[v] + [0.0, 5 * MM, 0.0], 5 * MM)]
+    o = Options(roi_center=tuple(V[v]), roi_radius=radius, smooth_iterations=0)
+    out, intact = prepare(V, Fh, "rim", o), prepare(V, F, "rim", o)
+    assert out.report["holes"]["filled"] == 1 and out.report["holes"]["left"] == []
+    _check_disk(out.V, out.F)
+    assert abs(_area(out.V, out.F) - _area(intact.V, intact.F)) <= 2 * 3.2 * MM**2
