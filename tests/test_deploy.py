@@ -187,7 +187,7 @@ def test_every_system_call_the_running_service_makes_passes_the_units_filter(
 ) -> None:
     """``meshimp run`` (and its telemetry writer) traced against the emulator: each call
     it makes is in the unit's allow list and none in its deny list."""
-    from tests.test_hil import _meshimp, _port
+    from tests.services import free_port, meshimp
 
     groups = _syscall_groups()
     allowed: set[str] = set()
@@ -201,7 +201,7 @@ def test_every_system_call_the_running_service_makes_passes_the_units_filter(
     key = tmp_path / "udp.key"
     write_key(key)
     cfg = tmp_path / "svc.yaml"
-    a, b = _port(), _port()
+    a, b = free_port(), free_port()
     cfg.write_text(
         f"robot: {{model: {data_path('robots/miro.xml')}}}\n"
         f"surface: {{mesh: {data_path('phantoms/torso.obj')}, position: [0.55, 0.0, 0.0]}}\n"
@@ -215,7 +215,7 @@ def test_every_system_call_the_running_service_makes_passes_the_units_filter(
         f"control_socket: {tmp_path / 'ctl.sock'}\n"
         "realtime: {mlockall: true, cpu_latency_us: 0}\n"
     )
-    sim = _meshimp("sim", "--config", str(cfg), "--duration", "60")
+    sim = meshimp("sim", "--config", str(cfg), "--duration", "60")
     trace = tmp_path / "trace"
     argv = [sys.executable, "-m", "meshimp", "run", "--config", str(cfg), "--enable"]
     argv += ["--duration", "0.3", "--telemetry", str(tmp_path / "t.jsonl")]

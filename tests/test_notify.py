@@ -21,7 +21,8 @@ import pytest
 
 from meshimp.bridge import ctl
 from meshimp.notify import Notifier
-from tests.test_hil import ROOT, _meshimp, config  # noqa: F401 - the fixture
+from tests.services import ROOT, meshimp
+from tests.test_hil import config  # noqa: F401 - the fixture
 
 WATCHDOG_USEC = 400_000  # pets expected every 100 ms
 
@@ -140,7 +141,7 @@ def test_ready_status_and_pets_come_from_the_running_loop(
     code's to bound."""
     address = f"@meshimp-test-{os.getpid()}" if abstract else str(tmp_path / "notify")
     manager = Manager(address)
-    sim = _meshimp("sim", "--config", str(config), "--duration", "60")
+    sim = meshimp("sim", "--config", str(config), "--duration", "60")
     env = {"NOTIFY_SOCKET": address, "WATCHDOG_USEC": str(WATCHDOG_USEC)}
     run = _service(env, "run", "--config", str(config), "--enable")
     with _ended(manager, run, sim):
@@ -221,7 +222,7 @@ def test_a_hung_loop_stops_petting_while_the_process_lives(
     config.write_text(config.read_text() + f"control_socket: {sock}\n")
     manager = Manager(str(tmp_path / "notify"))
     flag = tmp_path / "hang"
-    sim = _meshimp("sim", "--config", str(config), "--duration", "60")
+    sim = meshimp("sim", "--config", str(config), "--duration", "60")
     env = {"NOTIFY_SOCKET": manager.address, "WATCHDOG_USEC": str(WATCHDOG_USEC)}
     run = _service(env, "run", "--config", str(config), "--enable", hang=flag)
     with _ended(manager, run, sim):

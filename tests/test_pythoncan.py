@@ -603,9 +603,9 @@ def test_service_and_emulator_over_udp_multicast_hold_the_force(tmp_path: Path) 
     """``meshimp sim`` and ``meshimp run`` as two processes, the bus python-can's
     udp_multicast (3 kHz lockstep, hands-on at 3 N): no fault, the force held, every
     state answered, no bus error."""
-    from tests import test_hil
+    from tests import services, test_hil
 
-    cfg = yaml.safe_load(test_hil.config.__wrapped__(tmp_path).read_text())  # type: ignore[attr-defined]
+    cfg = yaml.safe_load(services.hil_config(tmp_path, force=test_hil.FORCE).read_text())
     cfg["bus"] = {
         "transport": "python-can",
         "interface": "udp_multicast",
@@ -615,10 +615,8 @@ def test_service_and_emulator_over_udp_multicast_hold_the_force(tmp_path: Path) 
     path = tmp_path / "multicast.yaml"
     path.write_text(yaml.safe_dump(cfg))
     truth = tmp_path / "truth.json"
-    sim = test_hil._meshimp(
-        "sim", "--config", str(path), "--duration", "2.5", "--truth", str(truth)
-    )
-    run = test_hil._meshimp("run", "--config", str(path), "--enable", "--duration", "2.4")
+    sim = services.meshimp("sim", "--config", str(path), "--duration", "2.5", "--truth", str(truth))
+    run = services.meshimp("run", "--config", str(path), "--enable", "--duration", "2.4")
     try:
         out, err = run.communicate(timeout=300)
         assert run.returncode == 0, err
