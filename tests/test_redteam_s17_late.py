@@ -26,13 +26,12 @@ from meshimp.bridge import buslock
 from meshimp.bridge import transport as transport_
 from meshimp.bridge.transport import BusConfig, TransportError, check_link
 from meshimp.schema import load
+from tests.services import ROOT, meshimp
 from tests.test_redteam_s17_bus import (
     NOBODY,
-    ROOT,
     ScriptedArm,
     _as_nobody,
     _config,
-    _meshimp,
     _one_line_naming,
     _stop,
 )
@@ -257,7 +256,7 @@ def test_meshimp_run_with_a_lock_dir_of_control_characters_says_one_escaped_line
     """The CLI end to end: exit 2, one line, the path quoted, no escape reaching the
     terminal, before the build."""
     config = _config(tmp_path)
-    proc = _meshimp("run", "--config", str(config), env={buslock.ENV: "/tmp/x\x1b[2J\ny"})
+    proc = meshimp("run", "--config", str(config), env={buslock.ENV: "/tmp/x\x1b[2J\ny"})
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 2, (out, err)
     line = _one_line_naming(err, buslock.ENV, repr("/tmp/x\x1b[2J\ny"))
@@ -479,7 +478,7 @@ def test_a_service_killed_mid_run_starts_again(tmp_path: Path) -> None:
     try:
         arm = ScriptedArm(link)
         for attempt in range(2):
-            service = _meshimp("run", "--config", str(config), env=env)
+            service = meshimp("run", "--config", str(config), env=env)
             try:
                 assert link.connect(120.0), service.communicate()  # type: ignore[attr-defined]
                 arm.until_answered(120.0, service)
