@@ -379,6 +379,9 @@ class _Stream:
     # refused states' budget: + 2 a refused state, - 1 an accepted one (at most 2 x
     # missed_cycles, where it FAULTs while ACTIVE): more than one in three refused
     suspect: int = 0
+    # s the loop paused on purpose since the reference (ServiceLoop._paused), added to
+    # the next step's time
+    pause: float = 0.0
 
 
 @dataclass
@@ -519,8 +522,10 @@ class ServiceLoop:
         # collect now, outside the cycle: a full collection of this process's heap takes
         # many cycles (docs/benchmarks-log.md, 2026-12-14), which at the transition to
         # ACTIVE would be a burst of missed states
+        began = _now()
         gc.collect()
         gc.freeze()  # nothing allocated before ACTIVE is scanned again
+        self._paused(_now() - began)
         # the command itself goes out with the next state (_await_enabled): the drives'
         # watchdog runs from their enable, so not before the loop reads states in step
         self._enable_requested = True
@@ -528,6 +533,21 @@ class ServiceLoop:
         self._refused = None
         # (from after the collection, which may take longer than the timeout)
         self._enable_by = self._expiry(wait_for_arm)
+
+    def _paused(self, pause: float) -> None:
+        """The loop paused ``pause`` s on purpose (enable()'s collection, longer than
+        SEQ_AMBIGUOUS periods): not the arm's silence, so no misses for it, and the
+        stream keeps its reference, the next state's step checked over the pause (the
+        arm may have moved that long; its seq cannot say: it may have wrapped). Counted
+        as misses, the pause left the handshake's first state with no reference at all:
+        taken whatever it was."""
+        s = self._stream
+        if s.ref_at is None or s.missed >= self.limits.missed_cycles:
+            return  # (no reference to keep)
+        s.pause += pause
+        s.last_seq = None  # (the next state's gap is one; the pause is the time)
+        s.since = _now()
+        s.deadline = s.since + self._next_missed
 
     def _expiry(self, wait_for_arm: bool) -> float:
         return math.inf if wait_for_arm else _now() + self.limits.enable_timeout
@@ -808,7 +828,8 @@ class ServiceLoop:
         reset, or after ``missed_cycles`` cycles without a valid one (a long gap,
         SEQ_AMBIGUOUS, a run of refused states: the arm may have moved meanwhile, and
         while ACTIVE that run FAULTed already), which is taken as it is. The time
-        between the two is the seq gap's periods (``STEP_SLACK``'s comment)."""
+        between the two is the seq gap's periods (``STEP_SLACK``'s comment), and any
+        pause of the loop's own (``_paused``)."""
         s = self._stream
         bounds = self._bounds
         assert bounds is not None
@@ -822,10 +843,10 @@ class ServiceLoop:
         ):
             dt = -1.0
         else:
-            dt = gap * self.period
+            dt = gap * self.period + s.pause
         code = _implausible(arm.q, arm.dq, arm.tau, bounds, dt)
         if code < 0:
-            s.ref_at = now
+            s.ref_at, s.pause = now, 0.0
             return None
         return self._why(code, arm, dt)
 

@@ -272,3 +272,65 @@ def test_a_rim_pinched_hole_under_a_roi_centred_at_the_pinch_is_filled(radius: f
     assert out.report["holes"]["filled"] == 1 and out.report["holes"]["left"] == []
     _check_disk(out.V, out.F)
     assert abs(_area(out.V, out.F) - _area(intact.V, intact.F)) <= 2 * 3.2 * MM**2
+
+
+# -- the enable's own pause (bridge/service.py) -------------------------------------------
+
+
+def _inactive_streaming(monkeypatch: pytest.MonkeyPatch, pause: float):  # type: ignore[no-untyped-def]
+    """A loop INACTIVE on a stream of good states, whose enable()'s collection takes
+    ``pause`` s (the clock advanced by it: a full collection of the service's heap took
+    about 100 ms, docs/benchmarks-log.md)."""
+    from meshimp.bridge.inproc import InprocTransport
+    from meshimp.bridge.service import ServiceLoop, WatchdogLimits
+    from tests.test_redteam_s17_state import Arm
+    from tests.test_service import FixedTorque
+
+    offset = [0.0]
+    real = svc._now
+    monkeypatch.setattr(svc, "_now", lambda: real() + offset[0])
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, FixedTorque(), RATE, WatchdogLimits(), state_limits=LIMITS)  # type: ignore[arg-type]
+    loop.configure()
+    arm = Arm(theirs)
+    for _ in range(5):
+        arm.send()
+        loop.run_cycle()
+    arm.answers()
+
+    def collect() -> None:
+        offset[0] += pause
+
+    monkeypatch.setattr(svc.gc, "collect", collect)
+    monkeypatch.setattr(svc.gc, "freeze", lambda: None)
+    return loop, arm
+
+
+def test_the_enable_s_collection_does_not_void_the_step_check(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """enable() collects the heap in the loop (about 100 ms), past SEQ_AMBIGUOUS periods
+    (43 ms at 3 kHz): before, the clock counted that pause as the arm's silence, so the
+    first state of the handshake had no reference and was taken whatever it was (a
+    joint 0.7 rad off, stuck: the arm enabled and controlled on it). The pause is the
+    service's: the step is checked over it (the arm may have moved that long), so a
+    jump beyond it is refused and the handshake waits for a plausible state."""
+    loop, arm = _inactive_streaming(monkeypatch, 0.1)
+    loop.enable()
+    stuck = _with(Q0, 6, 0.2)
+    assert _step(loop, arm, stuck) == [] and loop.status.implausible == 1, loop.status
+    assert loop.state is Lifecycle.INACTIVE
+    for _ in range(3):
+        _step(loop, arm)
+    assert loop.state is Lifecycle.ACTIVE and loop.status.implausible == 1, loop.status
+
+
+def test_a_move_within_the_enable_s_pause_is_accepted(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The counterpart: a real-time arm that moved during the 100 ms pause, 0.3 rad on
+    joint 4 (bound 2 x 2.2 rad/s x 0.1 s), is taken and enabled."""
+    loop, arm = _inactive_streaming(monkeypatch, 0.1)
+    loop.enable()
+    moved = _with(Q0, 4, Q0[3] + 0.3)
+    for _ in range(3):
+        _step(loop, arm, moved)
+    assert loop.state is Lifecycle.ACTIVE and loop.status.implausible == 0, loop.status
