@@ -334,3 +334,18 @@ def test_a_move_within_the_enable_s_pause_is_accepted(monkeypatch: pytest.Monkey
     for _ in range(3):
         _step(loop, arm, moved)
     assert loop.state is Lifecycle.ACTIVE and loop.status.implausible == 0, loop.status
+
+
+def test_a_seq_skip_does_not_buy_a_jump_torque() -> None:
+    """A drive that skips its seq by 100 with a jump that 100 periods would allow: the
+    wider bound admits the state, but the gap is 99 missed cycles, a FAULT before the
+    answer: zero torque, no enable flag, the controller not run on it."""
+    loop, arm, ctl = _active()
+    calls = ctl.calls
+    arm.seq += 99
+    jumped = _with(Q0, 4, Q0[3] + 0.9 * 100 * (_bound(4) - STEP_SLACK))
+    arm.send(jumped)
+    loop.run_cycle()
+    torques = [a for fid, a in arm.answers() if fid == P.TORQUE_ID]
+    assert loop.state is Lifecycle.FAULT and "missing" in str(loop.status.last_fault)
+    assert ctl.calls == calls and all(a.flags == 0 and not np.any(a.tau) for a in torques)  # type: ignore[attr-defined]
