@@ -3,10 +3,12 @@ on loopback) start from: tests/test_hil.py, tests/test_redteam_s17_bus.py."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -68,3 +70,16 @@ def meshimp(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen[s
         stderr=subprocess.PIPE,
         env=None if env is None else {**os.environ, **env},
     )
+
+
+@contextlib.contextmanager
+def reaped(*procs: subprocess.Popen[str]) -> Iterator[None]:
+    """However the block ends, what still runs is killed (a failed wait left a pair
+    running for good) and every process reaped."""
+    try:
+        yield
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=60)

@@ -3,7 +3,6 @@ loopback (lockstep), each started with its own `meshimp` command."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
@@ -13,7 +12,6 @@ import struct
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +22,7 @@ from meshimp import demo, realtime
 from meshimp.bridge import ctl
 from meshimp.hw_sim.faults import Injection, Injector
 from tests.recordings import columns
-from tests.services import hil_config, meshimp
+from tests.services import hil_config, meshimp, reaped
 
 ROOT = Path(__file__).resolve().parent.parent
 FORCE = 3.0
@@ -177,19 +175,6 @@ def _until(proc: subprocess.Popen[str], text: str, timeout: float = 600.0) -> st
     raise AssertionError(f"no {text!r} from the process: {''.join(seen)[-2000:]}")
 
 
-@contextlib.contextmanager
-def _reaped(*procs: subprocess.Popen[str]) -> Iterator[None]:
-    """However the block ends, what still runs is killed (a failed wait left a pair
-    running for good) and every process reaped."""
-    try:
-        yield
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-            p.wait(timeout=60)
-
-
 def _states_to(peer: tuple[str, int], n: int) -> None:
     """Returns once ``n`` datagrams came to the address (a dead service's): the arm
     stepped that many cycles since (its states, and a heartbeat every 30)."""
@@ -213,7 +198,7 @@ def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Pa
     truth = tmp_path / "truth.json"
     sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
     run = _start_service(config)
-    with _reaped(sim, run):
+    with reaped(sim, run):
         # the approach and a second of the scan in contact, in arm time (a loaded
         # machine took longer than the 10 s of wall time once given to get there)
         _wait_arm_time(sock, 3.0, timeout=600.0)
@@ -241,7 +226,7 @@ def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Pa
 def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(config: Path) -> None:
     sim = meshimp("sim", "--config", str(config))
     run = meshimp("-v", "run", "--config", str(config), "--enable")
-    with _reaped(sim, run):
+    with reaped(sim, run):
         # active, then killed; the FAULT awaited: not 8 s and 2 s of wall time, which a
         # loaded machine may spend starting up or not running the service at all
         said = _until(run, "-> active")

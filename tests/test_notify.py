@@ -21,7 +21,7 @@ import pytest
 
 from meshimp.bridge import ctl
 from meshimp.notify import Notifier
-from tests.services import ROOT, meshimp
+from tests.services import ROOT, meshimp, reaped
 from tests.test_hil import config  # noqa: F401 - the fixture
 
 WATCHDOG_USEC = 400_000  # pets expected every 100 ms
@@ -114,12 +114,9 @@ def _ended(manager: Manager, *procs: subprocess.Popen[str]) -> Iterator[None]:
     """However the block ends: what still runs killed, every process reaped, the
     manager's socket closed."""
     try:
-        yield
+        with reaped(*procs):
+            yield
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-            p.communicate()
         manager.sock.close()
 
 
