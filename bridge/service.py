@@ -158,14 +158,19 @@ def _bounds(lim: StateLimits) -> NDArray[np.float64]:
     (_Q_REF, the last accepted state's; zero until one). One array: each array argument
     costs the compiled call's dispatch a few hundred ns.
 
+    A range may be infinite (a continuous joint, a hinge without one in the model:
+    pinocchio reads -inf..inf): the comparisons then refuse nothing of that joint's q.
+
     Raises:
-        ValueError: a field that is not 7 finite values, a range empty, a velocity or
-            effort limit not positive.
+        ValueError: a field that is not 7 values (finite ones for dq_max, tau_max; no
+            NaN in the range), a range empty, a velocity or effort limit not positive.
     """
     fields = dict(zip(("q_min", "q_max", "dq_max", "tau_max"), lim[:4], strict=True))
     for name, a in fields.items():
-        if np.shape(a) != (P.N_JOINTS,) or not np.all(np.isfinite(a)):
-            raise ValueError(f"state_limits.{name} must be {P.N_JOINTS} finite values, got {a}")
+        ok = np.isfinite(a) if name in ("dq_max", "tau_max") else ~np.isnan(a)
+        if np.shape(a) != (P.N_JOINTS,) or not np.all(ok):
+            kind = "finite values" if name in ("dq_max", "tau_max") else "values, none NaN"
+            raise ValueError(f"state_limits.{name} must be {P.N_JOINTS} {kind}, got {a}")
     if len(lim.names) != P.N_JOINTS:
         raise ValueError(f"state_limits.names must be {P.N_JOINTS} names, got {lim.names}")
     if not np.all(lim.q_min < lim.q_max):
@@ -370,6 +375,7 @@ class _Stream:
     deadline: float = math.inf  # _now; passed without a valid state: a miss
     missed: int = 0  # consecutive cycles without a valid state
     waits: int = 0  # of them, waits that ran out (the others undecodable frames)
+    refused: int = 0  # of them, states refused as implausible (no silence of the arm's)
     duplicates: int = 0  # consecutive, since the last valid state
     out_of_order: int = 0
     gap: int = 1  # cycles the last valid state advanced
@@ -790,6 +796,7 @@ class ServiceLoop:
             s.since = now
             s.deadline = s.since + self._next_missed
             self._miss(1, why)
+            s.refused += 1
             # a drive that lies on every other state never makes a run of them, yet its
             # good states are its too: a CRC-valid state that is no state of the arm is
             # the sender's fault, not the link's (an undecodable frame is the link's:
@@ -816,7 +823,7 @@ class ServiceLoop:
         # not the link lossy (in lockstep the arm took this state's answer in time); only
         # waits can be late (past SEQ_AMBIGUOUS the gap says nothing of the bad frames)
         self.status.late += min(max(s.missed - (gap - 1), 0), s.waits)
-        s.missed = s.waits = 0
+        s.missed = s.waits = s.refused = 0
         self.status.cycles += 1
         return arm
 
@@ -825,9 +832,10 @@ class ServiceLoop:
         q the reference from now on). Its q is checked against the model's ranges
         always, and, while ACTIVE or an enable is pending, its step from the last
         accepted state unless there is none: the first state since the start or a
-        reset, or after ``missed_cycles`` cycles without a valid one (a long gap,
-        SEQ_AMBIGUOUS, a run of refused states: the arm may have moved meanwhile, and
-        while ACTIVE that run FAULTed already), which is taken as it is. The time
+        reset, or after ``missed_cycles`` cycles without a state (silent, lost or
+        undecodable: the arm may have moved meanwhile, and while ACTIVE that run FAULTed
+        already), which is taken as it is. Refused states do not count: a joint stuck
+        wrong stays refused (in the enable handshake the enable expires saying so). The time
         between the two is the seq gap's periods (``STEP_SLACK``'s comment), and any
         pause of the loop's own (``_paused``)."""
         s = self._stream
@@ -836,9 +844,12 @@ class ServiceLoop:
         # (the step only where this state's answer may carry controller torque: outside
         # ACTIVE and the enable handshake nothing is sent from it, and a state refused
         # there would leave the tip, ``ctl touch``'s, on an older one)
+        # (a run of missed cycles drops the reference, but refused states are no
+        # silence: a joint stuck wrong through the enable handshake, its next copy taken
+        # as a first state, was enabled and controlled; while ACTIVE the run FAULTs)
         if (
             s.ref_at is None
-            or s.missed >= self.limits.missed_cycles
+            or s.missed - s.refused >= self.limits.missed_cycles
             or not (self.state is Lifecycle.ACTIVE or self._enable_requested)
         ):
             dt = -1.0

@@ -325,6 +325,34 @@ def test_the_enable_s_collection_does_not_void_the_step_check(
     assert loop.state is Lifecycle.ACTIVE and loop.status.implausible == 1, loop.status
 
 
+def test_a_stuck_joint_during_the_enable_handshake_is_never_enabled(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The stuck joint held for longer than ``missed_cycles`` states: the run of refused
+    states dropped the reference (the rule for a long silence), the next copy of the
+    same wrong value was taken as a first state and the arm enabled and controlled on
+    it. A run of refused states is no silence: the handshake keeps refusing it, and no
+    answer carries the enable flag."""
+    loop, arm = _inactive_streaming(monkeypatch, 0.1)
+    loop.enable()
+    stuck = _with(Q0, 6, 0.2)
+    for _ in range(4 * loop.limits.missed_cycles):
+        arm.send(stuck)
+        loop.run_cycle()
+        for fid, answer in arm.answers():
+            assert fid != P.TORQUE_ID or not answer.flags & P.FLAG_ENABLE, answer  # type: ignore[attr-defined]
+    assert loop.state is not Lifecycle.ACTIVE
+    assert loop.status.implausible == 4 * loop.limits.missed_cycles, loop.status
+    clock = [svc._now()]  # the arm streams on at the rate: no silence, every state refused
+    monkeypatch.setattr(svc, "_now", lambda: clock[0])
+    for _ in range(int(1.5 * loop.limits.enable_timeout * RATE)):
+        clock[0] += 1.0 / RATE
+        arm.send(stuck)
+        loop.run_cycle()
+    assert loop.state is Lifecycle.INACTIVE and loop.status.timeouts == 0, loop.status
+    assert "every state from the arm refused (implausible state" in str(loop.status.last_fault)
+
+
 def test_a_move_within_the_enable_s_pause_is_accepted(monkeypatch: pytest.MonkeyPatch) -> None:
     """The counterpart: a real-time arm that moved during the 100 ms pause, 0.3 rad on
     joint 4 (bound 2 x 2.2 rad/s x 0.1 s), is taken and enabled."""
@@ -349,3 +377,25 @@ def test_a_seq_skip_does_not_buy_a_jump_torque() -> None:
     torques = [a for fid, a in arm.answers() if fid == P.TORQUE_ID]
     assert loop.state is Lifecycle.FAULT and "missing" in str(loop.status.last_fault)
     assert ctl.calls == calls and all(a.flags == 0 and not np.any(a.tau) for a in torques)  # type: ignore[attr-defined]
+
+
+def test_a_model_with_an_unlimited_joint_checks_the_others() -> None:
+    """A robot model whose hinge has no range (pinocchio reads it as -inf..inf, a
+    continuous joint): the loop was refused with a ValueError out of ``meshimp run`` (a
+    traceback). The joint's range checks nothing; its step, velocity and torque, and
+    every other joint's range, are checked."""
+    from meshimp.bridge.inproc import InprocTransport
+    from meshimp.bridge.service import ServiceLoop
+    from tests.test_redteam_s17_state import Arm
+    from tests.test_service import FixedTorque
+
+    lo, hi = LIMITS.q_min.copy(), LIMITS.q_max.copy()
+    lo[6], hi[6] = -np.inf, np.inf
+    ours, theirs = InprocTransport.pair()
+    limits = LIMITS._replace(q_min=lo, q_max=hi)
+    loop = ServiceLoop(ours, FixedTorque(), RATE, state_limits=limits)  # type: ignore[arg-type]
+    loop.configure()
+    arm = Arm(theirs)
+    assert _step(loop, arm, _with(Q0, 7, 3.9))  # beyond joint 7's old range: taken
+    assert not _step(loop, arm, _with(_with(Q0, 7, 3.9), 1, 3.9))  # joint 1's still holds
+    assert loop.status.implausible == 1

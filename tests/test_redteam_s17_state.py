@@ -327,8 +327,8 @@ def test_the_limits_are_the_robot_model_s() -> None:
 @pytest.mark.parametrize(
     ("field", "value", "why"),
     [
-        ("q_min", np.zeros(6), "state_limits.q_min must be 7 finite values"),
-        ("q_max", np.full(7, np.nan), "state_limits.q_max must be 7 finite values"),
+        ("q_min", np.zeros(6), "state_limits.q_min must be 7 values, none NaN"),
+        ("q_max", np.full(7, np.nan), "state_limits.q_max must be 7 values, none NaN"),
         ("q_max", LIMITS.q_min, "an empty range"),
         ("dq_max", np.zeros(7), "must be > 0"),
         ("names", ("j",), "state_limits.names must be 7 names"),
