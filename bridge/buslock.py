@@ -1,4 +1,5 @@
-"""One controller per bus: the lock a service holds on the bus it serves.
+"""One controller and one arm per bus: the lock a service (and an emulator, the arm's
+end: ``hold_bus(bus, "arm")`` in ``meshimp sim``, a lock of its own) holds on its bus.
 
 Two controllers on one bus both answer every state (a second service, INACTIVE, with a
 zero torque of the same seq), and either may brake the arm at shutdown; the arm cannot
