@@ -113,7 +113,7 @@ DQ_FACTOR = 2.0
 # q may step from the last accepted state by DQ_FACTOR x the velocity limit x the arm
 # time between them, the seq gap's periods (the arm's clock, in real time or in
 # lockstep; the service's wall-clock also counts its own stalls, in which a lockstep arm
-# waited unmoved: a 40 ms stall let a 0.18 rad glitch pass), plus STEP_SLACK rad:
+# waited unmoved: a 40 ms stall let a 0.15 rad glitch pass), plus STEP_SLACK rad:
 # position noise (an elastic joint's link-side encoder rings by milliradians; the
 # tests' arms add 1 mrad of white noise, whose steps reach 7 mrad in a few thousand; the
 # wire's quantum is 0.48 urad), far below a glitch (tenths of a radian and more)
