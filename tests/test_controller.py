@@ -319,7 +319,13 @@ def test_limited_torques_of_every_mode_are_those_recorded() -> None:
     # same arithmetic (the compiled law since; test_modes.py::test_cartesian_ff_is_eq24)
     ff = np.zeros(360, dtype=bool)
     ff[240:330] = True  # the mode, and its share of the ramp out
-    _same_torques(tau[~ff], GOLDEN["modes_tau"][~ff])
+    # the others to a micro-Nm, not to round-off: on another CPU (an AMD EPYC against
+    # the recording's) the same code and libraries gave hands-on, autonomous and mesh_ff
+    # 1.2e-7, 7.7e-8, 3.4e-8 Nm apart from the recording (teleop 6e-14): their force and
+    # distance terms pass round-off through ill-conditioned products that the
+    # libraries' CPU-specific kernels order differently. A change of the math moves them
+    # by orders of magnitude more
+    assert np.allclose(tau[~ff], GOLDEN["modes_tau"][~ff], rtol=0, atol=1e-6)
     assert np.allclose(tau[ff], GOLDEN["modes_tau"][ff], rtol=0, atol=1e-7)
 
 
