@@ -198,8 +198,8 @@ def test_short_runs_over_the_two_process_protocol(
     out = tmp_path / "exp"
     argv = ["experiment", "III-B3", "III-B1", "--ideal", "--seconds", "8", "--out", str(out)]
     code = main([*argv, "--json"])
-    printed = capsys.readouterr().out
-    assert code == 0, printed
+    printed, said = capsys.readouterr()
+    assert code == 0, (printed, said)  # (said: what refused it, once exited 2 in CI)
     results = json.loads(printed)
     assert list(results) == ["III-B3", "III-B1"]
     for name, r in results.items():
