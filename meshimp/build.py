@@ -110,6 +110,18 @@ def _outside_the_clamp(
     ]
 
 
+def robot_of(cfg: ServiceConfig) -> RobotModel:
+    """The robot model ``robot`` names.
+
+    Raises:
+        ConfigError: a model the controller's robot cannot read ("robot: ...").
+    """
+    try:
+        return RobotModel(cfg.robot.model, cfg.robot.tool_frame)
+    except RobotModelError as exc:
+        raise ConfigError(f"robot: {exc}") from exc
+
+
 def above_the_model(watchdog: WatchdogLimits, robot: RobotModel) -> list[str]:
     """A line for each joint whose ``watchdog.tau_max`` (the bridge's clamp, the second
     line) is above the model's effort limit: the controller's limiter clamps at the
@@ -199,10 +211,7 @@ def build_controller(cfg: ServiceConfig) -> Controller:
             (e.g. d_max above r_min).
         MeshError: unusable mesh.
     """
-    try:
-        robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
-    except RobotModelError as exc:
-        raise ConfigError(f"robot: {exc}") from exc
+    robot = robot_of(cfg)
     problems = above_the_model(cfg.watchdog, robot)
     s = cfg.surface
     try:

@@ -51,14 +51,9 @@ def _limits_within_the_model(cfg: ServiceConfig) -> None:
     """
     if cfg.watchdog.tau_max is None:
         return  # the model's own limits: nothing to compare (and no pinocchio to load)
-    from meshimp.build import above_the_model
-    from meshimp.control.robot import RobotModel, RobotModelError
+    from meshimp.build import above_the_model, robot_of
 
-    try:
-        robot = RobotModel(cfg.robot.model, cfg.robot.tool_frame)
-    except RobotModelError as exc:
-        raise ConfigError(f"robot: {exc}") from None
-    if problems := above_the_model(cfg.watchdog, robot):
+    if problems := above_the_model(cfg.watchdog, robot_of(cfg)):
         raise ConfigError(problems)
 
 
