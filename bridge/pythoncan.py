@@ -29,7 +29,6 @@ import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import can
@@ -40,10 +39,10 @@ from meshimp.bridge.transport import (
     Counters,
     Transport,
     TransportError,
+    require_can_fd,
 )
 
 VALID_INTERFACES = sorted(can.VALID_INTERFACES)
-_CANFD_MTU = 72  # sizeof(struct canfd_frame)
 
 
 @dataclass
@@ -125,14 +124,12 @@ class PythonCanTransport(Transport):
                     + f" (valid interfaces: {', '.join(VALID_INTERFACES)}; the driver and "
                     "adapter must be installed, see python-can's docs for the interface)"
                 ) from exc
-        mtu = _socketcan_mtu(channel) if interface == "socketcan" else None
-        if mtu is not None and mtu != _CANFD_MTU:  # the kernel would refuse every FD frame
-            self._bus.shutdown()
-            raise TransportError(
-                f"{where}: interface {channel} has MTU {mtu}, not CAN FD ({_CANFD_MTU}): "
-                f"ip link set {channel} type can bitrate 1000000 dbitrate 5000000 fd on "
-                f"(vcan: ip link set {channel} mtu {_CANFD_MTU})"
-            )
+        if interface == "socketcan":  # (after the open: a missing one is python-can's refusal)
+            try:
+                require_can_fd(str(channel))  # (a name: python-can's socketcan bound it)
+            except TransportError as exc:
+                self._bus.shutdown()
+                raise TransportError(f"{where}: {exc}") from None
         if self._bus.protocol is can.CanProtocol.CAN_20:
             self._bus.shutdown()
             raise TransportError(
@@ -203,11 +200,3 @@ def _held_logs() -> Iterator[list[logging.LogRecord]]:
         logger.propagate = propagate
     for record in records:  # (not reached when the open failed: the error has them)
         logging.getLogger(record.name).handle(record)
-
-
-def _socketcan_mtu(channel: str | int | None) -> int | None:
-    """The MTU of a Linux CAN interface (72 with CAN FD), None if it cannot be read."""
-    try:
-        return int(Path(f"/sys/class/net/{channel}/mtu").read_text())
-    except (OSError, ValueError):
-        return None

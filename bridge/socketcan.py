@@ -23,13 +23,11 @@ import errno
 import socket
 import struct
 import time
-from pathlib import Path
 
 from meshimp.bridge.protocol import FRAMES
-from meshimp.bridge.transport import Readable, Transport, TransportError
+from meshimp.bridge.transport import Readable, Transport, TransportError, require_can_fd
 
 _CANFD = struct.Struct("=IBBBB64s")  # struct canfd_frame: id, len, flags, res0, res1, data
-CANFD_MTU = _CANFD.size  # 72
 CANFD_BRS = 0x01
 _HEAD = struct.Struct("=IB")
 _EFF_RTR_ERR = 0xE0000000  # CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
@@ -55,13 +53,14 @@ class SocketCanTransport(Transport):
         self.channel = channel
         if not hasattr(socket, "AF_CAN"):
             raise TransportError("socketcan: this Python/OS has no AF_CAN (Linux only)")
-        mtu = _mtu(channel)
-        if mtu != CANFD_MTU:
+        try:
+            socket.if_nametoindex(channel)
+        except (OSError, ValueError):
             raise TransportError(
-                f"socketcan: interface {channel} has MTU {mtu}, not CAN FD ({CANFD_MTU}): "
-                f"ip link set {channel} type can bitrate 1000000 dbitrate 5000000 fd on "
-                f"(vcan: ip link set {channel} mtu {CANFD_MTU})"
-            )
+                f"socketcan: no interface {channel!r} (ip link add dev {channel} type vcan, "
+                "for a real adapter see deploy/README.md)"
+            ) from None
+        require_can_fd(channel)
         try:
             self._sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
         except OSError as exc:
@@ -80,8 +79,8 @@ class SocketCanTransport(Transport):
             raise TransportError(f"socketcan {channel}: {exc.strerror or exc}") from exc
         self._sock.setblocking(False)
         self._readable = Readable(self._sock)
-        self._tx = bytearray(CANFD_MTU)
-        self._rx = bytearray(CANFD_MTU)
+        self._tx = bytearray(_CANFD.size)
+        self._rx = bytearray(_CANFD.size)
 
     def _send_raw(self, frame_id: int, payload: bytes) -> None:
         _CANFD.pack_into(self._tx, 0, frame_id, len(payload), CANFD_BRS, 0, 0, payload)
@@ -105,13 +104,3 @@ class SocketCanTransport(Transport):
 
     def close(self) -> None:
         self._sock.close()
-
-
-def _mtu(channel: str) -> int:
-    try:
-        return int(Path(f"/sys/class/net/{channel}/mtu").read_text())
-    except (OSError, ValueError) as exc:
-        raise TransportError(
-            f"socketcan: no interface {channel!r} (ip link add dev {channel} type vcan, "
-            "for a real adapter see deploy/README.md)"
-        ) from exc

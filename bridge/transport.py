@@ -591,7 +591,7 @@ def check_link(bus: BusConfig, side: str) -> None:
 
 ARPHRD_CAN = 280  # <linux/if_arp.h>: a CAN interface's link type (can0, vcan0)
 IFF_UP = 0x1  # <linux/if.h>
-CANFD_MTU = 72  # a CAN FD interface's (bridge.socketcan needs it)
+CANFD_MTU = 72  # sizeof(struct canfd_frame): a CAN FD interface's MTU
 _SIOCGIFFLAGS, _SIOCGIFMTU, _SIOCGIFHWADDR = 0x8913, 0x8921, 0x8927
 
 
@@ -613,19 +613,45 @@ def _interface(name: str) -> tuple[int, int, int]:
     return kind, flags, mtu
 
 
+def _interface_here(channel: str) -> tuple[int, int, int]:
+    """``_interface``, its absence said naming ``bus.channel`` (``if_nametoindex``
+    first: the ioctl's 16 bytes would cut a longer name to another interface's)."""
+    try:
+        socket.if_nametoindex(channel)
+        return _interface(channel)
+    except (OSError, ValueError):
+        raise TransportError(
+            f"bus.channel: {show(channel)}: no such network interface here (ip link add dev "
+            f"{shown(channel)} type vcan; a real adapter: deploy/README.md)"
+        ) from None
+
+
+def require_can_fd(channel: str) -> None:
+    """Refuse CAN interface ``channel`` unless its MTU is CAN FD's: on a classic-CAN one
+    the kernel refuses every frame of ours (20 and 64 bytes), the link open and mute.
+    Every CAN link checks it here (``check_link``, the socketcan and python-can
+    transports), in this network namespace.
+
+    Raises:
+        TransportError: no such interface, or its MTU, naming the field and the command
+            that sets it.
+    """
+    mtu = _interface_here(channel)[2]
+    if mtu != CANFD_MTU:
+        name = shown(channel)
+        raise TransportError(
+            f"bus.channel: {show(channel)}: MTU {mtu}, not CAN FD ({CANFD_MTU}): ip link set "
+            f"{name} type can bitrate 1000000 dbitrate 5000000 fd on (vcan: ip link set "
+            f"{name} mtu {CANFD_MTU})"
+        )
+
+
 def _check_can(bus: BusConfig) -> None:
     """A CAN interface by ``bus.channel``, up, and CAN FD for the socketcan transport:
     what open_link finds after the build otherwise (a down one: bound, then silence,
     the arm's states never coming; eth0 or lo: refused by its MTU or the bind)."""
     name, where = shown(bus.channel), f"bus.channel: {show(bus.channel)}"
-    try:
-        socket.if_nametoindex(bus.channel)
-        kind, flags, mtu = _interface(bus.channel)
-    except (OSError, ValueError):
-        raise TransportError(
-            f"{where}: no such network interface here (ip link add dev {name} type vcan; "
-            "a real adapter: deploy/README.md)"
-        ) from None
+    kind, flags, _ = _interface_here(bus.channel)
     if kind != ARPHRD_CAN:
         raise TransportError(
             f"{where}: not a CAN interface (link type {kind}; CAN's is {ARPHRD_CAN}): name "
@@ -636,11 +662,8 @@ def _check_can(bus: BusConfig) -> None:
             f"{where}: the interface is down (ip link set {name} up, or its unit: "
             "meshimp-can.service, deploy/README.md)"
         )
-    if bus.transport == "socketcan" and mtu != CANFD_MTU:
-        raise TransportError(
-            f"{where}: MTU {mtu}, not CAN FD ({CANFD_MTU}): ip link set {name} type can "
-            f"bitrate 1000000 dbitrate 5000000 fd on (vcan: ip link set {name} mtu {CANFD_MTU})"
-        )
+    if bus.transport == "socketcan":
+        require_can_fd(bus.channel)
 
 
 def _no_inproc_link(bus: BusConfig) -> NoReturn:
