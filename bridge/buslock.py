@@ -11,26 +11,35 @@ process is no lock; its next holder takes it over). The one refused names the ho
 by its pid as the kernel has it (/proc/locks), else as the holder wrote it into the file
 (a file of another user's it cannot write keeps the last one's pid: a clue, not proof).
 
-The bus's identity (``bus_key``): a CAN interface by its name (an altname's interface by
-its own; socketcan, or python-can's socketcan interface on it), another python-can
-interface by interface and channel (udp_multicast with its port), UDP by the arm's end
-(``bus.peer``, resolved): two controllers of one arm conflict from any local port; a
-local port itself is the kernel's to guard (``bind``). python-can's ``virtual`` bus is
-its process's own: no lock.
+The bus's identity (``bus_key``), canonical where it can be: a CAN interface by its
+name (an altname's interface by its own; socketcan, or python-can's socketcan interface
+on it); a python-can channel that is a device's path by the device (its number, however
+many links, /dev/serial/by-id names or nodes lead to it, whatever the interface; a path
+of none by its real path); another python-can interface by interface and channel
+(udp_multicast with its port, the group as an address); UDP by the arm's end
+(``bus.peer``, resolved: two controllers of one arm conflict from any local port; a
+local port itself is the kernel's to guard, ``bind``): an address of this machine by its
+port alone (any of 127/8 or the machine's own addresses reaches an arm bound to
+0.0.0.0), a name of several addresses by each of them, all locked (``_udp_key``).
+python-can's ``virtual`` bus is its process's own: no lock. The file's name is the
+identity with every byte but ``[A-Za-z0-9._-]`` escaped (no ``/``: never outside the
+directory), cut to a hash when long.
 
-Where (``lock_dir``): ``$MESHIMP_LOCK_DIR`` (absolute; empty is unset), else
-``/run/lock``, else ``/tmp`` (not ``$TMPDIR``, which may be a user's own). A bus is the
-machine's, not a user's: two users' services on can0 must see each other's lock, so not
-a per-user directory (``$XDG_RUNTIME_DIR``, ``/tmp/meshimp-<uid>``), nor the unit's
-``RuntimeDirectory`` (the service user's only, removed when the unit stops), nor
-``/tmp`` under systemd's ``PrivateTmp``. ``/run/lock`` is the FHS's place for locks on
-devices the machine's users share (a serial port's ``LCK..ttyS0``): a tmpfs, empty at
-boot, sticky and writable by all, so each user creates and removes only their own files
-there. A file in it may be another user's, or planted: the lock file is opened without
-following a link, must be a regular file with one link (nothing written through a link,
-nor an open held on a FIFO), and the directory, and every one above it, must be root's
-or this user's, and sticky if others may write it (``geometry.io.open_directory``, as
-for every file meshimp writes).
+Where (``lock_dir``): ``$MESHIMP_LOCK_DIR`` (absolute; empty is unset), else meshimp's
+own ``/run/lock/meshimp`` if it is root's directory (deploy/tmpfiles.d/meshimp.conf
+makes it at boot, root's, the unit's group's, sticky: for distributions whose
+``/run/lock`` is root's alone), else ``/run/lock``, else ``/tmp`` (not ``$TMPDIR``,
+which may be a user's own). A bus is the machine's, not a user's: two users' services on
+can0 must see each other's lock, so not a per-user directory (``$XDG_RUNTIME_DIR``,
+``/tmp/meshimp-<uid>``), nor the unit's ``RuntimeDirectory`` (the service user's only,
+removed when the unit stops), nor ``/tmp`` under systemd's ``PrivateTmp``. ``/run/lock``
+is the FHS's place for locks on devices the machine's users share (a serial port's
+``LCK..ttyS0``): a tmpfs, empty at boot, sticky and (on Debian) writable by all, so each
+user creates and removes only their own files there. A file in it may be another user's,
+or planted: the lock file is opened without following a link, must be a regular file
+with one link (nothing written through a link, nor an open held on a FIFO), and the
+directory, and every one above it, must be root's or this user's, and sticky if others
+may write it (``geometry.io.open_directory``, as for every file meshimp writes).
 """
 
 from __future__ import annotations
@@ -38,6 +47,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import grp
 import hashlib
 import ipaddress
 import os
@@ -53,6 +63,8 @@ from meshimp.geometry.errors import shown
 from meshimp.geometry.io import open_directory
 
 ENV = "MESHIMP_LOCK_DIR"
+# made at boot by deploy/tmpfiles.d/meshimp.conf (root's, the unit's group's, sticky)
+OWN_DIR = Path("/run/lock/meshimp")
 DEFAULT_DIR = Path("/run/lock")
 FALLBACK_DIR = Path("/tmp")
 UDP_MULTICAST_PORT = 43113  # python-can's default for udp_multicast (its ``port``)
@@ -67,9 +79,10 @@ class BusLockError(TransportError):
     """The bus is held by another controller (or arm), or its lock cannot be taken."""
 
 
-def bus_key(bus: BusConfig, side: str) -> tuple[str, str] | None:
-    """(the bus's name in a file name, the bus as the user named it) for ``side``'s
-    lock, or None for a bus no other process can share.
+def bus_key(bus: BusConfig, side: str) -> tuple[tuple[str, ...], str] | None:
+    """(the bus's names in file names, the bus as the user named it) for ``side``'s
+    lock, or None for a bus no other process can share. One name, or one for each
+    address of a UDP host name that has several (``_udp_key``).
 
     Raises:
         TransportError: a UDP host that does not resolve (``udp_addresses``).
@@ -77,8 +90,7 @@ def bus_key(bus: BusConfig, side: str) -> tuple[str, str] | None:
     if side not in ("controller", "arm"):
         raise ValueError(f"side must be 'controller' or 'arm', not {side!r}")
     if bus.transport == "udp":
-        ip, port = udp_addresses(bus, side)[1 if side == "controller" else 0]
-        return f"udp-{ip}-{port}", f"bus.peer {show(list(bus.peer))} (UDP {ip}:{port}, the arm)"
+        return _udp_key(bus, side)
     # (python-can's channel is free text: shown, never raw, in a message)
     channel = bus.channel
     if bus.transport == "socketcan" or (
@@ -86,8 +98,11 @@ def bus_key(bus: BusConfig, side: str) -> tuple[str, str] | None:
     ):
         with contextlib.suppress(OSError, ValueError):  # an altname: its interface's name
             channel = socket.if_indextoname(socket.if_nametoindex(channel))
-        return f"can-{channel}", f"bus.channel {show(bus.channel)} (CAN {shown(channel)})"
+        return (f"can-{channel}",), f"bus.channel {show(bus.channel)} (CAN {shown(channel)})"
     if bus.transport == "python-can" and bus.interface not in (None, "virtual"):
+        if (device := _device(bus.interface, channel)) is not None:
+            name, where = device
+            return (name,), f"bus.channel {show(bus.channel)} (python-can {bus.interface} {where})"
         if bus.interface == "udp_multicast":  # a group is an address, however written
             with contextlib.suppress(ValueError):
                 channel = str(ipaddress.ip_address(channel))
@@ -96,12 +111,97 @@ def bus_key(bus: BusConfig, side: str) -> tuple[str, str] | None:
         if bus.interface == "udp_multicast":
             port = bus.options.get("port", UDP_MULTICAST_PORT)
             where, name = f"{where} port {port}", f"{name}-{port}"
-        return name, f"bus.channel {show(bus.channel)} ({where})"
+        return (name,), f"bus.channel {show(bus.channel)} ({where})"
     return None
 
 
+def _udp_key(bus: BusConfig, side: str) -> tuple[tuple[str, ...], str]:
+    """The arm's end, ``bus.peer``: for the controller, every address it resolves to;
+    for the arm (the emulator), the one it binds. An address of this machine is its
+    port alone: which address an arm on this machine binds is its own affair, and one
+    bound to 0.0.0.0 (an arm's UDP server, as most bind) hears 127.0.0.1, 127.0.0.2
+    (all of 127/8 is loopback) and the machine's own addresses alike. The cost: two
+    emulators at one port of two loopback addresses refuse each other.
+
+    A name of several addresses: the service sends to the first the resolver gives when
+    the link opens, whose order is the resolver's (round-robin DNS turns it at each
+    answer; glibc reorders by gai.conf), so any of them may be the arm's; each is locked,
+    and a service naming the arm by any one of them, or by the name in another order,
+    is refused. (Several arms behind one name would be refused too: which one such a
+    service drives is chance.)"""
+    ends = udp_addresses(bus, side)  # (its checks and their messages, the field named)
+    host, port = bus.peer  # (the emulator binds it: the service config is its config)
+    ips = [ends[1 if side == "controller" else 0][0]]
+    if side == "controller":
+        with contextlib.suppress(OSError):
+            found = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+            ips += sorted({str(a[4][0]) for a in found} - set(ips), key=ipaddress.ip_address)
+    names: dict[str, str] = {}
+    local = _local_networks()
+    for ip in ips:
+        here = _on_this_machine(ipaddress.IPv4Address(ip), local)
+        name = f"udp-this-machine-{port}" if here else f"udp-{ip}-{port}"
+        names.setdefault(name, f"{ip}:{port}{', this machine' if here else ''}")
+    where = ", ".join(names.values())
+    if len(ips) > 1:
+        where += f": each address {show(host)} resolves to"
+    named = f"bus.peer {show(list(bus.peer))}"
+    return tuple(sorted(names)), f"{named} (UDP {where}, the arm)"
+
+
+def _on_this_machine(ip: ipaddress.IPv4Address, local: list[ipaddress.IPv4Network]) -> bool:
+    return ip.is_loopback or ip.is_unspecified or any(ip in net for net in local)
+
+
+def _local_networks() -> list[ipaddress.IPv4Network]:
+    """The addresses this machine delivers to itself (the kernel's local routes, in this
+    network namespace: each interface's address, 127/8, any range routed ``local``),
+    from /proc/net/fib_trie; none if it cannot be read (loopback still counts). Not a
+    bind probe: with net.ipv4.ip_nonlocal_bind every address binds."""
+    try:
+        text = Path("/proc/net/fib_trie").read_text(encoding="ascii", errors="replace")
+    except OSError:
+        return []
+    networks, leaf = [], None
+    for line in text.splitlines():
+        words = line.split()
+        if len(words) == 2 and words[0] == "|--":
+            leaf = words[1]
+        elif leaf and len(words) == 3 and words[2] == "LOCAL" and words[0].startswith("/"):
+            with contextlib.suppress(ValueError):
+                networks.append(ipaddress.IPv4Network(f"{leaf}{words[0]}", strict=False))
+    return networks
+
+
+def _device(interface: str, channel: str) -> tuple[str, str] | None:
+    """(name, words) of a channel that is a device's path (slcan, serial, robotell, ...:
+    a tty, by /dev/ttyACM0, a /dev/serial/by-id link or another node of it), else
+    None. A character device is its device number, however many names, links or nodes
+    lead to it; a path that is none (an adapter not plugged in) its real path, the
+    links of its directories resolved. Not the interface: slcan and serial on one tty
+    are one bus."""
+    if interface == "slcan" and "@" in channel:  # python-can's slcan: port@baud
+        channel = channel.split("@")[0]
+    if not channel.startswith("/"):
+        return None
+    try:
+        real = os.path.realpath(channel)
+    except (OSError, ValueError):  # (a NUL in it; a loop raises only in strict mode)
+        return f"path-{channel}", shown(channel)
+    try:
+        st = os.stat(real)
+    except (OSError, ValueError):
+        return f"path-{real}", shown(real)
+    if stat.S_ISCHR(st.st_mode):
+        number = f"{os.major(st.st_rdev)}:{os.minor(st.st_rdev)}"
+        return f"dev-{number.replace(':', '-')}", f"{shown(real)}, device {number}"
+    return f"path-{real}", shown(real)
+
+
 def lock_dir() -> tuple[Path, str]:
-    """The directory of bus locks, and what chose it (for messages). An empty
+    """The directory of bus locks, and what chose it (for messages): the module's
+    "Where". The same for every user and process of the machine (but for the
+    environment): meshimp's own directory only if root's (``_roots_directory``). An empty
     ``$MESHIMP_LOCK_DIR`` is unset (``Environment=MESHIMP_LOCK_DIR=``, as XDG's
     variables); a relative one is refused: each service would resolve it in its own
     working directory, two locks for one bus.
@@ -116,16 +216,41 @@ def lock_dir() -> tuple[Path, str]:
                 f"directories would not see each other's lock){_HINT}"
             )
         return Path(named), ENV
+    if _roots_directory(OWN_DIR):
+        return OWN_DIR, _OWN
     if DEFAULT_DIR.is_dir():
-        return DEFAULT_DIR, "the default"
+        return DEFAULT_DIR, f"the default, {OWN_DIR} being absent or not root's"
     # (not tempfile's: that is $TMPDIR, which may be each user's own)
-    return FALLBACK_DIR, f"the default, {DEFAULT_DIR} being absent"
+    return FALLBACK_DIR, f"the default, {OWN_DIR} and {DEFAULT_DIR} being absent"
+
+
+_OWN = "the default, meshimp's own"
+
+
+def _roots_directory(path: Path) -> bool:
+    """Whether ``path`` is a directory of root's, not a link: only then is meshimp's own
+    lock directory taken, by every user alike. Another user's (made by hand where
+    /run/lock is writable by all) would be taken by its owner and refused to the rest
+    (``open_directory``): two lock directories for one bus."""
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return False
+    return stat.S_ISDIR(st.st_mode) and st.st_uid == 0
 
 
 def lock_path(bus: BusConfig, side: str) -> Path | None:
-    """Where ``side``'s lock of ``bus`` is (None: a bus of no lock)."""
+    """Where ``side``'s lock of ``bus`` is (None: a bus of no lock); a UDP name of
+    several addresses has one for each, this the first (``lock_paths``)."""
+    paths = lock_paths(bus, side)
+    return paths[0] if paths else None
+
+
+def lock_paths(bus: BusConfig, side: str) -> list[Path]:
+    """Every lock ``hold_bus`` takes for ``side`` on ``bus``, in the order it takes them
+    (none: a bus of no lock)."""
     key = bus_key(bus, side)
-    return None if key is None else lock_dir()[0] / _file_name(side, key[0])
+    return [] if key is None else [lock_dir()[0] / _file_name(side, n) for n in key[0]]
 
 
 def _file_name(side: str, key: str) -> str:
@@ -139,30 +264,24 @@ def _file_name(side: str, key: str) -> str:
 
 
 class BusLock:
-    """A held bus lock (``path`` None: a bus of no lock). ``release`` (or the end of a
-    ``with``) removes its file where this user may (another user's in a sticky
-    directory stays) and drops the lock; the process's end drops it too."""
+    """A held bus lock (``path`` None: a bus of no lock; ``paths``: each file held, a
+    UDP name of several addresses has several). ``release`` (or the end of a ``with``)
+    removes its files where this user may (another user's in a sticky directory stays)
+    and drops the lock; the process's end drops it too."""
 
-    def __init__(self, path: Path | None, fd: int = -1, dir_fd: int = -1) -> None:
-        self.path = path
-        self._fd, self._dir_fd = fd, dir_fd
+    def __init__(self, held: list[tuple[Path, int]] | None = None, dir_fd: int = -1) -> None:
+        self._held = list(held or [])
+        self.paths = [path for path, _ in self._held]
+        self.path = self.paths[0] if self.paths else None
+        self._dir_fd = dir_fd
 
     def release(self) -> None:
-        if self._fd < 0:
-            return
-        assert self.path is not None
-        try:  # removed while held: whoever opened it meanwhile sees the inode change
-            mine, now = (
-                os.fstat(self._fd),
-                os.stat(self.path.name, dir_fd=self._dir_fd, follow_symlinks=False),
-            )
-            if (now.st_dev, now.st_ino) == (mine.st_dev, mine.st_ino):
-                os.unlink(self.path.name, dir_fd=self._dir_fd)
-        except OSError:
-            pass  # (another user's file in a sticky directory: left, unlocked)
-        os.close(self._fd)
-        os.close(self._dir_fd)
-        self._fd = self._dir_fd = -1
+        while self._held:
+            path, fd = self._held.pop()
+            _drop(path, fd, self._dir_fd)
+        if self._dir_fd >= 0:
+            os.close(self._dir_fd)
+            self._dir_fd = -1
 
     def __enter__(self) -> BusLock:
         return self
@@ -176,8 +295,22 @@ class BusLock:
         self.release()
 
 
+def _drop(path: Path, fd: int, dir_fd: int) -> None:
+    """Remove a held lock's file (if still the one held and this user's to remove), and
+    close it, which drops the lock."""
+    try:  # removed while held: whoever opened it meanwhile sees the inode change
+        mine, now = os.fstat(fd), os.stat(path.name, dir_fd=dir_fd, follow_symlinks=False)
+        if (now.st_dev, now.st_ino) == (mine.st_dev, mine.st_ino):
+            os.unlink(path.name, dir_fd=dir_fd)
+    except OSError:
+        pass  # (another user's file in a sticky directory: left, unlocked)
+    os.close(fd)
+
+
 def hold_bus(bus: BusConfig, side: str) -> BusLock:
-    """Take ``side``'s lock of ``bus`` (``side``: "controller" or "arm"), without waiting.
+    """Take ``side``'s lock of ``bus`` (``side``: "controller" or "arm"), without waiting;
+    a UDP name of several addresses takes one for each (``_udp_key``), in one order for
+    every process, all or none.
 
     Raises:
         BusLockError: held by another process (named by its pid, if it wrote one), or
@@ -187,26 +320,34 @@ def hold_bus(bus: BusConfig, side: str) -> BusLock:
     """
     key = bus_key(bus, side)
     if key is None:
-        return BusLock(None)
+        return BusLock()
     directory, chosen = lock_dir()
-    dir_fd = _open_dir(directory, chosen)
-    path = directory / _file_name(side, key[0])
+    held = BusLock([], _open_dir(directory, chosen))
     try:
-        for _ in range(_TRIES):
-            fd = _open_file(path, dir_fd, chosen)
-            try:
-                if _take(fd, path, dir_fd, key[1], side):
-                    _write_pid(fd)
-                    return BusLock(path, fd, dir_fd)
-            except BaseException:
-                os.close(fd)
-                raise
-            os.close(fd)  # its holder removed it on release meanwhile: open it again
+        for name in key[0]:
+            path = directory / _file_name(side, name)
+            held._held.append((path, _hold_file(path, held._dir_fd, chosen, key[1], side)))
     except BaseException:
-        os.close(dir_fd)
+        held.release()
         raise
-    os.close(dir_fd)
-    raise BusLockError(f"{key[1]}: the lock {shown(path)} kept being replaced; try again")
+    held.paths = [path for path, _ in held._held]
+    held.path = held.paths[0]
+    return held
+
+
+def _hold_file(path: Path, dir_fd: int, chosen: str, bus: str, side: str) -> int:
+    """The lock file at ``path``, opened and locked, this process's pid in it."""
+    for _ in range(_TRIES):
+        fd = _open_file(path, dir_fd, chosen)
+        try:
+            if _take(fd, path, dir_fd, bus, side):
+                _write_pid(fd)
+                return fd
+        except BaseException:
+            os.close(fd)
+            raise
+        os.close(fd)  # its holder removed it on release meanwhile: open it again
+    raise BusLockError(f"{bus}: the lock {shown(path)} kept being replaced; try again")
 
 
 def _open_dir(directory: Path, chosen: str) -> int:
@@ -224,6 +365,22 @@ _HINT = (
     f" (set {ENV} to a directory every user of the bus may write, sticky if shared: "
     "deploy/README.md, 'One controller per bus')"
 )
+
+
+def _group_hint(dir_fd: int) -> str:
+    """Who creates locks in meshimp's own directory: its group's members (not another
+    directory, which the service would not look in)."""
+    gid = os.fstat(dir_fd).st_gid
+    try:
+        group = grp.getgrgid(gid).gr_name
+    except KeyError:
+        group = str(gid)
+    return (
+        f" (root and the members of group {shown(group)} create locks there: a user of the"
+        " bus joins it; deploy/README.md, 'One controller per bus')"
+    )
+
+
 _FLAGS = os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK | os.O_NOCTTY
 
 
@@ -241,9 +398,10 @@ def _open_file(path: Path, dir_fd: int, chosen: str) -> int:
             except FileExistsError:
                 continue  # another created it first: open that one
             except OSError as exc:
+                hint = _group_hint(dir_fd) if chosen == _OWN else _HINT
                 raise BusLockError(
                     f"cannot create the bus lock {shown(path)} ({chosen}): "
-                    f"{exc.strerror or exc}{_HINT}"
+                    f"{exc.strerror or exc}{hint}"
                 ) from None
             os.fchmod(fd, 0o644)  # whatever the umask: another user can open it to lock
         except PermissionError:  # another user's lock file (0644): locked, not written

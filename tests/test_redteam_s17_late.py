@@ -219,7 +219,7 @@ def test_an_empty_lock_dir_is_the_default_and_a_relative_one_is_refused(
     as did a relative path: two services started from two directories each held can0.
     Empty is unset (as XDG's variables); relative is refused in one line."""
     monkeypatch.setenv(buslock.ENV, "")
-    assert buslock.lock_dir()[0] in (buslock.DEFAULT_DIR, buslock.FALLBACK_DIR)
+    assert buslock.lock_dir()[0] in (buslock.OWN_DIR, buslock.DEFAULT_DIR, buslock.FALLBACK_DIR)
     for where in ("a", "b"):
         (tmp_path / where / "locks").mkdir(parents=True)
     monkeypatch.setenv(buslock.ENV, "locks")
@@ -299,8 +299,10 @@ def test_one_multicast_group_however_written_is_one_bus(locks: Path) -> None:
 
 
 def test_udp_identities(locks: Path, tmp_path: Path) -> None:
-    """The arm's end, resolved: localhost is 127.0.0.1; 127.0.0.2 is another socket,
-    another arm; an IPv4-mapped IPv6 form is refused by the config, not a third name."""
+    """The arm's end, resolved: localhost is 127.0.0.1, and (session 18) 127.0.0.2 too:
+    an arm on this machine bound to 0.0.0.0 hears both, and the lock cannot know what
+    it binds (test_s18_buslock); another port is another arm; an IPv4-mapped IPv6 form
+    is refused by the config, not a third name."""
     from pydantic import ValidationError
 
     from meshimp.bridge.udp import write_key
@@ -310,7 +312,8 @@ def test_udp_identities(locks: Path, tmp_path: Path) -> None:
     udp = {"transport": "udp", "key_file": str(key), "local": ("127.0.0.1", 47001)}
     a = buslock.lock_path(BusConfig(**udp, peer=("localhost", 47002)), "controller")
     assert a == buslock.lock_path(BusConfig(**udp, peer=("127.0.0.1", 47002)), "controller")
-    assert a != buslock.lock_path(BusConfig(**udp, peer=("127.0.0.2", 47002)), "controller")
+    assert a == buslock.lock_path(BusConfig(**udp, peer=("127.0.0.2", 47002)), "controller")
+    assert a != buslock.lock_path(BusConfig(**udp, peer=("127.0.0.1", 47004)), "controller")
     with pytest.raises(ValidationError, match="IPv6"):
         BusConfig(**udp, peer=("::ffff:127.0.0.1", 47002))
 
@@ -339,7 +342,8 @@ for line in sys.stdin:
         if how == "release":
             held.release()
         else:  # as if killed: the lock dropped, its file left behind
-            os.close(held._fd)
+            for _, fd in held._held:
+                os.close(fd)
             os.close(held._dir_fd)
     print("done", flush=True)
 """
