@@ -252,3 +252,33 @@ def test_every_system_call_the_running_service_makes_passes_the_units_filter(
     print(f"\n{len(used)} distinct system calls, all admitted")
     # execve of the entry point itself comes before the filter applies; the rest after it
     assert used - allowed == set() and used & denied == set(), (used - allowed, used & denied)
+
+
+def test_the_lock_directory_is_the_one_buslock_looks_for_and_the_install_makes_it() -> None:
+    """deploy/tmpfiles.d/meshimp.conf makes meshimp's own lock directory at boot where
+    /run/lock is root's alone: at the path bridge.buslock takes by default, root's (the
+    only owner every user's check accepts and buslock takes it from), writable by the
+    unit's group and sticky (each removes only its own files), inside the unit's
+    ReadWritePaths; and the README's install installs and applies it."""
+    from meshimp.bridge import buslock
+
+    lines = [
+        ln.split()
+        for ln in (DEPLOY / "tmpfiles.d" / "meshimp.conf").read_text().splitlines()
+        if ln.strip() and not ln.startswith("#")
+    ]
+    assert len(lines) == 1, lines
+    kind, path, mode, user, group, age = lines[0]
+    assert (kind, path, user, age) == ("d", str(buslock.OWN_DIR), "root", "-")
+    bits = int(mode, 8)
+    assert bits & 0o1000 and bits & 0o020 and not bits & 0o002, mode  # sticky, group, not all
+    assert bits & 0o005 == 0o005, mode  # anyone may see (and flock) a held lock
+    unit = _unit_settings()
+    assert group == unit["Group"][0]
+    writable = [Path(p.lstrip("-")) for v in unit["ReadWritePaths"] for p in v.split()]
+    assert any(buslock.OWN_DIR.is_relative_to(p) for p in writable), writable
+    readme = (DEPLOY / "README.md").read_text()
+    install = readme.split("## Install", 1)[1].split("```sh", 1)[1].split("```", 1)[0]
+    assert "deploy/tmpfiles.d/meshimp.conf /etc/tmpfiles.d/" in install, install
+    assert "systemd-tmpfiles --create /etc/tmpfiles.d/meshimp.conf" in install, install
+    assert install.index("useradd") < install.index("systemd-tmpfiles")  # its group first
