@@ -445,12 +445,20 @@ def parse_mesh(
     if not data:  # (trimesh's words for it differ by format: 'Not a ply file!')
         raise MeshFileError(f"{name}: empty file (0 bytes)")
     text = ""
+    stl_text = ""
     if kind == "stl":
-        _fits(_check_stl(data, name), max_faces, p)
+        count = _check_stl(data, name)
+        _fits(count, max_faces, p)
+        if count is None:  # (an ASCII one: trimesh counts its vertices in threes, not facets)
+            stl_text = data.decode()
+            defect = _stl_defect(stl_text) if _stl_suspect(data) else None
+            if defect is not None:
+                raise MeshFileError(f"{name}:{defect}")
     elif kind == "obj":
         data = _plain_obj(data.removeprefix(codecs.BOM_UTF8))  # (Windows exporters write a BOM)
         text = _text(data, name)
     elif kind == "ply":
+        _check_ply_format(data, name)
         _check_ascii_ply(data, name)
     if text and _suspect(data):
         text = _absolute(text)
@@ -461,11 +469,20 @@ def parse_mesh(
     try:
         mesh = trimesh.load(BytesIO(data), file_type=kind, process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types for bad files
-        defect = _obj_defect(text)  # (where trimesh failed, if a line says)
+        # (where trimesh failed, if a line says)
+        defect = _obj_defect(text) or (_stl_defect(stl_text) if stl_text else None)
+        if defect is None and kind == "ply":
+            defect = _binary_ply_defect(data)
         why = f":{defect}" if defect else f": cannot read as {kind.upper()}: {exc}"
         raise MeshFileError(name + why) from exc
     if not isinstance(mesh, trimesh.Trimesh):
         raise MeshFileError(f"{name}: holds no triangle mesh (got {type(mesh).__name__})")
+    if stl_text and not len(mesh.faces) and (defect := _stl_defect(stl_text)):
+        raise MeshFileError(f"{name}:{defect}")  # (trimesh read no vertex: a facet says why)
+    if kind == "ply":
+        _check_ply_faces(mesh.metadata.get("_ply_raw"), data, name)
+    elif text:
+        _check_obj_polygons(data, text, name)
     if mesh.faces.size and mesh.faces.shape[1] != 3:
         raise MeshFileError(f"{name}: faces have {mesh.faces.shape[1]} corners, need triangles")
     _fits(len(mesh.faces), max_faces, p)
@@ -584,6 +601,325 @@ def _check_ascii_ply(data: bytes, name: str) -> None:
     if b"" in lines[:rows]:  # (trimesh takes it for a row, and fails naming no line)
         blank = len(words) + 2 + lines.index(b"")
         raise MeshFileError(f"{name}:{blank}: ASCII PLY has a blank line among its rows")
+    more = [k for k, line in enumerate(lines[rows:], rows) if line.strip()]
+    if more:  # (trimesh reads the rows the header declares and drops the rest unsaid)
+        counts = ", ".join(f"{w[2]} {w[1]}" for w in words if w[:1] == ["element"] and len(w) == 3)
+        raise MeshFileError(
+            f"{name}:{len(words) + 2 + more[0]}: ASCII PLY has {len(more)} rows past the {rows} "
+            f"its header declares ({counts}): a count in the header is wrong"
+        )
+
+
+_PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+
+
+def _check_ply_format(data: bytes, name: str) -> None:
+    """Refuse a PLY whose 'format' is none of PLY's three (trimesh reads any word but
+    'ascii' and 'binary_big_endian' as little-endian: a big-endian file misspelt is
+    read as other numbers), or an element of a negative count, naming the line."""
+    head = data.partition(b"end_header")[0].decode("ascii", "replace").splitlines()
+    for k, line in enumerate(head, 1):
+        w = line.split()
+        if w[:1] == ["format"] and (len(w) < 2 or w[1] not in _PLY_FORMATS):
+            raise MeshFileError(
+                f"{name}:{k}: PLY format {' '.join(w[1:2])!r}; a PLY's is one of "
+                f"{', '.join(_PLY_FORMATS)}"
+            )
+        if w[:1] == ["element"] and len(w) == 3 and w[2].startswith("-"):
+            # (trimesh reads -5 rows as none, or the file's bytes a row too short)
+            raise MeshFileError(f"{name}:{k}: PLY element {w[1]} has {w[2]} rows")
+
+
+_PLY_TYPES = {
+    **dict.fromkeys(("char", "int8"), "i1"),
+    **dict.fromkeys(("uchar", "uint8"), "u1"),
+    **dict.fromkeys(("short", "int16"), "i2"),
+    **dict.fromkeys(("ushort", "uint16"), "u2"),
+    **dict.fromkeys(("int", "int32"), "i4"),
+    **dict.fromkeys(("uint", "uint32"), "u4"),
+    **dict.fromkeys(("float", "float32"), "f4"),
+    **dict.fromkeys(("double", "float64"), "f8"),
+}
+# rows a binary PLY's walk (on the way to a refusal's words) looks at, at most
+_WALK_ROWS = 2_000_000
+
+
+def _binary_ply_defect(data: bytes) -> str | None:
+    """Where a binary PLY trimesh refused ("PLY is unexpected length!") differs from its
+    header, as ": what" (no line: binary), or None: a list (a face's corners) of another
+    length than the element's first (trimesh reads only those: a PLY of triangles and
+    quads), rows cut short, or bytes past the last row. The rows walked in turn,
+    at most _WALK_ROWS of them."""
+    head, sep, body = data.partition(b"end_header")
+    if not sep:
+        return None
+    body = body[body.find(b"\n") + 1 :]
+    elements: list[tuple[str, int, list[list[str]]]] = []
+    endian = ""
+    for line in head.decode("ascii", "replace").splitlines():
+        w = line.split()
+        if w[:1] == ["format"] and len(w) > 1:
+            endian = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(w[1], "")
+        elif w[:1] == ["element"] and len(w) == 3 and w[2].isdigit():
+            elements.append((w[1], int(w[2]), []))
+        elif w[:1] == ["property"] and elements:
+            elements[-1][2].append(w[1:])
+    if not endian:
+        return None
+    try:
+        sizes = [
+            [
+                (np.dtype(endian + _PLY_TYPES[q[1]]), np.dtype(_PLY_TYPES[q[2]]).itemsize)
+                if q[0] == "list"
+                else (None, np.dtype(_PLY_TYPES[q[0]]).itemsize)
+                for q in props
+            ]
+            for _, _, props in elements
+        ]
+    except (KeyError, IndexError):
+        return None  # (a type trimesh names itself)
+    pos = walked = 0
+    for (element, count, _), layout in zip(elements, sizes, strict=True):
+        if all(length is None for length, _ in layout):
+            size = sum(item for _, item in layout)
+            if pos + count * size > len(body):
+                return (
+                    f" binary PLY ends within its {count} {element} rows, after "
+                    f"{(len(body) - pos) // max(size, 1)} ({len(body)} bytes after its header: "
+                    "cut short?)"
+                )
+            pos += count * size
+            continue
+        first = None
+        for row in range(count):
+            walked += 1
+            if walked > _WALK_ROWS:
+                return None
+            for length, item in layout:
+                if length is None:
+                    pos += item
+                    continue
+                if pos + length.itemsize > len(body):
+                    break
+                n = int(np.frombuffer(body, length, 1, pos)[0])
+                pos += length.itemsize + n * item
+                if first is None:
+                    first = n
+                elif n != first:
+                    return (
+                        f" binary PLY {element} {row} has {n} corners, {element} 0 {first}: "
+                        f"{element}s of different sizes, which this reader takes in an "
+                        "ASCII PLY only (save it with triangles only), or a count in its "
+                        "header wrong"
+                    )
+            if pos > len(body):
+                return (
+                    f" binary PLY ends within {element} {row} of {count}, "
+                    f"{pos - len(body)} bytes short (cut short?)"
+                )
+    if pos < len(body):
+        return (
+            f" binary PLY has {len(body) - pos} bytes past the rows its header declares "
+            f"({', '.join(f'{c} {e}' for e, c, _ in elements)}): a count in the header is wrong"
+        )
+    return None
+
+
+def _check_ply_faces(raw: Any, data: bytes, name: str) -> None:
+    """Refuse the faces of a PLY trimesh read (its elements as parsed, ``raw``) that it
+    would make another surface of, naming the face (counted from 0; in an ASCII PLY, its
+    line too): a vertex index that is not an integer (trimesh cuts 5.5 to 5), a face of
+    fewer than 3 corners (dropped unsaid), and a polygon its fan folds
+    (``_fan_folds``)."""
+    if not isinstance(raw, dict) or "face" not in raw or not raw["face"].get("length"):
+        return
+    order = list(raw)
+    fd = raw["face"].get("data")
+    names = list(fd) if isinstance(fd, dict) else list(getattr(fd, "dtype", None).names or ())
+    key = next((k for k in ("vertex_indices", "vertex_index") if k in names), None)
+    if key is None and len(names) == 1:
+        key = names[0]
+    if key is None:
+        return
+    faces = fd[key] if isinstance(fd, dict) else fd[key]["f1"]
+    ascii_ = b"format ascii" in data.partition(b"end_header")[0]
+    first_row = (
+        data.partition(b"end_header")[0].count(b"\n")
+        + 2
+        + sum(int(raw[e].get("length", 0)) for e in order[: order.index("face")])
+    )
+
+    def where(j: int) -> str:
+        return f":{first_row + j}: face {j}" if ascii_ else f": face {j}"
+
+    ragged = isinstance(faces, np.ndarray) and faces.dtype == object
+    rows = list(faces) if ragged else None
+    lengths = (
+        np.array([len(f) for f in rows], dtype=np.int64)
+        if rows is not None
+        else np.full(len(faces), np.shape(faces)[1] if np.ndim(faces) == 2 else 0)
+    )
+    if rows is not None:
+        frac = [j for j, f in enumerate(rows) if np.any(np.mod(np.asarray(f), 1) != 0)]
+    elif np.ndim(faces) == 2:
+        frac = np.flatnonzero(np.any(np.mod(faces, 1) != 0, axis=1)).tolist()
+    else:
+        frac = []
+    if frac:
+        j = frac[0]
+        values = np.asarray(rows[j] if rows is not None else faces[j]).tolist()
+        raise MeshFileError(
+            f"{name}{where(j)}: vertex index not an integer: {values} ({len(frac)} such faces)"
+        )
+    short = np.flatnonzero(lengths < 3)
+    if short.size:
+        j = int(short[0])
+        raise MeshFileError(
+            f"{name}{where(j)} has {lengths[j]} corners; a face needs 3 ({short.size} such faces)"
+        )
+    if lengths.max(initial=0) <= 3:
+        return
+    vd = raw.get("vertex", {}).get("data")
+    try:
+        V = np.column_stack([np.asarray(vd[c], dtype=np.float64) for c in "xyz"])
+    except (KeyError, TypeError, ValueError):
+        return
+    polygons = rows if rows is not None else list(faces)
+    folded = _first_fold([(j, np.asarray(f, np.int64)) for j, f in enumerate(polygons)], V)
+    if folded is not None:
+        j, k = folded
+        raise MeshFileError(f"{name}{where(j)}, of {k} corners: {_FOLD}")
+
+
+# a fan triangle turned more than 120 degrees from its polygon's normal is folded back
+# (in a flat concave polygon: 180); one near 90 is a sliver along collinear corners of a
+# convex one, which the validation weighs as a sliver
+FOLD_COS = -0.5
+_FOLD = (
+    "its triangles from its first corner (as the reader makes them) fold over: it is not "
+    "convex, or not flat, and read so it would be another surface; split it into "
+    "triangles in the software that wrote it"
+)
+
+
+def _first_fold(
+    polygons: list[tuple[int, NDArray[np.int64]]], V: NDArray[np.float64]
+) -> tuple[int, int] | None:
+    """The first of ``polygons`` (tag, vertex ids) of more than 3 corners whose fan from
+    its first corner, trimesh's triangulation, has a triangle facing against the
+    polygon's own normal (Newell's, the sum of its edges' cross products), as (tag,
+    corners); None if none. A convex polygon's fan lies inside it from any corner; a
+    concave one's fan from some corners covers the outside, folded (its triangles
+    sum to the polygon's area only with the outer ones counted negative): turned
+    against the normal by more than FOLD_COS says. Ids outside V are left to the
+    checks of the ids."""
+    by_size: dict[int, list[tuple[int, NDArray[np.int64]]]] = {}
+    for tag, ids in polygons:
+        if len(ids) > 3 and ids.min() >= 0 and ids.max() < len(V):
+            by_size.setdefault(len(ids), []).append((tag, ids))
+    first: tuple[int, int] | None = None
+    for k, group in by_size.items():
+        P = V[np.stack([ids for _, ids in group])]  # (m, k, 3)
+        Q = P - P[:, :1]  # (about the first corner: far from the origin, no cancellation)
+        newell = np.cross(Q, np.roll(Q, -1, axis=1)).sum(axis=1)  # (m, 3)
+        fan = np.cross(Q[:, 1:-1], Q[:, 2:])  # (m, k - 2, 3)
+        cos = np.einsum("mij,mj->mi", fan, newell) / np.maximum(
+            np.linalg.norm(fan, axis=2) * np.linalg.norm(newell, axis=1)[:, None], 1e-300
+        )
+        bad = np.flatnonzero((cos < FOLD_COS).any(axis=1))
+        if bad.size and (first is None or group[bad[0]][0] < first[0]):
+            first = (group[bad[0]][0], k)
+    return first
+
+
+def _check_obj_polygons(data: bytes, text: str, name: str) -> None:
+    """Refuse an OBJ face of more than 3 corners that trimesh's fan from its first
+    corner folds (``_first_fold``), naming its line. Looked at only if a face line has
+    more than three vertices (found in numpy over the bytes, as ``_suspect``)."""
+    b = np.frombuffer(b"\n" + data + b"\n\n", np.uint8)
+    nl = np.flatnonzero(b == ord("\n"))[:-2]  # (the newline before each line)
+    face = (b[nl + 1] == ord("f")) & (b[nl + 2] == ord(" "))
+    word = (b[:-1] == ord(" ")) & (b[1:] > ord(" "))
+    words = np.add.reduceat(word, nl, dtype=np.int32)
+    if not np.any(face & (words > 3)):
+        return
+    vertices: list[list[str]] = []
+    polygons: list[tuple[int, list[int]]] = []
+    for k, line in enumerate(text.split("\n"), 1):
+        if line.startswith("v "):
+            vertices.append(line.split()[1:4])
+        elif line.startswith("f "):
+            w = line.split()[1:]
+            if len(w) > 3:
+                try:
+                    ids = [int(x.split("/", 1)[0]) for x in w]
+                except ValueError:
+                    return  # (trimesh read it: a form this look does not know)
+                polygons.append((k, [i - 1 if i > 0 else len(vertices) + i for i in ids]))
+    try:
+        V = np.array(vertices, dtype=np.float64)
+    except ValueError:
+        return
+    if V.ndim != 2 or V.shape[1] != 3:
+        return
+    folded = _first_fold([(k, np.array(ids, np.int64)) for k, ids in polygons], V)
+    if folded is not None:
+        k, n = folded
+        raise MeshFileError(f"{name}:{k}: a face of {n} corners: {_FOLD}")
+
+
+def _stl_suspect(data: bytes) -> bool:
+    """Whether an ASCII STL has a 'vertex' line of other than three values, or a loop of
+    other than three vertices, which trimesh reads without a word (it takes the
+    numbers after every 'vertex' in threes: a facet of 4 and one of 2 shift every
+    triangle between them). In numpy over the bytes, ``_stl_defect`` then says where."""
+    b = np.frombuffer(data, np.uint8)
+    v, e = np.flatnonzero((b | 0x20) == ord("v")), np.flatnonzero((b | 0x20) == ord("e"))
+
+    def at(hits: NDArray[np.int64], word: bytes) -> NDArray[np.int64]:
+        """Where ``word`` (lower case) starts, in any case, of the places its first
+        letter is (a look at each following byte of the few left)."""
+        hits = hits[hits <= len(b) - len(word)]
+        for i, c in enumerate(word[1:], 1):
+            hits = hits[(b[hits + i] | 0x20) == c]
+        return hits
+
+    vertex, endloop = at(v, b"vertex"), at(e, b"endloop")
+    ends = np.flatnonzero(b == ord("\n"))
+    ends = np.append(ends, len(b))
+    line_end = ends[np.searchsorted(ends, vertex + 6)]
+    # where each word starts (after a blank), and how many from each vertex's numbers to
+    # its line's end
+    words = np.flatnonzero((b[1:] > ord(" ")) & (b[:-1] <= ord(" "))) + 1
+    values = np.searchsorted(words, line_end) - np.searchsorted(words, vertex + 6)
+    if np.any(values != 3):
+        return True
+    per_loop = np.diff(np.searchsorted(vertex, endloop), prepend=0)
+    return bool(np.any(per_loop != 3) or (len(endloop) and np.any(vertex > endloop[-1])))
+
+
+def _stl_defect(text: str) -> str | None:
+    """The first line of an ASCII STL's text where trimesh misreads or fails without
+    saying where, as "K: what", or None: a vertex of other than 3 numbers, a facet
+    (named by its 'facet' line) of other than 3 vertices."""
+    facet_line, vertices, facets = 0, 0, 0
+    for k, line in enumerate(text.split("\n"), 1):
+        words = line.split()
+        key = words[0].lower() if words else ""
+        if key == "facet":
+            facet_line, vertices, facets = k, 0, facets + 1
+        elif key == "vertex":
+            vertices += 1
+            if len(words) != 4:
+                return f"{k}: a vertex needs 3 coordinates, got {len(words) - 1}: {line.strip()!r}"
+            for word in words[1:]:
+                try:
+                    float(word)
+                except ValueError:
+                    return f"{k}: vertex coordinate {word!r} is not a number"
+        elif key == "endloop" and vertices != 3:
+            return f"{facet_line or k}: facet {facets} has {vertices} vertices, a triangle 3"
+    return None
 
 
 def _text(data: bytes, name: str, why: str = "") -> str:

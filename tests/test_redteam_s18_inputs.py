@@ -1,0 +1,316 @@
+"""Red team, session 18: mesh files other tools write that the reader took without a
+word and turned into another surface (a concave polygon fanned into a fold, a PLY's
+fractional index cut to an integer, rows past its header's count or faces of two
+corners dropped), or refused in words that name nothing (trimesh's "PLY is unexpected
+length!", numpy's "cannot reshape array"). Each must end in one line naming the file
+and the face, line or header field, exit 2. Each test failed on the code before its
+fix."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from meshimp.cli import main
+
+Float = np.ndarray
+
+N = 10  # cells a side of the test patch
+
+
+def _bump() -> tuple[Float, np.ndarray]:
+    """A 10 cm patch in metres (a Gaussian bump) on an (N + 1)^2 grid, and the grid's
+    vertex ids (N + 1, N + 1)."""
+    t = np.linspace(-0.05, 0.05, N + 1)
+    U, W = np.meshgrid(t, t, indexing="ij")
+    V = np.stack([U, W, 0.02 * np.exp(-(U * U + W * W) / 0.002)], axis=-1).reshape(-1, 3)
+    return V, np.arange((N + 1) ** 2).reshape(N + 1, N + 1)
+
+
+def _quad(ids: np.ndarray, i: int, j: int) -> list[int]:
+    return [int(ids[i, j]), int(ids[i + 1, j]), int(ids[i + 1, j + 1]), int(ids[i, j + 1])]
+
+
+def _with_l(ids: np.ndarray) -> list[list[int]]:
+    """The patch as quads, cells (0, 0), (1, 0) and (0, 1) one L-shaped 8-gon instead,
+    listed from a corner its fan cannot start at: the fan's first triangle (2,1) (1,1)
+    (1, 2) lies on cell (1, 1), outside the L, facing the other way; every edge still
+    joins at most two faces, so nothing downstream sees it."""
+    polygons = [
+        _quad(ids, i, j)
+        for i in range(N)
+        for j in range(N)
+        if (i, j) not in ((0, 0), (1, 0), (0, 1))
+    ]
+    corners = [(2, 1), (1, 1), (1, 2), (0, 2), (0, 1), (0, 0), (1, 0), (2, 0)]
+    return [*polygons, [int(ids[c]) for c in corners]]
+
+
+def _triangles(ids: np.ndarray) -> list[list[int]]:
+    out = []
+    for i in range(N):
+        for j in range(N):
+            a, b, c, d = _quad(ids, i, j)
+            out += [[a, b, c], [a, c, d]]
+    return out
+
+
+def _obj(path: Path, V: Float, faces: list[list[int]]) -> Path:
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in V.tolist()]
+    lines += ["f " + " ".join(str(i + 1) for i in f) for f in faces]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _ply_ascii(
+    path: Path, V: Float, faces: list[list[float]], declared: int | None = None, index="int"
+) -> Path:
+    head = (
+        f"ply\nformat ascii 1.0\nelement vertex {len(V)}\nproperty float x\nproperty float y\n"
+        f"property float z\nelement face {len(faces) if declared is None else declared}\n"
+        f"property list uchar {index} vertex_indices\nend_header\n"
+    )
+    rows = [f"{x!r} {y!r} {z!r}" for x, y, z in V.tolist()]
+    rows += [" ".join(str(v) for v in [len(f), *f]) for f in faces]
+    path.write_text(head + "\n".join(rows) + "\n")
+    return path
+
+
+def _ply_binary(
+    path: Path, V: Float, faces: list[list[float]], index: str = "int", fmt: str = "<"
+) -> Path:
+    kind = {"<": "binary_little_endian", ">": "binary_big_endian"}[fmt]
+    code = {"int": "i", "float": "f", "uint": "I"}[index]
+    head = (
+        f"ply\nformat {kind} 1.0\nelement vertex {len(V)}\nproperty float x\nproperty float y\n"
+        f"property float z\nelement face {len(faces)}\nproperty list uchar {index} "
+        "vertex_indices\nend_header\n"
+    ).encode()
+    body = b"".join(struct.pack(f"{fmt}3f", *v) for v in V.tolist())
+    body += b"".join(struct.pack(f"{fmt}B{len(f)}{code}", len(f), *f) for f in faces)
+    path.write_bytes(head + body)
+    return path
+
+
+def _refused(capsys: pytest.CaptureFixture[str], path: Path, *words: str) -> str:
+    """``mesh inspect`` of ``path``: exit 2, one line on stderr naming the file and
+    each of ``words``; the line."""
+    code = main(["mesh", "inspect", str(path), "--no-cache", "--no-parametrize"])
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert code == 2, err
+    assert len(lines) == 1, err
+    assert str(path) in lines[0], err
+    for word in words:
+        assert word in lines[0], err
+    return lines[0]
+
+
+def _taken(capsys: pytest.CaptureFixture[str], path: Path) -> str:
+    code = main(["mesh", "inspect", str(path), "--no-cache", "--no-parametrize"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    return out
+
+
+# -- polygons ----------------------------------------------------------------------------
+
+
+def test_a_concave_obj_polygon_is_refused_by_line_not_fanned_into_a_fold(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    V, ids = _bump()
+    faces = _with_l(ids)
+    path = _obj(tmp_path / "l.obj", V, faces)
+    line = len(V) + len(faces)  # (the L is the last face line)
+    _refused(capsys, path, f":{line}:", "8 corners")
+
+
+def test_a_concave_ply_polygon_is_refused_by_face(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    V, ids = _bump()
+    faces = _with_l(ids)
+    path = _ply_ascii(tmp_path / "l.ply", V, faces)
+    _refused(capsys, path, f"face {len(faces) - 1}", "8 corners")
+
+
+def test_convex_polygons_and_curved_quads_are_still_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Quads of a curved patch are not flat, and an n-gon of a convex outline is fanned
+    right from any corner: all read, the ones a fan folds only refused."""
+    V, ids = _bump()
+    quads = [_quad(ids, i, j) for i in range(N) for j in range(N)]
+    assert "faces           200" in _taken(capsys, _obj(tmp_path / "q.obj", V, quads))
+    assert "faces           200" in _taken(capsys, _ply_ascii(tmp_path / "q.ply", V, quads))
+    assert "faces           200" in _taken(capsys, _ply_binary(tmp_path / "q.ply", V, quads))
+    # cells (0, 0) and (1, 0) as one hexagon, from each of its corners
+    hexagon = [int(ids[c]) for c in ((0, 0), (1, 0), (2, 0), (2, 1), (1, 1), (0, 1))]
+    rest = [q for q in quads if q not in (_quad(ids, 0, 0), _quad(ids, 1, 0))]
+    for k in range(6):
+        path = _obj(tmp_path / f"h{k}.obj", V, [*rest, hexagon[k:] + hexagon[:k]])
+        assert "faces           200" in _taken(capsys, path)
+
+
+# -- PLY faces ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_a_fractional_ply_vertex_index_is_refused_not_cut(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], binary: bool
+) -> None:
+    V, ids = _bump()
+    faces: list[list[float]] = [[float(i) for i in f] for f in _triangles(ids)]
+    faces[7][1] += 0.5  # (trimesh made it the vertex below: another face)
+    write = _ply_binary if binary else _ply_ascii
+    path = write(tmp_path / "frac.ply", V, faces, index="float")
+    _refused(capsys, path, "face 7", "not an integer")
+
+
+def test_integral_float_ply_indices_are_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    V, ids = _bump()
+    faces = [[float(i) for i in f] for f in _triangles(ids)]
+    assert "faces           200" in _taken(
+        capsys, _ply_ascii(tmp_path / "f.ply", V, faces, index="float")
+    )
+
+
+@pytest.mark.parametrize("corners", [0, 1, 2])
+def test_a_ply_face_of_fewer_than_three_corners_is_refused_not_dropped(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], corners: int
+) -> None:
+    V, ids = _bump()
+    faces: list[list[float]] = list(_triangles(ids))
+    faces.insert(5, [0, 1][:corners] if corners < 2 else [12, 13])
+    path = _ply_ascii(tmp_path / "short.ply", V, faces)
+    _refused(capsys, path, "face 5", f"{corners} corners")
+
+
+def test_ascii_ply_rows_past_the_header_count_are_refused_not_dropped(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A header that declares 150 faces of 200: trimesh read the first 150 and left the
+    rest, a hole in the surface, without a word."""
+    V, ids = _bump()
+    path = _ply_ascii(tmp_path / "more.ply", V, _triangles(ids), declared=150)
+    _refused(capsys, path, "150", "rows")
+
+
+def test_ascii_ply_with_blank_lines_after_its_rows_is_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    V, ids = _bump()
+    path = _ply_ascii(tmp_path / "blank.ply", V, _triangles(ids))
+    path.write_text(path.read_text() + "\n\n")
+    assert "faces           200" in _taken(capsys, path)
+
+
+def test_a_binary_ply_of_triangles_and_quads_says_what_it_holds(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """trimesh reads a binary PLY's faces only if each has the first one's corners; it
+    said "PLY is unexpected length!", the same as for a file cut short."""
+    V, ids = _bump()
+    tris = _triangles(ids)
+    faces: list[list[float]] = [*tris[2:], [int(i) for i in _quad(ids, 0, 0)]]
+    faces = [faces[-1], *faces[:-1]]
+    path = _ply_binary(tmp_path / "mixed.ply", V, faces)
+    _refused(capsys, path, "face 1", "3 corners", "4")
+
+
+def test_a_binary_ply_cut_short_names_its_size(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    V, ids = _bump()
+    path = _ply_binary(tmp_path / "cut.ply", V, _triangles(ids))
+    path.write_bytes(path.read_bytes()[:-7])
+    _refused(capsys, path, "bytes")
+
+
+def test_a_ply_format_no_reader_knows_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """trimesh read 'binary_middle_endian' (or any word but ascii and big-endian) as
+    little-endian."""
+    V, ids = _bump()
+    path = _ply_binary(tmp_path / "fmt.ply", V, _triangles(ids), fmt=">")
+    path.write_bytes(path.read_bytes().replace(b"binary_big_endian", b"binary_bigendian"))
+    _refused(capsys, path, ":2:", "binary_bigendian")
+
+
+def test_a_ply_element_of_a_negative_count_is_refused_by_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """trimesh took 'element vertex -5' for a count, and the bytes then for faces."""
+    V, ids = _bump()
+    path = _ply_binary(tmp_path / "neg.ply", V, _triangles(ids))
+    path.write_bytes(path.read_bytes().replace(f"vertex {len(V)}".encode(), b"vertex -5"))
+    _refused(capsys, path, ":3:", "-5")
+
+
+# -- ASCII STL ---------------------------------------------------------------------------
+
+
+def _stl_ascii(path: Path, V: Float, faces: list[list[int]]) -> Path:
+    out = ["solid patch"]
+    for f in faces:
+        out += [" facet normal 0 0 1", "  outer loop"]
+        out += [f"   vertex {x!r} {y!r} {z!r}" for x, y, z in V[f].tolist()]
+        out += ["  endloop", " endfacet"]
+    path.write_text("\n".join([*out, "endsolid patch"]) + "\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("edit", "where", "what"),
+    [  # (line 9 is facet 2's 'facet normal', line 11 its first vertex)
+        (lambda ls: ls.pop(10), ":9:", "2 vertices"),
+        (lambda ls: ls.insert(10, "   vertex 0 0 0"), ":9:", "4 vertices"),
+        (lambda ls: ls.__setitem__(10, "   vertex 0.01 0x10 0"), ":11:", "'0x10'"),
+        (lambda ls: ls.__setitem__(10, "   vertex 0.01 0.02"), ":11:", "3 coordinates"),
+        # a vertex moved from facet 3 to facet 2: as many in all, each triangle after
+        # facet 2 read from the corners of two (trimesh counts them in threes)
+        (lambda ls: ls.insert(10, ls.pop(18)), ":9:", "4 vertices"),
+        # a number moved from a vertex line to the one before it, as many in all
+        (
+            lambda ls: (ls.__setitem__(10, ls[10] + " 0.01"), ls.__setitem__(11, "   vertex 1 2")),
+            ":11:",
+            "got 4",
+        ),
+    ],
+)
+def test_a_broken_ascii_stl_facet_names_its_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], edit, where: str, what: str
+) -> None:
+    V, ids = _bump()
+    path = _stl_ascii(tmp_path / "a.stl", V, _triangles(ids))
+    lines = path.read_text().splitlines()
+    edit(lines)
+    path.write_text("\n".join(lines) + "\n")
+    _refused(capsys, path, where, what)
+
+
+# -- owned elsewhere ---------------------------------------------------------------------
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="geometry/prepare.py (surface_stats) -> differential.fill_from_neighbours raises "
+    "ValueError 'vertices without any well-estimated neighbour' on a mesh with no vertex "
+    "the curvature fit can start from: a traceback, not one line (prepare's owner)",
+)
+def test_mesh_prepare_of_one_triangle_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "one.obj"
+    path.write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n")
+    code = main(["mesh", "prepare", str(path), "--out", str(tmp_path / "out.obj")])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert len(err.strip().splitlines()) == 1, err
