@@ -29,7 +29,16 @@ MAX_JOINT_SPEED = 10.0
 
 
 class RobotModelError(ValueError):
-    """The robot description cannot be used (file, format, DoF, frame, limits)."""
+    """The robot description cannot be used (file, format, DoF, frame, limits).
+
+    ``field``: the argument at fault, as the config's ``robot`` section names it
+    ("model": the file; "tool_frame": a frame the file lacks or that no joint moves),
+    for the caller's prefix (``meshimp.build.robot_of``: "robot.model: ...").
+    """
+
+    def __init__(self, message: str, field: str = "model") -> None:
+        super().__init__(message)
+        self.field = field
 
 
 class Dynamics(NamedTuple):
@@ -168,7 +177,9 @@ class RobotModel:
             )
         if not model.existFrame(tool_frame):
             frames = [f.name for f in model.frames]
-            raise RobotModelError(f"{where}: no frame {show(tool_frame)}; frames: {frames}")
+            raise RobotModelError(
+                f"{where}: no frame {show(tool_frame)}; frames: {frames}", "tool_frame"
+            )
         self.path, self.tool_frame = p, tool_frame
         self.model = model
         self.data = model.createData()
@@ -177,7 +188,8 @@ class RobotModel:
         if list(model.supports[frame.parentJoint]) != list(range(DOF + 1)):
             raise RobotModelError(
                 f"{where}: tool frame {show(tool_frame)} is not moved by all {DOF} joints "
-                f"(its parent joint is {model.names[frame.parentJoint]!r})"
+                f"(its parent joint is {model.names[frame.parentJoint]!r})",
+                "tool_frame",
             )
         # the tool in its parent joint's frame (rows 0-2 rotation, row 3 origin)
         self.tool = np.vstack([frame.placement.rotation, frame.placement.translation])

@@ -114,12 +114,14 @@ def robot_of(cfg: ServiceConfig) -> RobotModel:
     """The robot model ``robot`` names.
 
     Raises:
-        ConfigError: a model the controller's robot cannot read ("robot: ...").
+        ConfigError: a model the controller's robot cannot read, naming the field at
+            fault as every config error does ("robot.model: ...", "robot.tool_frame:
+            ...": ``RobotModelError.field``).
     """
     try:
         return RobotModel(cfg.robot.model, cfg.robot.tool_frame)
     except RobotModelError as exc:
-        raise ConfigError(f"robot: {exc}") from exc
+        raise ConfigError(f"robot.{exc.field}: {exc}") from exc
 
 
 def above_the_model(watchdog: WatchdogLimits, robot: RobotModel) -> list[str]:

@@ -168,7 +168,7 @@ def test_a_100_kB_tool_frame_is_cut_short_in_its_message(
         shipped, "model: robots/miro.xml", f"model: robots/miro.xml\n  tool_frame: {'x' * 100_000}"
     )
     (line,) = _check(capsys, p)
-    assert re.match(r"robot: .*miro\.xml: no frame 'x{10,60}\.\.\.x*'; frames: \[", line)
+    assert re.match(r"robot\.tool_frame: .*miro\.xml: no frame 'x{10,60}\.\.\.x*'; frames", line)
     assert len(line) < 1000, len(line)
 
 
@@ -315,8 +315,7 @@ def test_a_robot_model_that_cannot_be_used_is_one_line(
         assert main(["sim", "--config", str(p), "--duration", "0.01"]) == 2
     out = capfd.readouterr()
     assert out.out == "" and out.err.count("\n") == 1, out.err
-    field = "robot" if command == "config" else "robot.model"
-    assert out.err.startswith(f"meshimp: error: {field}: ") and says in out.err, out.err
+    assert out.err.startswith("meshimp: error: robot.model: ") and says in out.err, out.err
 
 
 def test_a_seven_joint_urdf_is_a_robot_the_check_takes(
@@ -333,8 +332,8 @@ def test_a_seven_joint_urdf_is_a_robot_the_check_takes(
 
 MODEL = "model: robots/miro.xml"
 HELD = [  # (replaced, by, appended, the line)
-    (MODEL, f"{MODEL}\n  tool_frame: base", "", "robot: .* tool frame 'base' is not moved by all"),
-    (MODEL, f"{MODEL}\n  tool_frame: tip", "", "robot: .* no frame 'tip'; frames: \\["),
+    (MODEL, f"{MODEL}\n  tool_frame: base", "", r"robot\.tool_frame: .* 'base' is not moved by"),
+    (MODEL, f"{MODEL}\n  tool_frame: tip", "", r"robot\.tool_frame: .* no frame 'tip'; frames: \["),
     (MODEL, f"{MODEL}\n  tool_mass: 500", "", "robot.tool_mass: 500 must be <= 15$"),  # grams
     (
         "",

@@ -80,11 +80,11 @@
 - id: model-a-mesh
   old: 'model: robots/miro.xml'
   new: 'model: phantoms/torso.obj'
-  says: '^robot: .*torso\.obj: unsupported robot format ''\.obj'''
+  says: '^robot\.model: .*torso\.obj: unsupported robot format ''\.obj'''
 - id: tool-frame-missing
   old: 'model: robots/miro.xml'
   new: "model: robots/miro.xml\n  tool_frame: tip"
-  says: "^robot: .*miro\\.xml: no frame 'tip'; frames: "
+  says: "^robot\\.tool_frame: .*miro\\.xml: no frame 'tip'; frames: "
 - id: key-file-directory
   old: 'key_file: ~/.config/meshimp/udp.key'
   new: 'key_file: ~/.config/meshimp'
