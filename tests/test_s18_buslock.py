@@ -2,7 +2,9 @@
 by any of its addresses (127.0.0.1, localhost, 127.0.0.2), a host name of several
 addresses whatever order the resolver gives them, a serial channel by a
 /dev/serial/by-id link, another device node or another python-can interface; the lock
-file's name stays inside the lock directory however hostile the channel."""
+file's name stays inside the lock directory however hostile the channel. And meshimp's
+own lock directory (deploy/tmpfiles.d/meshimp.conf, applied by systemd-tmpfiles) is the
+default, shared by the service user, its group's operators and root, checked as any."""
 
 from __future__ import annotations
 
