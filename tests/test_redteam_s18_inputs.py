@@ -314,3 +314,34 @@ def test_mesh_prepare_of_one_triangle_is_one_line(
     err = capsys.readouterr().err
     assert code == 2, err
     assert len(err.strip().splitlines()) == 1, err
+
+
+# -- register --write-config --------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("declared", "given"), [("  units: cm\n", "mm"), ("", "mm"), ("  units: mm\n", "cm")]
+)
+def test_register_refuses_a_config_whose_mesh_units_are_not_the_fits(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], declared: str, given: str
+) -> None:
+    """The pose fitted to the mesh read in --units was written into a config that reads
+    its mesh in other units: a 20 cm patch in mm is 2 m in cm, a size the config takes,
+    so the service ran with the fitted pose on a surface ten times too large. Refused
+    before the fit, the config as it was."""
+    V, ids = _bump()
+    mesh = _obj(tmp_path / "mm.obj", V * 2e3, _triangles(ids))  # (a 20 cm patch in mm)
+    config = tmp_path / "site.yaml"
+    text = f"surface:\n  mesh: {mesh}\n{declared}  position: [0, 0, 0]\n"
+    config.write_text(text)
+    points = tmp_path / "p.csv"
+    points.write_text("x,y,z\n" + "0.5,0,0.1\n" * 6)
+    argv = ["register", "--mesh", str(mesh), "--units", given, "--points", str(points)]
+    argv += ["--init", *"000000", "--write-config", str(config)]
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and str(config) in lines[0] and "surface.units" in lines[0], err
+    assert f"--units {given}" in lines[0], err
+    assert config.read_text() == text

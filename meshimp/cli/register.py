@@ -35,7 +35,9 @@ def command(args: argparse.Namespace) -> int:
     V = to_metres(V, args.units, args_.shown(args.mesh))
     points, lines = read_points(args.points)
     if args.write_config is not None:
-        surface_block(args.write_config)  # refuse a config we could not edit before fitting
+        # refuse a config we could not edit, or whose surface is not the one fitted, before
+        # fitting
+        surface_block(args.write_config, args.units)
     x, y, z, roll, pitch, yaw = args.init
     T0 = pose_matrix([x, y, z], np.radians([roll, pitch, yaw]))
     result = register(V, F, points, T0)
@@ -84,11 +86,15 @@ def command(args: argparse.Namespace) -> int:
 _KEY = re.compile(r"^(?P<indent>\s+)(?P<key>position|rpy)\s*:(?P<value>[^#]*)(?P<comment>#.*)?$")
 
 
-def surface_block(path: Path) -> tuple[list[str], int, int]:
-    """The config's lines and the range of its block-style ``surface:`` section.
+def surface_block(path: Path, units: str | None = None) -> tuple[list[str], int, int]:
+    """The config's lines and the range of its block-style ``surface:`` section; with
+    ``units``, those the pose was fitted in, which the section's ``units`` (default m)
+    must be: the pose of a mesh read in mm written for a config that reads it in cm
+    puts a surface ten times the size there (both sizes plausible, neither refused).
 
     Raises:
-        RegistrationError: the file is missing, not YAML, or has no such section.
+        RegistrationError: the file is missing, not YAML, has no such section, or
+            reads its mesh in other units.
     """
     from meshimp.geometry.register import RegistrationError
 
@@ -106,6 +112,13 @@ def surface_block(path: Path) -> tuple[list[str], int, int]:
         raise RegistrationError(f"{args_.shown(path)}: not YAML: {why}") from exc
     if not isinstance(data, dict) or not isinstance(data.get("surface"), dict):
         raise RegistrationError(f"{args_.shown(path)}: no 'surface' section to write the pose into")
+    declared = data["surface"].get("units", "m")
+    if units is not None and declared != units:
+        raise RegistrationError(
+            f"{args_.shown(path)}: surface.units is {args_.shown(str(declared))[:20]!r}, the "
+            f"mesh was fitted in --units {units}: the pose would be written for the surface at "
+            "another scale; register with the config's units or correct them"
+        )
     lines = text.splitlines(keepends=True)
     start = next((i for i, ln in enumerate(lines) if re.match(r"^surface\s*:\s*(#.*)?$", ln)), None)
     if start is None:
