@@ -345,3 +345,37 @@ def test_register_refuses_a_config_whose_mesh_units_are_not_the_fits(
     assert len(lines) == 1 and str(config) in lines[0] and "surface.units" in lines[0], err
     assert f"--units {given}" in lines[0], err
     assert config.read_text() == text
+
+
+def _config(tmp_path: Path, mesh: Path) -> Path:
+    """The shipped hands-on config with its mesh ``mesh`` and a key of its own."""
+    from meshimp.bridge.udp import write_key
+    from meshimp.config import path as shipped
+
+    key = tmp_path / "udp.key"
+    write_key(key)
+    text = shipped("hands_on.yaml").read_text()
+    text = text.replace("phantoms/torso.obj", str(mesh))
+    text = text.replace("robots/miro.xml", str(shipped("robots/miro.xml")))
+    text = text.replace("~/.config/meshimp/udp.key", str(key))
+    config = tmp_path / "far.yaml"
+    config.write_text(text)
+    return config
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="meshimp/build.py (build_controller, which config check and run share): the "
+    "mesh's own coordinates are not held to the arm's reach, only surface.position "
+    "(schema REACH, 3 m); a mesh in a scanner's frame 1 km off its origin is OK'd and "
+    "run with the probe pulled towards a surface 1 km away (build's owner)",
+)
+def test_config_check_refuses_a_surface_out_of_the_arms_reach(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    V, ids = _bump()
+    mesh = _obj(tmp_path / "far.obj", V + [1e3, 0.0, 0.0], _triangles(ids))
+    code = main(["config", "check", str(_config(tmp_path, mesh))])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "surface" in err, err
