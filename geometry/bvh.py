@@ -281,7 +281,8 @@ def closest_triangle(  # pragma: no cover - compiled
     if hint >= 0:
         best, bu, bv, bw = _dist2_to_triangle(px, py, pz, t.tri, hint)
         best_k = hint
-    return _descend(px, py, pz, t, best, best_k, bu, bv, bw, _NO_MARK, -1, 0)
+    stack = (np.empty(STACK_DEPTH, dtype=np.int64), np.empty(STACK_DEPTH))
+    return _descend(px, py, pz, t, best, best_k, bu, bv, bw, _NO_MARK, -1, 0, stack)
 
 
 @numba.njit(cache=True)
@@ -309,7 +310,11 @@ def closest_within(  # pragma: no cover - compiled
     The marks leave a set out without hiding what lies behind it (a vertex's own sheet).
     """
     t = Tree(*tree)
-    found = _descend(px, py, pz, t, radius * radius, -1, 0.0, 0.0, 0.0, mark, stamp, start)
+    # one stack for every descent of the climb: each allocation costs about as much as
+    # a small ball's whole search
+    stack = (np.empty(STACK_DEPTH, dtype=np.int64), np.empty(STACK_DEPTH))
+    r2 = radius * radius
+    found = _descend(px, py, pz, t, r2, -1, 0.0, 0.0, 0.0, mark, stamp, start, stack)
     node = start
     while node != 0 and not (
         t.box[node, 0] <= px - radius
@@ -322,7 +327,7 @@ def closest_within(  # pragma: no cover - compiled
         up = parent[node]
         sibling = t.link[up, 0] + t.link[up, 1] - node  # an inner node's two children
         k, best, u, v, w = found
-        found = _descend(px, py, pz, t, best, k, u, v, w, mark, stamp, sibling)
+        found = _descend(px, py, pz, t, best, k, u, v, w, mark, stamp, sibling, stack)
         node = up
     return found
 
@@ -358,12 +363,13 @@ def _descend(  # pragma: no cover - compiled
     mark: NDArray[np.int64],
     stamp: int,
     root: int,
+    stack: tuple[NDArray[np.int64], NDArray[np.float64]],
 ) -> tuple[int, float, float, float, float]:
     """The search below node ``root`` for a triangle nearer than sqrt(best), leaving out
     those with ``mark[k] == stamp`` (none for a negative stamp: ``closest_triangle``
-    passes a constant -1, so the check compiles away on the controller's path)."""
-    stack_node = np.empty(STACK_DEPTH, dtype=np.int64)
-    stack_d2 = np.empty(STACK_DEPTH)
+    passes a constant -1, so the check compiles away on the controller's path);
+    ``stack``: (STACK_DEPTH,) node and bound buffers."""
+    stack_node, stack_d2 = stack
     top = 0
     stack_node[0] = root
     stack_d2[0] = _dist2_to_node(px, py, pz, t.box, t.obb, root)

@@ -25,6 +25,9 @@ OUTLIER_FACTOR = 1.25
 REACH_CLEARANCE = 0.9
 REACH_EXCLUSION = 4.0
 REACH_BISECTIONS = 16
+# the balls along the normal go down in decades until a tenth of the smallest is below
+# this fraction of the median edge; a search around the vertex covers the rest
+REACH_NEAR = 0.7
 
 
 class Curvature(NamedTuple):
@@ -161,11 +164,14 @@ def reach(
     around v + t n (either side) holds no point of another sheet. For parallel sheets a
     gap g apart that is g / 1.9, 5% beyond the medial surface at g / 2 (d_max = 0.8 of
     it stays below g / 2). The balls are not nested: such a sheet meets them from
-    t = g / 1.9 to 10 g. Where the ball at ``limit`` meets another sheet, the balls are
-    tried upwards from 2^-16 of ``limit`` to the first that meets one, then bisected
-    below it. A gap below ``limit`` / 10 is not seen: the ball at ``limit`` has passed
-    beyond it (one ball a decade further down would cost another tree search per vertex
-    and side: docs/geometry.md).
+    t = g / 1.9 to 10 g, and a gap below ``limit`` / 10 lies wholly below the ball at
+    ``limit``. So the balls go down in decades from ``limit`` while a tenth of the last
+    one is above REACH_NEAR median edges (one more ball on a fine mesh), and a search
+    around the vertex finds the nearest face but its own triangles, ``gap`` away: every
+    ball below gap / 1.9 is clear, and where gap is smaller the decades go on down to
+    10 gap. Where a ball meets another sheet, the balls are tried upwards from
+    gap / 1.9 (at least 2^-16 of ``limit``) to the first that meets one, then bisected
+    below it (docs/geometry.md).
 
     The vertex's own sheet, which does not count, is the mesh connected to v within
     REACH_EXCLUSION median edges of it: the faces touching a vertex that a path along
@@ -349,28 +355,47 @@ def _reach(  # pragma: no cover - compiled
     queue = np.empty(n, dtype=np.int64)
     parent, leaf = bvh.parents(tree)
     lowest = limit * 0.5**REACH_BISECTIONS
+    # the balls every vertex gets, down to one that sees a sheet within a third of an
+    # edge: what lies nearer is found by the search around the vertex, small enough to
+    # hold only the vertex's own triangles on a fair mesh (cheap: nothing walked)
+    shortest = limit
+    while 0.1 * shortest > REACH_NEAR * exclusion / REACH_EXCLUSION and shortest > lowest:
+        shortest *= 0.1
     for i in range(n):
         for a in range(tri_start[i], tri_start[i + 1]):
             mark[tris[a]] = i  # its own faces, before the walk finds the rest of its sheet
         # a ball within the exclusion is searched for from beside the vertex (bvh)
         near = leaf[tris[tri_start[i]]] if tri_start[i + 1] > tri_start[i] else 0
         sheet = (i, V, exclusion, adj_start, adj, tri_start, tris, seen, queue, mark, parent, near)
+        # nothing but the vertex's own triangles lies nearer than `gap`, so every ball
+        # below gap / 1.9 is clear; the ball at t meets a plane that crosses the normal
+        # between 0.1 t and 1.9 t (tilted or not), so balls a decade apart from the
+        # search radius down to 10 gap see every other sheet the normal crosses. Most
+        # vertices need one or two: on a smooth sheet the nearest face not the vertex's
+        # own is about an edge away, and no ball meets anything (nothing walked).
+        gap = _nearest(i, 0.1 * shortest, tree, sheet)
+        clear = max(gap / 1.9, lowest)
         for side in (1.0, -1.0):
-            if not _meets(V[i] + side * limit * N[i], REACH_CLEARANCE * limit, tree, sheet):
+            t = limit
+            met = _meets(i, side, t, N, tree, sheet)
+            while not met and 0.1 * t > gap and t > lowest:
+                t *= 0.1
+                met = _meets(i, side, t, N, tree, sheet)
+            if not met:
                 continue
             # the balls are not nested (another sheet g away meets them from g / 1.9 to
-            # 10 g): the first met upwards from the finest, then the bisection below it
-            t = lowest
-            while t <= limit and not _meets(
-                V[i] + side * t * N[i], REACH_CLEARANCE * t, tree, sheet
-            ):
-                t *= 2.0
-            if t > limit:
+            # 10 g): the first met upwards from the clear one, then the bisection below it
+            t, lo = clear, (0.0 if clear == lowest else clear)
+            hit = _meets(i, side, t, N, tree, sheet)
+            while not hit and t < limit:
+                lo, t = t, min(2.0 * t, limit)
+                hit = _meets(i, side, t, N, tree, sheet)
+            if not hit:
                 continue
-            lo, hi = (0.0 if t == lowest else 0.5 * t), t
+            hi = t
             for _ in range(REACH_BISECTIONS):
                 mid = 0.5 * (lo + hi)
-                if _meets(V[i] + side * mid * N[i], REACH_CLEARANCE * mid, tree, sheet):
+                if _meets(i, side, mid, N, tree, sheet):
                     hi = mid
                 else:
                     lo = mid
@@ -379,18 +404,37 @@ def _reach(  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
+def _nearest(  # pragma: no cover - compiled
+    i: int, radius: float, tree: bvh.Fields, sheet: tuple[Any, ...]
+) -> float:
+    """The distance from vertex i to the nearest face not marked its own (before the
+    walk: not one of its triangles), ``radius`` if none is nearer."""
+    V = sheet[1]
+    # from the root: a ball at the surface climbing from its leaf searches every level's
+    # sibling (a box thin along the normal holds the ball only near the root)
+    found = bvh.closest_within(V[i, 0], V[i, 1], V[i, 2], tree, radius, sheet[9], i, sheet[10], 0)
+    return np.sqrt(found[1]) if found[0] >= 0 else radius
+
+
+@numba.njit(cache=True)
 def _meets(  # pragma: no cover - compiled
-    x: NDArray[np.float64], radius: float, tree: bvh.Fields, sheet: tuple[Any, ...]
+    i: int, side: float, t: float, N: NDArray[np.float64], tree: bvh.Fields, sheet: tuple[Any, ...]
 ) -> bool:
-    """Whether a sheet other than vertex ``sheet[0]``'s comes within ``radius`` of x; the
-    vertex's whole sheet is marked the first time anything does (``_own_sheet``)."""
-    i, seen = sheet[0], sheet[7]
-    parent = sheet[10]
+    """Whether a sheet other than vertex i's comes within REACH_CLEARANCE t of
+    V[i] + side t N[i]; the vertex's whole sheet is marked the first time anything does
+    (``_own_sheet``)."""
+    V, seen, parent = sheet[1], sheet[7], sheet[10]
+    radius = REACH_CLEARANCE * t
+    x, y, z = (
+        V[i, 0] + side * t * N[i, 0],
+        V[i, 1] + side * t * N[i, 1],
+        V[i, 2] + side * t * N[i, 2],
+    )
     start = sheet[11] if radius < 0.5 * sheet[2] else 0
-    k = bvh.closest_within(x[0], x[1], x[2], tree, radius, sheet[9], i, parent, start)[0]
+    k = bvh.closest_within(x, y, z, tree, radius, sheet[9], i, parent, start)[0]
     if k >= 0 and seen[i] != i:
         _own_sheet(sheet)
-        k = bvh.closest_within(x[0], x[1], x[2], tree, radius, sheet[9], i, parent, start)[0]
+        k = bvh.closest_within(x, y, z, tree, radius, sheet[9], i, parent, start)[0]
     return k >= 0
 
 
@@ -404,6 +448,7 @@ def _own_sheet(sheet: tuple[Any, ...]) -> None:  # pragma: no cover - compiled
     seen[i] = i
     queue[0] = i
     head, tail = 0, 1
+    x, y, z, r2 = V[i, 0], V[i, 1], V[i, 2], exclusion * exclusion
     while head < tail:
         j = queue[head]
         head += 1
@@ -411,7 +456,11 @@ def _own_sheet(sheet: tuple[Any, ...]) -> None:  # pragma: no cover - compiled
             mark[tris[a]] = i
         for a in range(adj_start[j], adj_start[j + 1]):
             u = adj[a]
-            if seen[u] != i and np.sum((V[u] - V[i]) ** 2) <= exclusion * exclusion:
+            if seen[u] == i:
+                continue
+            # scalars: an array expression here allocates, at every vertex's walk
+            dx, dy, dz = V[u, 0] - x, V[u, 1] - y, V[u, 2] - z
+            if dx * dx + dy * dy + dz * dz <= r2:
                 seen[u] = i
                 queue[tail] = u
                 tail += 1

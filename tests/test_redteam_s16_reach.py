@@ -72,21 +72,7 @@ def _landings(m: SurfaceModel, n: int = 300) -> int:
     return int(np.count_nonzero(np.abs(row_face - row_vertex) > 3))
 
 
-# Not done: a gap below a tenth of the search radius (0.8 r_min, 29-31 mm for the scroll
-# and the tube, 10 mm for the fold at 0.01 edge) lies wholly inside the ball at the
-# search radius, which has passed beyond the other sheet: the balls along a normal are
-# not nested, and one ball a decade further down costs another tree search per vertex
-# and side, about 1 s at 1M faces (issue 2 leaves 1 s): docs/geometry.md.
-PASSED_BEYOND = pytest.mark.xfail(
-    strict=True, reason="a gap below a tenth of the search radius: the ball has passed it"
-)
-PASSED = {(_rolled, 0.01), (_rolled, 0.5), (_rolled, 1.0), (tube, 0.01), (tube, 0.5), (tube, 1.0)}
-PASSED |= {(folded, 0.01)}
-CASES = [
-    pytest.param(shape, gap, marks=PASSED_BEYOND) if (shape, gap) in PASSED else (shape, gap)
-    for shape in (_rolled, tube, folded)
-    for gap in GAPS
-]
+CASES = [(shape, gap) for shape in (_rolled, tube, folded) for gap in GAPS]
 
 
 @pytest.mark.parametrize(("shape", "gap"), CASES)
@@ -103,7 +89,8 @@ def test_a_gap_below_the_exclusion_is_seen(shape: object, gap: float) -> None:
     reach is the gap / 1.9 (its own sheet is what the mesh joins to the vertex within
     the 4 edges, not all that lies there), d_max below half the gap, and no point
     lands on the other sheet. Fails before for the scroll and the tube at every gap,
-    for the fold at 0.01 to 1 edge."""
+    for the fold at 0.01 to 1 edge; until s18 (balls a decade apart below the search
+    radius, and the search around the vertex) still for the gaps below a tenth of it."""
     V, F = shape(gap * H)  # type: ignore[operator]
     m = SurfaceModel.from_arrays(V, F, parametrize=False, use_cache=False)
     assert np.array_equal(m.F, F) and len(m.V) == len(V)  # the rows label the faces
