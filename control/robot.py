@@ -211,6 +211,17 @@ class RobotModel:
         self.dq_max = _velocity_limits(p, root, model)
         self._J = np.zeros((6, DOF))
 
+    def reach(self) -> tuple[NDArray[np.float64], float]:
+        """(centre, radius) of a ball the tool frame never leaves, in the world frame:
+        the first joint's origin, and the sum of the distances from each joint's origin
+        to the next one's and to the tool (rigid links: the same at every q, so by the
+        triangle inequality no pose reaches further). An upper bound, not the arm's
+        workspace: for refusing a target no pose of the arm comes near."""
+        placements = self.model.jointPlacements
+        links = sum(float(np.linalg.norm(placements[j].translation)) for j in range(2, DOF + 1))
+        tool = float(np.linalg.norm(self.tool[3]))
+        return np.array(placements[1].translation), links + tool
+
     def refresh_terms(self, q: NDArray[np.float64]) -> None:
         """Refresh ``terms`` at q (the control loop's call). crba in the world convention
         also leaves the joint placements and Jacobians, so with the gravity torques it

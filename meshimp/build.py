@@ -28,6 +28,7 @@ from meshimp.control.robot import RobotModel, RobotModelError
 from meshimp.control.task import SurfaceTask
 from meshimp.control.trajectory import Lissajous, Polyline, Trajectory, raster, waypoints_csv
 from meshimp.geometry import SurfaceModel
+from meshimp.geometry.errors import shown
 from meshimp.schema import (
     TRAJECTORY_MODES,
     ConfigError,
@@ -107,6 +108,24 @@ def _outside_the_clamp(
         # (a picometre: d_max - d_margin's round-off, 9 - 2 mm is 6.999999999999999 mm,
         # is no move of a set-point written on the edge)
         if abs(d) > limit + 1e-12
+    ]
+
+
+def _out_of_reach(surface: SurfaceModel, T: np.ndarray, robot: RobotModel) -> list[str]:
+    """A line if no vertex of the placed surface lies within the tool's reach (the
+    schema holds surface.position to 3 m, not the mesh's own coordinates: a mesh in a
+    scanner's frame, metres off its origin, or in other units than surface.units). The
+    controller would pull the probe towards it at the torque limits."""
+    centre, radius = robot.reach()
+    placed = surface.V @ T[:3, :3].T + T[:3, 3]
+    nearest = float(np.min(np.linalg.norm(placed - centre, axis=1)))
+    if nearest <= radius:
+        return []
+    return [
+        f"surface: the mesh placed by surface.position and surface.rpy lies {nearest:.4g} m "
+        f"from the arm's first joint at its nearest vertex, beyond the tool's reach "
+        f"({radius:.4g} m, {shown(robot.path)}): is the mesh in another frame (move it "
+        "by surface.position) or in other units than surface.units?"
     ]
 
 
@@ -223,6 +242,7 @@ def build_controller(cfg: ServiceConfig) -> Controller:
     except ValueError as exc:
         raise ConfigError(f"surface: {exc}") from exc
     T = surface_pose(cfg)
+    problems += _out_of_reach(surface, T, robot)
     roll = None if s.roll_axis is None else np.array(s.roll_axis)
     task = SurfaceTask(surface, roll, T)
     c = cfg.control

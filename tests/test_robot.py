@@ -91,6 +91,28 @@ def test_a_second_robot_panda() -> None:
         assert np.allclose(dyn.J[:, i], np.concatenate([v, w]), atol=1e-6)
 
 
+@pytest.mark.parametrize("arm", ["miro", "panda"])
+def test_the_reach_bounds_every_pose_and_is_reached(arm: str) -> None:
+    """``reach`` (build's check of a surface no pose comes near) holds the tool's origin
+    at uniformly drawn poses in the joint ranges and is near the furthest drawn (a bound
+    far too large lets a surface out of reach through; one too small refuses a reachable
+    one): within 2% on MIRO, whose joints lie on one line when stretched; within 15% on
+    the Panda, whose offsets at joints 4-7 never line up (a sum of link lengths is
+    loose there: it cannot refuse a reachable surface, and lets through one at most
+    0.15 m beyond)."""
+    tight = 0.98
+    if arm == "miro":
+        robot = RobotModel(MIRO)
+    else:
+        tight = 0.85
+        fingers = {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0}
+        robot = RobotModel(_panda_urdf(), "panda_hand_tcp", fingers)
+    centre, radius = robot.reach()
+    q = np.random.default_rng(3).uniform(robot.q_min, robot.q_max, (3000, 7))
+    furthest = max(float(np.linalg.norm(robot.tool_pose(x)[0] - centre)) for x in q)
+    assert furthest <= radius and furthest > tight * radius, (furthest, radius)
+
+
 def test_bad_robot_descriptions(tmp_path: Path) -> None:
     with pytest.raises(RobotModelError, match="not found"):
         RobotModel(tmp_path / "none.xml")
