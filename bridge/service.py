@@ -379,9 +379,9 @@ class _Stream:
     duplicates: int = 0  # consecutive, since the last valid state
     out_of_order: int = 0
     gap: int = 1  # cycles the last valid state advanced
-    # _now of the last valid state, whose q (the loop's _bounds[_Q_REF]) the next one's
-    # step is checked against; None: no reference (the next state is a first one)
-    ref_at: float | None = None
+    # the last valid state's q (the loop's _bounds[_Q_REF]) is the reference the next
+    # one's step is checked against; False: none (the next state is a first one)
+    has_ref: bool = False
     # refused states' budget: + 2 a refused state, - 1 an accepted one (at most 2 x
     # missed_cycles, where it FAULTs while ACTIVE): more than one in three refused
     suspect: int = 0
@@ -474,7 +474,7 @@ class ServiceLoop:
         if state_limits is None and getattr(law, "robot", None) is not None:
             state_limits = StateLimits.of(law.robot)  # type: ignore[union-attr]
         self.state_limits = state_limits
-        # the checks' bounds and the last accepted state's q (_Stream.ref_at), (6, 7)
+        # the checks' bounds and the last accepted state's q (_Stream.has_ref), (6, 7)
         self._bounds = None if state_limits is None else _bounds(state_limits)
         self._stream = _Stream()
         self._heartbeat = _Heartbeat()
@@ -548,7 +548,7 @@ class ServiceLoop:
         as misses, the pause left the handshake's first state with no reference at all:
         taken whatever it was."""
         s = self._stream
-        if s.ref_at is None or s.missed >= self.limits.missed_cycles:
+        if not s.has_ref or s.missed >= self.limits.missed_cycles:
             return  # (no reference to keep)
         s.pause += pause
         s.last_seq = None  # (the next state's gap is one; the pause is the time)
@@ -784,7 +784,7 @@ class ServiceLoop:
             )
             return None
         now = _now()
-        if self._bounds is not None and (why := self._implausible(arm, gap, now)) is not None:
+        if self._bounds is not None and (why := self._implausible(arm, gap)) is not None:
             # refused as a frame that does not decode is, its seq not trusted either (a
             # state this wrong may be wrong there too): one missed cycle, and neither its
             # seq nor its q become the reference the next state is checked against
@@ -827,7 +827,7 @@ class ServiceLoop:
         self.status.cycles += 1
         return arm
 
-    def _implausible(self, arm: P.ArmState, gap: int, now: float) -> str | None:
+    def _implausible(self, arm: P.ArmState, gap: int) -> str | None:
         """Why ``arm`` cannot be a state of the arm (``StateLimits``), or None (and its
         q the reference from now on). Its q is checked against the model's ranges
         always, and, while ACTIVE or an enable is pending, its step from the last
@@ -848,7 +848,7 @@ class ServiceLoop:
         # silence: a joint stuck wrong through the enable handshake, its next copy taken
         # as a first state, was enabled and controlled; while ACTIVE the run FAULTs)
         if (
-            s.ref_at is None
+            not s.has_ref
             or s.missed - s.refused >= self.limits.missed_cycles
             or not (self.state is Lifecycle.ACTIVE or self._enable_requested)
         ):
@@ -857,7 +857,7 @@ class ServiceLoop:
             dt = gap * self.period + s.pause
         code = _implausible(arm.q, arm.dq, arm.tau, bounds, dt)
         if code < 0:
-            s.ref_at, s.pause = now, 0.0
+            s.has_ref, s.pause = True, 0.0
             return None
         return self._why(code, arm, dt)
 
