@@ -472,7 +472,7 @@ def parse_mesh(
         # (where trimesh failed, if a line says)
         defect = _obj_defect(text) or (_stl_defect(stl_text) if stl_text else None)
         if defect is None and kind == "ply":
-            defect = _binary_ply_defect(data)
+            defect = _binary_ply_defect(data) or _ascii_ply_defect(data)
         why = f":{defect}" if defect else f": cannot read as {kind.upper()}: {exc}"
         raise MeshFileError(name + why) from exc
     if not isinstance(mesh, trimesh.Trimesh):
@@ -722,6 +722,54 @@ def _binary_ply_defect(data: bytes) -> str | None:
             f" binary PLY has {len(body) - pos} bytes past the rows its header declares "
             f"({', '.join(f'{c} {e}' for e, c, _ in elements)}): a count in the header is wrong"
         )
+    return None
+
+
+def _ascii_ply_defect(data: bytes) -> str | None:
+    """The first row of an ASCII PLY trimesh failed on ("setting an array element with a
+    sequence", "could not be read to its end") as "K: what", or None: a value that is
+    not a number, or a row of other than the values its header's properties take (a
+    list: its count, then as many). Walked in Python: on the way to a refusal only."""
+    head, sep, body = data.partition(b"end_header")
+    if not sep:
+        return None
+    lines = head.decode("ascii", "replace").splitlines()
+    if not any(line.split()[:2] == ["format", "ascii"] for line in lines):
+        return None
+    elements: list[tuple[str, int, list[list[str]]]] = []
+    for line in lines:
+        w = line.split()
+        if w[:1] == ["element"] and len(w) == 3 and w[2].isdigit():
+            elements.append((w[1], int(w[2]), []))
+        elif w[:1] == ["property"] and elements:
+            elements[-1][2].append(w[1:])
+    rows = body.decode("utf-8", "replace").split("\n")[1:]  # (after end_header's line)
+    k = 0
+    for element, count, props in elements:
+        for row in range(count):
+            if k >= len(rows):
+                return None  # (cut short: _check_ascii_ply's)
+            line, words = len(lines) + 2 + k, rows[k].split()
+            k += 1
+            for word in words:
+                try:
+                    float(word)
+                except ValueError:
+                    return f"{line}: {element} {row}: {word[:40]!r} is not a number"
+            want = 0
+            for prop in props:
+                if prop[:1] == ["list"] and want < len(words):
+                    n = float(words[want])
+                    if not (n.is_integer() and n >= 0):
+                        return f"{line}: {element} {row}: list count {words[want]!r} is no count"
+                    want += 1 + int(n)
+                else:
+                    want += 1
+            if len(words) != want:
+                return (
+                    f"{line}: {element} {row} has {len(words)} values, its header's "
+                    f"properties ({', '.join(p[-1] for p in props)}) {want}"
+                )
     return None
 
 

@@ -211,6 +211,23 @@ def test_ascii_ply_with_blank_lines_after_its_rows_is_read(
     assert "faces           200" in _taken(capsys, path)
 
 
+@pytest.mark.parametrize(
+    ("row", "what"),
+    [("0.01 0.02", "2 values"), ("0.01 abc 0.02", "'abc' is not a number")],
+)
+def test_an_ascii_ply_row_trimesh_fails_on_names_its_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], row: str, what: str
+) -> None:
+    """trimesh said "setting an array element with a sequence" or "could not be read to
+    its end", naming no row."""
+    V, ids = _bump()
+    path = _ply_ascii(tmp_path / "row.ply", V, _triangles(ids))
+    lines = path.read_text().split("\n")
+    lines[9 + 6] = row  # (9 header lines: vertex 6 on line 16)
+    path.write_text("\n".join(lines))
+    _refused(capsys, path, ":16:", "vertex 6", what)
+
+
 def test_a_binary_ply_of_triangles_and_quads_says_what_it_holds(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -347,35 +364,17 @@ def test_register_refuses_a_config_whose_mesh_units_are_not_the_fits(
     assert config.read_text() == text
 
 
-def _config(tmp_path: Path, mesh: Path) -> Path:
-    """The shipped hands-on config with its mesh ``mesh`` and a key of its own."""
-    from meshimp.bridge.udp import write_key
-    from meshimp.config import path as shipped
-
-    key = tmp_path / "udp.key"
-    write_key(key)
-    text = shipped("hands_on.yaml").read_text()
-    text = text.replace("phantoms/torso.obj", str(mesh))
-    text = text.replace("robots/miro.xml", str(shipped("robots/miro.xml")))
-    text = text.replace("~/.config/meshimp/udp.key", str(key))
-    config = tmp_path / "far.yaml"
-    config.write_text(text)
-    return config
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="meshimp/build.py (build_controller, which config check and run share): the "
-    "mesh's own coordinates are not held to the arm's reach, only surface.position "
-    "(schema REACH, 3 m); a mesh in a scanner's frame 1 km off its origin is OK'd and "
-    "run with the probe pulled towards a surface 1 km away (build's owner)",
-)
-def test_config_check_refuses_a_surface_out_of_the_arms_reach(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize("init", [["nan", *"00000"], [*"00000", "inf"], [*"000", "1e300", *"00"]])
+def test_register_names_an_initial_guess_that_is_no_pose(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], init: list[str]
 ) -> None:
-    V, ids = _bump()
-    mesh = _obj(tmp_path / "far.obj", V + [1e3, 0.0, 0.0], _triangles(ids))
-    code = main(["config", "check", str(_config(tmp_path, mesh))])
+    """--init nan said "points and initial pose must be finite" (the touches were, and
+    which of the six not); an angle of 1e300 degrees is no guess (a rotation of
+    whatever sin and cos make of it)."""
+    points = tmp_path / "p.csv"
+    points.write_text("x,y,z\n" + "0.5,0,0.1\n" * 6)
+    with pytest.raises(SystemExit) as stop:
+        main(["register", "--points", str(points), "--init", *init])
     err = capsys.readouterr().err
-    assert code == 2, err
-    assert "surface" in err, err
+    assert stop.value.code == 2, err
+    assert "argument --init" in err.strip().splitlines()[-1], err

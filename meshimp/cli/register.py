@@ -202,10 +202,13 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--init",
         nargs=6,
-        type=float,
+        # (one type for the six: metres within a turn's degrees are far past any reach,
+        # which the fit's own check of the guess refuses by name)
+        type=args_.within(360.0),
         required=True,
         metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
-        help="initial guess of the surface pose: position in m, xyz Euler angles in degrees",
+        help="initial guess of the surface pose: position in m, xyz Euler angles in degrees "
+        "(each finite, at most 360 in size)",
     )
     p.add_argument(
         "--max-residual",
