@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import threading
 from collections.abc import Callable, Sequence
@@ -58,31 +59,38 @@ def _serve(
     for monitor in monitors:  # their first call compiles and allocates too
         monitor.check(JointState(q0, np.zeros_like(q0), np.zeros_like(q0)), 0.0)
     controller.set_extra_damping(0.0)
-    link = open_link(cfg.bus, "controller", cfg.realtime.busy_poll)
-    writer = None
-    if telemetry:
-        law = controller.law
-        writer = TelemetryWriter(telemetry, cfg.telemetry_queue, scene_of(law.robot, law.task))
-    ring = None if writer is None else writer.ring
-    robot = controller.law.robot
-    loop = ServiceLoop(
-        link,
-        controller,
-        cfg.control.rate_hz,
-        bridge_limits(cfg.watchdog, robot),
-        ring,
-        monitors,
-        hold_torque=gravity_torque(robot),
-    )
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    server = None
-    notifier = Notifier()  # systemd's Type=notify and WatchdogSec (no-op without systemd)
-    try:
+    # every part opened is closed, in the reverse order, however the run ends: one that
+    # refuses (a telemetry file, the control socket in use) leaves nothing open behind it
+    with contextlib.ExitStack() as opened:
+        link = open_link(cfg.bus, "controller", cfg.realtime.busy_poll)
+        opened.callback(link.close)  # (the loop's shutdown closes it first once there)
+        writer = None
+        if telemetry:
+            law = controller.law
+            writer = TelemetryWriter(telemetry, cfg.telemetry_queue, scene_of(law.robot, law.task))
+            opened.callback(writer.close)
+        ring = None if writer is None else writer.ring
+        robot = controller.law.robot
+        loop = ServiceLoop(
+            link,
+            controller,
+            cfg.control.rate_hz,
+            bridge_limits(cfg.watchdog, robot),
+            ring,
+            monitors,
+            hold_torque=gravity_torque(robot),
+        )
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
         if cfg.control_socket is not None:
             server = ControlServer(cfg.control_socket, loop.snapshot)
+            opened.callback(server.close)
             loop.requests = server.requests
+        notifier = Notifier()  # systemd's Type=notify and WatchdogSec (no-op without systemd)
+        opened.callback(notifier.close)
+        opened.callback(loop.shutdown)  # (brake request and link closed, whatever ended it)
+        opened.callback(notifier.stopping)
         loop.configure()
         realtime.apply(cfg.realtime)
         if writer is not None and cfg.realtime.cpus is not None:
@@ -100,14 +108,6 @@ def _serve(
                     news = loop.status.last_fault is not reason
                     state, reason = loop.state, loop.status.last_fault
                     notifier.status(_status_line(loop, news))
-    finally:  # (brake request and link closed, whatever ended the loop)
-        notifier.stopping()
-        loop.shutdown()
-        notifier.close()
-        if server is not None:
-            server.close()
-        if writer is not None:
-            writer.close()
     return loop.snapshot()
 
 

@@ -1,23 +1,28 @@
 """The links' seams, session 18: one CAN FD MTU check for the three places that open or
 check a CAN link (``check_link``, the socketcan and python-can transports), read in the
 process's own network namespace; and ``meshimp run`` closing what it opened when a part
-built after the link refuses."""
+built after the link refuses (a real UDP link)."""
 
 from __future__ import annotations
 
 import os
 import shutil
+import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any, NoReturn
 
 import can
+import numpy as np
 import pytest
 
 from meshimp.bridge.pythoncan import PythonCanTransport
 from meshimp.bridge.socketcan import SocketCanTransport
+from meshimp.bridge.telemetry_writer import TelemetryWriter
 from meshimp.bridge.transport import TransportError
-from tests.services import ROOT
+from tests.services import ROOT, hil_config
 
 # lo's MTU (65536) as the one CAN FD check words it, naming the field and the fix
 LO_NOT_FD = (
@@ -89,3 +94,97 @@ def test_the_socketcan_transport_reads_the_interface_of_its_own_network_namespac
     assert run.stdout.startswith(f"socketcan: no interface '{name}' "), run.stdout
     assert "MTU" not in run.stdout, run.stdout
     assert Path(f"/sys/class/net/{name}/mtu").exists()  # (what it read before)
+
+
+@pytest.fixture(scope="module")
+def controller(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """The HIL config's controller, built and compiled once for the module (a build per
+    case took minutes on a loaded machine); its ports and key play no part in it."""
+    from meshimp.build import build_controller
+    from meshimp.schema import load
+
+    cfg = load(hil_config(tmp_path_factory.mktemp("build")))
+    built = build_controller(cfg)
+    built.warm_up(np.array(cfg.emulator.q_start))
+    return built
+
+
+@pytest.mark.parametrize("refuses", ["TelemetryWriter", "ServiceLoop", "ControlServer"])
+def test_a_part_that_refuses_after_the_link_opened_leaves_nothing_open(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, controller: Any, refuses: str
+) -> None:
+    """``meshimp run`` opens the link after the build, then the telemetry writer, the
+    loop and the control socket: one that refuses (a file it cannot write, a socket in
+    use) must leave the UDP port free and the writer's process ended. Before, the
+    writer's or the loop's refusal left both open until the process ended."""
+    from meshimp import run
+    from meshimp.schema import load
+
+    monkeypatch.setenv("MESHIMP_LOCK_DIR", str(tmp_path))
+    cfg = load(hil_config(tmp_path), {"control_socket": str(tmp_path / "ctl.sock")})
+    monkeypatch.setattr(run, "build_controller", lambda _: controller)
+    writers: list[TelemetryWriter] = []
+
+    class Kept(TelemetryWriter):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            writers.append(self)
+
+    def refused(*args: Any, **kwargs: Any) -> NoReturn:
+        raise OSError(f"{refuses} refused")
+
+    monkeypatch.setattr(run, "TelemetryWriter", Kept)
+    monkeypatch.setattr(run, refuses, refused)
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with pytest.raises(OSError, match=f"^{refuses} refused$") as exc:
+            run.run_service(cfg, False, 0.0, [str(tmp_path / "telemetry.jsonl")])
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
+        again.bind(tuple(cfg.bus.local))  # (exc, held, keeps the failed frames alive)
+    assert [w._proc.is_alive() for w in writers] == [False] * (refuses != "TelemetryWriter")
+    assert exc.value is not None
+
+
+def test_a_run_that_ends_brakes_then_closes_every_part(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, controller: Any
+) -> None:
+    """The order of the end, kept: the brake request goes out on the open link, then the
+    link, the control socket and the telemetry writer close (the port free, the socket
+    file gone, the writer's process ended, its file written)."""
+    from meshimp import run
+    from meshimp.bridge import protocol as P
+    from meshimp.schema import load
+    from tests.test_run import Arm
+
+    monkeypatch.setenv("MESHIMP_LOCK_DIR", str(tmp_path))
+    sock, records = tmp_path / "ctl.sock", tmp_path / "telemetry.jsonl"
+    cfg = load(hil_config(tmp_path), {"control_socket": str(sock)})
+    monkeypatch.setattr(run, "build_controller", lambda _: controller)
+    writers: list[TelemetryWriter] = []
+
+    class Kept(TelemetryWriter):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            writers.append(self)
+
+    monkeypatch.setattr(run, "TelemetryWriter", Kept)
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    arm = Arm(cfg, lambda arm: None)
+    arm.start()
+    try:
+        status = run.run_service(cfg, True, 0.05, [str(records)])
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    arm.join(30.0)
+    assert arm.error is None, arm.error
+    assert status["faults"] == 0 and arm.enabled > 0, status
+    assert arm.commands[-1] == P.CMD_BRAKE, arm.commands
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
+        again.bind(tuple(cfg.bus.local))
+    assert not sock.exists()
+    assert len(writers) == 1 and not writers[0]._proc.is_alive()
+    assert records.read_text().count("\n") > 0
