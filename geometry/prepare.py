@@ -84,9 +84,13 @@ REMESH_RETRIES = 4
 REMESH_SHRINK = 0.8
 # a decimated surface's rim vertices go back onto the input's rim (the collapses of
 # edges at the rim moved it inward by up to half an edge); where the rim turns by more
-# than this over an edge's length either side, a corner, the nearest one goes onto the
-# corner, and the smoothing holds it there
-RIM_CORNER = np.radians(45.0)
+# than this, a corner, the nearest one goes onto the corner, and the smoothing holds it
+# there. The turn is taken between chords RIM_CORNER_CHORD of the rim's own edges long,
+# half a chord clear of the vertex either side: a cut along a grid's edges zigzags by
+# 45-90 degrees at every other vertex and by 30-45 over such chords (a circle cut from
+# right or equilateral grids), a square's corner by 79-90, chamfered by the cut or not
+RIM_CORNER = np.radians(60.0)
+RIM_CORNER_CHORD = 3.0
 # a rim vertex stays where the decimation put it if its move back would turn a face by
 # more than 60 degrees or make an angle below this (and below what the face had)
 RIM_MIN_ANGLE = np.radians(5.0)
@@ -879,9 +883,15 @@ def _rim_loop_ids(e: Int, n: int) -> Int:
     return np.asarray(connected_components(g, directed=False)[1], dtype=np.int64)
 
 
-def rim_corners(V: Float, F: Int, h: float) -> Int:
-    """Rim vertices where the rim turns by more than RIM_CORNER between its chords to the
-    rim points an arc length ``h`` before and after, the most turning within ``h``."""
+def rim_corners(V: Float, F: Int, h: float, chamfer: float | None = None) -> Int:
+    """Rim vertices at a corner: where the rim's chords of length L (RIM_CORNER_CHORD of
+    its median edge, at least ``h``, at most a 16th of its loop) that end L/2 before it
+    and start L/2 after it turn by more than RIM_CORNER; of such a corner's vertices
+    (within L of each other) the one where the chords to the rim points h before and
+    after it turn most, and given ``chamfer``, those within ``chamfer`` median edges as
+    near to where the corner's sides meet as the nearest (a corner the cut chamfered
+    has two of about the same turn: the smoothing holding one cuts the other off by a
+    third of an edge)."""
     out = []
     for lp in igl.boundary_loop_all(F):
         lp = np.asarray(lp, dtype=np.int64)
@@ -890,20 +900,63 @@ def rim_corners(V: Float, F: Int, h: float) -> Int:
         total = float(step.sum())
         if total <= 4 * h:
             continue
+        edge = float(np.median(step))
+        # (at most a 16th of the loop: a circle's chords so far apart turn by 45 degrees,
+        # a circle of 34 edges turns by 61 over chords of 3 edges)
+        L = min(max(h, RIM_CORNER_CHORD * edge), total / 16)
         s = np.concatenate([[0.0], np.cumsum(step)[:-1]])
         S, Q = np.concatenate([s - total, s, s + total]), np.vstack([P, P, P])
-        u = P - np.column_stack([np.interp(s - h, S, Q[:, k]) for k in range(3)])
-        w = np.column_stack([np.interp(s + h, S, Q[:, k]) for k in range(3)]) - P
-        cos = np.einsum("ij,ij->i", u, w) / (
-            np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1) + 1e-300
-        )
-        turn = np.arccos(np.clip(cos, -1.0, 1.0))
-        turn3 = np.concatenate([turn, turn, turn])
-        for i in np.flatnonzero(turn > RIM_CORNER):
-            lo, hi = np.searchsorted(S, [s[i] - h, s[i] + h], side="left")
-            if turn[i] >= turn3[lo : hi + 1].max():
+        a0, a1 = _along(S, Q, s - 1.5 * L), _along(S, Q, s - 0.5 * L)
+        b0, b1 = _along(S, Q, s + 0.5 * L), _along(S, Q, s + 1.5 * L)
+        corner = np.flatnonzero(_turn(a1 - a0, b1 - b0) > RIM_CORNER)
+        window = np.searchsorted(S, np.column_stack([s - L, s + L]), side="left")[corner]
+        off = np.full(len(P), np.inf)
+        ahead = np.linspace(0.5 * L, 2.0 * L, 16)
+        for i in corner if chamfer is not None else ():
+            # the corner's sides seen from this vertex: lines fitted to the rim from L/2
+            # to 2L before and after it (a chord's two points are a zigzag's, not a side's)
+            X = _meet(*_line(_along(S, Q, s[i] - ahead)), *_line(_along(S, Q, s[i] + ahead)))
+            off[i] = np.linalg.norm(P[i] - X[0])
+        sharp = np.full(len(P), -1.0)
+        sharp[corner] = _turn(P - _along(S, Q, s - h), _along(S, Q, s + h) - P)[corner]
+        off3, sharp3 = np.concatenate([off, off, off]), np.concatenate([sharp, sharp, sharp])
+        for i, (lo, hi) in zip(corner, window, strict=True):
+            if sharp[i] >= sharp3[lo : hi + 1].max() or (
+                chamfer is not None and off[i] <= off3[lo : hi + 1].min() + chamfer * edge
+            ):
                 out.append(int(lp[i]))
     return np.asarray(out, dtype=np.int64)
+
+
+def _line(X: Float) -> tuple[Float, Float]:
+    """Two points (1, 3) of the least-squares line through the points X (K, 3)."""
+    c = X.mean(axis=0)
+    d = np.linalg.svd(X - c)[2][0]
+    return c[None], (c + d)[None]
+
+
+def _meet(a0: Float, a1: Float, b0: Float, b1: Float) -> Float:
+    """Where the lines through a0, a1 and through b0, b1 (rows, (K, 3)) meet: the
+    midpoint of their closest points (they are not parallel)."""
+    d1, d2, r = a1 - a0, b1 - b0, a0 - b0
+    a, b, c = (np.einsum("ij,ij->i", x, y) for x, y in ((d1, d1), (d1, d2), (d2, d2)))
+    d, e = np.einsum("ij,ij->i", d1, r), np.einsum("ij,ij->i", d2, r)
+    den = np.maximum(a * c - b * b, np.finfo(float).tiny)
+    t, u = (b * e - c * d) / den, (a * e - b * d) / den
+    return np.asarray(0.5 * (a0 + t[:, None] * d1 + b0 + u[:, None] * d2))
+
+
+def _along(S: Float, Q: Float, t: Float) -> Float:
+    """The points (K, 3) at arc lengths t of the polyline Q whose vertices are at S."""
+    return np.column_stack([np.interp(t, S, Q[:, k]) for k in range(3)])
+
+
+def _turn(u: Float, w: Float) -> Float:
+    """The angle between the rows of u and w (K, 3), rad."""
+    cos = np.einsum("ij,ij->i", u, w) / (
+        np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1) + 1e-300
+    )
+    return np.asarray(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def split_long_edges(V: Float, F: Int, max_edge: float, where: str) -> tuple[Float, Int]:
@@ -965,7 +1018,8 @@ def split_long_edges(V: Float, F: Int, max_edge: float, where: str) -> tuple[Flo
 def smooth(V: Float, F: Int, iterations: int) -> Float:
     """Taubin lambda|mu smoothing (trimesh) with uniform weights; rim vertices average
     their two rim neighbours only, so an open surface does not shrink from its rim, and
-    its corners (``rim_corners`` at the median edge) stay."""
+    its corners (``rim_corners`` at the median edge, each with the vertices of its
+    chamfer) stay."""
     if iterations <= 0:
         return V
     n = len(V)
@@ -983,7 +1037,7 @@ def smooth(V: Float, F: Int, iterations: int) -> Float:
     # (a square's by 0.6 of an edge in 40 steps)
     held = np.zeros(n, dtype=bool)
     if len(bnd):
-        held[rim_corners(V, F, float(np.median(igl.edge_lengths(V, F))))] = True
+        held[rim_corners(V, F, float(np.median(igl.edge_lengths(V, F))), chamfer=1.0)] = True
     keep &= ~held[i]
     i = np.concatenate([i[keep], np.flatnonzero(held)])
     j = np.concatenate([j[keep], np.flatnonzero(held)])
