@@ -13,13 +13,15 @@ biased and the joints have friction.
 
 The emulator is the clock: each cycle it sends an ArmState, waits for the answer,
 applies it and steps the physics. ``lockstep``: it waits until the torque arrives or
-``wait_s`` passes (a missed cycle). ``realtime``: the states leave on an absolute
-schedule, one a period, and the physics step runs as soon as the answer is in, so that
-the next state is ready at its tick; when no answer has come by the last moment that
-still lets the step end before the next tick (the period less twice the step's running
-cost), it steps with the torque it holds while the controller computes, and an answer
-in the rest of the period still counts as on time and drives the next step (as a drive
-applies a command that came after its sample at the next one). Drive-side
+``wait_s`` passes (a missed cycle); a state its fault injection dropped has no answer
+to wait for, and is a missed cycle at once. ``realtime``: the states leave on an
+absolute schedule, one a period, and the physics step runs as soon as the answer is
+in, so that the next state is ready at its tick; when no answer has come by the last
+moment that still lets the step end before the next tick (the period less twice the
+step's running cost), it steps with the torque it holds while the controller
+computes, and an answer in the rest of the period still counts as on time and drives
+the next step (as a drive applies a command that came after its sample at the next
+one). Drive-side
 watchdog, as on a real arm: no valid enabled torque for ``t_wd`` of simulated time ->
 brakes engage (joints come to rest and hold) and status reports it; only a Lifecycle
 reset followed by enable releases them (``t_wd`` at least one period: ``EmulatorConfig``).
@@ -233,6 +235,7 @@ class Emulator:
         )
         self.sensor = Sensor(real.sensor if real else None, rng("sensor"))
         self._answered = False  # the current state's answer has been taken
+        self._went_out = False  # the current state was sent (not dropped by the injection)
         self._physics_s = 0.0  # realtime: the physics step's wall-clock cost, a decaying max
         self._cycle = (0.0, False)  # wall clock at the state's send, drives enabled
         self._friction = self.m.dof_frictionloss.copy()
@@ -332,6 +335,8 @@ class Emulator:
         return np.asarray(np.clip(w, -lim, lim), dtype=np.float64)
 
     def _send_state(self) -> None:
+        """The state out, as the fault injection has it (``_went_out``: any copy of it;
+        an attribute, not a return value, for subclasses that wrap this)."""
         st = P.ArmState(
             self.seq % 256,
             self.status(),
@@ -346,6 +351,7 @@ class Emulator:
         for payload in copies:
             self.link.send(P.STATE_ID, payload)
         self.seq += 1
+        self._went_out = bool(copies)
 
     def _handle(self, fid: int, data: bytes) -> bool:
         """Process one frame; True if it was the torque answer to the current state."""
@@ -408,7 +414,11 @@ class Emulator:
         if realtime:  # the last moment the physics step can start and end before the tick
             self._receive(next_tick - 2.0 * self._physics_s, to_answer=True)
         else:
-            self._receive(sent + self.cfg.wait_s, to_answer=True)
+            # lockstep stands in for an arm that runs at the controller's pace: a state
+            # lost on the way costs a real arm its period, nothing the controller
+            # computes, and waiting for its answer made the link's loss a silent arm to
+            # the service's watchdog (what is queued is still taken)
+            self._receive(sent + (self.cfg.wait_s if self._went_out else 0.0), to_answer=True)
         enabled = self.enabled
         began = time.monotonic()
         self.since_torque += self.dt

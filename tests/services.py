@@ -1,10 +1,13 @@
 """The service config the two-process tests (``meshimp run`` + ``meshimp sim`` over UDP
-on loopback) start from: tests/test_hil.py, tests/test_redteam_s17_bus.py."""
+on loopback) start from: tests/test_hil.py, tests/test_redteam_s17_bus.py; and the
+waits that let a lockstep pair ride out a process the machine does not run for a
+while (``ride_out_stalls``)."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -12,6 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import pytest
 import yaml
 
 from meshimp.bridge.udp import write_key
@@ -57,6 +61,74 @@ def hil_config(
     path = tmp_path / name
     path.write_text(yaml.safe_dump(cfg))
     return path
+
+
+# Either process of a lockstep pair may go unscheduled for a second on a loaded 2-core
+# machine. The limits as deployed FAULT on that, as a real arm must; a test that is not
+# about timing or the watchdogs rides it out with these waits (missed_cycles stays 3):
+# - a stopped arm: the service waits a second for each state before a miss, a silence
+#   of 3 s before the FAULT;
+# - a stopped service: the arm waits half a second for each answer, so the service
+#   finds a state per half second queued, the stale ones misses (and its own windows
+#   count the stop by its clock, a second each): stopped up to 1.5 s it goes on. The
+#   drives' watchdog counts arm time, three cycles, inside t_wd.
+# A state the arm does not get answered costs it the whole wait: a sim must not run on
+# after its service (``stop``), nor a test inject much corruption.
+RIDE_OUT_S = {"service": 1.0, "arm": 0.5}
+
+
+def ride_out_stalls(config: Path) -> Path:
+    """The lockstep config file ``config`` with ``RIDE_OUT_S``'s waits (rewritten in
+    place; returned)."""
+    cfg = yaml.safe_load(config.read_text())
+    config.write_text(yaml.safe_dump(riding_out_stalls(cfg)))
+    return config
+
+
+def riding_out_stalls(cfg: dict[str, Any]) -> dict[str, Any]:
+    """A lockstep service config (as a dict) with ``RIDE_OUT_S``'s waits, the rest as
+    it was."""
+    assert cfg["emulator"]["timing"] == "lockstep", "realtime: the waits are the arm's period"
+    periods = RIDE_OUT_S["service"] * float(cfg["control"]["rate_hz"])
+    return {
+        **cfg,
+        "watchdog": {**cfg.get("watchdog", {}), "wait_factor": min(periods, 10_000.0)},
+        "emulator": {**cfg["emulator"], "wait_s": RIDE_OUT_S["arm"]},
+    }
+
+
+def demo_rides_out_stalls(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``meshimp.demo``'s pair (``demo.run``, in this process) on ``RIDE_OUT_S``'s waits:
+    its config as ``loopback_config`` writes it, then ``ride_out_stalls``. (The demo
+    stops its sim itself once the service is done.)"""
+    from meshimp import demo
+
+    written = demo.loopback_config
+
+    def patient(tmp: Path, source: Path = demo.DEMO_CONFIG) -> Path:
+        return ride_out_stalls(written(tmp, source))
+
+    monkeypatch.setattr(demo, "loopback_config", patient)
+
+
+def stop(sim: subprocess.Popen[str], timeout: float = 120.0) -> str:
+    """Ends a ``meshimp sim`` that outlived its service (SIGTERM: it writes its truth
+    and its summary as at the end of a ``--duration``): its stdout. A lockstep arm
+    with nobody answering steps once per wait, so it is stopped, not given a
+    duration longer than the service's."""
+    sim.send_signal(signal.SIGTERM)
+    out, _ = sim.communicate(timeout=timeout)
+    return out
+
+
+def ended(
+    run: subprocess.Popen[str], sim: subprocess.Popen[str], timeout: float = 600.0
+) -> tuple[str, str, str]:
+    """The service's stdout and stderr once it ended (its ``--duration``), then the sim
+    stopped (``stop``), its stdout; whatever fails on the way, neither is left running."""
+    with reaped(run, sim):
+        out, err = run.communicate(timeout=timeout)
+        return out, err, stop(sim)
 
 
 def meshimp(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:

@@ -20,6 +20,7 @@ from meshimp.control.modes import Controller
 from meshimp.hw_sim.emulator import Emulator
 from meshimp.schema import validate
 from meshimp.sim import emulator_config
+from tests.services import riding_out_stalls
 
 CONTACT_N = 0.2  # N: the demo's threshold for "in contact"
 SETTLE_S = 3.0  # s: the landing and the mode's approach, not scored (as the demo)
@@ -98,8 +99,10 @@ class Run(NamedTuple):
 
 def closed_loop(cfg_data: dict[str, Any], seconds: float) -> Run:
     """Emulator and service loop (the config's controller, as ``meshimp run`` builds
-    it) for ``seconds`` of arm time."""
-    cfg = validate(cfg_data)
+    it) for ``seconds`` of arm time. With the waits that ride out a stall of this
+    process (``tests.services.RIDE_OUT_S``): the service's clock runs on while it is not
+    scheduled between two states, and counts that as misses."""
+    cfg = validate(riding_out_stalls(cfg_data))
     controller = build_controller(cfg)
     q0 = np.array(cfg.emulator.q_start)
     controller.warm_up(q0)

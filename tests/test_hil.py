@@ -12,6 +12,7 @@ import struct
 import subprocess
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -20,17 +21,55 @@ import yaml
 
 from meshimp import demo, realtime
 from meshimp.bridge import ctl
+from meshimp.hw_sim.emulator import Emulator, EmulatorConfig
 from meshimp.hw_sim.faults import Injection, Injector
 from tests.recordings import columns
-from tests.services import hil_config, meshimp, reaped
+from tests.services import (
+    demo_rides_out_stalls,
+    ended,
+    hil_config,
+    meshimp,
+    reaped,
+    ride_out_stalls,
+    stop,
+)
+from tests.test_emulator_timing import Clock, ScriptedController, clock  # noqa: F401 - the fixture
 
 ROOT = Path(__file__).resolve().parent.parent
 FORCE = 3.0
 
 
+@pytest.fixture(autouse=True)
+def _none_left_running(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """Every process a test here starts is killed and reaped when the test ends, however
+    it ends: a sim runs until it is stopped (``stop``), and a failure before that left
+    it stepping for good."""
+    started: list[subprocess.Popen[str]] = []
+    start = meshimp
+
+    def spawn(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
+        started.append(start(*args, env=env))
+        return started[-1]
+
+    monkeypatch.setitem(globals(), "meshimp", spawn)
+    yield
+    with reaped(*started):
+        pass
+
+
 @pytest.fixture()
 def config(tmp_path: Path) -> Path:
+    """The lockstep pair's config, its waits as deployed: 0.3 s without either process
+    FAULTs (the fixture other files import). Tests here that are not about timing or
+    the watchdogs take ``patient``."""
     return hil_config(tmp_path, force=FORCE)
+
+
+@pytest.fixture()
+def patient(config: Path) -> Path:
+    """The lockstep pair's config with the waits that ride out a second without either
+    process (``tests.services.RIDE_OUT_S``)."""
+    return ride_out_stalls(config)
 
 
 def _start_service(config: Path, *args: str) -> subprocess.Popen[str]:
@@ -57,16 +96,18 @@ def _truth(path: Path) -> dict[str, np.ndarray]:
     return {k: np.array(v) for k, v in json.loads(path.read_text()).items()}
 
 
-def test_hands_on_holds_the_force_and_a_hand_slides_the_probe(config: Path, tmp_path: Path) -> None:
+def test_hands_on_holds_the_force_and_a_hand_slides_the_probe(
+    patient: Path, tmp_path: Path
+) -> None:
+    config = patient
     push = {"start": 2.0, "end": 2.5, "force": [0.0, 10.0, 0.0]}  # a hand, 10 N sideways
     _with(config, emulator={"hand": [push]})
     truth = tmp_path / "truth.json"
-    sim = meshimp("sim", "--config", str(config), "--duration", "3.5", "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
     run = meshimp("run", "--config", str(config), "--enable", "--duration", "3.4")
-    out, err = run.communicate(timeout=300)
+    out, err, _ = ended(run, sim)
     status = json.loads(out)
     assert status["faults"] == 0, err
-    sim.communicate(timeout=300)
     tr = _truth(truth)
     t, tip, pen = tr["t"], tr["tip"], tr["penetration"]
     settled = (t > 1.5) & (t < 2.0)
@@ -83,18 +124,17 @@ def test_hands_on_holds_the_force_and_a_hand_slides_the_probe(config: Path, tmp_
 
 
 def test_a_rerun_recording_draws_the_probe_where_the_emulator_has_it(
-    config: Path, tmp_path: Path
+    patient: Path, tmp_path: Path
 ) -> None:
     """``meshimp run --telemetry F.rrd``: the service's recording (tool poses from the
     measured q through its own robot model) against the emulator's MuJoCo truth of the
     tip, at the same arm times."""
-    truth, rrd = tmp_path / "truth.json", tmp_path / "telemetry.rrd"
-    sim = meshimp("sim", "--config", str(config), "--duration", "2.1", "--truth", str(truth))
+    config, truth, rrd = patient, tmp_path / "truth.json", tmp_path / "telemetry.rrd"
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
     run = _start_service(config, "--duration", "2.0", "--telemetry", str(rrd))
-    out, err = run.communicate(timeout=300)
+    out, err, _ = ended(run, sim)
     status = json.loads(out)
     assert status["faults"] == 0 and status["telemetry_drops"] == 0, err
-    sim.communicate(timeout=300)
     tr = _truth(truth)
     tip = columns(rrd, "/world/tip")
     step = np.rint(np.array([x.total_seconds() for x in tip["time"]]) * 3000).astype(int)
@@ -119,17 +159,17 @@ def _voluntary_switches(pid: int) -> int:
 
 
 def test_a_busy_polling_service_never_sleeps_and_holds_the_force(
-    config: Path, tmp_path: Path
+    patient: Path, tmp_path: Path
 ) -> None:
     """``realtime.busy_poll`` on the last CPU: while states arrive, the loop never blocks
     (a waiting loop blocks once a cycle, some hundreds in the window here), and the
     probe reaches the force as with a waiting loop. ``realtime.cpu_latency_us`` holds
     while the service runs, and ends with it."""
-    cpu = max(os.sched_getaffinity(0))
+    config, cpu = patient, max(os.sched_getaffinity(0))
     _with(config, realtime={"busy_poll": True, "cpus": [cpu], "cpu_latency_us": 3})
     before = realtime.cpu_latency_in_force()  # None: not readable by this user
     truth = tmp_path / "truth.json"
-    sim = meshimp("sim", "--config", str(config), "--duration", "2.1", "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
     run = _start_service(config, "--duration", "2.0")
     assert run.stderr is not None
     for line in run.stderr:
@@ -141,9 +181,8 @@ def test_a_busy_polling_service_never_sleeps_and_holds_the_force(
     time.sleep(0.5)
     slept = _voluntary_switches(run.pid) - switches
     held = realtime.cpu_latency_in_force()
-    out, err = run.communicate(timeout=300)
+    out, err, _ = ended(run, sim)
     status = json.loads(out)
-    sim.communicate(timeout=300)
     assert status["faults"] == 0 and status["cycles"] > 5000, err
     assert slept < 20, f"the loop blocked {slept} times in 0.5 s while busy-polling"
     if before is not None:
@@ -185,8 +224,10 @@ def _states_to(peer: tuple[str, int], n: int) -> None:
             s.recv(4096)
 
 
-def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Path) -> None:
-    sock = tmp_path / "ctl.sock"
+def test_kill_the_service_mid_scan_brakes_within_t_wd(patient: Path, tmp_path: Path) -> None:
+    """The drives' watchdog counts arm time; the waits ride out stalls, which would
+    brake the arm before the kill (a FAULT's brake request) and leave nothing to test."""
+    config, sock = patient, tmp_path / "ctl.sock"
     cfg = yaml.safe_load(config.read_text())
     cfg["control"].update(
         stiffness=[2500, 2500, 1000, 50, 50],
@@ -203,14 +244,15 @@ def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Pa
         # machine took longer than the 10 s of wall time once given to get there)
         _wait_arm_time(sock, 3.0, timeout=600.0)
         assert run.poll() is None, run.stderr.read() if run.stderr else ""
+        alive = ctl.send(sock, {"cmd": "status"}, 60.0)["status"]
+        assert alive["state"] == "active", alive  # scanning, not braked by a FAULT
         os.kill(run.pid, signal.SIGKILL)
         run.wait(timeout=30)
-        # the arm steps on unanswered (50 ms a cycle in lockstep) and brakes after t_wd,
-        # 9 cycles: 30 of its datagrams to the dead service's address, not 2 s of wall
-        # time
-        _states_to(tuple(cfg["bus"]["local"]), 30)
-        sim.send_signal(signal.SIGTERM)
-        sim.communicate(timeout=120)
+        # the arm steps on unanswered (a wait a cycle in lockstep) and brakes after
+        # t_wd, 9 cycles: 15 of its datagrams to the dead service's address (states,
+        # and a heartbeat every 30), not a time
+        _states_to(tuple(cfg["bus"]["local"]), 15)
+        stop(sim)
     tr = _truth(truth)
     answered = tr["answered"].astype(bool)
     last = int(np.flatnonzero(answered)[-1])  # the last cycle the service answered
@@ -223,7 +265,9 @@ def test_kill_the_service_mid_scan_brakes_within_t_wd(config: Path, tmp_path: Pa
     assert after.max() <= max(before.max(), 0.5) * 1.5  # no force spike while braking
 
 
-def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(config: Path) -> None:
+def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(patient: Path) -> None:
+    """The state watchdog's limit of 3 missed cycles, each a wait as long as it is."""
+    config = patient
     sim = meshimp("sim", "--config", str(config))
     run = meshimp("-v", "run", "--config", str(config), "--enable")
     with reaped(sim, run):
@@ -248,27 +292,22 @@ def test_kill_the_emulator_faults_the_service_and_it_sends_nothing_more(config: 
     assert c["sent"] <= c["received"] + 3
 
 
-LOSSY = {"drop_rate": 0.05, "gap_every": 4500, "gap_cycles": 6, "seed": 3}  # 2 ms gap at 1.5 s
-# the arm waits 0.1 s for the answer to a state (one it dropped too), the service 1 s for
-# a state: the gap's six waits, 0.6 s, within one of the service's. A service not run
-# for missed_cycles of the arm's waits finds as many states queued and FAULTs (the
-# stale ones are misses): 30 ms at the arm's 10 ms before, 0.3 s now; an arm not run
-# for three of the service's waits FAULTs it too. Neither is under test here
-LOSSY_WAITS = {"emulator": {"wait_s": 0.1}, "watchdog": {"wait_factor": 3000}}
+# 2 ms gap at 1.5 s. The arm sends the state after a dropped one at once (it has no
+# answer to wait for), so the waits that ride out stalls cost the loss nothing, and the
+# service counts the loss by the seq, not by its clock
+LOSSY = {"drop_rate": 0.05, "gap_every": 4500, "gap_cycles": 6, "seed": 3}
 
 
 def test_loss_and_2ms_gaps_fault_cleanly_with_the_default_3_cycle_limit(
-    config: Path, tmp_path: Path
+    patient: Path, tmp_path: Path
 ) -> None:
     """A 2 ms gap is 6 cycles at 3 kHz, twice the default limit: the service FAULTs at
     the gap (brake request, zero torque), and the probe stays put with no force spike."""
-    _with(config, **LOSSY_WAITS)
-    _with(config, emulator={"faults": LOSSY})
+    config = _with(patient, emulator={"faults": LOSSY})
     truth = tmp_path / "truth.json"
     run = _start_service(config, "--duration", "2.5")
-    sim = meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth))
-    out, err = run.communicate(timeout=300)
-    sim.communicate(timeout=300)
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
+    out, err, _ = ended(run, sim)
     status = json.loads(out)
     assert status["faults"] == 1 and "6 state frames missing" in status["last_fault"], err
     tr = _truth(truth)
@@ -281,22 +320,22 @@ def test_loss_and_2ms_gaps_fault_cleanly_with_the_default_3_cycle_limit(
 
 
 def test_loss_gaps_duplicates_and_corruption_within_a_10_cycle_limit_hold_the_force(
-    config: Path, tmp_path: Path
+    patient: Path, tmp_path: Path
 ) -> None:
     """With the state timeout at 10 cycles (3.3 ms) the same loss rides through: the
     force stays within +-50% of the set-point, and every injected fault is counted."""
     faults = {**LOSSY, "duplicate_rate": 0.01, "corrupt_rate": 0.01}
     faults.update(delay_rate=0.01, delay_s=0.002)  # lockstep: late, but waited for
-    _with(config, **LOSSY_WAITS)
-    _with(config, emulator={"faults": faults}, watchdog={"missed_cycles": 10})
+    # (a corrupted state is sent: the arm waits out wait_s for an answer that does not
+    # come, for one state in a hundred here)
+    config = _with(patient, emulator={"faults": faults}, watchdog={"missed_cycles": 10})
     truth = tmp_path / "truth.json"
     run = _start_service(config, "--duration", "2.5")
-    sim = meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth))
-    out, err = run.communicate(timeout=300)
-    sim_out, _ = sim.communicate(timeout=300)
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
+    out, err, sim_out = ended(run, sim)
     status, injected = json.loads(out), json.loads(sim_out)["injected"]
     assert status["faults"] == 0, (status, err)
-    # the emulator ran 0.1 s longer: replay its (seeded) injection up to the service's
+    # the emulator ran on until stopped: replay its (seeded) injection up to the service's
     # last cycle for what reached the service
     replay = Injector(Injection(**faults))  # type: ignore[arg-type]
     for cycle in range(status["cycles"] + status["missed"]):
@@ -308,11 +347,52 @@ def test_loss_gaps_duplicates_and_corruption_within_a_10_cycle_limit_hold_the_fo
     assert status["bad_frames"] == replay.counts.corrupted > 0
     lost = replay.counts.dropped + replay.counts.corrupted
     # a skipped stale state is a miss too; a wait that timed out counts once even when the
-    # state then arrives (the emulator process was not scheduled for 100 ms, say)
+    # state then arrives (the emulator process was not scheduled for a second, say)
     assert lost + status["stale"] <= status["missed"] <= lost + status["stale"] + status["timeouts"]
     tr = _truth(truth)
     contact = tr["contact_force"][(tr["t"] > 1.2) & (tr["t"] < 2.4)]
     assert np.abs(contact - FORCE).max() < 0.5 * FORCE
+
+
+def test_the_lockstep_arm_waits_for_no_answer_to_a_state_it_dropped(
+    clock: Clock,  # noqa: F811 - the fixture
+) -> None:
+    """A state the emulator's own injection dropped never reached the controller: no
+    answer can come, and a lockstep arm that waited ``wait_s`` for one turned a lossy
+    link into a silent arm (the service's wall-clock watchdog timed out during a gap,
+    FAULTing on silence rather than on the frames missing). The cycle is missed at
+    once, on the emulator's clock; the drives' watchdog still counts it in arm time."""
+    robot = ROOT / "config/robots/miro.xml"
+    rate, wait_s = 1000.0, 10.0
+
+    def arm(gap_cycles: int) -> Emulator:
+        cfg = EmulatorConfig(
+            robot=robot,
+            rate_hz=rate,
+            phantom_position=(0.55, 0.0, 0.0),
+            timing="lockstep",
+            wait_s=wait_s,
+            t_wd=0.003,
+            faults={"gap_every": 10, "gap_cycles": gap_cycles},  # states 10 - n .. 9
+        )
+        controller = ScriptedController(clock, {})
+        emu = Emulator(cfg, controller)
+        controller.hold = emu.d.qfrc_bias.copy()
+        return emu
+
+    emu, start = arm(2), clock.now
+    for _ in range(12):
+        emu.step()
+    assert emu.injector.counts.dropped == 2
+    answered = np.array(emu.truth.answered)
+    assert list(np.flatnonzero(~answered)) == [8, 9] and emu.missed == 2
+    assert not emu.watchdog  # 2 ms without torque < t_wd = 3 ms
+    waited = clock.now - start
+    assert waited < 1.0, f"the arm waited {waited:.1f} s of its clock for the dropped states"
+    emu = arm(5)
+    for _ in range(12):
+        emu.step()
+    assert emu.watchdog and emu.braked  # 5 cycles of arm time without torque: braked
 
 
 def _arm_time(sock: Path) -> float:
@@ -335,9 +415,9 @@ def _wait_arm_time(sock: Path, t: float, timeout: float = 120.0) -> None:
 
 
 def test_teleop_through_the_control_socket_moves_along_s_and_holds_on_deadman(
-    config: Path, tmp_path: Path
+    patient: Path, tmp_path: Path
 ) -> None:
-    sock, tele = tmp_path / "ctl.sock", tmp_path / "telemetry.jsonl"
+    config, sock, tele = patient, tmp_path / "ctl.sock", tmp_path / "telemetry.jsonl"
     cfg = yaml.safe_load(config.read_text())
     cfg["control"]["stiffness"] = [2500, 2500, 1000, 50, 50]
     # the commands below are paced by the wall clock, the deadman counts arm time, and the
@@ -396,7 +476,7 @@ DROP = [[4.0, 0.0], [4.03, -0.03], [4.8, -0.03], [5.6, 0.0]]  # the phantom drop
 
 @pytest.mark.parametrize("mode", ["autonomous", "mesh_ff", "cartesian_ff"])
 def test_contact_loss_impact_with_feedforward_baselines_and_none_with_impedance(
-    config: Path, tmp_path: Path, mode: str
+    patient: Path, tmp_path: Path, mode: str
 ) -> None:
     """Seed Sec. III-B: the phantom drops away by 30 mm mid-scan and comes back. The
     feed-forward baselines push on into the void and hit it; the impedance at a negative
@@ -405,7 +485,7 @@ def test_contact_loss_impact_with_feedforward_baselines_and_none_with_impedance(
     spec: dict[str, object] = {"trajectory": LISSAJOUS}
     if mode != "autonomous":
         spec["feedforward_n"] = FORCE
-    cfg = yaml.safe_load(config.read_text())
+    config, cfg = patient, yaml.safe_load(patient.read_text())
     cfg["control"].update(
         stiffness=[2500, 2500, 1000, 50, 50], initial_mode=mode, modes={mode: spec}
     )
@@ -416,9 +496,8 @@ def test_contact_loss_impact_with_feedforward_baselines_and_none_with_impedance(
     config.write_text(yaml.safe_dump(cfg))
     truth = tmp_path / "truth.json"
     run = _start_service(config, "--duration", "6.5")
-    sim = meshimp("sim", "--config", str(config), "--duration", "6.6", "--truth", str(truth))
-    out, err = run.communicate(timeout=600)
-    sim.communicate(timeout=600)
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
+    out, err, _ = ended(run, sim, 600)
     assert json.loads(out)["faults"] == 0, err
     tr = _truth(truth)
     t, f = tr["t"], tr["contact_force"]
@@ -484,8 +563,9 @@ class Loopback:
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="capturing and spoofing loopback needs root")
 def test_replayed_forged_foreign_and_truncated_datagrams_are_dropped_and_counted(
-    config: Path, tmp_path: Path
+    patient: Path, tmp_path: Path
 ) -> None:
+    config = patient
     port = yaml.safe_load(config.read_text())["bus"]["local"][1]  # the service's
     sock = tmp_path / "ctl.sock"
     config.write_text(config.read_text() + f"control_socket: {sock}\n")
@@ -526,9 +606,12 @@ def test_replayed_forged_foreign_and_truncated_datagrams_are_dropped_and_counted
     assert np.abs(tr["contact_force"][late] - FORCE).max() < 0.1 * FORCE
 
 
-def test_autonomous_lissajous_reaches_its_targets(tmp_path: Path) -> None:
+def test_autonomous_lissajous_reaches_its_targets(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The demo's scan (the README's main job), shortened: s tracked, force at the
     set-point of the negative distance, no contact loss, no fault."""
+    demo_rides_out_stalls(monkeypatch)
     s = demo.run(tmp_path, 12.0, lambda done, wall: None)
     assert s["faults"] == 0 and s["contact_loss_events"] == 0
     assert s["rmse_s1_mm"] < 2.0 and s["rmse_s2_mm"] < 2.0
@@ -565,11 +648,11 @@ def test_realtime_timing_runs_the_scan_over_udp(config: Path, tmp_path: Path) ->
 
 
 def test_hands_on_with_a_wrong_k_object_prior_estimates_it_and_reaches_the_force(
-    config: Path, tmp_path: Path
+    patient: Path, tmp_path: Path
 ) -> None:
     """k_O configured as 1500 N/m on a 3000 N/m phantom would rest at 3.75 N; estimated
     online from the F/T force and the penetration it converges to the 3 N set-point."""
-    cfg = yaml.safe_load(config.read_text())
+    config, cfg = patient, yaml.safe_load(patient.read_text())
     cfg["robot"]["tool_mass"] = 0.3  # the probe beyond the F/T sensor (miro.xml)
     cfg["control"]["modes"]["hands_on"] = {
         "force_n": FORCE,
@@ -578,10 +661,9 @@ def test_hands_on_with_a_wrong_k_object_prior_estimates_it_and_reaches_the_force
     }
     config.write_text(yaml.safe_dump(cfg))
     truth = tmp_path / "truth.json"
-    sim = meshimp("sim", "--config", str(config), "--duration", "3.0", "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
     run = meshimp("run", "--config", str(config), "--enable", "--duration", "2.9")
-    out, err = run.communicate(timeout=300)
-    sim.communicate(timeout=300)
+    out, err, _ = ended(run, sim)
     assert json.loads(out)["faults"] == 0, err
     tr = _truth(truth)
     late = (tr["t"] > 2.3) & (tr["t"] < 2.85)
@@ -617,22 +699,18 @@ def test_sim_refuses_a_watchdog_clamp_above_the_model_as_run_does(config: Path) 
 
 
 def test_a_40_n_hand_push_into_the_patient_trips_the_force_reflex_and_the_brakes_hold(
-    config: Path, tmp_path: Path
+    patient: Path, tmp_path: Path
 ) -> None:
     """A hand presses the probe into the patient with 40 N (below the F/T sensor, which
     reads what the arm holds against it): without the reflex the impedance yields and the
     patient takes 38.8 N (issue 15). The reflex FAULTs at reflex.max_force, the brakes
     hold the probe there against the hand."""
     push = {"start": 2.0, "end": 3.0, "force": [0.0, 0.0, -40.0]}
-    # the lockstep arm waits longer for an answer, the service longer for a state (0.5 s,
-    # more than the arm's 0.2): a loaded machine stalls either for 150 ms at times, three
-    # missed states that are not under test here
-    _with(config, emulator={"hand": [push], "wait_s": 0.2}, watchdog={"wait_factor": 1500})
+    config = _with(patient, emulator={"hand": [push]})
     truth = tmp_path / "truth.json"
-    sim = meshimp("sim", "--config", str(config), "--duration", "3.5", "--truth", str(truth))
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth))
     run = meshimp("-v", "run", "--config", str(config), "--enable", "--duration", "3.4")
-    out, err = run.communicate(timeout=300)
-    sim.communicate(timeout=300)
+    out, err, _ = ended(run, sim)
     status = json.loads(out)
     tr = _truth(truth)
     t, f, pen = tr["t"], tr["contact_force"], tr["penetration"]
@@ -657,13 +735,12 @@ def test_a_40_n_hand_push_into_the_patient_trips_the_force_reflex_and_the_brakes
 
 @pytest.mark.parametrize("how", ["estop flag", "drive fault in the config"])
 def test_the_arm_s_e_stop_and_drive_fault_fault_the_service_naming_them(
-    config: Path, tmp_path: Path, how: str
+    patient: Path, tmp_path: Path, how: str
 ) -> None:
     """The emulator's safety circuit drops the drives mid-contact (an e-stop from
     ``meshimp sim --estop-at``, a drive fault scripted in emulator.events): the service
     FAULTs at once with a log line naming it, and sends no torque after."""
-    args: list[str] = []
-    _with(config, emulator={"wait_s": 0.2}, watchdog={"wait_factor": 1500})  # (as above)
+    config, args = patient, list[str]()
     if how == "estop flag":
         args, named, bit = ["--estop-at", "2.0"], "e-stop", 0x04
     else:
@@ -671,10 +748,9 @@ def test_the_arm_s_e_stop_and_drive_fault_fault_the_service_naming_them(
         _with(config, emulator={"events": [event]})
         named, bit = "drive fault", 0x08
     truth = tmp_path / "truth.json"
-    sim = meshimp("sim", "--config", str(config), "--duration", "2.6", "--truth", str(truth), *args)
+    sim = meshimp("sim", "--config", str(config), "--truth", str(truth), *args)
     run = meshimp("-v", "run", "--config", str(config), "--enable", "--duration", "2.5")
-    out, err = run.communicate(timeout=300)
-    sim_out, _ = sim.communicate(timeout=300)
+    out, err, sim_out = ended(run, sim)
     status, emu = json.loads(out), json.loads(sim_out)
     assert status["faults"] == 1 and named in status["last_fault"], (status, err[-2000:])
     line = next(ln for ln in err.splitlines() if "FAULT:" in ln)

@@ -27,9 +27,9 @@ FAULTS = Injection.model_validate(
 def test_a_short_soak_accounts_for_every_state_and_keeps_memory_and_telemetry(
     tmp_path: Path,
 ) -> None:
-    """About 40 s here, most of it the two processes starting (the service loads its
-    numba kernels) and the arm waiting out its 200 ms for each dropped state: the
-    soak's checks on every fault kind."""
+    """The soak's checks on every fault kind. Its time is mostly the two processes
+    starting (the service loads its numba kernels) and the arm waiting out its wait for
+    the answer to each corrupted state (a dropped state has no answer to wait for)."""
     result = soak.run(3000, faults=FAULTS, out=tmp_path, rss_every_s=0.25)
     s = result.summary
     print(f"\n{json.dumps(s)}")
