@@ -13,6 +13,7 @@ import pwd
 import re
 import secrets
 import stat
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from io import BytesIO
@@ -832,8 +833,14 @@ def _check_ply_faces(raw: Any, data: bytes, name: str) -> None:
         V = np.column_stack([np.asarray(vd[c], dtype=np.float64) for c in "xyz"])
     except (KeyError, TypeError, ValueError):
         return
-    polygons = rows if rows is not None else list(faces)
-    folded = _first_fold([(j, np.asarray(f, np.int64)) for j, f in enumerate(polygons)], V)
+    if rows is None:
+        groups = [(np.arange(len(faces)), np.asarray(faces, np.int64))]
+    else:
+        groups = []
+        for k in np.unique(lengths[lengths > 3]).tolist():
+            at = np.flatnonzero(lengths == k)
+            groups.append((at, np.array([rows[j] for j in at], np.int64)))
+    folded = _first_fold(groups, V)
     if folded is not None:
         j, k = folded
         raise MeshFileError(f"{name}{where(j)}, of {k} corners: {_FOLD}")
@@ -851,23 +858,24 @@ _FOLD = (
 
 
 def _first_fold(
-    polygons: list[tuple[int, NDArray[np.int64]]], V: NDArray[np.float64]
+    groups: list[tuple[NDArray[np.int64], NDArray[np.int64]]], V: NDArray[np.float64]
 ) -> tuple[int, int] | None:
-    """The first of ``polygons`` (tag, vertex ids) of more than 3 corners whose fan from
-    its first corner, trimesh's triangulation, has a triangle facing against the
-    polygon's own normal (Newell's, the sum of its edges' cross products), as (tag,
-    corners); None if none. A convex polygon's fan lies inside it from any corner; a
-    concave one's fan from some corners covers the outside, folded (its triangles
-    sum to the polygon's area only with the outer ones counted negative): turned
-    against the normal by more than FOLD_COS says. Ids outside V are left to the
-    checks of the ids."""
-    by_size: dict[int, list[tuple[int, NDArray[np.int64]]]] = {}
-    for tag, ids in polygons:
-        if len(ids) > 3 and ids.min() >= 0 and ids.max() < len(V):
-            by_size.setdefault(len(ids), []).append((tag, ids))
+    """The first (by tag) polygon of ``groups`` (tags (m,), vertex ids (m, k) of
+    polygons of k corners) of more than 3 corners whose fan from its first corner,
+    trimesh's triangulation, has a triangle facing against the polygon's own normal
+    (Newell's, the sum of its edges' cross products), as (tag, corners); None if none.
+    A convex polygon's fan lies inside it from any corner; a concave one's fan from some
+    corners covers the outside, folded (its triangles sum to the polygon's area only
+    with the outer ones counted negative): turned against the normal by more than
+    FOLD_COS says. Polygons with ids outside V are left to the checks of the ids."""
     first: tuple[int, int] | None = None
-    for k, group in by_size.items():
-        P = V[np.stack([ids for _, ids in group])]  # (m, k, 3)
+    for tags, ids in groups:
+        k = ids.shape[1]
+        inside = (ids.min(axis=1) >= 0) & (ids.max(axis=1) < len(V))
+        if k <= 3 or not inside.any():
+            continue
+        tags, ids = tags[inside], ids[inside]
+        P = V[ids]  # (m, k, 3)
         Q = P - P[:, :1]  # (about the first corner: far from the origin, no cancellation)
         newell = np.cross(Q, np.roll(Q, -1, axis=1)).sum(axis=1)  # (m, 3)
         fan = np.cross(Q[:, 1:-1], Q[:, 2:])  # (m, k - 2, 3)
@@ -875,8 +883,8 @@ def _first_fold(
             np.linalg.norm(fan, axis=2) * np.linalg.norm(newell, axis=1)[:, None], 1e-300
         )
         bad = np.flatnonzero((cos < FOLD_COS).any(axis=1))
-        if bad.size and (first is None or group[bad[0]][0] < first[0]):
-            first = (group[bad[0]][0], k)
+        if bad.size and (first is None or int(tags[bad].min()) < first[0]):
+            first = (int(tags[bad].min()), k)
     return first
 
 
@@ -891,29 +899,48 @@ def _check_obj_polygons(data: bytes, text: str, name: str) -> None:
     words = np.add.reduceat(word, nl, dtype=np.int32)
     if not np.any(face & (words > 3)):
         return
-    vertices: list[list[str]] = []
-    polygons: list[tuple[int, list[int]]] = []
-    for k, line in enumerate(text.split("\n"), 1):
-        if line.startswith("v "):
-            vertices.append(line.split()[1:4])
-        elif line.startswith("f "):
-            w = line.split()[1:]
-            if len(w) > 3:
-                try:
-                    ids = [int(x.split("/", 1)[0]) for x in w]
-                except ValueError:
-                    return  # (trimesh read it: a form this look does not know)
-                polygons.append((k, [i - 1 if i > 0 else len(vertices) + i for i in ids]))
-    try:
-        V = np.array(vertices, dtype=np.float64)
-    except ValueError:
+    lines = text.split("\n")
+    is_v = np.fromiter((line.startswith("v ") for line in lines), bool, len(lines))
+    v_lines = [lines[i] for i in np.flatnonzero(is_v)]
+    counts = np.fromiter((len(line.split()) for line in v_lines), np.int64, len(v_lines))
+    if not len(v_lines) or np.any(counts != counts[0]) or counts[0] < 4:
+        return  # (vertices of mixed forms: trimesh's parse and the checks of the ids say)
+    V = _numbers(" ".join(line[2:] for line in v_lines), len(v_lines), int(counts[0]) - 1)
+    if V is None:
         return
-    if V.ndim != 2 or V.shape[1] != 3:
-        return
-    folded = _first_fold([(k, np.array(ids, np.int64)) for k, ids in polygons], V)
+    V = V[:, :3]
+    f_at = [i for i, line in enumerate(lines) if line.startswith("f ")]
+    corners = np.fromiter((len(lines[i].split()) - 1 for i in f_at), np.int64, len(f_at))
+    before = np.cumsum(is_v)  # (vertices up to each line: a negative index counts back)
+    polygons: list[tuple[NDArray[np.int64], NDArray[np.int64]]] = []
+    for k in np.unique(corners[corners > 3]).tolist():
+        at = [f_at[j] for j in np.flatnonzero(corners == k)]
+        # (the vertex of each corner: what precedes its first slash)
+        ids = _numbers(re.sub(r"/\S*", "", " ".join(lines[i][2:] for i in at)), len(at), k)
+        if ids is None or np.any(ids % 1):
+            return
+        ids = ids.astype(np.int64)
+        ids = np.where(ids > 0, ids - 1, ids + before[at][:, None])
+        polygons.append((np.array(at) + 1, ids))
+    folded = _first_fold(polygons, V)
     if folded is not None:
         k, n = folded
         raise MeshFileError(f"{name}:{k}: a face of {n} corners: {_FOLD}")
+
+
+def _numbers(text: str, rows: int, per_row: int) -> NDArray[np.float64] | None:
+    """The whitespace-separated words of ``text``, ``rows`` times ``per_row`` of them,
+    as (rows, per_row) numbers, or None if one is not a number (one C parse, not a
+    Python float() a word)."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # (numpy's on a word it cannot parse)
+            values = np.fromstring(text, dtype=np.float64, sep=" ")
+    except ValueError:
+        return None
+    if values.size != rows * per_row:  # (the parse stops at a word not a number)
+        return None
+    return values.reshape(-1, per_row)
 
 
 def _stl_suspect(data: bytes) -> bool:

@@ -373,8 +373,8 @@ def test_register_names_an_initial_guess_that_is_no_pose(
     whatever sin and cos make of it)."""
     points = tmp_path / "p.csv"
     points.write_text("x,y,z\n" + "0.5,0,0.1\n" * 6)
-    with pytest.raises(SystemExit) as stop:
-        main(["register", "--points", str(points), "--init", *init])
+    code = main(["register", "--points", str(points), "--init", *init])
     err = capsys.readouterr().err
-    assert stop.value.code == 2, err
-    assert "argument --init" in err.strip().splitlines()[-1], err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "--init" in lines[0] and "finite" in lines[0], err

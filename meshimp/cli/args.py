@@ -124,21 +124,6 @@ def positive_float(text: str) -> float:
     return v
 
 
-def within(limit: float) -> Callable[[str], float]:
-    """The type of a finite number of magnitude at most ``limit`` (an angle in degrees:
-    360; NaN and inf refused by name, not later as "must be finite" naming nothing)."""
-
-    def value(text: str) -> float:
-        v = float(text)
-        if not abs(v) <= limit:  # NaN too
-            raise argparse.ArgumentTypeError(
-                f"{text} is not a finite number in [-{limit:g}, {limit:g}]"
-            )
-        return v
-
-    return value
-
-
 def count(text: str) -> int:
     v = int(text)
     if v < 0:

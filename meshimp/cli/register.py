@@ -16,12 +16,26 @@ from meshimp.cli import args as args_
 from meshimp.geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
 from meshimp.geometry.register import MAX_RESIDUAL_MM
 
+INIT_LIMIT = 360.0  # the largest --init value: an angle of a turn, in degrees
+
 
 def command(args: argparse.Namespace) -> int:
     from meshimp.geometry.io import read_mesh, to_metres
     from meshimp.geometry.register import check, pose_matrix, read_points, register
     from meshimp.geometry.validate import as_arrays
 
+    # (nan or inf said "points and initial pose must be finite", naming neither; an angle
+    # of 1e300 degrees is whatever rotation sin and cos make of it. Metres within a
+    # turn's degrees are far past any reach, which the fit's check of the guess names)
+    odd = [f"{v:g}" for v in args.init if not abs(v) <= INIT_LIMIT]
+    if odd:
+        print(
+            f"meshimp register: error: --init {' '.join(odd)}: the initial guess is six finite "
+            f"numbers, the position in m and the angles in degrees, each at most {INIT_LIMIT:g} "
+            "in size",
+            file=sys.stderr,
+        )
+        return 2
     problem = None if args.write_config is None else args_.unwritable(args.write_config)
     if problem is not None:
         print(
@@ -202,9 +216,7 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--init",
         nargs=6,
-        # (one type for the six: metres within a turn's degrees are far past any reach,
-        # which the fit's own check of the guess refuses by name)
-        type=args_.within(360.0),
+        type=float,
         required=True,
         metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
         help="initial guess of the surface pose: position in m, xyz Euler angles in degrees "
