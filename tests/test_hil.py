@@ -139,7 +139,10 @@ def test_a_rerun_recording_draws_the_probe_where_the_emulator_has_it(
     tip = columns(rrd, "/world/tip")
     step = np.rint(np.array([x.total_seconds() for x in tip["time"]]) * 3000).astype(int)
     p = np.array([row[0] for row in tip["positions"]])
-    assert np.all(np.diff(step) == 1) and len(step) > 5000  # every ACTIVE cycle, 3 kHz
+    # every ACTIVE cycle, 3 kHz: a state the service skipped (stale behind a newer one
+    # after a stall of the service) is a missed cycle, not a record
+    skipped = np.diff(step) - 1
+    assert skipped.min() >= 0 and skipped.sum() <= status["missed"] and len(step) > 5000
     # The service counts arm time from the first state it reads; the emulator had been
     # stepping (braked) before that: find the emulator step of the service's first cycle.
     truth_tip = tr["tip"]
