@@ -1305,12 +1305,13 @@ def prepare_file(
     """
     from meshimp.geometry.io import UNITS, create, read_mesh, to_metres
     from meshimp.geometry.surface import SurfaceModel
-    from meshimp.geometry.validate import as_arrays
+    from meshimp.geometry.validate import as_arrays, require_fit_start
 
     p = Path(path)
     name, out_name = shown(p), shown(out)
     V, F = as_arrays(*read_mesh(p), name)
     V = to_metres(V, units, name)
+    require_fit_start(igl.edges(F), len(F), len(V), name)  # ("before"'s curvature too)
     o = Path(out)
     if o.suffix.lower() not in (".stl", ".obj", ".ply"):
         raise PrepareError(

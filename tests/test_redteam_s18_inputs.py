@@ -316,15 +316,12 @@ def test_a_broken_ascii_stl_facet_names_its_line(
 # -- owned elsewhere ---------------------------------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="geometry/prepare.py (surface_stats) -> differential.fill_from_neighbours raises "
-    "ValueError 'vertices without any well-estimated neighbour' on a mesh with no vertex "
-    "the curvature fit can start from: a traceback, not one line (prepare's owner)",
-)
 def test_mesh_prepare_of_one_triangle_is_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """prepare's "before" curvature of a mesh the fit cannot start on raised a
+    ValueError out of differential.fill_from_neighbours (mesh inspect refused it by
+    name): now the same refusal, validate.require_fit_start."""
     path = tmp_path / "one.obj"
     path.write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n")
     code = main(["mesh", "prepare", str(path), "--out", str(tmp_path / "out.obj")])
