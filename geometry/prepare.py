@@ -1268,12 +1268,23 @@ def _check(o: Options, where: str) -> None:
         )
 
 
-def surface_stats(V: Float, F: Int) -> dict[str, Any]:
-    """Vertices, faces, area and the curvature bound of a mesh (no topology needed)."""
+def surface_stats(V: Float, F: Int, where: str) -> dict[str, Any]:
+    """Vertices, faces, area and the curvature bound of a mesh (no topology needed).
+
+    Raises:
+        PrepareError: a piece of the mesh where no vertex has the neighbours the
+            curvature's fit needs (one triangle), named by ``where``.
+    """
     from meshimp.geometry.surface import recommended_d_max
 
-    shape, _ = differential.shape_operator(V, F)
-    curv = differential.robust_curvature(shape, V, F)
+    try:
+        shape, _ = differential.shape_operator(V, F)
+        curv = differential.robust_curvature(shape, V, F)
+    except ValueError as exc:  # (differential.fill_from_neighbours: nothing to spread from)
+        raise PrepareError(
+            f"{where}: too small for a surface model: {len(F)} faces, and in a piece of "
+            "them no vertex the curvature fit can start from (it needs 5 neighbours)"
+        ) from exc
     kappa_max = curv.kappa_max
     r_min = 1.0 / kappa_max if kappa_max > 0 else float("inf")
     return {
@@ -1305,13 +1316,12 @@ def prepare_file(
     """
     from meshimp.geometry.io import UNITS, create, read_mesh, to_metres
     from meshimp.geometry.surface import SurfaceModel
-    from meshimp.geometry.validate import as_arrays, require_fit_start
+    from meshimp.geometry.validate import as_arrays
 
     p = Path(path)
     name, out_name = shown(p), shown(out)
     V, F = as_arrays(*read_mesh(p), name)
     V = to_metres(V, units, name)
-    require_fit_start(igl.edges(F), len(F), len(V), name)  # ("before"'s curvature too)
     o = Path(out)
     if o.suffix.lower() not in (".stl", ".obj", ".ply"):
         raise PrepareError(
@@ -1319,12 +1329,12 @@ def prepare_file(
         )
     result = prepare(V, F, name, options)
     report = {"path": str(p), "out": str(o), "units": units, **result.report}
-    report["before"] = surface_stats(*result.reference)
+    report["before"] = surface_stats(*result.reference, name)
     try:
         model = SurfaceModel.from_arrays(result.V, result.F, use_cache=False, name=out_name)
     except MeshError as exc:  # pragma: no cover - prepare returns disks; named if not
         raise PrepareError(f"{name}: the prepared surface is refused: {exc}") from exc
-    after = surface_stats(model.V, model.F)
+    after = surface_stats(model.V, model.F, out_name)
     after.update(
         kappa_max_per_m=model.kappa_max, r_min_mm=model.r_min * 1e3, d_max_mm=model.d_max * 1e3
     )

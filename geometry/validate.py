@@ -149,7 +149,14 @@ def clean(
             f"{preview(np.flatnonzero(~vertex_ok))}"
         )
 
-    require_fit_start(edges, len(F), n, where)
+    # the curvature's quadric fit needs a vertex and MIN_FIT_NEIGHBOURS around it
+    # somewhere to start from (its estimate spreads from there); a triangle has none
+    degree = np.bincount(edges.ravel(), minlength=n)
+    if degree.max() < MIN_FIT_NEIGHBOURS:
+        raise EmptyMeshError(
+            f"{where}: too small for a surface model: {len(F)} faces and no vertex with "
+            f"{MIN_FIT_NEIGHBOURS} neighbours, which the curvature fit needs"
+        )
 
     n_comp, comp = connected_components(_face_adjacency(edge_of, len(F)), directed=False)
     if n_comp > 1:
@@ -249,19 +256,3 @@ def _count_loops(boundary: NDArray[np.int64], n_vertices: int) -> int:
     )
     _, label = connected_components(g, directed=False)
     return len(np.unique(label[np.unique(boundary)]))
-
-
-def require_fit_start(edges: NDArray[np.int64], faces: int, n: int, where: str) -> None:
-    """Refuse a mesh of ``n`` vertices and ``faces`` faces (its undirected ``edges``)
-    without a vertex of MIN_FIT_NEIGHBOURS neighbours: the curvature's quadric fit needs
-    one somewhere to start from (its estimate spreads from there); a triangle has none.
-
-    Raises:
-        EmptyMeshError: naming ``where``.
-    """
-    degree = np.bincount(np.asarray(edges).ravel(), minlength=n)
-    if n == 0 or degree.max() < MIN_FIT_NEIGHBOURS:
-        raise EmptyMeshError(
-            f"{where}: too small for a surface model: {faces} faces and no vertex with "
-            f"{MIN_FIT_NEIGHBOURS} neighbours, which the curvature fit needs"
-        )
