@@ -647,9 +647,10 @@ def require_can_fd(channel: str) -> None:
 
 
 def _check_can(bus: BusConfig) -> None:
-    """A CAN interface by ``bus.channel``, up, and CAN FD for the socketcan transport:
-    what open_link finds after the build otherwise (a down one: bound, then silence,
-    the arm's states never coming; eth0 or lo: refused by its MTU or the bind)."""
+    """A CAN interface by ``bus.channel``, up, and CAN FD (python-can's socketcan too:
+    it opens every bus as CAN FD): what open_link finds after the build otherwise (a
+    down one: bound, then silence, the arm's states never coming; eth0 or lo: refused
+    by its MTU or the bind)."""
     name, where = shown(bus.channel), f"bus.channel: {show(bus.channel)}"
     kind, flags, _ = _interface_here(bus.channel)
     if kind != ARPHRD_CAN:
@@ -662,8 +663,7 @@ def _check_can(bus: BusConfig) -> None:
             f"{where}: the interface is down (ip link set {name} up, or its unit: "
             "meshimp-can.service, deploy/README.md)"
         )
-    if bus.transport == "socketcan":
-        require_can_fd(bus.channel)
+    require_can_fd(bus.channel)
 
 
 def _no_inproc_link(bus: BusConfig) -> NoReturn:

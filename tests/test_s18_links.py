@@ -18,10 +18,11 @@ import can
 import numpy as np
 import pytest
 
+from meshimp.bridge import transport as transport_
 from meshimp.bridge.pythoncan import PythonCanTransport
 from meshimp.bridge.socketcan import SocketCanTransport
 from meshimp.bridge.telemetry_writer import TelemetryWriter
-from meshimp.bridge.transport import TransportError
+from meshimp.bridge.transport import BusConfig, TransportError, check_link
 from tests.services import ROOT, hil_config
 
 # lo's MTU (65536) as the one CAN FD check words it, naming the field and the fix
@@ -29,6 +30,29 @@ LO_NOT_FD = (
     "bus.channel: 'lo': MTU 65536, not CAN FD (72): ip link set lo type can bitrate "
     "1000000 dbitrate 5000000 fd on (vcan: ip link set lo mtu 72)"
 )
+
+
+@pytest.fixture()
+def lo_as_can(monkeypatch: pytest.MonkeyPatch) -> None:
+    """lo as the kernel reports it, but of CAN's link type (no vcan module here): its
+    real MTU, read by the ioctl, is no CAN FD one."""
+    real = transport_._interface
+    monkeypatch.setattr(
+        transport_, "_interface", lambda name: (transport_.ARPHRD_CAN, *real(name)[1:])
+    )
+
+
+def test_check_link_refuses_a_classic_can_interface_for_python_can_too(lo_as_can: None) -> None:
+    """python-can always opens CAN FD (``PYTHON_CAN_SET_BY["fd"]``): on its socketcan
+    interface a classic-CAN MTU makes the kernel refuse every frame, so check_link says
+    so before the build, as it does for the socketcan transport. Before, it passed it."""
+    for bus in (
+        BusConfig(transport="socketcan", channel="lo"),
+        BusConfig(transport="python-can", interface="socketcan", channel="lo"),
+    ):
+        with pytest.raises(TransportError) as exc:
+            check_link(bus, "controller")
+        assert str(exc.value) == LO_NOT_FD, bus.transport
 
 
 def test_the_transports_refuse_a_non_fd_interface_in_the_same_words(
