@@ -65,7 +65,7 @@ def _config(tmp: Path, rate_hz: float, faults: Injection) -> Path:
         "watchdog": {"missed_cycles": 3, "wait_factor": 1.0 * rate_hz, "overrun_budget": 0.01},
         "emulator": {
             "timing": "lockstep",
-            "wait_s": 0.5,  # (each dropped state costs the run this long)
+            "wait_s": 0.5,  # (each corrupted state costs the run this long; a dropped one not)
             "t_wd": 0.003,
             "k_object": 3000,
             "faults": faults.model_dump(),

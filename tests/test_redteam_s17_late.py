@@ -555,7 +555,8 @@ def test_a_can_interface_that_is_down_is_said_before_the_build(
     monkeypatch.setattr(transport_, "_interface", lambda name: (*down_can(name)[:1], 1, 16))
     with pytest.raises(TransportError, match=r"bus\.channel: 'lo'.*MTU 16"):
         check_link(bus, "controller")
-    check_link(BusConfig(transport="python-can", interface="socketcan", channel="lo"), "arm")
+    with pytest.raises(TransportError, match=r"bus\.channel: 'lo'.*MTU 16"):  # (s18: also)
+        check_link(BusConfig(transport="python-can", interface="socketcan", channel="lo"), "arm")
 
 
 # -- teleop --------------------------------------------------------------------------

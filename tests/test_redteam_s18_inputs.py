@@ -321,7 +321,7 @@ def test_mesh_prepare_of_one_triangle_is_one_line(
 ) -> None:
     """prepare's "before" curvature of a mesh the fit cannot start on raised a
     ValueError out of differential.fill_from_neighbours (mesh inspect refused it by
-    name): now the same refusal, validate.require_fit_start."""
+    name): now refused naming the mesh (prepare.surface_stats)."""
     path = tmp_path / "one.obj"
     path.write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n")
     code = main(["mesh", "prepare", str(path), "--out", str(tmp_path / "out.obj")])
