@@ -750,25 +750,25 @@ def _ascii_ply_defect(data: bytes) -> str | None:
         for row in range(count):
             if k >= len(rows):
                 return None  # (cut short: _check_ascii_ply's)
-            line, words = len(lines) + 2 + k, rows[k].split()
+            at, words = len(lines) + 2 + k, rows[k].split()
             k += 1
             for word in words:
                 try:
                     float(word)
                 except ValueError:
-                    return f"{line}: {element} {row}: {word[:40]!r} is not a number"
+                    return f"{at}: {element} {row}: {word[:40]!r} is not a number"
             want = 0
             for prop in props:
                 if prop[:1] == ["list"] and want < len(words):
                     n = float(words[want])
                     if not (n.is_integer() and n >= 0):
-                        return f"{line}: {element} {row}: list count {words[want]!r} is no count"
+                        return f"{at}: {element} {row}: list count {words[want]!r} is no count"
                     want += 1 + int(n)
                 else:
                     want += 1
             if len(words) != want:
                 return (
-                    f"{line}: {element} {row} has {len(words)} values, its header's "
+                    f"{at}: {element} {row} has {len(words)} values, its header's "
                     f"properties ({', '.join(p[-1] for p in props)}) {want}"
                 )
     return None
@@ -784,7 +784,8 @@ def _check_ply_faces(raw: Any, data: bytes, name: str) -> None:
         return
     order = list(raw)
     fd = raw["face"].get("data")
-    names = list(fd) if isinstance(fd, dict) else list(getattr(fd, "dtype", None).names or ())
+    dtype = getattr(fd, "dtype", None)
+    names = list(fd) if isinstance(fd, dict) else list(getattr(dtype, "names", None) or ())
     key = next((k for k in ("vertex_indices", "vertex_index") if k in names), None)
     if key is None and len(names) == 1:
         key = names[0]
@@ -919,9 +920,9 @@ def _check_obj_polygons(data: bytes, text: str, name: str) -> None:
         ids = _numbers(re.sub(r"/\S*", "", " ".join(lines[i][2:] for i in at)), len(at), k)
         if ids is None or np.any(ids % 1):
             return
-        ids = ids.astype(np.int64)
-        ids = np.where(ids > 0, ids - 1, ids + before[at][:, None])
-        polygons.append((np.array(at) + 1, ids))
+        given = ids.astype(np.int64)
+        index = np.where(given > 0, given - 1, given + before[at][:, None]).astype(np.int64)
+        polygons.append((np.array(at, dtype=np.int64) + 1, index))
     folded = _first_fold(polygons, V)
     if folded is not None:
         k, n = folded
