@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -133,14 +134,13 @@ def controller(tmp_path_factory: pytest.TempPathFactory) -> Any:
     return built
 
 
-@pytest.mark.parametrize("refuses", ["TelemetryWriter", "ServiceLoop", "ControlServer"])
-def test_a_part_that_refuses_after_the_link_opened_leaves_nothing_open(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, controller: Any, refuses: str
-) -> None:
-    """``meshimp run`` opens the link after the build, then the telemetry writer, the
-    loop and the control socket: one that refuses (a file it cannot write, a socket in
-    use) must leave the UDP port free and the writer's process ended. Before, the
-    writer's or the loop's refusal left both open until the process ended."""
+@pytest.fixture()
+def service(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, controller: Any
+) -> Iterator[tuple[Any, list[TelemetryWriter]]]:
+    """(the HIL config with a control socket, the telemetry writers ``run`` made) for
+    ``run.run_service`` in this process, with the module's controller; the signal
+    handlers it sets are put back after."""
     from meshimp import run
     from meshimp.schema import load
 
@@ -154,18 +154,34 @@ def test_a_part_that_refuses_after_the_link_opened_leaves_nothing_open(
             super().__init__(*args, **kwargs)
             writers.append(self)
 
+    monkeypatch.setattr(run, "TelemetryWriter", Kept)
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    yield cfg, writers
+    for sig, handler in handlers.items():
+        signal.signal(sig, handler)
+
+
+@pytest.mark.parametrize("refuses", ["TelemetryWriter", "ServiceLoop", "ControlServer"])
+def test_a_part_that_refuses_after_the_link_opened_leaves_nothing_open(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    service: tuple[Any, list[TelemetryWriter]],
+    refuses: str,
+) -> None:
+    """``meshimp run`` opens the link after the build, then the telemetry writer, the
+    loop and the control socket: one that refuses (a file it cannot write, a socket in
+    use) must leave the UDP port free and the writer's process ended. Before, the
+    writer's or the loop's refusal left both open until the process ended."""
+    from meshimp import run
+
+    cfg, writers = service
+
     def refused(*args: Any, **kwargs: Any) -> NoReturn:
         raise OSError(f"{refuses} refused")
 
-    monkeypatch.setattr(run, "TelemetryWriter", Kept)
     monkeypatch.setattr(run, refuses, refused)
-    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with pytest.raises(OSError, match=f"^{refuses} refused$") as exc:
-            run.run_service(cfg, False, 0.0, [str(tmp_path / "telemetry.jsonl")])
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
+    with pytest.raises(OSError, match=f"^{refuses} refused$") as exc:
+        run.run_service(cfg, False, 0.0, [str(tmp_path / "telemetry.jsonl")])
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
         again.bind(tuple(cfg.bus.local))  # (exc, held, keeps the failed frames alive)
     assert [w._proc.is_alive() for w in writers] == [False] * (refuses != "TelemetryWriter")
@@ -173,36 +189,20 @@ def test_a_part_that_refuses_after_the_link_opened_leaves_nothing_open(
 
 
 def test_a_run_that_ends_brakes_then_closes_every_part(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, controller: Any
+    tmp_path: Path, service: tuple[Any, list[TelemetryWriter]]
 ) -> None:
     """The order of the end, kept: the brake request goes out on the open link, then the
     link, the control socket and the telemetry writer close (the port free, the socket
     file gone, the writer's process ended, its file written)."""
     from meshimp import run
     from meshimp.bridge import protocol as P
-    from meshimp.schema import load
     from tests.test_run import Arm
 
-    monkeypatch.setenv("MESHIMP_LOCK_DIR", str(tmp_path))
+    cfg, writers = service
     sock, records = tmp_path / "ctl.sock", tmp_path / "telemetry.jsonl"
-    cfg = load(hil_config(tmp_path), {"control_socket": str(sock)})
-    monkeypatch.setattr(run, "build_controller", lambda _: controller)
-    writers: list[TelemetryWriter] = []
-
-    class Kept(TelemetryWriter):
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            super().__init__(*args, **kwargs)
-            writers.append(self)
-
-    monkeypatch.setattr(run, "TelemetryWriter", Kept)
-    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     arm = Arm(cfg, lambda arm: None)
     arm.start()
-    try:
-        status = run.run_service(cfg, True, 0.05, [str(records)])
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
+    status = run.run_service(cfg, True, 0.05, [str(records)])
     arm.join(30.0)
     assert arm.error is None, arm.error
     assert status["faults"] == 0 and arm.enabled > 0, status
