@@ -851,6 +851,7 @@ def _check_ply_faces(raw: Any, data: bytes, name: str) -> None:
 # (in a flat concave polygon: 180); one near 90 is a sliver along collinear corners of a
 # convex one, which the validation weighs as a sliver
 FOLD_COS = -0.5
+FOLD_AREA = 1e-3  # of the polygon's: a fan triangle below it is a sliver, not a fold
 _FOLD = (
     "its triangles from its first corner (as the reader makes them) fold over: it is not "
     "convex, or not flat, and read so it would be another surface; split it into "
@@ -883,7 +884,10 @@ def _first_fold(
         cos = np.einsum("mij,mj->mi", fan, newell) / np.maximum(
             np.linalg.norm(fan, axis=2) * np.linalg.norm(newell, axis=1)[:, None], 1e-300
         )
-        bad = np.flatnonzero((cos < FOLD_COS).any(axis=1))
+        # (a sliver folds nothing: a corner rounding left 1e-7 m on the concave side
+        # turns a zero-area fan triangle over, which validate names and prepare collapses)
+        sliver = np.linalg.norm(fan, axis=2) < FOLD_AREA * np.linalg.norm(newell, axis=1)[:, None]
+        bad = np.flatnonzero(((cos < FOLD_COS) & ~sliver).any(axis=1))
         if bad.size and (first is None or int(tags[bad].min()) < first[0]):
             first = (int(tags[bad].min()), k)
     return first

@@ -156,6 +156,26 @@ def test_convex_polygons_and_curved_quads_are_still_read(
         assert "faces           200" in _taken(capsys, path)
 
 
+def test_a_polygon_whose_fan_folds_only_a_sliver_is_the_slivers_case_not_a_fold(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A rim quad with a corner added on its outer edge, rounded 1e-7 m to the inside
+    (an exporter's six decimals do that about half the time): its fan turns a sliver of
+    no area over. That is no other surface: named as the sliver it is, which mesh
+    prepare collapses (red team helper-68: the fold check refused it, where mesh
+    prepare repaired it before)."""
+    V, ids = _bump()
+    a, b, c, d = _quad(ids, 0, 0)  # (a-b on the rim: j = 0)
+    inward = (V[c] + V[d]) / 2 - (V[a] + V[b]) / 2
+    m = (V[a] + V[b]) / 2 + 1e-7 * inward / np.linalg.norm(inward)
+    quads = [_quad(ids, i, j) for i in range(N) for j in range(N) if (i, j) != (0, 0)]
+    W = np.vstack([V, m])
+    path = _obj(tmp_path / "p.obj", W, [[a, len(V), b, c, d], *quads])
+    assert "fold over" not in _refused(capsys, path, "sliver", "mesh prepare collapses")
+    out = tmp_path / "out.obj"
+    assert main(["mesh", "prepare", str(path), "--out", str(out)]) == 0, capsys.readouterr().err
+
+
 # -- PLY faces ---------------------------------------------------------------------------
 
 
