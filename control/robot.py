@@ -214,13 +214,26 @@ class RobotModel:
     def reach(self) -> tuple[NDArray[np.float64], float]:
         """(centre, radius) of a ball the tool frame never leaves, in the world frame:
         the first joint's origin, and the sum of the distances from each joint's origin
-        to the next one's and to the tool (rigid links: the same at every q, so by the
-        triangle inequality no pose reaches further). An upper bound, not the arm's
+        to the next one's and to the tool (rigid links: the same at every q of revolute
+        joints, so by the triangle inequality no pose reaches further), plus the
+        furthest travel of a prismatic joint (a rail); a joint of another kind, or a
+        rail without limits, bounds nothing (inf). An upper bound, not the arm's
         workspace: for refusing a target no pose of the arm comes near."""
-        placements = self.model.jointPlacements
-        links = sum(float(np.linalg.norm(placements[j].translation)) for j in range(2, DOF + 1))
+        model = self.model
+        links = sum(
+            float(np.linalg.norm(model.jointPlacements[j].translation)) for j in range(2, DOF + 1)
+        )
+        travel = 0.0
+        for j in range(1, DOF + 1):
+            kind, q = model.joints[j].shortname(), model.joints[j].idx_q
+            if kind.startswith("JointModelP"):  # (PX, PY, PZ, PrismaticUnaligned)
+                travel += max(
+                    abs(float(model.lowerPositionLimit[q])), abs(float(model.upperPositionLimit[q]))
+                )
+            elif not kind.startswith("JointModelR"):  # (RX..RZ, RevoluteUnaligned, RUB*)
+                travel = float("inf")
         tool = float(np.linalg.norm(self.tool[3]))
-        return np.array(placements[1].translation), links + tool
+        return np.array(model.jointPlacements[1].translation), links + travel + tool
 
     def refresh_terms(self, q: NDArray[np.float64]) -> None:
         """Refresh ``terms`` at q (the control loop's call). crba in the world convention

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import igl
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -117,13 +118,14 @@ def _out_of_reach(surface: SurfaceModel, T: np.ndarray, robot: RobotModel) -> li
     scanner's frame, metres off its origin, or in other units than surface.units). The
     controller would pull the probe towards it at the torque limits."""
     centre, radius = robot.reach()
-    placed = surface.V @ T[:3, :3].T + T[:3, 3]
-    nearest = float(np.min(np.linalg.norm(placed - centre, axis=1)))
+    here = (centre - T[:3, 3]) @ T[:3, :3]  # (the centre in the mesh's frame)
+    squared, _, _ = igl.point_mesh_squared_distance(here[None, :], surface.V, surface.F)
+    nearest = float(np.sqrt(squared[0]))  # (to a face: a coarse patch's vertices may all be far)
     if nearest <= radius:
         return []
     return [
         f"surface: the mesh placed by surface.position and surface.rpy lies {nearest:.4g} m "
-        f"from the arm's first joint at its nearest vertex, beyond the tool's reach "
+        f"from the arm's first joint at its nearest point, beyond the tool's reach "
         f"({radius:.4g} m, {shown(robot.path)}): is the mesh in another frame (move it "
         "by surface.position) or in other units than surface.units?"
     ]

@@ -381,6 +381,55 @@ def test_register_refuses_a_config_whose_mesh_units_are_not_the_fits(
     assert config.read_text() == text
 
 
+def _config(tmp_path: Path, mesh: Path) -> Path:
+    """The shipped hands-on config with its mesh ``mesh`` and a key of its own."""
+    from meshimp.bridge.udp import write_key
+    from meshimp.config import path as shipped
+
+    key = tmp_path / "udp.key"
+    write_key(key)
+    text = shipped("hands_on.yaml").read_text()
+    text = text.replace("phantoms/torso.obj", str(mesh))
+    text = text.replace("robots/miro.xml", str(shipped("robots/miro.xml")))
+    text = text.replace("~/.config/meshimp/udp.key", str(key))
+    config = tmp_path / "far.yaml"
+    config.write_text(text)
+    return config
+
+
+def test_config_check_refuses_a_surface_out_of_the_arms_reach(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A mesh in a scanner's frame 1 km off its origin: only surface.position was held
+    to the reach (3 m), so config check OK'd it and run pulled the probe towards it at
+    the torque limits. Fails before 5f33def (build._out_of_reach)."""
+    V, ids = _bump()
+    mesh = _obj(tmp_path / "far.obj", V + [1e3, 0.0, 0.0], _triangles(ids))
+    code = main(["config", "check", str(_config(tmp_path, mesh))])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "surface: " in err and "beyond the tool's reach" in err, err
+
+
+def test_a_coarse_surface_within_reach_between_its_far_corners_is_taken() -> None:
+    """Two triangles 6 m square 0.3 m above MIRO's first joint: every vertex 4.25 m away,
+    the faces within reach (red team helper-68: the check looked at vertices only and
+    refused it); 500 m along x, refused."""
+    from types import SimpleNamespace
+
+    from meshimp.build import _out_of_reach
+    from meshimp.control.robot import RobotModel
+
+    robot = RobotModel(Path(__file__).resolve().parent.parent / "config" / "robots" / "miro.xml")
+    V = np.array([[-3.0, -3.0, 0.4], [3.0, -3.0, 0.4], [3.0, 3.0, 0.4], [-3.0, 3.0, 0.4]])
+    patch = SimpleNamespace(V=V, F=np.array([[0, 1, 2], [0, 2, 3]]))
+    assert _out_of_reach(patch, np.eye(4), robot) == []  # type: ignore[arg-type]
+    far = np.eye(4)
+    far[0, 3] = 500.0
+    (line,) = _out_of_reach(patch, far, robot)  # type: ignore[arg-type]
+    assert line.startswith("surface: ") and "beyond the tool's reach" in line, line
+
+
 @pytest.mark.parametrize("init", [["nan", *"00000"], [*"00000", "inf"], [*"000", "1e300", *"00"]])
 def test_register_names_an_initial_guess_that_is_no_pose(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], init: list[str]

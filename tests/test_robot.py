@@ -91,18 +91,46 @@ def test_a_second_robot_panda() -> None:
         assert np.allclose(dyn.J[:, i], np.concatenate([v, w]), atol=1e-6)
 
 
-@pytest.mark.parametrize("arm", ["miro", "panda"])
-def test_the_reach_bounds_every_pose_and_is_reached(arm: str) -> None:
+def _rail_urdf(path: Path) -> Path:
+    """A rail 2 m long (prismatic joint 1) under six revolute joints 0.1 m apart."""
+    inertial = (
+        '<inertial><mass value="1"/><inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" '
+        'ixz="0" iyz="0"/></inertial>'
+    )
+    links = "".join(f'<link name="l{i}">{inertial}</link>' for i in range(9))
+    joints = []
+    for i in range(1, 8):
+        kind, axis = ("prismatic", "1 0 0") if i == 1 else ("revolute", ("0 1 0", "0 0 1")[i % 2])
+        lower, upper = ("0", "2") if i == 1 else ("-2.9", "2.9")
+        joints.append(
+            f'<joint name="j{i}" type="{kind}"><parent link="l{i - 1}"/><child link="l{i}"/>'
+            f'<origin xyz="0 0 0.1"/><axis xyz="{axis}"/><limit lower="{lower}" '
+            f'upper="{upper}" effort="100" velocity="1"/></joint>'
+        )
+    joints.append(
+        '<joint name="tj" type="fixed"><parent link="l7"/><child link="l8"/>'
+        '<origin xyz="0 0 0.1"/></joint>'
+    )
+    path.write_text(f'<robot name="rail">{links}{"".join(joints)}</robot>')
+    return path
+
+
+@pytest.mark.parametrize("arm", ["miro", "panda", "rail"])
+def test_the_reach_bounds_every_pose_and_is_reached(arm: str, tmp_path: Path) -> None:
     """``reach`` (build's check of a surface no pose comes near) holds the tool's origin
     at uniformly drawn poses in the joint ranges and is near the furthest drawn (a bound
     far too large lets a surface out of reach through; one too small refuses a reachable
     one): within 2% on MIRO, whose joints lie on one line when stretched; within 15% on
     the Panda, whose offsets at joints 4-7 never line up (a sum of link lengths is
     loose there: it cannot refuse a reachable surface, and lets through one at most
-    0.15 m beyond)."""
+    0.15 m beyond); a rail's travel counted (red team helper-68: it was not, and a
+    surface 2 m along the rail was refused), the bound within 15% there too."""
     tight = 0.98
     if arm == "miro":
         robot = RobotModel(MIRO)
+    elif arm == "rail":
+        tight = 0.85
+        robot = RobotModel(_rail_urdf(tmp_path / "rail.urdf"), "l8")
     else:
         tight = 0.85
         fingers = {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0}
