@@ -67,6 +67,8 @@ ENV = "MESHIMP_LOCK_DIR"
 OWN_DIR = Path("/run/lock/meshimp")
 DEFAULT_DIR = Path("/run/lock")
 FALLBACK_DIR = Path("/tmp")
+# python-can's interfaces whose channel may be port@baud (their __init__ split it)
+PORT_AT_BAUD = ("slcan", "robotell")
 UDP_MULTICAST_PORT = 43113  # python-can's default for udp_multicast (its ``port``)
 PID_BYTES = 32  # more than any pid's digits: what is read of a holder's file
 PID_MAX = 2**22  # the kernel's largest pid_max: a larger number in the file is no pid
@@ -180,7 +182,7 @@ def _device(interface: str, channel: str) -> tuple[str, str] | None:
     lead to it; a path that is none (an adapter not plugged in) its real path, the
     links of its directories resolved. Not the interface: slcan and serial on one tty
     are one bus."""
-    if interface == "slcan" and "@" in channel:  # python-can's slcan: port@baud
+    if interface in PORT_AT_BAUD and "@" in channel:
         channel = channel.split("@")[0]
     if not channel.startswith("/"):
         return None

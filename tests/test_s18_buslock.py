@@ -147,6 +147,8 @@ def test_a_serial_channel_is_its_device_by_any_path_or_interface(
     assert direct is not None and direct.parent == locks
     assert buslock.lock_path(_serial(str(link)), "controller") == direct
     assert buslock.lock_path(_serial(f"{link}@115200"), "controller") == direct
+    # (robotell's port@baud too: red team helper-68 found it keyed by the text)
+    assert buslock.lock_path(_serial("/dev/null@115200", "robotell"), "controller") == direct
     assert buslock.lock_path(_serial("/dev/../dev/null"), "controller") == direct
     assert buslock.lock_path(_serial("/dev/null", "serial"), "controller") == direct
     with buslock.hold_bus(_serial(str(link)), "controller"):
