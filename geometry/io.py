@@ -455,6 +455,9 @@ def parse_mesh(
             defect = _stl_defect(stl_text) if _stl_suspect(data) else None
             if defect is not None:
                 raise MeshFileError(f"{name}:{defect}")
+            # (the solids' names dropped: trimesh splits a solid at each "vertex", its
+            # name's too, and a "solid VERTEX scan" was refused as unmatched data)
+            data = _SOLID_NAME.sub(r"\1", stl_text).encode()
     elif kind == "obj":
         data = _plain_obj(data.removeprefix(codecs.BOM_UTF8))  # (Windows exporters write a BOM)
         text = _text(data, name)
@@ -946,6 +949,9 @@ def _numbers(text: str, rows: int, per_row: int) -> NDArray[np.float64] | None:
     if values.size != rows * per_row:  # (the parse stops at a word not a number)
         return None
     return values.reshape(-1, per_row)
+
+
+_SOLID_NAME = re.compile(r"(?im)^([ \t]*(?:end)?solid)\b[^\r\n]*")
 
 
 def _stl_suspect(data: bytes) -> bool:

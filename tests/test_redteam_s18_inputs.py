@@ -333,6 +333,23 @@ def test_a_broken_ascii_stl_facet_names_its_line(
     _refused(capsys, path, where, what)
 
 
+@pytest.mark.parametrize("name", ["VERTEX scan endloop", "patch vertex 3"])
+def test_an_ascii_stl_in_capitals_with_tabs_crlf_and_any_solid_name_is_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
+) -> None:
+    """Exporters write the keywords in capitals, indent with tabs, end lines with CRLF,
+    and name the solid anything: a name holding "vertex" was refused as unmatched data
+    (trimesh splits a solid at each "vertex", its name's too; red team helper-68).
+    Fails before."""
+    V, ids = _bump()
+    faces = _triangles(ids)
+    text = _stl_ascii(tmp_path / "a.stl", V, faces).read_text()
+    text = text.replace("solid patch", f"solid {name}").upper().replace(" ", "\t")
+    path = tmp_path / "caps.stl"
+    path.write_bytes(text.replace("\n", "\r\n").encode())
+    assert f"faces           {len(faces)}" in _taken(capsys, path)
+
+
 # -- owned elsewhere ---------------------------------------------------------------------
 
 
