@@ -471,7 +471,10 @@ def parse_mesh(
     if defect is not None:
         raise MeshFileError(f"{name}:{defect}")
     try:
-        mesh = trimesh.load(BytesIO(data), file_type=kind, process=False, force="mesh")
+        # (a PLY is one mesh as read: forced, trimesh copies it, and the copy of a face
+        # colour per polygon on its triangles failed, 'shapes (441, 800) and (400, 4)')
+        force = None if kind == "ply" else "mesh"
+        mesh = trimesh.load(BytesIO(data), file_type=kind, process=False, force=force)
     except Exception as exc:  # trimesh raises many types for bad files
         # (where trimesh failed, if a line says)
         defect = _obj_defect(text) or (_stl_defect(stl_text) if stl_text else None)

@@ -176,6 +176,28 @@ def test_a_polygon_whose_fan_folds_only_a_sliver_is_the_slivers_case_not_a_fold(
     assert main(["mesh", "prepare", str(path), "--out", str(out)]) == 0, capsys.readouterr().err
 
 
+def test_a_binary_ply_of_quads_with_a_colour_per_face_is_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """MeshLab writes a colour per face; on quads trimesh's forced copy of the mesh
+    spread the quads' colours over their triangles and failed ('shapes (..., 200) and
+    (100, 4) are not aligned'): refused, a valid scan (red team helper-68). Fails
+    before."""
+    V, ids = _bump()
+    quads = [_quad(ids, i, j) for i in range(N) for j in range(N)]
+    head = (
+        f"ply\nformat binary_little_endian 1.0\ncomment Exported by MeshLab\nelement vertex "
+        f"{len(V)}\nproperty float x\nproperty float y\nproperty float z\nelement face "
+        f"{len(quads)}\nproperty list uchar int vertex_indices\nproperty uchar red\n"
+        "property uchar green\nproperty uchar blue\nend_header\n"
+    ).encode()
+    body = b"".join(struct.pack("<3f", *v) for v in V.tolist())
+    body += b"".join(struct.pack("<B4i3B", 4, *q, 200, 120, 90) for q in quads)
+    path = tmp_path / "coloured.ply"
+    path.write_bytes(head + body)
+    assert f"faces           {2 * len(quads)}" in _taken(capsys, path)
+
+
 # -- PLY faces ---------------------------------------------------------------------------
 
 
