@@ -6,8 +6,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +86,41 @@ def test_bench_bridge_under_sched_fifo() -> None:
     )
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["faults"] == 0
+
+
+def _arm_bound(pid: int) -> bool:
+    """Whether ``pid``'s multiprocessing child holds its two UDP sockets (the arm's link
+    and its bare reference: the harness's pipes are pipes, not sockets)."""
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        try:
+            if b"spawn_main" not in Path(f"/proc/{child}/cmdline").read_bytes():
+                continue
+            fds = list(Path(f"/proc/{child}/fd").iterdir())
+            return sum(os.readlink(fd).startswith("socket:") for fd in fds) >= 2
+        except FileNotFoundError:
+            continue
+    return False
+
+
+def test_bench_bridge_rides_out_a_stalled_service() -> None:
+    """The service process stopped for 1.5 s once its arm process has bound its link (a
+    real-time throttle takes 50 ms a second from a SCHED_FIFO spinner, a loaded host more):
+    the arm waits for its session, where it sent its first state one hello interval after
+    the service's last word and gave up (CI: "state 1: not sent")."""
+    cmd = [sys.executable, "-m", "meshimp", "bench", "bridge", "--cycles", "300", "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        give_up = time.monotonic() + 240.0
+        while not _arm_bound(proc.pid):
+            assert proc.poll() is None and time.monotonic() < give_up, "no arm process"
+            time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(1.5)
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert json.loads(out)["cycles"] == 300
 
 
 def _locked_kb() -> int:

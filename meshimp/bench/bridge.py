@@ -54,6 +54,9 @@ from meshimp.loopback import free_port
 
 BLOCK = 200
 SETTLE = 10  # untimed cycles at the start of each block
+# s the arm waits for an answer before it calls the lockstep broken: longer than a
+# host's stall (a stalled pair measures nothing, but need not fail)
+ANSWER_S = 5.0
 _WORK = struct.Struct("<q")
 STATE_BYTES = P.FRAMES_BY_ID[P.STATE_ID].length + OVERHEAD
 TORQUE_BYTES = P.FRAMES_BY_ID[P.TORQUE_ID].length + OVERHEAD
@@ -102,7 +105,10 @@ def _arm(
     ref: list[int] = []
     qa = np.array(q)
     gc.disable()  # the harness's own collections would land in the measured latency
-    time.sleep(0.5)  # let the service bind and settle
+    # the session first: the handshake inside the first send waits one hello interval
+    # for the service's confirmation, less than a real-time throttle or a stall takes
+    if not link.connect(30.0):
+        raise RuntimeError("no UDP session with the service within 30 s")
     seq = 0
     for block in range(blocks):
         if block == 2 * warm_pairs - 1:  # the last warm-up bare block: the work is known
@@ -112,9 +118,9 @@ def _arm(
             if block % 2:
                 bare.sendto(ping, ("127.0.0.1", bare_ctl))
                 t0 = sent_stamp(bare)
-                echo = _bare_recv(bare, bare_wait, 1.0, busy_poll)
+                echo = _bare_recv(bare, bare_wait, ANSWER_S, busy_poll)
                 if echo is None:
-                    raise RuntimeError("bare UDP reference: no echo within 1 s")
+                    raise RuntimeError(f"bare UDP reference: no echo within {ANSWER_S:g} s")
                 ref.append(kernel_stamp(echo[1]) - t0)
                 continue
             seq = (seq + 1) % 256
@@ -124,9 +130,9 @@ def _arm(
             if not link.send(P.STATE_ID, frame):
                 raise RuntimeError(f"state {seq}: not sent, or no send time stamp")
             while True:  # lifecycle frames may come first
-                f = link.recv(1.0)
+                f = link.recv(ANSWER_S)
                 if f is None:  # lockstep broken: the blocks would no longer pair up
-                    raise RuntimeError(f"no TorqueCommand for state {seq} within 1 s")
+                    raise RuntimeError(f"no TorqueCommand for state {seq} within {ANSWER_S:g} s")
                 if f[0] == P.TORQUE_ID and P.decode_torque(f[1]).seq == seq:
                     lat.append(link.rx_time_ns - link.tx_time_ns)
                     break
@@ -151,7 +157,7 @@ def run(cycles: int = 5000, warmup: int = 500, busy_poll: bool = False) -> dict[
     law = MeshImpedanceLaw(scene.robot, scene.task, gains, 1 / 3000)
     controller = Controller(law, {"hands_on": HandsOn(law, gains.stiffness, -0.003)}, "hands_on")
     # compile (or load) the kernels before the arm starts: on a fresh install the first
-    # update compiles for many seconds, and the arm gives up after 1 s
+    # update compiles for many seconds, and the arm gives up after ANSWER_S
     controller.warm_up(scene.q_start)
     warm_pairs = max(-(-warmup // BLOCK), 1)
     # alternating: state blocks, bare blocks
