@@ -18,6 +18,7 @@ from typing import Any
 import pytest
 import yaml
 
+from meshimp.bridge.buslock import ENV as LOCK_ENV
 from meshimp.bridge.udp import write_key
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -28,6 +29,15 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def private_locks(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    """A lock directory of this test's own (``$MESHIMP_LOCK_DIR``): the machine's
+    /run/lock holds other helpers' and services' locks."""
+    path = tmp_path / "locks"
+    path.mkdir(mode=0o755)
+    monkeypatch.setenv(LOCK_ENV, str(path))
+    return path
 
 
 def hil_config(

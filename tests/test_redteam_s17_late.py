@@ -26,7 +26,7 @@ from meshimp.bridge import buslock
 from meshimp.bridge import transport as transport_
 from meshimp.bridge.transport import BusConfig, TransportError, check_link
 from meshimp.schema import load
-from tests.services import ROOT, meshimp
+from tests.services import ROOT, meshimp, private_locks
 from tests.test_redteam_s17_bus import (
     NOBODY,
     ScriptedArm,
@@ -44,10 +44,7 @@ ROOT_ONLY = pytest.mark.skipif(
 
 @pytest.fixture()
 def locks(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
-    path = tmp_path / "locks"
-    path.mkdir(mode=0o755)
-    monkeypatch.setenv(buslock.ENV, str(path))
-    return path
+    return private_locks(monkeypatch, tmp_path)
 
 
 @pytest.fixture()
