@@ -7,7 +7,8 @@ tell them apart, and python-can's filter by sender hides each from the other. So
 ``meshimp run`` takes ``hold_bus(bus, "controller")`` before it builds, opens or sends
 anything, and keeps it while the process lives: flock(2) on a file named after the bus,
 which the kernel drops when the process ends, however it ends (a file left by a killed
-process is no lock; its next holder takes it over). The one refused names the holder
+process is no lock; its next holder takes it over, where it may: "Who may touch", below).
+The one refused names the holder
 by its pid as the kernel has it (/proc/locks), else as the holder wrote it into the file
 (a file of another user's it cannot write keeps the last one's pid: a clue, not proof).
 
@@ -27,8 +28,9 @@ directory), cut to a hash when long.
 
 Where (``lock_dir``): ``$MESHIMP_LOCK_DIR`` (absolute; empty is unset), else meshimp's
 own ``/run/lock/meshimp`` if it is root's directory (deploy/tmpfiles.d/meshimp.conf
-makes it at boot, root's, the unit's group's, sticky: for distributions whose
-``/run/lock`` is root's alone), else ``/run/lock``, else ``/tmp`` (not ``$TMPDIR``,
+makes it at boot, root's, the unit's group's, sticky, setgid: for distributions whose
+``/run/lock`` is root's alone, and the one place a stranger cannot touch a lock), else
+``/run/lock``, else ``/tmp`` (not ``$TMPDIR``,
 which may be a user's own). A bus is the machine's, not a user's: two users' services on
 can0 must see each other's lock, so not a per-user directory (``$XDG_RUNTIME_DIR``,
 ``/tmp/meshimp-<uid>``), nor the unit's ``RuntimeDirectory`` (the service user's only,
@@ -40,6 +42,19 @@ or planted: the lock file is opened without following a link, must be a regular 
 with one link (nothing written through a link, nor an open held on a FIFO), and the
 directory, and every one above it, must be root's or this user's, and sticky if others
 may write it (``geometry.io.open_directory``, as for every file meshimp writes).
+
+Who may touch a lock file: it is made 0640, whatever the umask, so its owner and its
+group open it to lock it (a read-only open flocks as well) and no one else: flock needs
+no write permission, and a stranger's flock on the file a killed service left would keep
+every service off the bus. In meshimp's own directory (setgid) every file is its group's,
+so the service user and the operators share each file. In a directory every user may
+write (the shared ``/run/lock``, ``/tmp``), a lock file of a user but this one and root is
+refused, naming its owner (``_claim``): its owner may remove it while a service holds it
+(the sticky bit lets them), and the next service would lock a new file, two controllers
+on one bus. Root takes such a file as its own (fchown, once locked). So there, a file
+another user's killed service left keeps this user's services off the bus until its
+owner or root removes it: meshimp's own directory is the place for a bus several users
+drive. One that cannot be opened is refused naming its holder if the kernel has one.
 """
 
 from __future__ import annotations
@@ -51,6 +66,7 @@ import grp
 import hashlib
 import ipaddress
 import os
+import pwd
 import re
 import socket
 import stat
@@ -63,7 +79,7 @@ from meshimp.geometry.errors import shown
 from meshimp.geometry.io import open_directory
 
 ENV = "MESHIMP_LOCK_DIR"
-# made at boot by deploy/tmpfiles.d/meshimp.conf (root's, the unit's group's, sticky)
+# made at boot by deploy/tmpfiles.d/meshimp.conf (root's, the unit's group's, sticky, setgid)
 OWN_DIR = Path("/run/lock/meshimp")
 DEFAULT_DIR = Path("/run/lock")
 FALLBACK_DIR = Path("/tmp")
@@ -317,7 +333,8 @@ def hold_bus(bus: BusConfig, side: str) -> BusLock:
     Raises:
         BusLockError: held by another process (named by its pid, if it wrote one), or
             the lock directory or file unfit (missing, not writable, open to others
-            without the sticky bit, a link or a FIFO at the file's place).
+            without the sticky bit, a link or a FIFO at the file's place, another user's
+            file where every user may write: ``_claim``).
         TransportError: a UDP host that does not resolve.
     """
     key = bus_key(bus, side)
@@ -340,9 +357,9 @@ def hold_bus(bus: BusConfig, side: str) -> BusLock:
 def _hold_file(path: Path, dir_fd: int, chosen: str, bus: str, side: str) -> int:
     """The lock file at ``path``, opened and locked, this process's pid in it."""
     for _ in range(_TRIES):
-        fd = _open_file(path, dir_fd, chosen)
+        fd = _open_file(path, dir_fd, chosen, bus, side)
         try:
-            if _take(fd, path, dir_fd, bus, side):
+            if _take(fd, path, dir_fd, bus, side) and _claim(fd, path, dir_fd):
                 _write_pid(fd)
                 return fd
         except BaseException:
@@ -378,25 +395,29 @@ def _group_hint(dir_fd: int) -> str:
     except KeyError:
         group = str(gid)
     return (
-        f" (root and the members of group {shown(group)} create locks there: a user of the"
-        " bus joins it; deploy/README.md, 'One controller per bus')"
+        f" (root and the members of group {shown(group)} open and create locks there: a"
+        " user of the bus joins it; deploy/README.md, 'One controller per bus')"
     )
 
 
 _FLAGS = os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK | os.O_NOCTTY
 
 
-def _open_file(path: Path, dir_fd: int, chosen: str) -> int:
-    """The lock file, opened (created if missing) without following a link; checked."""
+MODE = 0o640  # of a lock file: its owner's and its group's (the directory's, setgid)
+
+
+def _open_file(path: Path, dir_fd: int, chosen: str, bus: str, side: str) -> int:
+    """The lock file, opened (created if missing) without following a link; checked.
+    One this user cannot open (another user's, 0640, of a group not this user's) is
+    refused: held, naming the holder (the kernel's word, ``_kernel_holder``), else what
+    it is and whose."""
     name = path.name
     for _ in range(_TRIES):
         try:
             fd = os.open(name, os.O_RDWR | _FLAGS, dir_fd=dir_fd)
         except FileNotFoundError:
             try:
-                fd = os.open(
-                    name, os.O_RDWR | os.O_CREAT | os.O_EXCL | _FLAGS, 0o644, dir_fd=dir_fd
-                )
+                fd = os.open(name, os.O_RDWR | os.O_CREAT | os.O_EXCL | _FLAGS, MODE, dir_fd=dir_fd)
             except FileExistsError:
                 continue  # another created it first: open that one
             except OSError as exc:
@@ -405,12 +426,16 @@ def _open_file(path: Path, dir_fd: int, chosen: str) -> int:
                     f"cannot create the bus lock {shown(path)} ({chosen}): "
                     f"{exc.strerror or exc}{hint}"
                 ) from None
-            os.fchmod(fd, 0o644)  # whatever the umask: another user can open it to lock
-        except PermissionError:  # another user's lock file (0644): locked, not written
+            # whatever the umask: the group's users open it to lock. Not others': flock
+            # needs no write permission, and a stranger's flock on a killed service's
+            # file would keep every service off the bus
+            os.fchmod(fd, MODE)
+        except PermissionError:  # another user's lock file: locked, not written
             try:
                 fd = os.open(name, os.O_RDONLY | _FLAGS, dir_fd=dir_fd)
             except OSError as exc:
-                raise BusLockError(_unfit(path, dir_fd, exc.strerror or str(exc))) from None
+                why = exc.strerror or str(exc)
+                raise BusLockError(_unopened(path, dir_fd, chosen, bus, side, why)) from None
         except OSError as exc:
             if exc.errno == errno.ELOOP:
                 raise BusLockError(_unfit(path, dir_fd, "")) from None
@@ -419,8 +444,39 @@ def _open_file(path: Path, dir_fd: int, chosen: str) -> int:
         if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
             os.close(fd)
             raise BusLockError(_unfit(path, dir_fd, ""))
+        if st.st_uid == os.geteuid() and stat.S_IMODE(st.st_mode) != MODE:
+            os.fchmod(fd, MODE)  # (this user's file of an older meshimp's: 0644)
         return fd
     raise BusLockError(f"bus lock {shown(path)} kept being replaced; try again")
+
+
+def _unopened(path: Path, dir_fd: int, chosen: str, bus: str, side: str, why: str) -> str:
+    """Why the lock file at ``path`` could not be opened: held by another (whose pid
+    the kernel gives), else what ``_unfit`` says; in meshimp's own directory, which
+    group may open it."""
+    try:
+        st = os.stat(path.name, dir_fd=dir_fd, follow_symlinks=False)
+    except OSError:
+        st = None
+    if st is not None and stat.S_ISREG(st.st_mode) and st.st_nlink == 1:
+        if (pid := _kernel_holder(st)) is not None:
+            return _held_by(bus, side, f"pid {pid}", path)
+    said = _unfit(path, dir_fd, why)
+    return said + _group_hint(dir_fd) if chosen == _OWN else said
+
+
+def _held_by(bus: str, side: str, holder: str, path: Path) -> str:
+    return (
+        f"{bus}: another {side} holds this bus ({holder}; lock {shown(path)}): one {side} "
+        "per bus, stop that one first"
+    )
+
+
+def _owner(uid: int) -> str:
+    try:
+        return f"uid {uid} ({shown(pwd.getpwuid(uid).pw_name)})"
+    except KeyError:
+        return f"uid {uid}"
 
 
 def _unfit(path: Path, dir_fd: int, why: str) -> str:
@@ -429,7 +485,7 @@ def _unfit(path: Path, dir_fd: int, why: str) -> str:
         st = os.stat(path.name, dir_fd=dir_fd, follow_symlinks=False)
     except OSError:
         return f"bus lock {shown(path)}: {why or 'cannot be opened'}"
-    owner = f"owned by uid {st.st_uid}"
+    owner = f"owned by {_owner(st.st_uid)}"
     if stat.S_ISLNK(st.st_mode):
         what = f"is a symbolic link ({owner}), not followed: a lock is never written through one"
     elif not stat.S_ISREG(st.st_mode):
@@ -438,7 +494,10 @@ def _unfit(path: Path, dir_fd: int, why: str) -> str:
         what = f"has {st.st_nlink} hard links ({owner}): not written through another name"
     else:
         what = f"cannot be opened ({owner}, mode {stat.S_IMODE(st.st_mode):o}): {why}"
-    return f"bus lock {shown(path)} {what}; remove it if no service is running"
+    return f"bus lock {shown(path)} {what}; {_REMOVE}"
+
+
+_REMOVE = "its owner or root may remove it if no service is running"
 
 
 def _take(fd: int, path: Path, dir_fd: int, bus: str, side: str) -> bool:
@@ -447,11 +506,7 @@ def _take(fd: int, path: Path, dir_fd: int, bus: str, side: str) -> bool:
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        holder = _holder(fd)
-        raise BusLockError(
-            f"{bus}: another {side} holds this bus ({holder}; lock {shown(path)}): one "
-            f"{side} per bus, stop that one first"
-        ) from None
+        raise BusLockError(_held_by(bus, side, _holder(fd), path)) from None
     except OSError as exc:  # (a file system without flock: ENOLCK)
         raise BusLockError(f"bus lock {shown(path)}: {exc.strerror or exc}{_HINT}") from None
     try:
@@ -460,6 +515,39 @@ def _take(fd: int, path: Path, dir_fd: int, bus: str, side: str) -> bool:
         return False
     mine = os.fstat(fd)
     return (now.st_dev, now.st_ino) == (mine.st_dev, mine.st_ino)
+
+
+def _claim(fd: int, path: Path, dir_fd: int) -> bool:
+    """Whether the locked lock file ``fd`` can be held: where every user may create
+    files (a sticky /run/lock, /tmp), only if this user's or root's. Another user's
+    there (planted, or left by their killed service) its owner may remove while it is
+    held (the sticky bit lets an entry's owner), and the next service would create and
+    lock a new one: two controllers on one bus. Root makes it its own (on the locked
+    file: no one else's lock can be on it), then checks it is still at ``path``
+    (False: its owner removed it first); any other user is refused. In a directory
+    only a group may write (meshimp's own), the group's users are trusted alike.
+
+    Raises:
+        BusLockError: another user's file, in a directory every user may write.
+    """
+    st = os.fstat(fd)
+    if st.st_uid in (0, os.geteuid()) or not os.fstat(dir_fd).st_mode & stat.S_IWOTH:
+        return True
+    if os.geteuid() != 0:
+        raise BusLockError(
+            f"bus lock {shown(path)} is owned by {_owner(st.st_uid)}, in a directory every "
+            "user may write: its owner could remove it while a service holds it, and the "
+            f"next one would lock a new file (two controllers on one bus); not taken. "
+            f"{_REMOVE[0].upper()}{_REMOVE[1:]}, or install meshimp's own lock directory "
+            "(deploy/tmpfiles.d/meshimp.conf; deploy/README.md, 'One controller per bus')"
+        )
+    os.fchown(fd, 0, -1)
+    os.fchmod(fd, MODE)
+    try:
+        now = os.stat(path.name, dir_fd=dir_fd, follow_symlinks=False)
+    except FileNotFoundError:
+        return False
+    return (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino)
 
 
 def _holder(fd: int) -> str:

@@ -8,6 +8,7 @@ default, shared by the service user, its group's operators and root, checked as 
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import shutil
@@ -25,6 +26,7 @@ import pytest
 from meshimp.bridge import buslock
 from meshimp.bridge.transport import BusConfig
 from meshimp.bridge.udp import write_key
+from tests.services import private_locks
 
 # documentation addresses (RFC 5737; this VM has one of 192.0.2.0/24): no machine's
 ARM_A, ARM_B = "198.51.100.7", "198.51.100.8"
@@ -32,10 +34,7 @@ ARM_A, ARM_B = "198.51.100.7", "198.51.100.8"
 
 @pytest.fixture()
 def locks(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
-    path = tmp_path / "locks"
-    path.mkdir(mode=0o755)
-    monkeypatch.setenv(buslock.ENV, str(path))
-    return path
+    return private_locks(monkeypatch, tmp_path)
 
 
 @pytest.fixture()
@@ -239,8 +238,8 @@ def _attempt(uid: int, groups: list[int]) -> tuple[str, str]:
     return what, said
 
 
-@pytest.fixture()
-def own_dir(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+@contextlib.contextmanager
+def applied_tmpfiles(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
     """deploy/tmpfiles.d/meshimp.conf applied by systemd-tmpfiles under a root of its
     own (the unit's group there the service user's, nogroup, as useradd --system makes
     a group of the user's name), and buslock's default pointed at the result: the
@@ -270,6 +269,12 @@ def own_dir(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
         shutil.rmtree(root)
 
 
+@pytest.fixture()
+def own_dir(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    with applied_tmpfiles(monkeypatch) as made:
+        yield made
+
+
 @ROOT_ONLY
 def test_meshimps_own_lock_directory_is_the_default_for_the_bus_users_and_root(
     own_dir: Path,
@@ -280,7 +285,7 @@ def test_meshimps_own_lock_directory_is_the_default_for_the_bus_users_and_root(
     in its group and root share it and see each other's lock; a user outside the group
     is refused in one line naming the group, not sent to another directory."""
     st = os.lstat(own_dir)
-    assert (st.st_uid, st.st_gid, stat.S_IMODE(st.st_mode)) == (0, SERVICE, 0o1775)
+    assert (st.st_uid, st.st_gid, stat.S_IMODE(st.st_mode)) == (0, SERVICE, 0o3775)
     assert buslock.lock_dir()[0] == own_dir
     what, path = _attempt(SERVICE, [SERVICE])
     assert what == "held" and Path(path).parent == own_dir, path
