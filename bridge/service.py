@@ -234,11 +234,14 @@ class WatchdogLimits(BaseModel):
 
     missed_cycles: consecutive cycles without a valid state -> FAULT (default 3: 1 ms at
         3 kHz; libfranka tolerates 20 misses at 1 kHz, UR 20 ms; we stop sooner because
-        the probe may be in contact with a patient, docs/protocol.md). At most 100:
-        below 128, so that the 8-bit seq cannot alias before the FAULT.
+        the probe may be in contact with a patient, docs/protocol.md). At most 100.
     wait_factor: the window of a state, in periods: the next state is due a period
         after the last valid one (whatever else arrives), and each window that passes
-        without it counts a miss (a state late by less is answered, not missed).
+        without it counts a miss (a state late by less is answered, not missed). A
+        streaming arm's silence goes unFAULTed for ``silence_periods``; past
+        SEQ_AMBIGUOUS the 8-bit seq wraps unseen (256 states lost read as a duplicate),
+        so the service config allows more only for a lockstep arm, which sends its
+        next state only on an answer or its own wait (``meshimp.schema``).
     duplicate_cycles, out_of_order_cycles: consecutive duplicate / out-of-order states
         (no new state between them) -> FAULT.
     heartbeat_timeout: s of arm time without a fresh heartbeat -> FAULT while ACTIVE
@@ -301,6 +304,12 @@ class WatchdogLimits(BaseModel):
         strict=False,  # a list in the file; each value stays strict
         description="Nm/s per joint, the bridge's own torque-rate check",
     )
+
+    @property
+    def silence_periods(self) -> float:
+        """Periods from the last valid state to the FAULT of a silent arm: the next
+        state is due one period after it, then ``missed_cycles`` windows run out."""
+        return 1.0 + self.missed_cycles * self.wait_factor
 
     @field_validator("tau_rate_max")
     @classmethod

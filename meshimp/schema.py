@@ -42,7 +42,7 @@ from meshimp.bridge.collision import CollisionLimits
 from meshimp.bridge.ctl import not_a_socket
 from meshimp.bridge.protocol import TAU_QUANTUM
 from meshimp.bridge.reflexes import ReflexLimits
-from meshimp.bridge.service import WatchdogLimits, sub_quantum
+from meshimp.bridge.service import SEQ_AMBIGUOUS, WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import BusConfig, ExistingFile, TransportError
 from meshimp.bridge.transport import refuse as _refuse
 from meshimp.bridge.udp import read_key
@@ -628,7 +628,9 @@ class ServiceConfig(Section):
                         f"allowed <= {busload.MAX_LOAD:.0%} (meshimp busload)",
                     )
                 )
-        wait = self.watchdog.wait_factor / c.rate_hz
+        wd = self.watchdog
+        wait = wd.wait_factor / c.rate_hz
+        lockstep = "emulator" in self.model_fields_set and self.emulator.timing == "lockstep"
         if wait > MAX_WAIT_S:
             problems.append(
                 (
@@ -636,6 +638,19 @@ class ServiceConfig(Section):
                     f"{_show(self.watchdog.wait_factor)} periods at {c.rate_hz:g} Hz wait "
                     f"{wait:g} s for a state; allowed: <= {MAX_WAIT_S:g} s "
                     f"(wait_factor <= {MAX_WAIT_S * c.rate_hz:g})",
+                )
+            )
+        elif wd.silence_periods > SEQ_AMBIGUOUS and not lockstep:
+            problems.append(
+                (
+                    ("watchdog", "wait_factor"),
+                    f"{_show(wd.wait_factor)} periods a window, {wd.missed_cycles} windows "
+                    f"(watchdog.missed_cycles): a streaming arm silent for "
+                    f"{wd.silence_periods:g} periods is not FAULTed, and past "
+                    f"{SEQ_AMBIGUOUS} the 8-bit seq wraps unseen (256 states lost read as "
+                    f"a duplicate); allowed: 1 + missed_cycles * wait_factor <= "
+                    f"{SEQ_AMBIGUOUS}, or more with a lockstep emulator (emulator.timing: "
+                    f"lockstep)",
                 )
             )
         # the bridge's own test (bridge/service.py, ServiceLoop), refused here in a line

@@ -34,6 +34,25 @@ def test_bench_hil_refuses_a_bad_rate_in_one_line() -> None:
     assert "--rate" in run.stderr.strip().splitlines()[-1]
 
 
+@pytest.mark.parametrize(
+    ("factor", "words"), [("300", "1 + missed_cycles * wait_factor <= 128"), ("5000", "<= 1 s")]
+)
+def test_bench_hil_refuses_a_wait_factor_its_streaming_arm_cannot_have(
+    factor: str, words: str
+) -> None:
+    """Refused before any child starts, in one line (each child's traceback, then the
+    bench's own "the reference arm failed", before)."""
+    run = subprocess.run(
+        [sys.executable, "-m", "meshimp", "bench", "hil", "--wait-factor", factor],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    (line,) = run.stderr.strip().splitlines()
+    assert line.startswith("meshimp: error: watchdog.wait_factor:") and words in line
+
+
 def test_under_chrt_the_loops_get_the_priority_and_the_start_ups_do_not(tmp_path: Path) -> None:
     """``chrt -f P meshimp bench hil``: P goes into the service's realtime.priority (its
     loop) and to the reference's loops; every child starts at the normal priority (the

@@ -167,7 +167,9 @@ def _enable_moving(
     # neither the update's nor a wait's, which a preempted read would stretch past 3
     # windows of 1/3 ms)
     watchdog = {"overrun_budget": 1.0, "wait_factor": 3000}
-    cfg = load(_file(tmp_path, _with(data, "watchdog", watchdog)))
+    # (the test is the lockstep arm: it sends the next state on the answer)
+    lockstep = _with(_with(data, "watchdog", watchdog), "emulator.timing", "lockstep")
+    cfg = load(_file(tmp_path, lockstep))
     ctl = build_controller(cfg)
     q0 = np.array(cfg.emulator.q_start)
     ctl.warm_up(q0)

@@ -3,14 +3,17 @@ refused with the field, the value and the range (issue 15, section 2)."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
 
+from meshimp.bridge.service import Lifecycle
 from meshimp.config import path
 from meshimp.schema import ConfigError, validate
+from tests.test_service import RATE, _active
 from tests.test_user_errors import _meshimp, _one_clear_line
 
 
@@ -90,6 +93,7 @@ def test_the_edges_of_each_range_are_accepted() -> None:
             control__rate_hz=100.0,
             watchdog__missed_cycles=100,
             watchdog__wait_factor=100.0,  # 1 s at 100 Hz
+            emulator__timing="lockstep",  # (a streaming arm: SEQ_AMBIGUOUS periods)
             watchdog__overrun_budget=1.0,
             watchdog__enable_timeout=10.0,
             watchdog__heartbeat_timeout=1.0,
@@ -152,3 +156,35 @@ def test_config_check_refuses_a_sub_quantum_rate_in_one_line(tmp_path: Path) -> 
     f = tmp_path / "c.yaml"
     f.write_text(yaml.safe_dump(_config(watchdog__tau_rate_max=[1000] * 6 + [29.0])))
     _one_clear_line(_meshimp("config", "check", str(f)), SUB_QUANTUM + SUB_QUANTUM_TAIL)
+
+
+def test_a_window_wider_than_the_seq_is_refused_for_a_streaming_arm() -> None:
+    """missed_cycles * wait_factor + 1 > SEQ_AMBIGUOUS: 256 states lost inside the windows
+    read as a duplicate (the red team's burst: still ACTIVE, no miss counted), so a
+    streaming arm's config refuses it, naming both fields; the lockstep emulator's may."""
+    line = (
+        "watchdog.wait_factor: 300.0 periods a window, 3 windows (watchdog.missed_cycles): "
+        "a streaming arm silent for 901 periods is not FAULTed, and past 128 the 8-bit seq "
+        "wraps unseen (256 states lost read as a duplicate); allowed: 1 + missed_cycles * "
+        "wait_factor <= 128, or more with a lockstep emulator (emulator.timing: lockstep)"
+    )
+    assert _refused(watchdog__wait_factor=300.0) == [line]
+    assert _refused(watchdog__wait_factor=300.0, emulator__timing="realtime") == [line]
+    validate(_config(watchdog__wait_factor=42.0))  # 1 + 3 * 42 = 127
+    validate(_config(watchdog__wait_factor=1.0, watchdog__missed_cycles=100))
+    validate(_config(watchdog__wait_factor=300.0, emulator__timing="lockstep"))
+    validate(_config(watchdog__wait_factor=300.0, emulator__wait_s=0.1))  # lockstep: default
+
+
+def test_the_widest_window_allowed_faults_on_a_burst_the_seq_would_hide() -> None:
+    """At 1 + missed_cycles * wait_factor = 127 periods, 256 states lost (their periods
+    passing: 85 ms at 3 kHz) FAULT the service before the seq's wrap can hide them."""
+    loop, arm = _active(missed_cycles=3, wait_factor=42.0)
+    assert loop.state is Lifecycle.ACTIVE
+    arm.seq += 256
+    time.sleep(256 / RATE)
+    for _ in range(3):
+        arm.send_state()
+        loop.run_cycle()
+    assert loop.state is Lifecycle.FAULT
+    assert "consecutive cycles" in (loop.status.last_fault or "")

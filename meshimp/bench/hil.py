@@ -155,10 +155,13 @@ def run(rate_hz: float, seconds: float, wait_factor: float = 1.0) -> dict[str, A
     """The reference first, then ours, on the same config and ports; ``wait_factor``:
     the service's ``watchdog.wait_factor`` (the deployed 1.0 by default). ``priority``
     (in the result): the SCHED_FIFO priority of the loops, this process's own."""
+    from meshimp.schema import load
+
     priority = _priority()
     with tempfile.TemporaryDirectory(prefix="meshimp-bench-hil-") as scratch:
         tmp = Path(scratch)
         config = _config(tmp, rate_hz, wait_factor, priority)
+        load(config)  # refused here in a line (a --wait-factor too wide), not in each child
         ref = _reference(config, tmp, rate_hz, seconds)
         ours = _ours(config, tmp, rate_hz, seconds, priority)
     return {
