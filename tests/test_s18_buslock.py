@@ -333,7 +333,7 @@ def test_the_own_directory_is_checked_as_any_lock_directory(own_dir: Path) -> No
     with pytest.raises(buslock.BusLockError, match=r"not sticky") as exc:
         buslock.hold_bus(CAN0, "controller")
     assert "\n" not in str(exc.value) and str(own_dir) in str(exc.value)
-    os.chmod(own_dir, 0o1775)
+    os.chmod(own_dir, 0o3775)
     target = own_dir.parent / "target"
     target.write_text("")
     path = buslock.lock_path(CAN0, "controller")
