@@ -272,7 +272,8 @@ def test_the_lock_directory_is_the_one_buslock_looks_for_and_the_install_makes_i
     assert (kind, path, user, age) == ("d", str(buslock.OWN_DIR), "root", "-")
     bits = int(mode, 8)
     assert bits & 0o1000 and bits & 0o020 and not bits & 0o002, mode  # sticky, group, not all
-    assert bits & 0o005 == 0o005, mode  # anyone may see (and flock) a held lock
+    assert bits & 0o2000, mode  # setgid: each lock file the group's, which alone opens it
+    assert bits & 0o005 == 0o005, mode  # anyone may list it (a stranger's refusal names it)
     unit = _unit_settings()
     assert group == unit["Group"][0]
     writable = [Path(p.lstrip("-")) for v in unit["ReadWritePaths"] for p in v.split()]
