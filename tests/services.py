@@ -11,7 +11,9 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 from collections.abc import Iterator
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +21,8 @@ import pytest
 import yaml
 
 from meshimp.bridge.buslock import ENV as LOCK_ENV
+from meshimp.bridge.buslock import BusLockError, hold_bus
+from meshimp.bridge.transport import BusConfig
 from meshimp.bridge.udp import write_key
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -38,6 +42,37 @@ def private_locks(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
     path.mkdir(mode=0o755)
     monkeypatch.setenv(LOCK_ENV, str(path))
     return path
+
+
+@contextlib.contextmanager
+def shared_locks(monkeypatch: pytest.MonkeyPatch, prefix: str) -> Iterator[Path]:
+    """A lock directory as Debian's /run/lock (1777, root's: every user may write it,
+    sticky), ``$MESHIMP_LOCK_DIR``, outside root's tmp_path (which other users cannot
+    enter); removed with what was left in it."""
+    path = Path(tempfile.mkdtemp(prefix=prefix))
+    path.chmod(0o1777)
+    monkeypatch.setenv(LOCK_ENV, str(path))
+    try:
+        yield path
+    finally:
+        for leftover in path.iterdir():
+            leftover.unlink()
+        path.rmdir()
+
+
+def hold_and_report(pipe: Connection, umask: int = 0o022) -> None:
+    """In a child, as a service: ``hold_bus`` can0's controller lock, report ("held",
+    path) or ("refused", why) on ``pipe``, then hold it until told, and end without a
+    release, as if killed."""
+    os.umask(umask)
+    try:
+        held = hold_bus(BusConfig(transport="socketcan", channel="can0"), "controller")
+    except BusLockError as exc:
+        pipe.send(("refused", str(exc)))
+        return
+    pipe.send(("held", str(held.path)))
+    pipe.recv()
+    os._exit(0)
 
 
 def hil_config(

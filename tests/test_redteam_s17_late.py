@@ -26,6 +26,7 @@ from meshimp.bridge import buslock
 from meshimp.bridge import transport as transport_
 from meshimp.bridge.transport import BusConfig, TransportError, check_link
 from meshimp.schema import load
+from tests import services
 from tests.services import ROOT, meshimp, private_locks
 from tests.test_redteam_s17_bus import (
     NOBODY,
@@ -47,17 +48,10 @@ def locks(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
     return private_locks(monkeypatch, tmp_path)
 
 
-@pytest.fixture()
-def shared_locks(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    """A sticky lock directory every user may write, outside root's tmp_path (which
-    nobody cannot enter)."""
-    path = Path(tempfile.mkdtemp(prefix="meshimp-s17late-"))
-    path.chmod(0o1777)
-    monkeypatch.setenv(buslock.ENV, str(path))
-    yield path
-    for leftover in path.iterdir():
-        leftover.unlink()
-    path.rmdir()
+@pytest.fixture(name="shared_locks")
+def _shared_locks(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    with services.shared_locks(monkeypatch, "meshimp-s17late-") as path:
+        yield path
 
 
 def _flocked(path: Path, content: bytes, mode: int = 0o644) -> int:

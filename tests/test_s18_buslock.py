@@ -26,7 +26,7 @@ import pytest
 from meshimp.bridge import buslock
 from meshimp.bridge.transport import BusConfig
 from meshimp.bridge.udp import write_key
-from tests.services import private_locks
+from tests.services import hold_and_report, private_locks
 
 # documentation addresses (RFC 5737; this VM has one of 192.0.2.0/24): no machine's
 ARM_A, ARM_B = "198.51.100.7", "198.51.100.8"
@@ -217,19 +217,8 @@ def _as(uid: int, groups: list[int], target: Callable[[Connection], None]) -> An
     return proc, ours
 
 
-def _hold_and_report(pipe: Connection) -> None:
-    try:
-        held = buslock.hold_bus(CAN0, "controller")
-    except buslock.BusLockError as exc:
-        pipe.send(("refused", str(exc)))
-        return
-    pipe.send(("held", str(held.path)))
-    pipe.recv()  # until told; then gone without a release, as if killed
-    os._exit(0)
-
-
 def _attempt(uid: int, groups: list[int]) -> tuple[str, str]:
-    proc, pipe = _as(uid, groups, _hold_and_report)
+    proc, pipe = _as(uid, groups, hold_and_report)
     assert pipe.poll(60), "the child said nothing"
     what, said = pipe.recv()
     if what == "held":

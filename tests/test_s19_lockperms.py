@@ -14,7 +14,6 @@ import fcntl
 import functools
 import os
 import stat
-import tempfile
 from collections.abc import Iterator
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from meshimp.bridge import buslock
+from tests.services import hold_and_report, shared_locks
 from tests.test_s18_buslock import (
     CAN0,
     OPERATOR,
@@ -41,28 +41,8 @@ def own_dir(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
 
 @pytest.fixture()
 def shared(monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    """A directory as Debian's /run/lock (1777, root's), outside root's tmp_path (which
-    the other users cannot enter)."""
-    path = Path(tempfile.mkdtemp(prefix="meshimp-s19-"))
-    path.chmod(0o1777)
-    monkeypatch.setenv(buslock.ENV, str(path))
-    yield path
-    for leftover in path.iterdir():
-        leftover.unlink()
-    path.rmdir()
-
-
-def _hold(pipe: Connection, umask: int = 0o022) -> None:
-    """hold_bus, as a service; held until told, then gone without a release (killed)."""
-    os.umask(umask)
-    try:
-        held = buslock.hold_bus(CAN0, "controller")
-    except buslock.BusLockError as exc:
-        pipe.send(("refused", str(exc)))
-        return
-    pipe.send(("held", str(held.path)))
-    pipe.recv()
-    os._exit(0)
+    with shared_locks(monkeypatch, "meshimp-s19-") as path:
+        yield path
 
 
 def _flock(pipe: Connection, path: str) -> None:
@@ -129,23 +109,23 @@ def test_a_lock_left_in_meshimps_own_directory_is_the_groups_alone(own_dir: Path
     naming the group to join; an operator of the group takes it over, and an operator's
     own lock is the group's too, which the service user then takes over."""
     assert stat.S_IMODE(own_dir.stat().st_mode) & stat.S_ISGID, oct(own_dir.stat().st_mode)
-    what, path = _once(SERVICE, [SERVICE], functools.partial(_hold, umask=0o077))
+    what, path = _once(SERVICE, [SERVICE], functools.partial(hold_and_report, umask=0o077))
     assert what == "held", path
     st = Path(path).stat()
     assert (stat.S_IMODE(st.st_mode), st.st_gid) == (0o640, SERVICE), (oct(st.st_mode), st)
     what, said = _once(STRANGER, [STRANGER], functools.partial(_flock, path=path))
     assert what == "refused" and said == "Permission denied", said
-    what, said = _once(STRANGER, [STRANGER], _hold)
+    what, said = _once(STRANGER, [STRANGER], hold_and_report)
     assert what == "refused" and "\n" not in said and path in said, said
     assert "group" in said and ("nogroup" in said or str(SERVICE) in said), said
-    what, said = _once(OPERATOR, [OPERATOR, SERVICE], _hold)
+    what, said = _once(OPERATOR, [OPERATOR, SERVICE], hold_and_report)
     assert what == "held" and said == path, said
     Path(path).unlink()
-    what, path = _once(OPERATOR, [OPERATOR, SERVICE], _hold)  # the operator's own file
+    what, path = _once(OPERATOR, [OPERATOR, SERVICE], hold_and_report)  # the operator's own file
     assert what == "held", path
     st = Path(path).stat()
     assert (st.st_uid, st.st_gid, stat.S_IMODE(st.st_mode)) == (OPERATOR, SERVICE, 0o640)
-    what, said = _once(SERVICE, [SERVICE], _hold)
+    what, said = _once(SERVICE, [SERVICE], hold_and_report)
     assert what == "held" and said == path, said
 
 
@@ -165,7 +145,7 @@ def test_roots_lock_in_meshimps_own_directory_is_the_groups(own_dir: Path) -> No
         st = held.path.stat()
         assert (st.st_uid, st.st_gid, stat.S_IMODE(st.st_mode)) == (0, SERVICE, 0o640)
         for uid, groups in ((OPERATOR, [OPERATOR, SERVICE]), (STRANGER, [STRANGER])):
-            what, said = _once(uid, groups, _hold)
+            what, said = _once(uid, groups, hold_and_report)
             assert what == "refused" and "\n" not in said, said
             assert "another controller holds" in said and f"pid {os.getpid()}" in said, said
     finally:
@@ -178,10 +158,10 @@ def test_a_lock_left_in_the_shared_directory_is_no_strangers_to_hold(shared: Pat
     0644, was any user's to flock. Now 0640: the stranger cannot, and while the service
     holds it, a stranger's service is refused naming the holder (the kernel's word: it
     cannot open the file)."""
-    holder = _Child(SERVICE, [SERVICE], _hold)
+    holder = _Child(SERVICE, [SERVICE], hold_and_report)
     try:
         assert holder.what == "held", holder.said
-        what, said = _once(STRANGER, [STRANGER], _hold)
+        what, said = _once(STRANGER, [STRANGER], hold_and_report)
         assert what == "refused" and "\n" not in said, said
         assert f"pid {holder.proc.pid}" in said and "another controller holds" in said, said
     finally:
@@ -209,12 +189,12 @@ def test_a_lock_file_another_user_planted_in_the_shared_directory_is_not_held(
     assert path is not None
     what, _ = _once(STRANGER, [STRANGER], functools.partial(_plant, path=str(path), mode=mode))
     assert what == "done" and path.stat().st_uid == STRANGER
-    first = _Child(SERVICE, [SERVICE], _hold)
+    first = _Child(SERVICE, [SERVICE], hold_and_report)
     try:
         if first.what == "held":  # the defect: its lock is the stranger's to remove
             removed = _once(STRANGER, [STRANGER], functools.partial(_remove, path=str(path)))
             assert removed[0] == "done", removed
-            second = _Child(OPERATOR, [OPERATOR], _hold)
+            second = _Child(OPERATOR, [OPERATOR], hold_and_report)
             second.let_go()
             assert second.what != "held", "two controllers on one bus"
         assert first.what == "refused" and "\n" not in first.said, first.said
@@ -237,7 +217,7 @@ def test_root_takes_a_strangers_stale_lock_file_as_its_own(shared: Path) -> None
         assert held.path == path and path.stat().st_uid == 0
         what, said = _once(STRANGER, [STRANGER], functools.partial(_remove, path=str(path)))
         assert what == "refused" and said == "Operation not permitted", said
-        what, said = _once(SERVICE, [SERVICE], _hold)
+        what, said = _once(SERVICE, [SERVICE], hold_and_report)
         assert what == "refused" and f"pid {os.getpid()}" in said, said
     assert not path.exists()
 
@@ -250,17 +230,17 @@ def test_a_lock_file_of_another_user_in_the_shared_directory_that_is_held_names_
     refusal names the holder's pid, whether this user can open the file or not; once it
     is gone (killed), its file is refused to other users, naming its owner (who may
     remove it while held), not taken."""
-    holder = _Child(SERVICE, [SERVICE], _hold)
+    holder = _Child(SERVICE, [SERVICE], hold_and_report)
     try:
         assert holder.what == "held", holder.said
         for uid, groups in ((OPERATOR, [OPERATOR, SERVICE]), (STRANGER, [STRANGER])):
-            what, said = _once(uid, groups, _hold)
+            what, said = _once(uid, groups, hold_and_report)
             assert what == "refused" and f"pid {holder.proc.pid}" in said, said
     finally:
         holder.let_go()
     for uid, groups in ((OPERATOR, [OPERATOR, SERVICE]), (STRANGER, [STRANGER])):
-        what, said = _once(uid, groups, _hold)
+        what, said = _once(uid, groups, hold_and_report)
         assert what == "refused" and "\n" not in said, said
         assert holder.said in said and f"uid {SERVICE}" in said, said
-    what, said = _once(SERVICE, [SERVICE], _hold)  # its owner's next service takes it
+    what, said = _once(SERVICE, [SERVICE], hold_and_report)  # its owner's next service takes it
     assert what == "held" and said == holder.said, said
