@@ -170,10 +170,37 @@ def ended(
     run: subprocess.Popen[str], sim: subprocess.Popen[str], timeout: float = 600.0
 ) -> tuple[str, str, str]:
     """The service's stdout and stderr once it ended (its ``--duration``), then the sim
-    stopped (``stop``), its stdout; whatever fails on the way, neither is left running."""
+    stopped (``stop``), its stdout; whatever fails on the way, neither is left running.
+
+    Raises:
+        AssertionError: the service did not end within ``timeout`` s (a lower bound),
+            with its status and the sim's summary as each wrote it on SIGTERM: a bare
+            ``TimeoutExpired`` said nothing of whether the pair crawled, never had a
+            session, or waited for an arm that never sent a state."""
     with reaped(run, sim):
-        out, err = run.communicate(timeout=timeout)
+        try:
+            out, err = run.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(
+                f"the service did not end within {timeout:g} s; {_said_at_the_end(run, sim)}"
+            ) from None
         return out, err, stop(sim)
+
+
+def _said_at_the_end(run: subprocess.Popen[str], sim: subprocess.Popen[str]) -> str:
+    """What the service and the sim write on SIGTERM (status, summary), or why nothing."""
+    said = []
+    for name, proc in (("service", run), ("sim", sim)):
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGCONT)  # (stopped, it would hold the SIGTERM pending)
+            proc.send_signal(signal.SIGTERM)
+        try:
+            out, err = proc.communicate(timeout=60.0)
+        except subprocess.TimeoutExpired:
+            said.append(f"{name}: nothing within 60 s of SIGTERM")
+            continue
+        said.append(f"{name}: {out.strip()[-2000:] or '(no output)'} {err.strip()[-1500:]}")
+    return "; ".join(said)
 
 
 def meshimp(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
