@@ -240,8 +240,9 @@ class WatchdogLimits(BaseModel):
         without it counts a miss (a state late by less is answered, not missed). A
         streaming arm's silence goes unFAULTed for ``silence_periods``; past
         SEQ_AMBIGUOUS the 8-bit seq wraps unseen (256 states lost read as a duplicate),
-        so the service config allows more only for a lockstep arm, which sends its
-        next state only on an answer or its own wait (``meshimp.schema``).
+        so the service config allows more only for the lockstep emulator on a bus only
+        it can be on, which sends its next state only on an answer or its own wait
+        (``meshimp.schema``; docs/protocol.md says what undecodable frames add).
     duplicate_cycles, out_of_order_cycles: consecutive duplicate / out-of-order states
         (no new state between them) -> FAULT.
     heartbeat_timeout: s of arm time without a fresh heartbeat -> FAULT while ACTIVE

@@ -12,6 +12,8 @@ check`` validates a file.
 
 from __future__ import annotations
 
+import contextlib
+import ipaddress
 import math
 import os
 import re
@@ -542,6 +544,27 @@ class RealtimeConfig(Section):
         return busy_poll
 
 
+def _emulator_bus(bus: BusConfig) -> bool:
+    """Whether ``bus`` can only lead to the emulator (never a real arm): in this
+    process, UDP to a loopback address (not resolved here: ``localhost`` by name),
+    a virtual CAN interface, python-can's buses of processes (``virtual``,
+    ``udp_multicast``, which no arm speaks). A config with an emulator section may
+    still drive a real arm (demo.yaml with the bus changed to can0): the section says
+    how ``meshimp sim`` runs, not what is at the other end."""
+    if bus.transport == "inproc":
+        return True
+    if bus.transport == "udp":
+        host = bus.peer[0]
+        with contextlib.suppress(ValueError):
+            return ipaddress.ip_address(host).is_loopback
+        return host == "localhost"
+    if bus.transport == "socketcan" or (
+        bus.transport == "python-can" and bus.interface == "socketcan"
+    ):
+        return bus.channel.startswith("vcan")
+    return bus.transport == "python-can" and bus.interface in ("virtual", "udp_multicast")
+
+
 class ServiceConfig(Section):
     """The whole service: ``meshimp run`` and ``meshimp sim`` read one of these."""
 
@@ -630,7 +653,11 @@ class ServiceConfig(Section):
                 )
         wd = self.watchdog
         wait = wd.wait_factor / c.rate_hz
-        lockstep = "emulator" in self.model_fields_set and self.emulator.timing == "lockstep"
+        lockstep = (
+            "emulator" in self.model_fields_set
+            and self.emulator.timing == "lockstep"
+            and _emulator_bus(bus)
+        )
         if wait > MAX_WAIT_S:
             problems.append(
                 (
@@ -646,11 +673,12 @@ class ServiceConfig(Section):
                     ("watchdog", "wait_factor"),
                     f"{_show(wd.wait_factor)} periods a window, {wd.missed_cycles} windows "
                     f"(watchdog.missed_cycles): a streaming arm silent for "
-                    f"{wd.silence_periods:g} periods is not FAULTed, and past "
+                    f"{wd.silence_periods:.12g} periods is not FAULTed, and past "
                     f"{SEQ_AMBIGUOUS} the 8-bit seq wraps unseen (256 states lost read as "
                     f"a duplicate); allowed: 1 + missed_cycles * wait_factor <= "
-                    f"{SEQ_AMBIGUOUS}, or more with a lockstep emulator (emulator.timing: "
-                    f"lockstep)",
+                    f"{SEQ_AMBIGUOUS}, or more for the lockstep emulator (emulator.timing: "
+                    f"lockstep) on a bus only it can be on (inproc, UDP to a loopback "
+                    f"address, vcan, python-can's virtual or udp_multicast)",
                 )
             )
         # the bridge's own test (bridge/service.py, ServiceLoop), refused here in a line

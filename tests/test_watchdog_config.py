@@ -11,6 +11,7 @@ import pytest
 import yaml
 
 from meshimp.bridge.service import Lifecycle
+from meshimp.bridge.udp import write_key
 from meshimp.config import path
 from meshimp.schema import ConfigError, validate
 from tests.test_service import RATE, _active
@@ -158,22 +159,77 @@ def test_config_check_refuses_a_sub_quantum_rate_in_one_line(tmp_path: Path) -> 
     _one_clear_line(_meshimp("config", "check", str(f)), SUB_QUANTUM + SUB_QUANTUM_TAIL)
 
 
+WIDE = (
+    "watchdog.wait_factor: 300.0 periods a window, 3 windows (watchdog.missed_cycles): "
+    "a streaming arm silent for 901 periods is not FAULTed, and past 128 the 8-bit seq "
+    "wraps unseen (256 states lost read as a duplicate); allowed: 1 + missed_cycles * "
+    "wait_factor <= 128, or more for the lockstep emulator (emulator.timing: lockstep) on "
+    "a bus only it can be on (inproc, UDP to a loopback address, vcan, python-can's virtual "
+    "or udp_multicast)"
+)
+
+
 def test_a_window_wider_than_the_seq_is_refused_for_a_streaming_arm() -> None:
-    """missed_cycles * wait_factor + 1 > SEQ_AMBIGUOUS: 256 states lost inside the windows
+    """1 + missed_cycles * wait_factor > SEQ_AMBIGUOUS: 256 states lost inside the windows
     read as a duplicate (the red team's burst: still ACTIVE, no miss counted), so a
     streaming arm's config refuses it, naming both fields; the lockstep emulator's may."""
-    line = (
-        "watchdog.wait_factor: 300.0 periods a window, 3 windows (watchdog.missed_cycles): "
-        "a streaming arm silent for 901 periods is not FAULTed, and past 128 the 8-bit seq "
-        "wraps unseen (256 states lost read as a duplicate); allowed: 1 + missed_cycles * "
-        "wait_factor <= 128, or more with a lockstep emulator (emulator.timing: lockstep)"
-    )
-    assert _refused(watchdog__wait_factor=300.0) == [line]
-    assert _refused(watchdog__wait_factor=300.0, emulator__timing="realtime") == [line]
+    assert _refused(watchdog__wait_factor=300.0) == [WIDE]
+    assert _refused(watchdog__wait_factor=300.0, emulator__timing="realtime") == [WIDE]
     validate(_config(watchdog__wait_factor=42.0))  # 1 + 3 * 42 = 127
     validate(_config(watchdog__wait_factor=1.0, watchdog__missed_cycles=100))
     validate(_config(watchdog__wait_factor=300.0, emulator__timing="lockstep"))
     validate(_config(watchdog__wait_factor=300.0, emulator__wait_s=0.1))  # lockstep: default
+    # (one digit past what :g showed: 128 periods said while the limit was passed)
+    (over,) = _refused(watchdog__wait_factor=42.33334)
+    assert "silent for 128.00002 periods" in over
+
+
+@pytest.mark.parametrize(
+    "bus",
+    [
+        {"transport": "socketcan", "channel": "can0"},
+        {"transport": "python-can", "interface": "pcan", "channel": "PCAN_USBBUS1"},
+        {"transport": "python-can", "interface": "socketcan", "channel": "can1"},
+        {"transport": "udp", "peer": ["192.168.1.20", 47002]},
+        {"transport": "udp", "peer": ["robot.local", 47002]},
+    ],
+    ids=["socketcan", "pcan", "python-can-socketcan", "udp-lan", "udp-name"],
+)
+def test_an_emulator_section_does_not_widen_a_real_arms_window(
+    bus: dict[str, Any], tmp_path: Path
+) -> None:
+    """demo.yaml with its bus changed to the robot's (the red team's: can0, config check
+    OK, 901 periods of silence): the emulator section says how ``meshimp sim`` runs, not
+    what is at the other end of a bus a real arm can be on."""
+    if bus["transport"] == "udp":
+        write_key(tmp_path / "k.key")
+        bus = {**bus, "local": ["127.0.0.1", 47001], "key_file": str(tmp_path / "k.key")}
+    data = _config(watchdog__wait_factor=300.0, emulator__timing="lockstep")
+    with pytest.raises(ConfigError) as exc:
+        validate({**data, "bus": bus})
+    assert exc.value.problems == [WIDE]
+
+
+@pytest.mark.parametrize(
+    "bus",
+    [
+        {"transport": "socketcan", "channel": "vcan0"},
+        {"transport": "udp", "peer": ["127.0.0.1", 47002]},
+        {"transport": "udp", "peer": ["127.0.0.2", 47002]},
+        {"transport": "udp", "peer": ["localhost", 47002]},
+        {"transport": "python-can", "interface": "virtual"},
+        {"transport": "python-can", "interface": "udp_multicast", "channel": "239.74.163.2"},
+    ],
+    ids=["vcan", "loopback", "loopback-2", "localhost", "virtual", "udp_multicast"],
+)
+def test_the_lockstep_emulators_buses_keep_its_wide_window(
+    bus: dict[str, Any], tmp_path: Path
+) -> None:
+    if bus["transport"] == "udp":
+        write_key(tmp_path / "k.key")
+        bus = {**bus, "local": ["127.0.0.1", 47001], "key_file": str(tmp_path / "k.key")}
+    data = _config(watchdog__wait_factor=300.0, emulator__timing="lockstep")
+    assert validate({**data, "bus": bus}).watchdog.wait_factor == 300.0
 
 
 def test_the_widest_window_allowed_faults_on_a_burst_the_seq_would_hide() -> None:
