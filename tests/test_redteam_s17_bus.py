@@ -233,6 +233,9 @@ def test_a_bus_that_cannot_be_reached_is_said_before_the_build(
     field, not just the addresses), a CAN interface that is not there: each said before
     the ~10 s build, not after it."""
     config = _config(tmp_path)
+    cfg = yaml.safe_load(config.read_text())  # (a host elsewhere may be a real arm: its
+    cfg["watchdog"]["wait_factor"] = 42  # windows within the seq's, as the schema asks)
+    config.write_text(yaml.safe_dump(cfg))
     with pytest.raises(TransportError, match=r"bus\.peer: .*no-such-host\.invalid.*resolve"):
         _run(config, peer=["no-such-host.invalid", 47002])
     local = yaml.safe_load(config.read_text())["bus"]["local"]
