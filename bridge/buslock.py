@@ -44,17 +44,18 @@ directory, and every one above it, must be root's or this user's, and sticky if 
 may write it (``geometry.io.open_directory``, as for every file meshimp writes).
 
 Who may touch a lock file: it is made 0640, whatever the umask, so its owner and its
-group open it to lock it (a read-only open flocks as well) and no one else: flock needs
-no write permission, and a stranger's flock on the file a killed service left would keep
-every service off the bus. In meshimp's own directory (setgid) every file is its group's,
-so the service user and the operators share each file. In a directory every user may
-write (the shared ``/run/lock``, ``/tmp``), a lock file of a user but this one and root is
-refused, naming its owner (``_claim``): its owner may remove it while a service holds it
-(the sticky bit lets them), and the next service would lock a new file, two controllers
-on one bus. Root takes such a file as its own (fchown, once locked). So there, a file
-another user's killed service left keeps this user's services off the bus until its
-owner or root removes it: meshimp's own directory is the place for a bus several users
-drive. One that cannot be opened is refused naming its holder if the kernel has one.
+group open it (a read-only open flocks as well) and no one else: flock needs no write
+permission, and a stranger's flock on the file a killed service left would keep every
+service off the bus. In meshimp's own directory (setgid) every file is its group's, so
+the service user and the operators see each other's lock held. A lock file is held
+only by its owner or root (``_claim``): in a sticky directory (the shared
+``/run/lock``, ``/tmp``, meshimp's own) its owner may remove it while another user's
+service holds it, and the next service would lock a new file, two controllers on one
+bus. Another user's file is refused, naming its owner; root takes such a file as its
+own and the directory's group's (fchown, once locked). So a file another user's killed
+service left keeps this user's services off the bus until its owner or root removes it
+(a service that ends as it should, SIGTERM included, removes its own). One that
+cannot be opened is refused naming its holder if the kernel has one.
 """
 
 from __future__ import annotations
@@ -334,7 +335,7 @@ def hold_bus(bus: BusConfig, side: str) -> BusLock:
         BusLockError: held by another process (named by its pid, if it wrote one), or
             the lock directory or file unfit (missing, not writable, open to others
             without the sticky bit, a link or a FIFO at the file's place, another user's
-            file where every user may write: ``_claim``).
+            file: ``_claim``).
         TransportError: a UDP host that does not resolve.
     """
     key = bus_key(bus, side)
@@ -518,30 +519,29 @@ def _take(fd: int, path: Path, dir_fd: int, bus: str, side: str) -> bool:
 
 
 def _claim(fd: int, path: Path, dir_fd: int) -> bool:
-    """Whether the locked lock file ``fd`` can be held: where every user may create
-    files (a sticky /run/lock, /tmp), only if this user's or root's. Another user's
-    there (planted, or left by their killed service) its owner may remove while it is
-    held (the sticky bit lets an entry's owner), and the next service would create and
-    lock a new one: two controllers on one bus. Root makes it its own (on the locked
-    file: no one else's lock can be on it), then checks it is still at ``path``
-    (False: its owner removed it first); any other user is refused. In a directory
-    only a group may write (meshimp's own), the group's users are trusted alike.
+    """Whether the locked lock file ``fd`` can be held: only if this user's or root's.
+    Another user's (planted, or left by their killed service) its owner may remove
+    while it is held (the sticky bit lets an entry's owner, in /run/lock and in
+    meshimp's own directory alike), and the next service would create and lock a new
+    one: two controllers on one bus. Root makes it its own and the directory's group's
+    (on the locked file: no one else's lock can be on it; not the planter's group,
+    whose users could open it and flock it once root's service is gone), then checks
+    it is still at ``path`` (False: its owner removed it first); any other user is
+    refused.
 
     Raises:
-        BusLockError: another user's file, in a directory every user may write.
+        BusLockError: another user's file, and this user not root.
     """
     st = os.fstat(fd)
-    if st.st_uid in (0, os.geteuid()) or not os.fstat(dir_fd).st_mode & stat.S_IWOTH:
+    if st.st_uid in (0, os.geteuid()):
         return True
     if os.geteuid() != 0:
         raise BusLockError(
-            f"bus lock {shown(path)} is owned by {_owner(st.st_uid)}, in a directory every "
-            "user may write: its owner could remove it while a service holds it, and the "
-            f"next one would lock a new file (two controllers on one bus); not taken. "
-            f"{_REMOVE[0].upper()}{_REMOVE[1:]}, or install meshimp's own lock directory "
-            "(deploy/tmpfiles.d/meshimp.conf; deploy/README.md, 'One controller per bus')"
+            f"bus lock {shown(path)} is owned by {_owner(st.st_uid)}, who could remove it "
+            "while a service of this user held it, and the next one would lock a new file "
+            f"(two controllers on one bus); not taken. {_REMOVE[0].upper()}{_REMOVE[1:]}"
         )
-    os.fchown(fd, 0, -1)
+    os.fchown(fd, 0, os.fstat(dir_fd).st_gid)
     os.fchmod(fd, MODE)
     try:
         now = os.stat(path.name, dir_fd=dir_fd, follow_symlinks=False)

@@ -106,8 +106,10 @@ def test_a_lock_left_in_meshimps_own_directory_is_the_groups_alone(own_dir: Path
     file: a user outside group meshimp opened it read-only (0644) and flocked it, and the
     next service was refused naming the stranger's pid. Now 0640 and the directory's
     group (setgid): the stranger can neither open it nor take the bus, in one line
-    naming the group to join; an operator of the group takes it over, and an operator's
-    own lock is the group's too, which the service user then takes over."""
+    naming the group to join; an operator of the group is refused too, naming the
+    owner (who could remove it under the operator's lock: red team helper-72); once the
+    owner removes it, the operator's own lock is the group's, refused to the service
+    user alike."""
     assert stat.S_IMODE(own_dir.stat().st_mode) & stat.S_ISGID, oct(own_dir.stat().st_mode)
     what, path = _once(SERVICE, [SERVICE], functools.partial(hold_and_report, umask=0o077))
     assert what == "held", path
@@ -119,14 +121,35 @@ def test_a_lock_left_in_meshimps_own_directory_is_the_groups_alone(own_dir: Path
     assert what == "refused" and "\n" not in said and path in said, said
     assert "group" in said and ("nogroup" in said or str(SERVICE) in said), said
     what, said = _once(OPERATOR, [OPERATOR, SERVICE], hold_and_report)
-    assert what == "held" and said == path, said
+    assert what == "refused" and "\n" not in said and f"uid {SERVICE}" in said, said
     Path(path).unlink()
     what, path = _once(OPERATOR, [OPERATOR, SERVICE], hold_and_report)  # the operator's own file
     assert what == "held", path
     st = Path(path).stat()
     assert (st.st_uid, st.st_gid, stat.S_IMODE(st.st_mode)) == (OPERATOR, SERVICE, 0o640)
     what, said = _once(SERVICE, [SERVICE], hold_and_report)
-    assert what == "held" and said == path, said
+    assert what == "refused" and f"uid {OPERATOR}" in said, said
+
+
+@ROOT_ONLY
+def test_a_group_member_cannot_take_away_the_lock_another_holds(own_dir: Path) -> None:
+    """Red team helper-72: the operator's service killed, the service user took over its
+    file; the operator removed it (the sticky bit lets an entry's owner) and ran again,
+    locking a new file: two controllers on one bus in meshimp's own directory. A lock
+    file is held by its owner or root only: the takeover is refused, so no lock of
+    another user's can be removed from under it."""
+    what, path = _once(OPERATOR, [OPERATOR, SERVICE], hold_and_report)
+    assert what == "held", path
+    service = _Child(SERVICE, [SERVICE], hold_and_report)
+    try:
+        if service.what == "held":  # the defect: the lock is the operator's to remove
+            Path(path).unlink()
+            second = _Child(OPERATOR, [OPERATOR, SERVICE], hold_and_report)
+            second.let_go()
+            assert second.what != "held", "two controllers on one bus"
+        assert service.what == "refused" and f"uid {OPERATOR}" in service.said, service.said
+    finally:
+        service.let_go()
 
 
 @ROOT_ONLY
@@ -214,7 +237,9 @@ def test_root_takes_a_strangers_stale_lock_file_as_its_own(shared: Path) -> None
     planted = _once(STRANGER, [STRANGER], functools.partial(_plant, path=str(path), mode=0o644))
     assert planted[0] == "done", planted
     with buslock.hold_bus(CAN0, "controller") as held:
-        assert held.path == path and path.stat().st_uid == 0
+        # (and the directory's group, not the planter's: red team helper-72, whose
+        # users could open it and flock it once root's service was gone)
+        assert held.path == path and (path.stat().st_uid, path.stat().st_gid) == (0, 0)
         what, said = _once(STRANGER, [STRANGER], functools.partial(_remove, path=str(path)))
         assert what == "refused" and said == "Operation not permitted", said
         what, said = _once(SERVICE, [SERVICE], hold_and_report)
