@@ -116,9 +116,13 @@ def test_bench_bridge_rides_out_a_stalled_service() -> None:
             time.sleep(0.005)
         os.kill(proc.pid, signal.SIGSTOP)
         time.sleep(1.5)
-    finally:
         os.kill(proc.pid, signal.SIGCONT)
-    out, err = proc.communicate(timeout=300)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:  # (a failed wait: not left running, nor stopped)
+            os.kill(proc.pid, signal.SIGCONT)
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 0, err
     assert json.loads(out)["cycles"] == 300
 
