@@ -1243,12 +1243,20 @@ def _left(holes: dict[str, Any], o: Options) -> str:
     return (f": {named}" if named else "") + "; " + ", or ".join(todo)
 
 
+ROI_CENTRE_MAX_M = 1e6
+
+
 def _check(o: Options, where: str) -> None:
     """Refuse options out of their range by the flag that gives them (``mesh prepare``)."""
     if (o.roi_center is None) != (o.roi_radius is None):
         raise PrepareError(f"{where}: a region of interest needs both a centre and a radius")
-    if o.roi_center is not None and not np.isfinite(o.roi_center).all():
-        raise PrepareError(f"{where}: --roi-center {list(o.roi_center)} is not 3 finite numbers")
+    # (beyond the bound the nearest-face search squares past the float range and names
+    # no face; a far centre within it gets its distance from the surface named)
+    if o.roi_center is not None and not (np.abs(o.roi_center) <= ROI_CENTRE_MAX_M).all():
+        raise PrepareError(
+            f"{where}: --roi-center {list(o.roi_center)} is not 3 finite numbers of at most "
+            f"{ROI_CENTRE_MAX_M:g} m"
+        )
     # (the flag, its value, whether 0 is allowed, its unit: mm, but m for the radius)
     limits = (
         ("--roi-radius", o.roi_radius, False, "m"),

@@ -11,6 +11,12 @@ from meshimp.cli import args as args_
 from meshimp.geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
 
 _Option = tuple[str, Callable[[str], Any], Any, str]
+# each timed cycle, frame or call keeps its time in an array: 1e30 of them was numpy's
+# "Maximum allowed dimension exceeded", 1e9 a MemoryError
+_CYCLES = args_.at_most(args_.positive_int, 10**7, "each one's time is kept in memory")
+# the telemetry bench builds all its records first (WIDTH floats each, at 3 kHz: 10 min
+# is a few hundred MB)
+_RECORDS_S = args_.at_most(args_.positive_float, 600.0, "the records are built in memory, s")
 
 
 def _show(args: argparse.Namespace, row: dict[str, Any], text: str) -> int:
@@ -183,11 +189,15 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         json_help="print one JSON list of rows",
     )
     geo.add_argument(
-        "--points", type=args_.positive_int, default=5000, help="query points per mesh"
+        "--points",
+        type=args_.at_most(args_.positive_int, 10**7, "the points are held in memory"),
+        default=5000,
+        help="query points per mesh",
     )
     geo.add_argument(
         "--sizes",
-        type=args_.positive_int,
+        # (fewer than 100 faces: the generated torso is no mesh, or none to query)
+        type=args_.at_most(args_.positive_int, 10**7, "faces of a generated torso", low=100),
         nargs="*",
         default=[26_000, 260_000, 1_000_000],
         help="face counts of generated meshes",
@@ -195,7 +205,7 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     br = args_.command(
         bench, "bridge", "service loop latency over UDP between two processes", bench_bridge
     )
-    br.add_argument("--cycles", type=args_.positive_int, default=5000, help="timed cycles")
+    br.add_argument("--cycles", type=_CYCLES, default=5000, help="timed cycles")
     br.add_argument("--busy-poll", action="store_true", help="both sides spin while waiting")
     br.add_argument(
         "--allow-idle",
@@ -210,7 +220,7 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             "one full controller update on the phantom",
             bench_controller,
             (
-                ("--cycles", args_.positive_int, 6000, "closed-loop cycles to time"),
+                ("--cycles", _CYCLES, 6000, "closed-loop cycles to time"),
                 ("--tracking", bool, False, "a moving set-point with the tracking feed-forward"),
             ),
         ),
@@ -220,20 +230,20 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             _bench("socketcan", _socketcan_text),
             (
                 ("--channel", str, "vcan0", "CAN FD interface"),
-                ("--frames", args_.positive_int, 5000, "frames per transport"),
+                ("--frames", _CYCLES, 5000, "frames per transport"),
             ),
         ),
         (
             "telemetry",
             "the telemetry writer's cost, per sink",
             _bench("telemetry", _telemetry_text),
-            (("--seconds", args_.positive_float, 3.0, "records of this much arm time"),),
+            (("--seconds", _RECORDS_S, 3.0, "records of this much arm time"),),
         ),
         (
             "host",
             "how often this machine takes the core away",
             _bench("host", _host_text),
-            (("--seconds", args_.positive_float, 3.0, "how long to watch"),),
+            (("--seconds", args_.duration, 3.0, "how long to watch"),),
         ),
         (
             "hil",
@@ -241,7 +251,7 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             _bench("hil", _hil_text),
             (
                 ("--rate", args_.positive_float, 3000.0, "state rate (Hz)"),
-                ("--seconds", args_.positive_float, 5.0, "timed seconds of each pair"),
+                ("--seconds", args_.duration, 5.0, "timed seconds of each pair"),
                 (
                     "--wait-factor",
                     args_.positive_float,
@@ -254,7 +264,7 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             "collision",
             "collision monitor queries: coal vs python-fcl",
             _bench("collision", _collision_text),
-            (("--calls", args_.positive_int, 2000, "calls per case"),),
+            (("--calls", _CYCLES, 2000, "calls per case"),),
         ),
     )
     for name, what, command, options in table:

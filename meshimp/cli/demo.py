@@ -13,7 +13,7 @@ from meshimp.cli import args as args_
 def _demo_seconds(text: str) -> float:
     from meshimp.demo import SETTLE_S
 
-    v = args_.positive_float(text)
+    v = args_.duration(text)
     if v <= SETTLE_S:
         raise argparse.ArgumentTypeError(
             f"{text} s: the first {SETTLE_S:g} s are the landing, which is not scored"

@@ -49,7 +49,7 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "watchdog.enable_timeout)",
     )
     run.add_argument(
-        "--duration", type=args_.positive_float, default=None, help="stop after S s of arm time"
+        "--duration", type=args_.duration, default=None, help="stop after S s of arm time"
     )
     run.add_argument(
         "--telemetry",

@@ -57,7 +57,7 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     sim = sub.add_parser("sim", help="the MuJoCo arm emulator on the same protocol")
     sim.add_argument("--config", type=Path, required=True, help="service YAML (config/)")
     sim.add_argument(
-        "--duration", type=args_.positive_float, default=None, help="stop after S s of sim time"
+        "--duration", type=args_.duration, default=None, help="stop after S s of sim time"
     )
     sim.add_argument("--truth", type=Path, default=None, help="write ground truth JSON here")
     inj = sim.add_argument_group("fault injection on the state frames (overrides emulator.faults)")

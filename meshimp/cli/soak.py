@@ -37,7 +37,11 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "soak", help="lockstep HIL soak (emulator + service, low-rate faults), accounted"
     )
     soak.add_argument(
-        "--cycles", type=args_.positive_int, default=1_000_000, help="service cycles to run"
+        "--cycles",
+        # (1e30 was taken: a service --duration of 3e26 s, a soak until killed)
+        type=args_.at_most(args_.positive_int, 10**12, "over ten years at its 3 kHz"),
+        default=1_000_000,
+        help="service cycles to run",
     )
     soak.add_argument(
         "--out", type=Path, default=None, help="keep the config, logs and telemetry here"
