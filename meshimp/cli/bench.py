@@ -16,7 +16,7 @@ _Option = tuple[str, Callable[[str], Any], Any, str]
 _CYCLES = args_.at_most(args_.positive_int, 10**7, "each one's time is kept in memory")
 # the telemetry bench builds all its records first (WIDTH floats each, at 3 kHz: 10 min
 # is a few hundred MB)
-_RECORDS_S = args_.at_most(args_.positive_float, 600.0, "the records are built in memory, s")
+_RECORDS_S = args_.at_most(args_.positive_float, 600.0, "s: the records are built first")
 
 
 def _show(args: argparse.Namespace, row: dict[str, Any], text: str) -> int:
