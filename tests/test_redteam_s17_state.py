@@ -82,9 +82,12 @@ class Arm:
 def _active(
     ctl: FixedTorque | None = None, limits: StateLimits | None = LIMITS, **watchdog: object
 ) -> tuple[ServiceLoop, Arm, FixedTorque]:
-    """A loop with the MIRO model's state limits, ACTIVE after three good states."""
+    """A loop with the MIRO model's state limits, ACTIVE after three good states. Its
+    updates may take a second: nothing here is about overruns, and on a loaded machine
+    three preempted updates in a row FAULTed a test of glitches (251 us > 111 us)."""
     ours, theirs = InprocTransport.pair()
     ctl = ctl or FixedTorque()
+    watchdog = {"overrun_budget": 1.0, **watchdog}
     loop = ServiceLoop(
         ours,
         ctl,  # type: ignore[arg-type]
