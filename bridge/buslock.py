@@ -51,8 +51,8 @@ the service user and the operators see each other's lock held. A lock file is he
 only by its owner or root (``_claim``): in a sticky directory (the shared
 ``/run/lock``, ``/tmp``, meshimp's own) its owner may remove it while another user's
 service holds it, and the next service would lock a new file, two controllers on one
-bus. Another user's file is refused, naming its owner; root takes such a file as its
-own and the directory's group's (fchown, once locked). So a file another user's killed
+bus. Another user's file is refused, naming its owner; root removes such a file (once
+locked) and locks a fresh one of its own. So a file another user's killed
 service left keeps this user's services off the bus until its owner or root removes it
 (a service that ends as it should, SIGTERM included, removes its own). One that
 cannot be opened is refused naming its holder if the kernel has one.
@@ -523,11 +523,10 @@ def _claim(fd: int, path: Path, dir_fd: int) -> bool:
     Another user's (planted, or left by their killed service) its owner may remove
     while it is held (the sticky bit lets an entry's owner, in /run/lock and in
     meshimp's own directory alike), and the next service would create and lock a new
-    one: two controllers on one bus. Root makes it its own and the directory's group's
-    (on the locked file: no one else's lock can be on it; not the planter's group,
-    whose users could open it and flock it once root's service is gone), then checks
-    it is still at ``path`` (False: its owner removed it first); any other user is
-    refused.
+    one: two controllers on one bus. Root removes it (locked: no one else's lock is on
+    it) if still at ``path``, and returns False: the next round creates and locks a
+    file of its own. Not adopted (fchown): a descriptor its planter opened before
+    keeps flocking it once root's service is gone. Any other user is refused.
 
     Raises:
         BusLockError: another user's file, and this user not root.
@@ -541,13 +540,11 @@ def _claim(fd: int, path: Path, dir_fd: int) -> bool:
             "while a service of this user held it, and the next one would lock a new file "
             f"(two controllers on one bus); not taken. {_REMOVE[0].upper()}{_REMOVE[1:]}"
         )
-    os.fchown(fd, 0, os.fstat(dir_fd).st_gid)
-    os.fchmod(fd, MODE)
-    try:
+    with contextlib.suppress(FileNotFoundError):
         now = os.stat(path.name, dir_fd=dir_fd, follow_symlinks=False)
-    except FileNotFoundError:
-        return False
-    return (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino)
+        if (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino):
+            os.unlink(path.name, dir_fd=dir_fd)
+    return False
 
 
 def _holder(fd: int) -> str:

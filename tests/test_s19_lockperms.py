@@ -227,10 +227,10 @@ def test_a_lock_file_another_user_planted_in_the_shared_directory_is_not_held(
 
 
 @ROOT_ONLY
-def test_root_takes_a_strangers_stale_lock_file_as_its_own(shared: Path) -> None:
+def test_root_replaces_a_strangers_stale_lock_file_with_its_own(shared: Path) -> None:
     """Root's service found the stranger's file (a killed service's, or planted), took
     it, and the stranger could remove it under the held lock: the next service then held
-    a new file. Root may make the file its own (fchown, on the locked file): then only
+    a new file. Root replaces it with a file of its own (removed once locked): then only
     root removes it, and the next service is refused naming root's pid."""
     path = buslock.lock_path(CAN0, "controller")
     assert path is not None
@@ -269,3 +269,45 @@ def test_a_lock_file_of_another_user_in_the_shared_directory_that_is_held_names_
         assert holder.said in said and f"uid {SERVICE}" in said, said
     what, said = _once(SERVICE, [SERVICE], hold_and_report)  # its owner's next service takes it
     assert what == "held" and said == holder.said, said
+
+
+def _plant_and_keep(pipe: Connection, path: str) -> None:
+    """A stranger's lock file, its descriptor kept open, then (told) its flock on it."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o640)
+    pipe.send(("done", path))
+    pipe.recv()
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        pipe.send(("refused", exc.strerror))
+    else:
+        pipe.send(("held", path))
+    pipe.recv()
+    os._exit(0)
+
+
+@ROOT_ONLY
+def test_a_planter_who_keeps_its_descriptor_cannot_hold_roots_lock(shared: Path) -> None:
+    """Red team helper-73: root made a planted file its own (fchown), but the planter's
+    descriptor, opened before, still flocked it once root's service was gone: root's next
+    service was refused, "held" by the planter. Root no longer adopts another user's
+    file: it removes it and locks a fresh one of its own, which that descriptor is not."""
+    path = buslock.lock_path(CAN0, "controller")
+    assert path is not None
+    planter = _Child(STRANGER, [STRANGER], functools.partial(_plant_and_keep, path=str(path)))
+    try:
+        assert planter.what == "done", planter.said
+        planted = path.stat().st_ino
+        what, held = _once(0, [0], hold_and_report)  # root's service, then killed
+        assert what == "held" and held == str(path), held
+        assert path.stat().st_uid == 0 and path.stat().st_ino != planted, "adopted"
+        planter.pipe.send("flock")
+        assert planter.pipe.poll(60), "the planter said nothing"
+        planter.pipe.recv()  # (held or not: its own removed file, no lock of the bus)
+        with buslock.hold_bus(CAN0, "controller") as again:
+            assert again.path == path
+    finally:
+        planter.pipe.send("go")
+        planter.proc.join(30)
+        if planter.proc.is_alive():
+            planter.proc.kill()
