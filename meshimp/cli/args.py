@@ -10,7 +10,7 @@ import os
 import stat
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from meshimp.geometry.errors import shown as shown  # (re-exported: the commands call args_.shown)
 
@@ -124,29 +124,17 @@ def positive_float(text: str) -> float:
     return v
 
 
-# no arm runs for this long (32 years); a longer value is a typo, and 1e308 times a rate
-# overflowed to infinity in the step count
-MAX_DURATION_S = 1e9
-
-
-def duration(text: str) -> float:
-    """Seconds of arm time a run lasts: finite, > 0, at most ``MAX_DURATION_S``."""
-    v = positive_float(text)
-    if v > MAX_DURATION_S:
-        raise argparse.ArgumentTypeError(
-            f"{text} s is more than any run; at most {MAX_DURATION_S:g} s"
-        )
-    return v
+_Number = TypeVar("_Number", int, float)
 
 
 def at_most(
-    parse: Callable[[str], Any], high: float, why: str, low: float | None = None
-) -> Callable[[str], Any]:
+    parse: Callable[[str], _Number], high: float, why: str, low: float | None = None
+) -> Callable[[str], _Number]:
     """``parse``, then refuse a value above ``high`` (or below ``low``) saying ``why``: a
     count or a time the command holds in memory or loops over refused by its flag, not
     a MemoryError, an overflow or a run that never ends."""
 
-    def limited(text: str) -> Any:
+    def limited(text: str) -> _Number:
         v = parse(text)
         if v > high or (low is not None and v < low):
             bounds = f"at most {high:g}" if low is None else f"{low:g} to {high:g}"
@@ -155,6 +143,13 @@ def at_most(
 
     limited.__name__ = parse.__name__  # (argparse's "invalid <name> value" for a non-number)
     return limited
+
+
+# no arm runs for this long (32 years); a longer value is a typo, and 1e308 times a rate
+# overflowed to infinity in the step count
+MAX_DURATION_S = 1e9
+# seconds a run lasts: finite, > 0, at most MAX_DURATION_S
+duration = at_most(positive_float, MAX_DURATION_S, "s: more than any run")
 
 
 def count(text: str) -> int:
