@@ -8,12 +8,16 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import IO
 
 import pytest
 
 from tests.services import ended, hil_config, meshimp, reaped, ride_out_stalls
+
+START_S = 600.0  # (a lower bound: its build, cold caches on a loaded machine)
 
 
 @pytest.fixture()
@@ -25,13 +29,21 @@ def pair(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], subprocess.Pop
     run = meshimp("-v", "run", "--config", str(config), "--enable", "--duration", "1.0")
     try:
         assert run.stderr is not None
-        said = []
-        for line in run.stderr:
-            said.append(line)
-            if "-> inactive" in line:
-                break
-        else:
-            raise AssertionError(f"the service did not start: {''.join(said)[-2000:]}")
+        said: list[str] = []
+        started = threading.Event()
+
+        def read(stream: IO[str]) -> None:  # (a thread: a service hung says nothing)
+            for line in stream:
+                said.append(line)
+                if "-> inactive" in line:
+                    started.set()
+                    return
+
+        threading.Thread(target=read, args=(run.stderr,), daemon=True).start()
+        if not started.wait(START_S):
+            raise AssertionError(
+                f"the service did not start in {START_S:g} s: {''.join(said)[-2000:]}"
+            )
         yield run, sim
     finally:
         with reaped(run, sim):
