@@ -80,7 +80,9 @@ class _Child:
 
     def __init__(self, uid: int, groups: list[int], target: object) -> None:
         self.proc, self.pipe = _as(uid, groups, target)
-        assert self.pipe.poll(60), "the child said nothing"
+        if not self.pipe.poll(60):
+            self.proc.kill()  # (not left running behind the failure)
+            raise AssertionError("the child said nothing")
         self.what, self.said = self.pipe.recv()
 
     def let_go(self) -> None:
