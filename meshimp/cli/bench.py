@@ -7,6 +7,7 @@ import importlib
 from collections.abc import Callable
 from typing import Any
 
+from meshimp.bench.hil import WARM_S as HIL_WARM_S
 from meshimp.cli import args as args_
 from meshimp.geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
 
@@ -17,6 +18,13 @@ _CYCLES = args_.at_most(args_.positive_int, 10**7, "each one's time is kept in m
 # the telemetry bench builds all its records first (WIDTH floats each, at 3 kHz: 10 min
 # is a few hundred MB)
 _RECORDS_S = args_.at_most(args_.positive_float, 600.0, "s: the records are built first")
+# the hil bench's children run its seconds and its warm-up: the service refuses a
+# --duration above MAX_DURATION_S, in its own error after the reference pair has run
+_HIL_S = args_.at_most(
+    args_.positive_float,
+    args_.MAX_DURATION_S - HIL_WARM_S,
+    f"s: its children run {HIL_WARM_S:g} s of warm-up more, at most {args_.MAX_DURATION_S:g}",
+)
 
 
 def _show(args: argparse.Namespace, row: dict[str, Any], text: str) -> int:
@@ -251,7 +259,7 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
             _bench("hil", _hil_text),
             (
                 ("--rate", args_.positive_float, 3000.0, "state rate (Hz)"),
-                ("--seconds", args_.duration, 5.0, "timed seconds of each pair"),
+                ("--seconds", _HIL_S, 5.0, "timed seconds of each pair"),
                 (
                     "--wait-factor",
                     args_.positive_float,
