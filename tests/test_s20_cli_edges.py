@@ -36,3 +36,50 @@ def test_bench_hil_seconds_its_children_would_refuse_is_refused_by_its_flag(
     text = repr(seconds)
     _refused(capsys, ["bench", "hil", "--seconds", text], "--seconds", text, repr(HIL_MAX_S))
     assert started == []
+
+
+BUS_FLAGS = ("--rate", "--bitrate-nominal", "--bitrate-data")
+
+
+@pytest.mark.parametrize("flag", BUS_FLAGS)
+@pytest.mark.parametrize("bad", ["1e308", "1e-320", "0", "-1", "nan"])
+def test_busload_beyond_what_a_bus_or_the_service_runs_is_refused_by_its_flag(
+    capsys: pytest.CaptureFixture[str], flag: str, bad: str
+) -> None:
+    """1e308 Hz printed a load of 300 digits, 1e-320 Hz (or bit/s) a load of inf% (the
+    low-rate frames' share of a cycle overflowed, or a frame's time), each exit 1 as if
+    it were a bus over its limit."""
+    _refused(capsys, ["busload", flag, bad], flag, bad)
+
+
+@pytest.mark.parametrize(
+    ("flag", "over", "high"),
+    [
+        ("--rate", "4001", "100 to 4000"),
+        ("--bitrate-nominal", "2e6", "10000 to 1e+06"),
+        ("--bitrate-data", "9e6", "10000 to 8e+06"),
+    ],
+)
+def test_busload_names_the_bound_it_refuses_beyond(
+    capsys: pytest.CaptureFixture[str], flag: str, over: str, high: str
+) -> None:
+    """The bounds are the schema's: control.rate_hz (the service runs no faster), and
+    ISO 11898-1's 1 Mbit/s arbitration and the CAN FD transceivers' 8 Mbit/s data phase
+    (bus.bitrate_nominal, bus.bitrate_data)."""
+    _refused(capsys, ["busload", flag, over], flag, over, high)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--rate", "100", "--bitrate-nominal", "10000", "--bitrate-data", "10000"],
+        ["--rate", "4000", "--bitrate-nominal", "1e6", "--bitrate-data", "8e6"],
+    ],
+)
+def test_busload_takes_its_bounds(capsys: pytest.CaptureFixture[str], argv: list[str]) -> None:
+    """The bounds themselves are a bus (the first far over its limit: exit 1, a load)."""
+    from meshimp.cli import main
+
+    code = main(["busload", "--json", *argv])
+    out = capsys.readouterr().out
+    assert code in (0, 1) and '"load"' in out, (code, out)

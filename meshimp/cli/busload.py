@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import math
-import sys
+from collections.abc import Callable
 from pathlib import Path
+
+from pydantic import BaseModel
 
 from meshimp.cli import args as args_
 
@@ -27,12 +28,6 @@ def command(args: argparse.Namespace) -> int:
         args.bitrate_nominal = bus.bitrate_nominal
     if args.bitrate_data is None:
         args.bitrate_data = bus.bitrate_data
-    if min(args.rate, args.bitrate_nominal, args.bitrate_data) <= 0:
-        print(
-            "meshimp: error: --rate, --bitrate-nominal and --bitrate-data must be > 0",
-            file=sys.stderr,
-        )
-        return 2
     row = busload.report(args.rate, args.bitrate_nominal, args.bitrate_data)
     over = float(row["load"]) > busload.MAX_LOAD  # type: ignore[arg-type]
     if args.json:
@@ -52,22 +47,27 @@ def command(args: argparse.Namespace) -> int:
     return 1 if over else 0
 
 
-def _finite(text: str) -> float:
-    """A number, not NaN or infinity (argparse names the option and exits 2)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text} is not a finite number")
-    return v
+def _in_schema(model: type[BaseModel], field: str, why: str) -> Callable[[str], float]:
+    """A flag's number within the bounds the schema gives ``field`` of ``model`` (the
+    value a config could say): beyond them the load is of no bus the service runs, or
+    overflows (1e-320 Hz: the low-rate frames' share of a cycle is infinite)."""
+    bounds = model.model_fields[field].metadata  # (pydantic's Field(ge=..., le=...))
+    low = next(b.ge for b in bounds if hasattr(b, "ge"))
+    high = next(b.le for b in bounds if hasattr(b, "le"))
+    return args_.at_most(args_.positive_float, high, why, low=low)
 
 
 def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from meshimp.bridge.transport import BusConfig
+    from meshimp.schema import ControlConfig
+
+    rate = _in_schema(ControlConfig, "rate_hz", "Hz: control.rate_hz's range")
+    nominal = _in_schema(BusConfig, "bitrate_nominal", "bit/s: ISO 11898-1's arbitration")
+    data = _in_schema(BusConfig, "bitrate_data", "bit/s: a CAN FD transceiver's data phase")
     bus = sub.add_parser("busload", help="worst-case CAN FD bus load of the protocol")
     bus.add_argument("--config", type=Path, default=None, help="rate and bit rates from here")
-    bus.add_argument("--rate", type=_finite, default=None, help="control rate (Hz; 3000)")
-    bus.add_argument("--bitrate-nominal", type=_finite, default=None, help="arbitration bit/s")
-    bus.add_argument("--bitrate-data", type=_finite, default=None, help="data-phase bit/s")
+    bus.add_argument("--rate", type=rate, default=None, help="control rate (Hz; 3000)")
+    bus.add_argument("--bitrate-nominal", type=nominal, default=None, help="arbitration bit/s")
+    bus.add_argument("--bitrate-data", type=data, default=None, help="data-phase bit/s")
     bus.add_argument("--json", action="store_true", help="print one JSON object")
     bus.set_defaults(run=command)
