@@ -216,6 +216,13 @@ STOP_SLICE = 0.05  # s: run_cycle returns at least this often, so a stop flag ta
 # s of arm time or of wall-clock between two Lifecycle frames (docs/protocol.md: <= 100 Hz)
 LIFECYCLE_INTERVAL = 0.01
 SEQ_AMBIGUOUS = 128  # missed cycles after which an 8-bit seq cannot say how many were lost
+# the rate check (check_rate): arm time over wall-clock, in windows of RATE_WINDOW_S s
+# (20 periods at least); beyond RATE_FACTOR the arm is faster than rate_hz. A window
+# begins again at a state more than a tenth of a window after the one before, by the
+# wall-clock or by the seq: one read after a stall may have waited in the receive
+# buffer, the one after it is fresh (a window begun late by a tenth reads 1.11)
+RATE_WINDOW_S = 0.5
+RATE_FACTOR = 1.25
 LIBFRANKA_RATE = 1000.0  # Nm/s: libfranka's kMaxTorqueRate, our default and ceiling
 
 
@@ -235,6 +242,8 @@ class WatchdogLimits(BaseModel):
     missed_cycles: consecutive cycles without a valid state -> FAULT (default 3: 1 ms at
         3 kHz; libfranka tolerates 20 misses at 1 kHz, UR 20 ms; we stop sooner because
         the probe may be in contact with a patient, docs/protocol.md). At most 100.
+        Also the loss budget's cap (2 x missed_cycles): more than one cycle in three
+        without a valid state, in runs or not, -> FAULT.
     wait_factor: the window of a state, in periods: the next state is due a period
         after the last valid one (whatever else arrives), and each window that passes
         without it counts a miss (a state late by less is answered, not missed). A
@@ -392,12 +401,18 @@ class _Stream:
     # the last valid state's q (the loop's _bounds[_Q_REF]) is the reference the next
     # one's step is checked against; False: none (the next state is a first one)
     has_ref: bool = False
-    # refused states' budget: + 2 a refused state, - 1 an accepted one (at most 2 x
-    # missed_cycles, where it FAULTs while ACTIVE): more than one in three refused
-    suspect: int = 0
+    # the loss budget: + 2 a cycle without a valid state (lost, late, undecodable or
+    # refused), - 1 a state accepted; at most 2 x missed_cycles, where it FAULTs while
+    # ACTIVE: more than one cycle in three without a state, in runs or not
+    lossy: int = 0
     # s the loop paused on purpose since the reference (ServiceLoop._paused), added to
     # the next step's time
     pause: float = 0.0
+    # the rate check's window: _now at its first state (NaN: not begun; RATE_WINDOW_S
+    # says when one begins again), and arm time since
+    window_since: float = math.nan
+    window_arm: float = 0.0
+    too_fast: str | None = None  # the last window's verdict: why, or None (within)
 
 
 @dataclass
@@ -442,6 +457,13 @@ class ServiceLoop:
             limits of the controller's robot model (``controller.law.robot``, as
             ``meshimp run`` builds it); a controller
             without one (a test's fake, a bench) gets no plausibility checks.
+        check_rate: the arm sends on its own clock (a real arm, the realtime emulator):
+            arm time running faster than RATE_FACTOR x wall-clock over a window of
+            RATE_WINDOW_S (an arm faster than ``rate_hz``: the controller's time, the
+            scan's, runs that much faster) FAULTs while ACTIVE, at the first ACTIVE state
+            if the last window before was. False: the lockstep emulator, at the
+            controller's pace, faster than real time or slower (``meshimp run`` decides
+            by the config, ``ServiceConfig.lockstep_emulator``).
 
     Raises:
         ValueError: a rate, a torque-rate limit or state limits that cannot be used.
@@ -457,11 +479,14 @@ class ServiceLoop:
         monitors: Sequence[Monitor] = (),
         hold_torque: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None = None,
         state_limits: StateLimits | None = None,
+        check_rate: bool = False,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.transport, self.controller = transport, controller
         self.period = 1.0 / rate_hz
+        self.check_rate = check_rate
+        self._rate_window = max(RATE_WINDOW_S, 20 * self.period)
         self.limits = limits or WatchdogLimits()
         self.budget = self.limits.overrun_budget or self.period / 3
         self.telemetry = telemetry
@@ -805,21 +830,15 @@ class ServiceLoop:
                 log.warning("refused state: %s", why)
             s.since = now
             s.deadline = s.since + self._next_missed
-            self._miss(1, why)
             s.refused += 1
-            # a drive that lies on every other state never makes a run of them, yet its
-            # good states are its too: a CRC-valid state that is no state of the arm is
-            # the sender's fault, not the link's (an undecodable frame is the link's:
-            # nothing of it was read)
-            budget = 2 * self.limits.missed_cycles
-            s.suspect = min(s.suspect + 2, budget)
-            if s.suspect >= budget and self.state is Lifecycle.ACTIVE:
-                self._fault(f"{why}: more than one state in three from the arm refused")
+            self._miss(1, why)
             return None
-        if s.suspect:
-            s.suspect -= 1
+        if s.lossy:
+            s.lossy -= 1
         s.last_seq, s.gap = arm.seq, gap
         self._refused = None
+        if self.check_rate:
+            self._rate(now, now - s.since, gap * self.period)
         s.since = now
         s.deadline = s.since + self._next_missed
         s.duplicates = s.out_of_order = 0
@@ -827,8 +846,8 @@ class ServiceLoop:
         self.arm_time += dt
         self._t += dt
         self._heartbeat.age += dt
-        if gap > 1:  # timeouts and undecodable frames may already have counted some
-            self._miss(max(gap - 1 - s.missed, 0), f"{gap - 1} state frames missing")
+        if (lost := gap - 1 - s.missed) > 0:  # (timeouts, undecodable frames counted some)
+            self._miss(lost, f"{gap - 1} state frames missing")
         # misses counted beyond the states the seq says were lost: the arm was silent,
         # not the link lossy (in lockstep the arm took this state's answer in time); only
         # waits can be late (past SEQ_AMBIGUOUS the gap says nothing of the bad frames)
@@ -836,6 +855,30 @@ class ServiceLoop:
         s.missed = s.waits = s.refused = 0
         self.status.cycles += 1
         return arm
+
+    def _rate(self, now: float, waited: float, dt: float) -> None:
+        """The rate check at an accepted state (``check_rate``), ``waited`` s of
+        wall-clock and ``dt`` of arm time after the one before: a window's verdict at
+        its end, a FAULT while ACTIVE on a verdict against the arm."""
+        s = self._stream
+        gap = self._rate_window / 10
+        if not (waited <= gap and dt <= gap) or math.isnan(s.window_since):
+            s.window_since, s.window_arm = now, 0.0
+            return
+        s.window_arm += dt
+        if (wall := now - s.window_since) >= self._rate_window:
+            factor = s.window_arm / wall
+            s.window_since, s.window_arm = now, 0.0
+            s.too_fast = None
+            if factor > RATE_FACTOR:
+                rate = 1.0 / self.period
+                s.too_fast = (
+                    f"the arm's states come {factor:.2f} x faster than rate_hz {rate:g} Hz "
+                    f"({factor * rate:.0f} Hz over the last {wall:.2f} s of wall-clock; "
+                    f"allowed {RATE_FACTOR:g} x): control.rate_hz is not the arm's rate"
+                )
+        if s.too_fast is not None and self.state is Lifecycle.ACTIVE:
+            self._fault(s.too_fast)
 
     def _implausible(self, arm: P.ArmState, gap: int) -> str | None:
         """Why ``arm`` cannot be a state of the arm (``StateLimits``), or None (and its
@@ -1128,6 +1171,13 @@ class ServiceLoop:
         if self.transport.failure is not None:  # the operator reads why the link is silent
             why = f"{why} (link: {self.transport.failure})"
         self._run_limit(s.missed, self.limits.missed_cycles, "cycles without a valid state", why)
+        # a link that loses two states of three, an arm at a third of rate_hz, a drive
+        # that lies on every other state: never a run, yet control at a fraction of its
+        # rate (the drive holding each answer for periods) on what is left
+        budget = 2 * self.limits.missed_cycles
+        s.lossy = min(s.lossy + 2 * n, budget)
+        if s.lossy >= budget and self.state is Lifecycle.ACTIVE:
+            self._fault(f"{why}: more than one cycle in three without a valid state")
 
     def _run_limit(self, run: int, limit: int, what: str, where: str) -> None:
         """FAULT, while ACTIVE, once a run of bad cycles reaches its limit."""

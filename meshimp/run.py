@@ -79,6 +79,7 @@ def _serve(
             ring,
             monitors,
             hold_torque=gravity_torque(robot),
+            check_rate=not cfg.lockstep_emulator,
         )
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -586,6 +586,18 @@ class ServiceConfig(Section):
         default=None, description="bridge.ctl's socket; none: no runtime control"
     )
 
+    @property
+    def lockstep_emulator(self) -> bool:
+        """Whether the arm is the lockstep emulator, by this config: an emulator section
+        with lockstep timing, on a bus only it can be on (``_emulator_bus``). Such an
+        arm sends its next state on the answer (or its own wait), at the controller's
+        pace, faster or slower than real time; any other arm on its own clock."""
+        return (
+            "emulator" in self.model_fields_set
+            and self.emulator.timing == "lockstep"
+            and _emulator_bus(self.bus)
+        )
+
     @model_validator(mode="before")
     @classmethod
     def _defaults_where_the_file_has_none(cls, data: Any) -> Any:
@@ -653,11 +665,7 @@ class ServiceConfig(Section):
                 )
         wd = self.watchdog
         wait = wd.wait_factor / c.rate_hz
-        lockstep = (
-            "emulator" in self.model_fields_set
-            and self.emulator.timing == "lockstep"
-            and _emulator_bus(bus)
-        )
+        lockstep = self.lockstep_emulator
         if wait > MAX_WAIT_S:
             problems.append(
                 (

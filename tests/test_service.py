@@ -547,6 +547,7 @@ def test_a_new_state_between_duplicates_restarts_their_count() -> None:
     loop, arm = _active(duplicate_cycles=2, wait_factor=300.0)
     for _ in range(5):
         arm.send_state(seq=arm.seq - 1)  # a copy of the state just answered
+        arm.seq -= 1  # (a copy on the way, not a state in its place: none lost)
         loop.run_cycle()
         arm.send_state()
         loop.run_cycle()

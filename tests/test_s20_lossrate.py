@@ -1,0 +1,298 @@
+"""The state watchdog's rates (bridge/service.py; docs/protocol.md, "State watchdog
+and heartbeat"). The loss budget: a link that loses most states but never
+``missed_cycles`` in a row, an arm that sends at a fraction of ``rate_hz``, a drive that
+mixes lost and refused states. Before, only runs of misses counted: a seq gap of 3 on
+every state (two lost of every three) was controlled for ever at a third of the rate,
+the drive holding each answer for three periods. The rate check: an arm faster than
+``rate_hz`` (every state answered, the controller's time running fast). In-process
+loop with a scripted arm, as tests/test_redteam_s17_state.py."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from meshimp.bridge import protocol as P
+from meshimp.bridge.inproc import InprocTransport
+from meshimp.bridge.service import RATE_WINDOW_S, Lifecycle, ServiceLoop, WatchdogLimits
+from meshimp.bridge.transport import open_link
+from meshimp.schema import load
+from tests.services import hil_config, meshimp
+from tests.test_redteam_s17_state import LIMITS, Q0, SLOW, Arm, _active, _step, _with
+from tests.test_service import FixedTorque
+
+BOUND_CYCLES = 60  # more than any budget here needs to run out
+
+
+def _corrupt(arm: Arm) -> None:
+    """One state frame of the arm's next seq, its payload flipped (the CRC fails)."""
+    zero = np.zeros(7)
+    good = P.encode_state(P.ArmState(arm.seq % 256, P.STATUS_ENABLED, Q0, zero, zero, zero[:6]))
+    arm.end.send(P.STATE_ID, good[:5] + bytes([good[5] ^ 0xFF]) + good[6:])
+    arm.seq += 1
+
+
+def _run_until_fault(loop: ServiceLoop, each: Callable[[], None]) -> int:
+    """``each()`` until the loop FAULTs (or BOUND_CYCLES rounds); the rounds run."""
+    for n in range(1, BOUND_CYCLES + 1):
+        each()
+        if loop.state is Lifecycle.FAULT:
+            return n
+    return 0
+
+
+def test_two_states_lost_of_every_three_fault() -> None:
+    """Seq gap 3 on every state: two misses, then a valid state resets the run; never
+    three in a row. FAULT, saying states were missing and the rate at which."""
+    loop, arm, _ = _active(wait_factor=SLOW)
+
+    def each() -> None:
+        arm.seq += 2  # (two lost on the way)
+        _step(loop, arm)
+
+    assert _run_until_fault(loop, each), loop.status
+    reason = str(loop.status.last_fault)
+    assert "state frames missing" in reason and "one cycle in three" in reason, reason
+
+
+def test_undecodable_frames_two_of_three_fault() -> None:
+    """Two corrupt state frames (CRC fails) before each good one: the same rate of
+    cycles without a valid state, through the link's noise. FAULT."""
+    loop, arm, _ = _active(wait_factor=SLOW)
+
+    def each() -> None:
+        for _ in range(2):
+            _corrupt(arm)
+            loop.run_cycle()
+        _step(loop, arm)
+
+    assert _run_until_fault(loop, each), loop.status
+    assert "one cycle in three" in str(loop.status.last_fault), loop.status
+
+
+def test_an_arm_at_a_third_of_the_rate_faults() -> None:
+    """States every third period (an arm configured at 1 kHz, the service at 3 kHz):
+    two waits run out between states, each a (late) miss, never three in a row."""
+    loop, arm, _ = _active()
+
+    def each() -> None:
+        _step(loop, arm)
+        loop.run_cycle()
+        loop.run_cycle()
+
+    assert _run_until_fault(loop, each), loop.status
+    assert loop.status.late > 0, loop.status
+    assert "one cycle in three" in str(loop.status.last_fault), loop.status
+
+
+def test_lost_and_refused_states_count_together() -> None:
+    """One state lost and one refused (a glitch) of every four: neither alone outnumbers
+    one in three, together they are half the cycles. FAULT."""
+    loop, arm, _ = _active(wait_factor=SLOW)
+    glitch = _with(Q0, 4, 0.7)
+
+    def each() -> None:
+        _step(loop, arm)
+        arm.seq += 1  # (one lost)
+        _step(loop, arm)
+        _step(loop, arm, glitch)
+
+    assert _run_until_fault(loop, each), loop.status
+
+
+@pytest.mark.parametrize("kind", ["lost", "undecodable"])
+def test_one_cycle_in_three_without_a_state_rides_through(kind: str) -> None:
+    """The counterpart: one state in three lost on the way (or corrupt) is within the
+    budget; control goes on, every valid state answered."""
+    loop, arm, _ = _active(wait_factor=SLOW)
+    for _ in range(60):
+        assert _step(loop, arm) and _step(loop, arm), loop.status
+        if kind == "lost":
+            arm.seq += 1
+        else:
+            _corrupt(arm)
+            loop.run_cycle()
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+    assert loop.status.missed >= 59, loop.status
+
+
+def test_the_budget_fills_but_does_not_fault_outside_active_and_a_reset_clears_it() -> None:
+    """INACTIVE (after a disable) a lossy link is counted, not FAULTed; enabled on it,
+    the loop FAULTs within a few states; after a reset the budget starts afresh (two
+    states lost in one gap, after the three of the handshake, are within it)."""
+    loop, arm, _ = _active(wait_factor=SLOW)
+    loop.disable()
+
+    def lossy() -> None:
+        arm.seq += 2
+        _step(loop, arm)
+
+    for _ in range(10):
+        lossy()
+    assert loop.state is Lifecycle.INACTIVE and loop.status.faults == 0, loop.status
+    loop.enable()
+    assert _run_until_fault(loop, lossy) <= 3, loop.status
+    loop.reset()
+    loop.enable()
+    for _ in range(3):
+        _step(loop, arm)
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+    arm.seq += 2
+    assert _step(loop, arm) and loop.state is Lifecycle.ACTIVE, loop.status
+
+
+# -- an arm faster than rate_hz (ServiceLoop check_rate, meshimp run's for every arm but
+# the lockstep emulator) ------------------------------------------------------------------
+
+SLOW_RATE = 200.0  # Hz: a rate this process can pace by sleeping
+
+
+def _paced(check_rate: bool, enable: bool = True) -> tuple[ServiceLoop, Arm]:
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(
+        ours,
+        FixedTorque(),  # type: ignore[arg-type]
+        SLOW_RATE,
+        WatchdogLimits(overrun_budget=1.0, wait_factor=20),
+        state_limits=LIMITS,
+        check_rate=check_rate,
+    )
+    loop.configure()
+    if enable:
+        loop.enable()
+    return loop, Arm(theirs)
+
+
+def _stream(loop: ServiceLoop, arm: Arm, hz: float, seconds: float) -> None:
+    """States on an absolute schedule at ``hz`` for ``seconds`` (or until a FAULT), the
+    loop taking each."""
+    start = time.monotonic()
+    for n in range(int(hz * seconds)):
+        if (left := start + n / hz - time.monotonic()) > 0:
+            time.sleep(left)
+        arm.send()
+        loop.run_cycle()
+        arm.answers()
+        if loop.state is Lifecycle.FAULT:
+            return
+
+
+def test_an_arm_three_times_faster_than_rate_hz_faults() -> None:
+    """An arm at 600 Hz, the service configured at 200 Hz: every state answered, no
+    miss, and the controller's time (the scan's trajectory, the torque-rate limit a
+    cycle) ran three times faster than the arm's. FAULT within two windows, naming the
+    measured rate."""
+    loop, arm = _paced(check_rate=True)
+    _stream(loop, arm, 3 * SLOW_RATE, 4 * RATE_WINDOW_S)
+    assert loop.state is Lifecycle.FAULT, loop.status
+    reason = str(loop.status.last_fault)
+    assert "faster than rate_hz" in reason and "200 Hz" in reason, reason
+
+
+def test_an_arm_at_rate_hz_is_controlled() -> None:
+    """The counterpart: at 200 Hz for three windows, ACTIVE throughout."""
+    loop, arm = _paced(check_rate=True)
+    _stream(loop, arm, SLOW_RATE, 3 * RATE_WINDOW_S)
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+
+
+def test_without_the_rate_check_a_fast_arm_is_the_lockstep_emulator() -> None:
+    """check_rate False (the lockstep emulator, at the controller's pace): as fast as
+    it goes, no FAULT."""
+    loop, arm = _paced(check_rate=False)
+    _stream(loop, arm, 3 * SLOW_RATE, 3 * RATE_WINDOW_S)
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+
+
+def test_a_fast_arm_seen_before_enable_faults_at_the_first_active_state() -> None:
+    """Measured while INACTIVE (no FAULT: nothing is sent from those states), enabled
+    then: FAULT before a window more of control."""
+    loop, arm = _paced(check_rate=True, enable=False)
+    _stream(loop, arm, 3 * SLOW_RATE, 2.5 * RATE_WINDOW_S)
+    assert loop.state is Lifecycle.INACTIVE and loop.status.faults == 0, loop.status
+    loop.enable()
+    for _ in range(5):
+        arm.send()
+        loop.run_cycle()
+    assert loop.state is Lifecycle.FAULT and "faster than rate_hz" in str(loop.status.last_fault), (
+        loop.status
+    )
+
+
+def test_a_state_read_late_does_not_begin_a_window() -> None:
+    """The service stalled 0.3 s (under SEQ_AMBIGUOUS periods at 200 Hz: no clock
+    misses), its receive buffer full, so the state it reads then is one that waited
+    there, and the next one, right after, is 60 periods on (the buffer dropped those
+    between). A window beginning at the late state would count 0.3 s of arm time in
+    no wall-clock (1.6 x at its end); it begins at the fresh one. At rate after, ACTIVE."""
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(
+        ours,
+        FixedTorque(),  # type: ignore[arg-type]
+        SLOW_RATE,
+        WatchdogLimits(overrun_budget=1.0, missed_cycles=100),
+        state_limits=LIMITS,
+        check_rate=True,
+    )
+    loop.configure()
+    loop.enable()
+    arm = Arm(theirs)
+    _stream(loop, arm, SLOW_RATE, 0.1)
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+    arm.send()
+    time.sleep(0.3)
+    loop.run_cycle()
+    arm.seq += 59
+    _stream(loop, arm, SLOW_RATE, 3 * RATE_WINDOW_S)
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+
+
+# -- meshimp run decides by its config ------------------------------------------------
+
+
+@pytest.mark.parametrize("lockstep", [False, True], ids=["real-arm", "lockstep-emulator"])
+def test_meshimp_run_checks_the_rate_of_every_arm_but_the_lockstep_emulator(
+    tmp_path: Path, lockstep: bool
+) -> None:
+    """``meshimp run`` at 200 Hz, this process streaming states at 400 Hz over the
+    service's UDP link (answers read, not waited for). A config without an emulator
+    section (a real arm): FAULT naming the rate. The lockstep emulator's config (its
+    pace is the controller's): no check, the run ends on its duration of arm time."""
+    cfg = yaml.safe_load(hil_config(tmp_path).read_text())
+    cfg["control"]["rate_hz"] = SLOW_RATE
+    cfg["watchdog"] = {"missed_cycles": 3, "wait_factor": 20, "overrun_budget": 0.1}
+    if not lockstep:
+        del cfg["emulator"]
+    path = tmp_path / "service.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    run = meshimp("-v", "run", "--config", str(path), "--enable", "--duration", "3")
+    link = open_link(load(path).bus, "arm")
+    try:
+        assert link.connect(120.0), "no UDP session with the service"  # type: ignore[attr-defined]
+        zero, seq, start = np.zeros(7), 0, time.monotonic()
+        status = P.STATUS_ENABLED | P.STATUS_FT_VALID
+        while run.poll() is None and seq < 2 * SLOW_RATE * 3:
+            if (left := start + seq / (2 * SLOW_RATE) - time.monotonic()) > 0:
+                time.sleep(left)
+            st = P.ArmState(seq % 256, status, Q0, zero, zero, np.zeros(6))
+            link.send(P.STATE_ID, P.encode_state(st))
+            seq += 1
+            while link.recv(0.0) is not None:
+                pass
+        out, err = run.communicate(timeout=60)
+    finally:
+        link.close()
+        if run.poll() is None:
+            run.kill()
+        run.wait(30)
+    faults = [ln for ln in err.splitlines() if "FAULT:" in ln]
+    if lockstep:
+        assert run.returncode == 0 and not faults, err[-3000:]
+    else:
+        assert run.returncode == 1, err[-3000:]
+        assert len(faults) == 1 and "faster than rate_hz 200 Hz" in faults[0], faults
