@@ -216,6 +216,11 @@ STOP_SLICE = 0.05  # s: run_cycle returns at least this often, so a stop flag ta
 # s of arm time or of wall-clock between two Lifecycle frames (docs/protocol.md: <= 100 Hz)
 LIFECYCLE_INTERVAL = 0.01
 SEQ_AMBIGUOUS = 128  # missed cycles after which an 8-bit seq cannot say how many were lost
+# the loss budget's room beyond a run just short of missed_cycles: about a hundred
+# cycles of loss above one in three before the FAULT (libfranka reports its link's
+# success over the last 100 commands), while random loss well below it (a 5% link's
+# runs of two or three) never adds up to it
+LOSS_BUDGET = 100
 # the rate check (check_rate): arm time over wall-clock, in windows of RATE_WINDOW_S s
 # (20 periods at least); beyond RATE_FACTOR the arm is faster than rate_hz. A window
 # begins again at a state more than a tenth of a window after the one before, by the
@@ -242,8 +247,8 @@ class WatchdogLimits(BaseModel):
     missed_cycles: consecutive cycles without a valid state -> FAULT (default 3: 1 ms at
         3 kHz; libfranka tolerates 20 misses at 1 kHz, UR 20 ms; we stop sooner because
         the probe may be in contact with a patient, docs/protocol.md). At most 100.
-        Also the loss budget's cap (2 x missed_cycles): more than one cycle in three
-        without a valid state, in runs or not, -> FAULT.
+        Also in the loss budget's cap (2 x missed_cycles + LOSS_BUDGET): more than one
+        cycle in three without a valid state, in runs or not, -> FAULT.
     wait_factor: the window of a state, in periods: the next state is due a period
         after the last valid one (whatever else arrives), and each window that passes
         without it counts a miss (a state late by less is answered, not missed). A
@@ -402,8 +407,8 @@ class _Stream:
     # one's step is checked against; False: none (the next state is a first one)
     has_ref: bool = False
     # the loss budget: + 2 a cycle without a valid state (lost, late, undecodable or
-    # refused), - 1 a state accepted; at most 2 x missed_cycles, where it FAULTs while
-    # ACTIVE: more than one cycle in three without a state, in runs or not
+    # refused), - 1 a state accepted; at most 2 x missed_cycles + LOSS_BUDGET, where it
+    # FAULTs while ACTIVE: more than one cycle in three without a state, in runs or not
     lossy: int = 0
     # s the loop paused on purpose since the reference (ServiceLoop._paused), added to
     # the next step's time
@@ -1174,7 +1179,7 @@ class ServiceLoop:
         # a link that loses two states of three, an arm at a third of rate_hz, a drive
         # that lies on every other state: never a run, yet control at a fraction of its
         # rate (the drive holding each answer for periods) on what is left
-        budget = 2 * self.limits.missed_cycles
+        budget = 2 * self.limits.missed_cycles + LOSS_BUDGET
         s.lossy = min(s.lossy + 2 * n, budget)
         if s.lossy >= budget and self.state is Lifecycle.ACTIVE:
             self._fault(f"{why}: more than one cycle in three without a valid state")

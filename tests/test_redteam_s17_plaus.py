@@ -27,11 +27,12 @@ def test_a_glitch_on_every_other_state_faults() -> None:
     """A drive whose every other state is a glitch (CRC-valid, 1 rad off): no run of
     refused states ever reaches ``missed_cycles``, so before, the loop ran ACTIVE for
     ever on half the states, torque from a source that lies half the time. A CRC-valid
-    state that is no state of the arm is the drive's fault, not the link's: refused
-    states outnumbering one in three FAULT, naming the refusal."""
+    state that is no state of the arm is the drive's fault, not the link's: cycles
+    without a valid state outnumbering one in three FAULT (the loss budget), naming
+    the refusal."""
     loop, arm, ctl = _active()
     glitch = _with(Q0, 4, 0.7)
-    for _ in range(50):
+    for _ in range(500):  # (the loss budget's room, LOSS_BUDGET, at one cycle in two)
         _step(loop, arm)
         _step(loop, arm, glitch)
         if loop.state is Lifecycle.FAULT:

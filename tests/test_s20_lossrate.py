@@ -26,7 +26,7 @@ from tests.services import hil_config, meshimp
 from tests.test_redteam_s17_state import LIMITS, Q0, SLOW, Arm, _active, _step, _with
 from tests.test_service import FixedTorque
 
-BOUND_CYCLES = 60  # more than any budget here needs to run out
+BOUND_CYCLES = 400  # more than any budget here needs to run out (LOSS_BUDGET 100)
 
 
 def _corrupt(arm: Arm) -> None:
@@ -121,6 +121,23 @@ def test_one_cycle_in_three_without_a_state_rides_through(kind: str) -> None:
     assert loop.status.missed >= 59, loop.status
 
 
+def test_random_loss_of_one_state_in_twenty_rides_through() -> None:
+    """A 5% link (seeded: 21 runs of two among 6000 states, none of three, the run
+    limit's) at the default limits: within the budget; every valid state answered.
+    (With a cap of 2 x missed_cycles alone, two close losses FAULTed it.)"""
+    loop, arm, _ = _active(wait_factor=SLOW)
+    lost = np.random.default_rng(12).random(6000) < 0.05
+    pairs = np.flatnonzero(lost[:-1] & lost[1:])
+    assert len(pairs) == 21 and not (lost[:-2] & lost[1:-1] & lost[2:]).any()
+    for drop in lost:
+        if drop:
+            arm.seq += 1
+        elif not _step(loop, arm):
+            break
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+    assert loop.status.missed == lost.sum() > 250, loop.status
+
+
 def test_the_budget_fills_but_does_not_fault_outside_active_and_a_reset_clears_it() -> None:
     """INACTIVE (after a disable) a lossy link is counted, not FAULTed; enabled on it,
     the loop FAULTs within a few states; after a reset the budget starts afresh (two
@@ -132,7 +149,7 @@ def test_the_budget_fills_but_does_not_fault_outside_active_and_a_reset_clears_i
         arm.seq += 2
         _step(loop, arm)
 
-    for _ in range(10):
+    for _ in range(BOUND_CYCLES):
         lossy()
     assert loop.state is Lifecycle.INACTIVE and loop.status.faults == 0, loop.status
     loop.enable()
