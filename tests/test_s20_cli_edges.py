@@ -12,20 +12,18 @@ from meshimp.bench import hil
 from meshimp.cli import args as args_
 from tests.test_s19_cli_fuzz import _refused
 
-# the last --seconds whose children (the service's --duration, the reference arm's
-# seconds) get a duration a run takes
-HIL_MAX_S = args_.MAX_DURATION_S - hil.WARM_S
+HIL_MAX_S = 3600.0  # the bench's children keep every cycle's record
 
 
-@pytest.mark.parametrize("seconds", [HIL_MAX_S + hil.WARM_S / 2, args_.MAX_DURATION_S])
-def test_bench_hil_seconds_its_children_would_refuse_is_refused_by_its_flag(
+@pytest.mark.parametrize("seconds", [HIL_MAX_S + 0.25, args_.MAX_DURATION_S - hil.WARM_S / 2])
+def test_bench_hil_seconds_its_children_could_not_hold_are_refused_by_its_flag(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, seconds: float
 ) -> None:
-    """The bench adds its warm-up to --seconds for its children: a value within WARM_S
-    of the duration's bound was taken, and the service refused its own --duration (the
-    child's error, after the reference pair had run), the reference arm tried to hold a
-    cycle count it could not. The bound shown is the one that applies, not 1e+09
-    rounded from it."""
+    """The bench's children keep a record of every cycle: a value beyond an hour was
+    taken, the reference arm tried to hold a cycle count it could not (30 GB at 1e7 s),
+    and within the bench's warm-up of the duration's bound the service refused its own
+    --duration (the child's error, after the reference pair had run). Refused by the
+    flag, no child started."""
     started: list[Any] = []
 
     def no_child(argv: Any, *args: Any, **kwargs: Any) -> None:
@@ -34,7 +32,7 @@ def test_bench_hil_seconds_its_children_would_refuse_is_refused_by_its_flag(
 
     monkeypatch.setattr(subprocess, "Popen", no_child)
     text = repr(seconds)
-    _refused(capsys, ["bench", "hil", "--seconds", text], "--seconds", text, repr(HIL_MAX_S))
+    _refused(capsys, ["bench", "hil", "--seconds", text], "--seconds", text, "3600")
     assert started == []
 
 

@@ -137,20 +137,12 @@ def at_most(
     def limited(text: str) -> _Number:
         v = parse(text)
         if v > high or (low is not None and v < low):
-            top = _exact(high)
-            bounds = f"at most {top}" if low is None else f"{_exact(low)} to {top}"
+            bounds = f"at most {high:g}" if low is None else f"{low:g} to {high:g}"
             raise argparse.ArgumentTypeError(f"{text}: {bounds} ({why})")
         return v
 
     limited.__name__ = parse.__name__  # (argparse's "invalid <name> value" for a non-number)
     return limited
-
-
-def _exact(x: float) -> str:
-    """``x`` as ``:g`` shows it, unless that rounds it: a bound just below 1e9 is not
-    "at most 1e+09" to a value between the two."""
-    short = f"{x:g}"
-    return short if float(short) == x else repr(x)
 
 
 # no arm runs for this long (32 years); a longer value is a typo, and 1e308 times a rate

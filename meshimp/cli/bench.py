@@ -7,7 +7,6 @@ import importlib
 from collections.abc import Callable
 from typing import Any
 
-from meshimp.bench.hil import WARM_S as HIL_WARM_S
 from meshimp.cli import args as args_
 from meshimp.geometry.phantom import DEFAULT_PATH as PHANTOM_PATH
 
@@ -18,13 +17,9 @@ _CYCLES = args_.at_most(args_.positive_int, 10**7, "each one's time is kept in m
 # the telemetry bench builds all its records first (WIDTH floats each, at 3 kHz: 10 min
 # is a few hundred MB)
 _RECORDS_S = args_.at_most(args_.positive_float, 600.0, "s: the records are built first")
-# the hil bench's children run its seconds and its warm-up: the service refuses a
-# --duration above MAX_DURATION_S, in its own error after the reference pair has run
-_HIL_S = args_.at_most(
-    args_.positive_float,
-    args_.MAX_DURATION_S - HIL_WARM_S,
-    f"s: its children run {HIL_WARM_S:g} s of warm-up more, at most {args_.MAX_DURATION_S:g}",
-)
+# the hil bench's children keep every cycle's record (the reference arm's answers, the
+# sim's truth): an hour at 3 kHz is --cycles' 1e7
+_HIL_S = args_.at_most(args_.positive_float, 3600.0, "s: every cycle's record is kept")
 
 
 def _show(args: argparse.Namespace, row: dict[str, Any], text: str) -> int:
