@@ -221,11 +221,12 @@ SEQ_AMBIGUOUS = 128  # missed cycles after which an 8-bit seq cannot say how man
 # success over the last 100 commands), while random loss well below it (a 5% link's
 # runs of two or three) never adds up to it
 LOSS_BUDGET = 100
-# the rate check (check_rate): arm time over wall-clock, in windows of RATE_WINDOW_S s
-# (20 periods at least); beyond RATE_FACTOR the arm is faster than rate_hz. A window
-# begins again at a state more than a tenth of a window after the one before, by the
-# wall-clock or by the seq: one read after a stall may have waited in the receive
-# buffer, the one after it is fresh (a window begun late by a tenth reads 1.11)
+# the rate check (check_rate): arm time over wall-clock between accepted states, summed
+# until the wall-clock reaches RATE_WINDOW_S (20 periods at least); beyond RATE_FACTOR
+# the arm is faster than rate_hz, below 1 / RATE_FACTOR slower. An interval of more than
+# a tenth of a window, by the wall-clock or by the seq, is left out of both sums: a stall
+# (of the service, the arm or the link), the catch-up after it (the state read first
+# may have waited in a full receive buffer), a run of lost states
 RATE_WINDOW_S = 0.5
 RATE_FACTOR = 1.25
 LIBFRANKA_RATE = 1000.0  # Nm/s: libfranka's kMaxTorqueRate, our default and ceiling
@@ -413,11 +414,12 @@ class _Stream:
     # s the loop paused on purpose since the reference (ServiceLoop._paused), added to
     # the next step's time
     pause: float = 0.0
-    # the rate check's window: _now at its first state (NaN: not begun; RATE_WINDOW_S
-    # says when one begins again), and arm time since
-    window_since: float = math.nan
+    # the rate check: _now at the last accepted state (NaN: none yet), the window's sums
+    # of wall-clock and arm time, and the last window's verdict (why, or None: within)
+    accepted_at: float = math.nan
+    window_wall: float = 0.0
     window_arm: float = 0.0
-    too_fast: str | None = None  # the last window's verdict: why, or None (within)
+    off_rate: str | None = None
 
 
 @dataclass
@@ -843,7 +845,7 @@ class ServiceLoop:
         s.last_seq, s.gap = arm.seq, gap
         self._refused = None
         if self.check_rate:
-            self._rate(now, now - s.since, gap * self.period)
+            self._rate(now, gap * self.period)
         s.since = now
         s.deadline = s.since + self._next_missed
         s.duplicates = s.out_of_order = 0
@@ -861,29 +863,36 @@ class ServiceLoop:
         self.status.cycles += 1
         return arm
 
-    def _rate(self, now: float, waited: float, dt: float) -> None:
-        """The rate check at an accepted state (``check_rate``), ``waited`` s of
-        wall-clock and ``dt`` of arm time after the one before: a window's verdict at
-        its end, a FAULT while ACTIVE on a verdict against the arm."""
+    def _rate(self, now: float, dt: float) -> None:
+        """The rate check at an accepted state ``dt`` s of arm time after the last one
+        (``check_rate``): a window's verdict at its end; a FAULT on a verdict against
+        the arm while ACTIVE or an enable is pending (the state that would enter ACTIVE
+        is not controlled)."""
         s = self._stream
-        gap = self._rate_window / 10
-        if not (waited <= gap and dt <= gap) or math.isnan(s.window_since):
-            s.window_since, s.window_arm = now, 0.0
-            return
-        s.window_arm += dt
-        if (wall := now - s.window_since) >= self._rate_window:
-            factor = s.window_arm / wall
-            s.window_since, s.window_arm = now, 0.0
-            s.too_fast = None
-            if factor > RATE_FACTOR:
-                rate = 1.0 / self.period
-                s.too_fast = (
-                    f"the arm's states come {factor:.2f} x faster than rate_hz {rate:g} Hz "
-                    f"({factor * rate:.0f} Hz over the last {wall:.2f} s of wall-clock; "
-                    f"allowed {RATE_FACTOR:g} x): control.rate_hz is not the arm's rate"
-                )
-        if s.too_fast is not None and self.state is Lifecycle.ACTIVE:
-            self._fault(s.too_fast)
+        waited, s.accepted_at = now - s.accepted_at, now
+        tenth = self._rate_window / 10
+        if waited <= tenth and dt <= tenth:  # (NaN, the first: left out)
+            s.window_wall += waited
+            s.window_arm += dt
+            if s.window_wall >= self._rate_window:
+                s.off_rate = self._off_rate(s.window_arm / s.window_wall, s.window_wall)
+                s.window_wall = s.window_arm = 0.0
+        if s.off_rate is not None and (self.state is Lifecycle.ACTIVE or self._enable_requested):
+            self._fault(s.off_rate)
+
+    def _off_rate(self, factor: float, wall: float) -> str | None:
+        """Why arm time running ``factor`` x the wall-clock over ``wall`` s is not the arm
+        at ``rate_hz``, or None."""
+        if 1.0 / RATE_FACTOR <= factor <= RATE_FACTOR:
+            return None
+        rate = 1.0 / self.period
+        how = "faster" if factor > 1.0 else "slower"
+        return (
+            f"the arm's states come {how} than rate_hz {rate:g} Hz: {factor:.2f} x, "
+            f"{factor * rate:.0f} Hz over {wall:.2f} s of wall-clock (allowed "
+            f"{1 / RATE_FACTOR:g} to {RATE_FACTOR:g} x): control.rate_hz is not the arm's "
+            "rate, or the link held its states back"
+        )
 
     def _implausible(self, arm: P.ArmState, gap: int) -> str | None:
         """Why ``arm`` cannot be a state of the arm (``StateLimits``), or None (and its

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import signal
 import threading
 from collections.abc import Callable, Sequence
@@ -24,6 +25,8 @@ from meshimp.control.controller import JointState
 from meshimp.control.robot import RobotModel
 from meshimp.notify import Notifier
 from meshimp.schema import ServiceConfig
+
+log = logging.getLogger("meshimp.bridge")
 
 
 def run_service(
@@ -71,6 +74,8 @@ def _serve(
             opened.callback(writer.close)
         ring = None if writer is None else writer.ring
         robot = controller.law.robot
+        if cfg.lockstep_emulator:
+            log.info("the arm is the lockstep emulator (emulator.timing): no rate check")
         loop = ServiceLoop(
             link,
             controller,

@@ -589,11 +589,14 @@ class ServiceConfig(Section):
     @property
     def lockstep_emulator(self) -> bool:
         """Whether the arm is the lockstep emulator, by this config: an emulator section
-        with lockstep timing, on a bus only it can be on (``_emulator_bus``). Such an
-        arm sends its next state on the answer (or its own wait), at the controller's
-        pace, faster or slower than real time; any other arm on its own clock."""
+        with ``timing: lockstep`` written in it (the field's default is lockstep too, and
+        a real arm's config may carry an emulator section for its start pose alone), on
+        a bus only it can be on (``_emulator_bus``). Such an arm sends its next state on
+        the answer (or its own wait), at the controller's pace, faster or slower than
+        real time; any other arm on its own clock."""
         return (
             "emulator" in self.model_fields_set
+            and "timing" in self.emulator.model_fields_set
             and self.emulator.timing == "lockstep"
             and _emulator_bus(self.bus)
         )

@@ -21,11 +21,13 @@ from meshimp.bridge import protocol as P
 from meshimp.bridge.inproc import InprocTransport
 from meshimp.bridge.service import RATE_WINDOW_S, Lifecycle, ServiceLoop, WatchdogLimits
 from meshimp.bridge.transport import open_link
+from meshimp.bridge.udp import write_key
 from meshimp.schema import load
 from tests.services import hil_config, meshimp
 from tests.test_redteam_s17_state import LIMITS, Q0, SLOW, Arm, _active, _step, _with
 from tests.test_service import FixedTorque
 
+ROOT = Path(__file__).resolve().parents[1]
 BOUND_CYCLES = 400  # more than any budget here needs to run out (LOSS_BUDGET 100)
 
 
@@ -169,13 +171,13 @@ def test_the_budget_fills_but_does_not_fault_outside_active_and_a_reset_clears_i
 SLOW_RATE = 200.0  # Hz: a rate this process can pace by sleeping
 
 
-def _paced(check_rate: bool, enable: bool = True) -> tuple[ServiceLoop, Arm]:
+def _paced(check_rate: bool, enable: bool = True, **watchdog: float) -> tuple[ServiceLoop, Arm]:
     ours, theirs = InprocTransport.pair()
     loop = ServiceLoop(
         ours,
         FixedTorque(),  # type: ignore[arg-type]
         SLOW_RATE,
-        WatchdogLimits(overrun_budget=1.0, wait_factor=20),
+        WatchdogLimits(**{"overrun_budget": 1.0, "wait_factor": 20, **watchdog}),  # type: ignore[arg-type]
         state_limits=LIMITS,
         check_rate=check_rate,
     )
@@ -310,6 +312,100 @@ def test_meshimp_run_checks_the_rate_of_every_arm_but_the_lockstep_emulator(
     faults = [ln for ln in err.splitlines() if "FAULT:" in ln]
     if lockstep:
         assert run.returncode == 0 and not faults, err[-3000:]
+        assert "no rate check" in err, err[-3000:]
     else:
         assert run.returncode == 1, err[-3000:]
         assert len(faults) == 1 and "faster than rate_hz 200 Hz" in faults[0], faults
+
+
+# -- red team helper-75: an arm that escaped the rate check ---------------------------
+
+
+def _stream_with(
+    loop: ServiceLoop, arm: Arm, hz: float, seconds: float, every: float, jump: int
+) -> None:
+    """``_stream``, with the seq jumping by ``jump`` (states lost) every ``every`` s."""
+    start, nxt = time.monotonic(), every
+    for n in range(int(hz * seconds)):
+        if (left := start + n / hz - time.monotonic()) > 0:
+            time.sleep(left)
+        if n / hz >= nxt:
+            arm.seq += jump
+            nxt += every
+        arm.send()
+        loop.run_cycle()
+        arm.answers()
+        if loop.state is Lifecycle.FAULT:
+            return
+
+
+def test_an_arm_at_six_tenths_of_rate_hz_faults() -> None:
+    """States every 1.67 periods, each within its window (wait_factor 1): no miss at all,
+    so the loss budget never saw it, and the controller's time ran at 0.6 of the arm's.
+    FAULT, naming the rate."""
+    loop, arm = _paced(check_rate=True, wait_factor=1)
+    _stream(loop, arm, 0.6 * SLOW_RATE, 4 * RATE_WINDOW_S)
+    assert loop.state is Lifecycle.FAULT, loop.status
+    assert "slower than rate_hz 200 Hz" in str(loop.status.last_fault), loop.status
+
+
+def test_a_fast_arm_losing_states_now_and_then_still_faults() -> None:
+    """3 x rate_hz, and every 0.45 s a run of lost states just short of missed_cycles
+    (a seq jump of 11: 55 ms of arm time, more than a tenth of a window): each jump
+    began the window again, which never ended. The jump is left out, the rest
+    measured: FAULT."""
+    loop, arm = _paced(check_rate=True, wait_factor=1, missed_cycles=11)
+    _stream_with(loop, arm, 3 * SLOW_RATE, 4 * RATE_WINDOW_S, 0.45, 10)
+    assert loop.state is Lifecycle.FAULT, loop.status
+    assert "faster than rate_hz" in str(loop.status.last_fault), loop.status
+
+
+def test_a_fast_arm_seen_before_enable_gets_no_controlled_cycle() -> None:
+    """The verdict stands through the enable handshake: FAULT before the state that
+    would enter ACTIVE is controlled (no enabled torque frame at all)."""
+    loop, arm = _paced(check_rate=True, enable=False)
+    _stream(loop, arm, 3 * SLOW_RATE, 2.5 * RATE_WINDOW_S)
+    loop.enable()
+    enabled = []
+    for _ in range(5):
+        arm.send()
+        loop.run_cycle()
+        enabled += [a for fid, a in arm.answers() if fid == P.TORQUE_ID and a.flags & P.FLAG_ENABLE]  # type: ignore[attr-defined]
+    assert loop.state is Lifecycle.FAULT and enabled == [], (loop.status, enabled)
+
+
+def test_refused_states_between_accepted_ones_do_not_shorten_their_interval() -> None:
+    """At rate, one state in three a glitch (refused; within the loss budget): the
+    accepted state after it is two periods on, and the wall-clock since the last
+    *accepted* state is two periods too (not one, since the refused frame). ACTIVE."""
+    loop, arm = _paced(check_rate=True)
+    glitch = _with(Q0, 4, 0.7)
+    start = time.monotonic()
+    for n in range(int(3 * RATE_WINDOW_S * SLOW_RATE)):
+        if (left := start + n / SLOW_RATE - time.monotonic()) > 0:
+            time.sleep(left)
+        arm.send(glitch if n % 3 == 2 else Q0)
+        loop.run_cycle()
+        arm.answers()
+    assert loop.state is Lifecycle.ACTIVE and loop.status.implausible >= 100, loop.status
+
+
+def test_an_emulator_section_without_lockstep_timing_written_is_no_lockstep_emulator(
+    tmp_path: Path,
+) -> None:
+    """A real arm's config on a loopback bus (config/hands_on.yaml) with an emulator
+    section for its start pose only: timing defaults to lockstep, which turned the rate
+    check (and the seq window's bound) off for that arm. Only timing: lockstep written
+    in the file makes the lockstep emulator."""
+    cfg = yaml.safe_load((ROOT / "config/hands_on.yaml").read_text())
+    cfg["emulator"] = {"q_start": [0.0, 0.5, 0.0, 1.7, 0.0, 0.9, 0.0]}
+    for section, key in (("robot", "model"), ("surface", "mesh")):  # (relative to config/)
+        cfg[section][key] = str(ROOT / "config" / cfg[section][key])
+    cfg["bus"]["key_file"] = str(tmp_path / "udp.key")
+    write_key(tmp_path / "udp.key")
+    path = tmp_path / "real.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    assert not load(path).lockstep_emulator
+    cfg["emulator"]["timing"] = "lockstep"
+    path.write_text(yaml.safe_dump(cfg))
+    assert load(path).lockstep_emulator

@@ -178,7 +178,9 @@ def test_a_window_wider_than_the_seq_is_refused_for_a_streaming_arm() -> None:
     validate(_config(watchdog__wait_factor=42.0))  # 1 + 3 * 42 = 127
     validate(_config(watchdog__wait_factor=1.0, watchdog__missed_cycles=100))
     validate(_config(watchdog__wait_factor=300.0, emulator__timing="lockstep"))
-    validate(_config(watchdog__wait_factor=300.0, emulator__wait_s=0.1))  # lockstep: default
+    # (timing's default, lockstep, does not count: a real arm's config may carry an
+    # emulator section for its start pose alone)
+    assert _refused(watchdog__wait_factor=300.0, emulator__wait_s=0.1) == [WIDE]
     # (one digit past what :g showed: 128 periods said while the limit was passed)
     (over,) = _refused(watchdog__wait_factor=42.33334)
     assert "silent for 128.00002 periods" in over
