@@ -222,12 +222,16 @@ SEQ_AMBIGUOUS = 128  # missed cycles after which an 8-bit seq cannot say how man
 # runs of two or three) never adds up to it
 LOSS_BUDGET = 100
 # the rate check (check_rate): arm time over wall-clock between accepted states, summed
-# until the wall-clock reaches RATE_WINDOW_S (20 periods at least); beyond RATE_FACTOR
-# the arm is faster than rate_hz, below 1 / RATE_FACTOR slower. An interval of more than
-# a tenth of a window, by the wall-clock or by the seq, is left out of both sums: a stall
-# (of the service, the arm or the link), the catch-up after it (the state read first
-# may have waited in a full receive buffer), a run of lost states
+# until the wall-clock reaches RATE_WINDOW_S (and 10 x the watchdog's silence at least);
+# beyond RATE_FACTOR the arm is faster than rate_hz, below 1 / RATE_FACTOR slower. Left
+# out of both sums: an interval longer than the watchdog's silence (silence_periods), by
+# the wall-clock or by the seq, which FAULTs while ACTIVE anyway (a stall, a run of lost
+# states), the one after it (its catch-up: the state read first after a stall may have
+# waited in a full receive buffer), and one whose seq gap is not known (the first, after
+# a pause of the loop's or SEQ_AMBIGUOUS misses). A state read late by less than the
+# silence at a window's edge moves the reading by a tenth at most
 RATE_WINDOW_S = 0.5
+WARN_EVERY_S = 1.0  # s between two warnings of dropped or refused states, at least
 RATE_FACTOR = 1.25
 LIBFRANKA_RATE = 1000.0  # Nm/s: libfranka's kMaxTorqueRate, our default and ceiling
 
@@ -414,12 +418,14 @@ class _Stream:
     # s the loop paused on purpose since the reference (ServiceLoop._paused), added to
     # the next step's time
     pause: float = 0.0
-    # the rate check: _now at the last accepted state (NaN: none yet), the window's sums
-    # of wall-clock and arm time, and the last window's verdict (why, or None: within)
+    # the rate check (RATE_WINDOW_S): _now at the last accepted state (NaN: none yet),
+    # the window's sums of wall-clock and arm time, the last window's verdict (why, or
+    # None: within)
     accepted_at: float = math.nan
     window_wall: float = 0.0
     window_arm: float = 0.0
     off_rate: str | None = None
+    catch_up: bool = False  # the last interval was left out: this one is left out too
 
 
 @dataclass
@@ -493,8 +499,10 @@ class ServiceLoop:
         self.transport, self.controller = transport, controller
         self.period = 1.0 / rate_hz
         self.check_rate = check_rate
-        self._rate_window = max(RATE_WINDOW_S, 20 * self.period)
         self.limits = limits or WatchdogLimits()
+        self._rate_gap = self.limits.silence_periods * self.period
+        self._warned = -math.inf  # _now of the last _warn
+        self._rate_window = max(RATE_WINDOW_S, 10 * self._rate_gap)
         self.budget = self.limits.overrun_budget or self.period / 3
         self.telemetry = telemetry
         self.monitors = tuple(monitors)
@@ -593,6 +601,7 @@ class ServiceLoop:
         if not s.has_ref or s.missed >= self.limits.missed_cycles:
             return  # (no reference to keep)
         s.pause += pause
+        s.accepted_at += pause  # (the rate check's: no silence of the arm's either)
         s.last_seq = None  # (the next state's gap is one; the pause is the time)
         s.since = _now()
         s.deadline = s.since + self._next_missed
@@ -798,8 +807,7 @@ class ServiceLoop:
         except P.ProtocolError as exc:
             self.status.bad_frames += 1
             self._refused = str(exc)
-            if s.missed == 0:  # (the first of a run; the FAULT line says how many)
-                log.warning("dropped state frame: %s", exc)
+            self._warn("dropped state frame", exc)
             # it was this cycle's state: the next is due a period from now
             s.since = _now()
             s.deadline = s.since + self._next_missed
@@ -807,7 +815,8 @@ class ServiceLoop:
             return None
         if s.missed >= SEQ_AMBIGUOUS:
             s.last_seq = None  # the seq cannot say how many were lost: take it as a first
-        gap = 1 if s.last_seq is None else (arm.seq - s.last_seq) % 256
+        known = s.last_seq is not None
+        gap = 1 if not known else (arm.seq - s.last_seq) % 256
         if gap == 0:
             self.status.duplicates += 1
             s.duplicates += 1
@@ -833,8 +842,7 @@ class ServiceLoop:
             self.status.bad_frames += 1
             self.status.implausible += 1
             self._refused = why
-            if s.missed == 0:
-                log.warning("refused state: %s", why)
+            self._warn("refused state", why)
             s.since = now
             s.deadline = s.since + self._next_missed
             s.refused += 1
@@ -845,7 +853,7 @@ class ServiceLoop:
         s.last_seq, s.gap = arm.seq, gap
         self._refused = None
         if self.check_rate:
-            self._rate(now, gap * self.period)
+            self._rate(now, gap * self.period if known else math.nan)
         s.since = now
         s.deadline = s.since + self._next_missed
         s.duplicates = s.out_of_order = 0
@@ -863,20 +871,34 @@ class ServiceLoop:
         self.status.cycles += 1
         return arm
 
+    def _warn(self, what: str, why: object) -> None:
+        """A dropped or refused state's warning: the first of a run (the FAULT line says
+        how many), and at most one a second (a drive glitching every other state, within
+        the loss budget, logged at the state rate; the status counts them all)."""
+        now = _now()
+        if self._stream.missed == 0 and now - self._warned >= WARN_EVERY_S:
+            self._warned = now
+            log.warning("%s: %s", what, why)
+
     def _rate(self, now: float, dt: float) -> None:
         """The rate check at an accepted state ``dt`` s of arm time after the last one
-        (``check_rate``): a window's verdict at its end; a FAULT on a verdict against
-        the arm while ACTIVE or an enable is pending (the state that would enter ACTIVE
-        is not controlled)."""
+        (NaN: not known; ``check_rate``): a window's verdict at its end; a FAULT on a
+        verdict against the arm while ACTIVE or an enable is pending (the state that would
+        enter ACTIVE is not controlled). A silence longer than the watchdog's drops the
+        verdict: whatever is at the other end now is measured afresh."""
         s = self._stream
         waited, s.accepted_at = now - s.accepted_at, now
-        tenth = self._rate_window / 10
-        if waited <= tenth and dt <= tenth:  # (NaN, the first: left out)
+        gap = self._rate_gap
+        if waited > gap:
+            s.off_rate = None
+        fits = waited <= gap and dt <= gap  # (False for NaN: the first, a gap not known)
+        if fits and not s.catch_up:
             s.window_wall += waited
             s.window_arm += dt
             if s.window_wall >= self._rate_window:
                 s.off_rate = self._off_rate(s.window_arm / s.window_wall, s.window_wall)
                 s.window_wall = s.window_arm = 0.0
+        s.catch_up = not fits
         if s.off_rate is not None and (self.state is Lifecycle.ACTIVE or self._enable_requested):
             self._fault(s.off_rate)
 

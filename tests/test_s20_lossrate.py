@@ -18,6 +18,7 @@ import pytest
 import yaml
 
 from meshimp.bridge import protocol as P
+from meshimp.bridge import service as svc
 from meshimp.bridge.inproc import InprocTransport
 from meshimp.bridge.service import RATE_WINDOW_S, Lifecycle, ServiceLoop, WatchdogLimits
 from meshimp.bridge.transport import open_link
@@ -177,7 +178,8 @@ def _paced(check_rate: bool, enable: bool = True, **watchdog: float) -> tuple[Se
         ours,
         FixedTorque(),  # type: ignore[arg-type]
         SLOW_RATE,
-        WatchdogLimits(**{"overrun_budget": 1.0, "wait_factor": 20, **watchdog}),  # type: ignore[arg-type]
+        # (windows of 15 ms, a silence of 50 ms: rate windows of RATE_WINDOW_S)
+        WatchdogLimits(**{"overrun_budget": 1.0, "wait_factor": 3, **watchdog}),  # type: ignore[arg-type]
         state_limits=LIMITS,
         check_rate=check_rate,
     )
@@ -284,18 +286,24 @@ def test_meshimp_run_checks_the_rate_of_every_arm_but_the_lockstep_emulator(
     pace is the controller's): no check, the run ends on its duration of arm time."""
     cfg = yaml.safe_load(hil_config(tmp_path).read_text())
     cfg["control"]["rate_hz"] = SLOW_RATE
-    cfg["watchdog"] = {"missed_cycles": 3, "wait_factor": 20, "overrun_budget": 0.1}
+    # windows of 50 ms, a silence of 155 ms (rate windows of 1.55 s) for the real arm; a
+    # second each for the lockstep emulator (this process may be descheduled that long)
+    cfg["watchdog"] = {
+        "missed_cycles": 3,
+        "wait_factor": 200 if lockstep else 10,
+        "overrun_budget": 0.1,
+    }
     if not lockstep:
         del cfg["emulator"]
     path = tmp_path / "service.yaml"
     path.write_text(yaml.safe_dump(cfg))
-    run = meshimp("-v", "run", "--config", str(path), "--enable", "--duration", "3")
+    run = meshimp("-v", "run", "--config", str(path), "--enable", "--duration", "8")
     link = open_link(load(path).bus, "arm")
     try:
         assert link.connect(120.0), "no UDP session with the service"  # type: ignore[attr-defined]
         zero, seq, start = np.zeros(7), 0, time.monotonic()
         status = P.STATUS_ENABLED | P.STATUS_FT_VALID
-        while run.poll() is None and seq < 2 * SLOW_RATE * 3:
+        while run.poll() is None and seq < 2 * SLOW_RATE * 8:
             if (left := start + seq / (2 * SLOW_RATE) - time.monotonic()) > 0:
                 time.sleep(left)
             st = P.ArmState(seq % 256, status, Q0, zero, zero, np.zeros(6))
@@ -409,3 +417,69 @@ def test_an_emulator_section_without_lockstep_timing_written_is_no_lockstep_emul
     cfg["emulator"]["timing"] = "lockstep"
     path.write_text(yaml.safe_dump(cfg))
     assert load(path).lockstep_emulator
+
+
+# -- red team helper-76 ---------------------------------------------------------------
+
+
+def test_a_slow_arm_within_wide_windows_faults() -> None:
+    """wait_factor 20 at 200 Hz (a silence of 61 periods, 305 ms, before the FAULT): an
+    arm sending every 60 ms (a twelfth of rate_hz) has no miss, and each interval was
+    longer than a tenth of a 0.5 s window, so all were left out and no window ever
+    closed. Intervals up to the watchdog's silence count now (the window is 10 x it)."""
+    loop, arm = _paced(check_rate=True, wait_factor=20)
+    _stream(loop, arm, SLOW_RATE / 12, 4.0)
+    assert loop.state is Lifecycle.FAULT, loop.status
+    assert "slower than rate_hz" in str(loop.status.last_fault), loop.status
+
+
+def test_a_verdict_does_not_outlive_a_silence_of_the_arm() -> None:
+    """A 0.6 x arm measured INACTIVE (verdict: slower), then silent for longer than the
+    watchdog's silence, then at rate: enabling it is no FAULT (what is at the other end
+    now is measured afresh)."""
+    loop, arm = _paced(check_rate=True, enable=False)
+    _stream(loop, arm, 0.6 * SLOW_RATE, 2.5 * RATE_WINDOW_S)
+    time.sleep(0.2)  # (the silence: 50 ms)
+    _stream(loop, arm, SLOW_RATE, 0.05)
+    loop.enable()
+    _stream(loop, arm, SLOW_RATE, 0.2)
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+
+
+def test_the_loop_s_own_pauses_read_no_slower_arm(monkeypatch: pytest.MonkeyPatch) -> None:
+    """enable()'s collection pauses the loop while a streaming arm goes on: after it the
+    seq gap is not trusted (one period, for the pause's 30 ms, under the watchdog's
+    silence). Counted, eight pauses in a window read the arm slower and the next enable
+    FAULTed; left out, it is ACTIVE."""
+    loop, arm = _paced(check_rate=True, enable=False)
+
+    def collect() -> None:  # (the arm streams through the pause: 6 states queued)
+        time.sleep(0.03)
+        for _ in range(6):
+            arm.send()
+
+    monkeypatch.setattr(svc.gc, "collect", collect)
+    for _ in range(8):
+        _stream(loop, arm, SLOW_RATE, 0.1)
+        loop.enable()
+        loop.disable()
+    loop.enable()
+    _stream(loop, arm, SLOW_RATE, 0.2)
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+
+
+def test_a_drive_glitching_every_third_state_logs_once_a_second(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Within the loss budget, a glitch every third state was one warning each: at 3 kHz
+    a thousand lines a second in the journal. The first, then at most one a second; the
+    status counts them all."""
+    loop, arm, _ = _active(wait_factor=SLOW)
+    glitch = _with(Q0, 4, 0.7)
+    with caplog.at_level("WARNING", logger="meshimp.bridge"):
+        for _ in range(40):
+            _step(loop, arm)
+            _step(loop, arm)
+            _step(loop, arm, glitch)
+    refused = [r for r in caplog.records if "refused state" in r.getMessage()]
+    assert loop.status.implausible == 40 and 1 <= len(refused) <= 2, len(refused)
