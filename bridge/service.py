@@ -1209,9 +1209,13 @@ class ServiceLoop:
         self._run_limit(s.missed, self.limits.missed_cycles, "cycles without a valid state", why)
         # a link that loses two states of three, an arm at a third of rate_hz, a drive
         # that lies on every other state: never a run, yet control at a fraction of its
-        # rate (the drive holding each answer for periods) on what is left
-        budget = 2 * self.limits.missed_cycles + LOSS_BUDGET
-        s.lossy = min(s.lossy + 2 * n, budget)
+        # rate (the drive holding each answer for periods) on what is left. A run counts
+        # up to missed_cycles (longer is the run limit's: one silence while INACTIVE,
+        # a host stall, filled the budget and the next close losses after enable FAULTed)
+        limit = self.limits.missed_cycles
+        counted = min(s.missed, limit) - min(s.missed - n, limit)
+        budget = 2 * limit + LOSS_BUDGET
+        s.lossy = min(s.lossy + 2 * counted, budget)
         if s.lossy >= budget and self.state is Lifecycle.ACTIVE:
             self._fault(f"{why}: more than one cycle in three without a valid state")
 

@@ -483,3 +483,25 @@ def test_a_drive_glitching_every_third_state_logs_once_a_second(
             _step(loop, arm, glitch)
     refused = [r for r in caplog.records if "refused state" in r.getMessage()]
     assert loop.status.implausible == 40 and 1 <= len(refused) <= 2, len(refused)
+
+
+def test_one_long_silence_before_enable_does_not_fill_the_budget(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The test process descheduled 0.5 s while INACTIVE (1500 periods counted by the
+    clock) filled the budget to its cap, so after enabling, the next two lost states
+    FAULTed by the budget (a full run's test failed so, under load): a run is the run
+    limit's, and counts in the budget up to missed_cycles only."""
+    loop, arm, _ = _active()
+    loop.disable()
+    real, stall = svc._now, 0.5
+    monkeypatch.setattr(svc, "_now", lambda: real() + stall)
+    _step(loop, arm)
+    assert loop.status.missed >= svc.SEQ_AMBIGUOUS, loop.status
+    loop.enable()
+    for _ in range(4):
+        _step(loop, arm)
+    assert loop.state is Lifecycle.ACTIVE, loop.status
+    for _ in range(2):  # (two lost, one good: twice)
+        arm.seq += 2
+        assert _step(loop, arm) and loop.state is Lifecycle.ACTIVE, loop.status
