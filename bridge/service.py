@@ -501,7 +501,7 @@ class ServiceLoop:
         self.check_rate = check_rate
         self.limits = limits or WatchdogLimits()
         self._rate_gap = self.limits.silence_periods * self.period
-        self._warned = -math.inf  # _now of the last _warn
+        self._warned: dict[str, float] = {}  # _now of the last _warn, by its kind
         self._rate_window = max(RATE_WINDOW_S, 10 * self._rate_gap)
         self.budget = self.limits.overrun_budget or self.period / 3
         self.telemetry = telemetry
@@ -598,10 +598,10 @@ class ServiceLoop:
         as misses, the pause left the handshake's first state with no reference at all:
         taken whatever it was."""
         s = self._stream
+        s.accepted_at += pause  # (the rate check's: no silence of the arm's either)
         if not s.has_ref or s.missed >= self.limits.missed_cycles:
             return  # (no reference to keep)
         s.pause += pause
-        s.accepted_at += pause  # (the rate check's: no silence of the arm's either)
         s.last_seq = None  # (the next state's gap is one; the pause is the time)
         s.since = _now()
         s.deadline = s.since + self._next_missed
@@ -874,23 +874,24 @@ class ServiceLoop:
     def _warn(self, what: str, why: object) -> None:
         """A dropped or refused state's warning: the first of a run (the FAULT line says
         how many), and at most one a second (a drive glitching every other state, within
-        the loss budget, logged at the state rate; the status counts them all)."""
+        the loss budget, logged at the state rate; the status counts them all), for
+        each kind (a refusal, which points at the drive, is not hidden by link noise)."""
         now = _now()
-        if self._stream.missed == 0 and now - self._warned >= WARN_EVERY_S:
-            self._warned = now
+        if self._stream.missed == 0 and now - self._warned.get(what, -math.inf) >= WARN_EVERY_S:
+            self._warned[what] = now
             log.warning("%s: %s", what, why)
 
     def _rate(self, now: float, dt: float) -> None:
         """The rate check at an accepted state ``dt`` s of arm time after the last one
         (NaN: not known; ``check_rate``): a window's verdict at its end; a FAULT on a
         verdict against the arm while ACTIVE or an enable is pending (the state that would
-        enter ACTIVE is not controlled). A silence longer than the watchdog's drops the
-        verdict: whatever is at the other end now is measured afresh."""
+        enter ACTIVE is not controlled). A silence of the arm's longer than a window drops
+        the verdict: whatever is at the other end now is measured afresh."""
         s = self._stream
         waited, s.accepted_at = now - s.accepted_at, now
         gap = self._rate_gap
-        if waited > gap:
-            s.off_rate = None
+        if waited > self._rate_window:  # (the window begun too: none of it is the arm's now)
+            s.off_rate, s.window_wall, s.window_arm = None, 0.0, 0.0
         fits = waited <= gap and dt <= gap  # (False for NaN: the first, a gap not known)
         if fits and not s.catch_up:
             s.window_wall += waited
@@ -913,7 +914,7 @@ class ServiceLoop:
             f"the arm's states come {how} than rate_hz {rate:g} Hz: {factor:.2f} x, "
             f"{factor * rate:.0f} Hz over {wall:.2f} s of wall-clock (allowed "
             f"{1 / RATE_FACTOR:g} to {RATE_FACTOR:g} x): control.rate_hz is not the arm's "
-            "rate, or the link held its states back"
+            "rate, or the link held its states back, or the arm's clock fell behind"
         )
 
     def _implausible(self, arm: P.ArmState, gap: int) -> str | None:

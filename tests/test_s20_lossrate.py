@@ -9,6 +9,7 @@ loop with a scripted arm, as tests/test_redteam_s17_state.py."""
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -189,13 +190,18 @@ def _paced(check_rate: bool, enable: bool = True, **watchdog: float) -> tuple[Se
     return loop, Arm(theirs)
 
 
-def _stream(loop: ServiceLoop, arm: Arm, hz: float, seconds: float) -> None:
+def _stream(
+    loop: ServiceLoop, arm: Arm, hz: float, seconds: float, every: float = math.inf, jump: int = 0
+) -> None:
     """States on an absolute schedule at ``hz`` for ``seconds`` (or until a FAULT), the
-    loop taking each."""
-    start = time.monotonic()
+    loop taking each; every ``every`` s the seq jumps by ``jump`` (states lost)."""
+    start, nxt = time.monotonic(), every
     for n in range(int(hz * seconds)):
         if (left := start + n / hz - time.monotonic()) > 0:
             time.sleep(left)
+        if n / hz >= nxt:
+            arm.seq += jump
+            nxt += every
         arm.send()
         loop.run_cycle()
         arm.answers()
@@ -280,19 +286,20 @@ def test_a_state_read_late_does_not_begin_a_window() -> None:
 def test_meshimp_run_checks_the_rate_of_every_arm_but_the_lockstep_emulator(
     tmp_path: Path, lockstep: bool
 ) -> None:
-    """``meshimp run`` at 200 Hz, this process streaming states at 400 Hz over the
-    service's UDP link (answers read, not waited for). A config without an emulator
-    section (a real arm): FAULT naming the rate. The lockstep emulator's config (its
-    pace is the controller's): no check, the run ends on its duration of arm time."""
+    """``meshimp run`` at 200 Hz, this process the arm over the service's UDP link at
+    twice that: a state every 2.5 ms, each answered before the next goes (so no state
+    is stale in the service's queue, whatever the load: its loss budget is not what is
+    tested). A config without an emulator section (a real arm): a rate FAULT, "faster";
+    on a machine too loaded for the round trip the arm's rate is what it achieves, and
+    the verdict follows it ("slower" below 0.8 x; within 0.7 to 1.4 x either). The
+    lockstep emulator's config (its pace is the controller's): no check, the run ends
+    on its duration of arm time."""
     cfg = yaml.safe_load(hil_config(tmp_path).read_text())
     cfg["control"]["rate_hz"] = SLOW_RATE
-    # windows of 50 ms, a silence of 155 ms (rate windows of 1.55 s) for the real arm; a
-    # second each for the lockstep emulator (this process may be descheduled that long)
-    cfg["watchdog"] = {
-        "missed_cycles": 3,
-        "wait_factor": 200 if lockstep else 10,
-        "overrun_budget": 0.1,
-    }
+    # (the real arm: 20 windows of 5 ms, a silence of 105 ms, rate windows of 1.05 s;
+    # the lockstep emulator's, no silence rule: 3 windows of a second)
+    wd = {"missed_cycles": 3, "wait_factor": 200} if lockstep else {"missed_cycles": 20}
+    cfg["watchdog"] = {**wd, "overrun_budget": 0.1}
     if not lockstep:
         del cfg["emulator"]
     path = tmp_path / "service.yaml"
@@ -308,9 +315,12 @@ def test_meshimp_run_checks_the_rate_of_every_arm_but_the_lockstep_emulator(
                 time.sleep(left)
             st = P.ArmState(seq % 256, status, Q0, zero, zero, np.zeros(6))
             link.send(P.STATE_ID, P.encode_state(st))
+            end = time.monotonic() + 1.0
+            while (f := link.recv(max(end - time.monotonic(), 0.0))) is not None:
+                if f[0] == P.TORQUE_ID and P.decode_torque(f[1]).seq == seq % 256:
+                    break
             seq += 1
-            while link.recv(0.0) is not None:
-                pass
+        achieved = seq / (time.monotonic() - start) / SLOW_RATE
         out, err = run.communicate(timeout=60)
     finally:
         link.close()
@@ -321,30 +331,13 @@ def test_meshimp_run_checks_the_rate_of_every_arm_but_the_lockstep_emulator(
     if lockstep:
         assert run.returncode == 0 and not faults, err[-3000:]
         assert "no rate check" in err, err[-3000:]
-    else:
-        assert run.returncode == 1, err[-3000:]
-        assert len(faults) == 1 and "faster than rate_hz 200 Hz" in faults[0], faults
+    elif faults or not 0.7 <= achieved <= 1.4:
+        assert run.returncode == 1, (achieved, err[-3000:])
+        how = "faster" if achieved > 1.0 else "slower"
+        assert len(faults) == 1 and f"{how} than rate_hz 200 Hz" in faults[0], (achieved, faults)
 
 
 # -- red team helper-75: an arm that escaped the rate check ---------------------------
-
-
-def _stream_with(
-    loop: ServiceLoop, arm: Arm, hz: float, seconds: float, every: float, jump: int
-) -> None:
-    """``_stream``, with the seq jumping by ``jump`` (states lost) every ``every`` s."""
-    start, nxt = time.monotonic(), every
-    for n in range(int(hz * seconds)):
-        if (left := start + n / hz - time.monotonic()) > 0:
-            time.sleep(left)
-        if n / hz >= nxt:
-            arm.seq += jump
-            nxt += every
-        arm.send()
-        loop.run_cycle()
-        arm.answers()
-        if loop.state is Lifecycle.FAULT:
-            return
 
 
 def test_an_arm_at_six_tenths_of_rate_hz_faults() -> None:
@@ -363,7 +356,7 @@ def test_a_fast_arm_losing_states_now_and_then_still_faults() -> None:
     began the window again, which never ended. The jump is left out, the rest
     measured: FAULT."""
     loop, arm = _paced(check_rate=True, wait_factor=1, missed_cycles=11)
-    _stream_with(loop, arm, 3 * SLOW_RATE, 4 * RATE_WINDOW_S, 0.45, 10)
+    _stream(loop, arm, 3 * SLOW_RATE, 4 * RATE_WINDOW_S, 0.45, 10)
     assert loop.state is Lifecycle.FAULT, loop.status
     assert "faster than rate_hz" in str(loop.status.last_fault), loop.status
 
@@ -434,12 +427,13 @@ def test_a_slow_arm_within_wide_windows_faults() -> None:
 
 
 def test_a_verdict_does_not_outlive_a_silence_of_the_arm() -> None:
-    """A 0.6 x arm measured INACTIVE (verdict: slower), then silent for longer than the
-    watchdog's silence, then at rate: enabling it is no FAULT (what is at the other end
-    now is measured afresh)."""
+    """A 0.6 x arm measured INACTIVE (verdict: slower), then silent for longer than a
+    window, then at rate: enabling it is no FAULT (what is at the other end now is
+    measured afresh)."""
     loop, arm = _paced(check_rate=True, enable=False)
-    _stream(loop, arm, 0.6 * SLOW_RATE, 2.5 * RATE_WINDOW_S)
-    time.sleep(0.2)  # (the silence: 50 ms)
+    # (a window left 0.8 full: its part of the old arm's must go with the verdict)
+    _stream(loop, arm, 0.6 * SLOW_RATE, 2.8 * RATE_WINDOW_S)
+    time.sleep(1.5 * RATE_WINDOW_S)
     _stream(loop, arm, SLOW_RATE, 0.05)
     loop.enable()
     _stream(loop, arm, SLOW_RATE, 0.2)
