@@ -231,8 +231,8 @@ LOSS_BUDGET = 100
 # a pause of the loop's or SEQ_AMBIGUOUS misses). A state read late by less than the
 # silence at a window's edge moves the reading by a tenth at most
 RATE_WINDOW_S = 0.5
-WARN_EVERY_S = 1.0  # s between two warnings of dropped or refused states, at least
 RATE_FACTOR = 1.25
+WARN_EVERY_S = 1.0  # s between two warnings of dropped (or of refused) states, at least
 LIBFRANKA_RATE = 1000.0  # Nm/s: libfranka's kMaxTorqueRate, our default and ceiling
 
 
@@ -471,10 +471,10 @@ class ServiceLoop:
             ``meshimp run`` builds it); a controller
             without one (a test's fake, a bench) gets no plausibility checks.
         check_rate: the arm sends on its own clock (a real arm, the realtime emulator):
-            arm time running faster than RATE_FACTOR x wall-clock over a window of
-            RATE_WINDOW_S (an arm faster than ``rate_hz``: the controller's time, the
-            scan's, runs that much faster) FAULTs while ACTIVE, at the first ACTIVE state
-            if the last window before was. False: the lockstep emulator, at the
+            arm time running faster than RATE_FACTOR x the wall-clock, or slower than
+            1 / RATE_FACTOR x, over a window (RATE_WINDOW_S's comment; an arm not at
+            ``rate_hz``: the controller's time, the scan's, runs off by as much) FAULTs
+            while ACTIVE or an enable is pending. False: the lockstep emulator, at the
             controller's pace, faster than real time or slower (``meshimp run`` decides
             by the config, ``ServiceConfig.lockstep_emulator``).
 
@@ -501,8 +501,8 @@ class ServiceLoop:
         self.check_rate = check_rate
         self.limits = limits or WatchdogLimits()
         self._rate_gap = self.limits.silence_periods * self.period
-        self._warned: dict[str, float] = {}  # _now of the last _warn, by its kind
         self._rate_window = max(RATE_WINDOW_S, 10 * self._rate_gap)
+        self._warned: dict[str, float] = {}  # _now of the last _warn, by its kind
         self.budget = self.limits.overrun_budget or self.period / 3
         self.telemetry = telemetry
         self.monitors = tuple(monitors)
@@ -816,7 +816,7 @@ class ServiceLoop:
         if s.missed >= SEQ_AMBIGUOUS:
             s.last_seq = None  # the seq cannot say how many were lost: take it as a first
         known = s.last_seq is not None
-        gap = 1 if not known else (arm.seq - s.last_seq) % 256
+        gap = 1 if s.last_seq is None else (arm.seq - s.last_seq) % 256
         if gap == 0:
             self.status.duplicates += 1
             s.duplicates += 1
