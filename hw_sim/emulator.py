@@ -25,6 +25,14 @@ one). Drive-side
 watchdog, as on a real arm: no valid enabled torque for ``t_wd`` of simulated time ->
 brakes engage (joints come to rest and hold) and status reports it; only a Lifecycle
 reset followed by enable releases them (``t_wd`` at least one period: ``EmulatorConfig``).
+Also the service's loss budget on the answers (``LOSS_BUDGET``): each enabled state whose
+answer brings no valid enabled torque adds 2, each one whose does takes 1 off, and at
+2 x the cycles ``t_wd`` spans + ``LOSS_BUDGET`` the drives brake on the same watchdog
+path (``watchdog_reason`` in the summary says which tripped): more than one cycle in
+three without a torque, in runs or not (answers lost on their way back to the arm,
+which the service cannot see). A state the fault injection dropped neither adds nor
+takes off (t_wd still counts its cycle): the link lost the state, not an answer, and the
+service's own budget counts it from the seq.
 Drive-side torque check, as a drive protects itself: an enabled torque frame that steps a
 joint from the torque it applies by more than ``tau_rate_max`` over the periods between
 the states they answer, or exceeds ``tau_max`` (``drive_limits``, the bridge's), faults
@@ -51,7 +59,7 @@ from pydantic_core import PydanticCustomError
 from scipy.spatial.transform import Rotation
 
 from meshimp.bridge import protocol as P
-from meshimp.bridge.service import LIMIT_SLACK, WatchdogLimits, sub_quantum
+from meshimp.bridge.service import LIMIT_SLACK, LOSS_BUDGET, WatchdogLimits, sub_quantum
 from meshimp.bridge.transport import Transport
 from meshimp.geometry import phantom
 from meshimp.geometry.errors import shown
@@ -220,7 +228,15 @@ class Emulator:
         self.enabled = False
         self.braked = True
         self.watchdog = False
+        self.watchdog_reason: str | None = None  # the last trip's (kept after a reset)
         self.since_torque = 0.0
+        # the loss budget on the answers, the service's on the states (bridge/service.py
+        # ``_miss``): its cap is a run just short of the one t_wd trips at (the cycles it
+        # spans, as missed_cycles is the service's), and LOSS_BUDGET more
+        self._wd_cycles = max(int(cfg.t_wd * cfg.rate_hz + 1e-9), 1)
+        self.loss_cap = 2 * self._wd_cycles + LOSS_BUDGET
+        self.lossy = 0
+        self._took = False  # the current state's answer was applied (a valid enabled torque)
         self.tau = np.zeros(P.N_JOINTS)
         self.truth = GroundTruth()
         self.missed = 0
@@ -362,9 +378,10 @@ class Emulator:
         if fid == P.LIFECYCLE_ID:
             command = msg[0]
             if command == P.CMD_ENABLE and not (self.watchdog or self.estop or self.drive_fault):
-                if self.braked:
+                if self.braked:  # released: the budget starts afresh
                     self._holding, self._applied_at = True, self.seq - 1
                     self._hold()
+                    self.lossy = 0
                 self.enabled, self.braked, self.since_torque = True, False, 0.0
             elif command == P.CMD_RESET:
                 self.watchdog = False
@@ -385,6 +402,7 @@ class Emulator:
             ):
                 self.tau, self._holding, self._applied_at = cmd.tau, False, self.seq - 1
                 self.since_torque = 0.0
+                self._took = True
             return True
         return False
 
@@ -404,7 +422,8 @@ class Emulator:
         if self._holding and self.enabled and not self.braked:
             self._hold()  # at the pose of the state the first command answers
         sent = time.monotonic()
-        self._answered = False
+        self._answered = self._took = False
+        budgeted = self.enabled and not self.braked  # the state goes out enabled
         self._send_state()
         if self.seq % self._heartbeat_every == 0:  # 100 Hz, also while not enabled
             self._heartbeats = (self._heartbeats + 1) % 256
@@ -423,7 +442,10 @@ class Emulator:
         began = time.monotonic()
         self.since_torque += self.dt
         if self.enabled and not self.braked and self.since_torque > self.cfg.t_wd:
-            self.braked, self.watchdog, self.enabled = True, True, False
+            self._trip(
+                f"t_wd: no valid enabled torque for {self.since_torque * 1e3:.3g} ms of arm time "
+                f"(t_wd {self.cfg.t_wd * 1e3:g} ms)"
+            )
         self._brakes()
         self._apply_contact()
         mujoco.mj_step(self.m, self.d)
@@ -440,8 +462,29 @@ class Emulator:
                 time.sleep(left)
         if not self._answered and enabled:
             self.missed += 1  # a deadline miss only counts while the drives take torque
+        if budgeted and self._went_out and self.enabled and not self.braked:
+            self._budget()
         self._cycle = (sent, enabled)
         self._record()
+
+    def _trip(self, why: str) -> None:
+        """The drive watchdog: brakes, status bit 4, latched to a reset then enable."""
+        self.braked, self.watchdog, self.enabled = True, True, False
+        self.watchdog_reason = why
+
+    def _budget(self) -> None:
+        """The loss budget's count for the state that went out enabled this cycle, once
+        its answer had all the time it has (realtime: to the next tick)."""
+        if self._took:
+            self.lossy = max(self.lossy - 1, 0)
+            return
+        self.lossy = min(self.lossy + 2, self.loss_cap)
+        if self.lossy >= self.loss_cap:
+            self._trip(
+                f"loss budget: more than one cycle in three without a valid enabled torque "
+                f"(cap {self.loss_cap}: 2 x the {self._wd_cycles} cycles of t_wd + "
+                f"{LOSS_BUDGET})"
+            )
 
     def _receive(self, deadline: float, to_answer: bool) -> None:
         """Take the frames that come before ``deadline`` (monotonic clock); with
@@ -510,6 +553,7 @@ class Emulator:
             "resyncs": max(self.resyncs, 0),
             "braked": self.braked,
             "watchdog": self.watchdog,
+            "watchdog_reason": self.watchdog_reason,
             "estop": self.estop,
             "drive_fault": self.drive_fault,
             "drive_fault_reason": self.drive_fault_reason,
