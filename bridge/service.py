@@ -268,8 +268,9 @@ class WatchdogLimits(BaseModel):
         (CiA 301 consumer style: monitoring starts at the first heartbeat).
     overrun_budget: seconds an update may take (default: a third of the period).
     overrun_consecutive: consecutive overruns -> FAULT.
-    enable_timeout: seconds of arm time, from the first state after ``enable``, for the
-        arm to report its drives enabled (the enable command is repeated at 100 Hz
+    enable_timeout: seconds of arm time, from the enable command (the first state after
+        ``enable``, or after the rate check's first verdict), for the arm to report its
+        drives enabled (the enable command is repeated at 100 Hz
         meanwhile), and of wall-clock (at least the state watchdog's missed_cycles *
         wait_factor periods) between two states meanwhile -> FAULT; and seconds of
         wall-clock, from ``enable``, for that first state: none by then and the request
@@ -425,6 +426,7 @@ class _Stream:
     window_wall: float = 0.0
     window_arm: float = 0.0
     off_rate: str | None = None
+    rated: bool = False  # a window closed on this stream (an enable waits for one)
     catch_up: bool = False  # the last interval was left out: this one is left out too
 
 
@@ -474,7 +476,8 @@ class ServiceLoop:
             arm time running faster than RATE_FACTOR x the wall-clock, or slower than
             1 / RATE_FACTOR x, over a window (RATE_WINDOW_S's comment; an arm not at
             ``rate_hz``: the controller's time, the scan's, runs off by as much) FAULTs
-            while ACTIVE or an enable is pending. False: the lockstep emulator, at the
+            while ACTIVE or an enable is pending; an enable waits for the first window's
+            verdict on the stream (``_unrated``). False: the lockstep emulator, at the
             controller's pace, faster than real time or slower (``meshimp run`` decides
             by the config, ``ServiceConfig.lockstep_emulator``).
 
@@ -501,7 +504,7 @@ class ServiceLoop:
         self.check_rate = check_rate
         self.limits = limits or WatchdogLimits()
         self._rate_gap = self.limits.silence_periods * self.period
-        self._rate_window = max(RATE_WINDOW_S, 10 * self._rate_gap)
+        self.rate_window = max(RATE_WINDOW_S, 10 * self._rate_gap)  # s (RATE_WINDOW_S)
         self._warned: dict[str, float] = {}  # _now of the last _warn, by its kind
         self.budget = self.limits.overrun_budget or self.period / 3
         self.telemetry = telemetry
@@ -547,6 +550,7 @@ class ServiceLoop:
         self._guard = _Guard(np.array(tau_max, dtype=np.float64), step)
         self._enable_requested = False
         self._enable_waited = 0  # cycles since the enable command (-1: not sent yet)
+        self._held = False  # the request waits for the rate check's first verdict
         self._enable_by = math.inf  # _now: the request expires without a state by then
         self._enable_every = max(round(0.01 * rate_hz), 1)  # resend at <= 100 Hz
         self._lifecycle_counter = 0
@@ -586,6 +590,7 @@ class ServiceLoop:
         # watchdog runs from their enable, so not before the loop reads states in step
         self._enable_requested = True
         self._enable_waited = -1
+        self._held = False  # (_unrated)
         self._refused = None
         # (from after the collection, which may take longer than the timeout)
         self._enable_by = self._expiry(wait_for_arm)
@@ -890,15 +895,15 @@ class ServiceLoop:
         s = self._stream
         waited, s.accepted_at = now - s.accepted_at, now
         gap = self._rate_gap
-        if waited > self._rate_window:  # (the window begun too: none of it is the arm's now)
-            s.off_rate, s.window_wall, s.window_arm = None, 0.0, 0.0
+        if waited > self.rate_window:  # (the window begun too: none of it is the arm's now)
+            s.off_rate, s.rated, s.window_wall, s.window_arm = None, False, 0.0, 0.0
         fits = waited <= gap and dt <= gap  # (False for NaN: the first, a gap not known)
         if fits and not s.catch_up:
             s.window_wall += waited
             s.window_arm += dt
-            if s.window_wall >= self._rate_window:
+            if s.window_wall >= self.rate_window:
                 s.off_rate = self._off_rate(s.window_arm / s.window_wall, s.window_wall)
-                s.window_wall = s.window_arm = 0.0
+                s.rated, s.window_wall, s.window_arm = True, 0.0, 0.0
         s.catch_up = not fits
         if s.off_rate is not None and (self.state is Lifecycle.ACTIVE or self._enable_requested):
             self._fault(s.off_rate)
@@ -1136,6 +1141,8 @@ class ServiceLoop:
         finds the request dropped)."""
         if self._expire_enable():  # (even if the arm reports enabled drives)
             return
+        if self._enable_waited < 0 and self._unrated():
+            return
         if _ready(status):
             self._enable_requested = False
             self._enter_active()
@@ -1157,6 +1164,21 @@ class ServiceLoop:
         elif self._enable_waited % self._enable_every < gap:
             self._lifecycle(P.CMD_ENABLE)
 
+    def _unrated(self) -> bool:
+        """The rate check has no verdict on this stream yet (``check_rate``): the enable
+        waits for a window to close, so an arm at the wrong rate is never controlled, not
+        even for its first window (``run --enable`` at start-up, an enable after a reset:
+        a new stream). The wait ends by ``_expire_enable`` a window and ``enable_timeout``
+        of wall-clock after the first state it held, however long enable() allowed for
+        that state (``wait_for_arm``)."""
+        if not self.check_rate or self._stream.rated:
+            return False
+        if not self._held:
+            self._held = True
+            self._enable_by = _now() + self.rate_window + self.limits.enable_timeout
+            log.info("enable held: the arm's rate is measured over %g s first", self.rate_window)
+        return True
+
     def _expire_enable(self) -> bool:
         """Drop an enable request past its wall-clock deadline; True if it expired. One
         the arm was told (the enable command went out) FAULTs: its drives may be enabled.
@@ -1173,15 +1195,23 @@ class ServiceLoop:
             return True
         self._enable_requested = False
         self._leave_active()  # (undoes enable's freeze, as disable does)
-        came = (
-            "no state from the arm"
-            if self._refused is None  # (a firmware's states, all refused: say why)
-            else f"every state from the arm refused ({self._refused})"
-        )
-        reason = (
-            f"enable request expired: {came} within {self.limits.enable_timeout:g} s of it "
-            "(watchdog.enable_timeout); nothing was sent, the service stays inactive"
-        )
+        if self._held:
+            reason = (
+                "enable request expired: the rate check measured no window of the arm's "
+                f"states within {self.rate_window + self.limits.enable_timeout:g} s of the "
+                "first it held (no interval longer than the state watchdog's silence is "
+                "measured); nothing was sent, the service stays inactive"
+            )
+        else:
+            came = (
+                "no state from the arm"
+                if self._refused is None  # (a firmware's states, all refused: say why)
+                else f"every state from the arm refused ({self._refused})"
+            )
+            reason = (
+                f"enable request expired: {came} within {self.limits.enable_timeout:g} s of "
+                "it (watchdog.enable_timeout); nothing was sent, the service stays inactive"
+            )
         log.warning("%s", reason)
         self.status.last_fault = reason
         return True

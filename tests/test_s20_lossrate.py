@@ -192,10 +192,11 @@ def _paced(check_rate: bool, enable: bool = True, **watchdog: float) -> tuple[Se
 
 def _stream(
     loop: ServiceLoop, arm: Arm, hz: float, seconds: float, every: float = math.inf, jump: int = 0
-) -> None:
+) -> list[tuple[int, object]]:
     """States on an absolute schedule at ``hz`` for ``seconds`` (or until a FAULT), the
-    loop taking each; every ``every`` s the seq jumps by ``jump`` (states lost)."""
-    start, nxt = time.monotonic(), every
+    loop taking each; every ``every`` s the seq jumps by ``jump`` (states lost). The
+    frames the loop sent, decoded."""
+    start, nxt, sent = time.monotonic(), every, []
     for n in range(int(hz * seconds)):
         if (left := start + n / hz - time.monotonic()) > 0:
             time.sleep(left)
@@ -204,9 +205,10 @@ def _stream(
             nxt += every
         arm.send()
         loop.run_cycle()
-        arm.answers()
+        sent += arm.answers()
         if loop.state is Lifecycle.FAULT:
-            return
+            break
+    return sent
 
 
 def test_an_arm_three_times_faster_than_rate_hz_faults() -> None:
@@ -255,8 +257,10 @@ def test_a_state_read_late_does_not_begin_a_window() -> None:
     """The service stalled 0.3 s (under SEQ_AMBIGUOUS periods at 200 Hz: no clock
     misses), its receive buffer full, so the state it reads then is one that waited
     there, and the next one, right after, is 60 periods on (the buffer dropped those
-    between). A window beginning at the late state would count 0.3 s of arm time in
-    no wall-clock (1.6 x at its end); it begins at the fresh one. At rate after, ACTIVE."""
+    between). Both intervals are left out (the stall's is longer than the watchdog's
+    silence; the catch-up follows it); a window is 10 x that silence, so a late state
+    it took in would move its reading by a tenth at most. At rate after, through a
+    verdict, ACTIVE."""
     ours, theirs = InprocTransport.pair()
     loop = ServiceLoop(
         ours,
@@ -269,13 +273,13 @@ def test_a_state_read_late_does_not_begin_a_window() -> None:
     loop.configure()
     loop.enable()
     arm = Arm(theirs)
-    _stream(loop, arm, SLOW_RATE, 0.1)
+    _stream(loop, arm, SLOW_RATE, 1.1 * loop.rate_window)  # (the enable waits for a window)
     assert loop.state is Lifecycle.ACTIVE, loop.status
     arm.send()
     time.sleep(0.3)
     loop.run_cycle()
     arm.seq += 59
-    _stream(loop, arm, SLOW_RATE, 3 * RATE_WINDOW_S)
+    _stream(loop, arm, SLOW_RATE, 1.2 * loop.rate_window)
     assert loop.state is Lifecycle.ACTIVE, loop.status
 
 
@@ -436,7 +440,7 @@ def test_a_verdict_does_not_outlive_a_silence_of_the_arm() -> None:
     time.sleep(1.5 * RATE_WINDOW_S)
     _stream(loop, arm, SLOW_RATE, 0.05)
     loop.enable()
-    _stream(loop, arm, SLOW_RATE, 0.2)
+    _stream(loop, arm, SLOW_RATE, 1.3 * RATE_WINDOW_S)  # (held until a window closes)
     assert loop.state is Lifecycle.ACTIVE, loop.status
 
 
