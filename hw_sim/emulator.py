@@ -377,7 +377,11 @@ class Emulator:
             return False
         if fid == P.LIFECYCLE_ID:
             command = msg[0]
-            if command == P.CMD_ENABLE and not (self.watchdog or self.estop or self.drive_fault):
+            # (an enable while enabled changes nothing: it is no torque, and restarting
+            # t_wd with it let a peer that repeats it hold the last torque for ever)
+            if command == P.CMD_ENABLE and not (
+                self.enabled or self.watchdog or self.estop or self.drive_fault
+            ):
                 if self.braked:  # released: the budget starts afresh
                     self._holding, self._applied_at = True, self.seq - 1
                     self._hold()

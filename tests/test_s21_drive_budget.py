@@ -184,3 +184,26 @@ def test_a_run_without_torque_trips_t_wd_and_the_summary_says_so() -> None:
     assert 105 <= at <= 111, at  # within t_wd (9 cycles) of the first lost answer
     reason = emu.summary()["watchdog_reason"]
     assert reason.startswith("t_wd:") and "3 ms" in reason, reason
+
+
+def test_enable_commands_while_enabled_do_not_feed_the_drive_watchdog() -> None:
+    """A peer that sends the enable command every cycle but no torque (a handshake loop
+    gone wrong, or a hostile sender on the bus): the enable is no torque, so t_wd runs
+    on and trips (before: each enable restarted it, the drives holding their last
+    torque for ever)."""
+
+    class Enabler(Peer):
+        def _send_raw(self, frame_id: int, payload: bytes) -> None:
+            super()._send_raw(frame_id, payload)
+            if frame_id == P.STATE_ID:
+                self.lifecycle(P.CMD_ENABLE)
+
+    cfg = E.EmulatorConfig(
+        robot=ROBOT, rate_hz=RATE, phantom_position=(0.55, 0.0, 0.0), wait_s=1e-4
+    )
+    peer = Enabler(lambda n: n < 100)
+    emu = E.Emulator(cfg, peer)
+    peer.hold = emu.d.qfrc_bias.copy()
+    at = _run(emu, 300)
+    assert at is not None and 105 <= at <= 111, (at, emu.summary())
+    assert emu.summary()["watchdog_reason"].startswith("t_wd:")
