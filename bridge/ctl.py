@@ -20,9 +20,14 @@ runs later behind the operator's back: one the loop has not taken within
 (closed its connection: ``send`` does at its timeout) is dropped by the loop as it takes
 it, counted in the status as ``abandoned``. A process stopped and continued (SIGSTOP,
 SIGCONT) or a loop stalled past its clients' timeouts therefore runs none of the requests
-given up meanwhile. The loop checks the connection just before executing: a client that
-closed only its sending half still waits, and its request runs. Status is answered from
-a snapshot, without waiting for the loop.
+given up before the loop took them. The loop checks the connection once, as it takes the
+request, just before executing: a client that closed only its sending half still waits,
+and its request runs. A request taken runs to its end: stopped or stalled between the
+take and the answer while its client gives up, it runs after all (not ``abandoned``) and
+its answer is lost, so a client's timeout does not say that nothing ran (the status
+does). ``kill(SIGSTOP)`` returns before the process has stopped: a request sent just
+after it may be taken, and run, by a loop not yet stopped. Status is answered from a
+snapshot, without waiting for the loop.
 """
 
 from __future__ import annotations

@@ -14,7 +14,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import given, settings
@@ -236,7 +238,7 @@ def test_a_live_control_socket_of_another_service_is_not_taken_over(tmp_path: Pa
 
 
 SERVICE = """
-import sys, threading
+import os, signal, sys, threading
 from meshimp.bridge import ctl
 from meshimp.bridge.inproc import InprocTransport
 from meshimp.bridge.service import ServiceLoop
@@ -247,6 +249,26 @@ server = ctl.ControlServer(sys.argv[1], loop.snapshot)
 loop.requests = server.requests
 loop.configure()
 arm = Arm(theirs)
+hook = sys.argv[2] if len(sys.argv) > 2 else ""
+def stop_here():
+    # a signal to this thread stops it before its next step (the rest of the process
+    # soon after); os.kill's is taken by whichever thread, whenever it runs next
+    signal.pthread_kill(threading.get_ident(), signal.SIGSTOP)
+if hook == "before-take":
+    take = ctl.Request.take
+    def stopped_take(req):
+        if req.message["cmd"] == "enable":
+            stop_here()
+        return take(req)
+    ctl.Request.take = stopped_take
+execute = loop.execute
+def executed(msg):
+    if hook == "before-execute" and msg["cmd"] == "enable":
+        stop_here()
+    answer = execute(msg)
+    print("executed", msg["cmd"], flush=True)
+    return answer
+loop.execute = executed
 def cycle():
     while True:
         arm.send_state()
@@ -259,6 +281,62 @@ server.close()
 """
 
 
+def _service(path: Path, hook: str = "") -> subprocess.Popen[str]:
+    """The SERVICE above in a process of its own, ready; ``hook``: where the loop thread
+    stops the process itself when it has the enable ("before-take", "before-execute")."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SERVICE, str(path), hook],
+        cwd=Path(__file__).resolve().parents[1],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None
+    assert proc.stdout.readline() == "ready\n"
+    return proc
+
+
+def _stopped(proc: subprocess.Popen[str]) -> None:
+    """Wait until every thread of ``proc`` is stopped: kill(SIGSTOP) returns when the
+    signal is queued, and the process ran on for milliseconds under load (its loop took
+    an enable sent after the kill while its client still waited, and ran it)."""
+    deadline = time.monotonic() + CLIENT_TIMEOUT
+    while (waited := os.waitpid(proc.pid, os.WUNTRACED | os.WNOHANG))[0] == 0:
+        assert time.monotonic() < deadline, "the service did not stop"
+        time.sleep(0.01)
+    assert os.WIFSTOPPED(waited[1]), f"the service exited instead: wait status {waited[1]}"
+
+
+def _status_until(path: Path, done: Callable[[dict[str, Any]], bool], why: str) -> dict[str, Any]:
+    deadline = time.monotonic() + CLIENT_TIMEOUT
+    while True:
+        status: dict[str, Any] = ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"]
+        if done(status):
+            return status
+        assert time.monotonic() < deadline, f"{why}: {status}"
+
+
+def _stays_inactive_and_counted(path: Path) -> None:
+    """The dropped enable is counted, and it never runs (not even cycles later)."""
+
+    def counted(status: dict[str, Any]) -> bool:
+        assert status["state"] == "inactive", f"the enable ran after its client gave up: {status}"
+        return bool(status["abandoned"] == 1)
+
+    later = _status_until(path, counted, "the dropped enable is not counted")["cycles"] + 300
+    status = _status_until(path, lambda s: s["cycles"] >= later, "the loop does not cycle")
+    assert status["state"] == "inactive" and status["abandoned"] == 1, status
+
+
+def _finish(proc: subprocess.Popen[str]) -> None:
+    assert proc.stdin is not None and proc.stdout is not None
+    proc.stdin.close()
+    proc.wait(timeout=CLIENT_TIMEOUT)
+    executed = proc.stdout.read()
+    proc.stdout.close()
+    assert "executed enable" not in executed, executed
+
+
 def test_a_request_whose_client_gave_up_while_the_service_was_stopped_never_runs(
     tmp_path: Path,
 ) -> None:
@@ -266,34 +344,67 @@ def test_a_request_whose_client_gave_up_while_the_service_was_stopped_never_runs
     its loop), an enable sent with a 1 s timeout, the client's TimeoutError, SIGCONT:
     the enable is dropped (and counted), the service stays inactive."""
     path = tmp_path / "ctl.sock"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", SERVICE, str(path)],
-        cwd=Path(__file__).resolve().parents[1],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    assert proc.stdin is not None and proc.stdout is not None
+    proc = _service(path)
     try:
-        assert proc.stdout.readline() == "ready\n"
         os.kill(proc.pid, signal.SIGSTOP)
         try:
+            _stopped(proc)
             with pytest.raises(TimeoutError):
                 ctl.send(path, {"cmd": "enable"}, 1.0)
         finally:
             os.kill(proc.pid, signal.SIGCONT)
-        deadline = time.monotonic() + CLIENT_TIMEOUT
-        while (status := ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"]).get(
-            "abandoned"
-        ) != 1:
-            assert status["state"] == "inactive", "the enable ran after its client gave up"
-            assert time.monotonic() < deadline, f"the dropped enable is not counted: {status}"
-        later = status["cycles"] + 300
-        while (status := ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"])[
-            "cycles"
-        ] < later:
-            assert time.monotonic() < deadline + CLIENT_TIMEOUT, status
-        assert status["state"] == "inactive" and status["abandoned"] == 1
+        _stays_inactive_and_counted(path)
+    finally:
+        _finish(proc)
+
+
+def _enable_until_stopped(path: Path, proc: subprocess.Popen[str]) -> None:
+    """An enable whose client waits until the service has stopped itself (at its hook),
+    sees no answer, and gives up: it closes its connection (the caller continues it)."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.connect(str(path))
+        s.sendall(b'{"cmd": "enable"}\n')
+        _stopped(proc)
+        s.setblocking(False)
+        with pytest.raises(BlockingIOError):
+            s.recv(1)  # (no answer, nor a close: the server has not finished it)
+
+
+def test_a_request_queued_before_the_stop_whose_client_gave_up_meanwhile_never_runs(
+    tmp_path: Path,
+) -> None:
+    """The server has read and queued the enable, the loop is about to take it, and the
+    process stops there; its client gives up while it is stopped: the loop's check, after
+    SIGCONT, finds the hang-up and drops it."""
+    path = tmp_path / "ctl.sock"
+    proc = _service(path, "before-take")
+    try:
+        try:
+            _enable_until_stopped(path, proc)
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        _stays_inactive_and_counted(path)
+    finally:
+        _finish(proc)
+
+
+def test_a_request_the_loop_took_before_the_stop_runs_to_its_end(tmp_path: Path) -> None:
+    """The limit of the guarantee (the module's docstring), the order the red team's case
+    met under load: the loop took the enable while its client waited, and the process
+    stopped before it ran; its client gave up meanwhile: the enable runs after SIGCONT
+    (nothing can tell the loop), and is not counted as abandoned."""
+    path = tmp_path / "ctl.sock"
+    proc = _service(path, "before-execute")
+    assert proc.stdin is not None and proc.stdout is not None
+    try:
+        try:
+            _enable_until_stopped(path, proc)
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        assert proc.stdout.readline() == "executed enable\n"
+        status = _status_until(path, lambda s: s["state"] != "inactive", "the enable did not run")
+        assert status["abandoned"] == 0, status
     finally:
         proc.stdin.close()
         proc.wait(timeout=CLIENT_TIMEOUT)
+        proc.stdout.close()
