@@ -568,7 +568,9 @@ class ServiceLoop:
 
     def enable(self, wait_for_arm: bool = False) -> None:
         """Request ACTIVE: the arm is told to enable with the answer to the next valid
-        state; the controller takes over at the first that reports the drives enabled.
+        state (with ``check_rate``, the next after the rate check's first verdict on the
+        stream: ``_unrated``); the controller takes over at the first that reports the
+        drives enabled.
         Without a state within ``enable_timeout`` s the request expires (an arm that
         powers up later is not enabled with nobody expecting it to move), unless
         ``wait_for_arm``: it waits for the first state however late (``meshimp run
@@ -1143,6 +1145,12 @@ class ServiceLoop:
             return
         if self._enable_waited < 0 and self._unrated():
             return
+        if self.check_rate and not self._stream.rated:  # (the command went out)
+            self._fault(
+                "the arm was silent for longer than the rate check's window during the "
+                f"enable handshake ({self.rate_window:g} s): its rate is not known"
+            )
+            return
         if _ready(status):
             self._enable_requested = False
             self._enter_active()
@@ -1196,11 +1204,16 @@ class ServiceLoop:
         self._enable_requested = False
         self._leave_active()  # (undoes enable's freeze, as disable does)
         if self._held:
+            silent = _now() - self._stream.accepted_at
+            why = (
+                f"the arm went silent ({silent:.2f} s since its last state)"
+                if silent > self._rate_gap
+                else "no interval longer than the state watchdog's silence is measured"
+            )
             reason = (
                 "enable request expired: the rate check measured no window of the arm's "
                 f"states within {self.rate_window + self.limits.enable_timeout:g} s of the "
-                "first it held (no interval longer than the state watchdog's silence is "
-                "measured); nothing was sent, the service stays inactive"
+                f"first it held ({why}); nothing was sent, the service stays inactive"
             )
         else:
             came = (

@@ -32,7 +32,8 @@ path (``watchdog_reason`` in the summary says which tripped): more than one cycl
 three without a torque, in runs or not (answers lost on their way back to the arm,
 which the service cannot see). A state the fault injection dropped neither adds nor
 takes off (t_wd still counts its cycle): the link lost the state, not an answer, and the
-service's own budget counts it from the seq.
+service's own budget counts it from the seq. A release clears the budget only once the
+brakes have held for ``t_wd``.
 Drive-side torque check, as a drive protects itself: an enabled torque frame that steps a
 joint from the torque it applies by more than ``tau_rate_max`` over the periods between
 the states they answer, or exceeds ``tau_max`` (``drive_limits``, the bridge's), faults
@@ -256,6 +257,7 @@ class Emulator:
         self._cycle = (0.0, False)  # wall clock at the state's send, drives enabled
         self._friction = self.m.dof_frictionloss.copy()
         self._braking = 0.0  # s since the brakes engaged, while they slip
+        self._braked_s = 0.0  # s of steps with the brakes engaged, since they last were
         self._heartbeat_every = max(round(cfg.rate_hz / 100), 1)
         self._tick = -math.inf  # realtime: wall-clock time of the current cycle's state
         self.resyncs = -1  # realtime: times the schedule was lost (the first start counts)
@@ -382,10 +384,14 @@ class Emulator:
             if command == P.CMD_ENABLE and not (
                 self.enabled or self.watchdog or self.estop or self.drive_fault
             ):
-                if self.braked:  # released: the budget starts afresh
+                if self.braked:
                     self._holding, self._applied_at = True, self.seq - 1
                     self._hold()
-                    self.lossy = 0
+                    # the budget starts afresh only once the brakes held for t_wd: a
+                    # disable and an enable between two states (no braked step) cleared
+                    # it, and a peer doing that every few states was never braked
+                    if self._braked_s >= self.cfg.t_wd:
+                        self.lossy = 0
                 self.enabled, self.braked, self.since_torque = True, False, 0.0
             elif command == P.CMD_RESET:
                 self.watchdog = False
@@ -501,12 +507,13 @@ class Emulator:
 
     def _brakes(self) -> None:
         if not self.braked:
-            self._braking = 0.0
+            self._braking = self._braked_s = 0.0
             self.d.eq_active[:] = 0
             self.d.ctrl[:] = self.tau
             self.m.dof_frictionloss[:] = self._friction
             return
         self.d.ctrl[:] = 0.0
+        self._braked_s += self.dt
         if self.d.eq_active[0]:
             return  # holding
         self.m.dof_frictionloss[:] = BRAKE_TORQUE  # slipping

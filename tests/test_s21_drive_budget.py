@@ -106,14 +106,14 @@ def test_two_answers_of_three_lost_brake_the_drives_within_about_a_hundred_cycle
 
 
 def test_only_a_reset_then_enable_releases_the_budget_brake_and_the_budget_starts_afresh() -> None:
-    """Braked by the budget: enable alone is refused; reset then enable releases, and a
-    third of the answers lost then rides (a budget kept at its cap would brake at the
-    first loss)."""
+    """Braked by the budget: enable alone is refused; reset then enable releases, and,
+    the brakes having held for t_wd (12 cycles here, t_wd's 9), a third of the answers
+    lost then rides (a budget kept at its cap would brake at the first loss)."""
     lost = [True]  # two of three until released
     emu, peer = _lockstep(lambda n: n % 3 == 0 if lost[0] else n % 3 != 2)
     _braked_by_the_budget(emu, _run(emu, 3000))
     peer.lifecycle(P.CMD_ENABLE)
-    for _ in range(5):
+    for _ in range(12):
         emu.step()
     assert emu.braked and emu.watchdog
     lost[0] = False
@@ -207,3 +207,26 @@ def test_enable_commands_while_enabled_do_not_feed_the_drive_watchdog() -> None:
     at = _run(emu, 300)
     assert at is not None and 105 <= at <= 111, (at, emu.summary())
     assert emu.summary()["watchdog_reason"].startswith("t_wd:")
+
+
+def test_disable_then_enable_between_states_does_not_clear_the_budget() -> None:
+    """A peer that answers one state in eight and sends disable + enable before every
+    eighth state (between two states: no braked step between them): each release
+    cleared the budget and restarted t_wd, so the drives rode 5250 lost answers of
+    6000 (red team helper-80's F2). The budget is cleared by a reset only, as the
+    service's is."""
+
+    class Cycler(Peer):
+        def _send_raw(self, frame_id: int, payload: bytes) -> None:
+            if frame_id == P.STATE_ID and len(self.status) % 8 == 7:
+                self.lifecycle(P.CMD_DISABLE)
+                self.lifecycle(P.CMD_ENABLE)
+            super()._send_raw(frame_id, payload)
+
+    cfg = E.EmulatorConfig(
+        robot=ROBOT, rate_hz=RATE, phantom_position=(0.55, 0.0, 0.0), wait_s=1e-4
+    )
+    peer = Cycler(lambda n: n % 8 == 0)
+    emu = E.Emulator(cfg, peer)
+    peer.hold = emu.d.qfrc_bias.copy()
+    _braked_by_the_budget(emu, _run(emu, 6000))

@@ -80,3 +80,38 @@ def test_without_the_rate_check_the_enable_is_not_held() -> None:
     loop, arm = _paced(check_rate=False)
     _stream(loop, arm, SLOW_RATE, 0.05)
     assert loop.state is Lifecycle.ACTIVE, loop.status
+
+
+def test_a_verdict_lost_in_the_handshake_faults_before_any_control() -> None:
+    """The enable command went out after the verdict; then the arm is silent for longer
+    than a window (the verdict is dropped: whatever is there now is not measured) but
+    within the handshake's wall-clock bound, and comes back 3 x fast reporting enabled
+    drives. FAULT at its first state, no enabled torque frame (before: ACTIVE, a window
+    of control; red team helper-80's F1). The drives may be enabled: a FAULT, with the
+    brakes, not an expiry."""
+    loop, arm = _paced(check_rate=True, enable_timeout=2.0)
+    arm.status = P.STATUS_BRAKED
+    sent = _stream(loop, arm, SLOW_RATE, 1.2 * RATE_WINDOW_S)
+    commands = [f for fid, f in sent if fid == P.LIFECYCLE_ID and f[0] == P.CMD_ENABLE]  # type: ignore[index]
+    assert commands, "no enable command went out"
+    assert loop.state is Lifecycle.INACTIVE, loop.status
+    time.sleep(1.3 * RATE_WINDOW_S)
+    arm.status = P.STATUS_ENABLED
+    sent = _stream(loop, arm, 3 * SLOW_RATE, 2 * RATE_WINDOW_S)
+    assert loop.state is Lifecycle.FAULT, loop.status
+    assert "rate" in str(loop.status.last_fault), loop.status
+    assert [f for fid, f in sent if fid == P.TORQUE_ID and f.flags & P.FLAG_ENABLE] == []  # type: ignore[attr-defined]
+
+
+def test_a_held_request_whose_arm_went_silent_says_so() -> None:
+    """Held, then the arm stops: the request expires at its bound, nothing sent, and the
+    reason says the arm went silent (not that its intervals were too long)."""
+    loop, arm = _paced(check_rate=True, enable_timeout=0.2)
+    _stream(loop, arm, SLOW_RATE, 0.1)
+    deadline = time.monotonic() + RATE_WINDOW_S + 0.2 + 1.0
+    while loop.state is Lifecycle.INACTIVE and time.monotonic() < deadline:
+        loop.run_cycle()
+        if "expired" in str(loop.status.last_fault):
+            break
+    reason = str(loop.status.last_fault)
+    assert loop.status.faults == 0 and "the arm went silent" in reason, (loop.status, reason)
