@@ -505,6 +505,7 @@ class ServiceLoop:
         self.limits = limits or WatchdogLimits()
         self._rate_gap = self.limits.silence_periods * self.period
         self.rate_window = max(RATE_WINDOW_S, 10 * self._rate_gap)  # s (RATE_WINDOW_S)
+        self._rate_restart = self.rate_window / 10  # s of silence that begin it afresh
         self._warned: dict[str, float] = {}  # _now of the last _warn, by its kind
         self.budget = self.limits.overrun_budget or self.period / 3
         self.telemetry = telemetry
@@ -898,7 +899,12 @@ class ServiceLoop:
         waited, s.accepted_at = now - s.accepted_at, now
         gap = self._rate_gap
         if waited > self.rate_window:  # (the window begun too: none of it is the arm's now)
-            s.off_rate, s.rated, s.window_wall, s.window_arm = None, False, 0.0, 0.0
+            s.off_rate = None
+        # after a silence longer than a tenth of a window what comes is measured afresh:
+        # the sums from before it diluted an arm back at 3 x to 1.16 x (the verdict
+        # stands, a wrong-rate arm's until a window of silence)
+        if waited > self._rate_restart or dt > self._rate_restart:
+            s.rated, s.window_wall, s.window_arm = False, 0.0, 0.0
         fits = waited <= gap and dt <= gap  # (False for NaN: the first, a gap not known)
         if fits and not s.catch_up:
             s.window_wall += waited
@@ -1147,8 +1153,9 @@ class ServiceLoop:
             return
         if self.check_rate and not self._stream.rated:  # (the command went out)
             self._fault(
-                "the arm was silent for longer than the rate check's window during the "
-                f"enable handshake ({self.rate_window:g} s): its rate is not known"
+                f"no state taken for more than {self._rate_restart:g} s during the enable "
+                "handshake (the arm silent, or this service stalled): the arm's rate is "
+                "measured afresh, and its drives may be enabled"
             )
             return
         if _ready(status):
@@ -1205,11 +1212,12 @@ class ServiceLoop:
         self._leave_active()  # (undoes enable's freeze, as disable does)
         if self._held:
             silent = _now() - self._stream.accepted_at
-            why = (
-                f"the arm went silent ({silent:.2f} s since its last state)"
-                if silent > self._rate_gap
-                else "no interval longer than the state watchdog's silence is measured"
-            )
+            if self._refused is not None:
+                why = f"its states refused: {self._refused}"
+            elif silent > self._rate_restart:
+                why = f"no state taken for {silent:.2f} s: the arm silent, or this service stalled"
+            else:
+                why = "no interval longer than the state watchdog's silence is measured"
             reason = (
                 "enable request expired: the rate check measured no window of the arm's "
                 f"states within {self.rate_window + self.limits.enable_timeout:g} s of the "

@@ -33,7 +33,7 @@ three without a torque, in runs or not (answers lost on their way back to the ar
 which the service cannot see). A state the fault injection dropped neither adds nor
 takes off (t_wd still counts its cycle): the link lost the state, not an answer, and the
 service's own budget counts it from the seq. A release clears the budget only once the
-brakes have held for ``t_wd``.
+brakes have held for ``t_wd`` (so does t_wd).
 Drive-side torque check, as a drive protects itself: an enabled torque frame that steps a
 joint from the torque it applies by more than ``tau_rate_max`` over the periods between
 the states they answer, or exceeds ``tau_max`` (``drive_limits``, the bridge's), faults
@@ -257,7 +257,7 @@ class Emulator:
         self._cycle = (0.0, False)  # wall clock at the state's send, drives enabled
         self._friction = self.m.dof_frictionloss.copy()
         self._braking = 0.0  # s since the brakes engaged, while they slip
-        self._braked_s = 0.0  # s of steps with the brakes engaged, since they last were
+        self._braked_steps = 0  # steps with the brakes engaged, since they last were
         self._heartbeat_every = max(round(cfg.rate_hz / 100), 1)
         self._tick = -math.inf  # realtime: wall-clock time of the current cycle's state
         self.resyncs = -1  # realtime: times the schedule was lost (the first start counts)
@@ -384,15 +384,16 @@ class Emulator:
             if command == P.CMD_ENABLE and not (
                 self.enabled or self.watchdog or self.estop or self.drive_fault
             ):
+                # the budget and t_wd start afresh only once the brakes held for t_wd
+                # (or the drives were never enabled): a disable and an enable between
+                # two states, no braked step, cleared them, and a peer doing that every
+                # few states was never braked
+                if not self.braked or self._braked_steps >= self._wd_cycles:
+                    self.lossy, self.since_torque = 0, 0.0
                 if self.braked:
                     self._holding, self._applied_at = True, self.seq - 1
                     self._hold()
-                    # the budget starts afresh only once the brakes held for t_wd: a
-                    # disable and an enable between two states (no braked step) cleared
-                    # it, and a peer doing that every few states was never braked
-                    if self._braked_s >= self.cfg.t_wd:
-                        self.lossy = 0
-                self.enabled, self.braked, self.since_torque = True, False, 0.0
+                self.enabled, self.braked = True, False
             elif command == P.CMD_RESET:
                 self.watchdog = False
                 self.drive_fault = 0
@@ -507,13 +508,13 @@ class Emulator:
 
     def _brakes(self) -> None:
         if not self.braked:
-            self._braking = self._braked_s = 0.0
+            self._braking, self._braked_steps = 0.0, 0
             self.d.eq_active[:] = 0
             self.d.ctrl[:] = self.tau
             self.m.dof_frictionloss[:] = self._friction
             return
         self.d.ctrl[:] = 0.0
-        self._braked_s += self.dt
+        self._braked_steps += 1
         if self.d.eq_active[0]:
             return  # holding
         self.m.dof_frictionloss[:] = BRAKE_TORQUE  # slipping

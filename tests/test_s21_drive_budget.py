@@ -213,8 +213,8 @@ def test_disable_then_enable_between_states_does_not_clear_the_budget() -> None:
     """A peer that answers one state in eight and sends disable + enable before every
     eighth state (between two states: no braked step between them): each release
     cleared the budget and restarted t_wd, so the drives rode 5250 lost answers of
-    6000 (red team helper-80's F2). The budget is cleared by a reset only, as the
-    service's is."""
+    6000 (red team helper-80's F2). A release clears them only once the brakes have
+    held for t_wd."""
 
     class Cycler(Peer):
         def _send_raw(self, frame_id: int, payload: bytes) -> None:
@@ -230,3 +230,25 @@ def test_disable_then_enable_between_states_does_not_clear_the_budget() -> None:
     emu = E.Emulator(cfg, peer)
     peer.hold = emu.d.qfrc_bias.copy()
     _braked_by_the_budget(emu, _run(emu, 6000))
+
+
+def test_a_quick_release_does_not_restart_t_wd() -> None:
+    """No torque at all, disable + enable before every eighth state: each release
+    restarted t_wd, so only the budget braked (59 cycles against t_wd's 9; red team
+    helper-81's F4). t_wd runs on through a release the brakes did not hold for."""
+
+    class Cycler(Peer):
+        def _send_raw(self, frame_id: int, payload: bytes) -> None:
+            if frame_id == P.STATE_ID and len(self.status) % 8 == 7:
+                self.lifecycle(P.CMD_DISABLE)
+                self.lifecycle(P.CMD_ENABLE)
+            super()._send_raw(frame_id, payload)
+
+    cfg = E.EmulatorConfig(
+        robot=ROBOT, rate_hz=RATE, phantom_position=(0.55, 0.0, 0.0), wait_s=1e-4
+    )
+    peer = Cycler(lambda n: False)
+    emu = E.Emulator(cfg, peer)
+    at = _run(emu, 300)
+    assert at is not None and at <= 12, (at, emu.summary())
+    assert emu.summary()["watchdog_reason"].startswith("t_wd:")

@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import time
 
+import pytest
+
 from meshimp.bridge import protocol as P
 from meshimp.bridge.service import RATE_WINDOW_S, Lifecycle
+from tests.test_redteam_s17_state import Q0
 from tests.test_s20_lossrate import SLOW_RATE, _paced, _stream
 
 
@@ -82,20 +85,22 @@ def test_without_the_rate_check_the_enable_is_not_held() -> None:
     assert loop.state is Lifecycle.ACTIVE, loop.status
 
 
-def test_a_verdict_lost_in_the_handshake_faults_before_any_control() -> None:
+@pytest.mark.parametrize("silence", [1.3, 0.6], ids=["over-a-window", "under-a-window"])
+def test_a_verdict_lost_in_the_handshake_faults_before_any_control(silence: float) -> None:
     """The enable command went out after the verdict; then the arm is silent for longer
-    than a window (the verdict is dropped: whatever is there now is not measured) but
-    within the handshake's wall-clock bound, and comes back 3 x fast reporting enabled
-    drives. FAULT at its first state, no enabled torque frame (before: ACTIVE, a window
-    of control; red team helper-80's F1). The drives may be enabled: a FAULT, with the
-    brakes, not an expiry."""
+    than a tenth of a window (whatever is there now is measured afresh) but within the
+    handshake's wall-clock bound, and comes back 3 x fast reporting enabled drives.
+    FAULT at its first state, no enabled torque frame (before: ACTIVE, a window of
+    control; red team helper-80's F1 over a window, helper-81's under one, where the
+    window's sums from before the silence diluted the 3 x to 1.16 x). The drives may be
+    enabled: a FAULT, with the brakes, not an expiry."""
     loop, arm = _paced(check_rate=True, enable_timeout=2.0)
     arm.status = P.STATUS_BRAKED
     sent = _stream(loop, arm, SLOW_RATE, 1.2 * RATE_WINDOW_S)
     commands = [f for fid, f in sent if fid == P.LIFECYCLE_ID and f[0] == P.CMD_ENABLE]  # type: ignore[index]
     assert commands, "no enable command went out"
     assert loop.state is Lifecycle.INACTIVE, loop.status
-    time.sleep(1.3 * RATE_WINDOW_S)
+    time.sleep(silence * RATE_WINDOW_S)
     arm.status = P.STATUS_ENABLED
     sent = _stream(loop, arm, 3 * SLOW_RATE, 2 * RATE_WINDOW_S)
     assert loop.state is Lifecycle.FAULT, loop.status
@@ -105,7 +110,7 @@ def test_a_verdict_lost_in_the_handshake_faults_before_any_control() -> None:
 
 def test_a_held_request_whose_arm_went_silent_says_so() -> None:
     """Held, then the arm stops: the request expires at its bound, nothing sent, and the
-    reason says the arm went silent (not that its intervals were too long)."""
+    reason says no state was taken (not that its intervals were too long)."""
     loop, arm = _paced(check_rate=True, enable_timeout=0.2)
     _stream(loop, arm, SLOW_RATE, 0.1)
     deadline = time.monotonic() + RATE_WINDOW_S + 0.2 + 1.0
@@ -114,4 +119,22 @@ def test_a_held_request_whose_arm_went_silent_says_so() -> None:
         if "expired" in str(loop.status.last_fault):
             break
     reason = str(loop.status.last_fault)
-    assert loop.status.faults == 0 and "the arm went silent" in reason, (loop.status, reason)
+    assert loop.status.faults == 0 and "no state taken for" in reason, (loop.status, reason)
+
+
+def test_a_held_request_whose_states_are_all_refused_says_so() -> None:
+    """Held, then every state refused (a q no arm can have): the expiry names the
+    refusal, not a silence of the arm's (red team helper-81's F3)."""
+    loop, arm = _paced(check_rate=True, enable_timeout=0.2)
+    _stream(loop, arm, SLOW_RATE, 0.1)
+    q = Q0.copy()
+    q[1] = 2.2  # (beyond the MIRO model's range)
+    start = time.monotonic()
+    while time.monotonic() - start < RATE_WINDOW_S + 0.2 + 0.5:
+        arm.send(q)
+        loop.run_cycle()
+        time.sleep(1 / SLOW_RATE)
+        if "expired" in str(loop.status.last_fault):
+            break
+    reason = str(loop.status.last_fault)
+    assert "expired" in reason and "refused" in reason, (loop.status, reason)
