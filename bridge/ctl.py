@@ -20,13 +20,16 @@ runs later behind the operator's back: one the loop has not taken within
 (closed its connection: ``send`` does at its timeout) is dropped by the loop as it takes
 it, counted in the status as ``abandoned``. A process stopped and continued (SIGSTOP,
 SIGCONT) or a loop stalled past its clients' timeouts therefore runs none of the requests
-given up before the loop took them. The loop checks the connection once, as it takes the
+given up before the loop took them. The loop checks the connection as it takes the
 request, just before executing: a client that closed only its sending half still waits,
 and its request runs. A request taken runs to its end: stopped or stalled between the
-take and the answer while its client gives up, it runs after all (not ``abandoned``) and
-its answer is lost, so a client's timeout does not say that nothing ran (the status
-does). ``kill(SIGSTOP)`` returns before the process has stopped: a request sent just
-after it may be taken, and run, by a loop not yet stopped. Status is answered from a
+take and the answer while its client gives up, it runs after all and its answer is
+lost, except an enable, which the loop checks again as it answers and drops if its
+client has gone (nothing went out yet: the command goes with the next state), counted
+as ``abandoned``. So a client's timeout means its enable did not happen (but for a stall
+in the microseconds between that check and the answer); the status says what the other
+requests did. ``kill(SIGSTOP)`` returns before the process has stopped: a request sent
+just after it may be taken, and run, by a loop not yet stopped. Status is answered from a
 snapshot, without waiting for the loop.
 """
 
@@ -79,6 +82,15 @@ class Request:
             abandoned = self._state == "abandoned"
         if abandoned and self.on_done is not None:
             self.on_done()
+        return False
+
+    def given_up(self) -> bool:
+        """After the take: whether its client has hung up since (a loop that stalled
+        between the take and the answer); then ``abandoned``, as one given up before."""
+        with self._lock:
+            if _hung_up(self._conn):
+                self._state = "abandoned"
+                return True
         return False
 
     @property

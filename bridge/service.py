@@ -705,7 +705,17 @@ class ServiceLoop:
         while not self.requests.empty():
             req = self.requests.get_nowait()
             if req.take():  # (not withdrawn by the server after its timeout)
-                req.reply(self.execute(req.message))
+                fresh = not self._enable_requested
+                answer = self.execute(req.message)
+                # an enable whose client gave up while it ran (the loop stalled, stopped,
+                # between the take and here) is dropped: its operator was told it failed
+                made = fresh and self._enable_requested  # (an enable's, not a repeat)
+                if made and req.given_up():
+                    self._drop_enable(
+                        "enable request dropped: its client gave up while it ran (this "
+                        "service stalled); nothing was sent, the service stays inactive"
+                    )
+                req.reply(answer)
 
     def _take_state(self) -> P.ArmState | None:
         """The state watchdog: the newest valid, new state, or None. Time counts from the
@@ -1208,8 +1218,6 @@ class ServiceLoop:
                 "wall-clock after the enable command"
             )
             return True
-        self._enable_requested = False
-        self._leave_active()  # (undoes enable's freeze, as disable does)
         if self._held:
             silent = _now() - self._stream.accepted_at
             if self._refused is not None:
@@ -1233,9 +1241,16 @@ class ServiceLoop:
                 f"enable request expired: {came} within {self.limits.enable_timeout:g} s of "
                 "it (watchdog.enable_timeout); nothing was sent, the service stays inactive"
             )
+        self._drop_enable(reason)
+        return True
+
+    def _drop_enable(self, reason: str) -> None:
+        """Drop an enable request no command has gone out for yet: no FAULT, nothing to
+        brake; the loop stays INACTIVE, the reason in the status."""
+        self._enable_requested = False
+        self._leave_active()  # (undoes enable's freeze, as disable does)
         log.warning("%s", reason)
         self.status.last_fault = reason
-        return True
 
     def _copy_tip(self) -> None:
         """The tip of this cycle's update: the law computes the pose before anything in

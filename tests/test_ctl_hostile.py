@@ -388,11 +388,15 @@ def test_a_request_queued_before_the_stop_whose_client_gave_up_meanwhile_never_r
         _finish(proc)
 
 
-def test_a_request_the_loop_took_before_the_stop_runs_to_its_end(tmp_path: Path) -> None:
-    """The limit of the guarantee (the module's docstring), the order the red team's case
-    met under load: the loop took the enable while its client waited, and the process
-    stopped before it ran; its client gave up meanwhile: the enable runs after SIGCONT
-    (nothing can tell the loop), and is not counted as abandoned."""
+def test_an_enable_the_loop_took_before_the_stop_is_undone_when_its_client_gave_up(
+    tmp_path: Path,
+) -> None:
+    """The order the red team's case met under load: the loop took the enable while its
+    client waited, and the process stopped before it ran; its client gave up meanwhile.
+    The enable runs after SIGCONT, and the loop, finding the hang-up as it answers,
+    drops the request it made (nothing went out yet: the command goes with the next
+    state): the service stays inactive, the enable counted as abandoned (before: the arm
+    was enabled, its operator's client having reported a timeout)."""
     path = tmp_path / "ctl.sock"
     proc = _service(path, "before-execute")
     assert proc.stdin is not None and proc.stdout is not None
@@ -402,8 +406,9 @@ def test_a_request_the_loop_took_before_the_stop_runs_to_its_end(tmp_path: Path)
         finally:
             os.kill(proc.pid, signal.SIGCONT)
         assert proc.stdout.readline() == "executed enable\n"
-        status = _status_until(path, lambda s: s["state"] != "inactive", "the enable did not run")
-        assert status["abandoned"] == 0, status
+        _stays_inactive_and_counted(path)
+        status = ctl.send(path, {"cmd": "status"}, CLIENT_TIMEOUT)["status"]
+        assert "its client gave up" in str(status["last_fault"]), status
     finally:
         proc.stdin.close()
         proc.wait(timeout=CLIENT_TIMEOUT)
