@@ -265,16 +265,21 @@ def test_service_and_emulator_over_vcan_and_candump_decodes_with_the_dbc(
 
     db = cantools.database.load_file(str(ROOT / "config/protocol/meshimp.dbc"))
     assert {i for i, _ in frames} <= {f.frame_id for f in P.FRAMES}
-    last_state, answered, enabled = None, 0, []
-    for i, d in frames:
+    last_state, last_answer, answered, enabled = None, None, 0, []
+    for k, (i, d) in enumerate(frames):
         assert P.crc(i, d[:-4]) == int.from_bytes(d[-4:], "little")  # valid on the wire
         msg = db.decode_message(i, d)
         if i == P.STATE_ID:
             assert msg["q2"] == pytest.approx(P.decode_state(d).q[1], abs=2**-21)
             last_state = msg["seq"]
         elif i == P.TORQUE_ID:  # one answer per state, echoing its seq, never a late one
-            assert msg["seq"] == last_state
-            last_state = None
+            # (which it was, should it fail: a state missing from the capture, seq + 1
+            # after the last answer, or an answer sent twice, the same seq)
+            assert msg["seq"] == last_state, (
+                f"frame {k} of {len(frames)}: the answer to {msg['seq']} after the state "
+                f"{last_state} (None: after the answer to {last_answer})"
+            )
+            last_state, last_answer = None, msg["seq"]
             answered += 1
             if int(msg["flags"]) & P.FLAG_ENABLE:
                 enabled.append(msg)
