@@ -64,11 +64,32 @@ class Peer(Transport):
         self.inbox.append((P.LIFECYCLE_ID, P.encode_small(P.LIFECYCLE_ID, command, 1, 0)))
 
 
-def _lockstep(answers: Callable[[int], bool], **kw: Any) -> tuple[E.Emulator, Peer]:
+class Enabler(Peer):
+    """Sends the enable command with every state (after its answer, if any)."""
+
+    def _send_raw(self, frame_id: int, payload: bytes) -> None:
+        super()._send_raw(frame_id, payload)
+        if frame_id == P.STATE_ID:
+            self.lifecycle(P.CMD_ENABLE)
+
+
+class Cycler(Peer):
+    """Sends disable, then enable, before every eighth state (between two states)."""
+
+    def _send_raw(self, frame_id: int, payload: bytes) -> None:
+        if frame_id == P.STATE_ID and len(self.status) % 8 == 7:
+            self.lifecycle(P.CMD_DISABLE)
+            self.lifecycle(P.CMD_ENABLE)
+        super()._send_raw(frame_id, payload)
+
+
+def _lockstep(
+    answers: Callable[[int], bool], peer_type: type[Peer] = Peer, **kw: Any
+) -> tuple[E.Emulator, Peer]:
     cfg = E.EmulatorConfig(
         robot=ROBOT, rate_hz=RATE, phantom_position=(0.55, 0.0, 0.0), wait_s=1e-4, **kw
     )
-    peer = Peer(answers)
+    peer = peer_type(answers)
     emu = E.Emulator(cfg, peer)
     peer.hold = emu.d.qfrc_bias.copy()  # at q_start, at rest: the gravity
     return emu, peer
@@ -191,19 +212,7 @@ def test_enable_commands_while_enabled_do_not_feed_the_drive_watchdog() -> None:
     gone wrong, or a hostile sender on the bus): the enable is no torque, so t_wd runs
     on and trips (before: each enable restarted it, the drives holding their last
     torque for ever)."""
-
-    class Enabler(Peer):
-        def _send_raw(self, frame_id: int, payload: bytes) -> None:
-            super()._send_raw(frame_id, payload)
-            if frame_id == P.STATE_ID:
-                self.lifecycle(P.CMD_ENABLE)
-
-    cfg = E.EmulatorConfig(
-        robot=ROBOT, rate_hz=RATE, phantom_position=(0.55, 0.0, 0.0), wait_s=1e-4
-    )
-    peer = Enabler(lambda n: n < 100)
-    emu = E.Emulator(cfg, peer)
-    peer.hold = emu.d.qfrc_bias.copy()
+    emu, _ = _lockstep(lambda n: n < 100, Enabler)
     at = _run(emu, 300)
     assert at is not None and 105 <= at <= 111, (at, emu.summary())
     assert emu.summary()["watchdog_reason"].startswith("t_wd:")
@@ -215,20 +224,7 @@ def test_disable_then_enable_between_states_does_not_clear_the_budget() -> None:
     cleared the budget and restarted t_wd, so the drives rode 5250 lost answers of
     6000 (red team helper-80's F2). A release clears them only once the brakes have
     held for t_wd."""
-
-    class Cycler(Peer):
-        def _send_raw(self, frame_id: int, payload: bytes) -> None:
-            if frame_id == P.STATE_ID and len(self.status) % 8 == 7:
-                self.lifecycle(P.CMD_DISABLE)
-                self.lifecycle(P.CMD_ENABLE)
-            super()._send_raw(frame_id, payload)
-
-    cfg = E.EmulatorConfig(
-        robot=ROBOT, rate_hz=RATE, phantom_position=(0.55, 0.0, 0.0), wait_s=1e-4
-    )
-    peer = Cycler(lambda n: n % 8 == 0)
-    emu = E.Emulator(cfg, peer)
-    peer.hold = emu.d.qfrc_bias.copy()
+    emu, _ = _lockstep(lambda n: n % 8 == 0, Cycler)
     _braked_by_the_budget(emu, _run(emu, 6000))
 
 
@@ -236,19 +232,7 @@ def test_a_quick_release_does_not_restart_t_wd() -> None:
     """No torque at all, disable + enable before every eighth state: each release
     restarted t_wd, so only the budget braked (59 cycles against t_wd's 9; red team
     helper-81's F4). t_wd runs on through a release the brakes did not hold for."""
-
-    class Cycler(Peer):
-        def _send_raw(self, frame_id: int, payload: bytes) -> None:
-            if frame_id == P.STATE_ID and len(self.status) % 8 == 7:
-                self.lifecycle(P.CMD_DISABLE)
-                self.lifecycle(P.CMD_ENABLE)
-            super()._send_raw(frame_id, payload)
-
-    cfg = E.EmulatorConfig(
-        robot=ROBOT, rate_hz=RATE, phantom_position=(0.55, 0.0, 0.0), wait_s=1e-4
-    )
-    peer = Cycler(lambda n: False)
-    emu = E.Emulator(cfg, peer)
+    emu, _ = _lockstep(lambda n: False, Cycler)
     at = _run(emu, 300)
     assert at is not None and at <= 12, (at, emu.summary())
     assert emu.summary()["watchdog_reason"].startswith("t_wd:")
