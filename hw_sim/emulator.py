@@ -22,7 +22,8 @@ step's running cost), it steps with the torque it holds while the controller
 computes, and an answer in the rest of the period still counts as on time and drives
 the next step (as a drive applies a command that came after its sample at the next
 one). Drive-side
-watchdog, as on a real arm: no valid enabled torque for ``t_wd`` of simulated time ->
+watchdog, as on a real arm: no valid enabled torque for ``t_wd`` of simulated time
+released (time braked does not count) ->
 brakes engage (joints come to rest and hold) and status reports it; only a Lifecycle
 reset followed by enable releases them (``t_wd`` at least one period: ``EmulatorConfig``).
 Also the service's loss budget on the answers (``LOSS_BUDGET``): each enabled state whose
@@ -451,7 +452,8 @@ class Emulator:
             self._receive(sent + (self.cfg.wait_s if self._went_out else 0.0), to_answer=True)
         enabled = self.enabled
         began = time.monotonic()
-        self.since_torque += self.dt
+        if self.enabled and not self.braked:  # (time braked is no time without torque)
+            self.since_torque += self.dt
         if self.enabled and not self.braked and self.since_torque > self.cfg.t_wd:
             self._trip(
                 f"t_wd: no valid enabled torque for {self.since_torque * 1e3:.3g} ms of arm time "

@@ -236,3 +236,27 @@ def test_a_quick_release_does_not_restart_t_wd() -> None:
     at = _run(emu, 300)
     assert at is not None and at <= 12, (at, emu.summary())
     assert emu.summary()["watchdog_reason"].startswith("t_wd:")
+
+
+@pytest.mark.parametrize("braked", [2, 7, 8])
+def test_a_service_s_disable_then_enable_a_few_states_later_rides(braked: int) -> None:
+    """The service's own flow: disable (no torque answers from then), enable ``braked``
+    states later, torque again once the drives report enabled. Time braked is no time
+    without torque: t_wd counted it, and a release before t_wd's cycles of brakes
+    carried it into the handshake, tripping at 7 and 8 (red team helper-82's C1)."""
+
+    class Operator(Peer):
+        def _send_raw(self, frame_id: int, payload: bytes) -> None:
+            n = len(self.status)
+            if frame_id == P.STATE_ID and n == 50:
+                self.lifecycle(P.CMD_DISABLE)
+            if frame_id == P.STATE_ID and n == 50 + braked:
+                self.lifecycle(P.CMD_ENABLE)
+            super()._send_raw(frame_id, payload)
+
+    def answers(n: int) -> bool:  # (as the service: torque only to an enabled state)
+        return n < 50 or bool(peer.status[n] & P.STATUS_ENABLED)
+
+    emu, peer = _lockstep(answers, Operator)
+    assert _run(emu, 400) is None, emu.summary()
+    assert emu.enabled and not emu.braked, emu.summary()
