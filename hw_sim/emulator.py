@@ -23,8 +23,7 @@ computes, and an answer in the rest of the period still counts as on time and dr
 the next step (as a drive applies a command that came after its sample at the next
 one). Drive-side
 watchdog, as on a real arm: no valid enabled torque for ``t_wd`` of simulated time
-released (time braked does not count) ->
-brakes engage (joints come to rest and hold) and status reports it; only a Lifecycle
+released (counted in periods; time braked does not count) -> brakes engage (joints come to rest and hold) and status reports it; only a Lifecycle
 reset followed by enable releases them (``t_wd`` at least one period: ``EmulatorConfig``).
 Also the service's loss budget on the answers (``LOSS_BUDGET``): each enabled state whose
 answer brings no valid enabled torque adds 2, each one whose does takes 1 off, and at
@@ -33,8 +32,9 @@ path (``watchdog_reason`` in the summary says which tripped): more than one cycl
 three without a torque, in runs or not (answers lost on their way back to the arm,
 which the service cannot see). A state the fault injection dropped neither adds nor
 takes off (t_wd still counts its cycle): the link lost the state, not an answer, and the
-service's own budget counts it from the seq. A release clears the budget only once the
-brakes have held for ``t_wd`` (so does t_wd).
+service's own budget counts it from the seq. A release clears the budget and t_wd's
+count only once the brakes have been engaged for ``t_wd``; one that would trip t_wd at
+once (a reset and an enable right after its trip) is refused until then.
 Drive-side torque check, as a drive protects itself: an enabled torque frame that steps a
 joint from the torque it applies by more than ``tau_rate_max`` over the periods between
 the states they answer, or exceeds ``tau_max`` (``drive_limits``, the bridge's), faults
@@ -231,7 +231,7 @@ class Emulator:
         self.braked = True
         self.watchdog = False
         self.watchdog_reason: str | None = None  # the last trip's (kept after a reset)
-        self.since_torque = 0.0
+        self.untorqued = 0  # steps released without a valid enabled torque (t_wd's count)
         # the loss budget on the answers, the service's on the states (bridge/service.py
         # ``_miss``): its cap is a run just short of the one t_wd trips at (the cycles it
         # spans, as missed_cycles is the service's), and LOSS_BUDGET more
@@ -388,9 +388,13 @@ class Emulator:
                 # the budget and t_wd start afresh only once the brakes held for t_wd
                 # (or the drives were never enabled): a disable and an enable between
                 # two states, no braked step, cleared them, and a peer doing that every
-                # few states was never braked
-                if not self.braked or self._braked_steps >= self._wd_cycles:
-                    self.lossy, self.since_torque = 0, 0.0
+                # few states was never braked. A release that would trip t_wd at once
+                # (a reset and an enable right after its trip) is refused until then
+                held = not self.braked or self._braked_steps >= self._wd_cycles
+                if not held and self.untorqued >= self._wd_cycles:
+                    return False
+                if held:
+                    self.lossy, self.untorqued = 0, 0
                 if self.braked:
                     self._holding, self._applied_at = True, self.seq - 1
                     self._hold()
@@ -413,7 +417,7 @@ class Emulator:
                 and self._check(cmd.tau)
             ):
                 self.tau, self._holding, self._applied_at = cmd.tau, False, self.seq - 1
-                self.since_torque = 0.0
+                self.untorqued = 0
                 self._took = True
             return True
         return False
@@ -453,10 +457,12 @@ class Emulator:
         enabled = self.enabled
         began = time.monotonic()
         if self.enabled and not self.braked:  # (time braked is no time without torque)
-            self.since_torque += self.dt
-        if self.enabled and not self.braked and self.since_torque > self.cfg.t_wd:
+            self.untorqued += 1
+        # (in steps, not a float sum of periods, which made t_wd 9 periods at 3 kHz, 4 at 1)
+        if self.enabled and not self.braked and self.untorqued > self._wd_cycles:
             self._trip(
-                f"t_wd: no valid enabled torque for {self.since_torque * 1e3:.3g} ms of arm time "
+                f"t_wd: no valid enabled torque for {self.untorqued * self.dt * 1e3:.3g} ms of "
+                "arm time "
                 f"(t_wd {self.cfg.t_wd * 1e3:g} ms)"
             )
         self._brakes()

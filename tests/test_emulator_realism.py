@@ -282,7 +282,7 @@ def test_joint_viscous_friction_decays_a_spin_at_its_rate() -> None:
     steps = 30  # 10 ms: before the other joints, dragged along, change the inertia seen
     for _ in range(steps):
         emu.tau = emu.d.qfrc_bias.copy()
-        emu.since_torque = 0.0
+        emu.untorqued = 0
         emu._brakes()
         mujoco.mj_step(emu.m, emu.d)
     expect = w0 * math.exp(-rate * steps * emu.dt)

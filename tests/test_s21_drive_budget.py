@@ -260,3 +260,40 @@ def test_a_service_s_disable_then_enable_a_few_states_later_rides(braked: int) -
     emu, peer = _lockstep(answers, Operator)
     assert _run(emu, 400) is None, emu.summary()
     assert emu.enabled and not emu.braked, emu.summary()
+
+
+def test_a_reset_and_enable_right_after_a_trip_wait_for_the_brakes_to_hold() -> None:
+    """t_wd tripped; a reset and an enable at once: the release would carry t_wd's
+    count and trip again in the same step, reporting a torque missing that nobody was
+    asked for (red team helper-83's F1). It is refused until the brakes held t_wd; the
+    enable repeated (as the service's handshake does) then releases, and answered, the
+    drives ride."""
+    emu, peer = _lockstep(lambda n: n < 100 or n > 115)
+    at = _run(emu, 200)
+    assert at is not None and emu.watchdog, emu.summary()
+    peer.lifecycle(P.CMD_RESET)
+    peer.lifecycle(P.CMD_ENABLE)
+    emu.step()
+    emu.step()
+    assert emu.braked and not emu.watchdog, emu.summary()  # (refused, not tripped again)
+    for _ in range(12):
+        peer.lifecycle(P.CMD_ENABLE)
+        emu.step()
+    assert emu.enabled and not emu.braked, emu.summary()
+    assert _run(emu, 300) is None, emu.summary()
+
+
+@pytest.mark.parametrize(("rate", "cycles"), [(1000.0, 3), (3000.0, 9)])
+def test_t_wd_trips_at_its_cycles_of_lost_answers_at_every_rate(rate: float, cycles: int) -> None:
+    """t_wd 3 ms: a run of its cycles of lost answers trips (the last torque then held
+    for more than t_wd), one fewer rides, at 1 kHz (3) as at 3 kHz (9); a float sum of
+    periods made it 8 at 3 kHz (helper-83's F2)."""
+    cfg = E.EmulatorConfig(
+        robot=ROBOT, rate_hz=rate, phantom_position=(0.55, 0.0, 0.0), wait_s=1e-4
+    )
+    for lost, trips in ((cycles - 1, False), (cycles, True)):
+        peer = Peer(lambda n, lost=lost: not 100 <= n < 100 + lost)
+        emu = E.Emulator(cfg, peer)
+        peer.hold = emu.d.qfrc_bias.copy()
+        at = _run(emu, 200)
+        assert at == (100 + lost - 1 if trips else None), (rate, lost, emu.summary())
