@@ -23,8 +23,9 @@ computes, and an answer in the rest of the period still counts as on time and dr
 the next step (as a drive applies a command that came after its sample at the next
 one). Drive-side
 watchdog, as on a real arm: no valid enabled torque for ``t_wd`` of simulated time
-released (counted in periods; time braked does not count) -> brakes engage (joints come to rest and hold) and status reports it; only a Lifecycle
-reset followed by enable releases them (``t_wd`` at least one period: ``EmulatorConfig``).
+released (counted in periods; time braked does not count) -> brakes engage (joints
+come to rest and hold) and status reports it; only a Lifecycle reset followed by enable
+releases them (``t_wd`` at least one period: ``EmulatorConfig``).
 Also the service's loss budget on the answers (``LOSS_BUDGET``): each enabled state whose
 answer brings no valid enabled torque adds 2, each one whose does takes 1 off, and at
 2 x the cycles ``t_wd`` spans + ``LOSS_BUDGET`` the drives brake on the same watchdog
