@@ -387,7 +387,7 @@ class Emulator:
                 self.enabled or self.watchdog or self.estop or self.drive_fault
             ):
                 # the budget and t_wd start afresh only once the brakes held for t_wd
-                # (or the drives were never enabled): a disable and an enable between
+                # (or were not engaged): a disable and an enable between
                 # two states, no braked step, cleared them, and a peer doing that every
                 # few states was never braked. A release that would trip t_wd at once
                 # (a reset and an enable right after its trip) is refused until then
@@ -457,15 +457,15 @@ class Emulator:
             self._receive(sent + (self.cfg.wait_s if self._went_out else 0.0), to_answer=True)
         enabled = self.enabled
         began = time.monotonic()
-        if self.enabled and not self.braked:  # (time braked is no time without torque)
+        # counted in steps released (time braked is no time without torque; a float sum
+        # of periods tripped one step early at some rates)
+        if self.enabled and not self.braked:
             self.untorqued += 1
-        # (in steps, not a float sum of periods, which made t_wd 9 periods at 3 kHz, 4 at 1)
-        if self.enabled and not self.braked and self.untorqued > self._wd_cycles:
-            self._trip(
-                f"t_wd: no valid enabled torque for {self.untorqued * self.dt * 1e3:.3g} ms of "
-                "arm time "
-                f"(t_wd {self.cfg.t_wd * 1e3:g} ms)"
-            )
+            if self.untorqued > self._wd_cycles:
+                self._trip(
+                    f"t_wd: no valid enabled torque for {self.untorqued * self.dt * 1e3:.3g} "
+                    f"ms of arm time (t_wd {self.cfg.t_wd * 1e3:g} ms)"
+                )
         self._brakes()
         self._apply_contact()
         mujoco.mj_step(self.m, self.d)
