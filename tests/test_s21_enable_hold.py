@@ -104,7 +104,7 @@ def test_a_verdict_lost_in_the_handshake_faults_before_any_control(silence: floa
     arm.status = P.STATUS_ENABLED
     sent = _stream(loop, arm, 3 * SLOW_RATE, 2 * RATE_WINDOW_S)
     assert loop.state is Lifecycle.FAULT, loop.status
-    assert "rate" in str(loop.status.last_fault), loop.status
+    assert "during the enable handshake" in str(loop.status.last_fault), loop.status
     assert [f for fid, f in sent if fid == P.TORQUE_ID and f.flags & P.FLAG_ENABLE] == []  # type: ignore[attr-defined]
 
 
