@@ -21,7 +21,7 @@ import json
 import logging
 import mmap
 import os
-import tempfile
+from multiprocessing import reduction
 from typing import Any
 
 import numpy as np
@@ -42,8 +42,6 @@ WIDTH = 43
 POLL_S = 0.002  # the writer's sleep between reads
 START_TIMEOUT_S = 60.0  # the longest the service waits for its writer to start
 log = logging.getLogger("meshimp.bridge")
-# shared memory as a file in RAM where there is one (Linux), else the temp directory
-_SHM_DIR = "/dev/shm" if os.path.isdir("/dev/shm") else None
 
 
 class TelemetryError(OSError):
@@ -53,38 +51,39 @@ class TelemetryError(OSError):
 class TelemetryRing:
     """Shared-memory ring of ``capacity`` records; ``put`` (the loop) never blocks.
 
+    The memory is a memfd: it has no name in any file system, so it goes with the last
+    process that maps it, however that one ends (a file in /dev/shm outlived every
+    killed service). Pickled for a spawned process (the writer), the ring hands over a
+    copy of its descriptor, and the child maps the same memory.
+
     Raises:
         TelemetryError: the memory for ``capacity`` records cannot be allocated.
     """
 
-    def __init__(self, capacity: int, path: str | None = None) -> None:
+    def __init__(self, capacity: int, fd: int | None = None) -> None:
         if capacity < 1:
             raise ValueError(f"telemetry capacity must be >= 1, got {capacity}")
         size = 8 * (2 + capacity * WIDTH)
-        self.owner = path is None
-        if path is None:
-            fd, path = tempfile.mkstemp(prefix="meshimp-telemetry-", dir=_SHM_DIR)
-            try:  # allocated now: a sparse file would SIGBUS the loop at its first write
-                os.posix_fallocate(fd, 0, size)  # past what /dev/shm has (zeros: head = tail = 0)
+        if fd is None:
+            fd = os.memfd_create("meshimp-telemetry", os.MFD_CLOEXEC)
+            try:  # allocated now: unbacked, the loop's first write past the memory SIGBUSes
+                os.posix_fallocate(fd, 0, size)  # (zeros: head = tail = 0)
             except OSError as exc:
                 os.close(fd)
-                os.unlink(path)
                 raise TelemetryError(
-                    f"telemetry_queue {capacity}: its ring needs {size / 1e6:.1f} MB in "
-                    f"{os.path.dirname(path)}, which cannot be had ({exc.strerror}); "
-                    "a smaller telemetry_queue"
+                    f"telemetry_queue {capacity}: its ring needs {size / 1e6:.1f} MB of "
+                    f"shared memory, which cannot be had ({exc.strerror}); a smaller "
+                    "telemetry_queue"
                 ) from None
-        else:
-            fd = os.open(path, os.O_RDWR)
-        try:
-            self._map = mmap.mmap(fd, size)
-        finally:
-            os.close(fd)
-        self.path, self.capacity = path, capacity
+        self._fd, self.capacity = fd, capacity
+        self._map = mmap.mmap(fd, size)
         self._counters: NDArray[np.int64] = np.ndarray((2,), np.int64, self._map)  # head, tail
         self._rows: NDArray[np.float64] = np.ndarray(
             (capacity, WIDTH), np.float64, self._map, offset=16
         )
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return _attach, (reduction.DupFd(self._fd), self.capacity)
 
     def put(
         self,
@@ -132,8 +131,12 @@ class TelemetryRing:
     def close(self) -> None:
         del self._counters, self._rows  # views must go before the map
         self._map.close()
-        if self.owner:
-            os.unlink(self.path)
+        os.close(self._fd)
+
+
+def _attach(fd: Any, capacity: int) -> TelemetryRing:
+    """A pickled ring in the process it was handed to (``TelemetryRing.__reduce__``)."""
+    return TelemetryRing(capacity, fd.detach())
 
 
 def record(r: NDArray[np.float64]) -> dict[str, Any]:

@@ -9,9 +9,9 @@ import os
 import signal
 import time
 from collections.abc import Iterable, Sequence
-from contextlib import ExitStack
+from contextlib import ExitStack, suppress
+from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
 
 from meshimp.bridge.telemetry import POLL_S, START_TIMEOUT_S, JsonLines, TelemetryRing
 from meshimp.bridge.viewer import RerunSink, Scene, is_rerun
@@ -31,22 +31,13 @@ def open_sink(dest: str, scene: Scene | None) -> JsonLines | RerunSink:
     return RerunSink(dest, scene)
 
 
-def _write(
-    ring_path: str,
-    capacity: int,
-    dests: list[str],
-    scene: Scene | None,
-    stop: Any,
-    ready: Any,
-    parent: int,
-) -> None:
-    """The writer process: records to every sink until ``stop`` is set, then the rest; if
-    the service dies without setting it, the rest and the ring's file too."""
-    # a terminal's Ctrl-C goes to the whole process group: the service stops, then sets
-    # ``stop``, and the writer drains rather than die with records in the ring
+def _write(ring: TelemetryRing, dests: list[str], scene: Scene | None, service: Connection) -> None:
+    """The writer process: records to every sink until the service's end of the link
+    closes, then the rest. The kernel closes a dead process's descriptors: the writer
+    of a killed service drains and ends too."""
+    # a terminal's Ctrl-C goes to the whole process group: the service stops, then closes
+    # its end, and the writer drains rather than die with records in the ring
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    ring = TelemetryRing(capacity, ring_path)
-    orphan = False
     try:
         with ExitStack() as opened:
             sinks = []
@@ -58,10 +49,12 @@ def _write(
                     raise SystemExit(1) from None
                 opened.callback(sink.close)
                 sinks.append(sink)
-            ready.set()
+            # a pipe, not an Event: setting an Event waits on each of its waiters, and
+            # a service killed in its wait never answers; a dead reader is an error here
+            with suppress(OSError):
+                service.send_bytes(b"ready")
             while True:
-                orphan = os.getppid() != parent
-                done = stop.is_set() or orphan  # read before the last take: nothing is left
+                done = service.poll()  # read before the last take: nothing is left
                 rows = ring.take()
                 for sink in sinks:
                     sink.write(rows)
@@ -70,8 +63,6 @@ def _write(
                 time.sleep(POLL_S)
     finally:
         ring.close()
-        if orphan:
-            os.unlink(ring_path)
 
 
 class TelemetryWriter:
@@ -84,18 +75,15 @@ class TelemetryWriter:
         self.dests = [str(d) for d in dests]
         self.ring = TelemetryRing(capacity)
         ctx = mp.get_context("spawn")
-        self._stop, ready = ctx.Event(), ctx.Event()
+        self._link, theirs = ctx.Pipe()
         self._proc = ctx.Process(
-            target=_write,
-            args=(self.ring.path, capacity, self.dests, scene, self._stop, ready, os.getpid()),
-            daemon=True,
+            target=_write, args=(self.ring, self.dests, scene, theirs), daemon=True
         )
         self._proc.start()
+        theirs.close()  # (the writer's alone: its end closes when the writer ends)
         # until its sink is open: a Rerun writer takes a second or two to start, in which
         # the ring (1024 records: 0.34 s at 3 kHz) filled and the loop dropped the rest
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while not ready.wait(0.05) and self._proc.is_alive() and time.monotonic() < deadline:
-            pass
+        self._link.poll(START_TIMEOUT_S)  # (ready, or ended)
 
     @property
     def pid(self) -> int:
@@ -112,7 +100,7 @@ class TelemetryWriter:
 
     def close(self, timeout: float = 10.0) -> None:
         """Let the writer empty the ring and finish the file."""
-        self._stop.set()
+        self._link.close()
         self._proc.join(timeout)
         if self._proc.is_alive():
             self._proc.kill()

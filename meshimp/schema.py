@@ -115,7 +115,7 @@ RelativePath = Annotated[Path, BeforeValidator(_relative_path)]
 SUN_PATH_MAX = 107  # bytes: sockaddr_un's sun_path holds 108 with the closing NUL
 RUNTIME_ROOT = Path("/run")  # systemd's RuntimeDirectory= makes its folders at start
 KERNEL_TREES = (Path("/proc"), Path("/sys"), Path("/dev"))
-FILES_TMPFS = Path("/dev/shm")  # in /dev, but a tmpfs for files (the telemetry ring's)
+FILES_TMPFS = Path("/dev/shm")  # in /dev, but a tmpfs for files
 
 
 def kernel_tree(path: Path) -> Path | None:

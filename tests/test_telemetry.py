@@ -63,7 +63,6 @@ def test_ring_keeps_order_wraps_and_refuses_when_full() -> None:
         assert len(ring.take()) == 0  # nothing half-written
     finally:
         ring.close()
-    assert not os.path.exists(ring.path)
 
 
 def test_writer_process_writes_every_record_by_close(tmp_path: Path) -> None:
@@ -102,9 +101,9 @@ def test_a_ctrl_c_leaves_the_writer_to_drain_when_the_service_stops(tmp_path: Pa
     assert len(out.read_text().splitlines()) == 100
 
 
-def test_writer_of_a_dead_service_finishes_and_removes_the_ring(tmp_path: Path) -> None:
+def test_writer_of_a_dead_service_finishes_and_ends(tmp_path: Path) -> None:
     """A service killed without closing (SIGKILL, os._exit): its writer still writes
-    what was in the ring, removes the ring's file and ends."""
+    what was in the ring and ends."""
     out = tmp_path / "telemetry.jsonl"
     service = textwrap.dedent(
         f"""
@@ -114,18 +113,101 @@ def test_writer_of_a_dead_service_finishes_and_removes_the_ring(tmp_path: Path) 
         w = TelemetryWriter([Path({str(out)!r})], 16)
         for i in range(3):
             w.ring.put(i, i, np.zeros(7), np.zeros(7), np.zeros(5), np.zeros(5), None)
-        print(w.ring.path, w.pid, flush=True)
+        print(w.pid, flush=True)
         os._exit(0)
         """
     )
     done = subprocess.run([sys.executable, "-c", service], capture_output=True, text=True)
-    ring_path, pid = done.stdout.split()
-    deadline = time.monotonic() + 30  # (a hang guard: the writer polls every 2 ms)
+    assert _ended(int(done.stdout), 30), "the orphaned writer did not end"
+    assert [json.loads(line)["seq"] for line in out.read_text().splitlines()] == [0, 1, 2]
+
+
+def _ring_mapped(pid: int) -> str | None:
+    """The telemetry ring as ``pid`` maps it (its file's name in /proc's maps), or None."""
+    try:
+        maps = Path(f"/proc/{pid}/maps").read_text()
+    except OSError:  # (gone)
+        return None
+    names = [
+        line.split(maxsplit=5)[-1] for line in maps.splitlines() if "meshimp-telemetry" in line
+    ]
+    return names[0] if names else None
+
+
+def _ended(pid: int, within: float) -> bool:
+    deadline = time.monotonic() + within
     while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not Path(f"/proc/{pid}").exists(), "the orphaned writer did not end"
-    assert not Path(ring_path).exists()
-    assert [json.loads(line)["seq"] for line in out.read_text().splitlines()] == [0, 1, 2]
+    return not Path(f"/proc/{pid}").exists()
+
+
+def test_a_service_killed_while_its_writer_starts_leaves_no_writer(tmp_path: Path) -> None:
+    """The service is killed while it waits for its writer to start (a Rerun sink takes
+    a second or two; here the writer is stopped meanwhile): the writer must still end
+    once it runs. Before, its readiness (a multiprocessing Event) waited for the dead
+    waiter's acknowledgement for ever: an orphan holding its memory."""
+    service = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "from meshimp.bridge.telemetry_writer import TelemetryWriter\n"
+            f"TelemetryWriter([{str(tmp_path / 'out.jsonl')!r}], 16)\n",
+        ]
+    )
+    writer = None
+    try:
+        deadline = time.monotonic() + 60
+        while writer is None and time.monotonic() < deadline:
+            kids = Path(f"/proc/{service.pid}/task/{service.pid}/children").read_text().split()
+            writer = next((int(k) for k in kids if b"spawn_main" in _cmdline(int(k))), None)
+        assert writer is not None, "no writer process within 60 s"
+        os.kill(writer, signal.SIGSTOP)
+        time.sleep(0.5)  # (the service waits for it)
+        service.kill()
+        service.wait()
+        os.kill(writer, signal.SIGCONT)
+        assert _ended(writer, 30), "the writer of a killed service did not end"
+    finally:
+        service.kill()
+        if writer is not None and Path(f"/proc/{writer}").exists():
+            os.kill(writer, signal.SIGKILL)
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:  # (gone)
+        return b""
+
+
+def test_a_killed_service_and_writer_leave_no_ring_behind(tmp_path: Path) -> None:
+    """The whole process group killed (a terminal's kill, the OOM killer, a test's
+    teardown): the ring's memory goes with its processes. As a file in /dev/shm it
+    stayed, one per killed run."""
+    service = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import time\n"
+            "from meshimp.bridge.telemetry_writer import TelemetryWriter\n"
+            f"w = TelemetryWriter([{str(tmp_path / 'out.jsonl')!r}], 16)\n"
+            "print(w.pid, flush=True)\n"
+            "time.sleep(60)\n",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        assert service.stdout is not None
+        writer = int(service.stdout.readline())
+        ring = _ring_mapped(service.pid)
+        assert ring is not None and _ring_mapped(writer) == ring
+    finally:
+        os.killpg(service.pid, signal.SIGKILL)
+        service.wait()
+    assert _ended(writer, 30)
+    assert not Path(ring.removesuffix(" (deleted)")).exists(), f"{ring} is left"
 
 
 def test_a_writer_that_fails_is_reported(

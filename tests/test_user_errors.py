@@ -25,22 +25,17 @@ def _python(code: str, **kw: object) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_a_telemetry_ring_that_cannot_be_allocated_is_an_error_and_leaves_no_file(
-    tmp_path: Path,
-) -> None:
-    """The ring's file cannot get its memory (here: a file-size limit, as a full or
-    small /dev/shm would): a TelemetryError naming the size, and no file left. Sparse
-    and unbacked, the loop's first write past the memory there would kill the service
-    with SIGBUS mid-scan."""
-    shm = tmp_path / "shm"
-    shm.mkdir()
+def test_a_telemetry_ring_that_cannot_be_allocated_is_an_error() -> None:
+    """The ring cannot get its memory (here: a file-size limit; a memory cgroup's limit
+    would do the same): a TelemetryError naming the size. Sparse and unbacked, the
+    loop's first write past the memory there would kill the service with SIGBUS
+    mid-scan."""
     out = _python(
-        f"""
+        """
         import resource, signal
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))
         from meshimp.bridge import telemetry
-        telemetry._SHM_DIR = {str(shm)!r}
         try:
             telemetry.TelemetryRing(1 << 20)
         except telemetry.TelemetryError as exc:
@@ -48,17 +43,18 @@ def test_a_telemetry_ring_that_cannot_be_allocated_is_an_error_and_leaves_no_fil
         """
     )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.startswith("refused: telemetry_queue 1048576"), out.stdout
-    assert "MB" in out.stdout
-    assert list(shm.iterdir()) == []
+    assert out.stdout.startswith("refused: telemetry_queue 1048576: its ring needs 360.7 MB"), (
+        out.stdout
+    )
 
 
-def test_a_telemetry_ring_that_fits_is_backed_by_memory(tmp_path: Path) -> None:
+def test_a_telemetry_ring_that_fits_is_backed_by_memory() -> None:
     from meshimp.bridge import telemetry
 
     ring = telemetry.TelemetryRing(1000)
     try:
-        st = os.stat(ring.path)
+        st = os.fstat(ring._fd)
+        assert st.st_size == 8 * (2 + 1000 * telemetry.WIDTH)
         assert st.st_blocks * 512 >= st.st_size  # allocated, not sparse
     finally:
         ring.close()
