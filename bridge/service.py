@@ -228,7 +228,7 @@ LOSS_BUDGET = 100
 # the wall-clock or by the seq, which FAULTs while ACTIVE anyway (a stall, a run of lost
 # states), the one after it (its catch-up: the state read first after a stall may have
 # waited in a full receive buffer), and one whose seq gap is not known (the first, after
-# a pause of the loop's or SEQ_AMBIGUOUS misses). A state read late by less than the
+# a pause of the loop's, SEQ_AMBIGUOUS misses or periods). A state read late by less than the
 # silence at a window's edge moves the reading by a tenth at most
 RATE_WINDOW_S = 0.5
 RATE_FACTOR = 1.25
@@ -419,10 +419,10 @@ class _Stream:
     # s the loop paused on purpose since the reference (ServiceLoop._paused), added to
     # the next step's time
     pause: float = 0.0
-    # the rate check (RATE_WINDOW_S): _now at the last accepted state (NaN: none yet),
-    # the window's sums of wall-clock and arm time, the last window's verdict (why, or
-    # None: within)
+    # _now at the last accepted state (NaN: none yet), less the loop's own pauses since
     accepted_at: float = math.nan
+    # the rate check (RATE_WINDOW_S): the window's sums of wall-clock and arm time, the
+    # last window's verdict (why, or None: within)
     window_wall: float = 0.0
     window_arm: float = 0.0
     off_rate: str | None = None
@@ -607,10 +607,10 @@ class ServiceLoop:
         taken whatever it was."""
         s = self._stream
         s.accepted_at += pause  # (the rate check's: no silence of the arm's either)
+        s.last_seq = None  # (the next state's gap is one; the pause is the time)
         if not s.has_ref or s.missed >= self.limits.missed_cycles:
             return  # (no reference to keep)
         s.pause += pause
-        s.last_seq = None  # (the next state's gap is one; the pause is the time)
         s.since = _now()
         s.deadline = s.since + self._next_missed
 
@@ -831,8 +831,13 @@ class ServiceLoop:
             s.deadline = s.since + self._next_missed
             self._miss(1, "undecodable state frame")
             return None
-        if s.missed >= SEQ_AMBIGUOUS:
-            s.last_seq = None  # the seq cannot say how many were lost: take it as a first
+        now = _now()
+        # past SEQ_AMBIGUOUS periods the seq cannot say how many went by: the state is
+        # taken as a first one. Counted in time too: in windows of several periods
+        # (wait_factor) fewer misses than that span it, and the last seq kept read the
+        # arm's states, a silence or a stall of the service's later, as out of order
+        if s.missed >= SEQ_AMBIGUOUS or now - s.accepted_at >= self._ambiguous:
+            s.last_seq = None
         known = s.last_seq is not None
         gap = 1 if s.last_seq is None else (arm.seq - s.last_seq) % 256
         if gap == 0:
@@ -852,7 +857,6 @@ class ServiceLoop:
                 f"seq {arm.seq} after {s.last_seq}",
             )
             return None
-        now = _now()
         if self._bounds is not None and (why := self._implausible(arm, gap)) is not None:
             # refused as a frame that does not decode is, its seq not trusted either (a
             # state this wrong may be wrong there too): one missed cycle, and neither its
@@ -870,8 +874,9 @@ class ServiceLoop:
             s.lossy -= 1
         s.last_seq, s.gap = arm.seq, gap
         self._refused = None
+        waited, s.accepted_at = now - s.accepted_at, now
         if self.check_rate:
-            self._rate(now, gap * self.period if known else math.nan)
+            self._rate(waited, gap * self.period if known else math.nan)
         s.since = now
         s.deadline = s.since + self._next_missed
         s.duplicates = s.out_of_order = 0
@@ -899,14 +904,14 @@ class ServiceLoop:
             self._warned[what] = now
             log.warning("%s: %s", what, why)
 
-    def _rate(self, now: float, dt: float) -> None:
-        """The rate check at an accepted state ``dt`` s of arm time after the last one
-        (NaN: not known; ``check_rate``): a window's verdict at its end; a FAULT on a
-        verdict against the arm while ACTIVE or an enable is pending (the state that would
-        enter ACTIVE is not controlled). A silence of the arm's longer than a window drops
-        the verdict: whatever is at the other end now is measured afresh."""
+    def _rate(self, waited: float, dt: float) -> None:
+        """The rate check at an accepted state ``waited`` s of wall-clock and ``dt`` s of
+        arm time after the last one (NaN: not known; ``check_rate``): a window's verdict
+        at its end; a FAULT on a verdict against the arm while ACTIVE or an enable is
+        pending (the state that would enter ACTIVE is not controlled). A silence of the
+        arm's longer than a window drops the verdict: whatever is at the other end now
+        is measured afresh."""
         s = self._stream
-        waited, s.accepted_at = now - s.accepted_at, now
         gap = self._rate_gap
         if waited > self.rate_window:  # (the window begun too: none of it is the arm's now)
             s.off_rate = None
