@@ -8,10 +8,22 @@ meanwhile expired or FAULTed "no state" while states arrived (red team helper-81
 
 from __future__ import annotations
 
+import gc
 import time
 
-from meshimp.bridge.service import RATE_WINDOW_S, SEQ_AMBIGUOUS, Lifecycle
+import pytest
+
+from meshimp.bridge.inproc import InprocTransport
+from meshimp.bridge.service import (
+    RATE_WINDOW_S,
+    SEQ_AMBIGUOUS,
+    Lifecycle,
+    ServiceLoop,
+    WatchdogLimits,
+)
+from tests.test_redteam_s17_state import Arm
 from tests.test_s20_lossrate import SLOW_RATE, _paced, _stream
+from tests.test_service import FixedTorque
 
 STALL_PERIODS = 200  # past SEQ_AMBIGUOUS, short of 256 (a wrap the seq would hide)
 
@@ -56,3 +68,27 @@ def test_after_a_silence_past_what_the_seq_spans_the_arm_s_states_are_taken() ->
     time.sleep(150 / SLOW_RATE)
     _stream(loop, arm, SLOW_RATE, 0.3)
     assert loop.status.out_of_order == 0, loop.status
+
+
+def test_enable_s_own_pause_does_not_hold_an_arm_measured_at_rate(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """enable()'s collection takes 80 ms (a large heap), with no reference to keep (no
+    state limits): the next state's gap is not known, not the pause's periods, so the
+    arm measured at rate is not measured afresh, and it is ACTIVE within a few states
+    (before: the gap read 16 periods, longer than a tenth of a window, and the enable
+    waited a whole window more; red team helper-82)."""
+    ours, theirs = InprocTransport.pair()
+    limits = WatchdogLimits(overrun_budget=1.0, wait_factor=3)  # type: ignore[call-arg]
+    loop = ServiceLoop(ours, FixedTorque(), SLOW_RATE, limits, check_rate=True)  # type: ignore[arg-type]
+    loop.configure()
+    arm = Arm(theirs)
+    _stream(loop, arm, SLOW_RATE, 1.2 * RATE_WINDOW_S)
+    collect = gc.collect
+    monkeypatch.setattr(gc, "collect", lambda: (time.sleep(0.08), collect())[1])
+    loop.enable()
+    monkeypatch.setattr(gc, "collect", collect)
+    for _ in range(16):  # what the arm sent meanwhile, queued
+        arm.send()
+    _stream(loop, arm, SLOW_RATE, 0.1)
+    assert loop.state is Lifecycle.ACTIVE, loop.status
