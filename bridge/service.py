@@ -833,10 +833,13 @@ class ServiceLoop:
             return None
         now = _now()
         # past SEQ_AMBIGUOUS periods the seq cannot say how many went by: the state is
-        # taken as a first one. Counted in time too: in windows of several periods
-        # (wait_factor) fewer misses than that span it, and the last seq kept read the
-        # arm's states, a silence or a stall of the service's later, as out of order
-        if s.missed >= SEQ_AMBIGUOUS or now - s.accepted_at >= self._ambiguous:
+        # taken as a first one. For an arm held to real time (check_rate) counted in
+        # time too: in windows of several periods (wait_factor) fewer misses than that
+        # span it, and the last seq kept read the arm's states, a silence or a stall of
+        # the service's later, as out of order. (The lockstep emulator's seq moves on
+        # its answers, not the wall-clock: there the time says nothing of the gap.)
+        ambiguous = self.check_rate and now - s.accepted_at >= self._ambiguous
+        if s.missed >= SEQ_AMBIGUOUS or ambiguous:
             s.last_seq = None
         known = s.last_seq is not None
         gap = 1 if s.last_seq is None else (arm.seq - s.last_seq) % 256

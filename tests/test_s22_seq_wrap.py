@@ -92,3 +92,18 @@ def test_enable_s_own_pause_does_not_hold_an_arm_measured_at_rate(
         arm.send()
     _stream(loop, arm, SLOW_RATE, 0.1)
     assert loop.state is Lifecycle.ACTIVE, loop.status
+
+
+def test_the_lockstep_emulator_s_seq_gap_counts_however_long_it_took() -> None:
+    """Without the rate check (the lockstep emulator, whose seq moves on its answers,
+    not the wall-clock) a state 150 periods of wall-clock late is still counted by its
+    seq: one lost before it, two periods of arm time (in 23cbd93 taken as a first one:
+    the soak's telemetry read 9 records out of step)."""
+    loop, arm = _paced(check_rate=False, enable=False)
+    _stream(loop, arm, SLOW_RATE, 0.1)
+    before = loop.arm_time
+    arm.seq += 1  # (one lost)
+    time.sleep(150 / SLOW_RATE)
+    arm.send()
+    loop.run_cycle()
+    assert loop.arm_time == pytest.approx(before + 2 / SLOW_RATE), loop.status
