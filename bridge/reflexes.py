@@ -105,13 +105,14 @@ class ForceReflex:
         lim = self.limits
         dyn = self.robot.dynamics_views(state.q, state.dq)
         self.depth = self.penetration(dyn.p)
-        if self.depth > lim.max_penetration:
+        # (not <=: a NaN, a sensor's or the model's on garbage, is no reading within)
+        if not self.depth <= lim.max_penetration:
             return (
                 f"penetration {self.depth * 1e3:.1f} mm below the surface > "
                 f"reflex.max_penetration {lim.max_penetration * 1e3:g} mm"
             )
         self.force, self.source = self.contact_force(state, dyn)
-        if self.force > lim.max_force:
+        if not self.force <= lim.max_force:
             return (
                 f"contact force {self.force:.1f} N ({self.source}) > "
                 f"reflex.max_force {lim.max_force:g} N"

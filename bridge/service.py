@@ -236,6 +236,10 @@ WARN_EVERY_S = 1.0  # s between two warnings of dropped (or of refused) states, 
 LIBFRANKA_RATE = 1000.0  # Nm/s: libfranka's kMaxTorqueRate, our default and ceiling
 
 
+def _raised(exc: Exception) -> str:
+    return f"raised {type(exc).__name__}: {exc}"
+
+
 def _now() -> float:
     """The loop's clock, s: CLOCK_BOOTTIME, which runs on through a host suspend, where
     CLOCK_MONOTONIC (time.monotonic's and time.perf_counter's) stops: on it a resumed
@@ -680,7 +684,7 @@ class ServiceLoop:
                 # counts only while ACTIVE
                 for monitor in self.monitors:
                     self._check(monitor, state)
-                self.controller.update(state, self._t)
+                self._update(state)
                 self._copy_tip()
             return
         cmd = self._control(state)
@@ -1064,7 +1068,7 @@ class ServiceLoop:
                 self._fault(f"{monitor.name}: {reason}")
                 return None
         start = _now()
-        cmd = self.controller.update(state, self._t)
+        cmd = self._update(state)
         now = _now()
         elapsed = now - start
         if elapsed > self.budget:
@@ -1074,6 +1078,9 @@ class ServiceLoop:
             self._overrun_run = 0
         self._overdue(elapsed)
         if self.state is Lifecycle.FAULT:
+            return None
+        if isinstance(cmd, str):
+            self._fault(f"controller: {cmd}")
             return None
         if self._overrun_run >= self.limits.overrun_consecutive:
             self._fault(
@@ -1092,7 +1099,16 @@ class ServiceLoop:
         try:
             return monitor.check(state, self._t)
         except Exception as exc:  # any: what a monitor's libraries raise is theirs
-            return f"raised {type(exc).__name__}: {exc}"
+            return _raised(exc)
+
+    def _update(self, state: JointState) -> TorqueCommand | str:
+        """The controller's command, or why there is none: as a monitor's (``_check``),
+        an update that raises (a bug in the law, or what its libraries raise on a
+        sensor's garbage) FAULTs while ACTIVE and is ignored in the shadow."""
+        try:
+            return self.controller.update(state, self._t)
+        except Exception as exc:  # any: what the law's libraries raise is theirs
+            return _raised(exc)
 
     def _limit(self, arm: P.ArmState, tau: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """The bridge's second line: its absolute clamp, then its rate check against the

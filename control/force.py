@@ -41,7 +41,8 @@ def force_at_distance(d_d: float, k_d: float, k_object: float) -> float:
 
 class ObjectStiffnessEstimator:
     """Online k_O from measured contact force and penetration: recursive least squares
-    on f = k_O p with exponential forgetting; only samples with p > ``min_depth`` count.
+    on f = k_O p with exponential forgetting; only samples with p > ``min_depth`` count,
+    and only a positive fit becomes the estimate.
 
     Args:
         k_initial: prior k_O (N/m); weight of the prior set by ``prior_weight`` (m^2).
@@ -68,7 +69,11 @@ class ObjectStiffnessEstimator:
         if depth > self.min_depth and math.isfinite(force) and math.isfinite(depth):
             self._sxx = self.lam * self._sxx + depth * depth
             self._sxy = self.lam * self._sxy + depth * force
-            self.k = self._sxy / self._sxx
+            fit = self._sxy / self._sxx
+            # a fit of k_O <= 0 (the force not rising with the depth) is no tissue's: the
+            # sensor's bias or drift. The last positive one stays (the set-point's)
+            if fit > 0:
+                self.k = fit
         return self.k
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -94,3 +96,17 @@ def test_force_distance_moves_d_towards_the_estimated_stiffness_at_a_bounded_rat
     # (the prior fades with the forgetting factor: 0.999^3000 of its weight is left)
     assert fd.d == pytest.approx(distance_for_force(f, k_d, k_true), rel=1e-4)
     assert fd.update(None, R, -0.001, dt) == fd.d  # no F/T measurement: d holds
+
+
+def test_an_estimate_the_measurements_contradict_keeps_the_last_stiffness() -> None:
+    """A biased F/T (its reading below zero in contact) makes f = k p fit a k_O <= 0,
+    which no tissue has: the estimator keeps its last positive k_O, and the distance
+    set-point moves on from it (before: k_O -38.8 N/m, ``distance_for_force`` raised out
+    of the controller and out of ``meshimp run``; red team helper-85)."""
+    est = ObjectStiffnessEstimator(k_initial=1000.0, forgetting=0.99)
+    fd = ForceDistance(3.0, 1000.0, 1000.0, est, tool_mass=0.0)
+    for i in range(500):
+        depth = 0.002 + 2e-5 * i  # (the reading crosses zero at 4.1 mm)
+        fd.update(np.array([0.0, 0.0, 1000.0 * depth - 4.1, 0, 0, 0]), np.eye(3), -depth, 1e-3)
+        assert est.k > 0 and math.isfinite(fd.d), (i, est.k)
+    assert est.k < 1000.0  # (it did move while the fit stayed positive)

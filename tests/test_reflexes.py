@@ -93,6 +93,24 @@ def test_the_reflex_stops_at_the_force_limit_from_the_ft_sensor(
         assert reason is not None and f"contact force {force:.1f} N (F/T)" in reason
 
 
+@pytest.mark.parametrize("source", ["F/T", "joint torques"])
+def test_a_force_that_is_not_a_number_stops(
+    robot: RobotModel, surface: SurfaceModel, source: str
+) -> None:
+    """A NaN reading (a sensor's, or the model's on garbage) is no force within the
+    limit: ``nan > max_force`` is False, and the reflex let it through (red team
+    helper-85; the wire's fixed point cannot carry NaN, a driver's float could)."""
+    q = _pose_at_depth(robot, surface, 0.002)
+    bad = np.full(7, np.nan)
+    state = (
+        JointState(q, np.zeros(7), np.zeros(7), np.array([0.0, 0.0, np.nan, 0.0, 0.0, 0.0]))
+        if source == "F/T"
+        else JointState(q, np.zeros(7), bad, None)
+    )
+    reason = _reflex(robot, surface).check(state, 0.0)
+    assert reason is not None and f"contact force nan N ({source})" in reason, reason
+
+
 @pytest.mark.parametrize("force, fires", [(0.0, False), (15.0, False), (25.0, True)])
 def test_without_a_valid_wrench_the_reflex_estimates_the_force_from_joint_torques(
     robot: RobotModel, surface: SurfaceModel, force: float, fires: bool

@@ -369,6 +369,34 @@ def test_a_monitor_that_raises_is_ignored_in_the_shadow_and_faults_while_active(
     assert _commands(answers)[-1] == P.CMD_BRAKE
 
 
+class RaisingController(FixedTorque):
+    """A controller whose update raises (a law's bug, or what its libraries raise on a
+    sensor's garbage: red team helper-85's biased F/T drove the stiffness estimate below
+    zero, and ``distance_for_force`` raised out of ``meshimp run``, a traceback)."""
+
+    def update(self, state: JointState, t: float) -> TorqueCommand:
+        self.calls += 1
+        raise ValueError("k_d and k_object must be > 0 N/m")
+
+
+def test_a_controller_that_raises_is_ignored_in_the_shadow_and_faults_while_active() -> None:
+    ctl = RaisingController()
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, ctl, RATE)  # type: ignore[arg-type]
+    loop.configure()
+    arm = Arm(theirs)
+    _cycles(loop, arm, 3)
+    assert loop.state is Lifecycle.INACTIVE and ctl.calls == 3
+    loop.enable()
+    _cycles(loop, arm, 2)
+    answers = arm.answers()
+    assert loop.state is Lifecycle.FAULT and not _enabled(answers)
+    assert loop.status.last_fault == (
+        "controller: raised ValueError: k_d and k_object must be > 0 N/m"
+    ), loop.status
+    assert _commands(answers)[-1] == P.CMD_BRAKE
+
+
 def test_enable_is_sent_from_the_loop_once_it_reads_states() -> None:
     """``enable()`` before the loop runs (``meshimp run --enable``) sends nothing: the
     drives' watchdog starts when they enable, so the command goes out with the answer
