@@ -118,10 +118,17 @@ DQ_FACTOR = 2.0
 # tests' arms add 1 mrad of white noise, whose steps reach 7 mrad in a few thousand; the
 # wire's quantum is 0.48 urad), far below a glitch (tenths of a radian and more)
 STEP_SLACK = 0.01
+# and from an older accepted state, up to ANCHOR_S of arm time back (the anchor, taken
+# afresh once that old), by the same rate over that time, plus STEP_SLACK once: the slack
+# is noise's, and steps each within it add up to a motion no joint makes (an encoder
+# running away by up to the slack a period, 30 rad/s at 3 kHz, each step legal: the
+# controller followed a false q and moved the probe; red team helper-85). Over ANCHOR_S
+# a false motion faster than DQ_FACTOR x the limit + STEP_SLACK / ANCHOR_S is refused
+ANCHOR_S = 0.02
 # |measured torque| above twice the effort limit: beyond what the drives can apply,
 # an impact that would break the arm or a sensor fault (the wire carries +-327 Nm)
 TAU_FACTOR = 2.0
-_KINDS = ("q", "step", "dq", "tau")  # _implausible's codes, in the order it checks
+_KINDS = ("q", "step", "dq", "tau", "drift")  # _implausible's codes
 
 
 class StateLimits(NamedTuple):
@@ -149,13 +156,14 @@ class StateLimits(NamedTuple):
 
 
 # the rows of ``_bounds``' array, each (7,)
-_Q_LO, _Q_HI, _STEP_RATE, _DQ_LIM, _TAU_LIM, _Q_REF = range(6)
+_Q_LO, _Q_HI, _STEP_RATE, _DQ_LIM, _TAU_LIM, _Q_REF, _Q_ANCHOR = range(7)
 
 
 def _bounds(lim: StateLimits) -> NDArray[np.float64]:
-    """The check's bounds from ``lim``, (6, 7): rows q's range with the margin (_Q_LO,
-    _Q_HI, rad), the step rate (rad/s), the |dq| and |tau| bounds, and the reference q
-    (_Q_REF, the last accepted state's; zero until one). One array: each array argument
+    """The check's bounds from ``lim``, (7, 7): rows q's range with the margin (_Q_LO,
+    _Q_HI, rad), the step rate (rad/s), the |dq| and |tau| bounds, the reference q
+    (_Q_REF, the last accepted state's; zero until one) and the anchor (_Q_ANCHOR, an
+    older accepted state's, ``ANCHOR_S``). One array: each array argument
     costs the compiled call's dispatch a few hundred ns.
 
     A range may be infinite (a continuous joint, a hinge without one in the model:
@@ -177,22 +185,26 @@ def _bounds(lim: StateLimits) -> NDArray[np.float64]:
         raise ValueError(f"state_limits: an empty range: q_min {lim.q_min} q_max {lim.q_max}")
     if not (np.all(lim.dq_max > 0) and np.all(lim.tau_max > 0)):
         raise ValueError(f"state_limits: dq_max {lim.dq_max}, tau_max {lim.tau_max} must be > 0")
-    out = np.zeros((6, P.N_JOINTS))
+    out = np.zeros((7, P.N_JOINTS))
     out[_Q_LO], out[_Q_HI] = lim.q_min - Q_MARGIN, lim.q_max + Q_MARGIN
     out[_STEP_RATE] = out[_DQ_LIM] = DQ_FACTOR * lim.dq_max
     out[_TAU_LIM] = TAU_FACTOR * lim.tau_max
     return out
 
 
-@numba.njit(numba.int64(_F8, _F8, _F8, numba.float64[:, ::1], numba.float64), cache=True)
+@numba.njit(
+    numba.int64(_F8, _F8, _F8, numba.float64[:, ::1], numba.float64, numba.float64), cache=True
+)
 def _implausible(  # pragma: no cover - compiled
-    q: Arr, dq: Arr, tau: Arr, bounds: NDArray[np.float64], dt: float
+    q: Arr, dq: Arr, tau: Arr, bounds: NDArray[np.float64], dt: float, since: float
 ) -> int:
     """-1 if the state is plausible, and its q becomes the reference (``bounds``' row
     _Q_REF); else ``kind * 7 + i`` (``_KINDS``): joint i's q outside its range (kind 0),
     more than ``step_rate * dt + STEP_SLACK`` from the reference (1; not checked for
-    ``dt`` < 0: none), |dq| (2) or |tau| (3) beyond its bound. Written so that a NaN
-    fails every test (the wire's fixed point carries none)."""
+    ``dt`` < 0: none), |dq| (2) or |tau| (3) beyond its bound, or more than
+    ``step_rate * since + STEP_SLACK`` from the anchor ``since`` s before (4; with the
+    step). Written so that a NaN fails every test (the wire's fixed point carries
+    none)."""
     n: int = q.shape[0]
     for i in range(n):
         if not (bounds[_Q_LO, i] <= q[i] <= bounds[_Q_HI, i]):
@@ -201,6 +213,10 @@ def _implausible(  # pragma: no cover - compiled
         for i in range(n):
             if not (abs(q[i] - bounds[_Q_REF, i]) <= bounds[_STEP_RATE, i] * dt + STEP_SLACK):
                 return n + i
+        for i in range(n):
+            far = abs(q[i] - bounds[_Q_ANCHOR, i])
+            if not (far <= bounds[_STEP_RATE, i] * since + STEP_SLACK):
+                return 4 * n + i
     for i in range(n):
         if not (abs(dq[i]) <= bounds[_DQ_LIM, i]):
             return 2 * n + i
@@ -423,6 +439,8 @@ class _Stream:
     # s the loop paused on purpose since the reference (ServiceLoop._paused), added to
     # the next step's time
     pause: float = 0.0
+    # s of arm time from the anchor (_bounds[_Q_ANCHOR], ANCHOR_S) to the reference
+    anchor_age: float = 0.0
     # _now at the last accepted state (NaN: none yet), less the loop's own pauses since
     accepted_at: float = math.nan
     # the rate check (RATE_WINDOW_S): the window's sums of wall-clock and arm time, the
@@ -470,7 +488,8 @@ class ServiceLoop:
         state_limits: what a state of the arm can be; a state beyond them (by
             ``Q_MARGIN``, ``DQ_FACTOR``, ``TAU_FACTOR``, and a step of q from the last
             accepted state beyond ``DQ_FACTOR`` x the velocity limit x the seq gap's
-            periods) is refused like an undecodable frame: no answer, ``bad_frames`` and
+            periods, or from an older one, ``ANCHOR_S``, over its time) is refused
+            like an undecodable frame: no answer, ``bad_frames`` and
             ``implausible``, a missed cycle (FAULT while ACTIVE at ``missed_cycles``
             in a row, or with more than one state in three refused). None: the
             limits of the controller's robot model (``controller.law.robot``, as
@@ -977,16 +996,22 @@ class ServiceLoop:
             or s.missed - s.refused >= self.limits.missed_cycles
             or not (self.state is Lifecycle.ACTIVE or self._enable_requested)
         ):
-            dt = -1.0
+            dt = since = -1.0
         else:
             dt = gap * self.period + s.pause
-        code = _implausible(arm.q, arm.dq, arm.tau, bounds, dt)
+            since = s.anchor_age + dt
+        code = _implausible(arm.q, arm.dq, arm.tau, bounds, dt, since)
         if code < 0:
             s.has_ref, s.pause = True, 0.0
+            if 0.0 <= since < ANCHOR_S:
+                s.anchor_age = since
+            else:  # (none, or old enough: this state's q, now the reference, is the anchor)
+                bounds[_Q_ANCHOR] = bounds[_Q_REF]
+                s.anchor_age = 0.0
             return None
-        return self._why(code, arm, dt)
+        return self._why(code, arm, dt, since)
 
-    def _why(self, code: int, arm: P.ArmState, dt: float) -> str:
+    def _why(self, code: int, arm: P.ArmState, dt: float, since: float) -> str:
         """``_implausible``'s code as the refusal's reason: joint, value, limit."""
         kind, i = divmod(code, P.N_JOINTS)
         lim, bounds = self.state_limits, self._bounds
@@ -997,13 +1022,15 @@ class ServiceLoop:
                 f"q {q:.3f} rad outside the robot model's range [{lim.q_min[i]:g}, "
                 f"{lim.q_max[i]:g}] rad by more than {Q_MARGIN:g} rad"
             )
-        elif _KINDS[kind] == "step":
-            ref = bounds[_Q_REF, i]
+        elif _KINDS[kind] in ("step", "drift"):
+            step = _KINDS[kind] == "step"
+            ref = bounds[_Q_REF if step else _Q_ANCHOR, i]
+            t = dt if step else since
             what = (
-                f"q {q:.3f} rad, {abs(q - ref):.3f} rad from {ref:.3f} rad in the last "
-                f"accepted state {dt * 1e3:.3g} ms before: beyond "
-                f"{bounds[_STEP_RATE, i] * dt + STEP_SLACK:.4f} rad ({DQ_FACTOR:g} x its "
-                f"velocity limit {v:g} rad/s, + {STEP_SLACK:g} rad)"
+                f"q {q:.3f} rad, {abs(q - ref):.3f} rad from {ref:.3f} rad in "
+                f"{'the last' if step else 'an'} accepted state {t * 1e3:.3g} ms before: "
+                f"beyond {bounds[_STEP_RATE, i] * t + STEP_SLACK:.4f} rad ({DQ_FACTOR:g} x "
+                f"its velocity limit {v:g} rad/s, + {STEP_SLACK:g} rad)"
             )
         elif _KINDS[kind] == "dq":
             what = f"dq {arm.dq[i]:.3f} rad/s beyond {DQ_FACTOR:g} x its velocity limit {v:g} rad/s"

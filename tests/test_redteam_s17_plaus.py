@@ -53,20 +53,21 @@ def test_a_glitch_every_third_state_rides_through() -> None:
     assert loop.state is Lifecycle.ACTIVE and loop.status.implausible == 60, loop.status
 
 
-def test_a_drift_just_under_the_step_bound_is_stopped_by_the_range() -> None:
-    """q of joint 2 walks up by 0.95 of the one-period step bound each state: every step
-    is legal, the range check refuses it past q_max + Q_MARGIN and never later."""
+def test_a_drift_just_under_the_step_bound_is_refused_over_the_anchor_s_time() -> None:
+    """q of joint 2 walks up by 0.95 of the one-period step bound each state (30 rad/s
+    at 3 kHz, each step legal: an encoder running away, the controller following a
+    false q). Before, every state was taken until the range refused one past q_max +
+    Q_MARGIN, 1.6 rad on; the anchor's bound over the states' time refuses the second,
+    and the run FAULTs naming the drift (red team helper-85)."""
     loop, arm, _ = _active(wait_factor=SLOW)
-    step, q, last_ok = 0.95 * _bound(2), Q0.copy(), None
+    step, q, taken = 0.95 * _bound(2), Q0.copy(), 0
     while loop.state is Lifecycle.ACTIVE and q[1] < 3.0:
         q[1] += step
-        if _step(loop, arm, q):
-            last_ok = q[1]
-    assert last_ok is not None and last_ok <= LIMITS.q_max[1] + Q_MARGIN, last_ok
-    assert last_ok > LIMITS.q_max[1] + Q_MARGIN - step, last_ok
-    assert loop.state is Lifecycle.FAULT and "outside the robot model" in str(
-        loop.status.last_fault
-    ), loop.status
+        taken += bool(_step(loop, arm, q))
+    assert taken <= 1, taken
+    reason = str(loop.status.last_fault)
+    assert loop.state is Lifecycle.FAULT and "implausible state" in reason, reason
+    assert "joint 2 " in reason, reason
 
 
 @pytest.mark.parametrize(("past", "ok"), [(-1e-5, True), (2e-5, False)])
@@ -77,7 +78,7 @@ def test_q_at_the_margin(past: float, ok: bool) -> None:
     q = Q0.copy()
     target = LIMITS.q_max[1] + Q_MARGIN + past
     while q[1] < target:
-        q[1] = min(q[1] + 0.9 * _bound(2), target)
+        q[1] = min(q[1] + 0.9 * (_bound(2) - STEP_SLACK), target)  # (at 0.9 x the rate)
         answered = _step(loop, arm, q)
     assert bool(answered) is ok, loop.status
 
@@ -154,12 +155,12 @@ def test_nan_and_inf_in_any_field_are_refused(field: int, value: float) -> None:
     quantum), so the check is the last line for another decoder: each joint of q, dq and
     tau in turn, with and without the step, refused and not taken as the reference."""
     bounds = svc._bounds(LIMITS)
-    bounds[svc._Q_REF] = Q0
+    bounds[svc._Q_REF] = bounds[svc._Q_ANCHOR] = Q0
     for j in range(7):
         for dt in (-1.0, PERIOD):
             arrays = [Q0.copy(), np.zeros(7), np.zeros(7)]
             arrays[field][j] = value
-            assert svc._implausible(*arrays, bounds, dt) >= 0, (field, j, dt)
+            assert svc._implausible(*arrays, bounds, dt, dt) >= 0, (field, j, dt)
             assert np.array_equal(bounds[svc._Q_REF], Q0)
 
 

@@ -146,10 +146,10 @@ def test_a_value_within_the_margin_past_the_range_is_accepted() -> None:
     torque; an encoder's offset after homing): inside the margin, controlled."""
     loop, arm, _ = _active(wait_factor=SLOW)
     edge = _with(Q0, 2, 2.09 + 0.9 * Q_MARGIN)
-    # (moved there in steps the check lets pass: its slack and the velocity limit's)
-    q = Q0.copy()
+    # (moved there at 0.9 x the rate the check lets pass)
+    q, step = Q0.copy(), 0.9 * DQ_FACTOR * LIMITS.dq_max[1] / RATE
     while q[1] < edge[1]:
-        q[1] = min(q[1] + 0.01, edge[1])
+        q[1] = min(q[1] + step, edge[1])
         assert _step(loop, arm, q), loop.status
     assert loop.state is Lifecycle.ACTIVE and loop.status.implausible == 0, loop.status
 
