@@ -17,6 +17,8 @@ telemetry, not control). A full ring drops the record, and the loop counts it.
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import logging
 import mmap
@@ -65,16 +67,22 @@ class TelemetryRing:
             raise ValueError(f"telemetry capacity must be >= 1, got {capacity}")
         size = 8 * (2 + capacity * WIDTH)
         if fd is None:
-            fd = os.memfd_create("meshimp-telemetry", os.MFD_CLOEXEC)
+            fd = os.memfd_create("meshimp-telemetry", os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
             try:  # allocated now: unbacked, the loop's first write past the memory SIGBUSes
                 os.posix_fallocate(fd, 0, size)  # (zeros: head = tail = 0)
             except OSError as exc:
                 os.close(fd)
+                why = str(exc.strerror)
+                if exc.errno == errno.EFBIG:
+                    why += ": this process's file-size limit, ulimit -f"
                 raise TelemetryError(
-                    f"telemetry_queue {capacity}: its ring needs {size / 1e6:.1f} MB of "
-                    f"shared memory, which cannot be had ({exc.strerror}); a smaller "
+                    f"telemetry_queue {capacity}: its ring needs {size / 1e6:.3g} MB of "
+                    f"shared memory, which cannot be had ({why}); a smaller "
                     "telemetry_queue"
                 ) from None
+            # its size for good: shrunk (through /proc/<pid>/fd, by this user) the
+            # memory past the end would SIGBUS the loop at its next record
+            fcntl.fcntl(fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_GROW)
         self._fd, self.capacity = fd, capacity
         self._map = mmap.mmap(fd, size)
         self._counters: NDArray[np.int64] = np.ndarray((2,), np.int64, self._map)  # head, tail
@@ -123,12 +131,16 @@ class TelemetryRing:
         """The consumer's side: every record stored since the last ``take``, in order,
         one row each (columns as in this module's header; ``record`` reads one)."""
         head, tail = int(self._counters[0]), int(self._counters[1])
+        # (counters written by anyone else than the two ends: at most the ring, once)
+        head = min(max(head, tail), tail + self.capacity)
         idx = np.arange(tail, head) % self.capacity
         rows = self._rows[idx].copy()
         self._counters[1] = head
         return rows
 
     def close(self) -> None:
+        if self._map.closed:
+            return
         del self._counters, self._rows  # views must go before the map
         self._map.close()
         os.close(self._fd)

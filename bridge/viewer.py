@@ -283,6 +283,6 @@ class RerunSink:
                 self.dropped,
                 self.dest,
             )
-        self._rec.disconnect()  # (waits up to 5 s for a viewer that is away)
+        self._rec.disconnect()  # (a viewer that accepts and never answers holds it: CLOSE_S)
         if self._file is not None:
             self._file.close()

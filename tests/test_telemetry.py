@@ -3,13 +3,16 @@ its sinks (JSON lines, a Rerun recording, a live Rerun viewer)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import resource
 import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -443,3 +446,172 @@ def test_run_refuses_a_telemetry_destination_it_cannot_use(
     dest, message = dest.format(tmp=tmp_path), message.format(tmp=tmp_path)
     assert main(["run", "--config", "config/hands_on.yaml", "--telemetry", dest]) == 2
     assert f"--telemetry {dest}: {message}" in capsys.readouterr().err
+
+
+# -- the writer's start and end, against faults (red team helper-84) --------------------
+
+
+def _big_scene() -> str:
+    """Python for a scene whose pickle is far over a pipe's 64 KiB (a patient's mesh)."""
+    return textwrap.dedent(
+        f"""
+        import numpy as np
+        from meshimp.bridge.viewer import Scene
+        from meshimp.control.robot import RobotModel
+        V = np.random.default_rng(0).random((30000, 3))
+        F = np.arange(30000).reshape(-1, 3)
+        names = RobotModel({str(ROBOT)!r}).joint_names
+        scene = Scene({str(ROBOT)!r}, "tool_tip", V, V, F, {NAMES!r}, names)
+        """
+    )
+
+
+def test_a_writer_killed_as_it_starts_does_not_hold_its_service(tmp_path: Path) -> None:
+    """The writer killed before it read its arguments (a crash at its start, the OOM
+    killer): its service goes on. Before, ``Process.start()`` wrote the pickled scene
+    (1.27 MB) into the spawn pipe as fast as the child read it, and a child killed
+    meanwhile left the service blocked in that write for ever (CPython keeps the
+    child's end open during it, gh-118981)."""
+    service = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            _big_scene() + "from meshimp.bridge.telemetry_writer import TelemetryWriter\n"
+            f"w = TelemetryWriter([{str(tmp_path / 'out.rrd')!r}], 16, scene)\n"
+            "print('started', flush=True)\n"
+            "w.close()\n",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline, writer = time.monotonic() + 60, None
+        while writer is None and time.monotonic() < deadline:
+            kids = Path(f"/proc/{service.pid}/task/{service.pid}/children").read_text().split()
+            writer = next((int(k) for k in kids if b"spawn_main" in _cmdline(int(k))), None)
+        assert writer is not None, "no writer process within 60 s"
+        os.kill(writer, signal.SIGKILL)
+        out, err = service.communicate(timeout=90)
+    finally:
+        service.kill()
+    assert out.strip() == "started", err
+    assert "telemetry writer ended with exit code -9" in err, err
+
+
+class _Blackhole:
+    """A "viewer" that accepts connections and never answers (a hung Rerun viewer)."""
+
+    def __init__(self) -> None:
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.held: list[socket.socket] = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                self.held.append(self.server.accept()[0])
+
+    def close(self) -> None:
+        self.server.close()
+        for c in self.held:
+            c.close()
+
+
+def test_a_writer_whose_viewer_never_answers_ends_after_its_service(tmp_path: Path) -> None:
+    """A live viewer that accepts and never answers, the service then killed: the
+    writer drains and ends within CLOSE_S. Before, Rerun's disconnect waited for the
+    viewer for ever: an orphan writer (9 min and on)."""
+    from meshimp.bridge.telemetry_writer import CLOSE_S
+
+    viewer = _Blackhole()
+    try:
+        service = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                _big_scene() + "import os\n"
+                "from meshimp.bridge.telemetry_writer import TelemetryWriter\n"
+                f"w = TelemetryWriter(['rerun+http://127.0.0.1:{viewer.port}/proxy'], 16, scene)\n"
+                "print(w.pid, flush=True)\n"
+                "os._exit(0)\n",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert _ended(int(service.stdout), CLOSE_S + 10), "the orphaned writer did not end"
+    finally:
+        viewer.close()
+
+
+def test_closing_a_writer_whose_viewer_never_answers_ends_and_says_so(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """The same with the service alive: close() returns within the unit's stop time
+    (TimeoutStopSec 5 s; before, 10 s, then a kill), naming why."""
+    from meshimp.bridge.telemetry_writer import CLOSE_S
+
+    viewer = _Blackhole()
+    try:
+        writer = TelemetryWriter([f"rerun+http://127.0.0.1:{viewer.port}/proxy"], 16, _scene())
+        began = time.monotonic()
+        writer.close()
+        took = time.monotonic() - began
+    finally:
+        viewer.close()
+    assert took < CLOSE_S + 1.5, took
+    assert f"did not finish within {CLOSE_S:g} s" in caplog.text, caplog.text
+
+
+def test_a_writer_not_ready_in_time_is_said(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from meshimp.bridge import telemetry_writer
+
+    monkeypatch.setattr(telemetry_writer, "START_TIMEOUT_S", 0.01)  # (a spawn takes longer)
+    writer = TelemetryWriter([tmp_path / "out.jsonl"], 16)
+    writer.close()
+    assert "telemetry writer not ready after 0.01 s" in caplog.text, caplog.text
+
+
+def test_a_sink_that_cannot_be_written_is_one_line_and_counted(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """The file cannot grow (here: the writer's file-size limit; a full disk alike): one
+    line naming the file and the error, the writer's exit code reported, no traceback."""
+    out = tmp_path / "out.jsonl"
+    writer = TelemetryWriter([out], 256)
+    resource.prlimit(writer.pid, resource.RLIMIT_FSIZE, (10_000, 10_000))
+    deadline = time.monotonic() + 30  # (a hang guard: a writer that died empties nothing)
+    for i in range(500):
+        while not _put(writer.ring, i) and time.monotonic() < deadline:
+            pass
+    writer.close()
+    err = capfd.readouterr().err
+    assert f"telemetry writer: cannot write to {out}: [Errno 27] File too large" in err, err
+    assert "Traceback" not in err, err
+    assert "telemetry writer ended with exit code 1" in caplog.text
+
+
+def test_the_ring_s_memory_cannot_be_shrunk_or_its_counters_forged_into_a_crash() -> None:
+    """Through /proc/<pid>/fd (the service's own user): a shrink would SIGBUS the loop
+    at its next record (sealed: refused); a forged head made the writer's take ask for
+    8 TiB (a MemoryError traceback): at most the ring is taken."""
+    ring = TelemetryRing(16)
+    try:
+        fd = os.open(f"/proc/self/fd/{ring._fd}", os.O_RDWR)
+        try:
+            with pytest.raises(PermissionError):
+                os.ftruncate(fd, 0)
+        finally:
+            os.close(fd)
+        assert _put(ring, 0)
+        ring._counters[0] = 1 << 40
+        assert len(ring.take()) == 16
+        ring._counters[1] = 1 << 41  # (and a tail past the head)
+        assert len(ring.take()) == 0
+    finally:
+        ring.close()
+    ring.close()  # (twice: nothing more)

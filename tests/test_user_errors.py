@@ -43,9 +43,11 @@ def test_a_telemetry_ring_that_cannot_be_allocated_is_an_error() -> None:
         """
     )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.startswith("refused: telemetry_queue 1048576: its ring needs 360.7 MB"), (
-        out.stdout
-    )
+    assert out.stdout == (
+        "refused: telemetry_queue 1048576: its ring needs 361 MB of shared memory, which "
+        "cannot be had (File too large: this process's file-size limit, ulimit -f); a "
+        "smaller telemetry_queue\n"
+    ), out.stdout
 
 
 def test_a_telemetry_ring_that_fits_is_backed_by_memory() -> None:
