@@ -88,6 +88,21 @@ def _existing_file(value: object, info: ValidationInfo) -> Path:
 ExistingFile = Annotated[Path, BeforeValidator(_existing_file)]
 
 
+def _key_file(value: object, info: ValidationInfo) -> Path:
+    try:
+        return _existing_file(value, info)
+    except PydanticCustomError as exc:
+        if exc.type != "file_not_found":
+            raise
+        where = {"path": (exc.context or {})["path"]}
+        raise PydanticCustomError(
+            "file_not_found", "file not found: {path} (make one: meshimp config key {path})", where
+        ) from None
+
+
+KeyFile = Annotated[Path, BeforeValidator(_key_file)]  # (a missing one: how to make it)
+
+
 Port = Annotated[int, Field(ge=0, le=65535, strict=True)]
 # can.Bus arguments the python-can transport sets itself, and what sets them instead
 PYTHON_CAN_SET_BY = {
@@ -188,9 +203,7 @@ class BusConfig(BaseModel):
     transport: str = Field(default="udp", json_schema_extra={"enum": list(BACKENDS)})
     local: tuple[str, Port] = Field(default=("127.0.0.1", 47001), strict=False, description="udp")
     peer: tuple[str, Port] = Field(default=("127.0.0.1", 47002), strict=False, description="udp")
-    key_file: ExistingFile | None = Field(
-        default=None, description="udp: the shared key (chmod 600)"
-    )
+    key_file: KeyFile | None = Field(default=None, description="udp: the shared key (chmod 600)")
     channel: str = Field(default="can0", description="socketcan, python-can: the CAN interface")
     # ISO 11898-1: arbitration at 10 kbit/s to 1 Mbit/s; CAN FD transceivers carry the
     # data phase at up to 8 Mbit/s (ISO 11898-2:2016 specifies 2 and 5, SIC parts 8)

@@ -19,6 +19,6 @@ bus:
   transport: udp
   local: [127.0.0.1, 47001]
   peer: [127.0.0.1, 47002]
-  key_file: ~/.config/meshimp/udp.key   # chmod 600; python -c "from meshimp.bridge.udp import write_key; write_key('...')"
+  key_file: ~/.config/meshimp/udp.key   # make it once: meshimp config key ~/.config/meshimp/udp.key
 watchdog:
   missed_cycles: 3

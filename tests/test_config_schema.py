@@ -406,7 +406,8 @@ def test_a_relative_path_is_taken_from_the_config_file(tmp_path: Path) -> None:
     up = _refused(_file(tmp_path, data)).problems  # the same file one folder up
     assert up == [
         f"robot.model: file not found: {tmp_path / 'arm.xml'}",
-        f"bus.key_file: file not found: {tmp_path / 'k'}",
+        f"bus.key_file: file not found: {tmp_path / 'k'} (make one: meshimp config key "
+        f"{tmp_path / 'k'})",
     ]
 
 

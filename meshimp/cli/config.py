@@ -1,9 +1,10 @@
-"""``meshimp config``: check a service config (``check``), or export its JSON Schema for
-editors (``schema``)."""
+"""``meshimp config``: check a service config (``check``), export its JSON Schema for
+editors (``schema``), or write a UDP link's key file (``key``)."""
 
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import socket
 import sys
@@ -121,8 +122,28 @@ def schema(args: argparse.Namespace) -> int:
     return 0
 
 
+def key(args: argparse.Namespace) -> int:
+    """A new random key for the UDP link (``bus.key_file``), readable by its owner only,
+    its directory made (owner only) if missing; an existing file is left as it is (a
+    key in use)."""
+    from meshimp.bridge.udp import write_key
+
+    path = args.file.expanduser()
+    try:
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        write_key(path)
+    except OSError as exc:
+        why = "exists (a key in use is not replaced)" if exc.errno == errno.EEXIST else exc.strerror
+        print(f"meshimp config key: error: {args_.shown(path)}: {why}", file=sys.stderr)
+        return 2
+    print(f"wrote {args_.shown(path)} (mode 600)")
+    return 0
+
+
 def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    config = sub.add_parser("config", help="service configs: check one, export the schema")
+    config = sub.add_parser(
+        "config", help="service configs: check one, export the schema, write a UDP key"
+    )
     action = config.add_subparsers(dest="action", required=True)
     chk = action.add_parser(
         "check", help="validate a config and build its controller (exit 0 OK, 2 not)"
@@ -132,3 +153,6 @@ def add(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     sch = action.add_parser("schema", help="the JSON Schema of service configs, for editors")
     sch.add_argument("--out", type=Path, default=None, help="write here (default: stdout)")
     sch.set_defaults(run=schema)
+    k = action.add_parser("key", help="write a new key file for the UDP link (bus.key_file)")
+    k.add_argument("file", type=Path, help="where (e.g. ~/.config/meshimp/udp.key)")
+    k.set_defaults(run=key)
