@@ -1131,11 +1131,18 @@ class ServiceLoop:
     def _update(self, state: JointState) -> TorqueCommand | str:
         """The controller's command, or why there is none: as a monitor's (``_check``),
         an update that raises (a bug in the law, or what its libraries raise on a
-        sensor's garbage) FAULTs while ACTIVE and is ignored in the shadow."""
+        sensor's garbage) FAULTs while ACTIVE and is ignored in the shadow, and so does
+        one that returns anything but a command of N_JOINTS torques (the second line's
+        compiled checks index the joints without bounds: 9 torques wrote past its
+        arrays, and corrupted the heap)."""
         try:
-            return self.controller.update(state, self._t)
+            cmd = self.controller.update(state, self._t)
         except Exception as exc:  # any: what the law's libraries raise is theirs
             return _raised(exc)
+        if not isinstance(cmd, TorqueCommand) or np.shape(cmd.tau) != (P.N_JOINTS,):
+            what = np.shape(cmd.tau) if isinstance(cmd, TorqueCommand) else type(cmd).__name__
+            return f"returned {what}, not a command of {P.N_JOINTS} torques"
+        return cmd
 
     def _limit(self, arm: P.ArmState, tau: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """The bridge's second line: its absolute clamp, then its rate check against the

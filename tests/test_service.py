@@ -397,6 +397,42 @@ def test_a_controller_that_raises_is_ignored_in_the_shadow_and_faults_while_acti
     assert _commands(answers)[-1] == P.CMD_BRAKE
 
 
+class WrongCommand(FixedTorque):
+    """A controller whose command is not 7 torques (red team helper-87: 9 wrote past
+    the second line's arrays and corrupted the heap, 3 left joints 4-7 on the last
+    command) or no command at all (an AttributeError out of run_cycle)."""
+
+    def __init__(self, returns: object) -> None:
+        super().__init__()
+        self.returns = returns
+
+    def update(self, state: JointState, t: float) -> TorqueCommand:
+        self.calls += 1
+        return self.returns  # type: ignore[return-value]
+
+
+@pytest.mark.parametrize(
+    ("returns", "says"),
+    [
+        (TorqueCommand(np.full(9, 0.1), None, np.zeros(5), np.zeros(5)), "returned (9,)"),
+        (TorqueCommand(np.full(3, 0.1), None, np.zeros(5), np.zeros(5)), "returned (3,)"),
+        (None, "returned NoneType"),
+    ],
+    ids=["nine", "three", "none"],
+)
+def test_a_controller_whose_command_is_not_seven_torques_faults(returns: object, says: str) -> None:
+    ours, theirs = InprocTransport.pair()
+    loop = ServiceLoop(ours, WrongCommand(returns), RATE)  # type: ignore[arg-type]
+    loop.configure()
+    arm = Arm(theirs)
+    _cycles(loop, arm, 3)  # (the shadow: ignored)
+    loop.enable()
+    _cycles(loop, arm, 2)
+    answers = arm.answers()
+    assert loop.state is Lifecycle.FAULT and not _enabled(answers), loop.status
+    assert loop.status.last_fault == f"controller: {says}, not a command of 7 torques"
+
+
 def test_enable_is_sent_from_the_loop_once_it_reads_states() -> None:
     """``enable()`` before the loop runs (``meshimp run --enable``) sends nothing: the
     drives' watchdog starts when they enable, so the command goes out with the answer
