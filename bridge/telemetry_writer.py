@@ -45,7 +45,7 @@ def _write(ring: TelemetryRing, dests: list[str], scene: Scene | None, service: 
     # a terminal's Ctrl-C goes to the whole process group: the service stops, then closes
     # its end, and the writer drains rather than die with records in the ring
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    failed = False
+    failed: list[str] = []  # sinks that could not be written or finished
     try:
         with ExitStack() as opened:
             sinks = {}
@@ -55,7 +55,7 @@ def _write(ring: TelemetryRing, dests: list[str], scene: Scene | None, service: 
                 except (OSError, ValueError) as exc:  # one line, not a traceback
                     log.error("telemetry writer: cannot write to %s: %s", shown(dest), exc)
                     raise SystemExit(1) from None
-                opened.callback(_attempt, "finish", dest, sink.close)
+                opened.callback(_finish, dest, sink, failed)
                 sinks[dest] = sink
             # a pipe, not an Event: setting an Event waits on each of its waiters, and
             # a service killed in its wait never answers; a dead reader is an error here
@@ -67,7 +67,7 @@ def _write(ring: TelemetryRing, dests: list[str], scene: Scene | None, service: 
                 for dest, sink in list(sinks.items()):
                     if not _attempt("write to", dest, sink.write, rows):
                         del sinks[dest]
-                        failed = True
+                        failed.append(dest)
                 if done:
                     # the sinks' close waits on Rerun's flush, which a viewer that
                     # accepts and never answers holds for ever: SIGALRM's default action
@@ -81,11 +81,17 @@ def _write(ring: TelemetryRing, dests: list[str], scene: Scene | None, service: 
         raise SystemExit(1)
 
 
+def _finish(dest: str, sink: JsonLines | RerunSink, failed: list[str]) -> None:
+    if not _attempt("finish", dest, sink.close):
+        failed.append(dest)
+
+
 def _attempt(what: str, dest: str, call: Callable[..., None], *args: Any) -> bool:
-    """``call(*args)``; an OSError (a full disk, a file-size limit) is one line."""
+    """``call(*args)``; its failure to write (a full disk, a file-size limit: an OSError,
+    or Rerun's RuntimeError "File-writer thread shut down prematurely") is one line."""
     try:
         call(*args)
-    except OSError as exc:
+    except (OSError, RuntimeError) as exc:
         log.error("telemetry writer: cannot %s %s: %s", what, shown(dest), exc)
         return False
     return True

@@ -576,13 +576,15 @@ def test_a_writer_not_ready_in_time_is_said(
     assert "telemetry writer not ready after 0.01 s" in caplog.text, caplog.text
 
 
+@pytest.mark.parametrize("name", ["out.jsonl", "out.rrd"])
 def test_a_sink_that_cannot_be_written_is_one_line_and_counted(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture, capfd: pytest.CaptureFixture[str]
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, capfd: pytest.CaptureFixture[str], name: str
 ) -> None:
     """The file cannot grow (here: the writer's file-size limit; a full disk alike): one
-    line naming the file and the error, the writer's exit code reported, no traceback."""
-    out = tmp_path / "out.jsonl"
-    writer = TelemetryWriter([out], 256)
+    line naming the file and the error, the writer's exit code reported, no traceback
+    (Rerun's file writer failed with a RuntimeError's: red team helper-87)."""
+    out = tmp_path / name
+    writer = TelemetryWriter([out], 256, _scene())
     resource.prlimit(writer.pid, resource.RLIMIT_FSIZE, (10_000, 10_000))
     deadline = time.monotonic() + 30  # (a hang guard: a writer that died empties nothing)
     for i in range(500):
@@ -590,7 +592,9 @@ def test_a_sink_that_cannot_be_written_is_one_line_and_counted(
             pass
     writer.close()
     err = capfd.readouterr().err
-    assert f"telemetry writer: cannot write to {out}: [Errno 27] File too large" in err, err
+    assert f"telemetry writer: cannot write to {out}: " in err or (
+        f"telemetry writer: cannot finish {out}: " in err
+    ), err
     assert "Traceback" not in err, err
     assert "telemetry writer ended with exit code 1" in caplog.text
 
