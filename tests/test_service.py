@@ -354,19 +354,27 @@ class Raising:
 def test_a_monitor_that_raises_is_ignored_in_the_shadow_and_faults_while_active() -> None:
     """Not the end of the loop (its exception out of run_cycle ended meshimp run): in
     the shadow it is a reason like any, not counted; while ACTIVE a FAULT that brakes."""
-    ctl = FixedTorque()
+    loop, _ = _shadow_then_active(FixedTorque(), [Raising()])
+    assert loop.status.last_fault == "buggy: raised ValueError: no surface point"
+
+
+def _shadow_then_active(
+    ctl: FixedTorque, monitors: list[object] | None = None
+) -> tuple[ServiceLoop, list[tuple[int, object]]]:
+    """Three states in the shadow (INACTIVE, the controller run on each), then enable
+    and two more: a FAULT that brakes, no enabled torque. The loop and its answers."""
     ours, theirs = InprocTransport.pair()
-    loop = ServiceLoop(ours, ctl, RATE, monitors=[Raising()])  # type: ignore[arg-type]
+    loop = ServiceLoop(ours, ctl, RATE, monitors=monitors or [])  # type: ignore[arg-type]
     loop.configure()
     arm = Arm(theirs)
     _cycles(loop, arm, 3)
-    assert loop.state is Lifecycle.INACTIVE and ctl.calls == 3
+    assert loop.state is Lifecycle.INACTIVE and ctl.calls == 3, loop.status
     loop.enable()
     _cycles(loop, arm, 2)
     answers = arm.answers()
-    assert loop.state is Lifecycle.FAULT and not _enabled(answers)
-    assert loop.status.last_fault == "buggy: raised ValueError: no surface point"
+    assert loop.state is Lifecycle.FAULT and not _enabled(answers), loop.status
     assert _commands(answers)[-1] == P.CMD_BRAKE
+    return loop, answers
 
 
 class RaisingController(FixedTorque):
@@ -380,21 +388,10 @@ class RaisingController(FixedTorque):
 
 
 def test_a_controller_that_raises_is_ignored_in_the_shadow_and_faults_while_active() -> None:
-    ctl = RaisingController()
-    ours, theirs = InprocTransport.pair()
-    loop = ServiceLoop(ours, ctl, RATE)  # type: ignore[arg-type]
-    loop.configure()
-    arm = Arm(theirs)
-    _cycles(loop, arm, 3)
-    assert loop.state is Lifecycle.INACTIVE and ctl.calls == 3
-    loop.enable()
-    _cycles(loop, arm, 2)
-    answers = arm.answers()
-    assert loop.state is Lifecycle.FAULT and not _enabled(answers)
+    loop, _ = _shadow_then_active(RaisingController())
     assert loop.status.last_fault == (
         "controller: raised ValueError: k_d and k_object must be > 0 N/m"
     ), loop.status
-    assert _commands(answers)[-1] == P.CMD_BRAKE
 
 
 class WrongCommand(FixedTorque):
@@ -421,15 +418,7 @@ class WrongCommand(FixedTorque):
     ids=["nine", "three", "none"],
 )
 def test_a_controller_whose_command_is_not_seven_torques_faults(returns: object, says: str) -> None:
-    ours, theirs = InprocTransport.pair()
-    loop = ServiceLoop(ours, WrongCommand(returns), RATE)  # type: ignore[arg-type]
-    loop.configure()
-    arm = Arm(theirs)
-    _cycles(loop, arm, 3)  # (the shadow: ignored)
-    loop.enable()
-    _cycles(loop, arm, 2)
-    answers = arm.answers()
-    assert loop.state is Lifecycle.FAULT and not _enabled(answers), loop.status
+    loop, _ = _shadow_then_active(WrongCommand(returns))
     assert loop.status.last_fault == f"controller: {says}, not a command of 7 torques"
 
 
